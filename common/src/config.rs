@@ -1,0 +1,570 @@
+//! One typed configuration, validated at load.
+//!
+//! A session file (`config/session/*.toml`) names the robot, controller and limits files it
+//! uses (paths relative to the session file) and holds the exercise and the virtual patient.
+//! Every physical quantity carries its unit in the field name. [`SessionConfig::load`] parses
+//! all files with unknown fields denied and then validates every rule; an error names the file,
+//! the field and the rule broken, and nothing starts.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::exercise::Exercise;
+use crate::robot::RobotModel;
+
+/// A configuration error: which file, which field, which rule.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub field: String,
+    pub rule: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}: field `{}`: {}",
+            self.file.display(),
+            self.field,
+            self.rule
+        )
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// Physical parameters of the two-link arm (PARAMETERS.md; eq. 10 with ERRATA's mass matrix).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    pub link1_length_m: f64,
+    pub link2_length_m: f64,
+    /// I1: link 1 plus motor-1 rotor about joint 1.
+    pub link1_inertia_kgm2: f64,
+    /// m2: motor 2 at the elbow.
+    pub elbow_mass_kg: f64,
+    /// I2: link 2 plus motor-2 rotor about joint 2.
+    pub link2_inertia_kgm2: f64,
+    /// me: handle at the end point.
+    pub handle_mass_kg: f64,
+    /// RK4 sub-steps per control period (torque held constant over the period).
+    pub integrator_substeps: u32,
+}
+
+/// Which form of the admittance law (eq. 19) to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdmittanceForm {
+    /// Eq. 19 as printed: no θ̇_r/θ̈_r feed-forward (θ_d lags θ_r).
+    Printed,
+    /// ERRATA's error form: M_a(θ̈_d−θ̈_r) + D_a(θ̇_d−θ̇_r) + K_a(θ_d−θ_r) = τ̂_h.
+    Error,
+}
+
+/// Which form of the ESO (eqs. 25–28) to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EsoForm {
+    /// ρu = [M̂(θ)⁻¹(τ − Ĉθ̇)]_i, τ̂_h = M̂(θ)ϑ̂3 (ERRATA default).
+    ModelAssisted,
+    /// ρ = 1/M̂_ii(θ0), τ̂_h,i = M̂_ii(θ0) ϑ̂3,i.
+    Lumped,
+}
+
+/// Optional constraint on the RLS estimates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RlsProjection {
+    /// Faithful to the paper: D̂ and K̂ may go negative.
+    None,
+    /// Project D̂, K̂ onto ≥ 0 after every update (a passive impedance).
+    NonNegative,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PdConfig {
+    pub kp_nm_per_rad: [f64; 2],
+    pub kd_nms_per_rad: [f64; 2],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdmittanceConfig {
+    pub form: AdmittanceForm,
+    pub inertia_kgm2: f64,
+    pub damping_nms_per_rad: f64,
+    pub stiffness_nm_per_rad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImpedanceConfig {
+    pub inertia_kgm2: f64,
+    pub damping_nms_per_rad: f64,
+    pub stiffness_nm_per_rad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RlsConfig {
+    pub initial_covariance: f64,
+    pub forgetting_factor: f64,
+    pub projection: RlsProjection,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EsoConfig {
+    pub form: EsoForm,
+    /// ω_obs = multiplier · ω_c (paper: 6).
+    pub bandwidth_multiplier: f64,
+    /// Third gain is factor·ω³ (ERRATA: 1; the paper's printed typo: 3).
+    pub third_gain_factor: f64,
+    /// ω_c per joint; when absent, √(Kp_i / M_ii(nominal posture)).
+    #[serde(default)]
+    pub crossover_rad_s: Option<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllersConfig {
+    /// Posture at which ω_c and the lumped ESO's inertias are evaluated.
+    pub nominal_posture_rad: [f64; 2],
+    pub pd: PdConfig,
+    pub admittance: AdmittanceConfig,
+    pub hipc_impedance: ImpedanceConfig,
+    pub rls: RlsConfig,
+    pub eso: EsoConfig,
+}
+
+/// Safety limits (not part of the paper's method; PARAMETERS.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    pub torque_limit_nm: [f64; 2],
+    pub torque_rate_limit_nm_per_s: f64,
+    pub joint_speed_limit_rad_s: f64,
+    /// End point must stay inside this box (and the reachable annulus).
+    pub workspace_x_m: [f64; 2],
+    pub workspace_y_m: [f64; 2],
+    /// Joint damping applied in protective stop (τ = −D θ̇).
+    pub protective_stop_damping_nms_per_rad: f64,
+    /// A missing command is replaced by the last one for at most this long.
+    pub command_hold_time_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// The baseline: fixed impedance (eq. 30) with PD-based admittance.
+    Hipc,
+    /// The proposed method: RLS-adaptive impedance (eqs. 33–36).
+    Haipc,
+}
+
+impl ControllerKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Hipc => "HIPC",
+            ControllerKind::Haipc => "HAIPC",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExerciseConfig {
+    pub centre_m: [f64; 2],
+    /// Semi-axes a (along x) and b (along y); zero holds a posture.
+    pub semi_axes_m: [f64; 2],
+    pub period_s: f64,
+    pub start_phase_rad: f64,
+    /// The path must keep |θ2| ≤ 90° − margin (θ2 = ±90° is singular).
+    pub singularity_margin_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PatientModelKind {
+    /// Eq. 32: a stiff spring-damper toward an intended posture (default).
+    StiffContact,
+    /// τ_h(t) prescribed.
+    TorqueSource,
+}
+
+impl PatientModelKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PatientModelKind::StiffContact => "stiff contact (eq. 32)",
+            PatientModelKind::TorqueSource => "torque source",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeShape {
+    Rectangular,
+    RaisedCosine,
+}
+
+/// One active window; outside every window the patient is passive (τ_h = 0).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActiveWindow {
+    pub start_s: f64,
+    pub end_s: f64,
+    /// Per joint; 0 keeps that joint passive in this window.
+    pub amplitude_nm: [f64; 2],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatientConfig {
+    pub model: PatientModelKind,
+    pub contact_stiffness_nm_per_rad: f64,
+    pub contact_damping_nms_per_rad: f64,
+    /// Torque source only.
+    pub edge: EdgeShape,
+    /// Torque source with raised-cosine edges only.
+    pub edge_duration_s: f64,
+    #[serde(default)]
+    pub window: Vec<ActiveWindow>,
+}
+
+/// The session file as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SessionFile {
+    name: String,
+    robot_file: PathBuf,
+    controllers_file: PathBuf,
+    limits_file: PathBuf,
+    controller: ControllerKind,
+    duration_s: f64,
+    control_period_s: f64,
+    exercise: ExerciseConfig,
+    patient: PatientConfig,
+}
+
+/// Everything one session needs, loaded and validated.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionConfig {
+    pub name: String,
+    pub controller: ControllerKind,
+    pub duration_s: f64,
+    pub control_period_s: f64,
+    pub robot: RobotConfig,
+    pub controllers: ControllersConfig,
+    pub limits: LimitsConfig,
+    pub exercise: ExerciseConfig,
+    pub patient: PatientConfig,
+    /// Where each part came from, for error messages.
+    pub sources: ConfigSources,
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ConfigSources {
+    pub session: PathBuf,
+    pub robot: PathBuf,
+    pub controllers: PathBuf,
+    pub limits: PathBuf,
+}
+
+fn read_toml<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+        file: path.to_path_buf(),
+        field: "(file)".into(),
+        rule: format!("cannot be read: {e}"),
+    })?;
+    parse_toml(path, &text)
+}
+
+fn parse_toml<T: for<'de> Deserialize<'de>>(path: &Path, text: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| {
+        let message = e.message().to_string();
+        let location = e
+            .span()
+            .map(|span| {
+                let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+                format!(" (line {line})")
+            })
+            .unwrap_or_default();
+        ConfigError {
+            file: path.to_path_buf(),
+            field: field_from_toml_message(&message),
+            rule: format!("{message}{location}"),
+        }
+    })
+}
+
+/// toml's messages name the missing or unknown field in backticks; pull it out when present.
+fn field_from_toml_message(message: &str) -> String {
+    let mut parts = message.split('`');
+    match (parts.next(), parts.next()) {
+        (Some(_), Some(field)) if !field.is_empty() => field.to_string(),
+        _ => "(syntax)".into(),
+    }
+}
+
+impl SessionConfig {
+    /// Loads a session file and the files it names, then validates everything.
+    pub fn load(session_path: &Path) -> Result<SessionConfig, ConfigError> {
+        let file: SessionFile = read_toml(session_path)?;
+        let dir = session_path.parent().unwrap_or_else(|| Path::new("."));
+        let sources = ConfigSources {
+            session: session_path.to_path_buf(),
+            robot: dir.join(&file.robot_file),
+            controllers: dir.join(&file.controllers_file),
+            limits: dir.join(&file.limits_file),
+        };
+        let config = SessionConfig {
+            name: file.name,
+            controller: file.controller,
+            duration_s: file.duration_s,
+            control_period_s: file.control_period_s,
+            robot: read_toml(&sources.robot)?,
+            controllers: read_toml(&sources.controllers)?,
+            limits: read_toml(&sources.limits)?,
+            exercise: file.exercise,
+            patient: file.patient,
+            sources,
+        };
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Number of control ticks in the session.
+    pub fn ticks(&self) -> u64 {
+        (self.duration_s / self.control_period_s).round() as u64
+    }
+
+    /// Checks every rule; the first violation is returned.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let s = &self.sources;
+        let session = Check { file: &s.session };
+        session.positive("duration_s", self.duration_s)?;
+        session.positive("control_period_s", self.control_period_s)?;
+        if self.control_period_s > 0.1 {
+            return Err(session.err("control_period_s", "must be at most 0.1 s (a 10 Hz loop)"));
+        }
+        if self.duration_s / self.control_period_s > 1e8 {
+            return Err(session.err("duration_s", "more than 1e8 ticks in one session"));
+        }
+        if self.name.is_empty() || self.name.len() > 64 {
+            return Err(session.err("name", "must be 1 to 64 characters"));
+        }
+
+        let r = &self.robot;
+        let robot = Check { file: &s.robot };
+        robot.positive("link1_length_m", r.link1_length_m)?;
+        robot.positive("link2_length_m", r.link2_length_m)?;
+        robot.positive("link1_inertia_kgm2", r.link1_inertia_kgm2)?;
+        robot.non_negative("elbow_mass_kg", r.elbow_mass_kg)?;
+        robot.positive("link2_inertia_kgm2", r.link2_inertia_kgm2)?;
+        robot.non_negative("handle_mass_kg", r.handle_mass_kg)?;
+        if r.integrator_substeps == 0 || r.integrator_substeps > 1000 {
+            return Err(robot.err("integrator_substeps", "must be between 1 and 1000"));
+        }
+
+        let c = &self.controllers;
+        let ctl = Check {
+            file: &s.controllers,
+        };
+        ctl.finite_pair("nominal_posture_rad", c.nominal_posture_rad)?;
+        ctl.non_negative_pair("pd.kp_nm_per_rad", c.pd.kp_nm_per_rad)?;
+        ctl.non_negative_pair("pd.kd_nms_per_rad", c.pd.kd_nms_per_rad)?;
+        ctl.positive("admittance.inertia_kgm2", c.admittance.inertia_kgm2)?;
+        ctl.non_negative(
+            "admittance.damping_nms_per_rad",
+            c.admittance.damping_nms_per_rad,
+        )?;
+        ctl.non_negative(
+            "admittance.stiffness_nm_per_rad",
+            c.admittance.stiffness_nm_per_rad,
+        )?;
+        ctl.non_negative("hipc_impedance.inertia_kgm2", c.hipc_impedance.inertia_kgm2)?;
+        ctl.non_negative(
+            "hipc_impedance.damping_nms_per_rad",
+            c.hipc_impedance.damping_nms_per_rad,
+        )?;
+        ctl.non_negative(
+            "hipc_impedance.stiffness_nm_per_rad",
+            c.hipc_impedance.stiffness_nm_per_rad,
+        )?;
+        ctl.positive("rls.initial_covariance", c.rls.initial_covariance)?;
+        if !(c.rls.forgetting_factor > 0.0 && c.rls.forgetting_factor <= 1.0) {
+            return Err(ctl.err("rls.forgetting_factor", "must be in (0, 1]"));
+        }
+        ctl.positive("eso.bandwidth_multiplier", c.eso.bandwidth_multiplier)?;
+        ctl.positive("eso.third_gain_factor", c.eso.third_gain_factor)?;
+        if let Some(wc) = c.eso.crossover_rad_s {
+            ctl.positive("eso.crossover_rad_s[0]", wc[0])?;
+            ctl.positive("eso.crossover_rad_s[1]", wc[1])?;
+        } else if c.pd.kp_nm_per_rad.iter().any(|&kp| kp <= 0.0) {
+            return Err(ctl.err(
+                "eso.crossover_rad_s",
+                "must be given when a joint's Kp is 0 (ω_c = √(Kp/M_ii) would be 0)",
+            ));
+        }
+
+        let l = &self.limits;
+        let lim = Check { file: &s.limits };
+        lim.positive("torque_limit_nm[0]", l.torque_limit_nm[0])?;
+        lim.positive("torque_limit_nm[1]", l.torque_limit_nm[1])?;
+        lim.positive("torque_rate_limit_nm_per_s", l.torque_rate_limit_nm_per_s)?;
+        lim.positive("joint_speed_limit_rad_s", l.joint_speed_limit_rad_s)?;
+        lim.ordered("workspace_x_m", l.workspace_x_m)?;
+        lim.ordered("workspace_y_m", l.workspace_y_m)?;
+        lim.non_negative(
+            "protective_stop_damping_nms_per_rad",
+            l.protective_stop_damping_nms_per_rad,
+        )?;
+        lim.non_negative("command_hold_time_s", l.command_hold_time_s)?;
+
+        let e = &self.exercise;
+        session.finite_pair("exercise.centre_m", e.centre_m)?;
+        session.non_negative_pair("exercise.semi_axes_m", e.semi_axes_m)?;
+        session.positive("exercise.period_s", e.period_s)?;
+        session.finite("exercise.start_phase_rad", e.start_phase_rad)?;
+        if !(e.singularity_margin_deg > 0.0 && e.singularity_margin_deg < 90.0) {
+            return Err(session.err(
+                "exercise.singularity_margin_deg",
+                "must be in (0, 90) degrees",
+            ));
+        }
+
+        let p = &self.patient;
+        session.non_negative(
+            "patient.contact_stiffness_nm_per_rad",
+            p.contact_stiffness_nm_per_rad,
+        )?;
+        if p.model == PatientModelKind::StiffContact && p.contact_stiffness_nm_per_rad <= 0.0 {
+            return Err(session.err(
+                "patient.contact_stiffness_nm_per_rad",
+                "must be positive for the stiff-contact patient (θ_e = θ(t_on) + A/K_e)",
+            ));
+        }
+        session.non_negative(
+            "patient.contact_damping_nms_per_rad",
+            p.contact_damping_nms_per_rad,
+        )?;
+        session.non_negative("patient.edge_duration_s", p.edge_duration_s)?;
+        for (i, w) in p.window.iter().enumerate() {
+            let field = |name: &str| format!("patient.window[{i}].{name}");
+            session.finite(&field("start_s"), w.start_s)?;
+            session.finite(&field("end_s"), w.end_s)?;
+            if w.start_s < 0.0 || w.end_s <= w.start_s {
+                return Err(session.err(&field("end_s"), "a window needs 0 ≤ start_s < end_s"));
+            }
+            session.finite_pair(&field("amplitude_nm"), w.amplitude_nm)?;
+            if i > 0 && w.start_s < p.window[i - 1].end_s {
+                return Err(session.err(
+                    &field("start_s"),
+                    "windows must be in time order and must not overlap",
+                ));
+            }
+            if p.model == PatientModelKind::TorqueSource
+                && p.edge == EdgeShape::RaisedCosine
+                && 2.0 * p.edge_duration_s > w.end_s - w.start_s
+            {
+                return Err(session.err(
+                    "patient.edge_duration_s",
+                    "two edges must fit inside every active window",
+                ));
+            }
+        }
+
+        // The exercise path must be reachable and keep clear of the singularity.
+        let model = RobotModel::new(r);
+        if let Err(e) = Exercise::new(&self.exercise, &model).check_path(self.duration_s) {
+            return Err(session.err("exercise", &e.to_string()));
+        }
+        // ... and inside the workspace box.
+        let exercise = Exercise::new(&self.exercise, &model);
+        let samples = 2000usize;
+        for i in 0..=samples {
+            let t = self.duration_s.min(e.period_s) * i as f64 / samples as f64;
+            let p = exercise.point(t);
+            if p[0] < l.workspace_x_m[0]
+                || p[0] > l.workspace_x_m[1]
+                || p[1] < l.workspace_y_m[0]
+                || p[1] > l.workspace_y_m[1]
+            {
+                return Err(session.err(
+                    "exercise",
+                    &format!(
+                        "point ({:.4}, {:.4}) m at t = {t:.3} s lies outside the workspace box \
+                         x ∈ [{}, {}] m, y ∈ [{}, {}] m of {}",
+                        p[0],
+                        p[1],
+                        l.workspace_x_m[0],
+                        l.workspace_x_m[1],
+                        l.workspace_y_m[0],
+                        l.workspace_y_m[1],
+                        s.limits.display()
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+struct Check<'a> {
+    file: &'a Path,
+}
+
+impl Check<'_> {
+    fn err(&self, field: &str, rule: &str) -> ConfigError {
+        ConfigError {
+            file: self.file.to_path_buf(),
+            field: field.into(),
+            rule: rule.into(),
+        }
+    }
+    fn finite(&self, field: &str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() {
+            Ok(())
+        } else {
+            Err(self.err(field, &format!("must be a finite number, got {v}")))
+        }
+    }
+    fn positive(&self, field: &str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(field, &format!("must be positive, got {v}")))
+        }
+    }
+    fn non_negative(&self, field: &str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v >= 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(field, &format!("must be zero or positive, got {v}")))
+        }
+    }
+    fn finite_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
+        self.finite(&format!("{field}[0]"), v[0])?;
+        self.finite(&format!("{field}[1]"), v[1])
+    }
+    fn non_negative_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
+        self.non_negative(&format!("{field}[0]"), v[0])?;
+        self.non_negative(&format!("{field}[1]"), v[1])
+    }
+    fn ordered(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
+        self.finite_pair(field, v)?;
+        if v[0] < v[1] {
+            Ok(())
+        } else {
+            Err(self.err(
+                field,
+                &format!("must be [min, max] with min < max, got {v:?}"),
+            ))
+        }
+    }
+}

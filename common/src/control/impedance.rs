@@ -1,0 +1,133 @@
+//! Impedance laws, the inner loop in series after the admittance.
+//!
+//! - **Fixed (HIPC)**, paper eq. 30: `τ_i = M_i(θ̈_d − θ̈) + D_i(θ̇_d − θ̇) + K_i(θ_d − θ)`,
+//!   M_i = 1, K_i = 100, D_i = 14. ERRATA: θ̈ must **not** be last tick's acceleration — with
+//!   M_i far above the joint inertia that discrete loop has gain > 1 and diverges. The algebraic
+//!   loop is resolved through the nominal model: with `θ̈ = M̂⁻¹(τ + τ̂_h − Ĉθ̇)` and
+//!   `τ = τ_PD + τ_i`, solve `(I + M_i M̂⁻¹) τ = τ_PD + M_i θ̈_d + D_i ė + K_i e − M_i M̂⁻¹(τ̂_h − Ĉθ̇)`
+//!   (multiplied through by M̂, so one 2×2 solve).
+//!   [`AccelerationFeedback::OneStepDelayed`] keeps the naive form for the test that guards this.
+//! - **Adaptive (HAIPC)**, eqs. 31/33: `τ_i = D̂ ė + K̂ e` (no inertia term) with [D̂, K̂] from
+//!   the RLS of eqs. 34–36 fitted online to τ̂_h ([`crate::control::rls`]).
+
+use crate::config::{ImpedanceConfig, RlsConfig};
+use crate::control::rls::Rls2;
+use crate::robot::{solve2, Mat2, RobotModel, Vec2};
+
+/// Where the fixed impedance takes θ̈ from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AccelerationFeedback {
+    /// Resolve the algebraic loop with the nominal model (ERRATA; the only stable choice).
+    NominalModel,
+    /// Use the nominal-model acceleration of the previous tick: unstable, kept only so that a
+    /// test can show it diverges. Not selectable from the configuration.
+    OneStepDelayed,
+}
+
+/// What an impedance law sees at one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImpedanceInput {
+    /// e = θ_d − θ (measured θ).
+    pub e: Vec2,
+    /// ė = θ̇_d − θ̂̇ (ESO velocity).
+    pub e_dot: Vec2,
+    pub theta_d_ddot: Vec2,
+    pub theta: Vec2,
+    pub theta_dot: Vec2,
+    pub tau_h_hat: Vec2,
+    pub tau_pd: Vec2,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImpedanceOutput {
+    /// τ = τ_PD + τ_i, before the safety shaping.
+    pub tau: Vec2,
+    pub tau_i: Vec2,
+    /// The impedance's current damping and stiffness (fixed: D_i, K_i; adaptive: D̂, K̂).
+    pub d_hat: Vec2,
+    pub k_hat: Vec2,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FixedImpedance {
+    model: RobotModel,
+    m_i: f64,
+    d_i: f64,
+    k_i: f64,
+    feedback: AccelerationFeedback,
+    last_accel: Vec2,
+}
+
+impl FixedImpedance {
+    pub fn new(
+        c: &ImpedanceConfig,
+        model: RobotModel,
+        feedback: AccelerationFeedback,
+    ) -> FixedImpedance {
+        FixedImpedance {
+            model,
+            m_i: c.inertia_kgm2,
+            d_i: c.damping_nms_per_rad,
+            k_i: c.stiffness_nm_per_rad,
+            feedback,
+            last_accel: Vec2::zeros(),
+        }
+    }
+
+    pub fn step(&mut self, x: &ImpedanceInput, _dt: f64) -> ImpedanceOutput {
+        let (s2, c2) = x.theta[1].sin_cos();
+        let m = self.model.mass_matrix_s2(s2);
+        let bias = self.model.coriolis_matrix_c2(c2, &x.theta_dot) * x.theta_dot;
+        let spring_damper = x.e_dot * self.d_i + x.e * self.k_i;
+        let tau = match self.feedback {
+            AccelerationFeedback::NominalModel => {
+                // (I + M_i M̂⁻¹)τ = b − M_i M̂⁻¹(τ̂_h − Ĉθ̇), multiplied through by M̂:
+                // (M̂ + M_i I)τ = M̂b − M_i(τ̂_h − Ĉθ̇) — one 2×2 solve, no inverse.
+                let b = x.tau_pd + x.theta_d_ddot * self.m_i + spring_damper;
+                let lhs = m + Mat2::identity() * self.m_i;
+                solve2(&lhs, &(m * b - (x.tau_h_hat - bias) * self.m_i))
+            }
+            AccelerationFeedback::OneStepDelayed => {
+                let tau = x.tau_pd + (x.theta_d_ddot - self.last_accel) * self.m_i + spring_damper;
+                self.last_accel = solve2(&m, &(tau + x.tau_h_hat - bias));
+                tau
+            }
+        };
+        ImpedanceOutput {
+            tau,
+            tau_i: tau - x.tau_pd,
+            d_hat: Vec2::repeat(self.d_i),
+            k_hat: Vec2::repeat(self.k_i),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptiveImpedance {
+    rls: [Rls2; 2],
+}
+
+impl AdaptiveImpedance {
+    pub fn new(c: &RlsConfig) -> AdaptiveImpedance {
+        AdaptiveImpedance {
+            rls: [Rls2::new(c), Rls2::new(c)],
+        }
+    }
+
+    pub fn step(&mut self, x: &ImpedanceInput, _dt: f64) -> ImpedanceOutput {
+        let mut d_hat = Vec2::zeros();
+        let mut k_hat = Vec2::zeros();
+        for j in 0..2 {
+            let sigma = self.rls[j].update(&Vec2::new(x.e_dot[j], x.e[j]), x.tau_h_hat[j]);
+            d_hat[j] = sigma[0];
+            k_hat[j] = sigma[1];
+        }
+        let tau_i = d_hat.component_mul(&x.e_dot) + k_hat.component_mul(&x.e);
+        ImpedanceOutput {
+            tau: x.tau_pd + tau_i,
+            tau_i,
+            d_hat,
+            k_hat,
+        }
+    }
+}

@@ -1,0 +1,222 @@
+//! The controllers, composed from the stages of the paper's block diagrams (figs. 2 and 3):
+//!
+//! ```text
+//! θ_r ─► admittance (eq. 19) ─θ_d─► PD (eq. 17) ─┐
+//!          ▲ τ̂_h                                  + ─► τ = τ_PD + τ_i ─► limits ─► plant
+//!          │               impedance (eq. 30 | 33) ┘
+//!          └─────────── ESO (eqs. 25–28) ◄──────────────── θ
+//! ```
+//!
+//! - **HIPC** (baseline): fixed impedance, eq. 30, with the algebraic loop resolved.
+//! - **HAIPC** (proposed): adaptive impedance τ_i = D̂ė + K̂e with RLS, eqs. 33–36.
+//!
+//! Total torque τ = τ_PD + τ_i (not written in the paper; read from its block diagrams). The
+//! controller uses the measured θ for position errors and the ESO's θ̂̇ for velocities.
+
+pub mod admittance;
+pub mod impedance;
+pub mod pd;
+pub mod rls;
+
+use crate::config::{ControllerKind, SessionConfig};
+use crate::exercise::{Exercise, ExercisePlan, JointReference};
+use crate::robot::{RobotModel, Vec2};
+use crate::safety::{ControllerFault, LimitFlags, Limits};
+use crate::samples::{a, v, Estimate, TorqueCommand};
+use admittance::{Admittance, AdmittanceInput, DesiredMotion};
+use impedance::{
+    AccelerationFeedback, AdaptiveImpedance, FixedImpedance, ImpedanceInput, ImpedanceOutput,
+};
+use pd::Pd;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ImpedanceLaw {
+    Fixed(FixedImpedance),
+    Adaptive(AdaptiveImpedance),
+}
+
+/// What the controller reads at tick k.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerInput {
+    /// The tick k (t_k = k·Δt).
+    pub tick: u64,
+    pub theta: Vec2,
+    pub theta_hat_dot: Vec2,
+    pub tau_h_hat: Vec2,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerOutput {
+    pub reference: JointReference,
+    pub desired: DesiredMotion,
+    /// The command after the safety shaping.
+    pub tau: Vec2,
+    pub tau_pd: Vec2,
+    pub impedance: ImpedanceOutput,
+    pub limits: LimitFlags,
+    pub fault: Option<ControllerFault>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Controller {
+    kind: ControllerKind,
+    plan: ExercisePlan,
+    admittance: Admittance,
+    pd: Pd,
+    law: ImpedanceLaw,
+    limits: Limits,
+    prev_tau: Vec2,
+}
+
+impl Controller {
+    pub fn new(cfg: &SessionConfig, kind: ControllerKind) -> Controller {
+        Controller::with_feedback(cfg, kind, AccelerationFeedback::NominalModel)
+    }
+
+    /// As [`Controller::new`], choosing HIPC's acceleration feedback (tests only need this).
+    pub fn with_feedback(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        feedback: AccelerationFeedback,
+    ) -> Controller {
+        let model = RobotModel::new(&cfg.robot);
+        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        Controller::with_plan(cfg, kind, feedback, plan)
+    }
+
+    /// As [`Controller::with_feedback`] with an exercise plan already built (shared by clones).
+    pub fn with_plan(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        feedback: AccelerationFeedback,
+        plan: ExercisePlan,
+    ) -> Controller {
+        let model = RobotModel::new(&cfg.robot);
+        let c = &cfg.controllers;
+        let law = match kind {
+            ControllerKind::Hipc => {
+                ImpedanceLaw::Fixed(FixedImpedance::new(&c.hipc_impedance, model, feedback))
+            }
+            ControllerKind::Haipc => ImpedanceLaw::Adaptive(AdaptiveImpedance::new(&c.rls)),
+        };
+        Controller {
+            kind,
+            plan,
+            admittance: Admittance::new(&c.admittance),
+            pd: Pd::new(&c.pd),
+            law,
+            limits: Limits::new(&cfg.limits),
+            prev_tau: Vec2::zeros(),
+        }
+    }
+
+    pub fn kind(&self) -> ControllerKind {
+        self.kind
+    }
+
+    pub fn step(&mut self, x: &ControllerInput, dt: f64) -> ControllerOutput {
+        let fault = if !x.theta.iter().all(|v| v.is_finite()) {
+            Some(ControllerFault::NonFiniteJointAngle)
+        } else if !x.theta_hat_dot.iter().all(|v| v.is_finite()) {
+            Some(ControllerFault::NonFiniteVelocityEstimate)
+        } else if !x.tau_h_hat.iter().all(|v| v.is_finite()) {
+            Some(ControllerFault::NonFiniteTorqueEstimate)
+        } else {
+            None
+        };
+        let reference = self.plan.at(x.tick);
+        if let Some(fault) = fault {
+            // Do not feed NaN into the stages' memory; command zero and let the plant stop.
+            return self.faulted(reference, fault);
+        }
+        let desired = self.admittance.step(
+            &AdmittanceInput {
+                reference,
+                tau_h_hat: x.tau_h_hat,
+            },
+            dt,
+        );
+        let e = desired.theta_d - x.theta;
+        let e_dot = desired.theta_d_dot - x.theta_hat_dot;
+        let tau_pd = self.pd.step(&e, &e_dot);
+        let input = ImpedanceInput {
+            e,
+            e_dot,
+            theta_d_ddot: desired.theta_d_ddot,
+            theta: x.theta,
+            theta_dot: x.theta_hat_dot,
+            tau_h_hat: x.tau_h_hat,
+            tau_pd,
+        };
+        let impedance = match &mut self.law {
+            ImpedanceLaw::Fixed(law) => law.step(&input, dt),
+            ImpedanceLaw::Adaptive(law) => law.step(&input, dt),
+        };
+        if !impedance.tau.iter().all(|v| v.is_finite()) {
+            return self.faulted(reference, ControllerFault::NonFiniteTorque);
+        }
+        let (tau, limits) = self.limits.shape(&impedance.tau, &self.prev_tau, dt);
+        self.prev_tau = tau;
+        ControllerOutput {
+            reference,
+            desired,
+            tau,
+            tau_pd,
+            impedance,
+            limits,
+            fault: None,
+        }
+    }
+
+    fn faulted(&mut self, reference: JointReference, fault: ControllerFault) -> ControllerOutput {
+        let zero = Vec2::zeros();
+        self.prev_tau = zero;
+        ControllerOutput {
+            reference,
+            desired: DesiredMotion {
+                theta_d: reference.theta_r,
+                theta_d_dot: zero,
+                theta_d_ddot: zero,
+            },
+            tau: zero,
+            tau_pd: zero,
+            impedance: ImpedanceOutput {
+                tau: zero,
+                tau_i: zero,
+                d_hat: zero,
+                k_hat: zero,
+            },
+            limits: LimitFlags::default(),
+            fault: Some(fault),
+        }
+    }
+
+    /// The controller process's stage: Estimate of tick k in, TorqueCommand of tick k out.
+    pub fn step_sample(&mut self, est: &Estimate, dt: f64) -> TorqueCommand {
+        let out = self.step(
+            &ControllerInput {
+                tick: est.tick,
+                theta: v(est.theta),
+                theta_hat_dot: v(est.theta_hat_dot),
+                tau_h_hat: v(est.tau_h_hat),
+            },
+            dt,
+        );
+        TorqueCommand {
+            tick: est.tick,
+            timestamp_ns: 0,
+            tau: a(&out.tau),
+            theta_r: a(&out.reference.theta_r),
+            endpoint_r: a(&out.reference.endpoint),
+            theta_d: a(&out.desired.theta_d),
+            theta_d_dot: a(&out.desired.theta_d_dot),
+            tau_pd: a(&out.tau_pd),
+            tau_i: a(&out.impedance.tau_i),
+            d_hat: a(&out.impedance.d_hat),
+            k_hat: a(&out.impedance.k_hat),
+            limit_flags: out.limits.0,
+            fault: out.fault.map_or(0, ControllerFault::code),
+            _reserved: [0; 6],
+        }
+    }
+}

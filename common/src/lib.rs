@@ -1,0 +1,29 @@
+//! The control library of the rehab robot and the types its processes share.
+//!
+//! The module tree follows the paper's block diagram — plant → estimator → controller → plant,
+//! with the supervisor watching:
+//!
+//! - [`robot`]: kinematics (eq. 6) and dynamics (eq. 10/13/15, corrected), RK4 integration;
+//! - [`exercise`]: the end-point ellipse as the joint reference θ_r;
+//! - [`patient`]: the virtual patient (stiff contact, eq. 32; or a torque source);
+//! - [`plant`]: the simulated arm plus patient, with the plant-side safety enforcement;
+//! - [`estimator`]: the ESO (eqs. 25–28, corrected) estimating τ̂_h;
+//! - [`control`]: admittance (eq. 19), PD (eq. 17), impedance (eq. 30 / eqs. 33–36), HIPC, HAIPC;
+//! - [`safety`]: limits, the deadline policy, stop reasons;
+//! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
+//! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration.
+//!
+//! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
+//! allocation, no I/O. The services only wire stages to transports.
+
+pub mod config;
+pub mod control;
+pub mod estimator;
+pub mod exercise;
+pub mod metrics;
+pub mod patient;
+pub mod plant;
+pub mod robot;
+pub mod safety;
+pub mod samples;
+pub mod sim;

@@ -1,0 +1,83 @@
+//! The in-process closed-loop simulation of one session, tick by tick, with exactly the tick
+//! semantics of ARCHITECTURE.md ("One control tick"):
+//!
+//! 1. plant: `JointState { k, θ_k, τ_applied(k−1) }`
+//! 2. estimator (ESO): `Estimate { k, θ_k, θ̂, θ̂̇, τ̂_h }`
+//! 3. controller (HIPC | HAIPC): `TorqueCommand { k, τ_k, … }`
+//! 4. plant: applies τ_k over [t_k, t_{k+1}] after its limits.
+//!
+//! The process group runs the same stages in separate processes; in lockstep mode its samples
+//! are bit-identical to these.
+
+use crate::config::{ControllerKind, SessionConfig};
+use crate::control::impedance::AccelerationFeedback;
+use crate::control::Controller;
+use crate::estimator::Eso;
+use crate::metrics::{MetricsAccumulator, SessionMetrics};
+use crate::patient::TooManyWindows;
+use crate::plant::{PlantMode, SimulatedPlant};
+use crate::robot::RobotModel;
+use crate::samples::TickRecord;
+
+#[derive(Debug, Clone)]
+pub struct Simulation {
+    pub plant: SimulatedPlant,
+    pub estimator: Eso,
+    pub controller: Controller,
+    metrics: MetricsAccumulator,
+    dt: f64,
+    ticks: u64,
+    /// End the run at the first protective stop (tuning uses this to save time).
+    pub stop_at_protective_stop: bool,
+}
+
+impl Simulation {
+    pub fn new(cfg: &SessionConfig, kind: ControllerKind) -> Result<Simulation, TooManyWindows> {
+        Simulation::with_feedback(cfg, kind, AccelerationFeedback::NominalModel)
+    }
+
+    pub fn with_feedback(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        feedback: AccelerationFeedback,
+    ) -> Result<Simulation, TooManyWindows> {
+        Ok(Simulation {
+            plant: SimulatedPlant::new(cfg)?,
+            estimator: Eso::from_session(cfg),
+            controller: Controller::with_feedback(cfg, kind, feedback),
+            metrics: MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s),
+            dt: cfg.control_period_s,
+            ticks: cfg.ticks(),
+            stop_at_protective_stop: false,
+        })
+    }
+
+    pub fn ticks(&self) -> u64 {
+        self.ticks
+    }
+
+    /// Runs the whole session, calling `on_tick` with every tick's samples. No allocation,
+    /// no clock and no I/O happen in here beyond what `on_tick` does.
+    pub fn run(&mut self, mut on_tick: impl FnMut(&TickRecord)) -> SessionMetrics {
+        let dt = self.dt;
+        // One record, its samples written in place tick after tick.
+        let mut record = TickRecord {
+            joint_state: self.plant.sample(),
+            ..TickRecord::default()
+        };
+        for _ in 0..self.ticks {
+            record.estimate = self.estimator.step_sample(&record.joint_state, dt);
+            record.command = self.controller.step_sample(&record.estimate, dt);
+            self.metrics.step(&record);
+            on_tick(&record);
+            record.joint_state = self.plant.advance(Some(&record.command));
+            if self.stop_at_protective_stop
+                && matches!(self.plant.mode(), PlantMode::ProtectiveStop(_))
+            {
+                self.metrics.step(&record);
+                break;
+            }
+        }
+        self.metrics.summary()
+    }
+}
