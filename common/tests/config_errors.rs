@@ -1,0 +1,132 @@
+//! Bad configurations give clear errors naming the file, the field and the rule.
+
+mod support;
+
+use rehab_common::config::SessionConfig;
+use support::ScratchConfig;
+
+fn error_of(s: &ScratchConfig) -> String {
+    SessionConfig::load(&s.session())
+        .expect_err("must be rejected")
+        .to_string()
+}
+
+#[test]
+fn the_shipped_configs_load() {
+    for case in ["case1", "case2"] {
+        support::load(case);
+    }
+}
+
+#[test]
+fn negative_mass_is_rejected_naming_file_and_field() {
+    let s = ScratchConfig::new("mass");
+    s.set("robot.toml", "handle_mass_kg", "handle_mass_kg = -0.3");
+    let e = error_of(&s);
+    assert!(
+        e.contains("robot.toml") && e.contains("handle_mass_kg") && e.contains("-0.3"),
+        "{e}"
+    );
+}
+
+#[test]
+fn zero_period_is_rejected() {
+    let s = ScratchConfig::new("period");
+    s.set(
+        "session/case1.toml",
+        "control_period_s",
+        "control_period_s = 0.0",
+    );
+    let e = error_of(&s);
+    assert!(
+        e.contains("case1.toml") && e.contains("control_period_s") && e.contains("positive"),
+        "{e}"
+    );
+}
+
+#[test]
+fn unreachable_ellipse_is_rejected_naming_point_and_time() {
+    let s = ScratchConfig::new("ellipse");
+    s.set(
+        "session/case1.toml",
+        "semi_axes_m",
+        "semi_axes_m = [0.40, 0.06]",
+    );
+    let e = error_of(&s);
+    assert!(
+        e.contains("exercise") && e.contains("unreachable") && e.contains("at t = "),
+        "{e}"
+    );
+}
+
+#[test]
+fn inverted_limits_are_rejected() {
+    let s = ScratchConfig::new("limits");
+    s.set(
+        "limits.toml",
+        "workspace_x_m",
+        "workspace_x_m = [0.55, 0.0]",
+    );
+    let e = error_of(&s);
+    assert!(
+        e.contains("limits.toml") && e.contains("workspace_x_m") && e.contains("min < max"),
+        "{e}"
+    );
+    let s = ScratchConfig::new("torque");
+    s.set(
+        "limits.toml",
+        "torque_limit_nm",
+        "torque_limit_nm = [-10.0, 5.0]",
+    );
+    let e = error_of(&s);
+    assert!(e.contains("torque_limit_nm[0]"), "{e}");
+}
+
+#[test]
+fn unknown_field_missing_file_and_bad_syntax_are_named() {
+    let s = ScratchConfig::new("typo");
+    s.set("robot.toml", "link1_length_m", "link1_lenght_m = 0.3");
+    let e = error_of(&s);
+    assert!(
+        e.contains("robot.toml") && e.contains("link1_lenght_m"),
+        "{e}"
+    );
+
+    let s = ScratchConfig::new("missing");
+    s.set(
+        "session/case1.toml",
+        "robot_file",
+        "robot_file = \"../nope.toml\"",
+    );
+    let e = error_of(&s);
+    assert!(
+        e.contains("nope.toml") && e.contains("cannot be read"),
+        "{e}"
+    );
+
+    let s = ScratchConfig::new("syntax");
+    s.set(
+        "limits.toml",
+        "joint_speed_limit_rad_s",
+        "joint_speed_limit_rad_s = = 3",
+    );
+    let e = error_of(&s);
+    assert!(e.contains("limits.toml") && e.contains("line"), "{e}");
+}
+
+#[test]
+fn overlapping_windows_and_out_of_box_paths_are_rejected() {
+    let s = ScratchConfig::new("windows");
+    s.set("session/case1.toml", "start_s = 12.0", "start_s = 6.5");
+    let e = error_of(&s);
+    assert!(e.contains("patient.window[1].start_s"), "{e}");
+
+    let s = ScratchConfig::new("box");
+    s.set(
+        "limits.toml",
+        "workspace_x_m",
+        "workspace_x_m = [0.2, 0.55]",
+    );
+    let e = error_of(&s);
+    assert!(e.contains("outside the workspace box"), "{e}");
+}
