@@ -1,0 +1,44 @@
+//! One 30 s session at 1 kHz per controller (issue: ≥ 5,000× real time, i.e. < 6 ms).
+//! Baseline in the same run: the plant alone (RK4 + patient) for the same 30,000 ticks.
+
+use std::path::Path;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use rehab_common::config::{ControllerKind, SessionConfig};
+use rehab_common::plant::SimulatedPlant;
+use rehab_common::sim::Simulation;
+
+fn config() -> SessionConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/session/case1.toml");
+    SessionConfig::load(&path).expect("config/session/case1.toml")
+}
+
+fn sessions(c: &mut Criterion) {
+    let cfg = config();
+    let mut group = c.benchmark_group("session_30s_1khz");
+    group.sample_size(30);
+    for kind in [ControllerKind::Hipc, ControllerKind::Haipc] {
+        group.bench_function(kind.name(), |b| {
+            b.iter(|| {
+                let mut sim = Simulation::new(&cfg, kind).unwrap();
+                std::hint::black_box(sim.run(|_| {}))
+            })
+        });
+    }
+    group.bench_function("construction_only", |b| {
+        b.iter(|| std::hint::black_box(Simulation::new(&cfg, ControllerKind::Haipc).unwrap()))
+    });
+    group.bench_function("plant_only_baseline", |b| {
+        b.iter(|| {
+            let mut plant = SimulatedPlant::new(&cfg).unwrap();
+            let cmd = Default::default();
+            for _ in 0..cfg.ticks() {
+                std::hint::black_box(plant.advance(Some(&cmd)));
+            }
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, sessions);
+criterion_main!(benches);
