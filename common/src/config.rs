@@ -338,6 +338,20 @@ impl SessionConfig {
         Ok(config)
     }
 
+    /// Replaces the controllers part with another file (for example the tuning's output)
+    /// and validates again.
+    pub fn with_controllers_file(mut self, path: &Path) -> Result<SessionConfig, ConfigError> {
+        self.controllers = read_toml(path)?;
+        self.sources.controllers = path.to_path_buf();
+        self.validate()?;
+        Ok(self)
+    }
+
+    /// The controllers part as TOML text (what the tuning writes out).
+    pub fn controllers_toml(&self) -> String {
+        toml::to_string(&self.controllers).unwrap_or_default()
+    }
+
     /// Number of control ticks in the session.
     pub fn ticks(&self) -> u64 {
         (self.duration_s / self.control_period_s).round() as u64

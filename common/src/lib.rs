@@ -11,6 +11,7 @@
 //! - [`control`]: admittance (eq. 19), PD (eq. 17), impedance (eq. 30 / eqs. 33–36), HIPC, HAIPC;
 //! - [`safety`]: limits, the deadline policy, stop reasons;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
+//! - [`tuning`]: the GA that tunes the PD gains (eq. 18);
 //! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration.
 //!
 //! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
@@ -27,3 +28,4 @@ pub mod robot;
 pub mod safety;
 pub mod samples;
 pub mod sim;
+pub mod tuning;

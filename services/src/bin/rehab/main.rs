@@ -3,6 +3,7 @@
 //! - `rehab compare [SESSION]`: HAIPC against HIPC on the simulated robot — the paper's Table 2,
 //!   a second comparison against a pure torque-source patient, CSV and figures 5–11.
 //! - `rehab sim [SESSION] --controller haipc|hipc`: one session.
+//! - `rehab tune [TUNE]`: GA tuning of the PD gains (eq. 18).
 
 use std::path::{Path, PathBuf};
 
@@ -15,6 +16,8 @@ use rehab_common::sim::Simulation;
 use rehab_services::plots::{self, Run};
 use rehab_services::report;
 use tracing::info;
+
+mod tune;
 
 #[derive(Parser)]
 #[command(
@@ -55,6 +58,9 @@ enum Command {
         /// Skip the PNG figures.
         #[arg(long)]
         no_plots: bool,
+        /// Use this controllers file instead of the session's (e.g. `rehab tune`'s output).
+        #[arg(long)]
+        controllers: Option<PathBuf>,
     },
     /// One session in-process with one controller.
     Sim {
@@ -65,6 +71,23 @@ enum Command {
         controller: Option<ControllerArg>,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Use this controllers file instead of the session's.
+        #[arg(long)]
+        controllers: Option<PathBuf>,
+    },
+    /// Tune the PD gains with the genetic algorithm (eq. 18).
+    Tune {
+        #[arg(default_value = "config/tune/default.toml")]
+        tune: PathBuf,
+        /// Output directory (default: out/tune).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Override the file's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the file's thread count (0: every core).
+        #[arg(long)]
+        threads: Option<usize>,
     },
 }
 
@@ -77,16 +100,11 @@ fn main() {
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Compare {
-            session,
-            out,
-            no_plots,
-        } => compare(&session, out, no_plots),
-        Command::Sim {
-            session,
-            controller,
-            out,
-        } => sim(&session, controller.map(Into::into), out),
+        Command::Compare { session, out, no_plots, controllers } => compare(&session, controllers.as_deref(), out, no_plots),
+        Command::Sim { session, controller, out, controllers } => {
+            sim(&session, controllers.as_deref(), controller.map(Into::into), out)
+        }
+        Command::Tune { tune, out, seed, threads } => tune::run(&tune, out, seed, threads),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
@@ -94,8 +112,12 @@ fn main() {
     }
 }
 
-fn load(path: &Path) -> anyhow::Result<SessionConfig> {
-    Ok(SessionConfig::load(path)?)
+fn load(path: &Path, controllers: Option<&Path>) -> anyhow::Result<SessionConfig> {
+    let cfg = SessionConfig::load(path)?;
+    Ok(match controllers {
+        Some(c) => cfg.with_controllers_file(c)?,
+        None => cfg,
+    })
 }
 
 /// Runs one session and keeps every tick (memory reserved before the loop).
@@ -115,8 +137,8 @@ fn out_dir(cfg: &SessionConfig, out: Option<PathBuf>) -> anyhow::Result<PathBuf>
     Ok(dir)
 }
 
-fn compare(session: &Path, out: Option<PathBuf>, no_plots: bool) -> anyhow::Result<()> {
-    let cfg = load(session)?;
+fn compare(session: &Path, controllers: Option<&Path>, out: Option<PathBuf>, no_plots: bool) -> anyhow::Result<()> {
+    let cfg = load(session, controllers)?;
     let dir = out_dir(&cfg, out)?;
     let (hipc, hipc_rec) = run(&cfg, ControllerKind::Hipc)?;
     let (haipc, haipc_rec) = run(&cfg, ControllerKind::Haipc)?;
@@ -204,10 +226,11 @@ fn compare(session: &Path, out: Option<PathBuf>, no_plots: bool) -> anyhow::Resu
 
 fn sim(
     session: &Path,
+    controllers: Option<&Path>,
     controller: Option<ControllerKind>,
     out: Option<PathBuf>,
 ) -> anyhow::Result<()> {
-    let cfg = load(session)?;
+    let cfg = load(session, controllers)?;
     let kind = controller.unwrap_or(cfg.controller);
     let dir = out_dir(&cfg, out)?;
     let (m, rec) = run(&cfg, kind)?;
