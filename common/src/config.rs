@@ -236,6 +236,128 @@ pub struct PatientConfig {
     pub window: Vec<ActiveWindow>,
 }
 
+/// How the plant paces the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoopMode {
+    /// A monotonic timer at the control rate; a late command is handled by the deadline policy.
+    Realtime,
+    /// Advance only when the command for the current tick has arrived (bit-identical to the
+    /// in-process simulation).
+    Lockstep,
+}
+
+/// Where the loop's processes run: CPU per stage and a real-time priority.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlacementConfig {
+    #[serde(default)]
+    pub plant_cpu: Option<usize>,
+    #[serde(default)]
+    pub estimator_cpu: Option<usize>,
+    #[serde(default)]
+    pub controller_cpu: Option<usize>,
+    /// SCHED_FIFO priority 1–99 for the loop's processes; 0 keeps the default scheduler.
+    pub rt_priority: u8,
+    /// Fail the launch when the priority or affinity cannot be set (else: warn and go on).
+    pub require_rt: bool,
+}
+
+/// The robot PC's process group (ARCHITECTURE.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotPcConfig {
+    /// The robot's id (Zenoh key `rehab/<robot_id>/…`).
+    pub robot_id: String,
+    /// iceoryx2 prefix of this group's services; a launch may override it.
+    pub service_prefix: String,
+    pub mode: LoopMode,
+    /// The supervisor flags a stage whose output is this late (and commands a protective stop).
+    pub stage_timeout_s: f64,
+    /// The supervisor's heartbeat to the plant.
+    pub supervisor_heartbeat_s: f64,
+    /// The plant stops on its own when the supervisor is silent this long.
+    pub supervisor_timeout_s: f64,
+    /// Every stage must report ready within this.
+    pub startup_timeout_s: f64,
+    /// After losing its supervisor the plant holds the protective stop this long, then exits.
+    pub orphan_hold_s: f64,
+    pub placement: PlacementConfig,
+}
+
+impl RobotPcConfig {
+    pub fn validate(
+        &self,
+        file: &Path,
+        control_period_s: f64,
+        hold_time_s: f64,
+    ) -> Result<(), ConfigError> {
+        let c = Check { file };
+        validate_identifier(&c, "robot_id", &self.robot_id)?;
+        validate_identifier(&c, "service_prefix", &self.service_prefix)?;
+        c.positive("stage_timeout_s", self.stage_timeout_s)?;
+        c.positive("supervisor_heartbeat_s", self.supervisor_heartbeat_s)?;
+        c.positive("supervisor_timeout_s", self.supervisor_timeout_s)?;
+        c.positive("startup_timeout_s", self.startup_timeout_s)?;
+        c.non_negative("orphan_hold_s", self.orphan_hold_s)?;
+        if self.supervisor_timeout_s <= 2.0 * self.supervisor_heartbeat_s {
+            return Err(c.err(
+                "supervisor_timeout_s",
+                "must exceed twice supervisor_heartbeat_s, or one late heartbeat stops the robot",
+            ));
+        }
+        if self.stage_timeout_s <= hold_time_s || self.stage_timeout_s < 5.0 * control_period_s {
+            return Err(c.err(
+                "stage_timeout_s",
+                &format!(
+                    "must exceed the command hold time ({hold_time_s} s) and five control periods"
+                ),
+            ));
+        }
+        if self.placement.rt_priority > 99 {
+            return Err(c.err(
+                "placement.rt_priority",
+                "SCHED_FIFO priorities are 1–99 (0: default scheduler)",
+            ));
+        }
+        let cpus = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        for (name, cpu) in [
+            ("placement.plant_cpu", self.placement.plant_cpu),
+            ("placement.estimator_cpu", self.placement.estimator_cpu),
+            ("placement.controller_cpu", self.placement.controller_cpu),
+        ] {
+            if let Some(cpu) = cpu {
+                if cpu >= 1024 {
+                    return Err(c.err(name, &format!("no CPU {cpu} (this machine has {cpus})")));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Identifiers become file names (iceoryx2) and key-expression chunks (Zenoh).
+pub fn validate_identifier_str(v: &str) -> Result<(), String> {
+    if v.is_empty() || v.len() > 32 {
+        return Err(format!("must be 1 to 32 characters, got {:?}", v));
+    }
+    if !v
+        .chars()
+        .all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-')
+    {
+        return Err(format!(
+            "may hold only ASCII letters, digits, '_' and '-', got {v:?}"
+        ));
+    }
+    Ok(())
+}
+
+fn validate_identifier(c: &Check, field: &str, v: &str) -> Result<(), ConfigError> {
+    validate_identifier_str(v).map_err(|rule| c.err(field, &rule))
+}
+
 /// The session file as written.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -244,6 +366,7 @@ struct SessionFile {
     robot_file: PathBuf,
     controllers_file: PathBuf,
     limits_file: PathBuf,
+    robot_pc_file: PathBuf,
     controller: ControllerKind,
     duration_s: f64,
     control_period_s: f64,
@@ -263,6 +386,7 @@ pub struct SessionConfig {
     pub limits: LimitsConfig,
     pub exercise: ExerciseConfig,
     pub patient: PatientConfig,
+    pub robot_pc: RobotPcConfig,
     /// Where each part came from, for error messages.
     pub sources: ConfigSources,
 }
@@ -273,6 +397,7 @@ pub struct ConfigSources {
     pub robot: PathBuf,
     pub controllers: PathBuf,
     pub limits: PathBuf,
+    pub robot_pc: PathBuf,
 }
 
 fn read_toml<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ConfigError> {
@@ -321,6 +446,7 @@ impl SessionConfig {
             robot: dir.join(&file.robot_file),
             controllers: dir.join(&file.controllers_file),
             limits: dir.join(&file.limits_file),
+            robot_pc: dir.join(&file.robot_pc_file),
         };
         let config = SessionConfig {
             name: file.name,
@@ -330,6 +456,7 @@ impl SessionConfig {
             robot: read_toml(&sources.robot)?,
             controllers: read_toml(&sources.controllers)?,
             limits: read_toml(&sources.limits)?,
+            robot_pc: read_toml(&sources.robot_pc)?,
             exercise: file.exercise,
             patient: file.patient,
             sources,
@@ -439,6 +566,9 @@ impl SessionConfig {
             l.protective_stop_damping_nms_per_rad,
         )?;
         lim.non_negative("command_hold_time_s", l.command_hold_time_s)?;
+
+        self.robot_pc
+            .validate(&s.robot_pc, self.control_period_s, l.command_hold_time_s)?;
 
         let e = &self.exercise;
         session.finite_pair("exercise.centre_m", e.centre_m)?;

@@ -9,7 +9,7 @@
 //! - [`plant`]: the simulated arm plus patient, with the plant-side safety enforcement;
 //! - [`estimator`]: the ESO (eqs. 25–28, corrected) estimating τ̂_h;
 //! - [`control`]: admittance (eq. 19), PD (eq. 17), impedance (eq. 30 / eqs. 33–36), HIPC, HAIPC;
-//! - [`safety`]: limits, the deadline policy, stop reasons;
+//! - [`safety`]: limits, the deadline policy, stop reasons; [`session`]: the session state machine;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
 //! - [`tuning`]: the GA that tunes the PD gains (eq. 18);
 //! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration.
@@ -27,5 +27,6 @@ pub mod plant;
 pub mod robot;
 pub mod safety;
 pub mod samples;
+pub mod session;
 pub mod sim;
 pub mod tuning;

@@ -16,6 +16,41 @@ use crate::robot::{rk4_step, ArmState, RobotModel, Trig, Vec2};
 use crate::safety::{CommandWatchdog, Limits, StopReason, WatchdogVerdict};
 use crate::samples::{a, v, JointState, TorqueCommand, PLANT_PROTECTIVE_STOP, PLANT_RUNNING};
 
+/// What the plant process needs from the robot: the simulated arm, or real hardware behind
+/// the same contract (read encoders, write motor torques, report the e-stop circuit). The
+/// service owns the timing; the driver owns the safe state.
+pub trait Driver {
+    /// Step 1 of the current tick: the reading (encoders) and the torque applied since.
+    fn sample(&self) -> JointState;
+    /// Step 4: applies the command of the current tick (`None`: it did not arrive in time —
+    /// the deadline policy decides), and returns the next tick's sample.
+    fn advance(&mut self, command: Option<&TorqueCommand>) -> JointState;
+    /// Enters protective stop (latched).
+    fn protective_stop(&mut self, reason: StopReason);
+    fn mode(&self) -> PlantMode;
+    /// The hardware emergency-stop circuit: `Some(true)` when open, `None` when the hardware
+    /// has none (the simulation).
+    fn estop_open(&self) -> Option<bool>;
+}
+
+impl Driver for SimulatedPlant {
+    fn sample(&self) -> JointState {
+        SimulatedPlant::sample(self)
+    }
+    fn advance(&mut self, command: Option<&TorqueCommand>) -> JointState {
+        SimulatedPlant::advance(self, command)
+    }
+    fn protective_stop(&mut self, reason: StopReason) {
+        SimulatedPlant::protective_stop(self, reason)
+    }
+    fn mode(&self) -> PlantMode {
+        SimulatedPlant::mode(self)
+    }
+    fn estop_open(&self) -> Option<bool> {
+        None
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PlantMode {
     Running,
@@ -116,6 +151,7 @@ impl SimulatedPlant {
             limit_flags: self.limit_flags,
             held_command: self.held as u8,
             _reserved: [0; 2],
+            command_latency_ns: 0,
         }
     }
 

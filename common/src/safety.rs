@@ -33,6 +33,10 @@ pub enum StopReason {
     StageFailure,
     /// The hardware emergency-stop circuit is open.
     HardwareEstop,
+    /// The supervisor's heartbeat stopped: the plant stops on its own.
+    SupervisorLost,
+    /// The plant process was asked to terminate (SIGTERM/SIGINT).
+    Terminated,
 }
 
 impl StopReason {
@@ -48,6 +52,8 @@ impl StopReason {
             StopReason::Commanded => (7, 0),
             StopReason::StageFailure => (8, 0),
             StopReason::HardwareEstop => (9, 0),
+            StopReason::SupervisorLost => (10, 0),
+            StopReason::Terminated => (11, 0),
         }
     }
 
@@ -63,6 +69,8 @@ impl StopReason {
             7 => StopReason::Commanded,
             8 => StopReason::StageFailure,
             9 => StopReason::HardwareEstop,
+            10 => StopReason::SupervisorLost,
+            11 => StopReason::Terminated,
             _ => return None,
         })
     }
@@ -87,6 +95,8 @@ impl std::fmt::Display for StopReason {
             StopReason::Commanded => write!(f, "protective stop commanded"),
             StopReason::StageFailure => write!(f, "a stage of the control loop failed"),
             StopReason::HardwareEstop => write!(f, "hardware emergency stop open"),
+            StopReason::SupervisorLost => write!(f, "supervisor heartbeat lost"),
+            StopReason::Terminated => write!(f, "plant process terminated"),
         }
     }
 }
@@ -289,6 +299,8 @@ mod tests {
             StopReason::Commanded,
             StopReason::StageFailure,
             StopReason::HardwareEstop,
+            StopReason::SupervisorLost,
+            StopReason::Terminated,
         ] {
             let (c, d) = r.encode();
             assert_eq!(StopReason::decode(c, d), Some(r));

@@ -1,7 +1,10 @@
 //! The samples that travel between the stages of one control tick (ARCHITECTURE.md,
 //! "One control tick"). Fixed layout (`#[repr(C)]`, arrays and integers only) so that the same
 //! structs cross iceoryx2 shared memory unchanged; every sample carries its tick and a
-//! monotonic timestamp (0 in the in-process simulation, which has no clock).
+//! monotonic timestamp (0 in the in-process simulation, which has no clock). The type names
+//! given to iceoryx2 are stable (`rehab::JointState`, …) so that processes agree on them.
+
+use iceoryx2::prelude::ZeroCopySend;
 
 use crate::robot::Vec2;
 use crate::safety::{LimitFlags, StopReason};
@@ -20,7 +23,8 @@ pub const PLANT_PROTECTIVE_STOP: u8 = 1;
 
 /// Step 1: the plant's reading at tick k.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("rehab::JointState")]
 pub struct JointState {
     pub tick: u64,
     pub timestamp_ns: u64,
@@ -46,6 +50,9 @@ pub struct JointState {
     /// 1 when the previous tick's torque was a held (late) command.
     pub held_command: u8,
     pub _reserved: [u8; 2],
+    /// Sensor-to-command latency of the previous tick: from publishing its JointState to
+    /// receiving its TorqueCommand, ns (0 when the command was missed or in simulation).
+    pub command_latency_ns: u64,
 }
 
 impl JointState {
@@ -60,7 +67,8 @@ impl JointState {
 
 /// Step 2: the estimator's output at tick k (the measured angle travels along).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("rehab::Estimate")]
 pub struct Estimate {
     pub tick: u64,
     pub timestamp_ns: u64,
@@ -73,7 +81,8 @@ pub struct Estimate {
 
 /// Step 3: the controller's command for tick k, plus for the record what it computed.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("rehab::TorqueCommand")]
 pub struct TorqueCommand {
     pub tick: u64,
     pub timestamp_ns: u64,
@@ -101,10 +110,199 @@ impl TorqueCommand {
     }
 }
 
+/// iceoryx2 service names of the process group (below each group's prefix). Every
+/// publish–subscribe service has an event service of the same name.
+pub mod services {
+    pub const JOINT_STATE: &str = "rehab/joint_state";
+    pub const ESTIMATE: &str = "rehab/estimate";
+    pub const TORQUE_COMMAND: &str = "rehab/torque_command";
+    pub const SUPERVISOR: &str = "rehab/supervisor";
+    pub const STATUS: &str = "rehab/status";
+}
+
 /// Everything one tick produced, as the supervisor and the in-process simulation record it.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TickRecord {
     pub joint_state: JointState,
     pub estimate: Estimate,
     pub command: TorqueCommand,
+}
+
+/// The loop's stages, as the supervisor names them.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    Plant = 1,
+    Estimator = 2,
+    Controller = 3,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 3] = [Stage::Plant, Stage::Estimator, Stage::Controller];
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Plant => "plant",
+            Stage::Estimator => "estimator",
+            Stage::Controller => "controller",
+        }
+    }
+    pub fn from_code(c: u8) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|s| *s as u8 == c)
+    }
+}
+
+/// What the supervisor tells the plant (and, for shutdown, every stage). Sent at least every
+/// heartbeat period, so its arrival is also the supervisor's heartbeat.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SupervisorOrder {
+    Heartbeat = 0,
+    Start = 1,
+    ProtectiveStop = 2,
+    Pause = 3,
+    Resume = 4,
+    /// End of session: every stage exits cleanly.
+    Shutdown = 5,
+}
+
+impl SupervisorOrder {
+    pub fn from_code(c: u8) -> Option<SupervisorOrder> {
+        use SupervisorOrder::*;
+        [Heartbeat, Start, ProtectiveStop, Pause, Resume, Shutdown]
+            .into_iter()
+            .find(|o| *o as u8 == c)
+    }
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("rehab::SupervisorCommand")]
+pub struct SupervisorCommand {
+    pub seq: u64,
+    pub timestamp_ns: u64,
+    /// A [`SupervisorOrder`] code.
+    pub order: u8,
+    pub _reserved: [u8; 7],
+}
+
+/// A stage's lifecycle as it reports it.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StageState {
+    /// Ports open, waiting for Start.
+    Ready = 1,
+    /// The plant finished the session's last tick.
+    Finished = 2,
+    /// Exiting cleanly.
+    Exiting = 3,
+    /// The plant entered protective stop (detail: the stop code).
+    ProtectiveStop = 4,
+}
+
+impl StageState {
+    pub fn from_code(c: u8) -> Option<StageState> {
+        use StageState::*;
+        [Ready, Finished, Exiting, ProtectiveStop]
+            .into_iter()
+            .find(|s| *s as u8 == c)
+    }
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("rehab::StageStatus")]
+pub struct StageStatus {
+    pub timestamp_ns: u64,
+    pub tick: u64,
+    pub pid: u32,
+    /// A [`Stage`] code.
+    pub stage: u8,
+    /// A [`StageState`] code.
+    pub state: u8,
+    pub detail_code: u8,
+    pub detail: u8,
+}
+
+impl TickRecord {
+    /// Every field of the three samples, named, as text. Floats use `Display`, the shortest
+    /// form that parses back to the same bits, so a record file can prove bit-identity.
+    pub fn fields(&self) -> Vec<(&'static str, String)> {
+        let (j, e, c) = (&self.joint_state, &self.estimate, &self.command);
+        let mut f: Vec<(&'static str, String)> = Vec::with_capacity(64);
+        let mut put = |name: &'static str, v: String| f.push((name, v));
+        put("tick", j.tick.max(e.tick).max(c.tick).to_string());
+        put("js_timestamp_ns", j.timestamp_ns.to_string());
+        for (n, v) in [
+            ("theta1", j.theta[0]),
+            ("theta2", j.theta[1]),
+            ("theta_dot1", j.theta_dot[0]),
+            ("theta_dot2", j.theta_dot[1]),
+            ("endpoint_x", j.endpoint[0]),
+            ("endpoint_y", j.endpoint[1]),
+            ("tau_applied_prev1", j.tau_applied_prev[0]),
+            ("tau_applied_prev2", j.tau_applied_prev[1]),
+            ("tau_h_true1", j.tau_h_true[0]),
+            ("tau_h_true2", j.tau_h_true[1]),
+        ] {
+            put(n, v.to_string());
+        }
+        for (n, v) in [
+            ("truth_valid", j.truth_valid),
+            ("plant_mode", j.plant_mode),
+            ("stop_code", j.stop_code),
+            ("stop_detail", j.stop_detail),
+            ("js_limit_flags", j.limit_flags),
+            ("held_command", j.held_command),
+        ] {
+            put(n, v.to_string());
+        }
+        put("command_latency_ns", j.command_latency_ns.to_string());
+        put("est_timestamp_ns", e.timestamp_ns.to_string());
+        for (n, v) in [
+            ("est_theta1", e.theta[0]),
+            ("est_theta2", e.theta[1]),
+            ("theta_hat1", e.theta_hat[0]),
+            ("theta_hat2", e.theta_hat[1]),
+            ("theta_hat_dot1", e.theta_hat_dot[0]),
+            ("theta_hat_dot2", e.theta_hat_dot[1]),
+            ("disturbance1", e.disturbance_accel[0]),
+            ("disturbance2", e.disturbance_accel[1]),
+            ("tau_h_hat1", e.tau_h_hat[0]),
+            ("tau_h_hat2", e.tau_h_hat[1]),
+        ] {
+            put(n, v.to_string());
+        }
+        put("cmd_timestamp_ns", c.timestamp_ns.to_string());
+        for (n, v) in [
+            ("tau1", c.tau[0]),
+            ("tau2", c.tau[1]),
+            ("theta_r1", c.theta_r[0]),
+            ("theta_r2", c.theta_r[1]),
+            ("endpoint_r_x", c.endpoint_r[0]),
+            ("endpoint_r_y", c.endpoint_r[1]),
+            ("theta_d1", c.theta_d[0]),
+            ("theta_d2", c.theta_d[1]),
+            ("theta_d_dot1", c.theta_d_dot[0]),
+            ("theta_d_dot2", c.theta_d_dot[1]),
+            ("tau_pd1", c.tau_pd[0]),
+            ("tau_pd2", c.tau_pd[1]),
+            ("tau_i1", c.tau_i[0]),
+            ("tau_i2", c.tau_i[1]),
+            ("d_hat1", c.d_hat[0]),
+            ("d_hat2", c.d_hat[1]),
+            ("k_hat1", c.k_hat[0]),
+            ("k_hat2", c.k_hat[1]),
+        ] {
+            put(n, v.to_string());
+        }
+        put("cmd_limit_flags", c.limit_flags.to_string());
+        put("fault", c.fault.to_string());
+        f
+    }
+
+    /// Whether a field is wall-clock timing (differs run to run by nature).
+    pub fn is_timing_field(name: &str) -> bool {
+        name.contains("timestamp") || name.contains("latency")
+    }
 }

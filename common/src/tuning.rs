@@ -60,40 +60,67 @@ pub struct SettingsError {
 }
 
 fn bad(field: &str, rule: String) -> SettingsError {
-    SettingsError { field: field.into(), rule }
+    SettingsError {
+        field: field.into(),
+        rule,
+    }
 }
 
 impl GaSettings {
     pub fn validate(&self, bounds: &[(f64, f64)]) -> Result<(), SettingsError> {
         if self.population < 2 {
-            return Err(bad("ga.population", format!("must be at least 2, got {}", self.population)));
+            return Err(bad(
+                "ga.population",
+                format!("must be at least 2, got {}", self.population),
+            ));
         }
         if self.generations == 0 {
             return Err(bad("ga.generations", "must be at least 1".into()));
         }
         if self.tournament_size == 0 || self.tournament_size > self.population {
-            return Err(bad("ga.tournament_size", format!("must be between 1 and the population ({})", self.population)));
+            return Err(bad(
+                "ga.tournament_size",
+                format!("must be between 1 and the population ({})", self.population),
+            ));
         }
         if self.elitism >= self.population {
-            return Err(bad("ga.elitism", format!("must be below the population ({})", self.population)));
+            return Err(bad(
+                "ga.elitism",
+                format!("must be below the population ({})", self.population),
+            ));
         }
-        for (name, p) in [("ga.crossover_rate", self.crossover_rate), ("ga.mutation_rate", self.mutation_rate)] {
+        for (name, p) in [
+            ("ga.crossover_rate", self.crossover_rate),
+            ("ga.mutation_rate", self.mutation_rate),
+        ] {
             if !(0.0..=1.0).contains(&p) {
-                return Err(bad(name, format!("must be a probability in [0, 1], got {p}")));
+                return Err(bad(
+                    name,
+                    format!("must be a probability in [0, 1], got {p}"),
+                ));
             }
         }
         if !(self.mutation_scale.is_finite() && self.mutation_scale >= 0.0) {
-            return Err(bad("ga.mutation_scale", format!("must be zero or positive, got {}", self.mutation_scale)));
+            return Err(bad(
+                "ga.mutation_scale",
+                format!("must be zero or positive, got {}", self.mutation_scale),
+            ));
         }
         if !(self.blend_alpha.is_finite() && self.blend_alpha >= 0.0) {
-            return Err(bad("ga.blend_alpha", format!("must be zero or positive, got {}", self.blend_alpha)));
+            return Err(bad(
+                "ga.blend_alpha",
+                format!("must be zero or positive, got {}", self.blend_alpha),
+            ));
         }
         if bounds.is_empty() {
             return Err(bad("bounds", "at least one gene is needed".into()));
         }
         for (i, &(lo, hi)) in bounds.iter().enumerate() {
             if !(lo.is_finite() && hi.is_finite()) || lo > hi {
-                return Err(bad(&format!("bounds[{i}]"), format!("needs finite min ≤ max, got [{lo}, {hi}]")));
+                return Err(bad(
+                    &format!("bounds[{i}]"),
+                    format!("needs finite min ≤ max, got [{lo}, {hi}]"),
+                ));
             }
         }
         Ok(())
@@ -153,7 +180,12 @@ impl GeneticAlgorithm<'_> {
         let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
         let n = self.bounds.len();
         let mut population: Vec<Vec<f64>> = (0..s.population)
-            .map(|_| self.bounds.iter().map(|&(lo, hi)| if hi > lo { rng.gen_range(lo..=hi) } else { lo }).collect())
+            .map(|_| {
+                self.bounds
+                    .iter()
+                    .map(|&(lo, hi)| if hi > lo { rng.gen_range(lo..=hi) } else { lo })
+                    .collect()
+            })
             .collect();
         // Fitness known for the elites carried over (None: to evaluate).
         let mut known: Vec<Option<Fitness>> = vec![None; s.population];
@@ -163,7 +195,10 @@ impl GeneticAlgorithm<'_> {
 
         for generation in 0..s.generations {
             let to_eval: Vec<usize> = (0..s.population).filter(|&i| known[i].is_none()).collect();
-            let results: Vec<Fitness> = to_eval.par_iter().map(|&i| fitness(&population[i])).collect();
+            let results: Vec<Fitness> = to_eval
+                .par_iter()
+                .map(|&i| fitness(&population[i]))
+                .collect();
             let mut penalised = 0;
             for (&i, f) in to_eval.iter().zip(results) {
                 penalised += matches!(f, Fitness::Penalised(_)) as usize;
@@ -171,7 +206,10 @@ impl GeneticAlgorithm<'_> {
             }
             evaluations += to_eval.len();
             penalised_total += penalised;
-            let scores: Vec<f64> = known.iter().map(|f| f.map_or(f64::INFINITY, Fitness::value)).collect();
+            let scores: Vec<f64> = known
+                .iter()
+                .map(|f| f.map_or(f64::INFINITY, Fitness::value))
+                .collect();
             let mut order: Vec<usize> = (0..s.population).collect();
             order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]).then(a.cmp(&b)));
             if scores[order[0]] < best.1 {
@@ -237,7 +275,13 @@ impl GeneticAlgorithm<'_> {
             population = next;
             known = next_known;
         }
-        Ok(GaResult { best_genes: best.0, best_fitness: best.1, history, evaluations, penalised: penalised_total })
+        Ok(GaResult {
+            best_genes: best.0,
+            best_fitness: best.1,
+            history,
+            evaluations,
+            penalised: penalised_total,
+        })
     }
 }
 
@@ -271,10 +315,22 @@ pub enum Instability {
 }
 
 impl PdFitness {
-    pub fn new(cfg: &SessionConfig, kind: ControllerKind, reference: FitnessReference, penalty: f64) -> PdFitness {
+    pub fn new(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        reference: FitnessReference,
+        penalty: f64,
+    ) -> PdFitness {
         let model = RobotModel::new(&cfg.robot);
         let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
-        PdFitness { cfg: cfg.clone(), kind, reference, plan, model, penalty }
+        PdFitness {
+            cfg: cfg.clone(),
+            kind,
+            reference,
+            plan,
+            model,
+            penalty,
+        }
     }
 
     /// Runs the session with the given gains: Ok(IAE) or why it was unstable.
@@ -284,10 +340,18 @@ impl PdFitness {
         cfg.controllers.pd.kd_nms_per_rad = [genes[1], genes[3]];
         let mut plant = SimulatedPlant::new(&cfg).map_err(|_| Instability::NonFinite)?;
         let mut estimator = Eso::from_session(&cfg);
-        let mut controller = Controller::with_plan(&cfg, self.kind, AccelerationFeedback::NominalModel, self.plan.clone());
+        let mut controller = Controller::with_plan(
+            &cfg,
+            self.kind,
+            AccelerationFeedback::NominalModel,
+            self.plan.clone(),
+        );
         let mut metrics = MetricsAccumulator::new(self.model, cfg.control_period_s);
         let dt = cfg.control_period_s;
-        let mut record = TickRecord { joint_state: plant.sample(), ..TickRecord::default() };
+        let mut record = TickRecord {
+            joint_state: plant.sample(),
+            ..TickRecord::default()
+        };
         let mut iae = 0.0;
         for _ in 0..cfg.ticks() {
             record.estimate = estimator.step_sample(&record.joint_state, dt);
@@ -345,17 +409,31 @@ mod tests {
 
     fn rastrigin(x: &[f64]) -> Fitness {
         let pi2 = 2.0 * std::f64::consts::PI;
-        Fitness::Value(10.0 * x.len() as f64 + x.iter().map(|v| v * v - 10.0 * (pi2 * v).cos()).sum::<f64>())
+        Fitness::Value(
+            10.0 * x.len() as f64
+                + x.iter()
+                    .map(|v| v * v - 10.0 * (pi2 * v).cos())
+                    .sum::<f64>(),
+        )
     }
 
     #[test]
     fn finds_the_optimum_of_rastrigin_in_four_dimensions() {
         let bounds = [(-5.12, 5.12); 4];
         let s = settings(42);
-        let r = GeneticAlgorithm { settings: &s, bounds: &bounds }.run(rastrigin, |_| {}).unwrap();
+        let r = GeneticAlgorithm {
+            settings: &s,
+            bounds: &bounds,
+        }
+        .run(rastrigin, |_| {})
+        .unwrap();
         // Global minimum 0 at the origin; the nearest local minima are at ≈ 1 (one coordinate ±1).
         assert!(r.best_fitness < 0.5, "best {}", r.best_fitness);
-        assert!(r.best_genes.iter().all(|g| g.abs() < 0.05), "{:?}", r.best_genes);
+        assert!(
+            r.best_genes.iter().all(|g| g.abs() < 0.05),
+            "{:?}",
+            r.best_genes
+        );
         // Best-so-far never worsens (elitism).
         assert!(r.history.windows(2).all(|w| w[1].best <= w[0].best));
     }
@@ -366,8 +444,18 @@ mod tests {
         let mut s = settings(7);
         s.generations = 30;
         let run = |s: &GaSettings, threads| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| GeneticAlgorithm { settings: s, bounds: &bounds }.run(rastrigin, |_| {}).unwrap())
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                GeneticAlgorithm {
+                    settings: s,
+                    bounds: &bounds,
+                }
+                .run(rastrigin, |_| {})
+                .unwrap()
+            })
         };
         let (one, two) = (run(&s, 1), run(&s, 2));
         assert_eq!(one, two);
@@ -386,11 +474,24 @@ mod tests {
         };
         let mut s = settings(1);
         s.population = 0;
-        let e = GeneticAlgorithm { settings: &s, bounds: &bounds }.run(f, |_| {}).unwrap_err();
+        let e = GeneticAlgorithm {
+            settings: &s,
+            bounds: &bounds,
+        }
+        .run(f, |_| {})
+        .unwrap_err();
         assert_eq!(e.field, "ga.population");
         let s = settings(1);
-        let e = GeneticAlgorithm { settings: &s, bounds: &[(10.0, 1.0)] }.run(f, |_| {}).unwrap_err();
-        assert!(e.to_string().contains("bounds[0]") && e.to_string().contains("min ≤ max"), "{e}");
+        let e = GeneticAlgorithm {
+            settings: &s,
+            bounds: &[(10.0, 1.0)],
+        }
+        .run(f, |_| {})
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("bounds[0]") && e.to_string().contains("min ≤ max"),
+            "{e}"
+        );
         assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 0);
     }
 }
@@ -424,7 +525,12 @@ impl GainBounds {
     /// Gene order [Kp1, Kd1, Kp2, Kd2].
     pub fn genes(&self) -> [(f64, f64); 4] {
         let (p, d) = (self.kp_nm_per_rad, self.kd_nms_per_rad);
-        [(p[0][0], p[0][1]), (d[0][0], d[0][1]), (p[1][0], p[1][1]), (d[1][0], d[1][1])]
+        [
+            (p[0][0], p[0][1]),
+            (d[0][0], d[0][1]),
+            (p[1][0], p[1][1]),
+            (d[1][0], d[1][1]),
+        ]
     }
 }
 
@@ -437,30 +543,53 @@ pub struct TuneJob {
 
 impl TuneJob {
     pub fn load(path: &std::path::Path) -> Result<TuneJob, crate::config::ConfigError> {
-        let err = |field: &str, rule: String| crate::config::ConfigError { file: path.to_path_buf(), field: field.into(), rule };
-        let text = std::fs::read_to_string(path).map_err(|e| err("(file)", format!("cannot be read: {e}")))?;
-        let file: TuneFile = toml::from_str(&text).map_err(|e| err("(syntax)", e.message().to_string()))?;
+        let err = |field: &str, rule: String| crate::config::ConfigError {
+            file: path.to_path_buf(),
+            field: field.into(),
+            rule,
+        };
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| err("(file)", format!("cannot be read: {e}")))?;
+        let file: TuneFile =
+            toml::from_str(&text).map_err(|e| err("(syntax)", e.message().to_string()))?;
         let g = &file.bounds;
-        for (name, b) in [("bounds.kp_nm_per_rad", g.kp_nm_per_rad), ("bounds.kd_nms_per_rad", g.kd_nms_per_rad)] {
+        for (name, b) in [
+            ("bounds.kp_nm_per_rad", g.kp_nm_per_rad),
+            ("bounds.kd_nms_per_rad", g.kd_nms_per_rad),
+        ] {
             for (j, [lo, hi]) in b.iter().enumerate() {
                 if !(lo.is_finite() && hi.is_finite()) {
                     return Err(err(&format!("{name}[{j}]"), "must be finite".into()));
                 }
                 if *lo < 0.0 {
-                    return Err(err(&format!("{name}[{j}]"), format!("gains must not be negative, got min {lo}")));
+                    return Err(err(
+                        &format!("{name}[{j}]"),
+                        format!("gains must not be negative, got min {lo}"),
+                    ));
                 }
                 if lo > hi {
-                    return Err(err(&format!("{name}[{j}]"), format!("min {lo} is above max {hi}")));
+                    return Err(err(
+                        &format!("{name}[{j}]"),
+                        format!("min {lo} is above max {hi}"),
+                    ));
                 }
             }
         }
         if !(file.penalty.is_finite() && file.penalty > 0.0) {
-            return Err(err("penalty", format!("must be positive, got {}", file.penalty)));
+            return Err(err(
+                "penalty",
+                format!("must be positive, got {}", file.penalty),
+            ));
         }
         if file.threads > 1024 {
-            return Err(err("threads", format!("at most 1024, got {}", file.threads)));
+            return Err(err(
+                "threads",
+                format!("at most 1024, got {}", file.threads),
+            ));
         }
-        file.ga.validate(&g.genes()).map_err(|e| err(&e.field, e.rule))?;
+        file.ga
+            .validate(&g.genes())
+            .map_err(|e| err(&e.field, e.rule))?;
         let dir = path.parent().unwrap_or_else(|| std::path::Path::new("."));
         let session = SessionConfig::load(&dir.join(&file.session))?;
         Ok(TuneJob { file, session })
@@ -468,7 +597,12 @@ impl TuneJob {
 
     /// The fitness evaluator, on [`TuneJob::judged_session`].
     pub fn fitness(&self) -> PdFitness {
-        PdFitness::new(&self.judged_session(), self.file.controller, self.file.fitness_reference, self.file.penalty)
+        PdFitness::new(
+            &self.judged_session(),
+            self.file.controller,
+            self.file.fitness_reference,
+            self.file.penalty,
+        )
     }
 
     /// The session with the ESO's bandwidth pinned to the one the session's own PD gains give

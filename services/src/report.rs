@@ -216,3 +216,95 @@ pub fn write_csv(path: &Path, cfg: &SessionConfig, records: &[TickRecord]) -> an
     w.flush()?;
     Ok(())
 }
+
+/// Every field of every sample of every tick ([`TickRecord::fields`]), plus `parts`: which
+/// samples of the tick arrived (1 joint state, 2 estimate, 4 command).
+pub fn write_samples_csv(path: &Path, records: &[TickRecord], parts: &[u8]) -> anyhow::Result<()> {
+    use std::io::Write;
+    let file =
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    let names: Vec<&str> = TickRecord::default()
+        .fields()
+        .iter()
+        .map(|(n, _)| *n)
+        .collect();
+    writeln!(w, "parts,{}", names.join(","))?;
+    for (r, p) in records.iter().zip(parts) {
+        let values: Vec<String> = r.fields().into_iter().map(|(_, v)| v).collect();
+        writeln!(w, "{p},{}", values.join(","))?;
+    }
+    w.flush()?;
+    Ok(())
+}
+
+/// The supervisor's closing report: the session's metrics (as `rehab sim` computes them),
+/// the loop's timing and each process's CPU time.
+pub fn launch_summary(r: &crate::supervisor::LaunchReport) -> String {
+    let m = &r.metrics;
+    let t = &r.timing;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Session `{}` with {} through the process group (prefix {}, {:?} mode{})",
+        r.session,
+        r.controller,
+        r.prefix,
+        t.mode,
+        if r.null_stages { ", null stages" } else { "" }
+    );
+    let _ = writeln!(
+        s,
+        "  outcome: {:?} — final state {:?}{}",
+        r.outcome,
+        r.final_state,
+        r.failure
+            .as_ref()
+            .map(|f| format!(": {f}"))
+            .unwrap_or_default()
+    );
+    for tr in &r.transitions {
+        let _ = writeln!(
+            s,
+            "    tick {:>6}: {:?} → {:?} ({})",
+            tr.tick, tr.from, tr.to, tr.reason
+        );
+    }
+    let _ = writeln!(s, "  metrics over {} ticks: control τ SAE {:.4} N·m·s, contact-τ error SAE {:.4} N·m·s, end-point error SAE {:.5} m·s (vs θ_d), {:.5} m·s (vs θ_r)",
+        m.ticks, m.control_torque.sae, m.contact_torque_error.sae, m.endpoint_error_desired.sae, m.endpoint_error_reference.sae);
+    let _ = writeln!(
+        s,
+        "  peak |τ| {:.3} / {:.3} N·m, work {:.4} J; {}",
+        m.peak_torque_nm[0],
+        m.peak_torque_nm[1],
+        m.mechanical_work_j,
+        limits_line(m)
+    );
+    let _ = writeln!(s, "  loop at {:.0} Hz: sensor-to-command latency p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs ({} samples)",
+        t.rate_hz, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, t.latency.count);
+    let _ = writeln!(
+        s,
+        "  missed ticks {} of {} ({:.3} %), unrecorded {}",
+        t.missed_ticks,
+        t.ticks,
+        100.0 * t.missed_fraction,
+        t.unrecorded_ticks
+    );
+    let p = &r.placement;
+    let _ = writeln!(s, "  placement: plant CPU {:?}, estimator CPU {:?}, controller CPU {:?}, SCHED_FIFO priority {}",
+        p.plant_cpu, p.estimator_cpu, p.controller_cpu, p.rt_priority);
+    for c in &r.processes {
+        let _ = writeln!(
+            s,
+            "  {:<10} pid {:>7}: CPU {:.3} s ({:.1} % of one core), {}",
+            c.process, c.pid, c.cpu_s, c.cpu_percent_of_one_core, c.exit
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  samples: {}/ticks.csv, report: {}/summary.json",
+        r.out_dir.display(),
+        r.out_dir.display()
+    );
+    s
+}

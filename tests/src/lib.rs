@@ -1,1 +1,217 @@
-//! Integration tests live in `tests/tests/`; this crate only hosts them.
+//! Helpers for the multi-process integration tests in `tests/tests/`: where the release
+//! binaries are, isolated service prefixes (tests run in parallel), launching the group,
+//! reading what it wrote, and finding a stage's process.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// `target/release/<name>`, next to the test executable's `deps/` directory.
+pub fn release_bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    let dir = exe.parent().and_then(Path::parent).expect("target/release");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is missing: build the workspace first (scripts/test does)",
+        path.display()
+    );
+    path
+}
+
+pub fn config_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../config")
+}
+
+pub fn session(name: &str) -> PathBuf {
+    config_dir().join(format!("session/{name}.toml"))
+}
+
+/// A service prefix no other test or group uses; its /dev/shm files go when dropped.
+pub struct Prefix(pub String);
+
+impl Prefix {
+    pub fn new(tag: &str) -> Prefix {
+        let p = Prefix(format!("t{}{}_", tag, std::process::id()));
+        p.remove_files();
+        p
+    }
+    pub fn shm_files(&self) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.file_name().to_string_lossy().to_string())
+                    .filter(|n| n.starts_with(&self.0))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+    fn remove_files(&self) {
+        for f in self.shm_files() {
+            let _ = std::fs::remove_file(Path::new("/dev/shm").join(f));
+        }
+    }
+}
+
+impl Drop for Prefix {
+    fn drop(&mut self) {
+        self.remove_files();
+    }
+}
+
+/// A scratch output directory, removed when dropped.
+pub struct OutDir(pub PathBuf);
+
+impl OutDir {
+    pub fn new(tag: &str) -> OutDir {
+        let d = std::env::temp_dir().join(format!("rehab-it-{}-{tag}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        OutDir(d)
+    }
+    pub fn summary(&self) -> serde_json::Value {
+        let text = std::fs::read_to_string(self.0.join("summary.json")).expect("summary.json");
+        serde_json::from_str(&text).expect("summary.json parses")
+    }
+    pub fn ticks(&self) -> Csv {
+        Csv::read(&self.0.join("ticks.csv"))
+    }
+}
+
+impl Drop for OutDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+pub struct Csv {
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<String>>,
+}
+
+impl Csv {
+    pub fn read(path: &Path) -> Csv {
+        let text =
+            std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let mut lines = text.lines();
+        let header = lines
+            .next()
+            .expect("header")
+            .split(',')
+            .map(String::from)
+            .collect();
+        let rows = lines
+            .map(|l| l.split(',').map(String::from).collect())
+            .collect();
+        Csv { header, rows }
+    }
+    pub fn col(&self, name: &str) -> usize {
+        self.header
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column {name}"))
+    }
+    pub fn f64(&self, row: usize, name: &str) -> f64 {
+        self.rows[row][self.col(name)].parse().expect("float")
+    }
+    pub fn u64(&self, row: usize, name: &str) -> u64 {
+        self.rows[row][self.col(name)].parse().expect("integer")
+    }
+}
+
+/// `rehab launch SESSION --prefix P --out D ARGS…` as a child process.
+pub fn launch_cmd(session: &Path, prefix: &Prefix, out: &OutDir, args: &[&str]) -> Command {
+    let mut c = Command::new(release_bin("rehab"));
+    c.arg("launch")
+        .arg(session)
+        .arg("--prefix")
+        .arg(&prefix.0)
+        .arg("--out")
+        .arg(&out.0)
+        .args(args);
+    c.env("RUST_LOG", "info").stdin(Stdio::null());
+    c
+}
+
+pub fn run(mut cmd: Command) -> Output {
+    cmd.output().expect("run")
+}
+
+pub fn spawn(mut cmd: Command) -> Child {
+    cmd.stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn")
+}
+
+/// Waits for a child with a timeout; kills it if it overstays.
+pub fn wait_output(mut child: Child, timeout: Duration) -> Output {
+    let start = Instant::now();
+    loop {
+        if child.try_wait().expect("try_wait").is_some() {
+            return child.wait_with_output().expect("output");
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            let out = child.wait_with_output().expect("output");
+            panic!(
+                "timed out after {timeout:?}; stderr:\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Pids of running processes whose command line holds every one of `needles`.
+pub fn pids_with(needles: &[&str]) -> Vec<i32> {
+    let mut pids = Vec::new();
+    if let Ok(dir) = std::fs::read_dir("/proc") {
+        for e in dir.flatten() {
+            let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+                continue;
+            };
+            let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+                continue;
+            };
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            if needles.iter().all(|n| cmd.contains(n)) && !is_zombie(pid) {
+                pids.push(pid);
+            }
+        }
+    }
+    pids
+}
+
+fn is_zombie(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| s.contains(") Z "))
+        .unwrap_or(true)
+}
+
+/// Waits until a process matching `needles` exists; returns its pid.
+pub fn wait_for_process(needles: &[&str], timeout: Duration) -> i32 {
+    let start = Instant::now();
+    loop {
+        if let Some(&p) = pids_with(needles).first() {
+            return p;
+        }
+        assert!(
+            start.elapsed() < timeout,
+            "no process with {needles:?} within {timeout:?}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+pub fn kill(pid: i32, sig: i32) {
+    // SAFETY: sending a signal to a pid.
+    unsafe { libc::kill(pid, sig) };
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).to_string()
+}

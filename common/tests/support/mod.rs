@@ -48,6 +48,7 @@ impl ScratchConfig {
             "robot.toml",
             "controllers.toml",
             "limits.toml",
+            "robot_pc.toml",
             "session/case1.toml",
         ] {
             std::fs::copy(config_dir().join(f), dir.join(f)).unwrap();

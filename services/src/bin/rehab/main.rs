@@ -4,19 +4,23 @@
 //!   a second comparison against a pure torque-source patient, CSV and figures 5–11.
 //! - `rehab sim [SESSION] --controller haipc|hipc`: one session.
 //! - `rehab tune [TUNE]`: GA tuning of the PD gains (eq. 18).
+//! - `rehab launch [SESSION]`: the session through the process group over iceoryx2.
+//! - `rehab bench loop`: the loop's latency against null stages.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
-use rehab_common::config::{ControllerKind, PatientModelKind, SessionConfig};
+use rehab_common::config::{ControllerKind, LoopMode, PatientModelKind, SessionConfig};
 use rehab_common::metrics::SessionMetrics;
 use rehab_common::samples::TickRecord;
 use rehab_common::sim::Simulation;
 use rehab_services::plots::{self, Run};
 use rehab_services::report;
+use rehab_services::supervisor::{self, LaunchOptions};
 use tracing::info;
 
+mod bench;
 mod tune;
 
 #[derive(Parser)]
@@ -43,6 +47,43 @@ impl From<ControllerArg> for ControllerKind {
             ControllerArg::Hipc => ControllerKind::Hipc,
         }
     }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModeArg {
+    Realtime,
+    Lockstep,
+}
+
+impl From<ModeArg> for LoopMode {
+    fn from(m: ModeArg) -> Self {
+        match m {
+            ModeArg::Realtime => LoopMode::Realtime,
+            ModeArg::Lockstep => LoopMode::Lockstep,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The loop's sensor-to-command latency in real time, against null stages (the floor).
+    Loop {
+        #[arg(long, default_value = "config/session/case1.toml")]
+        session: PathBuf,
+        /// Loop rate, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// CPU for all three stages (the cheap path on a 2-vCPU machine); -1: no pinning.
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
+        cpu: i64,
+        /// SCHED_FIFO priority for the stages; 0: default scheduler.
+        #[arg(long, default_value_t = 80)]
+        rt_priority: u8,
+        #[arg(long)]
+        prefix: Option<String>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -75,6 +116,31 @@ enum Command {
         #[arg(long)]
         controllers: Option<PathBuf>,
     },
+    /// Run a session through the robot PC's process group (plant, estimator, controller,
+    /// supervisor over iceoryx2).
+    Launch {
+        #[arg(default_value = "config/session/case1.toml")]
+        session: PathBuf,
+        /// iceoryx2 service prefix (default: the robot_pc file's); two groups need two prefixes.
+        #[arg(long)]
+        prefix: Option<String>,
+        #[arg(long, value_enum)]
+        mode: Option<ModeArg>,
+        /// Output directory (default: out/launch-<session>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Overrides the session's duration.
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Overrides the session's controller.
+        #[arg(long, value_enum)]
+        controller: Option<ControllerArg>,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Tune the PD gains with the genetic algorithm (eq. 18).
     Tune {
         #[arg(default_value = "config/tune/default.toml")]
@@ -97,14 +163,78 @@ fn main() {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_target(false)
+        .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Compare { session, out, no_plots, controllers } => compare(&session, controllers.as_deref(), out, no_plots),
-        Command::Sim { session, controller, out, controllers } => {
-            sim(&session, controllers.as_deref(), controller.map(Into::into), out)
+        Command::Compare {
+            session,
+            out,
+            no_plots,
+            controllers,
+        } => compare(&session, controllers.as_deref(), out, no_plots),
+        Command::Sim {
+            session,
+            controller,
+            out,
+            controllers,
+        } => sim(
+            &session,
+            controllers.as_deref(),
+            controller.map(Into::into),
+            out,
+        ),
+        Command::Tune {
+            tune,
+            out,
+            seed,
+            threads,
+        } => tune::run(&tune, out, seed, threads),
+        Command::Launch {
+            session,
+            prefix,
+            mode,
+            out,
+            seconds,
+            controller,
+        } => {
+            let opts = LaunchOptions {
+                session,
+                prefix,
+                mode: mode.map(Into::into),
+                out,
+                duration_s: seconds,
+                controller: controller.map(Into::into),
+                ..Default::default()
+            };
+            match supervisor::launch(&opts) {
+                Ok(report) => {
+                    println!("{}", report::launch_summary(&report));
+                    if report.outcome != supervisor::Outcome::Finished {
+                        eprintln!(
+                            "error: {}",
+                            report
+                                .failure
+                                .as_deref()
+                                .unwrap_or("session did not finish")
+                        );
+                    }
+                    std::process::exit(report.outcome.exit_code() as i32);
+                }
+                Err(e) => Err(e),
+            }
         }
-        Command::Tune { tune, out, seed, threads } => tune::run(&tune, out, seed, threads),
+        Command::Bench {
+            what:
+                BenchCommand::Loop {
+                    session,
+                    rate,
+                    seconds,
+                    cpu,
+                    rt_priority,
+                    prefix,
+                },
+        } => bench::run_loop(&session, rate, seconds, cpu, rt_priority, prefix),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
@@ -137,7 +267,12 @@ fn out_dir(cfg: &SessionConfig, out: Option<PathBuf>) -> anyhow::Result<PathBuf>
     Ok(dir)
 }
 
-fn compare(session: &Path, controllers: Option<&Path>, out: Option<PathBuf>, no_plots: bool) -> anyhow::Result<()> {
+fn compare(
+    session: &Path,
+    controllers: Option<&Path>,
+    out: Option<PathBuf>,
+    no_plots: bool,
+) -> anyhow::Result<()> {
     let cfg = load(session, controllers)?;
     let dir = out_dir(&cfg, out)?;
     let (hipc, hipc_rec) = run(&cfg, ControllerKind::Hipc)?;

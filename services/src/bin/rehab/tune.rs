@@ -9,7 +9,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rehab_common::tuning::{Fitness, GeneticAlgorithm, TuneJob};
 use rehab_services::plots::{self, Panel, Series};
 
-pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option<usize>) -> anyhow::Result<()> {
+pub fn run(
+    path: &Path,
+    out: Option<PathBuf>,
+    seed: Option<u64>,
+    threads: Option<usize>,
+) -> anyhow::Result<()> {
     let mut job = TuneJob::load(path)?;
     if let Some(seed) = seed {
         job.file.ga.seed = seed;
@@ -22,7 +27,9 @@ pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option
     let fitness = job.fitness();
     let bounds = job.file.bounds.genes();
     let ga = &job.file.ga;
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(job.file.threads).build()?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(job.file.threads)
+        .build()?;
     println!(
         "Tuning Kp, Kd per joint inside {} on `{}`: population {} × {} generations, seed {}, {} threads",
         job.file.controller.name(),
@@ -34,15 +41,24 @@ pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option
     );
     let bar = ProgressBar::new(ga.generations as u64);
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} gen {pos}/{len}  {msg}  [{elapsed_precise}, {eta} left]")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(
+            "{bar:30} gen {pos}/{len}  {msg}  [{elapsed_precise}, {eta} left]",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let started = Instant::now();
     let result = pool.install(|| {
-        GeneticAlgorithm { settings: ga, bounds: &bounds }.run(
+        GeneticAlgorithm {
+            settings: ga,
+            bounds: &bounds,
+        }
+        .run(
             |genes| fitness.fitness(genes),
             |g| {
-                bar.set_message(format!("best {:.6}  median {:.6}  penalised {}", g.best, g.median, g.penalised));
+                bar.set_message(format!(
+                    "best {:.6}  median {:.6}  penalised {}",
+                    g.best, g.median, g.penalised
+                ));
                 bar.inc(1);
             },
         )
@@ -51,7 +67,12 @@ pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option
     let wall = started.elapsed();
 
     let pd = &job.session.controllers.pd;
-    let paper = [pd.kp_nm_per_rad[0], pd.kd_nms_per_rad[0], pd.kp_nm_per_rad[1], pd.kd_nms_per_rad[1]];
+    let paper = [
+        pd.kp_nm_per_rad[0],
+        pd.kd_nms_per_rad[0],
+        pd.kp_nm_per_rad[1],
+        pd.kd_nms_per_rad[1],
+    ];
     let paper_fitness = match fitness.fitness(&paper) {
         Fitness::Value(f) => format!("{f:.6} m·s"),
         Fitness::Penalised(_) => "unstable (penalised)".into(),
@@ -63,9 +84,18 @@ pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option
         wall.as_secs_f64(),
         result.penalised
     );
-    println!("best:         joint 1 Kp = {:.4}, Kd = {:.4};  joint 2 Kp = {:.4}, Kd = {:.4}", g[0], g[1], g[2], g[3]);
-    println!("              fitness (eq. 18, Σ(|e_x|+|e_y|)·Δt) = {:.6} m·s", result.best_fitness);
-    println!("paper's gains: joint 1 Kp = {:.4}, Kd = {:.4};  joint 2 Kp = {:.4}, Kd = {:.4}", paper[0], paper[1], paper[2], paper[3]);
+    println!(
+        "best:         joint 1 Kp = {:.4}, Kd = {:.4};  joint 2 Kp = {:.4}, Kd = {:.4}",
+        g[0], g[1], g[2], g[3]
+    );
+    println!(
+        "              fitness (eq. 18, Σ(|e_x|+|e_y|)·Δt) = {:.6} m·s",
+        result.best_fitness
+    );
+    println!(
+        "paper's gains: joint 1 Kp = {:.4}, Kd = {:.4};  joint 2 Kp = {:.4}, Kd = {:.4}",
+        paper[0], paper[1], paper[2], paper[3]
+    );
     println!("              fitness on the same session = {paper_fitness}");
 
     let mut tuned = job.judged_session();
@@ -85,9 +115,16 @@ pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option
             tuned.controllers_toml()
         ),
     )?;
-    std::fs::write(dir.join("tuning.json"), serde_json::to_string_pretty(&result)?)?;
+    std::fs::write(
+        dir.join("tuning.json"),
+        serde_json::to_string_pretty(&result)?,
+    )?;
     let history = |f: fn(&rehab_common::tuning::GenerationStats) -> f64| -> Vec<(f64, f64)> {
-        result.history.iter().map(|h| (h.generation as f64, f(h))).collect()
+        result
+            .history
+            .iter()
+            .map(|h| (h.generation as f64, f(h)))
+            .collect()
     };
     plots::draw(
         &dir.join("fitness.png"),
@@ -96,8 +133,16 @@ pub fn run(path: &Path, out: Option<PathBuf>, seed: Option<u64>, threads: Option
             x_label: "generation".into(),
             y_label: "Σ(|e_x|+|e_y|)·Δt [m·s]".into(),
             series: vec![
-                Series { name: "best".into(), color: plots::HAIPC, points: history(|h| h.best) },
-                Series { name: "median".into(), color: plots::HIPC, points: history(|h| h.median.min(h.best * 50.0)) },
+                Series {
+                    name: "best".into(),
+                    color: plots::HAIPC,
+                    points: history(|h| h.best),
+                },
+                Series {
+                    name: "median".into(),
+                    color: plots::HIPC,
+                    points: history(|h| h.median.min(h.best * 50.0)),
+                },
             ],
         }],
     )?;

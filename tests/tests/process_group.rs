@@ -1,0 +1,399 @@
+//! The robot PC's process group, started as real binaries over real iceoryx2 shared memory.
+//! Each test has its own service prefix, so they run in parallel without meeting.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use rehab_common::config::{ControllerKind, SessionConfig};
+use rehab_common::safety::StopReason;
+use rehab_common::samples::{services, JointState, TickRecord};
+use rehab_common::sim::Simulation;
+use rehab_tests::*;
+
+fn lockstep_is_bit_identical_to_the_in_process_simulation(kind: ControllerKind, tag: &str) {
+    let prefix = Prefix::new(tag);
+    let out = OutDir::new(tag);
+    let name = match kind {
+        ControllerKind::Hipc => "hipc",
+        ControllerKind::Haipc => "haipc",
+    };
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--mode", "lockstep", "--seconds", "5", "--controller", name],
+    ));
+    assert!(
+        o.status.success(),
+        "launch failed: {}\n{}",
+        stdout(&o),
+        stderr(&o)
+    );
+
+    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
+    cfg.duration_s = 5.0;
+    cfg.validate().unwrap();
+    let mut records: Vec<TickRecord> = Vec::new();
+    Simulation::new(&cfg, kind)
+        .unwrap()
+        .run(|r| records.push(*r));
+    assert_eq!(records.len(), 5000);
+
+    let csv = out.ticks();
+    assert!(csv.rows.len() >= 5000, "{} rows", csv.rows.len());
+    let mut compared = 0usize;
+    for (k, rec) in records.iter().enumerate() {
+        assert_eq!(csv.u64(k, "parts"), 7, "tick {k} incomplete in the record");
+        for (field, value) in rec.fields() {
+            if TickRecord::is_timing_field(field) {
+                continue;
+            }
+            let got = &csv.rows[k][csv.col(field)];
+            let same = match (got.parse::<f64>(), value.parse::<f64>()) {
+                (Ok(a), Ok(b)) => a.to_bits() == b.to_bits(),
+                _ => got == &value,
+            };
+            assert!(
+                same,
+                "{name}: tick {k} field {field}: process group {got} vs simulation {value}"
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared >= 5000 * 40, "{compared} values compared");
+    // The arm really moved along the exercise: the comparison is not of constants.
+    let swing = records
+        .iter()
+        .map(|r| (r.joint_state.theta[0] - records[0].joint_state.theta[0]).abs())
+        .fold(0.0, f64::max);
+    assert!(swing > 0.1, "joint 1 moved only {swing} rad");
+    assert!(
+        records
+            .iter()
+            .all(|r| r.command.tau.iter().all(|t| t.is_finite()))
+            && records.iter().any(|r| r.command.tau[0] != 0.0)
+    );
+}
+
+#[test]
+fn lockstep_haipc_is_bit_identical() {
+    lockstep_is_bit_identical_to_the_in_process_simulation(ControllerKind::Haipc, "lsa");
+}
+
+#[test]
+fn lockstep_hipc_is_bit_identical() {
+    lockstep_is_bit_identical_to_the_in_process_simulation(ControllerKind::Hipc, "lsh");
+}
+
+#[test]
+fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named() {
+    let prefix = Prefix::new("kc");
+    let out = OutDir::new("kc");
+    let child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "20"],
+    ));
+    let pid = wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(pid, libc::SIGKILL);
+    let o = wait_output(child, Duration::from_secs(20));
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(3), "exit code; stderr:\n{err}");
+    assert!(
+        err.contains("controller") && err.contains("SIGKILL"),
+        "the supervisor must name the stage and why:\n{err}"
+    );
+
+    let summary = out.summary();
+    let stop = &summary["plant_stop"];
+    // Either the supervisor saw the death first and commanded the stop, or the plant's own
+    // deadline policy stopped it: both must happen within the hold time.
+    let reason = stop["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("no torque command") || reason.contains("commanded"),
+        "{stop}"
+    );
+    let stop_ns = stop["timestamp_ns"].as_u64().unwrap();
+    // The last command the plant received: row r's latency belongs to tick r−1's command.
+    let csv = out.ticks();
+    let r = (1..csv.rows.len())
+        .rev()
+        .find(|&r| csv.u64(r, "command_latency_ns") > 0)
+        .expect("a received command");
+    let received_ns = csv.u64(r - 1, "js_timestamp_ns") + csv.u64(r, "command_latency_ns");
+    let after_ms = (stop_ns as f64 - received_ns as f64) / 1e6;
+    // 20 ms hold; the plant wakes by a timer at exactly that instant, so allow its wake-up
+    // latency on this VM (≤ 1 ms) on top.
+    assert!(
+        after_ms > 0.0 && after_ms <= 21.0,
+        "protective stop {after_ms:.3} ms after the last command ({reason})"
+    );
+    // From the stop on, the motors apply only the stop damping (zero torque at rest).
+    let first_stopped = (0..csv.rows.len())
+        .find(|&i| csv.u64(i, "plant_mode") == 1)
+        .expect("a stopped tick");
+    for i in first_stopped + 1..csv.rows.len() {
+        for j in [1, 2] {
+            let tau = csv.f64(i, &format!("tau_applied_prev{j}"));
+            let w = csv.f64(i - 1, &format!("theta_dot{j}"));
+            assert!(
+                tau.abs() <= 0.5 * w.abs() + 1e-9,
+                "tick {i}: τ{j} = {tau} in protective stop (θ̇ = {w})"
+            );
+        }
+    }
+    // The next launch with the same prefix finds nothing stale in its way.
+    let out2 = OutDir::new("kc2");
+    let o2 = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out2,
+        &["--mode", "lockstep", "--seconds", "0.5"],
+    ));
+    assert!(o2.status.success(), "relaunch: {}", stderr(&o2));
+    assert!(
+        prefix.shm_files().is_empty(),
+        "left behind: {:?}",
+        prefix.shm_files()
+    );
+}
+
+#[test]
+fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
+    let prefix = Prefix::new("ks");
+    let out = OutDir::new("ks");
+    let mut child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "20"],
+    ));
+    let plant = wait_for_process(&["rehab-plant", &prefix.0], Duration::from_secs(10));
+    // Watch the plant from outside, over the group's own shared memory.
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix = FileName::new(prefix.0.as_bytes()).unwrap();
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let name = ServiceName::new(services::JOINT_STATE).unwrap();
+    let start = Instant::now();
+    let svc = loop {
+        match node
+            .service_builder(&name)
+            .publish_subscribe::<JointState>()
+            .open()
+        {
+            Ok(s) => break s,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(20))
+            }
+            Err(e) => panic!("cannot open the joint-state service: {e:?}"),
+        }
+    };
+    let sub = svc.subscriber_builder().buffer_size(2048).create().unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    while sub.receive().unwrap().is_some() {}
+    kill(child.id() as i32, libc::SIGKILL);
+    let killed = Instant::now();
+    let _ = child.wait();
+    let mut stopped: Option<(JointState, Duration)> = None;
+    let mut after_stop = Vec::new();
+    while killed.elapsed() < Duration::from_secs(3) {
+        while let Some(s) = sub.receive().unwrap() {
+            let js = *s;
+            match stopped {
+                None if js.stop_reason().is_some() => stopped = Some((js, killed.elapsed())),
+                Some(_) => after_stop.push(js),
+                None => {}
+            }
+        }
+        if stopped.is_some() && after_stop.len() > 50 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let (js, when) =
+        stopped.expect("the plant never reported a protective stop after the supervisor died");
+    let reason = js.stop_reason().unwrap();
+    assert!(
+        matches!(
+            reason,
+            StopReason::CommandTimeout | StopReason::SupervisorLost
+        ),
+        "{reason:?}"
+    );
+    assert!(
+        when < Duration::from_millis(500),
+        "stopped only after {when:?}"
+    );
+    for j in &after_stop {
+        for i in 0..2 {
+            assert!(j.tau_applied_prev[i].abs() <= 0.5 * 3.0 + 1e-9);
+        }
+        assert!(j.stop_reason().is_some(), "a protective stop is latched");
+    }
+    // The orphaned plant holds the stop for orphan_hold_s (1 s), then exits.
+    let gone = Instant::now();
+    while !pids_with(&["rehab-plant", &prefix.0]).is_empty() {
+        assert!(
+            gone.elapsed() < Duration::from_secs(5),
+            "the orphaned plant (pid {plant}) did not exit"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    drop(sub);
+    drop(svc);
+    drop(node);
+    // The dead supervisor's node is cleaned by the next launch.
+    let out2 = OutDir::new("ks2");
+    let o2 = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out2,
+        &["--mode", "lockstep", "--seconds", "0.5"],
+    ));
+    assert!(
+        o2.status.success(),
+        "relaunch after the crash: {}",
+        stderr(&o2)
+    );
+}
+
+#[test]
+fn a_launch_after_everything_was_sigkilled_cleans_the_stale_shared_memory() {
+    let prefix = Prefix::new("ka");
+    let out = OutDir::new("ka");
+    let mut child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "20"],
+    ));
+    wait_for_process(&["rehab-plant", &prefix.0], Duration::from_secs(10));
+    wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(500));
+    let mut pids = pids_with(&["rehab-", &prefix.0]);
+    pids.push(child.id() as i32);
+    for p in &pids {
+        kill(*p, libc::SIGKILL);
+    }
+    let _ = child.wait();
+    let start = Instant::now();
+    while !pids_with(&["rehab-", &prefix.0]).is_empty() {
+        assert!(start.elapsed() < Duration::from_secs(5));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        !prefix.shm_files().is_empty(),
+        "a SIGKILLed group should leave shared memory behind"
+    );
+    let out2 = OutDir::new("ka2");
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out2,
+        &["--mode", "lockstep", "--seconds", "1"],
+    ));
+    assert!(o.status.success(), "relaunch: {}", stderr(&o));
+    assert!(
+        stderr(&o).contains("dead iceoryx2 nodes"),
+        "the relaunch should report the cleanup:\n{}",
+        stderr(&o)
+    );
+    assert_eq!(out2.summary()["outcome"], "finished");
+}
+
+#[test]
+fn a_bad_config_is_named_and_starts_no_process() {
+    let dir = std::env::temp_dir().join(format!("rehab-badcfg-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("session")).unwrap();
+    for f in [
+        "robot.toml",
+        "controllers.toml",
+        "limits.toml",
+        "robot_pc.toml",
+        "session/case1.toml",
+    ] {
+        std::fs::copy(config_dir().join(f), dir.join(f)).unwrap();
+    }
+    let robot = std::fs::read_to_string(dir.join("robot.toml"))
+        .unwrap()
+        .replace("elbow_mass_kg = 0.8", "elbow_mass_kg = -0.8");
+    std::fs::write(dir.join("robot.toml"), robot).unwrap();
+    let prefix = Prefix::new("bc");
+    let out = OutDir::new("bc");
+    let o = run(launch_cmd(
+        &dir.join("session/case1.toml"),
+        &prefix,
+        &out,
+        &[],
+    ));
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("robot.toml") && err.contains("elbow_mass_kg") && err.contains("-0.8"),
+        "{err}"
+    );
+    assert!(pids_with(&[&prefix.0]).is_empty(), "a process was started");
+    assert!(prefix.shm_files().is_empty(), "shared memory was created");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn two_groups_on_one_host_never_see_each_other() {
+    let (pa, pb) = (Prefix::new("ga"), Prefix::new("gb"));
+    let (oa, ob) = (OutDir::new("ga"), OutDir::new("gb"));
+    let a = spawn(launch_cmd(
+        &session("case1"),
+        &pa,
+        &oa,
+        &[
+            "--mode",
+            "lockstep",
+            "--seconds",
+            "3",
+            "--controller",
+            "haipc",
+        ],
+    ));
+    let b = spawn(launch_cmd(
+        &session("case2"),
+        &pb,
+        &ob,
+        &[
+            "--mode",
+            "lockstep",
+            "--seconds",
+            "3",
+            "--controller",
+            "hipc",
+        ],
+    ));
+    let (a, b) = (
+        wait_output(a, Duration::from_secs(60)),
+        wait_output(b, Duration::from_secs(60)),
+    );
+    assert!(
+        a.status.success() && b.status.success(),
+        "{}\n{}",
+        stderr(&a),
+        stderr(&b)
+    );
+    let (sa, sb) = (oa.summary(), ob.summary());
+    assert_eq!(
+        (sa["session"].as_str(), sa["controller"].as_str()),
+        (Some("case1"), Some("HAIPC"))
+    );
+    assert_eq!(
+        (sb["session"].as_str(), sb["controller"].as_str()),
+        (Some("case2"), Some("HIPC"))
+    );
+    // Each recorded only its own ticks, all of them.
+    assert_eq!(sa["metrics"]["ticks"], 3000);
+    assert_eq!(sb["metrics"]["ticks"], 3000);
+}

@@ -1,0 +1,86 @@
+//! Real time at 1 kHz through the process group (optimised binaries; scripts/test builds in
+//! release). The tests of this binary take a lock so that two real-time runs never compete
+//! for the two cores.
+
+use std::sync::Mutex;
+
+use rehab_common::config::{ControllerKind, SessionConfig};
+use rehab_common::sim::Simulation;
+use rehab_tests::*;
+
+static REALTIME: Mutex<()> = Mutex::new(());
+
+#[test]
+fn ten_seconds_at_1khz_with_default_placement() {
+    let _one_at_a_time = REALTIME.lock().unwrap_or_else(|e| e.into_inner());
+    let prefix = Prefix::new("rt");
+    let out = OutDir::new("rt");
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--mode", "realtime", "--seconds", "10"],
+    ));
+    let report = stdout(&o);
+    assert!(o.status.success(), "{report}\n{}", stderr(&o));
+    println!("{report}");
+    let s = out.summary();
+    assert_eq!(s["outcome"], "finished");
+    assert!(
+        s["metrics"]["protective_stop"].is_null(),
+        "{}",
+        s["metrics"]["protective_stop"]
+    );
+    let missed = s["timing"]["missed_fraction"].as_f64().unwrap();
+    let ticks = s["timing"]["ticks"].as_u64().unwrap();
+    assert_eq!(ticks, 10_000);
+    // ≤ 2 %: a bare three-hop chain misses 0.2–1.8 % on this 2-vCPU VM (hypervisor stalls).
+    assert!(missed <= 0.02, "missed {:.2} % of ticks", 100.0 * missed);
+    assert!(report.contains("missed ticks"), "the count must be printed");
+    assert_eq!(s["timing"]["unrecorded_ticks"], 0);
+
+    // Against the in-process simulation of the same 10 s. A miss repeats the previous tick's
+    // torque for one more millisecond; with ≤ 2 % misses spread over the session, integrated
+    // quantities move by well under 1 %, and the small tracking and estimation errors (a few
+    // mm, a fraction of N·m) by a few per cent. The bounds leave room for that, no more.
+    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
+    cfg.duration_s = 10.0;
+    cfg.validate().unwrap();
+    let sim = Simulation::new(&cfg, ControllerKind::Haipc)
+        .unwrap()
+        .run(|_| {});
+    let m = &s["metrics"];
+    let rel =
+        |key: &str, expected: f64| (m[key]["sae"].as_f64().unwrap() - expected).abs() / expected;
+    let checks = [
+        ("control_torque", sim.control_torque.sae, 0.01),
+        ("contact_torque_error", sim.contact_torque_error.sae, 0.05),
+        (
+            "endpoint_error_desired",
+            sim.endpoint_error_desired.sae,
+            0.05,
+        ),
+        (
+            "endpoint_error_reference",
+            sim.endpoint_error_reference.sae,
+            0.01,
+        ),
+    ];
+    for (key, expected, tol) in checks {
+        let r = rel(key, expected);
+        println!(
+            "{key}: group {} vs simulation {expected} ({:.3} %)",
+            m[key]["sae"],
+            100.0 * r
+        );
+        assert!(
+            r <= tol,
+            "{key}: {} vs {expected}: {:.2} % off (tolerance {:.0} %)",
+            m[key]["sae"],
+            100.0 * r,
+            100.0 * tol
+        );
+    }
+    // Timing was measured.
+    assert!(s["timing"]["latency"]["count"].as_u64().unwrap() > 9_000);
+}
