@@ -35,6 +35,8 @@ use tracing::{error, info, warn};
 
 use crate::ipc::{self, now_ns, GroupServices, Inbox, Termination, Topic};
 use crate::stage::{controller_arg, load_session, mode_arg};
+use crate::telemetry::{Outgoing, TelemetryLink, TelemetryStats};
+use rehab_common::telemetry::TelemetrySample;
 
 #[derive(Debug, Clone, Default)]
 pub struct LaunchOptions {
@@ -48,6 +50,13 @@ pub struct LaunchOptions {
     pub duration_s: Option<f64>,
     pub period_s: Option<f64>,
     pub controller: Option<ControllerKind>,
+    /// Overrides the robot id (the Zenoh key space).
+    pub robot_id: Option<String>,
+    /// Extra Zenoh endpoints to connect to (e.g. the clinic's router).
+    pub zenoh_connect: Vec<String>,
+    /// Replaces the Zenoh listen endpoints.
+    pub zenoh_listen: Vec<String>,
+    pub no_telemetry: bool,
 }
 
 /// How the launch ended, as an exit code: 0 finished; 3 a stage failed; 4 protective stop;
@@ -146,11 +155,15 @@ pub struct LaunchReport {
     /// When and why the plant entered protective stop, as it reported it.
     pub plant_stop: Option<PlantStop>,
     pub stale_nodes_cleaned: usize,
+    pub robot_id: String,
+    pub session_id: String,
     pub metrics: SessionMetrics,
     pub timing: LoopTiming,
     pub processes: Vec<ProcessCpu>,
     pub wall_s: f64,
     pub out_dir: PathBuf,
+    /// What the Zenoh side published (None: telemetry off).
+    pub telemetry: Option<TelemetryStats>,
 }
 
 struct Child {
@@ -315,6 +328,25 @@ impl Recorder {
         }
     }
 
+    /// The stage furthest behind the plant, if one is (with how long its output has been
+    /// missing, ms).
+    fn lagging(&self, now: u64) -> Option<(Stage, u64)> {
+        let js_tick = self.last_js.map(|j| j.tick)?;
+        let since = |arrival: &[u64], tick: u64| {
+            self.slot(tick)
+                .map_or(0, |i| now.saturating_sub(arrival[i]) / 1_000_000)
+        };
+        let next_est = self.last_est_tick.map_or(0, |t| t + 1);
+        if next_est < js_tick {
+            return Some((Stage::Estimator, since(&self.js_arrival_ns, next_est)));
+        }
+        let next_cmd = self.last_cmd_tick.map_or(0, |t| t + 1);
+        if self.last_est_tick.is_some_and(|e| next_cmd < e) {
+            return Some((Stage::Controller, since(&self.est_arrival_ns, next_cmd)));
+        }
+        None
+    }
+
     /// A stage whose output is overdue, if any.
     fn overdue(&self, now: u64, timeout_ns: u64, plant_finished: bool) -> Option<(Stage, u64)> {
         let js_tick = self.last_js.map(|j| j.tick)?;
@@ -372,6 +404,32 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create {}", out_dir.display()))?;
     let termination = Termination::install()?;
+    if let Some(r) = &opts.robot_id {
+        validate_identifier_str(r).map_err(|rule| anyhow!("--robot-id: {rule}"))?;
+        cfg.robot_pc.robot_id = r.clone();
+    }
+    let robot_id = cfg.robot_pc.robot_id.clone();
+    let unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis());
+    let session_id = format!("{}-{unix_ms}", cfg.name);
+    // Telemetry opens before anything starts: a bad Zenoh config is an error up front.
+    let telemetry = match (opts.no_telemetry, cfg.zenoh_config_path()) {
+        (false, Some(path)) => {
+            let zc = crate::telemetry::zenoh_config(
+                Some(&path),
+                &opts.zenoh_connect,
+                &opts.zenoh_listen,
+            )?;
+            Some(TelemetryLink::start(
+                zc,
+                &robot_id,
+                &session_id,
+                cfg.robot_pc.telemetry_queue,
+            )?)
+        }
+        _ => None,
+    };
 
     let config = ipc::group_config(&prefix)?;
     let (stale, cleaned) = ipc::clean_stale(&config)?;
@@ -469,6 +527,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     let mut ready = [false; 3];
     let mut plant_finished = false;
     let mut plant_stop: Option<PlantStop> = None;
+    let mut published = Published::default();
     let mut failure: Option<String> = None;
     let mut outcome = Outcome::Finished;
     let mut ctrl_c = false;
@@ -530,6 +589,17 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
         if now >= next_heartbeat {
             send(SupervisorOrder::Heartbeat, &mut seq);
             next_heartbeat = now + heartbeat_ns;
+        }
+        if let Some(t) = &telemetry {
+            publish_progress(
+                t,
+                &recorder,
+                &transitions,
+                &plant_stop,
+                &mut published,
+                now,
+                machine.state(),
+            );
         }
         // A child that exited is a failure at any point before the session ends.
         for child in children.iter_mut() {
@@ -634,15 +704,40 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             }
             SessionState::Active | SessionState::Paused => {
                 if let Some(reason) = recorder.last_js.and_then(|j| j.stop_reason()) {
-                    outcome = Outcome::ProtectiveStop;
-                    failure = Some(format!("plant in protective stop: {reason}"));
-                    go(
-                        &mut machine,
-                        SessionState::ProtectiveStop,
-                        TransitionReason::PlantStopped { stop: reason },
-                        tick,
-                        &mut transitions,
-                    );
+                    // Commands stopped coming: the plant's deadline policy acted before the
+                    // stage timeout; name the stage whose output stopped.
+                    match (reason, recorder.lagging(now)) {
+                        (StopReason::CommandTimeout, Some((stage, late_ms))) => {
+                            failure = Some(format!(
+                                "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
+                                stage.name()
+                            ));
+                            outcome = Outcome::StageFailed;
+                            let why = StageFailure::Hung { late_ms };
+                            go(
+                                &mut machine,
+                                SessionState::Fault,
+                                TransitionReason::StageFailed {
+                                    stage,
+                                    failure: why,
+                                },
+                                tick,
+                                &mut transitions,
+                            );
+                        }
+                        _ => {
+                            outcome = Outcome::ProtectiveStop;
+                            failure = Some(format!("plant in protective stop: {reason}"));
+                            let why = TransitionReason::PlantStopped { stop: reason };
+                            go(
+                                &mut machine,
+                                SessionState::ProtectiveStop,
+                                why,
+                                tick,
+                                &mut transitions,
+                            );
+                        }
+                    }
                 } else if plant_finished
                     && recorder.next_complete + 1 >= recorder.records.len() as u64
                 {
@@ -782,12 +877,29 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
         failure,
         plant_stop,
         stale_nodes_cleaned: cleaned,
+        robot_id,
+        session_id,
         metrics,
         timing,
         processes,
         wall_s,
         out_dir: out_dir.clone(),
+        telemetry: None,
     };
+    let mut report = report;
+    if let Some(t) = telemetry {
+        publish_progress(
+            &t,
+            &recorder,
+            &report.transitions,
+            &report.plant_stop,
+            &mut published,
+            u64::MAX,
+            report.final_state,
+        );
+        let summary = serde_json::to_value(&report).unwrap_or_default();
+        report.telemetry = Some(t.finish(summary, Duration::from_millis(300)));
+    }
     let rows = partial_len(&recorder);
     crate::report::write_samples_csv(
         &out_dir.join("ticks.csv"),
@@ -808,4 +920,57 @@ fn partial_len(r: &Recorder) -> usize {
         .rposition(|&p| p & 1 != 0)
         .map_or(0, |i| i + 1)
         .min(r.records.len())
+}
+
+/// What has gone out to the clinic so far.
+#[derive(Default)]
+struct Published {
+    samples: u64,
+    transitions: usize,
+    plant_stop: bool,
+    next_metrics_ns: u64,
+    limit_ticks: u64,
+}
+
+/// Hands the clinic what is new: completed ticks, transitions and safety events, and about
+/// once a second the running metrics. Never blocks (see [`TelemetryLink::push`]).
+fn publish_progress(
+    t: &TelemetryLink,
+    recorder: &Recorder,
+    transitions: &[Transition],
+    plant_stop: &Option<PlantStop>,
+    p: &mut Published,
+    now: u64,
+    state: SessionState,
+) {
+    while p.samples < recorder.next_complete {
+        t.push(Outgoing::Sample(TelemetrySample::from(
+            &recorder.records[p.samples as usize],
+        )));
+        p.samples += 1;
+    }
+    for tr in &transitions[p.transitions..] {
+        t.push(Outgoing::Event(serde_json::json!({
+            "type": "transition", "from": tr.from, "to": tr.to, "reason": tr.reason, "text": tr.reason.to_string(), "tick": tr.tick,
+        })));
+    }
+    p.transitions = transitions.len();
+    if let (Some(stop), false) = (plant_stop, p.plant_stop) {
+        p.plant_stop = true;
+        t.push(Outgoing::Event(serde_json::json!({ "type": "protective_stop", "tick": stop.tick, "reason": stop.reason })));
+    }
+    if now >= p.next_metrics_ns {
+        p.next_metrics_ns = now.saturating_add(1_000_000_000);
+        let m = recorder.metrics.summary();
+        let limited = m.controller_limited_ticks + m.plant_limited_ticks;
+        if limited > p.limit_ticks {
+            t.push(Outgoing::Event(serde_json::json!({
+                "type": "limit", "controller_limited_ticks": m.controller_limited_ticks, "plant_limited_ticks": m.plant_limited_ticks,
+            })));
+            p.limit_ticks = limited;
+        }
+        t.push(Outgoing::Metrics(serde_json::json!({
+            "state": state, "tick": recorder.last_js.map_or(0, |j| j.tick), "missed_ticks": recorder.missed, "metrics": m,
+        })));
+    }
 }

@@ -397,3 +397,36 @@ fn two_groups_on_one_host_never_see_each_other() {
     assert_eq!(sa["metrics"]["ticks"], 3000);
     assert_eq!(sb["metrics"]["ticks"], 3000);
 }
+
+#[test]
+fn a_stalled_estimator_is_named_and_the_plant_stops() {
+    let prefix = Prefix::new("st");
+    let out = OutDir::new("st");
+    let child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "20"],
+    ));
+    let pid = wait_for_process(&["rehab-estimator", &prefix.0], Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(1200));
+    // Stall it (it stays alive): only the data flow shows the failure.
+    kill(pid, libc::SIGSTOP);
+    let o = wait_output(child, Duration::from_secs(20));
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(3), "{err}");
+    assert!(
+        err.contains("estimator") && err.contains("hung"),
+        "the supervisor must name the stalled stage:\n{err}"
+    );
+    let s = out.summary();
+    assert_eq!(s["final_state"], "fault");
+    assert!(
+        s["plant_stop"].is_object(),
+        "the plant must be in protective stop: {}",
+        s["plant_stop"]
+    );
+    // The stalled process was not left behind.
+    std::thread::sleep(Duration::from_millis(100));
+    assert!(pids_with(&["rehab-estimator", &prefix.0]).is_empty());
+}
