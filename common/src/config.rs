@@ -283,6 +283,12 @@ pub struct RobotPcConfig {
     /// After losing its supervisor the plant holds the protective stop this long, then exits.
     pub orphan_hold_s: f64,
     pub placement: PlacementConfig,
+    /// Zenoh configuration (JSON5) of the supervisor's telemetry, relative to this file;
+    /// absent: no telemetry.
+    #[serde(default)]
+    pub zenoh_config_file: Option<PathBuf>,
+    /// Items the telemetry queue holds before the loop drops (and counts) them.
+    pub telemetry_queue: usize,
 }
 
 impl RobotPcConfig {
@@ -313,6 +319,9 @@ impl RobotPcConfig {
                     "must exceed the command hold time ({hold_time_s} s) and five control periods"
                 ),
             ));
+        }
+        if self.telemetry_queue == 0 || self.telemetry_queue > 1_000_000 {
+            return Err(c.err("telemetry_queue", "must be between 1 and 1,000,000 items"));
         }
         if self.placement.rt_priority > 99 {
             return Err(c.err(
@@ -477,6 +486,19 @@ impl SessionConfig {
     /// The controllers part as TOML text (what the tuning writes out).
     pub fn controllers_toml(&self) -> String {
         toml::to_string(&self.controllers).unwrap_or_default()
+    }
+
+    /// The telemetry's Zenoh configuration file, resolved against the robot_pc file.
+    pub fn zenoh_config_path(&self) -> Option<PathBuf> {
+        let dir = self
+            .sources
+            .robot_pc
+            .parent()
+            .unwrap_or_else(|| Path::new("."));
+        self.robot_pc
+            .zenoh_config_file
+            .as_ref()
+            .map(|f| dir.join(f))
     }
 
     /// Number of control ticks in the session.

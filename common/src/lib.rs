@@ -29,4 +29,5 @@ pub mod safety;
 pub mod samples;
 pub mod session;
 pub mod sim;
+pub mod telemetry;
 pub mod tuning;

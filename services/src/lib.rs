@@ -7,3 +7,4 @@ pub mod plots;
 pub mod report;
 pub mod stage;
 pub mod supervisor;
+pub mod telemetry;

@@ -126,8 +126,12 @@ pub fn launch_cmd(session: &Path, prefix: &Prefix, out: &OutDir, args: &[&str]) 
         .arg("--prefix")
         .arg(&prefix.0)
         .arg("--out")
-        .arg(&out.0)
-        .args(args);
+        .arg(&out.0);
+    // Parallel tests must not share the default Zenoh port: listen on a random one.
+    if !args.contains(&"--zenoh-listen") {
+        c.arg("--zenoh-listen").arg("tcp/127.0.0.1:0");
+    }
+    c.args(args);
     c.env("RUST_LOG", "info").stdin(Stdio::null());
     c
 }

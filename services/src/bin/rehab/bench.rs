@@ -41,7 +41,8 @@ pub fn run_loop(
             placement: Some(placement.clone()),
             duration_s: Some(seconds),
             period_s: Some(1.0 / rate),
-            controller: None,
+            no_telemetry: true,
+            ..Default::default()
         })
     };
     println!("rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority}");

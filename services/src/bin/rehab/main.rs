@@ -21,6 +21,7 @@ use rehab_services::supervisor::{self, LaunchOptions};
 use tracing::info;
 
 mod bench;
+mod clinic;
 mod tune;
 
 #[derive(Parser)]
@@ -62,6 +63,23 @@ impl From<ModeArg> for LoopMode {
             ModeArg::Lockstep => LoopMode::Lockstep,
         }
     }
+}
+
+#[derive(Subcommand)]
+enum ClinicCommand {
+    /// Follows a robot's sessions in the terminal: robots online, frames (with gap detection),
+    /// events, running metrics, the summary.
+    Watch {
+        /// Zenoh endpoint of the robot or the clinic's router (repeatable).
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: Vec<String>,
+        /// Robot id, or `*` for every robot.
+        #[arg(long, default_value = "*")]
+        robot: String,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -135,6 +153,23 @@ enum Command {
         /// Overrides the session's controller.
         #[arg(long, value_enum)]
         controller: Option<ControllerArg>,
+        /// Overrides the robot id (the Zenoh key space rehab/<robot>/…).
+        #[arg(long)]
+        robot_id: Option<String>,
+        /// Zenoh endpoint to connect to, e.g. the clinic's router (repeatable).
+        #[arg(long)]
+        zenoh_connect: Vec<String>,
+        /// Replaces the Zenoh listen endpoints (repeatable), e.g. tcp/127.0.0.1:0.
+        #[arg(long)]
+        zenoh_listen: Vec<String>,
+        /// Publish nothing over Zenoh.
+        #[arg(long)]
+        no_telemetry: bool,
+    },
+    /// The clinic side: follow robots and sessions over Zenoh.
+    Clinic {
+        #[command(subcommand)]
+        what: ClinicCommand,
     },
     /// Benchmarks.
     Bench {
@@ -190,6 +225,14 @@ fn main() {
             seed,
             threads,
         } => tune::run(&tune, out, seed, threads),
+        Command::Clinic {
+            what:
+                ClinicCommand::Watch {
+                    connect,
+                    robot,
+                    seconds,
+                },
+        } => clinic::watch(&connect, &robot, seconds),
         Command::Launch {
             session,
             prefix,
@@ -197,6 +240,10 @@ fn main() {
             out,
             seconds,
             controller,
+            robot_id,
+            zenoh_connect,
+            zenoh_listen,
+            no_telemetry,
         } => {
             let opts = LaunchOptions {
                 session,
@@ -205,6 +252,10 @@ fn main() {
                 out,
                 duration_s: seconds,
                 controller: controller.map(Into::into),
+                robot_id,
+                zenoh_connect,
+                zenoh_listen,
+                no_telemetry,
                 ..Default::default()
             };
             match supervisor::launch(&opts) {
