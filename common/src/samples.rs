@@ -306,3 +306,24 @@ impl TickRecord {
         name.contains("timestamp") || name.contains("latency")
     }
 }
+
+/// What every sample of the loop carries: its tick and a monotonic timestamp.
+pub trait Sample: Copy {
+    fn tick(&self) -> u64;
+    fn set_timestamp_ns(&mut self, ns: u64);
+}
+
+macro_rules! impl_sample {
+    ($($t:ty),*) => {$(
+        impl Sample for $t {
+            fn tick(&self) -> u64 {
+                self.tick
+            }
+            fn set_timestamp_ns(&mut self, ns: u64) {
+                self.timestamp_ns = ns;
+            }
+        }
+    )*};
+}
+
+impl_sample!(JointState, Estimate, TorqueCommand);

@@ -3,12 +3,12 @@
 //! carries a typed reason; an illegal one is refused, not silently applied. A protective stop
 //! is never left automatically.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::safety::StopReason;
 use crate::samples::Stage;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SessionState {
     /// Launched; the stages are starting.
@@ -69,6 +69,10 @@ pub enum TransitionReason {
     PauseCommanded,
     ResumeCommanded,
     SessionComplete,
+    /// A clinician ended the session.
+    StopCommanded,
+    /// A clinician commanded a protective stop.
+    ProtectiveStopCommanded,
     /// The plant entered protective stop on its own or on command.
     PlantStopped {
         stop: StopReason,
@@ -89,6 +93,8 @@ impl std::fmt::Display for TransitionReason {
             TransitionReason::PauseCommanded => write!(f, "pause commanded"),
             TransitionReason::ResumeCommanded => write!(f, "resume commanded"),
             TransitionReason::SessionComplete => write!(f, "all ticks done"),
+            TransitionReason::StopCommanded => write!(f, "stop commanded"),
+            TransitionReason::ProtectiveStopCommanded => write!(f, "protective stop commanded"),
             TransitionReason::PlantStopped { stop } => {
                 write!(f, "plant in protective stop: {stop}")
             }

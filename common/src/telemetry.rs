@@ -102,6 +102,43 @@ impl Frame {
     }
 }
 
+/// A clinician's command, the JSON payload of a query on `rehab/<robot>/cmd`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ClinicianCommand {
+    /// Start a session from one of the robot's session configs.
+    Start {
+        session: String,
+    },
+    Pause,
+    Resume,
+    /// End the session now (the arm is brought to rest).
+    Stop,
+    ProtectiveStop,
+    /// Choose the controller of the next session.
+    SelectController {
+        controller: crate::config::ControllerKind,
+    },
+}
+
+impl ClinicianCommand {
+    /// Parses a payload; a malformed one is an error naming what is wrong.
+    pub fn parse(payload: &[u8]) -> Result<ClinicianCommand, String> {
+        let text = std::str::from_utf8(payload)
+            .map_err(|_| "the command is not UTF-8 text".to_string())?;
+        serde_json::from_str(text).map_err(|e| format!("malformed command: {e}"))
+    }
+}
+
+/// The answer to a command.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CommandReply {
+    pub accepted: bool,
+    pub reason: String,
+    /// The session state after the command.
+    pub state: crate::session::SessionState,
+}
+
 /// Detects gaps in a stream of frame sequence numbers.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct GapDetector {
@@ -154,6 +191,29 @@ mod tests {
             .unwrap_err()
             .contains("schema 99"));
         assert!(Frame::decode(b"garbage").is_err());
+    }
+
+    #[test]
+    fn commands_parse_and_malformed_ones_are_named() {
+        assert_eq!(
+            ClinicianCommand::parse(br#"{"command":"pause"}"#),
+            Ok(ClinicianCommand::Pause)
+        );
+        assert_eq!(
+            ClinicianCommand::parse(br#"{"command":"select_controller","controller":"hipc"}"#),
+            Ok(ClinicianCommand::SelectController {
+                controller: crate::config::ControllerKind::Hipc
+            })
+        );
+        assert!(ClinicianCommand::parse(b"{nope")
+            .unwrap_err()
+            .contains("malformed"));
+        assert!(ClinicianCommand::parse(br#"{"command":"launch_missiles"}"#)
+            .unwrap_err()
+            .contains("launch_missiles"));
+        assert!(ClinicianCommand::parse(&[0xff, 0xfe])
+            .unwrap_err()
+            .contains("UTF-8"));
     }
 
     #[test]

@@ -375,6 +375,16 @@ pub fn precise_timers() {
     }
 }
 
+/// Back to the default scheduler: tearing down (unmapping shared memory, removing files) must
+/// not run at real-time priority on the loop's core, where it would starve another loop.
+pub fn leave_realtime() {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: param is a valid sched_param; failure leaves the policy as it was.
+    unsafe {
+        libc::sched_setscheduler(0, libc::SCHED_OTHER, &param);
+    }
+}
+
 /// What placement was achieved, for the record.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct PlacementReport {

@@ -8,6 +8,10 @@ use clap::Parser;
 use rehab_common::config::{ControllerKind, LoopMode, SessionConfig};
 use rehab_common::samples::{Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder};
 
+use std::time::Duration;
+
+use rehab_common::samples::Sample;
+
 use crate::ipc::{self, Inbox, Svc, Termination, Topic};
 
 #[derive(Parser, Debug, Clone)]
@@ -117,8 +121,9 @@ impl StageContext {
         if let Some(k) = args.controller {
             cfg.controller = k;
         }
-        ipc::apply_placement(args.cpu, args.rt_priority, args.require_rt)?;
-        ipc::precise_timers();
+        // Placement comes later (see `enter_realtime`): start-up work — the node, the services,
+        // memory mapping — must not run at real-time priority on the loop's core, where it
+        // would starve another group's running loop.
         let config = ipc::group_config(&args.prefix)?;
         let node = ipc::node(&config, stage.name())?;
         let status = Topic::open(&node, ipc::STATUS)?;
@@ -134,6 +139,14 @@ impl StageContext {
             status,
             supervisor,
         })
+    }
+
+    /// Applies the placement (CPU, SCHED_FIFO) and precise timers: call once every port is
+    /// open, right before reporting ready.
+    pub fn enter_realtime(&self) -> anyhow::Result<()> {
+        ipc::apply_placement(self.args.cpu, self.args.rt_priority, self.args.require_rt)?;
+        ipc::precise_timers();
+        Ok(())
     }
 
     pub fn report(&self, state: StageState, tick: u64, detail: (u8, u8)) -> anyhow::Result<()> {
@@ -168,6 +181,62 @@ impl StageContext {
             }
         })?;
         Ok(any)
+    }
+}
+
+/// The loop of a stage that turns every sample of one topic into one sample of another (the
+/// estimator, the controller): woken by the input's event, never busy-polling; a sample whose
+/// tick is not after the last one is rejected and counted; it exits cleanly on the
+/// supervisor's shutdown or a termination signal.
+pub fn relay<In, Out>(
+    ctx: &StageContext,
+    input: &str,
+    output: &str,
+    mut step: impl FnMut(&In) -> Out,
+) -> anyhow::Result<()>
+where
+    In: Sample + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    Out: Sample + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+{
+    let inbox: Inbox<In> = Inbox::open(&ctx.node, input, 64)?;
+    let out: Topic<Out> = Topic::open(&ctx.node, output)?;
+    ctx.enter_realtime()?;
+    ctx.report(StageState::Ready, 0, (0, 0))?;
+    let mut last_tick: Option<u64> = None;
+    let mut rejected = 0u64;
+    loop {
+        // The timeout only bounds how late a shutdown is seen while no samples flow.
+        ipc::wait_readable(&[inbox.fd()], Some(Duration::from_millis(20)))?;
+        let mut shutdown = false;
+        ctx.supervisor_orders(|o| shutdown |= o == SupervisorOrder::Shutdown)?;
+        if shutdown || ctx.termination.requested() {
+            if rejected > 0 {
+                tracing::warn!("rejected {rejected} out-of-order samples on {input}");
+            }
+            ipc::leave_realtime();
+            return ctx.report(StageState::Exiting, last_tick.unwrap_or(0), (0, 0));
+        }
+        let mut failed = None;
+        inbox.drain(|sample| {
+            if last_tick.is_some_and(|t| sample.tick() <= t) {
+                rejected += 1;
+                tracing::warn!(
+                    "rejecting the sample of tick {} on {input} after tick {:?}",
+                    sample.tick(),
+                    last_tick
+                );
+                return;
+            }
+            last_tick = Some(sample.tick());
+            let mut result = step(&sample);
+            result.set_timestamp_ns(ipc::now_ns());
+            if let Err(e) = out.send(result) {
+                failed = Some(e);
+            }
+        })?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
     }
 }
 

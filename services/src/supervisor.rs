@@ -36,7 +36,8 @@ use tracing::{error, info, warn};
 use crate::ipc::{self, now_ns, GroupServices, Inbox, Termination, Topic};
 use crate::stage::{controller_arg, load_session, mode_arg};
 use crate::telemetry::{Outgoing, TelemetryLink, TelemetryStats};
-use rehab_common::telemetry::TelemetrySample;
+use rehab_common::telemetry::{ClinicianCommand, CommandReply, TelemetrySample};
+use zenoh::Wait;
 
 #[derive(Debug, Clone, Default)]
 pub struct LaunchOptions {
@@ -131,6 +132,26 @@ pub struct PlantStop {
     pub reason: String,
 }
 
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct CommandCounts {
+    pub accepted: u64,
+    pub rejected: u64,
+    /// Rejected because they were not a command at all.
+    pub malformed: u64,
+}
+
+impl PlantStop {
+    fn from_status(s: &StageStatus) -> PlantStop {
+        PlantStop {
+            tick: s.tick,
+            timestamp_ns: s.timestamp_ns,
+            reason: StopReason::decode(s.detail_code, s.detail)
+                .map(|r| r.to_string())
+                .unwrap_or_default(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct ProcessCpu {
     pub process: String,
@@ -152,6 +173,8 @@ pub struct LaunchReport {
     pub final_state: SessionState,
     pub transitions: Vec<Transition>,
     pub failure: Option<String>,
+    /// Clinician commands answered.
+    pub commands: CommandCounts,
     /// When and why the plant entered protective stop, as it reported it.
     pub plant_stop: Option<PlantStop>,
     pub stale_nodes_cleaned: usize,
@@ -325,6 +348,15 @@ impl Recorder {
             self.metrics
                 .step(&self.records[self.next_complete as usize]);
             self.next_complete += 1;
+        }
+    }
+
+    /// After a pause nothing pending is late: restart the clocks of what is awaited.
+    fn resumed(&mut self, now: u64) {
+        self.last_js_ns = now;
+        if let Some(i) = self.last_js.and_then(|j| self.slot(j.tick)) {
+            self.js_arrival_ns[i] = now;
+            self.est_arrival_ns[i] = now;
         }
     }
 
@@ -528,6 +560,8 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     let mut plant_finished = false;
     let mut plant_stop: Option<PlantStop> = None;
     let mut published = Published::default();
+    let mut command_counts = CommandCounts::default();
+    let mut stop_commanded = false;
     let mut failure: Option<String> = None;
     let mut outcome = Outcome::Finished;
     let mut ctrl_c = false;
@@ -571,13 +605,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                 (Some(stage), Some(StageState::Ready)) => ready[stage as usize - 1] = true,
                 (Some(Stage::Plant), Some(StageState::Finished)) => plant_finished = true,
                 (Some(Stage::Plant), Some(StageState::ProtectiveStop)) => {
-                    plant_stop = Some(PlantStop {
-                        tick: s.tick,
-                        timestamp_ns: s.timestamp_ns,
-                        reason: StopReason::decode(s.detail_code, s.detail)
-                            .map(|r| r.to_string())
-                            .unwrap_or_default(),
-                    })
+                    plant_stop = plant_stop.take().or(Some(PlantStop::from_status(&s)))
                 }
                 (Some(_), Some(_)) => {}
                 _ => warn!(
@@ -590,6 +618,74 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             send(SupervisorOrder::Heartbeat, &mut seq);
             next_heartbeat = now + heartbeat_ns;
         }
+        // Clinician commands, answered against the session state.
+        while let Some(q) = telemetry.as_ref().and_then(|t| t.next_command()) {
+            let payload = q
+                .payload()
+                .map(|p| p.to_bytes().to_vec())
+                .unwrap_or_default();
+            let state = machine.state();
+            let (accepted, reason) = match ClinicianCommand::parse(&payload) {
+                Err(e) => {
+                    command_counts.malformed += 1;
+                    warn!("rejected a malformed clinician command: {e}");
+                    (false, e)
+                }
+                Ok(cmd) => match (&cmd, state) {
+                    (_, s) if s.is_terminal() => (false, format!("the session is over ({s:?})")),
+                    (ClinicianCommand::Pause, SessionState::Active) => {
+                        send(SupervisorOrder::Pause, &mut seq);
+                        go(&mut machine, SessionState::Paused, TransitionReason::PauseCommanded, tick, &mut transitions);
+                        (true, "paused".into())
+                    }
+                    (ClinicianCommand::Pause, SessionState::Paused) => (false, "already paused".into()),
+                    (ClinicianCommand::Pause, s) => (false, format!("only an active session can pause ({s:?})")),
+                    (ClinicianCommand::Resume, SessionState::Paused) => {
+                        send(SupervisorOrder::Resume, &mut seq);
+                        recorder.resumed(now_ns());
+                        go(&mut machine, SessionState::Active, TransitionReason::ResumeCommanded, tick, &mut transitions);
+                        (true, "resumed".into())
+                    }
+                    (ClinicianCommand::Resume, s) => (false, format!("not paused ({s:?})")),
+                    (ClinicianCommand::Stop, SessionState::Active | SessionState::Paused) => {
+                        stop_commanded = true;
+                        go(&mut machine, SessionState::Finished, TransitionReason::StopCommanded, tick, &mut transitions);
+                        (true, "stopping: the arm is brought to rest and the session ends".into())
+                    }
+                    (ClinicianCommand::Stop, s) => (false, format!("no session is running ({s:?})")),
+                    (ClinicianCommand::ProtectiveStop, _) => {
+                        send(SupervisorOrder::ProtectiveStop, &mut seq);
+                        outcome = Outcome::ProtectiveStop;
+                        failure = Some("protective stop commanded by a clinician".into());
+                        go(&mut machine, SessionState::ProtectiveStop, TransitionReason::ProtectiveStopCommanded, tick, &mut transitions);
+                        (true, "protective stop".into())
+                    }
+                    (ClinicianCommand::Start { .. } | ClinicianCommand::SelectController { .. }, _) => (
+                        false,
+                        "this supervisor runs the one session it was launched with; starting sessions and choosing \
+                         the next controller from the clinic need the robot's session daemon (not built yet)"
+                            .into(),
+                    ),
+                },
+            };
+            if accepted {
+                command_counts.accepted += 1;
+            } else {
+                command_counts.rejected += 1;
+            }
+            let verdict = if accepted { "accepted" } else { "rejected" };
+            info!(
+                "clinician command {}: {verdict} ({reason})",
+                String::from_utf8_lossy(&payload)
+            );
+            let body = serde_json::to_string(&CommandReply {
+                accepted,
+                reason,
+                state: machine.state(),
+            })
+            .unwrap_or_default();
+            let _ = q.reply(q.key_expr().clone(), body).wait();
+        }
         if let Some(t) = &telemetry {
             publish_progress(
                 t,
@@ -600,6 +696,9 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                 now,
                 machine.state(),
             );
+        }
+        if machine.state().is_terminal() {
+            break;
         }
         // A child that exited is a failure at any point before the session ends.
         for child in children.iter_mut() {
@@ -702,7 +801,22 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                     );
                 }
             }
-            SessionState::Active | SessionState::Paused => {
+            SessionState::Paused => {
+                // Time stands still: nothing is overdue. A stop is still seen.
+                if let Some(reason) = recorder.last_js.and_then(|j| j.stop_reason()) {
+                    outcome = Outcome::ProtectiveStop;
+                    failure = Some(format!("plant in protective stop: {reason}"));
+                    let why = TransitionReason::PlantStopped { stop: reason };
+                    go(
+                        &mut machine,
+                        SessionState::ProtectiveStop,
+                        why,
+                        tick,
+                        &mut transitions,
+                    );
+                }
+            }
+            SessionState::Active => {
                 if let Some(reason) = recorder.last_js.and_then(|j| j.stop_reason()) {
                     // Commands stopped coming: the plant's deadline policy acted before the
                     // stage timeout; name the stage whose output stopped.
@@ -783,7 +897,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     let session_end = now_ns();
 
     // Make the robot safe first, then record what the plant did.
-    if machine.state() != SessionState::Finished {
+    if machine.state() != SessionState::Finished || stop_commanded {
         send(SupervisorOrder::ProtectiveStop, &mut seq);
         let until = now_ns() + 100_000_000;
         while now_ns() < until {
@@ -797,13 +911,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                     && StageState::from_code(st.state) == Some(StageState::ProtectiveStop)
                     && plant_stop.is_none()
                 {
-                    plant_stop = Some(PlantStop {
-                        tick: st.tick,
-                        timestamp_ns: st.timestamp_ns,
-                        reason: StopReason::decode(st.detail_code, st.detail)
-                            .map(|r| r.to_string())
-                            .unwrap_or_default(),
-                    });
+                    plant_stop = Some(PlantStop::from_status(&st));
                 }
             })?;
             if let Some(reason) = recorder.last_js.and_then(|j| j.stop_reason()) {
@@ -875,6 +983,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
         final_state: machine.state(),
         transitions,
         failure,
+        commands: command_counts,
         plant_stop,
         stale_nodes_cleaned: cleaned,
         robot_id,
@@ -943,18 +1052,19 @@ fn publish_progress(
     now: u64,
     state: SessionState,
 ) {
-    while p.samples < recorder.next_complete {
-        t.push(Outgoing::Sample(TelemetrySample::from(
-            &recorder.records[p.samples as usize],
-        )));
-        p.samples += 1;
-    }
     for tr in &transitions[p.transitions..] {
         t.push(Outgoing::Event(serde_json::json!({
             "type": "transition", "from": tr.from, "to": tr.to, "reason": tr.reason, "text": tr.reason.to_string(), "tick": tr.tick,
         })));
     }
     p.transitions = transitions.len();
+    // Events first: a transition precedes the ticks that follow it.
+    while p.samples < recorder.next_complete {
+        t.push(Outgoing::Sample(TelemetrySample::from(
+            &recorder.records[p.samples as usize],
+        )));
+        p.samples += 1;
+    }
     if let (Some(stop), false) = (plant_stop, p.plant_stop) {
         p.plant_stop = true;
         t.push(Outgoing::Event(serde_json::json!({ "type": "protective_stop", "tick": stop.tick, "reason": stop.reason })));

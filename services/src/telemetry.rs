@@ -22,8 +22,8 @@ use std::time::Duration;
 
 use anyhow::anyhow;
 use rehab_common::telemetry::{
-    alive_key, session_key, Frame, TelemetrySample, FRAME_ENCODING, FRAME_SCHEMA_VERSION,
-    TICKS_PER_FRAME,
+    alive_key, command_key, session_key, Frame, TelemetrySample, FRAME_ENCODING,
+    FRAME_SCHEMA_VERSION, TICKS_PER_FRAME,
 };
 use serde::Serialize;
 use zenoh::bytes::Encoding;
@@ -55,6 +55,8 @@ pub struct TelemetryStats {
 
 pub struct TelemetryLink {
     tx: Option<SyncSender<Outgoing>>,
+    /// Clinician commands (queries on `rehab/<robot>/cmd`), for the supervisor to answer.
+    commands: Receiver<zenoh::query::Query>,
     dropped: Arc<AtomicU64>,
     thread: Option<JoinHandle<TelemetryStats>>,
     pub robot_id: String,
@@ -79,19 +81,26 @@ impl TelemetryLink {
             .wait()
             .map_err(|e| anyhow!("cannot open the Zenoh session: {e}"))?;
         let (tx, rx) = sync_channel(queue);
+        let (cmd_tx, commands) = sync_channel(64);
         let dropped = Arc::new(AtomicU64::new(0));
         let (robot, sid) = (robot_id.to_string(), session_id.to_string());
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
-            .spawn(move || publish_loop(session, &robot, &sid, rx))
+            .spawn(move || publish_loop(session, &robot, &sid, rx, cmd_tx))
             .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
         Ok(TelemetryLink {
+            commands,
             tx: Some(tx),
             dropped,
             thread: Some(thread),
             robot_id: robot_id.into(),
             session_id: session_id.into(),
         })
+    }
+
+    /// The next pending clinician command, if any (never blocks).
+    pub fn next_command(&self) -> Option<zenoh::query::Query> {
+        self.commands.try_recv().ok()
     }
 
     /// Never blocks: a full queue drops the item and counts it.
@@ -132,6 +141,7 @@ fn publish_loop(
     robot: &str,
     sid: &str,
     rx: Receiver<Outgoing>,
+    commands: SyncSender<zenoh::query::Query>,
 ) -> TelemetryStats {
     let mut stats = TelemetryStats::default();
     let shared = Arc::new(Mutex::new(Shared {
@@ -157,6 +167,20 @@ fn publish_loop(
         let metrics = session
             .declare_publisher(session_key(robot, sid, "metrics"))
             .encoding(Encoding::APPLICATION_JSON)
+            .wait()?;
+        // Commands go to the supervisor, which owns the session state; the callback only
+        // queues them (a full queue answers "busy" at once).
+        let _commands = session
+            .declare_queryable(command_key(robot))
+            .callback(move |q| {
+                if let Err(TrySendError::Full(q)) = commands.try_send(q) {
+                    let _ = q
+                        .reply_err(
+                            r#"{"accepted":false,"reason":"busy: too many pending commands"}"#,
+                        )
+                        .wait();
+                }
+            })
             .wait()?;
         let history_shared = shared.clone();
         let _history = session

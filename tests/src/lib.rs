@@ -6,6 +6,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+/// Real-time runs of one test binary take this lock: two groups on the one real-time core
+/// would disturb each other's timing (lockstep runs need no lock).
+pub static REALTIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+pub fn realtime_lock() -> std::sync::MutexGuard<'static, ()> {
+    REALTIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// `target/release/<name>`, next to the test executable's `deps/` directory.
 pub fn release_bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");
@@ -79,7 +87,10 @@ impl OutDir {
 
 impl Drop for OutDir {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
+        // REHAB_KEEP_OUT=1 keeps the directory to look at after a failure.
+        if std::env::var_os("REHAB_KEEP_OUT").is_none() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
     }
 }
 

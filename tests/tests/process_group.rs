@@ -87,6 +87,7 @@ fn lockstep_hipc_is_bit_identical() {
 
 #[test]
 fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named() {
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("kc");
     let out = OutDir::new("kc");
     let child = spawn(launch_cmd(
@@ -162,6 +163,7 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
 
 #[test]
 fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("ks");
     let out = OutDir::new("ks");
     let mut child = spawn(launch_cmd(
@@ -265,6 +267,7 @@ fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
 
 #[test]
 fn a_launch_after_everything_was_sigkilled_cleans_the_stale_shared_memory() {
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("ka");
     let out = OutDir::new("ka");
     let mut child = spawn(launch_cmd(
@@ -400,6 +403,7 @@ fn two_groups_on_one_host_never_see_each_other() {
 
 #[test]
 fn a_stalled_estimator_is_named_and_the_plant_stops() {
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("st");
     let out = OutDir::new("st");
     let child = spawn(launch_cmd(

@@ -2,17 +2,13 @@
 //! release). The tests of this binary take a lock so that two real-time runs never compete
 //! for the two cores.
 
-use std::sync::Mutex;
-
 use rehab_common::config::{ControllerKind, SessionConfig};
 use rehab_common::sim::Simulation;
 use rehab_tests::*;
 
-static REALTIME: Mutex<()> = Mutex::new(());
-
 #[test]
 fn ten_seconds_at_1khz_with_default_placement() {
-    let _one_at_a_time = REALTIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("rt");
     let out = OutDir::new("rt");
     let o = run(launch_cmd(

@@ -42,6 +42,7 @@ fn frames_of(samples: &[Vec<u8>]) -> BTreeMap<u64, Frame> {
 
 #[test]
 fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
+    let _one_at_a_time = realtime_lock();
     let (clinic, loc) = clinic_peer();
     let robot = robot_id("a");
     let frames = clinic
@@ -88,7 +89,7 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
                 );
                 raw.push(s.payload().to_bytes().to_vec());
             }
-            _ if raw.len() >= 250 => break,
+            _ if !raw.is_empty() => break,
             _ => {}
         }
     }
@@ -99,7 +100,11 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
         gaps.observe(f.seq);
         ticks.extend(f.samples.iter().map(|s| s.tick));
     }
-    assert_eq!(raw.len(), 250, "5000 ticks in frames of 20");
+    let own = out.summary();
+    let published = own["telemetry"]["frames_published"].as_u64().unwrap();
+    // Frames hold 20 ticks; an event flushes a partial frame, so there are at least 250.
+    assert!(published >= 250, "{published} frames published");
+    assert_eq!(raw.len() as u64, published, "every published frame arrived");
     assert_eq!((gaps.missing, gaps.duplicates), (0, 0), "sequence gaps");
     assert_eq!(
         ticks,
@@ -114,14 +119,12 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
         .expect("the final summary");
     let published: serde_json::Value =
         serde_json::from_slice(&summary.payload().to_bytes()).unwrap();
-    let own = out.summary();
     assert_eq!(
         published["metrics"], own["metrics"],
         "the published summary must equal the supervisor's own"
     );
     assert_eq!(published["session_id"], own["session_id"]);
     assert_eq!(own["telemetry"]["dropped_items"], 0);
-    assert_eq!(own["telemetry"]["frames_published"], 250);
 
     let mut kinds = Vec::new();
     while let Ok(Some(e)) = events.try_recv() {
@@ -142,6 +145,7 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
 
 #[test]
 fn a_subscriber_that_joins_mid_session_receives_the_history() {
+    let _one_at_a_time = realtime_lock();
     let (clinic, loc) = clinic_peer();
     let robot = robot_id("b");
     let prefix = Prefix::new("zb");
@@ -191,16 +195,29 @@ fn a_subscriber_that_joins_mid_session_receives_the_history() {
     let mut all = old.clone();
     all.extend(frames_of(&later));
     let seqs: Vec<u64> = all.keys().copied().collect();
+    let published = out.summary()["telemetry"]["frames_published"]
+        .as_u64()
+        .unwrap();
     assert_eq!(
         seqs,
-        (0..250).collect::<Vec<u64>>(),
+        (0..published).collect::<Vec<u64>>(),
         "history and live frames together leave no gap"
+    );
+    let ticks: Vec<u64> = all
+        .values()
+        .flat_map(|f| f.samples.iter().map(|s| s.tick))
+        .collect();
+    assert_eq!(
+        ticks,
+        (0..5000).collect::<Vec<u64>>(),
+        "every tick once, in order"
     );
     clinic.close().wait().unwrap();
 }
 
 #[test]
 fn a_robot_appears_and_disappears_within_100_ms_of_a_sigkill() {
+    let _one_at_a_time = realtime_lock();
     let (clinic, loc) = clinic_peer();
     let robot = robot_id("c");
     let alive = clinic
@@ -247,5 +264,129 @@ fn a_robot_appears_and_disappears_within_100_ms_of_a_sigkill() {
         "disappeared {after:?} after the SIGKILL"
     );
     let _ = child.wait();
+    clinic.close().wait().unwrap();
+}
+
+fn command(clinic: &zenoh::Session, robot: &str, payload: &str) -> serde_json::Value {
+    let replies = clinic
+        .get(format!("rehab/{robot}/cmd"))
+        .payload(payload.to_string())
+        .timeout(Duration::from_secs(3))
+        .wait()
+        .unwrap();
+    let reply = replies
+        .recv_timeout(Duration::from_secs(3))
+        .ok()
+        .flatten()
+        .expect("a reply to the command");
+    let bytes = match reply.result() {
+        Ok(s) => s.payload().to_bytes().to_vec(),
+        Err(e) => e.payload().to_bytes().to_vec(),
+    };
+    serde_json::from_slice(&bytes).expect("a JSON reply")
+}
+
+#[test]
+fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_crash() {
+    let _one_at_a_time = realtime_lock();
+    let (clinic, loc) = clinic_peer();
+    let robot = robot_id("d");
+    let prefix = Prefix::new("zd");
+    let out = OutDir::new("zd");
+    let child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &[
+            "--seconds",
+            "30",
+            "--robot-id",
+            &robot,
+            "--zenoh-connect",
+            &loc,
+        ],
+    ));
+    // Wait until the session is active (its frames flow).
+    let frames = clinic
+        .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
+        .with(FifoChannel::new(10_000))
+        .wait()
+        .unwrap();
+    frames
+        .recv_timeout(Duration::from_secs(10))
+        .ok()
+        .flatten()
+        .expect("the session never started");
+
+    let r = command(&clinic, &robot, r#"{"command":"pause"}"#);
+    assert_eq!(
+        (r["accepted"].as_bool(), r["state"].as_str()),
+        (Some(true), Some("paused")),
+        "{r}"
+    );
+    // While paused, time stands still: no new frames beyond what was in flight.
+    std::thread::sleep(Duration::from_millis(300));
+    while frames.try_recv().ok().flatten().is_some() {}
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        frames.try_recv().ok().flatten().is_none(),
+        "frames kept coming while paused"
+    );
+
+    let r = command(&clinic, &robot, r#"{"command":"pause"}"#);
+    assert_eq!(r["accepted"], false);
+    assert!(
+        r["reason"].as_str().unwrap().contains("already paused"),
+        "{r}"
+    );
+    let r = command(&clinic, &robot, "{nope");
+    assert_eq!(r["accepted"], false);
+    assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
+    let r = command(&clinic, &robot, r#"{"command":"start","session":"case2"}"#);
+    assert_eq!(r["accepted"], false);
+    assert!(!r["reason"].as_str().unwrap().is_empty());
+
+    let r = command(&clinic, &robot, r#"{"command":"resume"}"#);
+    assert_eq!(
+        (r["accepted"].as_bool(), r["state"].as_str()),
+        (Some(true), Some("active")),
+        "{r}"
+    );
+    frames
+        .recv_timeout(Duration::from_secs(2))
+        .ok()
+        .flatten()
+        .expect("frames resume after resume");
+    let r = command(&clinic, &robot, r#"{"command":"resume"}"#);
+    assert_eq!(r["accepted"], false, "resume while active: {r}");
+
+    let r = command(&clinic, &robot, r#"{"command":"stop"}"#);
+    assert_eq!(
+        (r["accepted"].as_bool(), r["state"].as_str()),
+        (Some(true), Some("finished")),
+        "{r}"
+    );
+    let o = wait_output(child, Duration::from_secs(20));
+    assert!(
+        o.status.success(),
+        "a stopped session ends cleanly: {}",
+        stderr(&o)
+    );
+    let s = out.summary();
+    assert_eq!(s["final_state"], "finished");
+    assert_eq!(
+        (
+            s["commands"]["accepted"].as_u64(),
+            s["commands"]["rejected"].as_u64(),
+            s["commands"]["malformed"].as_u64()
+        ),
+        (Some(3), Some(4), Some(1))
+    );
+    // The pause did not trip any watchdog, and the session ended well before its 30 s.
+    // The stop brought the arm to rest by a commanded protective stop, nothing else.
+    let stop = &s["metrics"]["protective_stop"];
+    assert!(stop.is_null() || stop[1]["reason"] == "commanded", "{stop}");
+    assert_eq!(s["outcome"], "finished");
+    assert!(s["metrics"]["ticks"].as_u64().unwrap() < 30_000);
     clinic.close().wait().unwrap();
 }

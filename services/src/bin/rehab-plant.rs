@@ -103,6 +103,7 @@ fn run() -> anyhow::Result<()> {
     let orphan_hold_ns = secs_ns(pc.orphan_hold_s);
     let ticks = cfg.ticks();
 
+    ctx.enter_realtime()?;
     ctx.report(StageState::Ready, 0, (0, 0))?;
     let mut last_heard = now_ns();
     loop {
@@ -130,7 +131,7 @@ fn run() -> anyhow::Result<()> {
         }
     }
 
-    let t0 = now_ns();
+    let mut t0 = now_ns();
     let mut js = driver.sample();
     js.timestamp_ns = t0;
     js_out.send(js)?;
@@ -151,7 +152,7 @@ fn run() -> anyhow::Result<()> {
     };
     while js.tick < ticks && !shutdown {
         let k = js.tick;
-        let deadline = t0 + (k + 1) * period_ns;
+        let mut deadline = t0 + (k + 1) * period_ns;
         let mut command: Option<TorqueCommand> = None;
         let mut received_at = 0u64;
         loop {
@@ -159,18 +160,49 @@ fn run() -> anyhow::Result<()> {
                 if c.tick == k && command.is_none() {
                     command = Some(c);
                     received_at = now_ns();
+                    last_command_at = received_at;
                 }
             })?;
-            if command.is_some() {
-                last_command_at = received_at;
-            }
-            let mut ordered_stop = false;
+            let (mut ordered_stop, mut pause) = (false, false);
             if ctx.supervisor_orders(|o| match o {
                 SupervisorOrder::ProtectiveStop => ordered_stop = true,
                 SupervisorOrder::Shutdown => shutdown = true,
+                SupervisorOrder::Pause => pause = true,
                 _ => {}
             })? {
                 last_heard = now_ns();
+            }
+            if pause && !ordered_stop && !shutdown {
+                // Paused: the simulated time stands still until Resume (a hardware driver
+                // would hold the posture here). The supervisor's heartbeat is still watched.
+                tracing::info!("paused at tick {k}");
+                loop {
+                    ipc::wait_readable(&[], Some(Duration::from_millis(5)))?;
+                    let mut resume = false;
+                    if ctx.supervisor_orders(|o| match o {
+                        SupervisorOrder::Resume => resume = true,
+                        SupervisorOrder::ProtectiveStop => ordered_stop = true,
+                        SupervisorOrder::Shutdown => shutdown = true,
+                        _ => {}
+                    })? {
+                        last_heard = now_ns();
+                    }
+                    let lost = now_ns().saturating_sub(last_heard) > supervisor_timeout_ns;
+                    if resume || ordered_stop || shutdown || lost || ctx.termination.requested() {
+                        break;
+                    }
+                }
+                // Re-anchor the clock: this tick's window starts now.
+                let now = now_ns();
+                t0 = (now + period_ns).saturating_sub((k + 1) * period_ns);
+                deadline = t0 + (k + 1) * period_ns;
+                last_command_at = now;
+                published_at = now;
+                if command.is_some() {
+                    // A command that came before the pause counts as arriving now.
+                    received_at = now;
+                }
+                tracing::info!("resumed at tick {k}");
             }
             if ordered_stop {
                 driver.protective_stop(StopReason::Commanded);
@@ -217,7 +249,7 @@ fn run() -> anyhow::Result<()> {
         if shutdown {
             break;
         }
-        let latency = command.map_or(0, |_| received_at - published_at);
+        let latency = command.map_or(0, |_| received_at.saturating_sub(published_at));
         js = driver.advance(command.as_ref());
         js.command_latency_ns = latency;
         published_at = now_ns();
@@ -230,6 +262,7 @@ fn run() -> anyhow::Result<()> {
                     "supervisor lost; held the protective stop for {} s, exiting",
                     pc.orphan_hold_s
                 );
+                ipc::leave_realtime();
                 return Ok(());
             }
         }
@@ -248,6 +281,7 @@ fn run() -> anyhow::Result<()> {
             }
         }
     }
+    ipc::leave_realtime();
     ctx.report(StageState::Exiting, js.tick, (0, 0))?;
     Ok(())
 }
