@@ -406,6 +406,84 @@ impl Recorder {
     }
 }
 
+/// The session's state, its transitions (each logged), and how it ends.
+struct Tracker {
+    machine: SessionMachine,
+    transitions: Vec<Transition>,
+    outcome: Outcome,
+    failure: Option<String>,
+}
+
+impl Default for Tracker {
+    fn default() -> Self {
+        Tracker {
+            machine: SessionMachine::default(),
+            transitions: Vec::new(),
+            outcome: Outcome::Finished,
+            failure: None,
+        }
+    }
+}
+
+impl Tracker {
+    fn state(&self) -> SessionState {
+        self.machine.state()
+    }
+
+    /// A transition; an illegal one is refused and logged, never applied.
+    fn go(&mut self, to: SessionState, reason: TransitionReason, tick: u64) {
+        match self.machine.transition(to, reason, tick) {
+            Ok(t) => {
+                match to {
+                    SessionState::Fault | SessionState::ProtectiveStop => {
+                        error!("session {:?} → {:?}: {}", t.from, t.to, t.reason)
+                    }
+                    _ => info!("session {:?} → {:?}: {}", t.from, t.to, t.reason),
+                }
+                self.transitions.push(t);
+            }
+            Err(e) => warn!("{e}"),
+        }
+    }
+
+    /// A transition that ends the session other than by finishing: how, and why in words.
+    fn end(
+        &mut self,
+        to: SessionState,
+        reason: TransitionReason,
+        tick: u64,
+        outcome: Outcome,
+        failure: String,
+    ) {
+        self.outcome = outcome;
+        self.failure = Some(failure);
+        self.go(to, reason, tick);
+    }
+
+    /// A stage died or hung: Fault, naming it.
+    fn stage_failed(&mut self, stage: Stage, failure: StageFailure, tick: u64, words: String) {
+        self.end(
+            SessionState::Fault,
+            TransitionReason::StageFailed { stage, failure },
+            tick,
+            Outcome::StageFailed,
+            words,
+        );
+    }
+
+    /// The plant entered protective stop (on its own or on command).
+    fn plant_stopped(&mut self, reason: StopReason, tick: u64) {
+        let words = format!("plant in protective stop: {reason}");
+        self.end(
+            SessionState::ProtectiveStop,
+            TransitionReason::PlantStopped { stop: reason },
+            tick,
+            Outcome::ProtectiveStop,
+            words,
+        );
+    }
+}
+
 /// Runs one session through the process group. Errors before the start (config, services)
 /// return `Err` and start nothing.
 pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
@@ -537,8 +615,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
         mode_arg(mode)
     );
 
-    let mut machine = SessionMachine::default();
-    let mut transitions: Vec<Transition> = Vec::new();
+    let mut session = Tracker::default();
     let mut recorder = Recorder::new(&cfg);
     let mut seq = 0u64;
     let send = |order: SupervisorOrder, seq: &mut u64| {
@@ -562,30 +639,9 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     let mut published = Published::default();
     let mut command_counts = CommandCounts::default();
     let mut stop_commanded = false;
-    let mut failure: Option<String> = None;
-    let mut outcome = Outcome::Finished;
     let mut ctrl_c = false;
 
-    let go = |machine: &mut SessionMachine,
-              to: SessionState,
-              reason: TransitionReason,
-              tick: u64,
-              transitions: &mut Vec<Transition>| {
-        match machine.transition(to, reason, tick) {
-            Ok(t) => {
-                match to {
-                    SessionState::Fault | SessionState::ProtectiveStop => {
-                        error!("session {:?} → {:?}: {}", t.from, t.to, t.reason)
-                    }
-                    _ => info!("session {:?} → {:?}: {}", t.from, t.to, t.reason),
-                }
-                transitions.push(t);
-            }
-            Err(e) => warn!("{e}"),
-        }
-    };
-
-    while !machine.state().is_terminal() {
+    while !session.state().is_terminal() {
         let now = now_ns();
         let timeout = Duration::from_nanos(
             next_heartbeat
@@ -624,7 +680,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                 .payload()
                 .map(|p| p.to_bytes().to_vec())
                 .unwrap_or_default();
-            let state = machine.state();
+            let state = session.state();
             let (accepted, reason) = match ClinicianCommand::parse(&payload) {
                 Err(e) => {
                     command_counts.malformed += 1;
@@ -635,7 +691,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                     (_, s) if s.is_terminal() => (false, format!("the session is over ({s:?})")),
                     (ClinicianCommand::Pause, SessionState::Active) => {
                         send(SupervisorOrder::Pause, &mut seq);
-                        go(&mut machine, SessionState::Paused, TransitionReason::PauseCommanded, tick, &mut transitions);
+                        session.go(SessionState::Paused, TransitionReason::PauseCommanded, tick);
                         (true, "paused".into())
                     }
                     (ClinicianCommand::Pause, SessionState::Paused) => (false, "already paused".into()),
@@ -643,21 +699,21 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                     (ClinicianCommand::Resume, SessionState::Paused) => {
                         send(SupervisorOrder::Resume, &mut seq);
                         recorder.resumed(now_ns());
-                        go(&mut machine, SessionState::Active, TransitionReason::ResumeCommanded, tick, &mut transitions);
+                        session.go(SessionState::Active, TransitionReason::ResumeCommanded, tick);
                         (true, "resumed".into())
                     }
                     (ClinicianCommand::Resume, s) => (false, format!("not paused ({s:?})")),
                     (ClinicianCommand::Stop, SessionState::Active | SessionState::Paused) => {
                         stop_commanded = true;
-                        go(&mut machine, SessionState::Finished, TransitionReason::StopCommanded, tick, &mut transitions);
+                        session.go(SessionState::Finished, TransitionReason::StopCommanded, tick);
                         (true, "stopping: the arm is brought to rest and the session ends".into())
                     }
                     (ClinicianCommand::Stop, s) => (false, format!("no session is running ({s:?})")),
                     (ClinicianCommand::ProtectiveStop, _) => {
                         send(SupervisorOrder::ProtectiveStop, &mut seq);
-                        outcome = Outcome::ProtectiveStop;
-                        failure = Some("protective stop commanded by a clinician".into());
-                        go(&mut machine, SessionState::ProtectiveStop, TransitionReason::ProtectiveStopCommanded, tick, &mut transitions);
+                        let why = TransitionReason::ProtectiveStopCommanded;
+                        let words = "protective stop commanded by a clinician".to_string();
+                        session.end(SessionState::ProtectiveStop, why, tick, Outcome::ProtectiveStop, words);
                         (true, "protective stop".into())
                     }
                     (ClinicianCommand::Start { .. } | ClinicianCommand::SelectController { .. }, _) => (
@@ -681,7 +737,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             let body = serde_json::to_string(&CommandReply {
                 accepted,
                 reason,
-                state: machine.state(),
+                state: session.state(),
             })
             .unwrap_or_default();
             let _ = q.reply(q.key_expr().clone(), body).wait();
@@ -690,39 +746,29 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             publish_progress(
                 t,
                 &recorder,
-                &transitions,
+                &session.transitions,
                 &plant_stop,
                 &mut published,
                 now,
-                machine.state(),
+                session.state(),
             );
         }
-        if machine.state().is_terminal() {
+        if session.state().is_terminal() {
             break;
         }
         // A child that exited is a failure at any point before the session ends.
         for child in children.iter_mut() {
             if let Some((status, _)) = child.poll(false) {
-                failure = Some(format!(
+                let words = format!(
                     "stage `{}` (pid {}) died: {status}",
                     child.stage.name(),
                     child.pid
-                ));
-                outcome = Outcome::StageFailed;
-                go(
-                    &mut machine,
-                    SessionState::Fault,
-                    TransitionReason::StageFailed {
-                        stage: child.stage,
-                        failure: StageFailure::Exited { status },
-                    },
-                    tick,
-                    &mut transitions,
                 );
+                session.stage_failed(child.stage, StageFailure::Exited { status }, tick, words);
                 break;
             }
         }
-        if machine.state().is_terminal() {
+        if session.state().is_terminal() {
             break;
         }
         if now >= next_node_check {
@@ -734,86 +780,43 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                     .into_iter()
                     .find(|s| s.name() == name)
                     .unwrap_or(Stage::Plant);
-                failure = Some(format!("stage `{name}`: iceoryx2 reports its node dead"));
-                outcome = Outcome::StageFailed;
-                go(
-                    &mut machine,
-                    SessionState::Fault,
-                    TransitionReason::StageFailed {
-                        stage,
-                        failure: StageFailure::NodeDead,
-                    },
-                    tick,
-                    &mut transitions,
-                );
+                let words = format!("stage `{name}`: iceoryx2 reports its node dead");
+                session.stage_failed(stage, StageFailure::NodeDead, tick, words);
                 break;
             }
         }
         if termination.requested() {
             ctrl_c = true;
-            outcome = Outcome::Interrupted;
+            session.outcome = Outcome::Interrupted;
             send(SupervisorOrder::ProtectiveStop, &mut seq);
-            go(
-                &mut machine,
+            session.go(
                 SessionState::ProtectiveStop,
                 TransitionReason::Interrupted,
                 tick,
-                &mut transitions,
             );
             break;
         }
-        match machine.state() {
+        match session.state() {
             SessionState::Idle => {
                 if ready.iter().all(|&r| r) {
-                    go(
-                        &mut machine,
-                        SessionState::Ready,
-                        TransitionReason::StagesReady,
-                        0,
-                        &mut transitions,
-                    );
+                    session.go(SessionState::Ready, TransitionReason::StagesReady, 0);
                     send(SupervisorOrder::Start, &mut seq);
                     active_since = now_ns();
-                    go(
-                        &mut machine,
-                        SessionState::Active,
-                        TransitionReason::StartCommanded,
-                        0,
-                        &mut transitions,
-                    );
+                    session.go(SessionState::Active, TransitionReason::StartCommanded, 0);
                 } else if now - launched_at > (cfg.robot_pc.startup_timeout_s * 1e9) as u64 {
                     let stage = Stage::ALL[ready.iter().position(|r| !r).unwrap_or(0)];
-                    failure = Some(format!(
+                    let words = format!(
                         "stage `{}` did not report ready within {} s",
                         stage.name(),
                         cfg.robot_pc.startup_timeout_s
-                    ));
-                    outcome = Outcome::StageFailed;
-                    go(
-                        &mut machine,
-                        SessionState::Fault,
-                        TransitionReason::StageFailed {
-                            stage,
-                            failure: StageFailure::NotReady,
-                        },
-                        0,
-                        &mut transitions,
                     );
+                    session.stage_failed(stage, StageFailure::NotReady, 0, words);
                 }
             }
             SessionState::Paused => {
                 // Time stands still: nothing is overdue. A stop is still seen.
                 if let Some(reason) = recorder.last_js.and_then(|j| j.stop_reason()) {
-                    outcome = Outcome::ProtectiveStop;
-                    failure = Some(format!("plant in protective stop: {reason}"));
-                    let why = TransitionReason::PlantStopped { stop: reason };
-                    go(
-                        &mut machine,
-                        SessionState::ProtectiveStop,
-                        why,
-                        tick,
-                        &mut transitions,
-                    );
+                    session.plant_stopped(reason, tick);
                 }
             }
             SessionState::Active => {
@@ -822,73 +825,42 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                     // stage timeout; name the stage whose output stopped.
                     match (reason, recorder.lagging(now)) {
                         (StopReason::CommandTimeout, Some((stage, late_ms))) => {
-                            failure = Some(format!(
+                            let words = format!(
                                 "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
                                 stage.name()
-                            ));
-                            outcome = Outcome::StageFailed;
-                            let why = StageFailure::Hung { late_ms };
-                            go(
-                                &mut machine,
-                                SessionState::Fault,
-                                TransitionReason::StageFailed {
-                                    stage,
-                                    failure: why,
-                                },
+                            );
+                            session.stage_failed(
+                                stage,
+                                StageFailure::Hung { late_ms },
                                 tick,
-                                &mut transitions,
+                                words,
                             );
                         }
-                        _ => {
-                            outcome = Outcome::ProtectiveStop;
-                            failure = Some(format!("plant in protective stop: {reason}"));
-                            let why = TransitionReason::PlantStopped { stop: reason };
-                            go(
-                                &mut machine,
-                                SessionState::ProtectiveStop,
-                                why,
-                                tick,
-                                &mut transitions,
-                            );
-                        }
+                        _ => session.plant_stopped(reason, tick),
                     }
                 } else if plant_finished
                     && recorder.next_complete + 1 >= recorder.records.len() as u64
                 {
-                    go(
-                        &mut machine,
+                    session.go(
                         SessionState::Finished,
                         TransitionReason::SessionComplete,
                         tick,
-                        &mut transitions,
                     );
                 } else if plant_finished && now - recorder.last_js_ns > stage_timeout_ns {
                     // The last samples never arrived complete; end anyway, counting the gap.
-                    go(
-                        &mut machine,
+                    session.go(
                         SessionState::Finished,
                         TransitionReason::SessionComplete,
                         tick,
-                        &mut transitions,
                     );
                 } else if let Some((stage, late_ms)) =
                     recorder.overdue(now, stage_timeout_ns, plant_finished)
                 {
-                    failure = Some(format!(
+                    let words = format!(
                         "stage `{}` is hung: its output is {late_ms} ms overdue",
                         stage.name()
-                    ));
-                    outcome = Outcome::StageFailed;
-                    go(
-                        &mut machine,
-                        SessionState::Fault,
-                        TransitionReason::StageFailed {
-                            stage,
-                            failure: StageFailure::Hung { late_ms },
-                        },
-                        tick,
-                        &mut transitions,
                     );
+                    session.stage_failed(stage, StageFailure::Hung { late_ms }, tick, words);
                 }
             }
             _ => {}
@@ -897,7 +869,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     let session_end = now_ns();
 
     // Make the robot safe first, then record what the plant did.
-    if machine.state() != SessionState::Finished || stop_commanded {
+    if session.state() != SessionState::Finished || stop_commanded {
         send(SupervisorOrder::ProtectiveStop, &mut seq);
         let until = now_ns() + 100_000_000;
         while now_ns() < until {
@@ -915,7 +887,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                 }
             })?;
             if let Some(reason) = recorder.last_js.and_then(|j| j.stop_reason()) {
-                if machine.state() == SessionState::Fault || ctrl_c {
+                if session.state() == SessionState::Fault || ctrl_c {
                     info!("plant confirms protective stop: {reason}");
                 }
                 break;
@@ -979,10 +951,10 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
         prefix,
         placement,
         null_stages: opts.null,
-        outcome,
-        final_state: machine.state(),
-        transitions,
-        failure,
+        outcome: session.outcome,
+        final_state: session.state(),
+        transitions: session.transitions.clone(),
+        failure: session.failure.clone(),
         commands: command_counts,
         plant_stop,
         stale_nodes_cleaned: cleaned,

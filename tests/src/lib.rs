@@ -6,8 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-/// Real-time runs of one test binary take this lock: two groups on the one real-time core
-/// would disturb each other's timing (lockstep runs need no lock).
+/// Every test of a binary that launches a group takes this lock. Real-time runs on the one
+/// real-time core would disturb each other; and on this 2-vCPU VM a lockstep group finishing
+/// beside a real-time one was seen to stall the whole core for over 20 ms (the running group
+/// then stops protectively, as it must).
 pub static REALTIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 pub fn realtime_lock() -> std::sync::MutexGuard<'static, ()> {

@@ -11,6 +11,7 @@ use rehab_common::sim::Simulation;
 use rehab_tests::*;
 
 fn lockstep_is_bit_identical_to_the_in_process_simulation(kind: ControllerKind, tag: &str) {
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new(tag);
     let out = OutDir::new(tag);
     let name = match kind {
@@ -312,6 +313,7 @@ fn a_launch_after_everything_was_sigkilled_cleans_the_stale_shared_memory() {
 
 #[test]
 fn a_bad_config_is_named_and_starts_no_process() {
+    let _one_at_a_time = realtime_lock();
     let dir = std::env::temp_dir().join(format!("rehab-badcfg-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(dir.join("session")).unwrap();
@@ -349,6 +351,7 @@ fn a_bad_config_is_named_and_starts_no_process() {
 
 #[test]
 fn two_groups_on_one_host_never_see_each_other() {
+    let _one_at_a_time = realtime_lock();
     let (pa, pb) = (Prefix::new("ga"), Prefix::new("gb"));
     let (oa, ob) = (OutDir::new("ga"), OutDir::new("gb"));
     let a = spawn(launch_cmd(
