@@ -9,6 +9,10 @@ use rehab_tests::*;
 #[test]
 fn ten_seconds_at_1khz_with_default_placement() {
     let _one_at_a_time = realtime_lock();
+    // Let the machine settle: pending disk writeback (after a cold build) stalls a VM's vCPUs.
+    // SAFETY: sync(2) takes no arguments.
+    unsafe { libc::sync() };
+    std::thread::sleep(std::time::Duration::from_millis(500));
     let prefix = Prefix::new("rt");
     let out = OutDir::new("rt");
     let o = run(launch_cmd(
