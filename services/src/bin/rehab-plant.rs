@@ -207,6 +207,10 @@ fn run() -> anyhow::Result<()> {
             if ordered_stop {
                 driver.protective_stop(StopReason::Commanded);
             }
+            // The hardware e-stop circuit, where the driver has one (the simulation has none).
+            if driver.estop_open() == Some(true) {
+                driver.protective_stop(StopReason::HardwareEstop);
+            }
             let now = now_ns();
             if ctx.termination.requested() {
                 driver.protective_stop(StopReason::Terminated);
