@@ -257,6 +257,11 @@ pub struct PlacementConfig {
     pub estimator_cpu: Option<usize>,
     #[serde(default)]
     pub controller_cpu: Option<usize>,
+    /// CPU for the supervisor and its telemetry threads: away from the loop's core. The kernel
+    /// may be non-preemptive (PREEMPT_NONE): a real-time stage then waits for whatever kernel
+    /// work another process is doing on its core.
+    #[serde(default)]
+    pub supervisor_cpu: Option<usize>,
     /// SCHED_FIFO priority 1–99 for the loop's processes; 0 keeps the default scheduler.
     pub rt_priority: u8,
     /// Fail the launch when the priority or affinity cannot be set (else: warn and go on).
@@ -336,6 +341,7 @@ impl RobotPcConfig {
             ("placement.plant_cpu", self.placement.plant_cpu),
             ("placement.estimator_cpu", self.placement.estimator_cpu),
             ("placement.controller_cpu", self.placement.controller_cpu),
+            ("placement.supervisor_cpu", self.placement.supervisor_cpu),
         ] {
             if let Some(cpu) = cpu {
                 if cpu >= 1024 {

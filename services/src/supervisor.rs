@@ -514,6 +514,12 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create {}", out_dir.display()))?;
     let termination = Termination::install()?;
+    // Before any thread or child exists: they inherit it (the stages then set their own).
+    if cfg.robot_pc.mode == LoopMode::Realtime {
+        if let Some(cpu) = cfg.robot_pc.placement.supervisor_cpu {
+            ipc::apply_placement(Some(cpu), 0, cfg.robot_pc.placement.require_rt)?;
+        }
+    }
     if let Some(r) = &opts.robot_id {
         validate_identifier_str(r).map_err(|rule| anyhow!("--robot-id: {rule}"))?;
         cfg.robot_pc.robot_id = r.clone();

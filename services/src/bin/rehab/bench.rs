@@ -27,6 +27,8 @@ pub fn run_loop(
         plant_cpu: cpu,
         estimator_cpu: cpu,
         controller_cpu: cpu,
+        // The supervisor off the loop's core (see PlacementConfig::supervisor_cpu).
+        supervisor_cpu: cpu.map(|c| if c == 0 { 1 } else { 0 }),
         rt_priority,
         require_rt: false,
     };
