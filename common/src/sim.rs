@@ -13,6 +13,7 @@ use crate::config::{ControllerKind, SessionConfig};
 use crate::control::impedance::AccelerationFeedback;
 use crate::control::Controller;
 use crate::estimator::Eso;
+use crate::exercise::{Exercise, ExercisePlan};
 use crate::metrics::{MetricsAccumulator, SessionMetrics};
 use crate::patient::TooManyWindows;
 use crate::plant::{PlantMode, SimulatedPlant};
@@ -41,10 +42,23 @@ impl Simulation {
         kind: ControllerKind,
         feedback: AccelerationFeedback,
     ) -> Result<Simulation, TooManyWindows> {
+        let model = RobotModel::new(&cfg.robot);
+        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        Simulation::with_plan(cfg, kind, feedback, plan)
+    }
+
+    /// As [`Simulation::with_feedback`] with an exercise plan already built (tuning shares one
+    /// across all candidates).
+    pub fn with_plan(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        feedback: AccelerationFeedback,
+        plan: ExercisePlan,
+    ) -> Result<Simulation, TooManyWindows> {
         Ok(Simulation {
             plant: SimulatedPlant::new(cfg)?,
             estimator: Eso::from_session(cfg),
-            controller: Controller::with_feedback(cfg, kind, feedback),
+            controller: Controller::with_plan(cfg, kind, feedback, plan),
             metrics: MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s),
             dt: cfg.control_period_s,
             ticks: cfg.ticks(),

@@ -23,13 +23,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{ControllerKind, SessionConfig};
 use crate::control::impedance::AccelerationFeedback;
-use crate::control::Controller;
-use crate::estimator::Eso;
 use crate::exercise::{Exercise, ExercisePlan};
-use crate::metrics::MetricsAccumulator;
-use crate::plant::{PlantMode, SimulatedPlant};
+use crate::plant::PlantMode;
 use crate::robot::RobotModel;
-use crate::samples::{v, TickRecord};
+use crate::samples::v;
+use crate::sim::Simulation;
 
 /// GA settings (validated by [`GaSettings::validate`] before any work starts).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -338,42 +336,30 @@ impl PdFitness {
         let mut cfg = self.cfg.clone();
         cfg.controllers.pd.kp_nm_per_rad = [genes[0], genes[2]];
         cfg.controllers.pd.kd_nms_per_rad = [genes[1], genes[3]];
-        let mut plant = SimulatedPlant::new(&cfg).map_err(|_| Instability::NonFinite)?;
-        let mut estimator = Eso::from_session(&cfg);
-        let mut controller = Controller::with_plan(
+        let mut sim = Simulation::with_plan(
             &cfg,
             self.kind,
             AccelerationFeedback::NominalModel,
             self.plan.clone(),
-        );
-        let mut metrics = MetricsAccumulator::new(self.model, cfg.control_period_s);
+        )
+        .map_err(|_| Instability::NonFinite)?;
+        sim.stop_at_protective_stop = true;
         let dt = cfg.control_period_s;
-        let mut record = TickRecord {
-            joint_state: plant.sample(),
-            ..TickRecord::default()
-        };
+        let (model, reference) = (self.model, self.reference);
         let mut iae = 0.0;
-        for _ in 0..cfg.ticks() {
-            record.estimate = estimator.step_sample(&record.joint_state, dt);
-            record.command = controller.step_sample(&record.estimate, dt);
-            metrics.step(&record);
-            let target = match self.reference {
-                FitnessReference::Desired => self.model.forward(&v(record.command.theta_d)),
-                FitnessReference::Exercise => v(record.command.endpoint_r),
+        let m = sim.run(|r| {
+            let target = match reference {
+                FitnessReference::Desired => model.forward(&v(r.command.theta_d)),
+                FitnessReference::Exercise => v(r.command.endpoint_r),
             };
-            let e = target - v(record.joint_state.endpoint);
+            let e = target - v(r.joint_state.endpoint);
             iae += (e[0].abs() + e[1].abs()) * dt;
-            if !iae.is_finite() {
-                return Err(Instability::NonFinite);
-            }
-            record.joint_state = plant.advance(Some(&record.command));
-            if matches!(plant.mode(), PlantMode::ProtectiveStop(_)) {
-                return Err(Instability::ProtectiveStop);
-            }
-        }
-        let m = metrics.summary();
-        if m.non_finite_ticks > 0 {
+        });
+        if !iae.is_finite() || m.non_finite_ticks > 0 {
             return Err(Instability::NonFinite);
+        }
+        if matches!(sim.plant.mode(), PlantMode::ProtectiveStop(_)) {
+            return Err(Instability::ProtectiveStop);
         }
         if m.controller_limited_ticks > 0 || m.plant_limited_ticks > 0 {
             return Err(Instability::LimitReached);

@@ -103,6 +103,7 @@ pub struct StageContext {
     pub supervisor: Inbox<SupervisorCommand>,
 }
 
+/// Logs through `tracing` to stderr (`RUST_LOG` filters; default `info`), for every binary.
 pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -193,13 +193,7 @@ enum Command {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_target(false)
-        .with_writer(std::io::stderr)
-        .init();
+    rehab_services::stage::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Compare {
