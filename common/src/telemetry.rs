@@ -13,10 +13,12 @@ use serde::{Deserialize, Serialize};
 use crate::samples::TickRecord;
 
 /// Version of the frame layout; carried in the Zenoh encoding as its schema.
-pub const FRAME_SCHEMA_VERSION: u32 = 1;
+pub const FRAME_SCHEMA_VERSION: u32 = 2;
 /// The Zenoh encoding of frames (with `;<version>` as the schema).
 pub const FRAME_ENCODING: &str = "application/postcard";
-/// Ticks per frame (20 ms at 1 kHz: 50 frames/s).
+/// At most this many ticks per frame. A frame goes out as soon as the publisher has caught up
+/// with what the supervisor handed over (the supervisor drains its recorder every 5 ms, so at
+/// 1 kHz a frame holds about 5 ticks and no tick waits for a batch to fill).
 pub const TICKS_PER_FRAME: usize = 20;
 
 pub fn alive_key(robot: &str) -> String {
@@ -29,6 +31,30 @@ pub fn session_key(robot: &str, session_id: &str, what: &str) -> String {
 
 pub fn command_key(robot: &str) -> String {
     format!("rehab/{robot}/cmd")
+}
+
+/// The robot's description (a queryable): its state, the sessions it can start, the controller
+/// chosen for the next session.
+pub fn info_key(robot: &str) -> String {
+    format!("rehab/{robot}/info")
+}
+
+/// What `rehab/<robot>/info` answers (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotInfo {
+    pub robot_id: String,
+    /// True when the robot runs a session daemon (`rehab serve`): it accepts `start` and
+    /// `select_controller`. A single `rehab launch` runs the one session it was started with.
+    pub daemon: bool,
+    pub state: crate::session::SessionState,
+    /// The running session's id, if any.
+    pub session_id: Option<String>,
+    /// Session configs the robot can start, by name.
+    pub sessions: Vec<String>,
+    /// The controller of the next session (None: each session file's own).
+    pub next_controller: Option<crate::config::ControllerKind>,
+    /// How the last session ended, in words.
+    pub last_outcome: Option<String>,
 }
 
 /// One tick as the clinic sees it: what the dashboard plots.
@@ -49,6 +75,9 @@ pub struct TelemetrySample {
     /// 0 running, 1 protective stop.
     pub plant_mode: u8,
     pub held_command: u8,
+    /// CLOCK_MONOTONIC (ns) when the supervisor handed the tick to telemetry: the start of the
+    /// end-to-end latency a clinic service on the same host can measure.
+    pub supervisor_ns: u64,
 }
 
 impl From<&TickRecord> for TelemetrySample {
@@ -69,6 +98,7 @@ impl From<&TickRecord> for TelemetrySample {
             tau_i: c.tau_i,
             plant_mode: j.plant_mode,
             held_command: j.held_command,
+            supervisor_ns: 0,
         }
     }
 }
@@ -81,6 +111,8 @@ pub struct Frame {
     pub robot_id: String,
     pub session_id: String,
     pub seq: u64,
+    /// The session's control period (ticks to seconds).
+    pub period_s: f64,
     pub samples: Vec<TelemetrySample>,
 }
 
@@ -182,6 +214,7 @@ mod tests {
             robot_id: "robot1".into(),
             session_id: "s1".into(),
             seq: 7,
+            period_s: 0.001,
             samples: vec![TelemetrySample::from(&TickRecord::default()); 3],
         };
         assert_eq!(Frame::decode(&f.encode()).unwrap(), f);

@@ -2,6 +2,8 @@
 //! supervisor, the printed tables, CSV and plots. No control logic lives here; it all comes
 //! from `rehab_common`.
 
+pub mod clinic;
+pub mod daemon;
 pub mod ipc;
 pub mod plots;
 pub mod report;

@@ -36,7 +36,7 @@ use tracing::{error, info, warn};
 use crate::ipc::{self, now_ns, GroupServices, Inbox, Termination, Topic};
 use crate::stage::{controller_arg, load_session, mode_arg};
 use crate::telemetry::{Outgoing, TelemetryLink, TelemetryStats};
-use rehab_common::telemetry::{ClinicianCommand, CommandReply, TelemetrySample};
+use rehab_common::telemetry::{ClinicianCommand, CommandReply, RobotInfo, TelemetrySample};
 use zenoh::Wait;
 
 #[derive(Debug, Clone, Default)]
@@ -53,6 +53,9 @@ pub struct LaunchOptions {
     pub controller: Option<ControllerKind>,
     /// Overrides the robot id (the Zenoh key space).
     pub robot_id: Option<String>,
+    /// Replaces the robot_pc file's Zenoh configuration (e.g. a client of the clinic's router
+    /// over TLS, with this robot's credentials).
+    pub zenoh_config: Option<PathBuf>,
     /// Extra Zenoh endpoints to connect to (e.g. the clinic's router).
     pub zenoh_connect: Vec<String>,
     /// Replaces the Zenoh listen endpoints.
@@ -484,9 +487,27 @@ impl Tracker {
     }
 }
 
-/// Runs one session through the process group. Errors before the start (config, services)
-/// return `Err` and start nothing.
+/// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
+/// choose the next session's controller while one runs.
+#[derive(Debug, Clone, Default)]
+pub struct DaemonState {
+    pub next_controller: Option<ControllerKind>,
+}
+
+/// Runs one session through the process group, with its own telemetry link (if configured).
+/// Errors before the start (config, services) return `Err` and start nothing.
 pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
+    run_session(opts, None, None)
+}
+
+/// Runs one session through the process group. With `link`, the session is published on that
+/// (robot-level) link; otherwise on a link of its own, opened here and closed at the end.
+/// With `daemon`, `select_controller` commands are accepted for the next session.
+pub fn run_session(
+    opts: &LaunchOptions,
+    link: Option<&TelemetryLink>,
+    mut daemon: Option<&mut DaemonState>,
+) -> anyhow::Result<LaunchReport> {
     let mut cfg = load_session(&opts.session, opts.duration_s, opts.period_s)?;
     if let Some(p) = &opts.placement {
         cfg.robot_pc.placement = p.clone();
@@ -524,28 +545,48 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
         validate_identifier_str(r).map_err(|rule| anyhow!("--robot-id: {rule}"))?;
         cfg.robot_pc.robot_id = r.clone();
     }
+    if let Some(l) = link {
+        cfg.robot_pc.robot_id = l.robot_id.clone();
+    }
     let robot_id = cfg.robot_pc.robot_id.clone();
     let unix_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis());
     let session_id = format!("{}-{unix_ms}", cfg.name);
     // Telemetry opens before anything starts: a bad Zenoh config is an error up front.
-    let telemetry = match (opts.no_telemetry, cfg.zenoh_config_path()) {
-        (false, Some(path)) => {
+    let zenoh_file = opts.zenoh_config.clone().or(cfg.zenoh_config_path());
+    let own_link = match (link, opts.no_telemetry, zenoh_file) {
+        (None, false, Some(path)) => {
             let zc = crate::telemetry::zenoh_config(
                 Some(&path),
                 &opts.zenoh_connect,
                 &opts.zenoh_listen,
             )?;
+            let info = RobotInfo {
+                robot_id: robot_id.clone(),
+                daemon: false,
+                state: SessionState::Idle,
+                session_id: Some(session_id.clone()),
+                sessions: vec![cfg.name.clone()],
+                next_controller: None,
+                last_outcome: None,
+            };
             Some(TelemetryLink::start(
                 zc,
-                &robot_id,
-                &session_id,
+                info,
                 cfg.robot_pc.telemetry_queue,
             )?)
         }
         _ => None,
     };
+    let telemetry: Option<&TelemetryLink> = link.or(own_link.as_ref());
+    if let Some(t) = telemetry {
+        t.begin(&session_id, cfg.control_period_s);
+        t.update_info(|i| {
+            i.state = SessionState::Active;
+            i.session_id = Some(session_id.clone());
+        });
+    }
 
     let config = ipc::group_config(&prefix)?;
     let (stale, cleaned) = ipc::clean_stale(&config)?;
@@ -681,7 +722,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             next_heartbeat = now + heartbeat_ns;
         }
         // Clinician commands, answered against the session state.
-        while let Some(q) = telemetry.as_ref().and_then(|t| t.next_command()) {
+        while let Some(q) = telemetry.and_then(|t| t.next_command()) {
             let payload = q
                 .payload()
                 .map(|p| p.to_bytes().to_vec())
@@ -722,12 +763,25 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
                         session.end(SessionState::ProtectiveStop, why, tick, Outcome::ProtectiveStop, words);
                         (true, "protective stop".into())
                     }
-                    (ClinicianCommand::Start { .. } | ClinicianCommand::SelectController { .. }, _) => (
+                    (ClinicianCommand::Start { .. }, s) => (
                         false,
-                        "this supervisor runs the one session it was launched with; starting sessions and choosing \
-                         the next controller from the clinic need the robot's session daemon (not built yet)"
-                            .into(),
+                        format!("session `{}` is running ({s:?}): stop it before starting another", cfg.name),
                     ),
+                    (ClinicianCommand::SelectController { controller }, _) => match daemon.as_deref_mut() {
+                        Some(d) => {
+                            d.next_controller = Some(*controller);
+                            if let Some(t) = telemetry {
+                                t.update_info(|i| i.next_controller = Some(*controller));
+                            }
+                            (true, format!("{} will run the next session", controller.name()))
+                        }
+                        None => (
+                            false,
+                            "this robot runs the one session it was launched with (`rehab launch`); \
+                             choosing the next controller needs its session daemon (`rehab serve`)"
+                                .into(),
+                        ),
+                    },
                 },
             };
             if accepted {
@@ -748,7 +802,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             .unwrap_or_default();
             let _ = q.reply(q.key_expr().clone(), body).wait();
         }
-        if let Some(t) = &telemetry {
+        if let Some(t) = telemetry {
             publish_progress(
                 t,
                 &recorder,
@@ -976,7 +1030,7 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
     let mut report = report;
     if let Some(t) = telemetry {
         publish_progress(
-            &t,
+            t,
             &recorder,
             &report.transitions,
             &report.plant_stop,
@@ -985,7 +1039,18 @@ pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
             report.final_state,
         );
         let summary = serde_json::to_value(&report).unwrap_or_default();
-        report.telemetry = Some(t.finish(summary, Duration::from_millis(300)));
+        report.telemetry = Some(t.end_session(summary));
+        t.update_info(|i| {
+            i.state = report.final_state;
+            i.session_id = None;
+            i.last_outcome = Some(match &report.failure {
+                Some(f) => format!("{}: {:?}, {f}", report.session_id, report.outcome),
+                None => format!("{}: {:?}", report.session_id, report.outcome),
+            });
+        });
+    }
+    if let Some(l) = own_link {
+        l.close(Duration::from_millis(300));
     }
     let rows = partial_len(&recorder);
     crate::report::write_samples_csv(
@@ -1037,10 +1102,11 @@ fn publish_progress(
     }
     p.transitions = transitions.len();
     // Events first: a transition precedes the ticks that follow it.
+    let handed_ns = now_ns();
     while p.samples < recorder.next_complete {
-        t.push(Outgoing::Sample(TelemetrySample::from(
-            &recorder.records[p.samples as usize],
-        )));
+        let mut sample = TelemetrySample::from(&recorder.records[p.samples as usize]);
+        sample.supervisor_ns = handed_ns;
+        t.push(Outgoing::Sample(sample));
         p.samples += 1;
     }
     if let (Some(stop), false) = (plant_stop, p.plant_stop) {

@@ -232,3 +232,129 @@ pub fn stderr(o: &Output) -> String {
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).to_string()
 }
+
+/// A running `rehab clinic serve`, with the addresses it printed.
+pub struct ClinicService {
+    pub child: Child,
+    /// `http://127.0.0.1:<port>`
+    pub http: String,
+    /// Its Zenoh locators (a peer's or a router's listen endpoints).
+    pub locators: Vec<String>,
+    pub lines: std::sync::mpsc::Receiver<String>,
+}
+
+impl ClinicService {
+    /// Starts `rehab clinic serve --http 127.0.0.1:0 ARGS…` and waits for its addresses.
+    pub fn start(args: &[&str]) -> ClinicService {
+        let mut c = Command::new(release_bin("rehab"));
+        c.args(["clinic", "serve", "--http", "127.0.0.1:0"])
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit());
+        let mut child = c.spawn().expect("spawn the clinic service");
+        let out = child.stdout.take().expect("stdout");
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for l in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+                if tx.send(l).is_err() {
+                    break;
+                }
+            }
+        });
+        let (mut http, mut locators) = (None, None);
+        let start = Instant::now();
+        while http.is_none() || locators.is_none() {
+            let left = Duration::from_secs(20).saturating_sub(start.elapsed());
+            let line = lines
+                .recv_timeout(left)
+                .expect("the clinic service printed no addresses within 20 s");
+            if let Some(l) = line.strip_prefix("zenoh locators: ") {
+                locators = Some(l.split_whitespace().map(String::from).collect());
+            } else if let Some(u) = line.strip_prefix("dashboard at ") {
+                http = Some(u.trim_end_matches('/').to_string());
+            }
+        }
+        ClinicService {
+            child,
+            http: http.unwrap_or_default(),
+            locators: locators.unwrap_or_default(),
+            lines,
+        }
+    }
+
+    pub fn get(&self, path: &str) -> serde_json::Value {
+        ureq::get(format!("{}{path}", self.http))
+            .call()
+            .unwrap_or_else(|e| panic!("GET {path}: {e}"))
+            .body_mut()
+            .read_json()
+            .expect("JSON")
+    }
+
+    /// The dashboard's view of one robot (None before the robot is seen).
+    pub fn robot(&self, robot: &str) -> Option<serde_json::Value> {
+        self.get("/api/robots")
+            .as_array()?
+            .iter()
+            .find(|r| r["robot_id"] == robot)
+            .cloned()
+    }
+
+    /// POSTs a command through the dashboard's API; returns (HTTP status, reply).
+    pub fn command(&self, robot: &str, body: &str) -> (u16, serde_json::Value) {
+        let r = ureq::post(format!("{}/api/robots/{robot}/cmd", self.http))
+            .config()
+            .http_status_as_error(false)
+            .build()
+            .header("content-type", "application/json")
+            .send(body);
+        let mut r = r.expect("POST cmd");
+        let status = r.status().as_u16();
+        (status, r.body_mut().read_json().expect("a JSON reply"))
+    }
+
+    /// Polls `f` every 5 ms until it returns Some, or panics naming `what`.
+    pub fn wait_for<T>(&self, what: &str, timeout: Duration, mut f: impl FnMut(&Self) -> Option<T>) -> T {
+        let start = Instant::now();
+        loop {
+            if let Some(v) = f(self) {
+                return v;
+            }
+            assert!(start.elapsed() < timeout, "{what}: not within {timeout:?}");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+impl Drop for ClinicService {
+    fn drop(&mut self) {
+        kill(self.child.id() as i32, libc::SIGTERM);
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(3) {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A TCP port free right now on loopback.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+/// A Zenoh client session from JSON5 config text.
+pub fn zenoh_session(json5: &str) -> zenoh::Result<zenoh::Session> {
+    use zenoh::Wait;
+    let c = zenoh::Config::from_json5(json5)?;
+    zenoh::open(c).wait()
+}

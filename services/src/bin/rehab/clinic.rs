@@ -12,20 +12,33 @@ use zenoh::handlers::RingChannel;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
-pub fn watch(connect: &[String], robot: &str, seconds: Option<f64>) -> anyhow::Result<()> {
-    let mut config = zenoh::Config::default();
+/// The clinic side's Zenoh configuration: the file's (plus endpoints), or by default a client
+/// of `connect` (tcp/127.0.0.1:7447, the robot's embedded default) with scouting off.
+pub fn zenoh_config(
+    file: Option<&std::path::Path>,
+    connect: &[String],
+    listen: &[String],
+) -> anyhow::Result<zenoh::Config> {
+    if file.is_some() {
+        return rehab_services::telemetry::zenoh_config(file, connect, listen);
+    }
+    let default = ["tcp/127.0.0.1:7447".to_string()];
+    let connect = if connect.is_empty() { &default[..] } else { connect };
+    let mut config = rehab_services::telemetry::zenoh_config(None, connect, listen)?;
     config
         .insert_json5("mode", r#""client""#)
         .map_err(|e| anyhow!("{e}"))?;
-    config
-        .insert_json5("connect/endpoints", &serde_json::to_string(connect)?)
-        .map_err(|e| anyhow!("{e}"))?;
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .map_err(|e| anyhow!("{e}"))?;
-    let session = zenoh::open(config)
-        .wait()
-        .map_err(|e| anyhow!("cannot reach {connect:?}: {e}"))?;
+    Ok(config)
+}
+
+pub fn watch(connect: &[String], robot: &str, seconds: Option<f64>) -> anyhow::Result<()> {
+    let config = zenoh_config(None, connect, &[])?;
+    let session = zenoh::open(config).wait().map_err(|e| {
+        anyhow!(
+            "cannot reach {connect:?}: {}",
+            rehab_services::telemetry::explain_open_error(&e)
+        )
+    })?;
     let alive = session
         .liveliness()
         .declare_subscriber(format!("rehab/{robot}/alive"))

@@ -5,6 +5,8 @@
 //! - `rehab sim [SESSION] --controller haipc|hipc`: one session.
 //! - `rehab tune [TUNE]`: GA tuning of the PD gains (eq. 18).
 //! - `rehab launch [SESSION]`: the session through the process group over iceoryx2.
+//! - `rehab serve [SESSIONS_DIR]`: the robot's session daemon, commanded from the clinic.
+//! - `rehab clinic serve|watch`: the clinic dashboard (browser) or a terminal view.
 //! - `rehab bench loop`: the loop's latency against null stages.
 
 use std::path::{Path, PathBuf};
@@ -67,6 +69,27 @@ impl From<ModeArg> for LoopMode {
 
 #[derive(Subcommand)]
 enum ClinicCommand {
+    /// The clinic service: follows every robot it may see and serves the browser dashboard.
+    Serve {
+        /// Zenoh configuration (JSON5): a client of the clinic's router (with its
+        /// credentials), or `mode: "router"` to be the router. Default: a client of
+        /// --connect.
+        #[arg(long)]
+        zenoh_config: Option<PathBuf>,
+        /// Zenoh endpoint of the robot or router (repeatable; default tcp/127.0.0.1:7447
+        /// without --zenoh-config).
+        #[arg(long)]
+        connect: Vec<String>,
+        /// Replaces the Zenoh listen endpoints (a router's), e.g. tls/127.0.0.1:0.
+        #[arg(long)]
+        listen: Vec<String>,
+        /// The dashboard's HTTP address (port 0: any free port; the address is printed).
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        http: std::net::SocketAddr,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
     /// Follows a robot's sessions in the terminal: robots online, frames (with gap detection),
     /// events, running metrics, the summary.
     Watch {
@@ -156,6 +179,10 @@ enum Command {
         /// Overrides the robot id (the Zenoh key space rehab/<robot>/…).
         #[arg(long)]
         robot_id: Option<String>,
+        /// Replaces the robot_pc file's Zenoh configuration (JSON5), e.g. a client of the
+        /// clinic's router over TLS with this robot's credentials.
+        #[arg(long)]
+        zenoh_config: Option<PathBuf>,
         /// Zenoh endpoint to connect to, e.g. the clinic's router (repeatable).
         #[arg(long)]
         zenoh_connect: Vec<String>,
@@ -165,6 +192,32 @@ enum Command {
         /// Publish nothing over Zenoh.
         #[arg(long)]
         no_telemetry: bool,
+    },
+    /// The robot's session daemon: online over Zenoh, runs the sessions clinicians start
+    /// (`start`, `select_controller`, and pause/resume/stop while one runs).
+    Serve {
+        /// Directory of the session configs the robot offers (every *.toml, validated now).
+        #[arg(default_value = "config/session")]
+        sessions: PathBuf,
+        #[arg(long)]
+        prefix: Option<String>,
+        #[arg(long, value_enum)]
+        mode: Option<ModeArg>,
+        /// Output root (each session in run<N>/).
+        #[arg(long, default_value = "out/serve")]
+        out: PathBuf,
+        /// Overrides every session's duration.
+        #[arg(long)]
+        seconds: Option<f64>,
+        #[arg(long)]
+        robot_id: Option<String>,
+        /// Replaces the robot_pc file's Zenoh configuration (JSON5).
+        #[arg(long)]
+        zenoh_config: Option<PathBuf>,
+        #[arg(long)]
+        zenoh_connect: Vec<String>,
+        #[arg(long)]
+        zenoh_listen: Vec<String>,
     },
     /// The clinic side: follow robots and sessions over Zenoh.
     Clinic {
@@ -221,6 +274,17 @@ fn main() {
         } => tune::run(&tune, out, seed, threads),
         Command::Clinic {
             what:
+                ClinicCommand::Serve {
+                    zenoh_config,
+                    connect,
+                    listen,
+                    http,
+                    seconds,
+                },
+        } => clinic::zenoh_config(zenoh_config.as_deref(), &connect, &listen)
+            .and_then(|zc| rehab_services::clinic::serve(zc, http, seconds)),
+        Command::Clinic {
+            what:
                 ClinicCommand::Watch {
                     connect,
                     robot,
@@ -235,6 +299,7 @@ fn main() {
             seconds,
             controller,
             robot_id,
+            zenoh_config,
             zenoh_connect,
             zenoh_listen,
             no_telemetry,
@@ -247,6 +312,7 @@ fn main() {
                 duration_s: seconds,
                 controller: controller.map(Into::into),
                 robot_id,
+                zenoh_config,
                 zenoh_connect,
                 zenoh_listen,
                 no_telemetry,
@@ -269,6 +335,30 @@ fn main() {
                 Err(e) => Err(e),
             }
         }
+        Command::Serve {
+            sessions,
+            prefix,
+            mode,
+            out,
+            seconds,
+            robot_id,
+            zenoh_config,
+            zenoh_connect,
+            zenoh_listen,
+        } => rehab_services::daemon::serve(&rehab_services::daemon::ServeOptions {
+            sessions_dir: sessions,
+            out,
+            launch: LaunchOptions {
+                prefix,
+                mode: mode.map(Into::into),
+                duration_s: seconds,
+                robot_id,
+                zenoh_config,
+                zenoh_connect,
+                zenoh_listen,
+                ..Default::default()
+            },
+        }),
         Command::Bench {
             what:
                 BenchCommand::Loop {

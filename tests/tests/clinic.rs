@@ -1,0 +1,304 @@
+//! The clinic service (`rehab clinic serve`) and the robot's session daemon (`rehab serve`):
+//! real processes, real Zenoh sessions on loopback (random ports), the dashboard's HTTP API,
+//! and the dashboard itself in a real headless Chromium driven through chromedriver.
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fantoccini::{Client, ClientBuilder, Locator};
+use rehab_tests::*;
+
+fn robot_id(tag: &str) -> String {
+    format!("c{tag}{}", std::process::id())
+}
+
+/// The clinic service as a peer listening on a random loopback port.
+fn clinic_peer() -> ClinicService {
+    let cfg = config_dir().join("zenoh/clinic-peer.json5");
+    ClinicService::start(&[
+        "--zenoh-config",
+        cfg.to_str().expect("path"),
+        "--listen",
+        "tcp/127.0.0.1:0",
+    ])
+}
+
+#[test]
+fn the_dashboard_sees_a_robot_appear_and_vanish_within_100_ms_of_a_sigkill() {
+    let _one_at_a_time = realtime_lock();
+    let clinic = clinic_peer();
+    let robot = robot_id("a");
+    let (prefix, out) = (Prefix::new("ca"), OutDir::new("ca"));
+    let mut child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "20", "--robot-id", &robot, "--zenoh-connect", &clinic.locators[0]],
+    ));
+    clinic.wait_for("the robot online on the dashboard", Duration::from_secs(15), |c| {
+        c.robot(&robot).filter(|r| r["online"] == true)
+    });
+    // Its session is live there too.
+    clinic.wait_for("samples on the dashboard", Duration::from_secs(10), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        (v["samples_received"].as_u64().unwrap_or(0) > 100).then_some(())
+    });
+    kill(child.id() as i32, libc::SIGKILL);
+    let killed = Instant::now();
+    clinic.wait_for("the robot offline on the dashboard", Duration::from_secs(5), |c| {
+        c.robot(&robot).filter(|r| r["online"] == false)
+    });
+    let after = killed.elapsed();
+    assert!(after <= Duration::from_millis(100), "offline on the dashboard {after:?} after the SIGKILL");
+    let _ = child.wait();
+}
+
+#[test]
+fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
+    let _one_at_a_time = realtime_lock();
+    let clinic = clinic_peer();
+    let robot = robot_id("b");
+    let prefix = Prefix::new("cb");
+    let out = OutDir::new("cb");
+    let mut daemon = Command::new(release_bin("rehab"));
+    daemon
+        .arg("serve")
+        .arg(config_dir().join("session"))
+        .args(["--prefix", &prefix.0, "--seconds", "3", "--robot-id", &robot])
+        .args(["--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-connect", &clinic.locators[0]])
+        .arg("--out")
+        .arg(&out.0)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null());
+    let daemon = spawn(daemon);
+    let info = clinic.wait_for("the daemon online with its info", Duration::from_secs(15), |c| {
+        c.robot(&robot).and_then(|r| (r["online"] == true && r["info"]["daemon"] == true).then(|| r["info"].clone()))
+    });
+    assert_eq!(info["state"], "idle");
+    let offered: Vec<&str> = info["sessions"].as_array().unwrap().iter().filter_map(|s| s.as_str()).collect();
+    assert_eq!(offered, ["case1", "case2", "passive"], "{info}");
+
+    // Idle: nothing to pause or stop; an unknown session is named; malformed is rejected.
+    let (_, r) = clinic.command(&robot, r#"{"command":"pause"}"#);
+    assert_eq!((r["accepted"].as_bool(), r["reason"].as_str()), (Some(false), Some("no session is running (Idle)")), "{r}");
+    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case9"}"#);
+    assert_eq!(r["accepted"], false, "{r}");
+    assert!(r["reason"].as_str().unwrap().contains("unknown session `case9`; this robot offers: case1, case2, passive"), "{r}");
+    let (_, r) = clinic.command(&robot, r#"{"command":"start""#);
+    assert_eq!(r["accepted"], false, "{r}");
+    assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
+
+    // Choose HIPC, then start case2: it runs with HIPC.
+    let (_, r) = clinic.command(&robot, r#"{"command":"select_controller","controller":"hipc"}"#);
+    assert_eq!(r["accepted"], true, "{r}");
+    clinic.wait_for("next_controller in the info", Duration::from_secs(3), |c| {
+        c.robot(&robot).filter(|r| r["info"]["next_controller"] == "hipc")
+    });
+    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case2"}"#);
+    assert_eq!(r["accepted"], true, "{r}");
+    let sid = clinic.wait_for("the session on the dashboard", Duration::from_secs(15), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        let sid = v["session_id"].as_str()?.to_string();
+        (v["samples_received"].as_u64()? > 0).then_some(sid)
+    });
+    assert!(sid.starts_with("case2-"), "{sid}");
+    // While it runs another start is refused, naming the running session.
+    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
+    assert_eq!(r["accepted"], false, "{r}");
+    assert!(r["reason"].as_str().unwrap().contains("`case2` is running"), "{r}");
+    let summary = clinic.wait_for("the summary on the dashboard", Duration::from_secs(20), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        (!v["summary"].is_null()).then(|| v["summary"].clone())
+    });
+    assert_eq!(summary["session"], "case2", "{summary}");
+    assert_eq!(summary["controller"], "HIPC", "{summary}");
+    assert_eq!(summary["final_state"], "finished", "{summary}");
+    assert_eq!(summary["telemetry"]["dropped_items"], 0, "{summary}");
+    // Back to idle; the choice was for that one session.
+    let info = clinic.wait_for("idle again", Duration::from_secs(5), |c| {
+        c.robot(&robot).and_then(|r| (r["info"]["state"] == "idle").then(|| r["info"].clone()))
+    });
+    assert!(info["next_controller"].is_null(), "{info}");
+    assert!(info["last_outcome"].as_str().unwrap().contains("Finished"), "{info}");
+
+    // The second session gets the file's controller (HAIPC in case1).
+    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
+    assert_eq!(r["accepted"], true, "{r}");
+    let summary = clinic.wait_for("the second summary", Duration::from_secs(20), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        (v["summary"]["session"] == "case1").then(|| v["summary"].clone())
+    });
+    assert_eq!(summary["controller"], "HAIPC", "{summary}");
+
+    kill(daemon.id() as i32, libc::SIGINT);
+    let o = wait_output(daemon, Duration::from_secs(10));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("commands: 3 accepted, 3 rejected (1 malformed)"), "{}", stderr(&o));
+}
+
+/// chromedriver on a free port, and a headless Chromium session through it.
+struct Browser {
+    rt: tokio::runtime::Runtime,
+    client: Option<Client>,
+    driver: Child,
+    _profile: OutDir,
+}
+
+impl Browser {
+    fn start() -> Browser {
+        let port = free_port();
+        let driver = Command::new("/usr/bin/chromedriver")
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("chromedriver (scripts/test installs chromium-driver)");
+        let start = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(start.elapsed() < Duration::from_secs(20), "chromedriver did not listen");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let profile = OutDir::new("chromium-profile");
+        let mut caps = serde_json::Map::new();
+        caps.insert(
+            "goog:chromeOptions".into(),
+            serde_json::json!({
+                "binary": "/usr/bin/chromium",
+                "args": [
+                    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    "--window-size=1400,1400", format!("--user-data-dir={}", profile.0.display()),
+                ],
+            }),
+        );
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        let client = rt
+            .block_on(
+                ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
+                    .capabilities(caps)
+                    .connect(&format!("http://127.0.0.1:{port}")),
+            )
+            .expect("a Chromium session through chromedriver");
+        Browser { rt, client: Some(client), driver, _profile: profile }
+    }
+
+    fn c(&self) -> &Client {
+        self.client.as_ref().expect("client")
+    }
+
+    fn goto(&self, url: &str) {
+        self.rt.block_on(self.c().goto(url)).expect("goto");
+    }
+
+    /// The first element matching `css`, if present now.
+    fn attr(&self, css: &str, attr: &str) -> Option<String> {
+        self.rt.block_on(async {
+            let e = self.c().find(Locator::Css(css)).await.ok()?;
+            e.attr(attr).await.ok().flatten()
+        })
+    }
+
+    fn text(&self, css: &str) -> Option<String> {
+        self.rt.block_on(async { self.c().find(Locator::Css(css)).await.ok()?.text().await.ok() })
+    }
+
+    fn click(&self, css: &str) {
+        self.rt
+            .block_on(async { self.c().find(Locator::Css(css)).await?.click().await })
+            .unwrap_or_else(|e| panic!("click {css}: {e}"));
+    }
+
+    fn wait_for<T>(&self, what: &str, timeout: Duration, mut f: impl FnMut(&Self) -> Option<T>) -> T {
+        let start = Instant::now();
+        loop {
+            if let Some(v) = f(self) {
+                return v;
+            }
+            assert!(start.elapsed() < timeout, "in the browser, {what}: not within {timeout:?}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn screenshot(&self, path: &std::path::Path) {
+        if let Ok(png) = self.rt.block_on(self.c().screenshot()) {
+            let _ = std::fs::write(path, png);
+        }
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        if let Some(c) = self.client.take() {
+            let _ = self.rt.block_on(c.close());
+        }
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+#[test]
+fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_button_stops_the_session() {
+    let _one_at_a_time = realtime_lock();
+    let clinic = clinic_peer();
+    let robot = robot_id("c");
+    let (prefix, out) = (Prefix::new("cc"), OutDir::new("cc"));
+    let child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "60", "--robot-id", &robot, "--zenoh-connect", &clinic.locators[0]],
+    ));
+    let browser = Browser::start();
+    browser.goto(&clinic.http);
+    let title = browser.rt.block_on(browser.c().title()).expect("title");
+    assert!(title.contains("Rehab clinic"), "{title}");
+
+    // The robot appears in the list, online; selecting it shows it.
+    let item = format!(r#"li[data-robot="{robot}"].online button"#);
+    browser.wait_for("the robot in the list", Duration::from_secs(20), |b| b.text(&item));
+    browser.click(&item);
+    browser.wait_for("the robot's title", Duration::from_secs(5), |b| {
+        b.text("#robot-title").filter(|t| *t == robot)
+    });
+    browser.wait_for("the state badge `active`", Duration::from_secs(10), |b| {
+        b.text("#state").filter(|t| t == "active")
+    });
+
+    // Every plot has points, and they keep coming.
+    let last_tick = |b: &Browser, id: &str| -> Option<u64> { b.attr(&format!("#{id}"), "data-last-tick")?.parse().ok() };
+    let first = browser.wait_for("points on the angle plot", Duration::from_secs(10), |b| {
+        last_tick(b, "plot-theta1").filter(|&t| t > 0)
+    });
+    for id in ["plot-theta2", "plot-path", "plot-tau", "plot-tauh", "plot-adapt"] {
+        let n: u64 = browser.attr(&format!("#{id}"), "data-points").and_then(|p| p.parse().ok()).unwrap_or(0);
+        assert!(n > 0, "{id} has no points");
+    }
+    let later = browser.wait_for("the plots to advance by 1 s of ticks", Duration::from_secs(10), |b| {
+        last_tick(b, "plot-theta1").filter(|&t| t >= first + 1000)
+    });
+    assert!(later > first);
+    browser.screenshot(&out.0.join("dashboard.png"));
+
+    // Stop, from the button: accepted, the session ends, the page shows it.
+    browser.click("#cmd-stop");
+    let result = browser.wait_for("the command's answer", Duration::from_secs(10), |b| {
+        b.text("#cmd-result").filter(|t| t.starts_with("stop: "))
+    });
+    assert!(result.starts_with("stop: accepted"), "{result}");
+    let o = wait_output(child, Duration::from_secs(15));
+    assert!(o.status.success(), "the stopped session exits 0: {}", stderr(&o));
+    let summary = out.summary();
+    assert_eq!(summary["final_state"], "finished", "{summary}");
+    let reasons: Vec<&str> = summary["transitions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|t| t["reason"]["reason"].as_str())
+        .collect();
+    assert!(reasons.contains(&"stop_commanded"), "{reasons:?}");
+    let ticks = summary["timing"]["ticks"].as_u64().unwrap();
+    assert!(ticks < 40_000, "the 60 s session ran on for {ticks} ticks");
+    browser.wait_for("the state badge `finished`", Duration::from_secs(10), |b| {
+        b.text("#state").filter(|t| t == "finished" || t == "offline")
+    });
+}
