@@ -12,8 +12,10 @@ use zenoh::handlers::RingChannel;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
-/// The clinic side's Zenoh configuration: the file's (plus endpoints), or by default a client
-/// of `connect` (tcp/127.0.0.1:7447, the robot's embedded default) with scouting off.
+/// The clinic side's Zenoh configuration: the file's (plus endpoints), or by default a peer
+/// that connects to `connect` (tcp/127.0.0.1:7447, the robot's embedded default) with
+/// scouting off. A peer keeps retrying: the dashboard may start before the robot's session,
+/// and follows the next one after it ends.
 pub fn zenoh_config(
     file: Option<&std::path::Path>,
     connect: &[String],
@@ -26,8 +28,13 @@ pub fn zenoh_config(
     let connect = if connect.is_empty() { &default[..] } else { connect };
     let mut config = rehab_services::telemetry::zenoh_config(None, connect, listen)?;
     config
-        .insert_json5("mode", r#""client""#)
+        .insert_json5("mode", r#""peer""#)
         .map_err(|e| anyhow!("{e}"))?;
+    if listen.is_empty() {
+        config
+            .insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)
+            .map_err(|e| anyhow!("{e}"))?;
+    }
     Ok(config)
 }
 
