@@ -8,6 +8,14 @@ use rehab_common::config::{LoopMode, PlacementConfig};
 use rehab_services::report;
 use rehab_services::supervisor::{self, LaunchOptions, LaunchReport};
 
+/// Flushes what the last run wrote (its ticks.csv is megabytes): on this VM the writeback of
+/// dirty pages stalls both cores for tens of ms, which would land in the next run.
+fn settle() {
+    // SAFETY: sync(2) takes no arguments and cannot fail.
+    unsafe { libc::sync() };
+    std::thread::sleep(std::time::Duration::from_millis(500));
+}
+
 pub fn run_loop(
     session: &Path,
     rate: f64,
@@ -48,7 +56,9 @@ pub fn run_loop(
         })
     };
     println!("rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority}");
+    settle();
     let floor = run(true, "floor")?;
+    settle();
     let product = run(false, "product")?;
     for (name, r) in [
         ("baseline (null stages, the transport's floor)", &floor),
@@ -97,6 +107,199 @@ pub fn run_loop(
             floor.outcome,
             product.outcome
         );
+    }
+    Ok(())
+}
+
+/// One clinic subscriber of the telemetry benchmark: a Zenoh peer listening on loopback (the
+/// robot connects to it) that times every sample's arrival against the supervisor's handover.
+struct ClinicProbe {
+    session: zenoh::Session,
+    locator: String,
+    seen: std::sync::Arc<std::sync::Mutex<ProbeStats>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+#[derive(Default)]
+struct ProbeStats {
+    latencies_ns: Vec<u64>,
+    gaps: rehab_common::telemetry::GapDetector,
+    samples: u64,
+    rejected: u64,
+    first_ns: u64,
+    last_ns: u64,
+}
+
+impl ClinicProbe {
+    fn open(robot: &str) -> anyhow::Result<ClinicProbe> {
+        use zenoh::Wait;
+        let mut c = zenoh::Config::default();
+        for (k, v) in [
+            ("mode", r#""peer""#),
+            ("scouting/multicast/enabled", "false"),
+            ("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#),
+        ] {
+            c.insert_json5(k, v).map_err(|e| anyhow::anyhow!("{k}: {e}"))?;
+        }
+        let session = zenoh::open(c).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let locator = session
+            .info()
+            .locators()
+            .wait()
+            .first()
+            .map(|l| l.to_string())
+            .ok_or_else(|| anyhow::anyhow!("the probe has no locator"))?;
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(ProbeStats::default()));
+        let s = seen.clone();
+        // The callback only does arithmetic and pushes into a pre-sized vector.
+        let sub = session
+            .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
+            .callback(move |sample| {
+                let arrival = rehab_services::ipc::now_ns();
+                let Ok(mut st) = s.lock() else { return };
+                match rehab_common::telemetry::Frame::decode(&sample.payload().to_bytes()) {
+                    Ok(f) => {
+                        st.gaps.observe(f.seq);
+                        st.samples += f.samples.len() as u64;
+                        rehab_services::clinic::sample_latencies_ns(&f, arrival, &mut st.latencies_ns);
+                        if st.first_ns == 0 {
+                            st.first_ns = arrival;
+                        }
+                        st.last_ns = arrival;
+                    }
+                    Err(_) => st.rejected += 1,
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if let Ok(mut st) = seen.lock() {
+            st.latencies_ns.reserve(200_000);
+        }
+        Ok(ClinicProbe { session, locator, seen, _sub: sub })
+    }
+}
+
+/// `rehab bench telemetry`: the session published over Zenoh at `rate` with `subscribers`
+/// clinic subscribers attached, against the same session with none, in one run.
+pub fn run_telemetry(
+    session: &Path,
+    rate: f64,
+    seconds: f64,
+    subscribers: usize,
+    prefix: Option<String>,
+) -> anyhow::Result<()> {
+    use zenoh::Wait;
+    if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
+        anyhow::bail!("--rate must be in (0, 10000] Hz, got {rate}");
+    }
+    if !(seconds.is_finite() && seconds > 0.0) {
+        anyhow::bail!("--seconds must be positive, got {seconds}");
+    }
+    if subscribers == 0 || subscribers > 64 {
+        anyhow::bail!("--subscribers must be 1 to 64, got {subscribers}");
+    }
+    let prefix = prefix.unwrap_or_else(|| format!("rehab_tbench_{}_", std::process::id()));
+    let robot = format!("bench{}", std::process::id());
+    let run = |tag: &str, connect: Vec<String>| -> anyhow::Result<LaunchReport> {
+        supervisor::launch(&LaunchOptions {
+            session: session.to_path_buf(),
+            prefix: Some(format!("{prefix}{tag}_")),
+            mode: Some(LoopMode::Realtime),
+            out: Some(std::path::PathBuf::from(format!("out/bench-telemetry-{tag}"))),
+            duration_s: Some(seconds),
+            period_s: Some(1.0 / rate),
+            robot_id: Some(robot.clone()),
+            zenoh_connect: connect,
+            zenoh_listen: vec!["tcp/127.0.0.1:0".into()],
+            ..Default::default()
+        })
+    };
+    println!(
+        "rehab bench telemetry: {rate} Hz for {seconds} s, the robot's default placement; {subscribers} clinic subscribers against none"
+    );
+    // This VM freezes now and then for tens of ms (the plant's own tick stops too); a run
+    // that meets one ends in a protective stop, as it must. Such a run is reported and run
+    // again, up to three attempts.
+    let attempts = 3;
+    let mut unloaded = run("none", Vec::new())?;
+    for attempt in 2..=attempts {
+        if unloaded.outcome == supervisor::Outcome::Finished {
+            break;
+        }
+        println!("(unloaded attempt {} ended: {}; again)", attempt - 1, unloaded.failure.as_deref().unwrap_or("?"));
+        settle();
+        unloaded = run("none", Vec::new())?;
+    }
+    settle();
+    let mut attempt = 1;
+    let (loaded, probes) = loop {
+        let probes: Vec<ClinicProbe> = (0..subscribers)
+            .map(|_| ClinicProbe::open(&robot))
+            .collect::<anyhow::Result<_>>()?;
+        let loaded = run("subscribed", probes.iter().map(|p| p.locator.clone()).collect())?;
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        if loaded.outcome == supervisor::Outcome::Finished || attempt == attempts {
+            break (loaded, probes);
+        }
+        println!("(loaded attempt {attempt} ended: {}; again)", loaded.failure.as_deref().unwrap_or("?"));
+        for p in probes {
+            let _ = p.session.close().wait();
+        }
+        attempt += 1;
+        settle();
+    };
+    let published = loaded.telemetry.clone().unwrap_or_default();
+
+    let mut all = Vec::new();
+    let (mut lost, mut rejected, mut rates) = (0u64, 0u64, Vec::new());
+    for p in &probes {
+        let st = p.seen.lock().map_err(|_| anyhow::anyhow!("probe poisoned"))?;
+        all.extend_from_slice(&st.latencies_ns);
+        lost += published.frames_published.saturating_sub(st.gaps.received) + st.gaps.missing;
+        rejected += st.rejected;
+        let span = (st.last_ns.saturating_sub(st.first_ns)) as f64 * 1e-9;
+        if span > 0.0 {
+            rates.push((st.gaps.received as f64 / span, st.samples as f64 / span));
+        }
+    }
+    for p in probes {
+        let _ = p.session.close().wait();
+    }
+    let e2e = supervisor::Percentiles::of(all);
+    let (u, l) = (&unloaded.timing.latency, &loaded.timing.latency);
+    println!("== end to end, supervisor handover → clinic subscriber ({} samples over {subscribers} subscribers)", e2e.count);
+    println!(
+        "p50 {:.0} µs, p99 {:.0} µs, p99.9 {:.0} µs, max {:.0} µs",
+        e2e.p50_us, e2e.p99_us, e2e.p999_us, e2e.max_us
+    );
+    let mean = |f: fn(&(f64, f64)) -> f64| rates.iter().map(f).sum::<f64>() / rates.len().max(1) as f64;
+    println!(
+        "published {} frames, {} samples ({:.0} frames/s, {:.0} samples/s per subscriber); lost {lost} frames over all subscribers, {rejected} rejected, {} items dropped at the queue",
+        published.frames_published,
+        published.samples_published,
+        mean(|r| r.0),
+        mean(|r| r.1),
+        published.dropped_items
+    );
+    println!("== the control loop, sensor-to-command latency");
+    println!("{:<24} {:>10} {:>10} {:>10} {:>10} {:>10}", "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %");
+    for (name, r) in [("no subscriber", &unloaded), (&*format!("{subscribers} subscribers"), &loaded)] {
+        let t = &r.timing;
+        println!(
+            "{:<24} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3}",
+            name, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, 100.0 * t.missed_fraction
+        );
+    }
+    println!(
+        "{:<24} {:>10.3} {:>10.3} {:>10.3} {:>10.3}",
+        "ratio loaded/unloaded",
+        l.p50_us / u.p50_us,
+        l.p99_us / u.p99_us,
+        l.p999_us / u.p999_us,
+        l.max_us / u.max_us
+    );
+    if loaded.outcome != supervisor::Outcome::Finished || unloaded.outcome != supervisor::Outcome::Finished {
+        anyhow::bail!("a run did not finish: unloaded {:?}, loaded {:?}", unloaded.outcome, loaded.outcome);
     }
     Ok(())
 }

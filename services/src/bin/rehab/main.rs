@@ -107,6 +107,20 @@ enum ClinicCommand {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// The session over Zenoh: end-to-end latency supervisor → clinic, frames and samples per
+    /// second, loss, and the loop's latency with N clinic subscribers against none.
+    Telemetry {
+        #[arg(long, default_value = "config/session/case1.toml")]
+        session: PathBuf,
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 10)]
+        subscribers: usize,
+        #[arg(long)]
+        prefix: Option<String>,
+    },
     /// The loop's sensor-to-command latency in real time, against null stages (the floor).
     Loop {
         #[arg(long, default_value = "config/session/case1.toml")]
@@ -359,6 +373,16 @@ fn main() {
                 ..Default::default()
             },
         }),
+        Command::Bench {
+            what:
+                BenchCommand::Telemetry {
+                    session,
+                    rate,
+                    seconds,
+                    subscribers,
+                    prefix,
+                },
+        } => bench::run_telemetry(&session, rate, seconds, subscribers, prefix),
         Command::Bench {
             what:
                 BenchCommand::Loop {
