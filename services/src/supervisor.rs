@@ -354,6 +354,20 @@ impl Recorder {
         }
     }
 
+    /// The longest interval between the plant's last few JointStates, ms (its own lateness).
+    fn recent_plant_gap_ms(&self) -> u64 {
+        let Some(last) = self.last_js.map(|j| j.tick as usize) else {
+            return 0;
+        };
+        (last.saturating_sub(8).max(1)..=last.min(self.records.len().saturating_sub(1)))
+            .map(|i| {
+                let (a, b) = (&self.records[i - 1].joint_state, &self.records[i].joint_state);
+                b.timestamp_ns.saturating_sub(a.timestamp_ns) / 1_000_000
+            })
+            .max()
+            .unwrap_or(0)
+    }
+
     /// After a pause nothing pending is late: restart the clocks of what is awaited.
     fn resumed(&mut self, now: u64) {
         self.last_js_ns = now;
@@ -884,7 +898,12 @@ pub fn run_session(
                     // Commands stopped coming: the plant's deadline policy acted before the
                     // stage timeout; name the stage whose output stopped.
                     match (reason, recorder.lagging(now)) {
-                        (StopReason::CommandTimeout, Some((stage, late_ms))) => {
+                        // A stage whose output stopped for the hold time is hung. One whose
+                        // input arrived just now is not: then the whole group froze (the
+                        // plant's own tick came late too), and the stop stands as the plant's.
+                        (StopReason::CommandTimeout, Some((stage, late_ms)))
+                            if late_ms as f64 >= 1e3 * cfg.limits.command_hold_time_s =>
+                        {
                             let words = format!(
                                 "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
                                 stage.name()
@@ -895,6 +914,15 @@ pub fn run_session(
                                 tick,
                                 words,
                             );
+                        }
+                        (StopReason::CommandTimeout, _) => {
+                            let gap = recorder.recent_plant_gap_ms();
+                            session.plant_stopped(reason, tick);
+                            if gap as f64 >= 1e3 * cfg.limits.command_hold_time_s {
+                                session.failure = Some(format!(
+                                    "plant in protective stop: {reason}; no stage was behind, and the plant's own tick came {gap} ms late: the whole machine stalled"
+                                ));
+                            }
                         }
                         _ => session.plant_stopped(reason, tick),
                     }

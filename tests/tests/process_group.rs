@@ -91,15 +91,31 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
     let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("kc");
     let out = OutDir::new("kc");
-    let child = spawn(launch_cmd(
-        &session("case1"),
-        &prefix,
-        &out,
-        &["--seconds", "20"],
-    ));
-    let pid = wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
-    std::thread::sleep(Duration::from_millis(1500));
-    kill(pid, libc::SIGKILL);
+    // The session must still be running at the kill. On this VM a freeze of the whole machine
+    // longer than the 20 ms hold time now and then stops a session protectively before that
+    // (as it must); such an attempt is printed and run again, once.
+    let mut attempt = 1;
+    let child = loop {
+        let mut child = spawn(launch_cmd(
+            &session("case1"),
+            &prefix,
+            &out,
+            &["--seconds", "20"],
+        ));
+        let pid = wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
+        std::thread::sleep(Duration::from_millis(1500));
+        if child.try_wait().expect("try_wait").is_none() || attempt == 2 {
+            kill(pid, libc::SIGKILL);
+            break child;
+        }
+        let o = child.wait_with_output().expect("output");
+        println!(
+            "attempt {attempt}: the session ended before the kill (exit {:?}):\n{}",
+            o.status.code(),
+            stderr(&o)
+        );
+        attempt += 1;
+    };
     let o = wait_output(child, Duration::from_secs(20));
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(3), "exit code; stderr:\n{err}");
