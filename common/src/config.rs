@@ -294,6 +294,12 @@ pub struct RobotPcConfig {
     pub zenoh_config_file: Option<PathBuf>,
     /// Items the telemetry queue holds before the loop drops (and counts) them.
     pub telemetry_queue: usize,
+    /// Real time only: the plant sleeps until this long before each deadline, then spins to
+    /// it (only once the tick's command is in). 0 (the default) sleeps to the deadline. A
+    /// spin trades CPU (this fraction of every period) for a wake-up that does not depend on
+    /// the timer's lateness.
+    #[serde(default)]
+    pub deadline_spin_s: f64,
 }
 
 impl RobotPcConfig {
@@ -322,6 +328,15 @@ impl RobotPcConfig {
                 "stage_timeout_s",
                 &format!(
                     "must exceed the command hold time ({hold_time_s} s) and five control periods"
+                ),
+            ));
+        }
+        if !(self.deadline_spin_s >= 0.0 && self.deadline_spin_s <= 0.5 * control_period_s) {
+            return Err(c.err(
+                "deadline_spin_s",
+                &format!(
+                    "must be between 0 and half the control period ({} s)",
+                    0.5 * control_period_s
                 ),
             ));
         }

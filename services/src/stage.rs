@@ -44,6 +44,9 @@ pub struct StageArgs {
     /// Overrides the session's controller.
     #[arg(long, value_parser = parse_controller)]
     pub controller: Option<ControllerKind>,
+    /// Overrides robot_pc's deadline_spin_s (the plant's spin before each deadline).
+    #[arg(long)]
+    pub deadline_spin_s: Option<f64>,
 }
 
 fn parse_controller(s: &str) -> Result<ControllerKind, String> {
@@ -121,6 +124,10 @@ impl StageContext {
         let mut cfg = load_session(&args.session, args.duration_s, args.period_s)?;
         if let Some(k) = args.controller {
             cfg.controller = k;
+        }
+        if let Some(s) = args.deadline_spin_s {
+            cfg.robot_pc.deadline_spin_s = s;
+            cfg.validate()?;
         }
         // Placement comes later (see `enter_realtime`): start-up work — the node, the services,
         // memory mapping — must not run at real-time priority on the loop's core, where it

@@ -50,6 +50,8 @@ pub struct LaunchOptions {
     pub placement: Option<PlacementConfig>,
     pub duration_s: Option<f64>,
     pub period_s: Option<f64>,
+    /// Overrides robot_pc's deadline_spin_s.
+    pub deadline_spin_s: Option<f64>,
     pub controller: Option<ControllerKind>,
     /// Overrides the robot id (the Zenoh key space).
     pub robot_id: Option<String>,
@@ -523,6 +525,10 @@ pub fn run_session(
     mut daemon: Option<&mut DaemonState>,
 ) -> anyhow::Result<LaunchReport> {
     let mut cfg = load_session(&opts.session, opts.duration_s, opts.period_s)?;
+    if let Some(s) = opts.deadline_spin_s {
+        cfg.robot_pc.deadline_spin_s = s;
+        cfg.validate()?;
+    }
     if let Some(p) = &opts.placement {
         cfg.robot_pc.placement = p.clone();
     }
@@ -656,6 +662,9 @@ pub fn run_session(
         }
         if let Some(p) = opts.period_s {
             cmd.arg("--period-s").arg(p.to_string());
+        }
+        if let Some(s) = opts.deadline_spin_s {
+            cmd.arg("--deadline-spin-s").arg(s.to_string());
         }
         cmd.arg("--controller").arg(controller_arg(cfg.controller));
         cmd.stdin(Stdio::null());
@@ -1127,6 +1136,9 @@ fn publish_progress(
         t.push(Outgoing::Event(serde_json::json!({
             "type": "transition", "from": tr.from, "to": tr.to, "reason": tr.reason, "text": tr.reason.to_string(), "tick": tr.tick,
         })));
+    }
+    if transitions.len() > p.transitions {
+        t.update_info(|i| i.state = state);
     }
     p.transitions = transitions.len();
     // Events first: a transition precedes the ticks that follow it.

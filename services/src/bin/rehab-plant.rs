@@ -99,6 +99,7 @@ fn run() -> anyhow::Result<()> {
     let mode = ctx.args.mode;
     let period_ns = secs_ns(cfg.control_period_s);
     let hold_ns = secs_ns(cfg.limits.command_hold_time_s);
+    let spin_ns = secs_ns(pc.deadline_spin_s);
     let supervisor_timeout_ns = secs_ns(pc.supervisor_timeout_s);
     let orphan_hold_ns = secs_ns(pc.orphan_hold_s);
     let ticks = cfg.ticks();
@@ -245,10 +246,19 @@ fn run() -> anyhow::Result<()> {
                 }
                 continue;
             }
-            ipc::wait_readable(
-                &[commands.fd(), ctx.supervisor.fd()],
-                Some(Duration::from_nanos(wait_until - now)),
-            )?;
+            // A command or an order wakes the plant; otherwise it sleeps to the deadline, or
+            // to `deadline_spin_s` before it once the tick's command is in, and spins the rest.
+            let fds = [commands.fd(), ctx.supervisor.fd()];
+            let sleep_ns = match (mode, command.is_some() || stopped) {
+                // Nothing left to wait for but the deadline: sleep short of it, then spin.
+                (LoopMode::Realtime, true) => (wait_until - now).saturating_sub(spin_ns),
+                _ => wait_until - now,
+            };
+            if sleep_ns == 0 {
+                std::hint::spin_loop();
+                continue;
+            }
+            ipc::wait_readable(&fds, Some(Duration::from_nanos(sleep_ns)))?;
         }
         if shutdown {
             break;

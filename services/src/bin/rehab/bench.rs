@@ -22,6 +22,7 @@ pub fn run_loop(
     seconds: f64,
     cpu: i64,
     rt_priority: u8,
+    deadline_spin_us: f64,
     prefix: Option<String>,
 ) -> anyhow::Result<()> {
     if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
@@ -51,11 +52,14 @@ pub fn run_loop(
             placement: Some(placement.clone()),
             duration_s: Some(seconds),
             period_s: Some(1.0 / rate),
+            deadline_spin_s: Some(deadline_spin_us * 1e-6),
             no_telemetry: true,
             ..Default::default()
         })
     };
-    println!("rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority}");
+    println!(
+        "rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority}, plant spins the last {deadline_spin_us} µs before each deadline"
+    );
     settle();
     let floor = run(true, "floor")?;
     settle();

@@ -136,6 +136,10 @@ enum BenchCommand {
         /// SCHED_FIFO priority for the stages; 0: default scheduler.
         #[arg(long, default_value_t = 80)]
         rt_priority: u8,
+        /// The plant sleeps until this long before each deadline, then spins (robot_pc's
+        /// deadline_spin_s): CPU for a wake-up independent of the timer's lateness.
+        #[arg(long, default_value_t = 0.0)]
+        deadline_spin_us: f64,
         #[arg(long)]
         prefix: Option<String>,
     },
@@ -391,9 +395,18 @@ fn main() {
                     seconds,
                     cpu,
                     rt_priority,
+                    deadline_spin_us,
                     prefix,
                 },
-        } => bench::run_loop(&session, rate, seconds, cpu, rt_priority, prefix),
+        } => bench::run_loop(
+            &session,
+            rate,
+            seconds,
+            cpu,
+            rt_priority,
+            deadline_spin_us,
+            prefix,
+        ),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
