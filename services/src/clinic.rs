@@ -490,8 +490,23 @@ async fn view(
 async fn command(
     State(c): State<Arc<Clinic>>,
     Path(robot): Path<String>,
+    headers: axum::http::HeaderMap,
     body: String,
 ) -> Response {
+    // A JSON content type cannot be sent cross-origin without a CORS preflight (which this
+    // server never grants): another web page open in the clinician's browser cannot post
+    // commands.
+    let json = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !json {
+        return (
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Json(serde_json::json!({"accepted": false, "reason": "commands must be sent as content-type application/json"})),
+        )
+            .into_response();
+    }
     if rehab_common::config::validate_identifier_str(&robot).is_err() {
         return (StatusCode::BAD_REQUEST, Json(serde_json::json!({"accepted": false, "reason": format!("`{robot}` is not a robot id")}))).into_response();
     }

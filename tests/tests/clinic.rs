@@ -88,6 +88,16 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     assert_eq!(r["accepted"], false, "{r}");
     assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
 
+    // A form post (what another web page could send) is refused before it reaches the robot.
+    let refused = ureq::post(format!("{}/api/robots/{robot}/cmd", clinic.http))
+        .config()
+        .http_status_as_error(false)
+        .build()
+        .header("content-type", "application/x-www-form-urlencoded")
+        .send(r#"{"command":"start","session":"case1"}"#)
+        .expect("POST");
+    assert_eq!(refused.status().as_u16(), 415);
+
     // Choose HIPC, then start case2: it runs with HIPC.
     let (_, r) = clinic.command(&robot, r#"{"command":"select_controller","controller":"hipc"}"#);
     assert_eq!(r["accepted"], true, "{r}");
