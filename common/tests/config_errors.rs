@@ -134,10 +134,16 @@ fn overlapping_windows_and_out_of_box_paths_are_rejected() {
 #[test]
 fn a_deadline_spin_beyond_half_the_period_is_rejected() {
     let s = ScratchConfig::new("spin");
-    s.set("robot_pc.toml", "deadline_spin_s", "deadline_spin_s = 0.0006");
+    s.set(
+        "robot_pc.toml",
+        "deadline_spin_s",
+        "deadline_spin_s = 0.0006",
+    );
     let e = error_of(&s);
     assert!(
-        e.contains("robot_pc.toml") && e.contains("deadline_spin_s") && e.contains("half the control period"),
+        e.contains("robot_pc.toml")
+            && e.contains("deadline_spin_s")
+            && e.contains("half the control period"),
         "{e}"
     );
 }

@@ -35,7 +35,6 @@ use zenoh::query::ConsolidationMode;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
-
 /// One tick in every `DECIMATION` is kept for the plots (100 points/s at 1 kHz).
 pub const DECIMATION: u64 = 10;
 /// Points kept per robot: 60 s at 100 points/s.
@@ -101,6 +100,19 @@ pub struct RobotView {
     history_asked: Vec<String>,
 }
 
+impl RobotView {
+    /// A new session of this robot: what was shown of the last one goes.
+    fn new_session(&mut self, session_id: &str) {
+        self.session_id = Some(session_id.to_string());
+        self.points.clear();
+        self.events.clear();
+        self.metrics = None;
+        self.summary = None;
+        self.gaps = GapDetector::default();
+        self.samples = 0;
+    }
+}
+
 #[derive(Debug, Default)]
 pub struct ClinicState {
     pub robots: BTreeMap<String, RobotView>,
@@ -126,13 +138,7 @@ impl ClinicState {
             if history {
                 return false; // an older session's history: not shown
             }
-            r.session_id = Some(f.session_id.clone());
-            r.points.clear();
-            r.events.clear();
-            r.metrics = None;
-            r.summary = None;
-            r.gaps = GapDetector::default();
-            r.samples = 0;
+            r.new_session(&f.session_id);
         }
         let mut fetch = false;
         if history {
@@ -149,7 +155,8 @@ impl ClinicState {
                     f.robot_id, f.session_id, f.seq
                 );
                 let text = format!("{missing} frame(s) lost before frame {}", f.seq);
-                r.events.push_back((v, serde_json::json!({"type": "gap", "text": text})));
+                r.events
+                    .push_back((v, serde_json::json!({"type": "gap", "text": text})));
             }
             r.samples += f.samples.len() as u64;
         }
@@ -169,13 +176,7 @@ impl ClinicState {
         let r = self.robot(robot);
         if r.session_id.as_deref() != Some(session) && what != "summary" {
             // Events of a session whose frames have not come yet (its first transition).
-            r.session_id = Some(session.to_string());
-            r.points.clear();
-            r.events.clear();
-            r.metrics = None;
-            r.summary = None;
-            r.gaps = GapDetector::default();
-            r.samples = 0;
+            r.new_session(session);
         }
         match what {
             "events" => {
@@ -323,7 +324,9 @@ pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
                 Err(_) => return,
             };
             for robot in online {
-                if let Some(v) = query_json(&zs, &info_key(&robot), None, Duration::from_millis(500)) {
+                if let Some(v) =
+                    query_json(&zs, &info_key(&robot), None, Duration::from_millis(500))
+                {
                     if let Ok(mut st) = s.lock() {
                         st.robot(&robot).info = Some(v);
                         st.bump();
@@ -362,7 +365,12 @@ fn query_json(
 }
 
 /// Fills in what a dashboard that joined late missed, from the robot's history queryable.
-fn fetch_history(session: zenoh::Session, state: Arc<Mutex<ClinicState>>, robot: String, sid: String) {
+fn fetch_history(
+    session: zenoh::Session,
+    state: Arc<Mutex<ClinicState>>,
+    robot: String,
+    sid: String,
+) {
     let _ = std::thread::Builder::new()
         .name("clinic-history".into())
         .spawn(move || {
@@ -513,10 +521,11 @@ async fn command(
     let session = c.session.clone();
     let timeout = c.command_timeout;
     let key = command_key(&robot);
-    let answer = tokio::task::spawn_blocking(move || query_json(&session, &key, Some(body), timeout))
-        .await
-        .ok()
-        .flatten();
+    let answer =
+        tokio::task::spawn_blocking(move || query_json(&session, &key, Some(body), timeout))
+            .await
+            .ok()
+            .flatten();
     match answer {
         Some(v) => Json(v).into_response(),
         None => (
@@ -535,14 +544,30 @@ const APP_JS: &str = include_str!("../assets/app.js");
 const STYLE_CSS: &str = include_str!("../assets/style.css");
 
 fn asset(kind: &'static str, body: &'static str) -> Response {
-    ([(header::CONTENT_TYPE, kind), (header::CACHE_CONTROL, "no-cache")], body).into_response()
+    (
+        [
+            (header::CONTENT_TYPE, kind),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
+        .into_response()
 }
 
 pub fn router(clinic: Arc<Clinic>) -> Router {
     Router::new()
-        .route("/", get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }))
-        .route("/app.js", get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }))
-        .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
+        .route(
+            "/",
+            get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }),
+        )
+        .route(
+            "/app.js",
+            get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }),
+        )
+        .route(
+            "/style.css",
+            get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }),
+        )
         .route("/api/robots", get(robots))
         .route("/api/robots/{robot}/view", get(view))
         .route("/api/robots/{robot}/cmd", post(command))

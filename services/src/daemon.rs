@@ -70,12 +70,17 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| first.robot_pc.robot_id.clone());
     validate_identifier_str(&robot_id).map_err(|rule| anyhow!("--robot-id: {rule}"))?;
-    let zenoh_file = opts.launch.zenoh_config.clone().or(first.zenoh_config_path()).ok_or_else(|| {
-        anyhow!(
-            "{}: robot_pc has no zenoh_config_file; the daemon is commanded over Zenoh",
-            sessions[0].1.display()
-        )
-    })?;
+    let zenoh_file = opts
+        .launch
+        .zenoh_config
+        .clone()
+        .or(first.zenoh_config_path())
+        .ok_or_else(|| {
+            anyhow!(
+                "{}: robot_pc has no zenoh_config_file; the daemon is commanded over Zenoh",
+                sessions[0].1.display()
+            )
+        })?;
     let zc = crate::telemetry::zenoh_config(
         Some(&zenoh_file),
         &opts.launch.zenoh_connect,

@@ -363,7 +363,10 @@ impl Recorder {
         };
         (last.saturating_sub(8).max(1)..=last.min(self.records.len().saturating_sub(1)))
             .map(|i| {
-                let (a, b) = (&self.records[i - 1].joint_state, &self.records[i].joint_state);
+                let (a, b) = (
+                    &self.records[i - 1].joint_state,
+                    &self.records[i].joint_state,
+                );
                 b.timestamp_ns.saturating_sub(a.timestamp_ns) / 1_000_000
             })
             .max()

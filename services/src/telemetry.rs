@@ -21,9 +21,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{
-    sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError,
-};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -48,7 +46,10 @@ const BURST_GAP: Duration = Duration::from_micros(300);
 
 pub enum Outgoing {
     /// Opens a session's streams: publishers on `…/session/<id>/…`, sequence from 0.
-    Begin { session_id: String, period_s: f64 },
+    Begin {
+        session_id: String,
+        period_s: f64,
+    },
     Sample(TelemetrySample),
     Event(serde_json::Value),
     Metrics(serde_json::Value),
@@ -311,10 +312,13 @@ fn publish_loop(
                 let Ok(s) = summary_shared.lock() else { return };
                 let latest = s.latest.iter().map(|b| ("latest".to_string(), b));
                 let mut answered = false;
-                for (sid, body) in s.summaries.iter().map(|(k, v)| (k.clone(), v)).chain(latest)
+                for (sid, body) in s
+                    .summaries
+                    .iter()
+                    .map(|(k, v)| (k.clone(), v))
+                    .chain(latest)
                 {
-                    let Ok(key) = KeyExpr::try_from(session_key(&robot_s, &sid, "summary"))
-                    else {
+                    let Ok(key) = KeyExpr::try_from(session_key(&robot_s, &sid, "summary")) else {
                         continue;
                     };
                     if q.key_expr().intersects(&key) {

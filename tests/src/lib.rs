@@ -317,7 +317,12 @@ impl ClinicService {
     }
 
     /// Polls `f` every 5 ms until it returns Some, or panics naming `what`.
-    pub fn wait_for<T>(&self, what: &str, timeout: Duration, mut f: impl FnMut(&Self) -> Option<T>) -> T {
+    pub fn wait_for<T>(
+        &self,
+        what: &str,
+        timeout: Duration,
+        mut f: impl FnMut(&Self) -> Option<T>,
+    ) -> T {
         let start = Instant::now();
         loop {
             if let Some(v) = f(self) {

@@ -33,11 +33,20 @@ fn the_dashboard_sees_a_robot_appear_and_vanish_within_100_ms_of_a_sigkill() {
         &session("case1"),
         &prefix,
         &out,
-        &["--seconds", "20", "--robot-id", &robot, "--zenoh-connect", &clinic.locators[0]],
+        &[
+            "--seconds",
+            "20",
+            "--robot-id",
+            &robot,
+            "--zenoh-connect",
+            &clinic.locators[0],
+        ],
     ));
-    clinic.wait_for("the robot online on the dashboard", Duration::from_secs(15), |c| {
-        c.robot(&robot).filter(|r| r["online"] == true)
-    });
+    clinic.wait_for(
+        "the robot online on the dashboard",
+        Duration::from_secs(15),
+        |c| c.robot(&robot).filter(|r| r["online"] == true),
+    );
     // Its session is live there too.
     clinic.wait_for("samples on the dashboard", Duration::from_secs(10), |c| {
         let v = c.get(&format!("/api/robots/{robot}/view"));
@@ -45,11 +54,16 @@ fn the_dashboard_sees_a_robot_appear_and_vanish_within_100_ms_of_a_sigkill() {
     });
     kill(child.id() as i32, libc::SIGKILL);
     let killed = Instant::now();
-    clinic.wait_for("the robot offline on the dashboard", Duration::from_secs(5), |c| {
-        c.robot(&robot).filter(|r| r["online"] == false)
-    });
+    clinic.wait_for(
+        "the robot offline on the dashboard",
+        Duration::from_secs(5),
+        |c| c.robot(&robot).filter(|r| r["online"] == false),
+    );
     let after = killed.elapsed();
-    assert!(after <= Duration::from_millis(100), "offline on the dashboard {after:?} after the SIGKILL");
+    assert!(
+        after <= Duration::from_millis(100),
+        "offline on the dashboard {after:?} after the SIGKILL"
+    );
     let _ = child.wait();
 }
 
@@ -64,26 +78,59 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     daemon
         .arg("serve")
         .arg(config_dir().join("session"))
-        .args(["--prefix", &prefix.0, "--seconds", "3", "--robot-id", &robot])
-        .args(["--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-connect", &clinic.locators[0]])
+        .args([
+            "--prefix",
+            &prefix.0,
+            "--seconds",
+            "3",
+            "--robot-id",
+            &robot,
+        ])
+        .args([
+            "--zenoh-listen",
+            "tcp/127.0.0.1:0",
+            "--zenoh-connect",
+            &clinic.locators[0],
+        ])
         .arg("--out")
         .arg(&out.0)
         .env("RUST_LOG", "info")
         .stdin(Stdio::null());
     let daemon = spawn(daemon);
-    let info = clinic.wait_for("the daemon online with its info", Duration::from_secs(15), |c| {
-        c.robot(&robot).and_then(|r| (r["online"] == true && r["info"]["daemon"] == true).then(|| r["info"].clone()))
-    });
+    let info = clinic.wait_for(
+        "the daemon online with its info",
+        Duration::from_secs(15),
+        |c| {
+            c.robot(&robot).and_then(|r| {
+                (r["online"] == true && r["info"]["daemon"] == true).then(|| r["info"].clone())
+            })
+        },
+    );
     assert_eq!(info["state"], "idle");
-    let offered: Vec<&str> = info["sessions"].as_array().unwrap().iter().filter_map(|s| s.as_str()).collect();
+    let offered: Vec<&str> = info["sessions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|s| s.as_str())
+        .collect();
     assert_eq!(offered, ["case1", "case2", "passive"], "{info}");
 
     // Idle: nothing to pause or stop; an unknown session is named; malformed is rejected.
     let (_, r) = clinic.command(&robot, r#"{"command":"pause"}"#);
-    assert_eq!((r["accepted"].as_bool(), r["reason"].as_str()), (Some(false), Some("no session is running (Idle)")), "{r}");
+    assert_eq!(
+        (r["accepted"].as_bool(), r["reason"].as_str()),
+        (Some(false), Some("no session is running (Idle)")),
+        "{r}"
+    );
     let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case9"}"#);
     assert_eq!(r["accepted"], false, "{r}");
-    assert!(r["reason"].as_str().unwrap().contains("unknown session `case9`; this robot offers: case1, case2, passive"), "{r}");
+    assert!(
+        r["reason"]
+            .as_str()
+            .unwrap()
+            .contains("unknown session `case9`; this robot offers: case1, case2, passive"),
+        "{r}"
+    );
     let (_, r) = clinic.command(&robot, r#"{"command":"start""#);
     assert_eq!(r["accepted"], false, "{r}");
     assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
@@ -99,37 +146,56 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     assert_eq!(refused.status().as_u16(), 415);
 
     // Choose HIPC, then start case2: it runs with HIPC.
-    let (_, r) = clinic.command(&robot, r#"{"command":"select_controller","controller":"hipc"}"#);
+    let (_, r) = clinic.command(
+        &robot,
+        r#"{"command":"select_controller","controller":"hipc"}"#,
+    );
     assert_eq!(r["accepted"], true, "{r}");
     clinic.wait_for("next_controller in the info", Duration::from_secs(3), |c| {
-        c.robot(&robot).filter(|r| r["info"]["next_controller"] == "hipc")
+        c.robot(&robot)
+            .filter(|r| r["info"]["next_controller"] == "hipc")
     });
     let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case2"}"#);
     assert_eq!(r["accepted"], true, "{r}");
-    let sid = clinic.wait_for("the session on the dashboard", Duration::from_secs(15), |c| {
-        let v = c.get(&format!("/api/robots/{robot}/view"));
-        let sid = v["session_id"].as_str()?.to_string();
-        (v["samples_received"].as_u64()? > 0).then_some(sid)
-    });
+    let sid = clinic.wait_for(
+        "the session on the dashboard",
+        Duration::from_secs(15),
+        |c| {
+            let v = c.get(&format!("/api/robots/{robot}/view"));
+            let sid = v["session_id"].as_str()?.to_string();
+            (v["samples_received"].as_u64()? > 0).then_some(sid)
+        },
+    );
     assert!(sid.starts_with("case2-"), "{sid}");
     // While it runs another start is refused, naming the running session.
     let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
     assert_eq!(r["accepted"], false, "{r}");
-    assert!(r["reason"].as_str().unwrap().contains("`case2` is running"), "{r}");
-    let summary = clinic.wait_for("the summary on the dashboard", Duration::from_secs(20), |c| {
-        let v = c.get(&format!("/api/robots/{robot}/view"));
-        (!v["summary"].is_null()).then(|| v["summary"].clone())
-    });
+    assert!(
+        r["reason"].as_str().unwrap().contains("`case2` is running"),
+        "{r}"
+    );
+    let summary = clinic.wait_for(
+        "the summary on the dashboard",
+        Duration::from_secs(20),
+        |c| {
+            let v = c.get(&format!("/api/robots/{robot}/view"));
+            (!v["summary"].is_null()).then(|| v["summary"].clone())
+        },
+    );
     assert_eq!(summary["session"], "case2", "{summary}");
     assert_eq!(summary["controller"], "HIPC", "{summary}");
     assert_eq!(summary["final_state"], "finished", "{summary}");
     assert_eq!(summary["telemetry"]["dropped_items"], 0, "{summary}");
     // Back to idle; the choice was for that one session.
     let info = clinic.wait_for("idle again", Duration::from_secs(5), |c| {
-        c.robot(&robot).and_then(|r| (r["info"]["state"] == "idle").then(|| r["info"].clone()))
+        c.robot(&robot)
+            .and_then(|r| (r["info"]["state"] == "idle").then(|| r["info"].clone()))
     });
     assert!(info["next_controller"].is_null(), "{info}");
-    assert!(info["last_outcome"].as_str().unwrap().contains("Finished"), "{info}");
+    assert!(
+        info["last_outcome"].as_str().unwrap().contains("Finished"),
+        "{info}"
+    );
 
     // The second session gets the file's controller (HAIPC in case1).
     let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
@@ -143,7 +209,11 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     kill(daemon.id() as i32, libc::SIGINT);
     let o = wait_output(daemon, Duration::from_secs(10));
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("commands: 3 accepted, 3 rejected (1 malformed)"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("commands: 3 accepted, 3 rejected (1 malformed)"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 /// chromedriver on a free port, and a headless Chromium session through it.
@@ -165,7 +235,10 @@ impl Browser {
             .expect("chromedriver (scripts/test installs chromium-driver)");
         let start = Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(start.elapsed() < Duration::from_secs(20), "chromedriver did not listen");
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "chromedriver did not listen"
+            );
             std::thread::sleep(Duration::from_millis(50));
         }
         let profile = OutDir::new("chromium-profile");
@@ -181,7 +254,11 @@ impl Browser {
                 ],
             }),
         );
-        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
         let client = rt
             .block_on(
                 ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
@@ -189,7 +266,12 @@ impl Browser {
                     .connect(&format!("http://127.0.0.1:{port}")),
             )
             .expect("a Chromium session through chromedriver");
-        Browser { rt, client: Some(client), driver, _profile: profile }
+        Browser {
+            rt,
+            client: Some(client),
+            driver,
+            _profile: profile,
+        }
     }
 
     fn c(&self) -> &Client {
@@ -209,7 +291,15 @@ impl Browser {
     }
 
     fn text(&self, css: &str) -> Option<String> {
-        self.rt.block_on(async { self.c().find(Locator::Css(css)).await.ok()?.text().await.ok() })
+        self.rt.block_on(async {
+            self.c()
+                .find(Locator::Css(css))
+                .await
+                .ok()?
+                .text()
+                .await
+                .ok()
+        })
     }
 
     fn click(&self, css: &str) {
@@ -218,13 +308,21 @@ impl Browser {
             .unwrap_or_else(|e| panic!("click {css}: {e}"));
     }
 
-    fn wait_for<T>(&self, what: &str, timeout: Duration, mut f: impl FnMut(&Self) -> Option<T>) -> T {
+    fn wait_for<T>(
+        &self,
+        what: &str,
+        timeout: Duration,
+        mut f: impl FnMut(&Self) -> Option<T>,
+    ) -> T {
         let start = Instant::now();
         loop {
             if let Some(v) = f(self) {
                 return v;
             }
-            assert!(start.elapsed() < timeout, "in the browser, {what}: not within {timeout:?}");
+            assert!(
+                start.elapsed() < timeout,
+                "in the browser, {what}: not within {timeout:?}"
+            );
             std::thread::sleep(Duration::from_millis(100));
         }
     }
@@ -247,7 +345,8 @@ impl Drop for Browser {
 }
 
 #[test]
-fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_button_stops_the_session() {
+fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_button_stops_the_session(
+) {
     let _one_at_a_time = realtime_lock();
     let clinic = clinic_peer();
     let robot = robot_id("c");
@@ -256,7 +355,14 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
         &session("case1"),
         &prefix,
         &out,
-        &["--seconds", "60", "--robot-id", &robot, "--zenoh-connect", &clinic.locators[0]],
+        &[
+            "--seconds",
+            "60",
+            "--robot-id",
+            &robot,
+            "--zenoh-connect",
+            &clinic.locators[0],
+        ],
     ));
     let browser = Browser::start();
     browser.goto(&clinic.http);
@@ -265,7 +371,9 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
 
     // The robot appears in the list, online; selecting it shows it.
     let item = format!(r#"li[data-robot="{robot}"].online button"#);
-    browser.wait_for("the robot in the list", Duration::from_secs(20), |b| b.text(&item));
+    browser.wait_for("the robot in the list", Duration::from_secs(20), |b| {
+        b.text(&item)
+    });
     browser.click(&item);
     browser.wait_for("the robot's title", Duration::from_secs(5), |b| {
         b.text("#robot-title").filter(|t| *t == robot)
@@ -275,17 +383,30 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
     });
 
     // Every plot has points, and they keep coming.
-    let last_tick = |b: &Browser, id: &str| -> Option<u64> { b.attr(&format!("#{id}"), "data-last-tick")?.parse().ok() };
+    let last_tick = |b: &Browser, id: &str| -> Option<u64> {
+        b.attr(&format!("#{id}"), "data-last-tick")?.parse().ok()
+    };
     let first = browser.wait_for("points on the angle plot", Duration::from_secs(10), |b| {
         last_tick(b, "plot-theta1").filter(|&t| t > 0)
     });
-    for id in ["plot-theta2", "plot-path", "plot-tau", "plot-tauh", "plot-adapt"] {
-        let n: u64 = browser.attr(&format!("#{id}"), "data-points").and_then(|p| p.parse().ok()).unwrap_or(0);
+    for id in [
+        "plot-theta2",
+        "plot-path",
+        "plot-tau",
+        "plot-tauh",
+        "plot-adapt",
+    ] {
+        let n: u64 = browser
+            .attr(&format!("#{id}"), "data-points")
+            .and_then(|p| p.parse().ok())
+            .unwrap_or(0);
         assert!(n > 0, "{id} has no points");
     }
-    let later = browser.wait_for("the plots to advance by 1 s of ticks", Duration::from_secs(10), |b| {
-        last_tick(b, "plot-theta1").filter(|&t| t >= first + 1000)
-    });
+    let later = browser.wait_for(
+        "the plots to advance by 1 s of ticks",
+        Duration::from_secs(10),
+        |b| last_tick(b, "plot-theta1").filter(|&t| t >= first + 1000),
+    );
     assert!(later > first);
     browser.screenshot(&out.0.join("dashboard.png"));
 
@@ -296,7 +417,11 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
     });
     assert!(result.starts_with("stop: accepted"), "{result}");
     let o = wait_output(child, Duration::from_secs(15));
-    assert!(o.status.success(), "the stopped session exits 0: {}", stderr(&o));
+    assert!(
+        o.status.success(),
+        "the stopped session exits 0: {}",
+        stderr(&o)
+    );
     let summary = out.summary();
     assert_eq!(summary["final_state"], "finished", "{summary}");
     let reasons: Vec<&str> = summary["transitions"]
@@ -309,6 +434,7 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
     let ticks = summary["timing"]["ticks"].as_u64().unwrap();
     assert!(ticks < 40_000, "the 60 s session ran on for {ticks} ticks");
     browser.wait_for("the state badge `finished`", Duration::from_secs(10), |b| {
-        b.text("#state").filter(|t| t == "finished" || t == "offline")
+        b.text("#state")
+            .filter(|t| t == "finished" || t == "offline")
     });
 }

@@ -11,7 +11,8 @@ use rehab_common::telemetry::{Frame, TelemetrySample, FRAME_SCHEMA_VERSION};
 use rehab_tests::*;
 use zenoh::Wait;
 
-const USERS: &str = "robot1:pw-robot1\nrobot2:pw-robot2\nclinic:pw-clinic\nalice:pw-alice\nbob:pw-bob\n";
+const USERS: &str =
+    "robot1:pw-robot1\nrobot2:pw-robot2\nclinic:pw-clinic\nalice:pw-alice\nbob:pw-bob\n";
 
 /// Certificates, users and the router's config in a directory of the test's own.
 struct SecureClinic {
@@ -25,11 +26,14 @@ fn write_certs(dir: &Path) {
     let ca_key = KeyPair::generate().unwrap();
     let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
     ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca.distinguished_name.push(DnType::CommonName, "rehab test CA");
+    ca.distinguished_name
+        .push(DnType::CommonName, "rehab test CA");
     let ca_cert = ca.self_signed(&ca_key).unwrap();
     let key = KeyPair::generate().unwrap();
     let mut params = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
-    params.distinguished_name.push(DnType::CommonName, "localhost");
+    params
+        .distinguished_name
+        .push(DnType::CommonName, "localhost");
     let cert = params.signed_by(&key, &ca_cert, &ca_key).unwrap();
     std::fs::write(dir.join("ca.pem"), ca_cert.pem()).unwrap();
     std::fs::write(dir.join("router.pem"), cert.pem()).unwrap();
@@ -41,7 +45,10 @@ fn committed(name: &str) -> String {
 }
 
 fn replace_once(text: &str, from: &str, to: &str) -> String {
-    assert!(text.contains(from), "`{from}` is not in the committed config");
+    assert!(
+        text.contains(from),
+        "`{from}` is not in the committed config"
+    );
     text.replace(from, to)
 }
 
@@ -54,21 +61,51 @@ impl SecureClinic {
         let certs = format!("{}/", dir.0.display());
         let mut router = committed("clinic-router.json5");
         router = replace_once(&router, "config/zenoh/certs/", &certs);
-        router = replace_once(&router, "config/zenoh/users.txt", &format!("{certs}users.txt"));
+        router = replace_once(
+            &router,
+            "config/zenoh/users.txt",
+            &format!("{certs}users.txt"),
+        );
         let path = dir.0.join("router.json5");
         std::fs::write(&path, router).unwrap();
-        let router = ClinicService::start(&["--zenoh-config", path.to_str().unwrap(), "--listen", "tls/127.0.0.1:0"]);
-        let port = router.locators[0].rsplit(':').next().unwrap().parse().expect("router port");
-        assert!(router.locators[0].starts_with("tls/"), "{:?}", router.locators);
+        let router = ClinicService::start(&[
+            "--zenoh-config",
+            path.to_str().unwrap(),
+            "--listen",
+            "tls/127.0.0.1:0",
+        ]);
+        let port = router.locators[0]
+            .rsplit(':')
+            .next()
+            .unwrap()
+            .parse()
+            .expect("router port");
+        assert!(
+            router.locators[0].starts_with("tls/"),
+            "{:?}",
+            router.locators
+        );
         SecureClinic { dir, router, port }
     }
 
     /// The committed robot client config, for `user` with `password`.
     fn client_config(&self, user: &str, password: &str) -> PathBuf {
         let mut c = committed("robot-client-tls.json5");
-        c = replace_once(&c, "tls/clinic-router:7447", &format!("tls/localhost:{}", self.port));
-        c = replace_once(&c, "config/zenoh/certs/ca.pem", &format!("{}/ca.pem", self.dir.0.display()));
-        c = replace_once(&c, r#"user: "robot1", password: "change-me-robot1""#, &format!(r#"user: "{user}", password: "{password}""#));
+        c = replace_once(
+            &c,
+            "tls/clinic-router:7447",
+            &format!("tls/localhost:{}", self.port),
+        );
+        c = replace_once(
+            &c,
+            "config/zenoh/certs/ca.pem",
+            &format!("{}/ca.pem", self.dir.0.display()),
+        );
+        c = replace_once(
+            &c,
+            r#"user: "robot1", password: "change-me-robot1""#,
+            &format!(r#"user: "{user}", password: "{password}""#),
+        );
         let path = self.dir.0.join(format!("{user}-{password}.json5"));
         std::fs::write(&path, c).unwrap();
         path
@@ -104,7 +141,10 @@ fn command(s: &zenoh::Session, robot: &str, payload: &str) -> Option<serde_json:
         .timeout(Duration::from_millis(1500))
         .wait()
         .ok()?;
-    let reply = replies.recv_timeout(Duration::from_secs(3)).ok().flatten()?;
+    let reply = replies
+        .recv_timeout(Duration::from_secs(3))
+        .ok()
+        .flatten()?;
     let bytes = match reply.result() {
         Ok(s) => s.payload().to_bytes().to_vec(),
         Err(e) => e.payload().to_bytes().to_vec(),
@@ -129,7 +169,9 @@ fn forged_frame(robot: &str, session: &str) -> Vec<u8> {
 fn unauthenticated_and_wrong_password_clients_cannot_connect_and_are_told_why() {
     let clinic = SecureClinic::start("sa");
     // The right password connects (the control for everything below).
-    let alice = clinic.session("alice", "pw-alice").expect("alice with her password");
+    let alice = clinic
+        .session("alice", "pw-alice")
+        .expect("alice with her password");
     alice.close().wait().unwrap();
     // No credentials at all.
     let anonymous = format!(
@@ -138,16 +180,25 @@ fn unauthenticated_and_wrong_password_clients_cannot_connect_and_are_told_why() 
         clinic.port,
         clinic.dir.0.display()
     );
-    assert!(zenoh_session(&anonymous).is_err(), "a client without credentials connected");
+    assert!(
+        zenoh_session(&anonymous).is_err(),
+        "a client without credentials connected"
+    );
     // Plain TCP to the TLS port.
     let plain = format!(
         r#"{{ mode: "client", connect: {{ endpoints: ["tcp/127.0.0.1:{}"] }}, scouting: {{ multicast: {{ enabled: false }} }},
               transport: {{ auth: {{ usrpwd: {{ user: "alice", password: "pw-alice" }} }} }} }}"#,
         clinic.port
     );
-    assert!(zenoh_session(&plain).is_err(), "a plain TCP client connected to the TLS listener");
+    assert!(
+        zenoh_session(&plain).is_err(),
+        "a plain TCP client connected to the TLS listener"
+    );
     // A wrong password: refused, and the clinic service says what may be wrong.
-    assert!(clinic.session("alice", "not-her-password").is_err(), "a wrong password connected");
+    assert!(
+        clinic.session("alice", "not-her-password").is_err(),
+        "a wrong password connected"
+    );
     let wrong = clinic.client_config("alice", "not-her-password");
     let started = Instant::now();
     let o = Command::new(release_bin("rehab"))
@@ -159,7 +210,11 @@ fn unauthenticated_and_wrong_password_clients_cannot_connect_and_are_told_why() 
     let err = stderr(&o);
     assert!(err.contains("refused this session's credentials"), "{err}");
     assert!(err.contains("usrpwd user and password"), "{err}");
-    assert!(started.elapsed() < Duration::from_secs(15), "took {:?}", started.elapsed());
+    assert!(
+        started.elapsed() < Duration::from_secs(15),
+        "took {:?}",
+        started.elapsed()
+    );
 }
 
 #[test]
@@ -171,9 +226,14 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
     let robot2 = clinic.robot("robot2", &p2);
     let router = &clinic.router;
     for r in ["robot1", "robot2"] {
-        router.wait_for(&format!("{r} online with its info at the router"), Duration::from_secs(20), |c| {
-            c.robot(r).filter(|v| v["online"] == true && v["info"]["daemon"] == true)
-        });
+        router.wait_for(
+            &format!("{r} online with its info at the router"),
+            Duration::from_secs(20),
+            |c| {
+                c.robot(r)
+                    .filter(|v| v["online"] == true && v["info"]["daemon"] == true)
+            },
+        );
     }
     let alice = clinic.session("alice", "pw-alice").expect("alice");
 
@@ -187,15 +247,31 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
         .ok()
         .flatten()
         .expect("robot2's info answers alice");
-    let info: serde_json::Value = serde_json::from_slice(&info.result().unwrap().payload().to_bytes()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_slice(&info.result().unwrap().payload().to_bytes()).unwrap();
     assert_eq!(info["state"], "idle");
 
     // Her own robot takes her commands ...
-    let r = command(&alice, "robot1", r#"{"command":"select_controller","controller":"hipc"}"#).expect("robot1 answers alice");
+    let r = command(
+        &alice,
+        "robot1",
+        r#"{"command":"select_controller","controller":"hipc"}"#,
+    )
+    .expect("robot1 answers alice");
     assert_eq!(r["accepted"], true, "{r}");
     // ... another robot's do not reach it, and its state is unchanged.
-    assert_eq!(command(&alice, "robot2", r#"{"command":"select_controller","controller":"hipc"}"#), None);
-    assert_eq!(command(&alice, "robot2", r#"{"command":"start","session":"case1"}"#), None);
+    assert_eq!(
+        command(
+            &alice,
+            "robot2",
+            r#"{"command":"select_controller","controller":"hipc"}"#
+        ),
+        None
+    );
+    assert_eq!(
+        command(&alice, "robot2", r#"{"command":"start","session":"case1"}"#),
+        None
+    );
     std::thread::sleep(Duration::from_millis(700));
     let r2 = router.robot("robot2").unwrap();
     assert_eq!(r2["info"]["state"], "idle", "{r2}");
@@ -204,21 +280,60 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
     assert!(r2["session_id"].is_null(), "{r2}");
 
     // Alice cannot publish frames; robot2 cannot publish under robot1's id, but can under its own.
-    alice.put("rehab/robot1/session/forged/frames", forged_frame("robot1", "forged")).wait().unwrap();
-    alice.put("rehab/robot2/session/forged/events", r#"{"type":"forged"}"#).wait().unwrap();
-    let impostor = clinic.session("robot2", "pw-robot2").expect("robot2's credentials");
-    impostor.put("rehab/robot1/session/impostor/frames", forged_frame("robot1", "impostor")).wait().unwrap();
-    impostor.put("rehab/robot1/session/impostor/events", r#"{"type":"impostor"}"#).wait().unwrap();
-    impostor.put("rehab/robot2/session/own/events", r#"{"type":"transition","text":"own id"}"#).wait().unwrap();
-    router.wait_for("robot2's message under its own id (the control)", Duration::from_secs(5), |c| {
-        c.robot("robot2").filter(|v| v["session_id"] == "own")
-    });
+    alice
+        .put(
+            "rehab/robot1/session/forged/frames",
+            forged_frame("robot1", "forged"),
+        )
+        .wait()
+        .unwrap();
+    alice
+        .put("rehab/robot2/session/forged/events", r#"{"type":"forged"}"#)
+        .wait()
+        .unwrap();
+    let impostor = clinic
+        .session("robot2", "pw-robot2")
+        .expect("robot2's credentials");
+    impostor
+        .put(
+            "rehab/robot1/session/impostor/frames",
+            forged_frame("robot1", "impostor"),
+        )
+        .wait()
+        .unwrap();
+    impostor
+        .put(
+            "rehab/robot1/session/impostor/events",
+            r#"{"type":"impostor"}"#,
+        )
+        .wait()
+        .unwrap();
+    impostor
+        .put(
+            "rehab/robot2/session/own/events",
+            r#"{"type":"transition","text":"own id"}"#,
+        )
+        .wait()
+        .unwrap();
+    router.wait_for(
+        "robot2's message under its own id (the control)",
+        Duration::from_secs(5),
+        |c| c.robot("robot2").filter(|v| v["session_id"] == "own"),
+    );
     std::thread::sleep(Duration::from_millis(300));
     let r1 = router.get("/api/robots/robot1/view");
-    assert!(r1["session_id"].is_null(), "a forged message reached the router: {r1}");
+    assert!(
+        r1["session_id"].is_null(),
+        "a forged message reached the router: {r1}"
+    );
     assert_eq!(r1["frames_received"], 0, "{r1}");
     let r2 = router.get("/api/robots/robot2/view");
-    let types: Vec<&str> = r2["events"].as_array().unwrap().iter().filter_map(|e| e["type"].as_str()).collect();
+    let types: Vec<&str> = r2["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|e| e["type"].as_str())
+        .collect();
     assert_eq!(types, ["transition"], "only robot2's own message: {r2}");
 
     // Alice starts her robot's session: it runs with the controller she chose, and its
@@ -228,12 +343,17 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
         .with(zenoh::handlers::FifoChannel::new(10_000))
         .wait()
         .unwrap();
-    let r = command(&alice, "robot1", r#"{"command":"start","session":"case1"}"#).expect("robot1 answers");
+    let r = command(&alice, "robot1", r#"{"command":"start","session":"case1"}"#)
+        .expect("robot1 answers");
     assert_eq!(r["accepted"], true, "{r}");
-    let summary = router.wait_for("robot1's summary at the router", Duration::from_secs(20), |c| {
-        let v = c.get("/api/robots/robot1/view");
-        (!v["summary"].is_null()).then(|| v["summary"].clone())
-    });
+    let summary = router.wait_for(
+        "robot1's summary at the router",
+        Duration::from_secs(20),
+        |c| {
+            let v = c.get("/api/robots/robot1/view");
+            (!v["summary"].is_null()).then(|| v["summary"].clone())
+        },
+    );
     assert_eq!(summary["controller"], "HIPC", "{summary}");
     assert_eq!(summary["final_state"], "finished", "{summary}");
     let mut got = 0;
@@ -250,7 +370,8 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
     for mut robot in [robot1, robot2] {
         kill(robot.id() as i32, libc::SIGINT);
         let start = Instant::now();
-        while robot.try_wait().ok().flatten().is_none() && start.elapsed() < Duration::from_secs(10) {
+        while robot.try_wait().ok().flatten().is_none() && start.elapsed() < Duration::from_secs(10)
+        {
             std::thread::sleep(Duration::from_millis(20));
         }
         let _ = robot.kill();

@@ -84,7 +84,10 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
             Ok(Some(s)) => {
                 assert_eq!(
                     s.encoding().to_string(),
-                    format!("application/postcard;{}", rehab_common::telemetry::FRAME_SCHEMA_VERSION),
+                    format!(
+                        "application/postcard;{}",
+                        rehab_common::telemetry::FRAME_SCHEMA_VERSION
+                    ),
                     "schema version in the encoding"
                 );
                 raw.push(s.payload().to_bytes().to_vec());

@@ -16,6 +16,16 @@ fn settle() {
     std::thread::sleep(std::time::Duration::from_millis(500));
 }
 
+fn check_rate_and_duration(rate: f64, seconds: f64) -> anyhow::Result<()> {
+    if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
+        anyhow::bail!("--rate must be in (0, 10000] Hz, got {rate}");
+    }
+    if !(seconds.is_finite() && seconds > 0.0) {
+        anyhow::bail!("--seconds must be positive, got {seconds}");
+    }
+    Ok(())
+}
+
 pub fn run_loop(
     session: &Path,
     rate: f64,
@@ -25,12 +35,7 @@ pub fn run_loop(
     deadline_spin_us: f64,
     prefix: Option<String>,
 ) -> anyhow::Result<()> {
-    if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
-        anyhow::bail!("--rate must be in (0, 10000] Hz, got {rate}");
-    }
-    if !(seconds.is_finite() && seconds > 0.0) {
-        anyhow::bail!("--seconds must be positive, got {seconds}");
-    }
+    check_rate_and_duration(rate, seconds)?;
     let cpu = (cpu >= 0).then_some(cpu as usize);
     let placement = PlacementConfig {
         plant_cpu: cpu,
@@ -143,7 +148,8 @@ impl ClinicProbe {
             ("scouting/multicast/enabled", "false"),
             ("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#),
         ] {
-            c.insert_json5(k, v).map_err(|e| anyhow::anyhow!("{k}: {e}"))?;
+            c.insert_json5(k, v)
+                .map_err(|e| anyhow::anyhow!("{k}: {e}"))?;
         }
         let session = zenoh::open(c).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
         let locator = session
@@ -165,7 +171,11 @@ impl ClinicProbe {
                     Ok(f) => {
                         st.gaps.observe(f.seq);
                         st.samples += f.samples.len() as u64;
-                        rehab_services::clinic::sample_latencies_ns(&f, arrival, &mut st.latencies_ns);
+                        rehab_services::clinic::sample_latencies_ns(
+                            &f,
+                            arrival,
+                            &mut st.latencies_ns,
+                        );
                         if st.first_ns == 0 {
                             st.first_ns = arrival;
                         }
@@ -179,7 +189,12 @@ impl ClinicProbe {
         if let Ok(mut st) = seen.lock() {
             st.latencies_ns.reserve(200_000);
         }
-        Ok(ClinicProbe { session, locator, seen, _sub: sub })
+        Ok(ClinicProbe {
+            session,
+            locator,
+            seen,
+            _sub: sub,
+        })
     }
 }
 
@@ -193,12 +208,7 @@ pub fn run_telemetry(
     prefix: Option<String>,
 ) -> anyhow::Result<()> {
     use zenoh::Wait;
-    if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
-        anyhow::bail!("--rate must be in (0, 10000] Hz, got {rate}");
-    }
-    if !(seconds.is_finite() && seconds > 0.0) {
-        anyhow::bail!("--seconds must be positive, got {seconds}");
-    }
+    check_rate_and_duration(rate, seconds)?;
     if subscribers == 0 || subscribers > 64 {
         anyhow::bail!("--subscribers must be 1 to 64, got {subscribers}");
     }
@@ -209,7 +219,9 @@ pub fn run_telemetry(
             session: session.to_path_buf(),
             prefix: Some(format!("{prefix}{tag}_")),
             mode: Some(LoopMode::Realtime),
-            out: Some(std::path::PathBuf::from(format!("out/bench-telemetry-{tag}"))),
+            out: Some(std::path::PathBuf::from(format!(
+                "out/bench-telemetry-{tag}"
+            ))),
             duration_s: Some(seconds),
             period_s: Some(1.0 / rate),
             robot_id: Some(robot.clone()),
@@ -230,7 +242,11 @@ pub fn run_telemetry(
         if unloaded.outcome == supervisor::Outcome::Finished {
             break;
         }
-        println!("(unloaded attempt {} ended: {}; again)", attempt - 1, unloaded.failure.as_deref().unwrap_or("?"));
+        println!(
+            "(unloaded attempt {} ended: {}; again)",
+            attempt - 1,
+            unloaded.failure.as_deref().unwrap_or("?")
+        );
         settle();
         unloaded = run("none", Vec::new())?;
     }
@@ -240,12 +256,18 @@ pub fn run_telemetry(
         let probes: Vec<ClinicProbe> = (0..subscribers)
             .map(|_| ClinicProbe::open(&robot))
             .collect::<anyhow::Result<_>>()?;
-        let loaded = run("subscribed", probes.iter().map(|p| p.locator.clone()).collect())?;
+        let loaded = run(
+            "subscribed",
+            probes.iter().map(|p| p.locator.clone()).collect(),
+        )?;
         std::thread::sleep(std::time::Duration::from_millis(300));
         if loaded.outcome == supervisor::Outcome::Finished || attempt == attempts {
             break (loaded, probes);
         }
-        println!("(loaded attempt {attempt} ended: {}; again)", loaded.failure.as_deref().unwrap_or("?"));
+        println!(
+            "(loaded attempt {attempt} ended: {}; again)",
+            loaded.failure.as_deref().unwrap_or("?")
+        );
         for p in probes {
             let _ = p.session.close().wait();
         }
@@ -257,7 +279,10 @@ pub fn run_telemetry(
     let mut all = Vec::new();
     let (mut lost, mut rejected, mut rates) = (0u64, 0u64, Vec::new());
     for p in &probes {
-        let st = p.seen.lock().map_err(|_| anyhow::anyhow!("probe poisoned"))?;
+        let st = p
+            .seen
+            .lock()
+            .map_err(|_| anyhow::anyhow!("probe poisoned"))?;
         all.extend_from_slice(&st.latencies_ns);
         lost += published.frames_published.saturating_sub(st.gaps.received) + st.gaps.missing;
         rejected += st.rejected;
@@ -276,7 +301,8 @@ pub fn run_telemetry(
         "p50 {:.0} µs, p99 {:.0} µs, p99.9 {:.0} µs, max {:.0} µs",
         e2e.p50_us, e2e.p99_us, e2e.p999_us, e2e.max_us
     );
-    let mean = |f: fn(&(f64, f64)) -> f64| rates.iter().map(f).sum::<f64>() / rates.len().max(1) as f64;
+    let mean =
+        |f: fn(&(f64, f64)) -> f64| rates.iter().map(f).sum::<f64>() / rates.len().max(1) as f64;
     println!(
         "published {} frames, {} samples ({:.0} frames/s, {:.0} samples/s per subscriber); lost {lost} frames over all subscribers, {rejected} rejected, {} items dropped at the queue",
         published.frames_published,
@@ -286,12 +312,23 @@ pub fn run_telemetry(
         published.dropped_items
     );
     println!("== the control loop, sensor-to-command latency");
-    println!("{:<24} {:>10} {:>10} {:>10} {:>10} {:>10}", "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %");
-    for (name, r) in [("no subscriber", &unloaded), (&*format!("{subscribers} subscribers"), &loaded)] {
+    println!(
+        "{:<24} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %"
+    );
+    for (name, r) in [
+        ("no subscriber", &unloaded),
+        (&*format!("{subscribers} subscribers"), &loaded),
+    ] {
         let t = &r.timing;
         println!(
             "{:<24} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3}",
-            name, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, 100.0 * t.missed_fraction
+            name,
+            t.latency.p50_us,
+            t.latency.p99_us,
+            t.latency.p999_us,
+            t.latency.max_us,
+            100.0 * t.missed_fraction
         );
     }
     println!(
@@ -302,8 +339,14 @@ pub fn run_telemetry(
         l.p999_us / u.p999_us,
         l.max_us / u.max_us
     );
-    if loaded.outcome != supervisor::Outcome::Finished || unloaded.outcome != supervisor::Outcome::Finished {
-        anyhow::bail!("a run did not finish: unloaded {:?}, loaded {:?}", unloaded.outcome, loaded.outcome);
+    if loaded.outcome != supervisor::Outcome::Finished
+        || unloaded.outcome != supervisor::Outcome::Finished
+    {
+        anyhow::bail!(
+            "a run did not finish: unloaded {:?}, loaded {:?}",
+            unloaded.outcome,
+            loaded.outcome
+        );
     }
     Ok(())
 }

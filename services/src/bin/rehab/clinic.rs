@@ -25,7 +25,11 @@ pub fn zenoh_config(
         return rehab_services::telemetry::zenoh_config(file, connect, listen);
     }
     let default = ["tcp/127.0.0.1:7447".to_string()];
-    let connect = if connect.is_empty() { &default[..] } else { connect };
+    let connect = if connect.is_empty() {
+        &default[..]
+    } else {
+        connect
+    };
     let mut config = rehab_services::telemetry::zenoh_config(None, connect, listen)?;
     config
         .insert_json5("mode", r#""peer""#)
