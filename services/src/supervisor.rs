@@ -866,8 +866,33 @@ pub fn run_session(
                     .into_iter()
                     .find(|s| s.name() == name)
                     .unwrap_or(Stage::Plant);
-                let words = format!("stage `{name}`: iceoryx2 reports its node dead");
-                session.stage_failed(stage, StageFailure::NodeDead, tick, words);
+                // The process is gone too (iceoryx2 saw it first): say how it died.
+                let reaped = children
+                    .iter_mut()
+                    .find(|c| c.stage == stage)
+                    .and_then(|c| {
+                        let pid = c.pid;
+                        (0..20)
+                            .find_map(|_| {
+                                c.poll(false).or_else(|| {
+                                    std::thread::sleep(Duration::from_micros(100));
+                                    None
+                                })
+                            })
+                            .map(|(status, _)| (pid, status))
+                    });
+                match reaped {
+                    Some((pid, status)) => {
+                        let words = format!(
+                            "stage `{name}` (pid {pid}) died: {status}; iceoryx2 reports its node dead"
+                        );
+                        session.stage_failed(stage, StageFailure::Exited { status }, tick, words);
+                    }
+                    None => {
+                        let words = format!("stage `{name}`: iceoryx2 reports its node dead");
+                        session.stage_failed(stage, StageFailure::NodeDead, tick, words);
+                    }
+                }
                 break;
             }
         }

@@ -349,66 +349,38 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
 ) {
     let _one_at_a_time = realtime_lock();
     let clinic = clinic_peer();
-    let robot = robot_id("c");
-    let (prefix, out) = (Prefix::new("cc"), OutDir::new("cc"));
-    let child = spawn(launch_cmd(
-        &session("case1"),
-        &prefix,
-        &out,
-        &[
-            "--seconds",
-            "60",
-            "--robot-id",
-            &robot,
-            "--zenoh-connect",
-            &clinic.locators[0],
-        ],
-    ));
+    let prefix = Prefix::new("cc");
     let browser = Browser::start();
-    browser.goto(&clinic.http);
-    let title = browser.rt.block_on(browser.c().title()).expect("title");
-    assert!(title.contains("Rehab clinic"), "{title}");
-
-    // The robot appears in the list, online; selecting it shows it.
-    let item = format!(r#"li[data-robot="{robot}"].online button"#);
-    browser.wait_for("the robot in the list", Duration::from_secs(20), |b| {
-        b.text(&item)
-    });
-    browser.click(&item);
-    browser.wait_for("the robot's title", Duration::from_secs(5), |b| {
-        b.text("#robot-title").filter(|t| *t == robot)
-    });
-    browser.wait_for("the state badge `active`", Duration::from_secs(10), |b| {
-        b.text("#state").filter(|t| t == "active")
-    });
-
-    // Every plot has points, and they keep coming.
-    let last_tick = |b: &Browser, id: &str| -> Option<u64> {
-        b.attr(&format!("#{id}"), "data-last-tick")?.parse().ok()
+    // The session must be live while the page is checked. On this VM a freeze longer than the
+    // 20 ms hold time now and then ends a session protectively (as it must); such an attempt is
+    // printed and run again with a new robot, once.
+    let mut attempt = 1;
+    let (_robot, child, out) = loop {
+        let robot = robot_id(&format!("c{attempt}"));
+        let out = OutDir::new(&format!("cc{attempt}"));
+        let mut child = spawn(launch_cmd(
+            &session("case1"),
+            &prefix,
+            &out,
+            &[
+                "--seconds",
+                "60",
+                "--robot-id",
+                &robot,
+                "--zenoh-connect",
+                &clinic.locators[0],
+            ],
+        ));
+        match the_page_follows_the_live_session(&browser, &clinic, &robot, &mut child, &out) {
+            Ok(()) => break (robot, child, out),
+            Err(why) if attempt == 1 => {
+                let o = child.wait_with_output().expect("output");
+                println!("attempt 1: {why}:\n{}", stderr(&o));
+                attempt += 1;
+            }
+            Err(why) => panic!("{why}"),
+        }
     };
-    let first = browser.wait_for("points on the angle plot", Duration::from_secs(10), |b| {
-        last_tick(b, "plot-theta1").filter(|&t| t > 0)
-    });
-    for id in [
-        "plot-theta2",
-        "plot-path",
-        "plot-tau",
-        "plot-tauh",
-        "plot-adapt",
-    ] {
-        let n: u64 = browser
-            .attr(&format!("#{id}"), "data-points")
-            .and_then(|p| p.parse().ok())
-            .unwrap_or(0);
-        assert!(n > 0, "{id} has no points");
-    }
-    let later = browser.wait_for(
-        "the plots to advance by 1 s of ticks",
-        Duration::from_secs(10),
-        |b| last_tick(b, "plot-theta1").filter(|&t| t >= first + 1000),
-    );
-    assert!(later > first);
-    browser.screenshot(&out.0.join("dashboard.png"));
 
     // Stop, from the button: accepted, the session ends, the page shows it.
     browser.click("#cmd-stop");
@@ -437,4 +409,86 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
         b.text("#state")
             .filter(|t| t == "finished" || t == "offline")
     });
+}
+
+/// The page shows the robot and its plots advance. Err: the session ended before (a freeze).
+fn the_page_follows_the_live_session(
+    browser: &Browser,
+    clinic: &ClinicService,
+    robot: &str,
+    child: &mut Child,
+    out: &OutDir,
+) -> Result<(), String> {
+    let mut live =
+        |what: &str, b: &Browser, timeout: Duration, f: &dyn Fn(&Browser) -> Option<u64>| {
+            let start = Instant::now();
+            loop {
+                if let Some(v) = f(b) {
+                    return Ok(v);
+                }
+                if let Ok(Some(status)) = child.try_wait() {
+                    return Err(format!("{what}: the session ended first ({status})"));
+                }
+                assert!(
+                    start.elapsed() < timeout,
+                    "in the browser, {what}: not within {timeout:?}"
+                );
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        };
+    browser.goto(&clinic.http);
+    let title = browser.rt.block_on(browser.c().title()).expect("title");
+    assert!(title.contains("Rehab clinic"), "{title}");
+
+    // The robot appears in the list, online; selecting it shows it.
+    let item = format!(r#"li[data-robot="{robot}"].online button"#);
+    live(
+        "the robot in the list",
+        browser,
+        Duration::from_secs(20),
+        &|b| b.text(&item).map(|_| 0),
+    )?;
+    browser.click(&item);
+    live("the robot's title", browser, Duration::from_secs(5), &|b| {
+        b.text("#robot-title").filter(|t| *t == robot).map(|_| 0)
+    })?;
+    live(
+        "the state badge `active`",
+        browser,
+        Duration::from_secs(10),
+        &|b| b.text("#state").filter(|t| t == "active").map(|_| 0),
+    )?;
+
+    // Every plot has points, and they keep coming.
+    let last_tick = |b: &Browser, id: &str| -> Option<u64> {
+        b.attr(&format!("#{id}"), "data-last-tick")?.parse().ok()
+    };
+    let first = live(
+        "points on the angle plot",
+        browser,
+        Duration::from_secs(10),
+        &|b| last_tick(b, "plot-theta1").filter(|&t| t > 0),
+    )?;
+    for id in [
+        "plot-theta2",
+        "plot-path",
+        "plot-tau",
+        "plot-tauh",
+        "plot-adapt",
+    ] {
+        let n: u64 = browser
+            .attr(&format!("#{id}"), "data-points")
+            .and_then(|p| p.parse().ok())
+            .unwrap_or(0);
+        assert!(n > 0, "{id} has no points");
+    }
+    let later = live(
+        "the plots to advance by 1 s of ticks",
+        browser,
+        Duration::from_secs(10),
+        &|b| last_tick(b, "plot-theta1").filter(|&t| t >= first + 1000),
+    )?;
+    assert!(later > first);
+    browser.screenshot(&out.0.join("dashboard.png"));
+    Ok(())
 }
