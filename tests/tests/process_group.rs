@@ -453,3 +453,59 @@ fn a_stalled_estimator_is_named_and_the_plant_stops() {
     std::thread::sleep(Duration::from_millis(100));
     assert!(pids_with(&["rehab-estimator", &prefix.0]).is_empty());
 }
+
+#[test]
+fn an_open_emergency_stop_circuit_stops_the_plant_at_once_and_is_reported() {
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("es");
+    let out = OutDir::new("es");
+    let child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "20"],
+    ));
+    let plant = wait_for_process(&["rehab-plant", &prefix.0], Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(1500));
+    // Press the simulated robot's e-stop button: its circuit opens.
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out-pointer.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    let pressed_ns = ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64;
+    kill(plant, libc::SIGUSR1);
+    let o = wait_output(child, Duration::from_secs(20));
+    let err = stderr(&o);
+    assert_eq!(
+        o.status.code(),
+        Some(4),
+        "exit code of a protective stop; stderr:\n{err}"
+    );
+    assert!(err.contains("hardware emergency stop open"), "{err}");
+    let summary = out.summary();
+    let stop = &summary["plant_stop"];
+    assert!(
+        stop["reason"]
+            .as_str()
+            .unwrap()
+            .contains("hardware emergency stop"),
+        "{stop}"
+    );
+    let after_ms = (stop["timestamp_ns"].as_u64().unwrap() as i64 - pressed_ns as i64) as f64 / 1e6;
+    assert!(
+        (0.0..20.0).contains(&after_ms),
+        "the plant stopped {after_ms} ms after the circuit opened"
+    );
+    // From the stop on, every tick the plant published is in protective stop.
+    let csv = out.ticks();
+    let stop_tick = stop["tick"].as_u64().unwrap() as usize;
+    let later: Vec<usize> = (stop_tick + 1..csv.rows.len()).collect();
+    assert!(!later.is_empty(), "no tick recorded after the stop");
+    assert!(
+        later.iter().all(|&r| csv.u64(r, "plant_mode") == 1),
+        "a tick after the stop was running"
+    );
+    assert!(summary["timing"]["ticks"].as_u64().unwrap() < 10_000);
+}

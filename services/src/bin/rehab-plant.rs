@@ -17,10 +17,15 @@
 //! command it received, not at the end of a tick. The tick-counting watchdog in
 //! `rehab_common::safety` still decides which ticks repeat the last command.
 //!
+//! An open emergency-stop circuit (`Driver::estop_open`) is a protective stop at once. The
+//! simulated robot's circuit opens on SIGUSR1 to this process (a trainer's e-stop button).
+//!
 //! It also stops on its own when the supervisor's heartbeat is silent for
 //! `supervisor_timeout_s`, holds the stop for `orphan_hold_s` and exits. A protective stop is
 //! latched: zero motor torque plus joint damping until the process ends.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use rehab_common::config::LoopMode;
@@ -77,6 +82,32 @@ impl Driver for NullDriver {
     }
 }
 
+/// The simulated robot with an emergency-stop circuit: SIGUSR1 to this process opens it (a
+/// trainer's e-stop button, latched like a real one: the arm stays stopped until the process
+/// ends). The plant checks it every pass, as it would read a hardware circuit.
+struct SimulatedRobot {
+    plant: SimulatedPlant,
+    estop_open: Arc<AtomicBool>,
+}
+
+impl Driver for SimulatedRobot {
+    fn sample(&self) -> JointState {
+        self.plant.sample()
+    }
+    fn advance(&mut self, command: Option<&TorqueCommand>) -> JointState {
+        self.plant.advance(command)
+    }
+    fn protective_stop(&mut self, reason: StopReason) {
+        self.plant.protective_stop(reason)
+    }
+    fn mode(&self) -> PlantMode {
+        self.plant.mode()
+    }
+    fn estop_open(&self) -> Option<bool> {
+        Some(self.estop_open.load(Ordering::Relaxed))
+    }
+}
+
 fn secs_ns(s: f64) -> u64 {
     (s * 1e9).round() as u64
 }
@@ -94,7 +125,12 @@ fn run() -> anyhow::Result<()> {
             held: false,
         })
     } else {
-        Box::new(SimulatedPlant::new(cfg)?)
+        let estop_open = Arc::new(AtomicBool::new(false));
+        signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_open.clone())?;
+        Box::new(SimulatedRobot {
+            plant: SimulatedPlant::new(cfg)?,
+            estop_open,
+        })
     };
     let mode = ctx.args.mode;
     let period_ns = secs_ns(cfg.control_period_s);
