@@ -363,3 +363,25 @@ pub fn zenoh_session(json5: &str) -> zenoh::Result<zenoh::Session> {
     let c = zenoh::Config::from_json5(json5)?;
     zenoh::open(c).wait()
 }
+
+/// A child that is killed when dropped (a failing test must not leave a daemon running).
+pub struct KillOnDrop(pub Option<Child>);
+
+impl KillOnDrop {
+    pub fn id(&self) -> u32 {
+        self.0.as_ref().map_or(0, |c| c.id())
+    }
+    /// Hands the child over (it is then the caller's to end).
+    pub fn take(mut self) -> Child {
+        self.0.take().expect("child")
+    }
+}
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}

@@ -96,7 +96,7 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         .arg(&out.0)
         .env("RUST_LOG", "info")
         .stdin(Stdio::null());
-    let daemon = spawn(daemon);
+    let daemon = KillOnDrop(Some(spawn(daemon)));
     let info = clinic.wait_for(
         "the daemon online with its info",
         Duration::from_secs(15),
@@ -207,7 +207,7 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     assert_eq!(summary["controller"], "HAIPC", "{summary}");
 
     kill(daemon.id() as i32, libc::SIGINT);
-    let o = wait_output(daemon, Duration::from_secs(10));
+    let o = wait_output(daemon.take(), Duration::from_secs(10));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("commands: 3 accepted, 3 rejected (1 malformed)"),

@@ -4,7 +4,7 @@
 //! certificates (made here with rcgen), the passwords, paths and ports are the test's own.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use rehab_common::telemetry::{Frame, TelemetrySample, FRAME_SCHEMA_VERSION};
@@ -117,7 +117,7 @@ impl SecureClinic {
     }
 
     /// A robot daemon connected to the router as `robot`.
-    fn robot(&self, robot: &str, prefix: &Prefix) -> Child {
+    fn robot(&self, robot: &str, prefix: &Prefix) -> KillOnDrop {
         let cfg = self.client_config(robot, &format!("pw-{robot}"));
         let mut c = Command::new(release_bin("rehab"));
         c.arg("serve")
@@ -129,7 +129,7 @@ impl SecureClinic {
             .arg(self.dir.0.join(robot))
             .env("RUST_LOG", "info")
             .stdin(Stdio::null());
-        spawn(c)
+        KillOnDrop(Some(spawn(c)))
     }
 }
 
@@ -367,7 +367,8 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
 
     impostor.close().wait().unwrap();
     alice.close().wait().unwrap();
-    for mut robot in [robot1, robot2] {
+    for robot in [robot1, robot2] {
+        let mut robot = robot.take();
         kill(robot.id() as i32, libc::SIGINT);
         let start = Instant::now();
         while robot.try_wait().ok().flatten().is_none() && start.elapsed() < Duration::from_secs(10)
