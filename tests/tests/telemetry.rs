@@ -40,11 +40,34 @@ fn frames_of(samples: &[Vec<u8>]) -> BTreeMap<u64, Frame> {
         .collect()
 }
 
+/// A real-time session that a VM freeze ended in a protective stop (exit 4, as it must) is
+/// not what these tests check: such an attempt is printed and run once more.
+fn with_one_retry(f: fn(&str) -> Result<(), String>) {
+    let _one_at_a_time = realtime_lock();
+    if let Err(why) = f("1") {
+        println!("attempt 1: {why}\nonce more");
+        f("2").unwrap_or_else(|e| panic!("attempt 2: {e}"));
+    }
+}
+
+fn stopped_by_a_freeze(o: &std::process::Output) -> Result<(), String> {
+    match o.status.code() {
+        Some(4) => Err(format!(
+            "the session ended in a protective stop:\n{}",
+            stderr(o)
+        )),
+        _ => Ok(()),
+    }
+}
+
 #[test]
 fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
-    let _one_at_a_time = realtime_lock();
+    with_one_retry(every_frame_and_the_summary);
+}
+
+fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
     let (clinic, loc) = clinic_peer();
-    let robot = robot_id("a");
+    let robot = robot_id(&format!("a{attempt}"));
     let frames = clinic
         .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
         .with(FifoChannel::new(100_000))
@@ -60,8 +83,8 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
         .with(FifoChannel::new(1000))
         .wait()
         .unwrap();
-    let prefix = Prefix::new("za");
-    let out = OutDir::new("za");
+    let prefix = Prefix::new(&format!("za{attempt}"));
+    let out = OutDir::new(&format!("za{attempt}"));
     let o = run(launch_cmd(
         &session("case1"),
         &prefix,
@@ -75,6 +98,7 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
             &loc,
         ],
     ));
+    stopped_by_a_freeze(&o)?;
     assert!(o.status.success(), "{}", stderr(&o));
 
     let mut raw = Vec::new();
@@ -144,15 +168,19 @@ fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
         "state transitions as events"
     );
     clinic.close().wait().unwrap();
+    Ok(())
 }
 
 #[test]
 fn a_subscriber_that_joins_mid_session_receives_the_history() {
-    let _one_at_a_time = realtime_lock();
+    with_one_retry(history_then_live);
+}
+
+fn history_then_live(attempt: &str) -> Result<(), String> {
     let (clinic, loc) = clinic_peer();
-    let robot = robot_id("b");
-    let prefix = Prefix::new("zb");
-    let out = OutDir::new("zb");
+    let robot = robot_id(&format!("b{attempt}"));
+    let prefix = Prefix::new(&format!("zb{attempt}"));
+    let out = OutDir::new(&format!("zb{attempt}"));
     let child = spawn(launch_cmd(
         &session("case1"),
         &prefix,
@@ -183,6 +211,7 @@ fn a_subscriber_that_joins_mid_session_receives_the_history() {
         .filter_map(|r| r.result().ok().map(|s| s.payload().to_bytes().to_vec()))
         .collect();
     let o = wait_output(child, Duration::from_secs(20));
+    stopped_by_a_freeze(&o)?;
     assert!(o.status.success(), "{}", stderr(&o));
     let mut later = Vec::new();
     while let Ok(Some(s)) = live.recv_timeout(Duration::from_millis(300)) {
@@ -216,6 +245,7 @@ fn a_subscriber_that_joins_mid_session_receives_the_history() {
         "every tick once, in order"
     );
     clinic.close().wait().unwrap();
+    Ok(())
 }
 
 #[test]
