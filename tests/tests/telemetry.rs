@@ -129,7 +129,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
     }
     let own = out.summary();
     let published = own["telemetry"]["frames_published"].as_u64().unwrap();
-    // Frames hold 20 ticks; an event flushes a partial frame, so there are at least 250.
+    // Frames hold at most 20 ticks (about 5: one supervisor drain), so there are at least 250.
     assert!(published >= 250, "{published} frames published");
     assert_eq!(raw.len() as u64, published, "every published frame arrived");
     assert_eq!((gaps.missing, gaps.duplicates), (0, 0), "sequence gaps");
