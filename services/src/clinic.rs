@@ -41,40 +41,19 @@ pub const DECIMATION: u64 = 10;
 pub const MAX_POINTS: usize = 6000;
 pub const MAX_EVENTS: usize = 500;
 
-/// What the dashboard plots of one tick.
+/// What the dashboard plots of one tick: the robot's sample, with its time in seconds.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Point {
     pub t: f64,
-    pub tick: u64,
-    pub theta_r: [f64; 2],
-    pub theta_d: [f64; 2],
-    pub theta: [f64; 2],
-    pub endpoint: [f64; 2],
-    pub endpoint_r: [f64; 2],
-    pub tau: [f64; 2],
-    pub tau_h: [f64; 2],
-    pub tau_h_hat: [f64; 2],
-    pub d_hat: [f64; 2],
-    pub k_hat: [f64; 2],
-    pub stopped: bool,
+    #[serde(flatten)]
+    pub sample: TelemetrySample,
 }
 
 impl Point {
     fn of(s: &TelemetrySample, period_s: f64) -> Point {
         Point {
             t: s.tick as f64 * period_s,
-            tick: s.tick,
-            theta_r: s.theta_r,
-            theta_d: s.theta_d,
-            theta: s.theta,
-            endpoint: s.endpoint,
-            endpoint_r: s.endpoint_r,
-            tau: s.tau,
-            tau_h: s.tau_h,
-            tau_h_hat: s.tau_h_hat,
-            d_hat: s.d_hat,
-            k_hat: s.k_hat,
-            stopped: s.plant_mode != 0,
+            sample: *s,
         }
     }
 }
