@@ -935,11 +935,13 @@ pub fn run_session(
                     // Commands stopped coming: the plant's deadline policy acted before the
                     // stage timeout; name the stage whose output stopped.
                     match (reason, recorder.lagging(now)) {
-                        // A stage whose output stopped for the hold time is hung. One whose
-                        // input arrived just now is not: then the whole group froze (the
+                        // A stage whose output stopped for about the hold time is hung (the
+                        // recorder sees inputs up to one drain late, so allow two drains). One
+                        // whose input arrived just now is not: then the whole group froze (the
                         // plant's own tick came late too), and the stop stands as the plant's.
                         (StopReason::CommandTimeout, Some((stage, late_ms)))
-                            if late_ms as f64 >= 1e3 * cfg.limits.command_hold_time_s =>
+                            if late_ms as f64 * 1e6 + 2.0 * RECORDER_PERIOD_NS as f64
+                                >= 1e9 * cfg.limits.command_hold_time_s =>
                         {
                             let words = format!(
                                 "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
