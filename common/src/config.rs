@@ -529,8 +529,24 @@ impl SessionConfig {
 
     /// Checks every rule; the first violation is returned.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let s = &self.sources;
-        let session = Check { file: &s.session };
+        self.validate_timing()?;
+        self.validate_robot()?;
+        self.validate_controllers()?;
+        self.validate_limits()?;
+        self.robot_pc.validate(
+            &self.sources.robot_pc,
+            self.control_period_s,
+            self.limits.command_hold_time_s,
+        )?;
+        self.validate_exercise()?;
+        self.validate_patient()?;
+        self.validate_path()
+    }
+
+    fn validate_timing(&self) -> Result<(), ConfigError> {
+        let session = Check {
+            file: &self.sources.session,
+        };
         session.positive("duration_s", self.duration_s)?;
         session.positive("control_period_s", self.control_period_s)?;
         if self.control_period_s > 0.1 {
@@ -542,9 +558,14 @@ impl SessionConfig {
         if self.name.is_empty() || self.name.len() > 64 {
             return Err(session.err("name", "must be 1 to 64 characters"));
         }
+        Ok(())
+    }
 
+    fn validate_robot(&self) -> Result<(), ConfigError> {
         let r = &self.robot;
-        let robot = Check { file: &s.robot };
+        let robot = Check {
+            file: &self.sources.robot,
+        };
         robot.positive("link1_length_m", r.link1_length_m)?;
         robot.positive("link2_length_m", r.link2_length_m)?;
         robot.positive("link1_inertia_kgm2", r.link1_inertia_kgm2)?;
@@ -554,10 +575,13 @@ impl SessionConfig {
         if r.integrator_substeps == 0 || r.integrator_substeps > 1000 {
             return Err(robot.err("integrator_substeps", "must be between 1 and 1000"));
         }
+        Ok(())
+    }
 
+    fn validate_controllers(&self) -> Result<(), ConfigError> {
         let c = &self.controllers;
         let ctl = Check {
-            file: &s.controllers,
+            file: &self.sources.controllers,
         };
         ctl.finite_pair("nominal_posture_rad", c.nominal_posture_rad)?;
         ctl.non_negative_pair("pd.kp_nm_per_rad", c.pd.kp_nm_per_rad)?;
@@ -595,9 +619,14 @@ impl SessionConfig {
                 "must be given when a joint's Kp is 0 (ω_c = √(Kp/M_ii) would be 0)",
             ));
         }
+        Ok(())
+    }
 
+    fn validate_limits(&self) -> Result<(), ConfigError> {
         let l = &self.limits;
-        let lim = Check { file: &s.limits };
+        let lim = Check {
+            file: &self.sources.limits,
+        };
         lim.positive("torque_limit_nm[0]", l.torque_limit_nm[0])?;
         lim.positive("torque_limit_nm[1]", l.torque_limit_nm[1])?;
         lim.positive("torque_rate_limit_nm_per_s", l.torque_rate_limit_nm_per_s)?;
@@ -608,11 +637,13 @@ impl SessionConfig {
             "protective_stop_damping_nms_per_rad",
             l.protective_stop_damping_nms_per_rad,
         )?;
-        lim.non_negative("command_hold_time_s", l.command_hold_time_s)?;
+        lim.non_negative("command_hold_time_s", l.command_hold_time_s)
+    }
 
-        self.robot_pc
-            .validate(&s.robot_pc, self.control_period_s, l.command_hold_time_s)?;
-
+    fn validate_exercise(&self) -> Result<(), ConfigError> {
+        let session = Check {
+            file: &self.sources.session,
+        };
         let e = &self.exercise;
         session.finite_pair("exercise.centre_m", e.centre_m)?;
         session.non_negative_pair("exercise.semi_axes_m", e.semi_axes_m)?;
@@ -624,7 +655,13 @@ impl SessionConfig {
                 "must be in (0, 90) degrees",
             ));
         }
+        Ok(())
+    }
 
+    fn validate_patient(&self) -> Result<(), ConfigError> {
+        let session = Check {
+            file: &self.sources.session,
+        };
         let p = &self.patient;
         session.non_negative(
             "patient.contact_stiffness_nm_per_rad",
@@ -665,9 +702,15 @@ impl SessionConfig {
                 ));
             }
         }
+        Ok(())
+    }
 
-        // The exercise path must be reachable and keep clear of the singularity.
-        let model = RobotModel::new(r);
+    /// The exercise path must be reachable, keep clear of the singularity, and stay inside the
+    /// workspace box.
+    fn validate_path(&self) -> Result<(), ConfigError> {
+        let (s, e, l) = (&self.sources, &self.exercise, &self.limits);
+        let session = Check { file: &s.session };
+        let model = RobotModel::new(&self.robot);
         if let Err(e) = Exercise::new(&self.exercise, &model).check_path(self.duration_s) {
             return Err(session.err("exercise", &e.to_string()));
         }

@@ -9,14 +9,15 @@
 //! - [`plant`]: the simulated arm plus patient, with the plant-side safety enforcement;
 //! - [`estimator`]: the ESO (eqs. 25–28, corrected) estimating τ̂_h;
 //! - [`control`]: admittance (eq. 19), PD (eq. 17), impedance (eq. 30 / eqs. 33–36), HIPC, HAIPC;
-//! - [`safety`]: limits, the deadline policy, stop reasons; [`session`]: the session state machine;
+//! - [`safety`]: limits, the command watchdog, the plant's deadline decision, stop reasons;
+//! - [`session`]: the session state machine; [`commands`]: the clinician-command decision table;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
-//! - [`tuning`]: the GA that tunes the PD gains (eq. 18);
 //! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration.
 //!
 //! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
 //! allocation, no I/O. The services only wire stages to transports.
 
+pub mod commands;
 pub mod config;
 pub mod control;
 pub mod estimator;
@@ -29,5 +30,3 @@ pub mod safety;
 pub mod samples;
 pub mod session;
 pub mod sim;
-pub mod telemetry;
-pub mod tuning;

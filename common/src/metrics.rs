@@ -113,6 +113,22 @@ pub struct SessionMetrics {
 }
 
 impl SessionMetrics {
+    /// Whether any limit was reached, in words.
+    pub fn limits_line(&self) -> String {
+        let stop = match self.protective_stop {
+            Some((tick, reason)) => format!("PROTECTIVE STOP at tick {tick}: {reason}"),
+            None => "no protective stop".into(),
+        };
+        format!(
+            "limits reached: {} (controller shaped {} ticks, plant clamped {}, held {}); {stop}; non-finite ticks {}",
+            if self.any_limit_reached() { "YES" } else { "none" },
+            self.controller_limited_ticks,
+            self.plant_limited_ticks,
+            self.held_command_ticks,
+            self.non_finite_ticks
+        )
+    }
+
     pub fn any_limit_reached(&self) -> bool {
         self.controller_limited_ticks > 0
             || self.plant_limited_ticks > 0

@@ -1,10 +1,8 @@
 //! The samples that travel between the stages of one control tick (ARCHITECTURE.md,
 //! "One control tick"). Fixed layout (`#[repr(C)]`, arrays and integers only) so that the same
-//! structs cross iceoryx2 shared memory unchanged; every sample carries its tick and a
-//! monotonic timestamp (0 in the in-process simulation, which has no clock). The type names
-//! given to iceoryx2 are stable (`rehab::JointState`, …) so that processes agree on them.
-
-use iceoryx2::prelude::ZeroCopySend;
+//! structs cross shared memory unchanged (`rehab-ipc` marks them zero-copy for iceoryx2, with
+//! stable type names; this crate knows no transport); every sample carries its tick and a
+//! monotonic timestamp (0 in the in-process simulation, which has no clock).
 
 use crate::robot::Vec2;
 use crate::safety::{LimitFlags, StopReason};
@@ -23,8 +21,7 @@ pub const PLANT_PROTECTIVE_STOP: u8 = 1;
 
 /// Step 1: the plant's reading at tick k.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("rehab::JointState")]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct JointState {
     pub tick: u64,
     pub timestamp_ns: u64,
@@ -67,8 +64,7 @@ impl JointState {
 
 /// Step 2: the estimator's output at tick k (the measured angle travels along).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("rehab::Estimate")]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Estimate {
     pub tick: u64,
     pub timestamp_ns: u64,
@@ -81,8 +77,7 @@ pub struct Estimate {
 
 /// Step 3: the controller's command for tick k, plus for the record what it computed.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("rehab::TorqueCommand")]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TorqueCommand {
     pub tick: u64,
     pub timestamp_ns: u64,
@@ -176,8 +171,7 @@ impl SupervisorOrder {
 }
 
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("rehab::SupervisorCommand")]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct SupervisorCommand {
     pub seq: u64,
     pub timestamp_ns: u64,
@@ -210,8 +204,7 @@ impl StageState {
 }
 
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("rehab::StageStatus")]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageStatus {
     pub timestamp_ns: u64,
     pub tick: u64,
@@ -224,84 +217,126 @@ pub struct StageStatus {
     pub detail: u8,
 }
 
-impl TickRecord {
-    /// Every field of the three samples, named, as text. Floats use `Display`, the shortest
-    /// form that parses back to the same bits, so a record file can prove bit-identity.
-    pub fn fields(&self) -> Vec<(&'static str, String)> {
-        let (j, e, c) = (&self.joint_state, &self.estimate, &self.command);
-        let mut f: Vec<(&'static str, String)> = Vec::with_capacity(64);
-        let mut put = |name: &'static str, v: String| f.push((name, v));
-        put("tick", j.tick.max(e.tick).max(c.tick).to_string());
-        put("js_timestamp_ns", j.timestamp_ns.to_string());
-        for (n, v) in [
-            ("theta1", j.theta[0]),
-            ("theta2", j.theta[1]),
-            ("theta_dot1", j.theta_dot[0]),
-            ("theta_dot2", j.theta_dot[1]),
-            ("endpoint_x", j.endpoint[0]),
-            ("endpoint_y", j.endpoint[1]),
-            ("tau_applied_prev1", j.tau_applied_prev[0]),
-            ("tau_applied_prev2", j.tau_applied_prev[1]),
-            ("tau_h_true1", j.tau_h_true[0]),
-            ("tau_h_true2", j.tau_h_true[1]),
-        ] {
-            put(n, v.to_string());
+/// One tick of the record as a flat row (`ticks.csv`): every field of the three samples,
+/// named, plus `parts` (which samples of the tick arrived: 1 joint state, 2 estimate,
+/// 4 command). Serialised through serde (the `csv` crate writes floats in their shortest
+/// round-trip form), so a record file can prove bit-identity.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct TickRow {
+    pub parts: u8,
+    pub tick: u64,
+    pub js_timestamp_ns: u64,
+    pub theta1: f64,
+    pub theta2: f64,
+    pub theta_dot1: f64,
+    pub theta_dot2: f64,
+    pub endpoint_x: f64,
+    pub endpoint_y: f64,
+    pub tau_applied_prev1: f64,
+    pub tau_applied_prev2: f64,
+    pub tau_h_true1: f64,
+    pub tau_h_true2: f64,
+    pub truth_valid: u8,
+    pub plant_mode: u8,
+    pub stop_code: u8,
+    pub stop_detail: u8,
+    pub js_limit_flags: u8,
+    pub held_command: u8,
+    pub command_latency_ns: u64,
+    pub est_timestamp_ns: u64,
+    pub est_theta1: f64,
+    pub est_theta2: f64,
+    pub theta_hat1: f64,
+    pub theta_hat2: f64,
+    pub theta_hat_dot1: f64,
+    pub theta_hat_dot2: f64,
+    pub disturbance1: f64,
+    pub disturbance2: f64,
+    pub tau_h_hat1: f64,
+    pub tau_h_hat2: f64,
+    pub cmd_timestamp_ns: u64,
+    pub tau1: f64,
+    pub tau2: f64,
+    pub theta_r1: f64,
+    pub theta_r2: f64,
+    pub endpoint_r_x: f64,
+    pub endpoint_r_y: f64,
+    pub theta_d1: f64,
+    pub theta_d2: f64,
+    pub theta_d_dot1: f64,
+    pub theta_d_dot2: f64,
+    pub tau_pd1: f64,
+    pub tau_pd2: f64,
+    pub tau_i1: f64,
+    pub tau_i2: f64,
+    pub d_hat1: f64,
+    pub d_hat2: f64,
+    pub k_hat1: f64,
+    pub k_hat2: f64,
+    pub cmd_limit_flags: u8,
+    pub fault: u8,
+}
+
+impl TickRow {
+    pub fn new(parts: u8, r: &TickRecord) -> TickRow {
+        let (j, e, c) = (&r.joint_state, &r.estimate, &r.command);
+        TickRow {
+            parts,
+            tick: j.tick.max(e.tick).max(c.tick),
+            js_timestamp_ns: j.timestamp_ns,
+            theta1: j.theta[0],
+            theta2: j.theta[1],
+            theta_dot1: j.theta_dot[0],
+            theta_dot2: j.theta_dot[1],
+            endpoint_x: j.endpoint[0],
+            endpoint_y: j.endpoint[1],
+            tau_applied_prev1: j.tau_applied_prev[0],
+            tau_applied_prev2: j.tau_applied_prev[1],
+            tau_h_true1: j.tau_h_true[0],
+            tau_h_true2: j.tau_h_true[1],
+            truth_valid: j.truth_valid,
+            plant_mode: j.plant_mode,
+            stop_code: j.stop_code,
+            stop_detail: j.stop_detail,
+            js_limit_flags: j.limit_flags,
+            held_command: j.held_command,
+            command_latency_ns: j.command_latency_ns,
+            est_timestamp_ns: e.timestamp_ns,
+            est_theta1: e.theta[0],
+            est_theta2: e.theta[1],
+            theta_hat1: e.theta_hat[0],
+            theta_hat2: e.theta_hat[1],
+            theta_hat_dot1: e.theta_hat_dot[0],
+            theta_hat_dot2: e.theta_hat_dot[1],
+            disturbance1: e.disturbance_accel[0],
+            disturbance2: e.disturbance_accel[1],
+            tau_h_hat1: e.tau_h_hat[0],
+            tau_h_hat2: e.tau_h_hat[1],
+            cmd_timestamp_ns: c.timestamp_ns,
+            tau1: c.tau[0],
+            tau2: c.tau[1],
+            theta_r1: c.theta_r[0],
+            theta_r2: c.theta_r[1],
+            endpoint_r_x: c.endpoint_r[0],
+            endpoint_r_y: c.endpoint_r[1],
+            theta_d1: c.theta_d[0],
+            theta_d2: c.theta_d[1],
+            theta_d_dot1: c.theta_d_dot[0],
+            theta_d_dot2: c.theta_d_dot[1],
+            tau_pd1: c.tau_pd[0],
+            tau_pd2: c.tau_pd[1],
+            tau_i1: c.tau_i[0],
+            tau_i2: c.tau_i[1],
+            d_hat1: c.d_hat[0],
+            d_hat2: c.d_hat[1],
+            k_hat1: c.k_hat[0],
+            k_hat2: c.k_hat[1],
+            cmd_limit_flags: c.limit_flags,
+            fault: c.fault,
         }
-        for (n, v) in [
-            ("truth_valid", j.truth_valid),
-            ("plant_mode", j.plant_mode),
-            ("stop_code", j.stop_code),
-            ("stop_detail", j.stop_detail),
-            ("js_limit_flags", j.limit_flags),
-            ("held_command", j.held_command),
-        ] {
-            put(n, v.to_string());
-        }
-        put("command_latency_ns", j.command_latency_ns.to_string());
-        put("est_timestamp_ns", e.timestamp_ns.to_string());
-        for (n, v) in [
-            ("est_theta1", e.theta[0]),
-            ("est_theta2", e.theta[1]),
-            ("theta_hat1", e.theta_hat[0]),
-            ("theta_hat2", e.theta_hat[1]),
-            ("theta_hat_dot1", e.theta_hat_dot[0]),
-            ("theta_hat_dot2", e.theta_hat_dot[1]),
-            ("disturbance1", e.disturbance_accel[0]),
-            ("disturbance2", e.disturbance_accel[1]),
-            ("tau_h_hat1", e.tau_h_hat[0]),
-            ("tau_h_hat2", e.tau_h_hat[1]),
-        ] {
-            put(n, v.to_string());
-        }
-        put("cmd_timestamp_ns", c.timestamp_ns.to_string());
-        for (n, v) in [
-            ("tau1", c.tau[0]),
-            ("tau2", c.tau[1]),
-            ("theta_r1", c.theta_r[0]),
-            ("theta_r2", c.theta_r[1]),
-            ("endpoint_r_x", c.endpoint_r[0]),
-            ("endpoint_r_y", c.endpoint_r[1]),
-            ("theta_d1", c.theta_d[0]),
-            ("theta_d2", c.theta_d[1]),
-            ("theta_d_dot1", c.theta_d_dot[0]),
-            ("theta_d_dot2", c.theta_d_dot[1]),
-            ("tau_pd1", c.tau_pd[0]),
-            ("tau_pd2", c.tau_pd[1]),
-            ("tau_i1", c.tau_i[0]),
-            ("tau_i2", c.tau_i[1]),
-            ("d_hat1", c.d_hat[0]),
-            ("d_hat2", c.d_hat[1]),
-            ("k_hat1", c.k_hat[0]),
-            ("k_hat2", c.k_hat[1]),
-        ] {
-            put(n, v.to_string());
-        }
-        put("cmd_limit_flags", c.limit_flags.to_string());
-        put("fault", c.fault.to_string());
-        f
     }
 
-    /// Whether a field is wall-clock timing (differs run to run by nature).
+    /// Whether a column is wall-clock timing (differs run to run by nature).
     pub fn is_timing_field(name: &str) -> bool {
         name.contains("timestamp") || name.contains("latency")
     }

@@ -131,8 +131,66 @@ impl Csv {
     }
 }
 
+/// Polls `f` every 5 ms until it returns Some, or panics naming `what`: the one way the tests
+/// wait for a state.
+pub fn poll_until<T>(what: &str, timeout: Duration, f: impl FnMut() -> Option<T>) -> T {
+    poll_every(Duration::from_millis(5), what, timeout, f)
+}
+
+/// [`poll_until`] at another interval (a poll that is costly itself).
+pub fn poll_every<T>(
+    interval: Duration,
+    what: &str,
+    timeout: Duration,
+    mut f: impl FnMut() -> Option<T>,
+) -> T {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(start.elapsed() < timeout, "{what}: not within {timeout:?}");
+        std::thread::sleep(interval);
+    }
+}
+
+/// Every column of a tick row as (name, value), as `ticks.csv` writes it (through the `csv`
+/// crate, like the supervisor).
+pub fn row_fields(row: &rehab_common::samples::TickRow) -> Vec<(String, String)> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.serialize(row).expect("a tick row serialises");
+    let text = String::from_utf8(w.into_inner().expect("in memory")).expect("UTF-8");
+    let mut lines = text.lines();
+    let (header, values) = (lines.next().unwrap_or(""), lines.next().unwrap_or(""));
+    header
+        .split(',')
+        .map(String::from)
+        .zip(values.split(',').map(String::from))
+        .collect()
+}
+
+/// The arguments of a session that publishes to a clinic: its length, the robot's id and the
+/// Zenoh endpoint it connects to.
+pub fn telemetry_args(seconds: &str, robot: &str, connect: &str) -> Vec<String> {
+    [
+        "--seconds",
+        seconds,
+        "--robot-id",
+        robot,
+        "--zenoh-connect",
+        connect,
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
 /// `rehab launch SESSION --prefix P --out D ARGS…` as a child process.
-pub fn launch_cmd(session: &Path, prefix: &Prefix, out: &OutDir, args: &[&str]) -> Command {
+pub fn launch_cmd<S: AsRef<std::ffi::OsStr>>(
+    session: &Path,
+    prefix: &Prefix,
+    out: &OutDir,
+    args: &[S],
+) -> Command {
     let mut c = Command::new(release_bin("rehab"));
     c.arg("launch")
         .arg(session)
@@ -141,7 +199,7 @@ pub fn launch_cmd(session: &Path, prefix: &Prefix, out: &OutDir, args: &[&str]) 
         .arg("--out")
         .arg(&out.0);
     // Parallel tests must not share the default Zenoh port: listen on a random one.
-    if !args.contains(&"--zenoh-listen") {
+    if !args.iter().any(|a| a.as_ref() == "--zenoh-listen") {
         c.arg("--zenoh-listen").arg("tcp/127.0.0.1:0");
     }
     c.args(args);
@@ -207,17 +265,8 @@ fn is_zombie(pid: i32) -> bool {
 
 /// Waits until a process matching `needles` exists; returns its pid.
 pub fn wait_for_process(needles: &[&str], timeout: Duration) -> i32 {
-    let start = Instant::now();
-    loop {
-        if let Some(&p) = pids_with(needles).first() {
-            return p;
-        }
-        assert!(
-            start.elapsed() < timeout,
-            "no process with {needles:?} within {timeout:?}"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    let what = format!("a process with {needles:?}");
+    poll_until(&what, timeout, || pids_with(needles).first().copied())
 }
 
 pub fn kill(pid: i32, sig: i32) {
@@ -316,21 +365,14 @@ impl ClinicService {
         (status, r.body_mut().read_json().expect("a JSON reply"))
     }
 
-    /// Polls `f` every 5 ms until it returns Some, or panics naming `what`.
+    /// Polls `f` until it returns Some ([`poll_until`]), or panics naming `what`.
     pub fn wait_for<T>(
         &self,
         what: &str,
         timeout: Duration,
         mut f: impl FnMut(&Self) -> Option<T>,
     ) -> T {
-        let start = Instant::now();
-        loop {
-            if let Some(v) = f(self) {
-                return v;
-            }
-            assert!(start.elapsed() < timeout, "{what}: not within {timeout:?}");
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        poll_until(what, timeout, || f(self))
     }
 }
 

@@ -33,14 +33,7 @@ fn the_dashboard_sees_a_robot_appear_and_vanish_within_100_ms_of_a_sigkill() {
         &session("case1"),
         &prefix,
         &out,
-        &[
-            "--seconds",
-            "20",
-            "--robot-id",
-            &robot,
-            "--zenoh-connect",
-            &clinic.locators[0],
-        ],
+        &telemetry_args("20", &robot, &clinic.locators[0]),
     ));
     clinic.wait_for(
         "the robot online on the dashboard",
@@ -78,20 +71,8 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     daemon
         .arg("serve")
         .arg(config_dir().join("session"))
-        .args([
-            "--prefix",
-            &prefix.0,
-            "--seconds",
-            "3",
-            "--robot-id",
-            &robot,
-        ])
-        .args([
-            "--zenoh-listen",
-            "tcp/127.0.0.1:0",
-            "--zenoh-connect",
-            &clinic.locators[0],
-        ])
+        .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
+        .args(telemetry_args("3", &robot, &clinic.locators[0]))
         .arg("--out")
         .arg(&out.0)
         .env("RUST_LOG", "info")
@@ -314,17 +295,9 @@ impl Browser {
         timeout: Duration,
         mut f: impl FnMut(&Self) -> Option<T>,
     ) -> T {
-        let start = Instant::now();
-        loop {
-            if let Some(v) = f(self) {
-                return v;
-            }
-            assert!(
-                start.elapsed() < timeout,
-                "in the browser, {what}: not within {timeout:?}"
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
+        // Every 100 ms: each poll is a WebDriver round trip that costs the browser CPU.
+        let what = format!("in the browser, {what}");
+        poll_every(Duration::from_millis(100), &what, timeout, || f(self))
     }
 
     fn screenshot(&self, path: &std::path::Path) {
@@ -362,14 +335,7 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
             &session("case1"),
             &prefix,
             &out,
-            &[
-                "--seconds",
-                "60",
-                "--robot-id",
-                &robot,
-                "--zenoh-connect",
-                &clinic.locators[0],
-            ],
+            &telemetry_args("60", &robot, &clinic.locators[0]),
         ));
         match the_page_follows_the_live_session(&browser, &clinic, &robot, &mut child, &out) {
             Ok(()) => break (robot, child, out),

@@ -3,11 +3,11 @@
 
 use std::time::{Duration, Instant};
 
-use iceoryx2::prelude::*;
 use rehab_common::config::{ControllerKind, SessionConfig};
 use rehab_common::safety::StopReason;
-use rehab_common::samples::{services, JointState, TickRecord};
+use rehab_common::samples::{JointState, TickRecord, TickRow};
 use rehab_common::sim::Simulation;
+use rehab_ipc::Inbox;
 use rehab_tests::*;
 
 fn lockstep_is_bit_identical_to_the_in_process_simulation(kind: ControllerKind, tag: &str) {
@@ -45,11 +45,11 @@ fn lockstep_is_bit_identical_to_the_in_process_simulation(kind: ControllerKind, 
     let mut compared = 0usize;
     for (k, rec) in records.iter().enumerate() {
         assert_eq!(csv.u64(k, "parts"), 7, "tick {k} incomplete in the record");
-        for (field, value) in rec.fields() {
-            if TickRecord::is_timing_field(field) {
+        for (field, value) in row_fields(&TickRow::new(7, rec)) {
+            if TickRow::is_timing_field(&field) {
                 continue;
             }
-            let got = &csv.rows[k][csv.col(field)];
+            let got = &csv.rows[k][csv.col(&field)];
             let same = match (got.parse::<f64>(), value.parse::<f64>()) {
                 (Ok(a), Ok(b)) => a.to_bits() == b.to_bits(),
                 _ => got == &value,
@@ -191,45 +191,27 @@ fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
     ));
     let plant = wait_for_process(&["rehab-plant", &prefix.0], Duration::from_secs(10));
     // Watch the plant from outside, over the group's own shared memory.
-    let mut config = iceoryx2::config::Config::default();
-    config.global.prefix = FileName::new(prefix.0.as_bytes()).unwrap();
-    let node = NodeBuilder::new()
-        .config(&config)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
-    let name = ServiceName::new(services::JOINT_STATE).unwrap();
-    let start = Instant::now();
-    let svc = loop {
-        match node
-            .service_builder(&name)
-            .publish_subscribe::<JointState>()
-            .open()
-        {
-            Ok(s) => break s,
-            Err(_) if start.elapsed() < Duration::from_secs(10) => {
-                std::thread::sleep(Duration::from_millis(20))
-            }
-            Err(e) => panic!("cannot open the joint-state service: {e:?}"),
-        }
-    };
-    let sub = svc.subscriber_builder().buffer_size(2048).create().unwrap();
+    let config = rehab_ipc::group_config(&prefix.0).unwrap();
+    let node = rehab_ipc::node(&config, "observer").unwrap();
+    let sub: Inbox<JointState> = poll_until(
+        "the joint-state service opens",
+        Duration::from_secs(10),
+        || Inbox::open_unwoken(&node, rehab_ipc::JOINT_STATE, 2048).ok(),
+    );
     std::thread::sleep(Duration::from_millis(1000));
-    while sub.receive().unwrap().is_some() {}
+    sub.drain(|_| {}).unwrap();
     kill(child.id() as i32, libc::SIGKILL);
     let killed = Instant::now();
     let _ = child.wait();
     let mut stopped: Option<(JointState, Duration)> = None;
     let mut after_stop = Vec::new();
     while killed.elapsed() < Duration::from_secs(3) {
-        while let Some(s) = sub.receive().unwrap() {
-            let js = *s;
-            match stopped {
-                None if js.stop_reason().is_some() => stopped = Some((js, killed.elapsed())),
-                Some(_) => after_stop.push(js),
-                None => {}
-            }
-        }
+        sub.drain(|js| match stopped {
+            None if js.stop_reason().is_some() => stopped = Some((js, killed.elapsed())),
+            Some(_) => after_stop.push(js),
+            None => {}
+        })
+        .unwrap();
         if stopped.is_some() && after_stop.len() > 50 {
             break;
         }
@@ -265,7 +247,6 @@ fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
         std::thread::sleep(Duration::from_millis(50));
     }
     drop(sub);
-    drop(svc);
     drop(node);
     // The dead supervisor's node is cleaned by the next launch.
     let out2 = OutDir::new("ks2");
@@ -352,7 +333,7 @@ fn a_bad_config_is_named_and_starts_no_process() {
         &dir.join("session/case1.toml"),
         &prefix,
         &out,
-        &[],
+        &[] as &[&str],
     ));
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");

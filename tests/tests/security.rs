@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use rehab_common::telemetry::{Frame, TelemetrySample, FRAME_SCHEMA_VERSION};
+use rehab_telemetry::wire::{Frame, TelemetrySample, FRAME_SCHEMA_VERSION};
 use rehab_tests::*;
 use zenoh::Wait;
 

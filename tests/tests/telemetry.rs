@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use rehab_common::telemetry::{Frame, GapDetector};
+use rehab_telemetry::wire::{Frame, GapDetector};
 use rehab_tests::*;
 use zenoh::handlers::FifoChannel;
 use zenoh::sample::SampleKind;
@@ -89,14 +89,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
         &session("case1"),
         &prefix,
         &out,
-        &[
-            "--seconds",
-            "5",
-            "--robot-id",
-            &robot,
-            "--zenoh-connect",
-            &loc,
-        ],
+        &telemetry_args("5", &robot, &loc),
     ));
     stopped_by_a_freeze(&o)?;
     assert!(o.status.success(), "{}", stderr(&o));
@@ -110,7 +103,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
                     s.encoding().to_string(),
                     format!(
                         "application/postcard;{}",
-                        rehab_common::telemetry::FRAME_SCHEMA_VERSION
+                        rehab_telemetry::wire::FRAME_SCHEMA_VERSION
                     ),
                     "schema version in the encoding"
                 );
@@ -185,14 +178,7 @@ fn history_then_live(attempt: &str) -> Result<(), String> {
         &session("case1"),
         &prefix,
         &out,
-        &[
-            "--seconds",
-            "5",
-            "--robot-id",
-            &robot,
-            "--zenoh-connect",
-            &loc,
-        ],
+        &telemetry_args("5", &robot, &loc),
     ));
     std::thread::sleep(Duration::from_millis(2500));
     let live = clinic
@@ -266,14 +252,7 @@ fn a_robot_appears_and_disappears_within_100_ms_of_a_sigkill() {
         &session("case1"),
         &prefix,
         &out,
-        &[
-            "--seconds",
-            "20",
-            "--robot-id",
-            &robot,
-            "--zenoh-connect",
-            &loc,
-        ],
+        &telemetry_args("20", &robot, &loc),
     ));
     let appeared = alive
         .recv_timeout(Duration::from_secs(10))
@@ -330,14 +309,7 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
         &session("case1"),
         &prefix,
         &out,
-        &[
-            "--seconds",
-            "30",
-            "--robot-id",
-            &robot,
-            "--zenoh-connect",
-            &loc,
-        ],
+        &telemetry_args("30", &robot, &loc),
     ));
     // Wait until the session is active (its frames flow).
     let frames = clinic

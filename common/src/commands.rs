@@ -1,0 +1,280 @@
+//! Clinician commands (ARCHITECTURE.md, "Zenoh": queries on `rehab/<robot>/cmd`, JSON) and the
+//! one decision table that answers them, for the session daemon between sessions and for the
+//! supervisor during one: the session's state and the command in, the answer and the
+//! transition out. Pure: the callers carry the transition out (orders to the plant, the session
+//! state machine) and send the reply.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::ControllerKind;
+use crate::session::SessionState;
+
+/// A clinician's command, the JSON payload of a query on `rehab/<robot>/cmd`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ClinicianCommand {
+    /// Start a session from one of the robot's session configs.
+    Start {
+        session: String,
+    },
+    Pause,
+    Resume,
+    /// End the session now (the arm is brought to rest).
+    Stop,
+    ProtectiveStop,
+    /// Choose the controller of the next session.
+    SelectController {
+        controller: ControllerKind,
+    },
+}
+
+impl ClinicianCommand {
+    /// Parses a payload; a malformed one is an error naming what is wrong.
+    pub fn parse(payload: &[u8]) -> Result<ClinicianCommand, String> {
+        let text = std::str::from_utf8(payload)
+            .map_err(|_| "the command is not UTF-8 text".to_string())?;
+        serde_json::from_str(text).map_err(|e| format!("malformed command: {e}"))
+    }
+}
+
+/// The answer to a command.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CommandReply {
+    pub accepted: bool,
+    pub reason: String,
+    /// The session state after the command.
+    pub state: SessionState,
+}
+
+/// What the robot is doing when a command comes.
+#[derive(Debug, Clone, Copy)]
+pub struct CommandContext<'a> {
+    /// The running session's name and state; `None` between sessions (the daemon, idle).
+    pub running: Option<(&'a str, SessionState)>,
+    /// The sessions this robot can start (the daemon's; empty for `rehab launch`).
+    pub offered: &'a [String],
+    /// Whether a session daemon (`rehab serve`) answers: it takes `start` and
+    /// `select_controller`; a single `rehab launch` runs the one session it was given.
+    pub daemon: bool,
+}
+
+/// What an accepted command does. Each is carried out by the caller.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Effect {
+    /// Nothing runs that the command could change (a protective stop between sessions: the
+    /// motors are already unpowered).
+    Nothing,
+    Pause,
+    Resume,
+    /// A controlled end of the running session.
+    Stop,
+    ProtectiveStop,
+    /// Start the named session (its config is offered).
+    Start {
+        session: String,
+    },
+    /// The next session runs this controller.
+    SelectController {
+        controller: ControllerKind,
+    },
+}
+
+/// The decision: accepted with an effect, or rejected; the reason in words either way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    /// `None`: rejected.
+    pub effect: Option<Effect>,
+    pub reason: String,
+    /// The state the command moves the session to, if it moves it.
+    pub next_state: Option<SessionState>,
+}
+
+impl Decision {
+    fn accept(effect: Effect, reason: impl Into<String>, next: Option<SessionState>) -> Decision {
+        Decision {
+            effect: Some(effect),
+            reason: reason.into(),
+            next_state: next,
+        }
+    }
+    /// A rejection, with the reason.
+    pub fn reject(reason: impl Into<String>) -> Decision {
+        Decision {
+            effect: None,
+            reason: reason.into(),
+            next_state: None,
+        }
+    }
+    pub fn accepted(&self) -> bool {
+        self.effect.is_some()
+    }
+    /// The reply, given the state the session is in now.
+    pub fn reply(&self, state: SessionState) -> CommandReply {
+        CommandReply {
+            accepted: self.accepted(),
+            reason: self.reason.clone(),
+            state: self.next_state.unwrap_or(state),
+        }
+    }
+}
+
+/// The decision table: every (command, robot state) pair has one answer.
+pub fn decide(cmd: &ClinicianCommand, ctx: &CommandContext) -> Decision {
+    use ClinicianCommand as C;
+    use SessionState as S;
+    match (cmd, ctx.running) {
+        (_, Some((_, s))) if s.is_terminal() => {
+            Decision::reject(format!("the session is over ({s:?})"))
+        }
+        (C::SelectController { controller }, _) if ctx.daemon => Decision::accept(
+            Effect::SelectController {
+                controller: *controller,
+            },
+            format!("{} will run the next session", controller.name()),
+            None,
+        ),
+        (C::SelectController { .. }, _) => Decision::reject(
+            "this robot runs the one session it was launched with (`rehab launch`); \
+             choosing the next controller needs its session daemon (`rehab serve`)",
+        ),
+        (C::Pause, Some((_, S::Active))) => {
+            Decision::accept(Effect::Pause, "paused", Some(S::Paused))
+        }
+        (C::Pause, Some((_, S::Paused))) => Decision::reject("already paused"),
+        (C::Pause, Some((_, s))) => {
+            Decision::reject(format!("only an active session can pause ({s:?})"))
+        }
+        (C::Resume, Some((_, S::Paused))) => {
+            Decision::accept(Effect::Resume, "resumed", Some(S::Active))
+        }
+        (C::Resume, Some((_, s))) => Decision::reject(format!("not paused ({s:?})")),
+        (C::Stop, Some((_, S::Active | S::Paused))) => Decision::accept(
+            Effect::Stop,
+            "stopping: the arm is brought to rest and the session ends",
+            Some(S::Finished),
+        ),
+        (C::Stop, Some((_, s))) => Decision::reject(format!("no session is running ({s:?})")),
+        (C::ProtectiveStop, Some(_)) => Decision::accept(
+            Effect::ProtectiveStop,
+            "protective stop",
+            Some(S::ProtectiveStop),
+        ),
+        (C::Start { .. }, Some((name, s))) => Decision::reject(format!(
+            "session `{name}` is running ({s:?}): stop it before starting another"
+        )),
+        (C::Pause | C::Resume | C::Stop, None) => Decision::reject("no session is running (Idle)"),
+        (C::ProtectiveStop, None) => Decision::accept(
+            Effect::Nothing,
+            "no session is running: the motors are unpowered",
+            None,
+        ),
+        (C::Start { session }, None) if ctx.offered.contains(session) => Decision::accept(
+            Effect::Start {
+                session: session.clone(),
+            },
+            format!("starting session `{session}`"),
+            Some(S::Ready),
+        ),
+        (C::Start { session }, None) => Decision::reject(format!(
+            "unknown session `{session}`; this robot offers: {}",
+            ctx.offered.join(", ")
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn running(state: SessionState) -> CommandContext<'static> {
+        CommandContext {
+            running: Some(("case1", state)),
+            offered: &[],
+            daemon: false,
+        }
+    }
+
+    #[test]
+    fn commands_parse_and_malformed_ones_are_named() {
+        assert_eq!(
+            ClinicianCommand::parse(br#"{"command":"pause"}"#),
+            Ok(ClinicianCommand::Pause)
+        );
+        assert_eq!(
+            ClinicianCommand::parse(br#"{"command":"select_controller","controller":"hipc"}"#),
+            Ok(ClinicianCommand::SelectController {
+                controller: ControllerKind::Hipc
+            })
+        );
+        assert!(ClinicianCommand::parse(b"{nope")
+            .unwrap_err()
+            .contains("malformed"));
+        assert!(ClinicianCommand::parse(br#"{"command":"launch_missiles"}"#)
+            .unwrap_err()
+            .contains("launch_missiles"));
+        assert!(ClinicianCommand::parse(&[0xff, 0xfe])
+            .unwrap_err()
+            .contains("UTF-8"));
+    }
+
+    #[test]
+    fn a_running_session_pauses_resumes_and_stops_only_from_the_right_states() {
+        use SessionState as S;
+        let d = decide(&ClinicianCommand::Pause, &running(S::Active));
+        assert_eq!(
+            (d.effect, d.next_state),
+            (Some(Effect::Pause), Some(S::Paused))
+        );
+        assert_eq!(
+            decide(&ClinicianCommand::Pause, &running(S::Paused)).reason,
+            "already paused"
+        );
+        assert!(!decide(&ClinicianCommand::Pause, &running(S::Idle)).accepted());
+        assert!(!decide(&ClinicianCommand::Resume, &running(S::Active)).accepted());
+        let d = decide(&ClinicianCommand::Resume, &running(S::Paused));
+        assert_eq!(d.next_state, Some(S::Active));
+        for s in [S::Active, S::Paused] {
+            assert_eq!(
+                decide(&ClinicianCommand::Stop, &running(s)).effect,
+                Some(Effect::Stop)
+            );
+        }
+        assert!(!decide(&ClinicianCommand::Stop, &running(S::Ready)).accepted());
+        // Over is over: even a protective stop is refused (the arm is already safe).
+        for s in [S::Finished, S::ProtectiveStop, S::Fault] {
+            let d = decide(&ClinicianCommand::ProtectiveStop, &running(s));
+            assert!(!d.accepted() && d.reason.contains("over"), "{s:?}");
+        }
+        let d = decide(&ClinicianCommand::ProtectiveStop, &running(S::Ready));
+        assert_eq!(d.reply(S::Ready).state, S::ProtectiveStop);
+    }
+
+    #[test]
+    fn start_and_select_controller_need_the_daemon_and_an_offered_session() {
+        let offered = ["case1".to_string(), "case2".to_string()];
+        let idle = CommandContext {
+            running: None,
+            offered: &offered,
+            daemon: true,
+        };
+        let start = |s: &str| ClinicianCommand::Start { session: s.into() };
+        let d = decide(&start("case2"), &idle);
+        assert_eq!(d.reply(SessionState::Idle).state, SessionState::Ready);
+        let d = decide(&start("case9"), &idle);
+        assert!(!d.accepted() && d.reason.contains("case1, case2"));
+        assert!(!decide(&start("case1"), &running(SessionState::Active)).accepted());
+        let select = ClinicianCommand::SelectController {
+            controller: ControllerKind::Hipc,
+        };
+        assert!(decide(&select, &idle).accepted());
+        assert!(!decide(&select, &running(SessionState::Active)).accepted());
+        let mut daemon_running = running(SessionState::Active);
+        daemon_running.daemon = true;
+        assert!(decide(&select, &daemon_running).accepted());
+        assert_eq!(
+            decide(&ClinicianCommand::ProtectiveStop, &idle).effect,
+            Some(Effect::Nothing)
+        );
+        assert!(!decide(&ClinicianCommand::Pause, &idle).accepted());
+    }
+}

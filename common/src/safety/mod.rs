@@ -1,0 +1,346 @@
+//! Safety limits, defined once and used twice: the controller shapes its command with them
+//! ([`TorqueShaper`]) and the plant enforces them again ([`crate::plant`]), so one bug cannot
+//! bypass both. The limits are not part of the paper's method (PARAMETERS.md).
+//!
+//! Failure semantics are types: [`StopReason`] says why a protective stop happened, and
+//! [`LimitFlags`] which limit shaped a command. [`deadline`] is the plant's wall-clock deadline
+//! decision within a tick, as a pure function of the times it is given.
+
+pub mod deadline;
+
+use serde::Serialize;
+
+use crate::config::LimitsConfig;
+use crate::robot::Vec2;
+
+/// Why the plant is in protective stop. A protective stop is latched: only a new session,
+/// started by an explicit command, leaves it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum StopReason {
+    /// No command for longer than the hold time (deadline policy).
+    CommandTimeout,
+    /// A command carried a non-finite torque for this joint.
+    NonFiniteCommand { joint: u8 },
+    /// The controller flagged a non-finite input or output.
+    ControllerFault { fault: u8 },
+    /// The arm's own state became non-finite.
+    NonFiniteState,
+    /// A joint moved faster than the joint speed limit.
+    JointSpeedLimit { joint: u8 },
+    /// The end point left the workspace.
+    WorkspaceLimit,
+    /// Commanded by the supervisor or a clinician.
+    Commanded,
+    /// The supervisor saw a stage die or hang.
+    StageFailure,
+    /// The hardware emergency-stop circuit is open.
+    HardwareEstop,
+    /// The supervisor's heartbeat stopped: the plant stops on its own.
+    SupervisorLost,
+    /// The plant process was asked to terminate (SIGTERM/SIGINT).
+    Terminated,
+}
+
+impl StopReason {
+    /// Compact wire form for fixed-layout samples: (code, detail).
+    pub fn encode(self) -> (u8, u8) {
+        match self {
+            StopReason::CommandTimeout => (1, 0),
+            StopReason::NonFiniteCommand { joint } => (2, joint),
+            StopReason::ControllerFault { fault } => (3, fault),
+            StopReason::NonFiniteState => (4, 0),
+            StopReason::JointSpeedLimit { joint } => (5, joint),
+            StopReason::WorkspaceLimit => (6, 0),
+            StopReason::Commanded => (7, 0),
+            StopReason::StageFailure => (8, 0),
+            StopReason::HardwareEstop => (9, 0),
+            StopReason::SupervisorLost => (10, 0),
+            StopReason::Terminated => (11, 0),
+        }
+    }
+
+    /// Inverse of [`StopReason::encode`]; `None` for code 0 (no stop) or an unknown code.
+    pub fn decode(code: u8, detail: u8) -> Option<StopReason> {
+        Some(match code {
+            1 => StopReason::CommandTimeout,
+            2 => StopReason::NonFiniteCommand { joint: detail },
+            3 => StopReason::ControllerFault { fault: detail },
+            4 => StopReason::NonFiniteState,
+            5 => StopReason::JointSpeedLimit { joint: detail },
+            6 => StopReason::WorkspaceLimit,
+            7 => StopReason::Commanded,
+            8 => StopReason::StageFailure,
+            9 => StopReason::HardwareEstop,
+            10 => StopReason::SupervisorLost,
+            11 => StopReason::Terminated,
+            _ => return None,
+        })
+    }
+}
+
+impl std::fmt::Display for StopReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StopReason::CommandTimeout => write!(f, "no torque command within the hold time"),
+            StopReason::NonFiniteCommand { joint } => {
+                write!(f, "non-finite torque command for joint {}", joint + 1)
+            }
+            StopReason::ControllerFault { fault } => match ControllerFault::from_code(*fault) {
+                Some(c) => write!(f, "controller fault: {c}"),
+                None => write!(f, "controller fault code {fault}"),
+            },
+            StopReason::NonFiniteState => write!(f, "non-finite joint state"),
+            StopReason::JointSpeedLimit { joint } => {
+                write!(f, "joint {} exceeded the speed limit", joint + 1)
+            }
+            StopReason::WorkspaceLimit => write!(f, "end point left the workspace"),
+            StopReason::Commanded => write!(f, "protective stop commanded"),
+            StopReason::StageFailure => write!(f, "a stage of the control loop failed"),
+            StopReason::HardwareEstop => write!(f, "hardware emergency stop open"),
+            StopReason::SupervisorLost => write!(f, "supervisor heartbeat lost"),
+            StopReason::Terminated => write!(f, "plant process terminated"),
+        }
+    }
+}
+
+/// A non-finite value the controller found, naming the field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerFault {
+    NonFiniteJointAngle = 1,
+    NonFiniteVelocityEstimate = 2,
+    NonFiniteTorqueEstimate = 3,
+    NonFiniteTorque = 4,
+}
+
+impl ControllerFault {
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+    pub fn from_code(c: u8) -> Option<ControllerFault> {
+        Some(match c {
+            1 => ControllerFault::NonFiniteJointAngle,
+            2 => ControllerFault::NonFiniteVelocityEstimate,
+            3 => ControllerFault::NonFiniteTorqueEstimate,
+            4 => ControllerFault::NonFiniteTorque,
+            _ => return None,
+        })
+    }
+}
+
+impl std::fmt::Display for ControllerFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ControllerFault::NonFiniteJointAngle => "non-finite joint angle θ in the estimate",
+            ControllerFault::NonFiniteVelocityEstimate => "non-finite velocity estimate θ̂̇",
+            ControllerFault::NonFiniteTorqueEstimate => "non-finite patient torque estimate τ̂_h",
+            ControllerFault::NonFiniteTorque => "non-finite computed torque",
+        })
+    }
+}
+
+/// Which limits shaped a command (bit set).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct LimitFlags(pub u8);
+
+impl LimitFlags {
+    pub const TORQUE: u8 = 1;
+    pub const TORQUE_RATE: u8 = 2;
+    pub fn any(self) -> bool {
+        self.0 != 0
+    }
+    pub fn has(self, bit: u8) -> bool {
+        self.0 & bit != 0
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    pub torque_nm: Vec2,
+    pub torque_rate_nm_per_s: f64,
+    pub joint_speed_rad_s: f64,
+    pub workspace_x_m: [f64; 2],
+    pub workspace_y_m: [f64; 2],
+    pub protective_stop_damping: f64,
+    pub command_hold_time_s: f64,
+}
+
+impl Limits {
+    pub fn new(c: &LimitsConfig) -> Limits {
+        Limits {
+            torque_nm: Vec2::new(c.torque_limit_nm[0], c.torque_limit_nm[1]),
+            torque_rate_nm_per_s: c.torque_rate_limit_nm_per_s,
+            joint_speed_rad_s: c.joint_speed_limit_rad_s,
+            workspace_x_m: c.workspace_x_m,
+            workspace_y_m: c.workspace_y_m,
+            protective_stop_damping: c.protective_stop_damping_nms_per_rad,
+            command_hold_time_s: c.command_hold_time_s,
+        }
+    }
+
+    /// Clamps to the torque limit and the rate limit against `prev`.
+    pub fn shape(&self, desired: &Vec2, prev: &Vec2, dt: f64) -> (Vec2, LimitFlags) {
+        let mut flags = 0u8;
+        let max_step = self.torque_rate_nm_per_s * dt;
+        let mut out = *desired;
+        for j in 0..2 {
+            let lo = prev[j] - max_step;
+            let hi = prev[j] + max_step;
+            if out[j] < lo || out[j] > hi {
+                out[j] = out[j].clamp(lo, hi);
+                flags |= LimitFlags::TORQUE_RATE;
+            }
+            let lim = self.torque_nm[j];
+            if out[j].abs() > lim {
+                out[j] = out[j].clamp(-lim, lim);
+                flags |= LimitFlags::TORQUE;
+            }
+        }
+        (out, LimitFlags(flags))
+    }
+
+    /// The first state limit violated, if any; `p` is the end point p(θ).
+    pub fn check_state(&self, p: &Vec2, theta: &Vec2, theta_dot: &Vec2) -> Option<StopReason> {
+        if !(theta
+            .iter()
+            .chain(theta_dot.iter())
+            .chain(p.iter())
+            .all(|v| v.is_finite()))
+        {
+            return Some(StopReason::NonFiniteState);
+        }
+        for j in 0..2 {
+            if theta_dot[j].abs() > self.joint_speed_rad_s {
+                return Some(StopReason::JointSpeedLimit { joint: j as u8 });
+            }
+        }
+        let inside = p[0] >= self.workspace_x_m[0]
+            && p[0] <= self.workspace_x_m[1]
+            && p[1] >= self.workspace_y_m[0]
+            && p[1] <= self.workspace_y_m[1];
+        if !inside {
+            return Some(StopReason::WorkspaceLimit);
+        }
+        None
+    }
+
+    /// Protective-stop torque: joint damping, within the torque limit.
+    pub fn stop_torque(&self, theta_dot: &Vec2) -> Vec2 {
+        let tau = -theta_dot * self.protective_stop_damping;
+        Vec2::new(
+            tau[0].clamp(-self.torque_nm[0], self.torque_nm[0]),
+            tau[1].clamp(-self.torque_nm[1], self.torque_nm[1]),
+        )
+    }
+}
+
+/// The deadline policy (ARCHITECTURE.md, libfranka's contract): a missing command is replaced
+/// by the last one for at most `hold_ticks`; one more miss expires it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandWatchdog {
+    hold_ticks: u64,
+    missed_in_row: u64,
+    last: Vec2,
+    pub missed_total: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum WatchdogVerdict {
+    Fresh(Vec2),
+    Held(Vec2),
+    Expired,
+}
+
+impl CommandWatchdog {
+    pub fn new(hold_time_s: f64, dt: f64) -> CommandWatchdog {
+        CommandWatchdog {
+            hold_ticks: (hold_time_s / dt).round() as u64,
+            missed_in_row: 0,
+            last: Vec2::zeros(),
+            missed_total: 0,
+        }
+    }
+
+    pub fn hold_ticks(&self) -> u64 {
+        self.hold_ticks
+    }
+
+    pub fn on_tick(&mut self, command: Option<Vec2>) -> WatchdogVerdict {
+        match command {
+            Some(tau) => {
+                self.missed_in_row = 0;
+                self.last = tau;
+                WatchdogVerdict::Fresh(tau)
+            }
+            None => {
+                self.missed_in_row += 1;
+                self.missed_total += 1;
+                if self.missed_in_row > self.hold_ticks {
+                    WatchdogVerdict::Expired
+                } else {
+                    WatchdogVerdict::Held(self.last)
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stop_reasons_round_trip_through_their_wire_form() {
+        for r in [
+            StopReason::CommandTimeout,
+            StopReason::NonFiniteCommand { joint: 1 },
+            StopReason::ControllerFault { fault: 3 },
+            StopReason::NonFiniteState,
+            StopReason::JointSpeedLimit { joint: 0 },
+            StopReason::WorkspaceLimit,
+            StopReason::Commanded,
+            StopReason::StageFailure,
+            StopReason::HardwareEstop,
+            StopReason::SupervisorLost,
+            StopReason::Terminated,
+        ] {
+            let (c, d) = r.encode();
+            assert_eq!(StopReason::decode(c, d), Some(r));
+        }
+        assert_eq!(StopReason::decode(0, 0), None);
+        assert_eq!(StopReason::decode(200, 0), None);
+    }
+
+    #[test]
+    fn watchdog_holds_for_the_hold_time_then_expires() {
+        let mut w = CommandWatchdog::new(0.020, 0.001);
+        assert_eq!(
+            w.on_tick(Some(Vec2::new(1.0, 2.0))),
+            WatchdogVerdict::Fresh(Vec2::new(1.0, 2.0))
+        );
+        for _ in 0..20 {
+            assert_eq!(w.on_tick(None), WatchdogVerdict::Held(Vec2::new(1.0, 2.0)));
+        }
+        assert_eq!(w.on_tick(None), WatchdogVerdict::Expired);
+    }
+
+    #[test]
+    fn shaping_clamps_rate_then_magnitude() {
+        let lim = Limits {
+            torque_nm: Vec2::new(10.0, 5.0),
+            torque_rate_nm_per_s: 1000.0,
+            joint_speed_rad_s: 3.0,
+            workspace_x_m: [0.0, 1.0],
+            workspace_y_m: [0.0, 1.0],
+            protective_stop_damping: 0.5,
+            command_hold_time_s: 0.02,
+        };
+        let (t, f) = lim.shape(&Vec2::new(3.0, -0.5), &Vec2::zeros(), 1e-3);
+        assert_eq!(t, Vec2::new(1.0, -0.5));
+        assert!(f.has(LimitFlags::TORQUE_RATE) && !f.has(LimitFlags::TORQUE));
+        let (t, f) = lim.shape(&Vec2::new(9.0, 5.6), &Vec2::new(9.5, 5.0), 1e-3);
+        assert_eq!(t, Vec2::new(9.0, 5.0));
+        assert!(f.has(LimitFlags::TORQUE));
+    }
+}

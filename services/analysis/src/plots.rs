@@ -1,0 +1,319 @@
+//! PNG plots: the equivalents of the paper's figures 5–11, and a generic line chart that
+//! every figure (and the tuning history) is drawn with.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::anyhow;
+use plotters::prelude::*;
+use rehab_common::config::SessionConfig;
+use rehab_common::exercise::Exercise;
+use rehab_common::robot::RobotModel;
+use rehab_common::samples::{v, TickRecord};
+
+pub struct Series {
+    pub name: String,
+    pub color: RGBColor,
+    pub points: Vec<(f64, f64)>,
+}
+
+pub struct Panel {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub series: Vec<Series>,
+}
+
+pub const REFERENCE: RGBColor = RGBColor(0, 0, 0);
+pub const HIPC: RGBColor = RGBColor(214, 39, 40);
+pub const HAIPC: RGBColor = RGBColor(31, 119, 180);
+pub const TRUTH: RGBColor = RGBColor(44, 160, 44);
+pub const EXTRA: RGBColor = RGBColor(255, 127, 14);
+
+fn bounds(panel: &Panel) -> (f64, f64, f64, f64) {
+    let pts = panel
+        .series
+        .iter()
+        .flat_map(|s| s.points.iter())
+        .filter(|(x, y)| x.is_finite() && y.is_finite());
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for &(x, y) in pts {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if !x0.is_finite() {
+        return (0.0, 1.0, -1.0, 1.0);
+    }
+    let pad = |lo: f64, hi: f64| {
+        let span = (hi - lo).abs().max(1e-9);
+        (lo - 0.05 * span, hi + 0.05 * span)
+    };
+    let (x0, x1) = if x1 > x0 { (x0, x1) } else { pad(x0, x1) };
+    let (y0, y1) = pad(y0, y1);
+    (x0, x1, y0, y1)
+}
+
+/// Draws panels stacked vertically into one PNG.
+pub fn draw(path: &Path, panels: &[Panel]) -> anyhow::Result<()> {
+    let height = 360 * panels.len() as u32;
+    let root = BitMapBackend::new(path, (1100, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let areas = root.split_evenly((panels.len(), 1));
+    for (area, panel) in areas.iter().zip(panels) {
+        let (x0, x1, y0, y1) = bounds(panel);
+        let mut chart = ChartBuilder::on(area)
+            .caption(&panel.title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| anyhow!("{e}"))?;
+        chart
+            .configure_mesh()
+            .x_desc(panel.x_label.as_str())
+            .y_desc(panel.y_label.as_str())
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+        for s in &panel.series {
+            let color = s.color;
+            chart
+                .draw_series(LineSeries::new(
+                    s.points.iter().copied(),
+                    color.stroke_width(2),
+                ))
+                .map_err(|e| anyhow!("{e}"))?
+                .label(s.name.as_str())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present()
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))?;
+    Ok(())
+}
+
+/// A run to plot: its name, colour and records.
+pub struct Run<'a> {
+    pub name: &'a str,
+    pub color: RGBColor,
+    pub records: &'a [TickRecord],
+}
+
+const DECIMATE: usize = 10;
+
+fn series(run: &Run, label: &str, dt: f64, f: impl Fn(&TickRecord) -> f64) -> Series {
+    Series {
+        name: format!("{label} {}", run.name),
+        color: run.color,
+        points: run
+            .records
+            .iter()
+            .step_by(DECIMATE)
+            .map(|r| (r.joint_state.tick as f64 * dt, f(r)))
+            .collect(),
+    }
+}
+
+/// Writes fig05…fig11 for the given runs into `dir`; returns the files written.
+pub fn paper_figures(
+    dir: &Path,
+    cfg: &SessionConfig,
+    runs: &[Run],
+) -> anyhow::Result<Vec<PathBuf>> {
+    let dt = cfg.control_period_s;
+    let each_run = |label: &'static str, f: fn(&TickRecord, usize) -> f64| {
+        move |j: usize| -> Vec<Series> {
+            runs.iter()
+                .map(|run| series(run, label, dt, |r| f(r, j)))
+                .collect()
+        }
+    };
+    let mut figures: Vec<(&str, Vec<Panel>)> = vec![
+        (
+            "fig05_joint_angles.png",
+            joint_panels("Joint angle: θ_r, θ_d, θ", "rad", |j| {
+                joint_angle_series(runs, dt, j)
+            }),
+        ),
+        (
+            "fig06_endpoint_path.png",
+            vec![endpoint_path_panel(cfg, runs)],
+        ),
+        (
+            "fig07_control_torque.png",
+            joint_panels(
+                "Control torque τ",
+                "N·m",
+                each_run("τ", |r, j| r.command.tau[j]),
+            ),
+        ),
+        (
+            "fig08_contact_torque.png",
+            joint_panels("Estimated against true contact torque", "N·m", |j| {
+                contact_torque_series(runs, dt, j)
+            }),
+        ),
+        (
+            "fig09_estimation_error.png",
+            joint_panels(
+                "Contact-torque estimation error τ_h − τ̂_h",
+                "N·m",
+                each_run("τ_h − τ̂_h", |r, j| {
+                    r.joint_state.tau_h_true[j] - r.estimate.tau_h_hat[j]
+                }),
+            ),
+        ),
+    ];
+    if let Some(run) = runs.iter().find(|r| r.name == "HAIPC") {
+        figures.push(("fig10_adaptive_gains.png", adaptive_gain_panels(run, dt)));
+    }
+    figures.push((
+        "fig11_impedance_torque.png",
+        joint_panels(
+            "Impedance torque τ_i",
+            "N·m",
+            each_run("τ_i", |r, j| r.command.tau_i[j]),
+        ),
+    ));
+    figures
+        .into_iter()
+        .map(|(name, panels)| {
+            let path = dir.join(name);
+            draw(&path, &panels)?;
+            Ok(path)
+        })
+        .collect()
+}
+
+/// One panel per joint, against time.
+fn joint_panels(title: &str, unit: &str, make: impl Fn(usize) -> Vec<Series>) -> Vec<Panel> {
+    (0..2)
+        .map(|j| Panel {
+            title: format!("{title} — joint {}", j + 1),
+            x_label: "t [s]".into(),
+            y_label: unit.into(),
+            series: make(j),
+        })
+        .collect()
+}
+
+/// Fig. 5: the exercise's θ_r, then each run's θ_d (paler) and θ.
+fn joint_angle_series(runs: &[Run], dt: f64, j: usize) -> Vec<Series> {
+    let mut s = vec![Series {
+        name: "θ_r (exercise)".into(),
+        color: REFERENCE,
+        points: runs[0]
+            .records
+            .iter()
+            .step_by(DECIMATE)
+            .map(|r| (r.joint_state.tick as f64 * dt, r.command.theta_r[j]))
+            .collect(),
+    }];
+    for run in runs {
+        let mut d = series(run, "θ_d", dt, |r| r.command.theta_d[j]);
+        let (r, g, b) = d.color.rgb();
+        d.color = RGBColor(r / 2 + 127, g / 2 + 127, b / 2 + 127);
+        s.push(d);
+        s.push(series(run, "θ", dt, |r| r.joint_state.theta[j]));
+    }
+    s
+}
+
+/// Fig. 6: each run's end point against the exercise ellipse.
+fn endpoint_path_panel(cfg: &SessionConfig, runs: &[Run]) -> Panel {
+    let model = RobotModel::new(&cfg.robot);
+    let exercise = Exercise::new(&cfg.exercise, &model);
+    let ellipse: Vec<(f64, f64)> = (0..=400)
+        .map(|i| {
+            let p = exercise.point(cfg.exercise.period_s * i as f64 / 400.0);
+            (p[0], p[1])
+        })
+        .collect();
+    let mut path_series = vec![Series {
+        name: "exercise ellipse".into(),
+        color: REFERENCE,
+        points: ellipse,
+    }];
+    for run in runs {
+        path_series.push(Series {
+            name: format!("end point {}", run.name),
+            color: run.color,
+            points: run
+                .records
+                .iter()
+                .step_by(DECIMATE)
+                .map(|r| {
+                    let p = model.forward(&v(r.joint_state.theta));
+                    (p[0], p[1])
+                })
+                .collect(),
+        });
+    }
+    Panel {
+        title: "End-point path against the exercise".into(),
+        x_label: "x [m]".into(),
+        y_label: "y [m]".into(),
+        series: path_series,
+    }
+}
+
+/// Fig. 8: each run's τ̂_h, then its true τ_h.
+fn contact_torque_series(runs: &[Run], dt: f64, j: usize) -> Vec<Series> {
+    let mut s: Vec<Series> = runs
+        .iter()
+        .map(|run| series(run, "τ̂_h", dt, |r| r.estimate.tau_h_hat[j]))
+        .collect();
+    for run in runs {
+        let mut t = series(run, "τ_h (true)", dt, |r| r.joint_state.tau_h_true[j]);
+        t.color = if run.color == runs[0].color {
+            TRUTH
+        } else {
+            EXTRA
+        };
+        s.push(t);
+    }
+    s
+}
+
+/// Fig. 10: HAIPC's D̂ and K̂, both joints per panel.
+fn adaptive_gain_panels(run: &Run, dt: f64) -> Vec<Panel> {
+    let gain_panel = |title: &str, unit: &str, f: &dyn Fn(&TickRecord, usize) -> f64| Panel {
+        title: title.into(),
+        x_label: "t [s]".into(),
+        y_label: unit.into(),
+        series: (0..2)
+            .map(|j| Series {
+                name: format!("joint {}", j + 1),
+                color: if j == 0 { HAIPC } else { EXTRA },
+                points: run
+                    .records
+                    .iter()
+                    .step_by(DECIMATE)
+                    .map(|r| (r.joint_state.tick as f64 * dt, f(r, j)))
+                    .collect(),
+            })
+            .collect(),
+    };
+    vec![
+        gain_panel("HAIPC estimated damping D̂", "N·m·s/rad", &|r, j| {
+            r.command.d_hat[j]
+        }),
+        gain_panel("HAIPC estimated stiffness K̂", "N·m/rad", &|r, j| {
+            r.command.k_hat[j]
+        }),
+    ]
+}

@@ -1,0 +1,629 @@
+//! `rehab clinic serve`: the clinic service. A Zenoh session (a client of the clinic's router
+//! or of a robot, or itself the router when its config says `mode: "router"`) follows every
+//! robot it may see, and an HTTP server of its own serves the browser dashboard.
+//!
+//! - Robots online come from liveliness (`rehab/*/alive`, with history), their description and
+//!   state from `rehab/<robot>/info`, refreshed twice a second.
+//! - Frames, events, metrics and summaries come from one subscriber on `rehab/*/session/**`,
+//!   drained by a thread into [`ClinicState`]. Frames are checked for sequence gaps; a session
+//!   first seen mid-way is completed from the robot's `…/history` queryable.
+//! - The dashboard (static files embedded in the binary: nothing from a CDN) polls
+//!   `GET /api/robots` and `GET /api/robots/{robot}/view?since=<version>`, which returns what
+//!   changed since the browser's last poll, and sends commands with
+//!   `POST /api/robots/{robot}/cmd`, forwarded as a Zenoh query on `rehab/<robot>/cmd` with the
+//!   clinic session's credentials (the router's access control decides).
+
+use std::collections::{BTreeMap, VecDeque};
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context};
+use axum::extract::{Path, Query, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use rehab_telemetry::events::SessionEvent;
+use rehab_telemetry::wire::{
+    command_key, info_key, session_key, Frame, GapDetector, TelemetrySample,
+};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use tracing::{info, warn};
+use zenoh::handlers::FifoChannel;
+use zenoh::query::ConsolidationMode;
+use zenoh::sample::SampleKind;
+use zenoh::Wait;
+
+/// One tick in every `DECIMATION` is kept for the plots (100 points/s at 1 kHz).
+pub const DECIMATION: u64 = 10;
+/// Points kept per robot: 60 s at 100 points/s.
+pub const MAX_POINTS: usize = 6000;
+pub const MAX_EVENTS: usize = 500;
+
+/// What the dashboard plots of one tick: the robot's sample, with its time in seconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Point {
+    pub t: f64,
+    #[serde(flatten)]
+    pub sample: TelemetrySample,
+}
+
+impl Point {
+    fn of(s: &TelemetrySample, period_s: f64) -> Point {
+        Point {
+            t: s.tick as f64 * period_s,
+            sample: *s,
+        }
+    }
+}
+
+/// One robot as the clinic sees it. `version` numbers every change, so that a browser asks
+/// only for what is new.
+#[derive(Debug, Default)]
+pub struct RobotView {
+    pub online: bool,
+    pub online_changed: Option<Instant>,
+    pub info: Option<Value>,
+    pub session_id: Option<String>,
+    /// By tick: (version added, point).
+    pub points: BTreeMap<u64, (u64, Point)>,
+    pub events: VecDeque<(u64, Value)>,
+    pub metrics: Option<Value>,
+    pub summary: Option<Value>,
+    pub gaps: GapDetector,
+    pub samples: u64,
+    pub rejected_frames: u64,
+    pub history_frames: u64,
+    /// Sessions of this robot whose history was asked for.
+    history_asked: Vec<String>,
+}
+
+impl RobotView {
+    /// A new session of this robot: what was shown of the last one goes.
+    fn new_session(&mut self, session_id: &str) {
+        self.session_id = Some(session_id.to_string());
+        self.points.clear();
+        self.events.clear();
+        self.metrics = None;
+        self.summary = None;
+        self.gaps = GapDetector::default();
+        self.samples = 0;
+    }
+}
+
+#[derive(Debug, Default)]
+pub struct ClinicState {
+    pub robots: BTreeMap<String, RobotView>,
+    pub version: u64,
+}
+
+impl ClinicState {
+    fn robot(&mut self, id: &str) -> &mut RobotView {
+        self.robots.entry(id.to_string()).or_default()
+    }
+
+    fn bump(&mut self) -> u64 {
+        self.version += 1;
+        self.version
+    }
+
+    /// A frame, live (`history` false) or from the history queryable. Returns true when
+    /// the session was first seen mid-way and its history should be fetched.
+    fn frame(&mut self, f: Frame, history: bool) -> bool {
+        let v = self.bump();
+        let r = self.robot(&f.robot_id);
+        if r.session_id.as_deref() != Some(&f.session_id) {
+            if history {
+                return false; // an older session's history: not shown
+            }
+            r.new_session(&f.session_id);
+        }
+        let mut fetch = false;
+        if history {
+            r.history_frames += 1;
+        } else {
+            if r.gaps.received == 0 && f.seq > 0 && !r.history_asked.contains(&f.session_id) {
+                r.history_asked.push(f.session_id.clone());
+                fetch = true;
+            }
+            let missing = r.gaps.observe(f.seq);
+            if missing > 0 {
+                warn!(
+                    "robot `{}` session {}: {missing} frame(s) lost before frame {}",
+                    f.robot_id, f.session_id, f.seq
+                );
+                let text = format!("{missing} frame(s) lost before frame {}", f.seq);
+                r.events.push_back((
+                    v,
+                    serde_json::to_value(SessionEvent::Gap { text }).unwrap_or_default(),
+                ));
+            }
+            r.samples += f.samples.len() as u64;
+        }
+        for s in &f.samples {
+            if s.tick % DECIMATION == 0 || s.plant_mode != 0 {
+                r.points.insert(s.tick, (v, Point::of(s, f.period_s)));
+            }
+        }
+        while r.points.len() > MAX_POINTS {
+            r.points.pop_first();
+        }
+        fetch
+    }
+
+    fn message(&mut self, robot: &str, session: &str, what: &str, body: Value) {
+        let v = self.bump();
+        let r = self.robot(robot);
+        if r.session_id.as_deref() != Some(session) && what != "summary" {
+            // Events of a session whose frames have not come yet (its first transition).
+            r.new_session(session);
+        }
+        match what {
+            "events" => {
+                r.events.push_back((v, body));
+                while r.events.len() > MAX_EVENTS {
+                    r.events.pop_front();
+                }
+            }
+            "metrics" => r.metrics = Some(body),
+            "summary" if r.session_id.as_deref() == Some(session) => r.summary = Some(body),
+            _ => {}
+        }
+    }
+
+    fn alive(&mut self, robot: &str, online: bool) {
+        self.bump();
+        let r = self.robot(robot);
+        r.online = online;
+        r.online_changed = Some(Instant::now());
+    }
+}
+
+/// `rehab/<robot>/session/<id>/<what>` → (robot, id, what).
+fn parse_session_key(key: &str) -> Option<(&str, &str, &str)> {
+    let mut parts = key.split('/');
+    match (
+        parts.next(),
+        parts.next(),
+        parts.next(),
+        parts.next(),
+        parts.next(),
+        parts.next(),
+    ) {
+        (Some("rehab"), Some(robot), Some("session"), Some(id), Some(what), None) => {
+            Some((robot, id, what))
+        }
+        _ => None,
+    }
+}
+
+pub struct Clinic {
+    pub state: Arc<Mutex<ClinicState>>,
+    pub session: zenoh::Session,
+    /// Time a command waits for the robot's answer.
+    pub command_timeout: Duration,
+}
+
+/// Opens the Zenoh side and starts the threads that feed the state.
+pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
+    let session = zenoh::open(config).wait().map_err(|e| {
+        anyhow!(
+            "cannot open the clinic's Zenoh session: {}",
+            rehab_telemetry::explain_open_error(&e)
+        )
+    })?;
+    let state = Arc::new(Mutex::new(ClinicState::default()));
+    let alive = session
+        .liveliness()
+        .declare_subscriber("rehab/*/alive")
+        .history(true)
+        .with(FifoChannel::new(1024))
+        .wait()
+        .map_err(|e| anyhow!("liveliness subscriber: {e}"))?;
+    let data = session
+        .declare_subscriber("rehab/*/session/**")
+        .with(FifoChannel::new(65_536))
+        .wait()
+        .map_err(|e| anyhow!("session subscriber: {e}"))?;
+    let s = state.clone();
+    std::thread::Builder::new()
+        .name("clinic-alive".into())
+        .spawn(move || {
+            while let Ok(sample) = alive.recv() {
+                follow_liveliness(&s, &sample);
+            }
+        })?;
+    let (s, zs) = (state.clone(), session.clone());
+    std::thread::Builder::new()
+        .name("clinic-data".into())
+        .spawn(move || {
+            while let Ok(sample) = data.recv() {
+                take_session_sample(&zs, &s, &sample);
+            }
+        })?;
+    let (s, zs) = (state.clone(), session.clone());
+    std::thread::Builder::new()
+        .name("clinic-info".into())
+        .spawn(move || refresh_info(&zs, &s))?;
+    Ok(Arc::new(Clinic {
+        state,
+        session,
+        command_timeout: Duration::from_secs(3),
+    }))
+}
+
+/// A robot came online or went away.
+fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample) {
+    let key = sample.key_expr().as_str();
+    let Some(robot) = key.strip_prefix("rehab/").and_then(|k| k.split('/').next()) else {
+        return;
+    };
+    let online = sample.kind() == SampleKind::Put;
+    info!(
+        "robot `{robot}` {}",
+        if online { "online" } else { "offline" }
+    );
+    if let Ok(mut st) = state.lock() {
+        st.alive(robot, online);
+    }
+}
+
+/// A frame or a JSON message of a session; a frame whose ids do not match its key, or that
+/// does not decode, is rejected and counted.
+fn take_session_sample(
+    session: &zenoh::Session,
+    state: &Arc<Mutex<ClinicState>>,
+    sample: &zenoh::sample::Sample,
+) {
+    let key = sample.key_expr().as_str().to_string();
+    let Some((robot, sid, what)) = parse_session_key(&key) else {
+        return;
+    };
+    let bytes = sample.payload().to_bytes();
+    if what != "frames" {
+        match serde_json::from_slice::<Value>(&bytes) {
+            Ok(v) => {
+                if let Ok(mut st) = state.lock() {
+                    st.message(robot, sid, what, v);
+                }
+            }
+            Err(e) => warn!("rejected a message on {key}: not JSON ({e})"),
+        }
+        return;
+    }
+    let rejected = match Frame::decode(&bytes) {
+        Ok(f) if f.robot_id == robot && f.session_id == sid => {
+            let fetch = state
+                .lock()
+                .map(|mut st| st.frame(f, false))
+                .unwrap_or(false);
+            if fetch {
+                fetch_history(
+                    session.clone(),
+                    state.clone(),
+                    robot.to_string(),
+                    sid.to_string(),
+                );
+            }
+            return;
+        }
+        Ok(_) => "its robot or session id does not match its key".to_string(),
+        Err(e) => e,
+    };
+    warn!("rejected a frame on {key}: {rejected}");
+    if let Ok(mut st) = state.lock() {
+        st.robot(robot).rejected_frames += 1;
+    }
+}
+
+/// Twice a second, each online robot's description, until the session closes.
+fn refresh_info(session: &zenoh::Session, state: &Mutex<ClinicState>) {
+    loop {
+        let online: Vec<String> = match state.lock() {
+            Ok(st) => st
+                .robots
+                .iter()
+                .filter(|(_, r)| r.online)
+                .map(|(id, _)| id.clone())
+                .collect(),
+            Err(_) => return,
+        };
+        for robot in online {
+            if let Some(v) =
+                query_json(session, &info_key(&robot), None, Duration::from_millis(500))
+            {
+                if let Ok(mut st) = state.lock() {
+                    st.robot(&robot).info = Some(v);
+                    st.bump();
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(500));
+        if session.is_closed() {
+            return;
+        }
+    }
+}
+
+/// The first JSON reply to a query, if any.
+fn query_json(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Option<String>,
+    timeout: Duration,
+) -> Option<Value> {
+    let mut get = session.get(key).timeout(timeout);
+    if let Some(p) = payload {
+        get = get.payload(p);
+    }
+    let replies = get.wait().ok()?;
+    let reply = replies.recv().ok()?;
+    match reply.result() {
+        Ok(s) => serde_json::from_slice(&s.payload().to_bytes()).ok(),
+        Err(e) => serde_json::from_slice(&e.payload().to_bytes()).ok(),
+    }
+}
+
+/// Fills in what a dashboard that joined late missed, from the robot's history queryable.
+fn fetch_history(
+    session: zenoh::Session,
+    state: Arc<Mutex<ClinicState>>,
+    robot: String,
+    sid: String,
+) {
+    let _ = std::thread::Builder::new()
+        .name("clinic-history".into())
+        .spawn(move || {
+            let key = session_key(&robot, &sid, "history");
+            let Ok(replies) = session
+                .get(&key)
+                .consolidation(ConsolidationMode::None)
+                .timeout(Duration::from_secs(3))
+                .wait()
+            else {
+                return;
+            };
+            let mut n = 0;
+            while let Ok(reply) = replies.recv() {
+                if let Ok(s) = reply.result() {
+                    if let Ok(f) = Frame::decode(&s.payload().to_bytes()) {
+                        n += 1;
+                        if let Ok(mut st) = state.lock() {
+                            st.frame(f, true);
+                        }
+                    }
+                }
+            }
+            info!("robot `{robot}` session {sid}: {n} earlier frames from its history");
+        });
+}
+
+#[derive(Serialize)]
+struct RobotSummary {
+    robot_id: String,
+    online: bool,
+    session_id: Option<String>,
+    info: Option<Value>,
+}
+
+async fn robots(State(c): State<Arc<Clinic>>) -> Json<Vec<RobotSummary>> {
+    let st = c.state.lock().map_err(|_| ()).ok();
+    Json(
+        st.map(|st| {
+            st.robots
+                .iter()
+                .map(|(id, r)| RobotSummary {
+                    robot_id: id.clone(),
+                    online: r.online,
+                    session_id: r.session_id.clone(),
+                    info: r.info.clone(),
+                })
+                .collect()
+        })
+        .unwrap_or_default(),
+    )
+}
+
+#[derive(Deserialize)]
+struct Since {
+    #[serde(default)]
+    since: u64,
+}
+
+#[derive(Serialize)]
+struct ViewUpdate {
+    robot_id: String,
+    version: u64,
+    online: bool,
+    info: Option<Value>,
+    session_id: Option<String>,
+    /// New points since the browser's version, by tick.
+    points: Vec<Point>,
+    events: Vec<Value>,
+    metrics: Option<Value>,
+    summary: Option<Value>,
+    frames_received: u64,
+    frames_missing: u64,
+    frames_from_history: u64,
+    frames_rejected: u64,
+    samples_received: u64,
+}
+
+async fn view(
+    State(c): State<Arc<Clinic>>,
+    Path(robot): Path<String>,
+    Query(q): Query<Since>,
+) -> Response {
+    let Ok(st) = c.state.lock() else {
+        return (StatusCode::INTERNAL_SERVER_ERROR, "state poisoned").into_response();
+    };
+    let Some(r) = st.robots.get(&robot) else {
+        return (
+            StatusCode::NOT_FOUND,
+            format!("no robot `{robot}` has been seen"),
+        )
+            .into_response();
+    };
+    Json(ViewUpdate {
+        robot_id: robot.clone(),
+        version: st.version,
+        online: r.online,
+        info: r.info.clone(),
+        session_id: r.session_id.clone(),
+        points: r
+            .points
+            .values()
+            .filter(|(v, _)| *v > q.since)
+            .map(|(_, p)| *p)
+            .collect(),
+        events: r
+            .events
+            .iter()
+            .filter(|(v, _)| *v > q.since)
+            .map(|(_, e)| e.clone())
+            .collect(),
+        metrics: r.metrics.clone(),
+        summary: r.summary.clone(),
+        frames_received: r.gaps.received,
+        frames_missing: r.gaps.missing,
+        frames_from_history: r.history_frames,
+        frames_rejected: r.rejected_frames,
+        samples_received: r.samples,
+    })
+    .into_response()
+}
+
+/// Forwards a command as a Zenoh query and returns the robot's answer. No answer in time is
+/// a 504 naming the likely causes (a denied query vanishes silently).
+async fn command(
+    State(c): State<Arc<Clinic>>,
+    Path(robot): Path<String>,
+    headers: axum::http::HeaderMap,
+    body: String,
+) -> Response {
+    // A JSON content type cannot be sent cross-origin without a CORS preflight (which this
+    // server never grants): another web page open in the clinician's browser cannot post
+    // commands.
+    let json = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !json {
+        return (
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Json(serde_json::json!({"accepted": false, "reason": "commands must be sent as content-type application/json"})),
+        )
+            .into_response();
+    }
+    if rehab_common::config::validate_identifier_str(&robot).is_err() {
+        return (StatusCode::BAD_REQUEST, Json(serde_json::json!({"accepted": false, "reason": format!("`{robot}` is not a robot id")}))).into_response();
+    }
+    let session = c.session.clone();
+    let timeout = c.command_timeout;
+    let key = command_key(&robot);
+    let answer =
+        tokio::task::spawn_blocking(move || query_json(&session, &key, Some(body), timeout))
+            .await
+            .ok()
+            .flatten();
+    match answer {
+        Some(v) => Json(v).into_response(),
+        None => (
+            StatusCode::GATEWAY_TIMEOUT,
+            Json(serde_json::json!({
+                "accepted": false,
+                "reason": format!("no answer from robot `{robot}` within {} s: it is offline, or this clinic is not allowed to command it", timeout.as_secs_f64()),
+            })),
+        )
+            .into_response(),
+    }
+}
+
+const INDEX_HTML: &str = include_str!("../assets/index.html");
+const APP_JS: &str = include_str!("../assets/app.js");
+const STYLE_CSS: &str = include_str!("../assets/style.css");
+
+fn asset(kind: &'static str, body: &'static str) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, kind),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+pub fn router(clinic: Arc<Clinic>) -> Router {
+    Router::new()
+        .route(
+            "/",
+            get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }),
+        )
+        .route(
+            "/app.js",
+            get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }),
+        )
+        .route(
+            "/style.css",
+            get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }),
+        )
+        .route("/api/robots", get(robots))
+        .route("/api/robots/{robot}/view", get(view))
+        .route("/api/robots/{robot}/cmd", post(command))
+        .with_state(clinic)
+}
+
+/// Serves the dashboard until Ctrl-C (or `seconds`); prints the address it listens on.
+pub fn serve(config: zenoh::Config, http: SocketAddr, seconds: Option<f64>) -> anyhow::Result<()> {
+    let clinic = start(config)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the HTTP runtime")?;
+    let termination = crate::Termination::install()?;
+    let app = router(clinic.clone());
+    let session = clinic.session.clone();
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(http)
+            .await
+            .with_context(|| format!("cannot listen on {http}"))?;
+        let addr = listener.local_addr()?;
+        let locators: Vec<String> = session
+            .info()
+            .locators()
+            .await
+            .iter()
+            .map(|l| l.to_string())
+            .collect();
+        println!("zenoh locators: {}", locators.join(" "));
+        println!("dashboard at http://{addr}/");
+        info!("clinic dashboard at http://{addr}/");
+        let started = Instant::now();
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                while !termination.requested()
+                    && seconds.is_none_or(|s| started.elapsed().as_secs_f64() < s)
+                {
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+            })
+            .await
+            .context("the HTTP server failed")
+    })?;
+    drop(runtime);
+    let _ = clinic.session.close().wait();
+    Ok(())
+}
+
+/// Latency bookkeeping of the benchmark: per sample, arrival − the supervisor's handover.
+pub fn sample_latencies_ns(frame: &Frame, arrival_ns: u64, out: &mut Vec<u64>) {
+    for s in &frame.samples {
+        if s.supervisor_ns > 0 {
+            out.push(arrival_ns.saturating_sub(s.supervisor_ns));
+        }
+    }
+}

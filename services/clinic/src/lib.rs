@@ -1,0 +1,29 @@
+//! The clinic side (ARCHITECTURE.md, "Zenoh: the session seen from the clinic"): it follows
+//! robots over Zenoh and never touches the robot PC's shared memory.
+//!
+//! - [`dashboard`]: `rehab clinic serve`, the clinic service with the browser dashboard (axum,
+//!   assets embedded) and the command forwarding;
+//! - [`watch`]: `rehab clinic watch`, the same sessions in a terminal.
+
+pub mod dashboard;
+pub mod watch;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// Set by SIGINT/SIGTERM; the clinic's loops poll it.
+#[derive(Clone)]
+pub struct Termination(Arc<AtomicBool>);
+
+impl Termination {
+    pub fn install() -> anyhow::Result<Termination> {
+        let flag = Arc::new(AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, flag.clone())?;
+        }
+        Ok(Termination(flag))
+    }
+    pub fn requested(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}

@@ -1,0 +1,264 @@
+//! What every stage process of the loop shares: its arguments (given by the supervisor), the
+//! config it loads itself, its iceoryx2 node, placement, termination and status reports.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use iceoryx2::prelude::ZeroCopySend;
+use rehab_common::config::{ControllerKind, LoopMode, SessionConfig};
+use rehab_common::samples::{
+    Sample, Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder,
+};
+
+use crate::placement;
+use crate::shm::Shm;
+use crate::transport::{self as ipc, Inbox, Svc, Termination, Topic};
+
+#[derive(Parser, Debug, Clone)]
+pub struct StageArgs {
+    /// Session file (the same the supervisor loaded).
+    #[arg(long)]
+    pub session: PathBuf,
+    /// iceoryx2 service prefix of this group.
+    #[arg(long)]
+    pub prefix: String,
+    #[arg(long, value_parser = parse_mode)]
+    pub mode: LoopMode,
+    /// Pin to this CPU.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (0: default scheduler).
+    #[arg(long, default_value_t = 0)]
+    pub rt_priority: u8,
+    #[arg(long)]
+    pub require_rt: bool,
+    /// Do no work (the transport's floor, for `rehab bench loop`).
+    #[arg(long)]
+    pub null: bool,
+    /// Overrides the session's duration (the supervisor passes its own overrides on).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Overrides the session's control period.
+    #[arg(long)]
+    pub period_s: Option<f64>,
+    /// Overrides the session's controller.
+    #[arg(long, value_parser = parse_controller)]
+    pub controller: Option<ControllerKind>,
+    /// Overrides robot_pc's deadline_spin_s (the plant's spin before each deadline).
+    #[arg(long)]
+    pub deadline_spin_s: Option<f64>,
+}
+
+fn parse_controller(s: &str) -> Result<ControllerKind, String> {
+    match s {
+        "hipc" => Ok(ControllerKind::Hipc),
+        "haipc" => Ok(ControllerKind::Haipc),
+        _ => Err(format!("controller must be hipc or haipc, got {s:?}")),
+    }
+}
+
+pub fn controller_arg(k: ControllerKind) -> &'static str {
+    match k {
+        ControllerKind::Hipc => "hipc",
+        ControllerKind::Haipc => "haipc",
+    }
+}
+
+/// Loads the session file and applies the launch's overrides, validating again.
+pub fn load_session(
+    path: &std::path::Path,
+    duration_s: Option<f64>,
+    period_s: Option<f64>,
+) -> anyhow::Result<SessionConfig> {
+    let mut cfg = SessionConfig::load(path)?;
+    if let Some(d) = duration_s {
+        cfg.duration_s = d;
+    }
+    if let Some(p) = period_s {
+        cfg.control_period_s = p;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn parse_mode(s: &str) -> Result<LoopMode, String> {
+    match s {
+        "realtime" => Ok(LoopMode::Realtime),
+        "lockstep" => Ok(LoopMode::Lockstep),
+        _ => Err(format!("mode must be realtime or lockstep, got {s:?}")),
+    }
+}
+
+pub fn mode_arg(m: LoopMode) -> &'static str {
+    match m {
+        LoopMode::Realtime => "realtime",
+        LoopMode::Lockstep => "lockstep",
+    }
+}
+
+pub struct StageContext {
+    pub stage: Stage,
+    pub args: StageArgs,
+    pub cfg: SessionConfig,
+    pub node: iceoryx2::node::Node<Svc>,
+    pub termination: Termination,
+    pub status: Topic<StageStatus>,
+    pub supervisor: Inbox<SupervisorCommand>,
+}
+
+/// Logs through `tracing` to stderr (`RUST_LOG` filters; default `info`), for every binary.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_target(false)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+impl StageContext {
+    pub fn open(stage: Stage) -> anyhow::Result<StageContext> {
+        let args = StageArgs::parse();
+        let termination = Termination::install()?;
+        let mut cfg = load_session(&args.session, args.duration_s, args.period_s)?;
+        if let Some(k) = args.controller {
+            cfg.controller = k;
+        }
+        if let Some(s) = args.deadline_spin_s {
+            cfg.robot_pc.deadline_spin_s = s;
+            cfg.validate()?;
+        }
+        // Placement comes later (see `enter_realtime`): start-up work — the node, the services,
+        // memory mapping — must not run at real-time priority on the loop's core, where it
+        // would starve another group's running loop.
+        let config = ipc::group_config(&args.prefix)?;
+        let node = ipc::node(&config, stage.name())?;
+        let status = Topic::open(&node, ipc::STATUS)?;
+        // Orders are read on the stage's own schedule (every tick, or every wait timeout):
+        // the supervisor's heartbeats wake no one.
+        let supervisor = Inbox::open_unwoken(&node, ipc::SUPERVISOR, 64)?;
+        Ok(StageContext {
+            stage,
+            args,
+            cfg,
+            node,
+            termination,
+            status,
+            supervisor,
+        })
+    }
+
+    /// Applies the placement (CPU, SCHED_FIFO) and precise timers: call once every port is
+    /// open, right before reporting ready.
+    pub fn enter_realtime(&self) -> anyhow::Result<()> {
+        placement::apply_placement(self.args.cpu, self.args.rt_priority, self.args.require_rt)?;
+        placement::precise_timers();
+        Ok(())
+    }
+
+    pub fn report(&self, state: StageState, tick: u64, detail: (u8, u8)) -> anyhow::Result<()> {
+        self.status
+            .send(StageStatus {
+                timestamp_ns: ipc::now_ns(),
+                tick,
+                pid: std::process::id(),
+                stage: self.stage as u8,
+                state: state as u8,
+                detail_code: detail.0,
+                detail: detail.1,
+            })
+            .context("status report")
+    }
+
+    /// Drains the supervisor's orders; returns the last non-heartbeat order seen, and whether
+    /// anything (a heartbeat included) arrived.
+    pub fn supervisor_orders(
+        &self,
+        mut on_order: impl FnMut(SupervisorOrder),
+    ) -> anyhow::Result<bool> {
+        let mut any = false;
+        self.supervisor.drain(|c| {
+            any = true;
+            match SupervisorOrder::from_code(c.order) {
+                Some(o) => on_order(o),
+                None => tracing::warn!(
+                    "ignoring a supervisor command with unknown order code {}",
+                    c.order
+                ),
+            }
+        })?;
+        Ok(any)
+    }
+}
+
+/// The loop of a stage that turns every sample of one topic into one sample of another (the
+/// estimator, the controller): woken by the input's event, never busy-polling; a sample whose
+/// tick is not after the last one is rejected and counted; it exits cleanly on the
+/// supervisor's shutdown or a termination signal.
+pub fn relay<In, Out>(
+    ctx: &StageContext,
+    input: &str,
+    output: &str,
+    mut step: impl FnMut(&In) -> Out,
+) -> anyhow::Result<()>
+where
+    In: Sample + std::fmt::Debug + 'static,
+    Out: Sample + std::fmt::Debug + 'static,
+    Shm<In>: ZeroCopySend,
+    Shm<Out>: ZeroCopySend,
+{
+    let inbox: Inbox<In> = Inbox::open(&ctx.node, input, 64)?;
+    let out: Topic<Out> = Topic::open(&ctx.node, output)?;
+    ctx.enter_realtime()?;
+    ctx.report(StageState::Ready, 0, (0, 0))?;
+    let mut last_tick: Option<u64> = None;
+    let mut rejected = 0u64;
+    loop {
+        // The timeout only bounds how late a shutdown is seen while no samples flow.
+        ipc::wait_readable(&[inbox.fd()], Some(Duration::from_millis(20)))?;
+        let mut shutdown = false;
+        ctx.supervisor_orders(|o| shutdown |= o == SupervisorOrder::Shutdown)?;
+        if shutdown || ctx.termination.requested() {
+            if rejected > 0 {
+                tracing::warn!("rejected {rejected} out-of-order samples on {input}");
+            }
+            placement::leave_realtime();
+            return ctx.report(StageState::Exiting, last_tick.unwrap_or(0), (0, 0));
+        }
+        let mut failed = None;
+        inbox.drain(|sample| {
+            if last_tick.is_some_and(|t| sample.tick() <= t) {
+                rejected += 1;
+                tracing::warn!(
+                    "rejecting the sample of tick {} on {input} after tick {:?}",
+                    sample.tick(),
+                    last_tick
+                );
+                return;
+            }
+            last_tick = Some(sample.tick());
+            let mut result = step(&sample);
+            result.set_timestamp_ns(ipc::now_ns());
+            if let Err(e) = out.send(result) {
+                failed = Some(e);
+            }
+        })?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
+    }
+}
+
+/// Runs a stage's main and turns an error into a message and exit code 2.
+pub fn exit_on_error(stage: Stage, r: anyhow::Result<()>) -> std::process::ExitCode {
+    match r {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("rehab-{}: error: {e:#}", stage.name());
+            std::process::ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,389 @@
+//! iceoryx2 plumbing of the robot PC's process group: nodes isolated by a service prefix,
+//! the services (created once by the supervisor with explicit QoS, opened by the stages),
+//! topic/inbox pairs that couple each publish–subscribe service with an event service of the
+//! same name (pub/sub never wakes anyone), waiting on several listeners with a nanosecond
+//! timeout, the monotonic clock and termination signals.
+//!
+//! Why `ppoll` and not the WaitSet's timers: on Linux the WaitSet waits with `epoll_wait`,
+//! whose timeout is whole milliseconds (rounded up), too coarse to pace a 1 kHz loop; and a
+//! listener's own `timed_wait` uses `SO_RCVTIMEO`, counted in jiffies. `ppoll` on the
+//! listeners' file descriptors wakes on a notification or after a `timespec`, with hrtimer
+//! precision.
+
+use std::os::fd::{BorrowedFd, RawFd};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{anyhow, Context};
+use iceoryx2::config::Config;
+use iceoryx2::node::NodeView;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use nix::poll::{PollFd, PollFlags};
+use rehab_common::samples::{Estimate, JointState, StageStatus, SupervisorCommand, TorqueCommand};
+
+use crate::shm::Shm;
+
+pub type Svc = ipc::Service;
+/// The iceoryx2 configuration of one group (its prefix).
+pub type GroupConfig = Config;
+/// A node of the group.
+pub type GroupNode = Node<Svc>;
+
+pub use rehab_common::samples::services::{
+    ESTIMATE, JOINT_STATE, STATUS, SUPERVISOR, TORQUE_COMMAND,
+};
+
+/// Subscribers per data topic: the next stage, the supervisor, and two observers (tests, tools).
+const MAX_SUBSCRIBERS: usize = 4;
+/// The supervisor records every tick; its buffer absorbs a scheduling hiccup of this many ticks.
+pub const RECORDER_BUFFER: usize = 2048;
+const MAX_NODES: usize = 12;
+
+/// The iceoryx2 configuration of one group: everything lives under `prefix`.
+pub fn group_config(prefix: &str) -> anyhow::Result<Config> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| anyhow!("invalid service prefix {prefix:?}: {e:?}"))?;
+    Ok(config)
+}
+
+/// A node of the group. Signal handling is ours (see [`Termination`]), not iceoryx2's.
+pub fn node(config: &Config, name: &str) -> anyhow::Result<Node<Svc>> {
+    NodeBuilder::new()
+        .config(config)
+        .name(&NodeName::new(name).map_err(|e| anyhow!("node name {name:?}: {e:?}"))?)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| anyhow!("cannot create iceoryx2 node {name:?}: {e:?}"))
+}
+
+fn service_name(name: &str) -> anyhow::Result<ServiceName> {
+    ServiceName::new(name).map_err(|e| anyhow!("service name {name:?}: {e:?}"))
+}
+
+/// Removes what crashed processes of this prefix left behind; returns (dead nodes, cleaned).
+pub fn clean_stale(config: &Config) -> anyhow::Result<(usize, usize)> {
+    let mut dead = Vec::new();
+    Node::<Svc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+    let found = dead.len();
+    let mut cleaned = 0;
+    for view in dead {
+        if view.try_remove_stale_resources().is_ok() {
+            cleaned += 1;
+        }
+    }
+    Ok((found, cleaned))
+}
+
+/// Names (node names) of this group's nodes whose process died.
+pub fn dead_nodes(config: &Config) -> Vec<String> {
+    let mut names = Vec::new();
+    let _ = Node::<Svc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            names.push(
+                view.details()
+                    .as_ref()
+                    .map(|d| d.name().to_string())
+                    .unwrap_or_else(|| "?".into()),
+            );
+        }
+        CallbackProgression::Continue
+    });
+    names
+}
+
+/// The services of one group, created with explicit QoS. Kept alive by the supervisor for the
+/// whole session.
+type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, Shm<T>, ()>;
+
+pub struct GroupServices {
+    _pubsub: (
+        PubSub<JointState>,
+        PubSub<Estimate>,
+        PubSub<TorqueCommand>,
+        PubSub<SupervisorCommand>,
+        PubSub<StageStatus>,
+    ),
+    _events: Vec<iceoryx2::service::port_factory::event::PortFactory<Svc>>,
+}
+
+fn create_topic<T: std::fmt::Debug + 'static>(
+    node: &Node<Svc>,
+    name: &str,
+    publishers: usize,
+) -> anyhow::Result<PubSub<T>>
+where
+    Shm<T>: ZeroCopySend,
+{
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<Shm<T>>()
+        .max_publishers(publishers)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(RECORDER_BUFFER)
+        .history_size(0)
+        // With overflow off, a stalled subscriber would block the publisher (LIBRARY-NOTES).
+        .enable_safe_overflow(true)
+        .max_nodes(MAX_NODES)
+        .create()
+        .map_err(|e| {
+            anyhow!(
+                "cannot create service {name}: {e:?} (is another group running with this prefix?)"
+            )
+        })
+}
+
+fn create_event(
+    node: &Node<Svc>,
+    name: &str,
+    notifiers: usize,
+) -> anyhow::Result<iceoryx2::service::port_factory::event::PortFactory<Svc>> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(notifiers)
+        .max_listeners(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+        .create()
+        .map_err(|e| anyhow!("cannot create event service {name}: {e:?}"))
+}
+
+impl GroupServices {
+    pub fn create(node: &Node<Svc>) -> anyhow::Result<GroupServices> {
+        let pubsub = (
+            create_topic::<JointState>(node, JOINT_STATE, 1)?,
+            create_topic::<Estimate>(node, ESTIMATE, 1)?,
+            create_topic::<TorqueCommand>(node, TORQUE_COMMAND, 1)?,
+            create_topic::<SupervisorCommand>(node, SUPERVISOR, 1)?,
+            create_topic::<StageStatus>(node, STATUS, 4)?,
+        );
+        let events = vec![
+            create_event(node, JOINT_STATE, 1)?,
+            create_event(node, ESTIMATE, 1)?,
+            create_event(node, TORQUE_COMMAND, 1)?,
+            create_event(node, SUPERVISOR, 1)?,
+            create_event(node, STATUS, 4)?,
+        ];
+        Ok(GroupServices {
+            _pubsub: pubsub,
+            _events: events,
+        })
+    }
+}
+
+/// Publishing side of a topic: publish, then notify.
+pub struct Topic<T: std::fmt::Debug + 'static>
+where
+    Shm<T>: ZeroCopySend,
+{
+    publisher: Publisher<Svc, Shm<T>, ()>,
+    notifier: Notifier<Svc>,
+}
+
+impl<T: std::fmt::Debug + Copy + 'static> Topic<T>
+where
+    Shm<T>: ZeroCopySend,
+{
+    pub fn open(node: &Node<Svc>, name: &str) -> anyhow::Result<Topic<T>> {
+        let svc = node
+            .service_builder(&service_name(name)?)
+            .publish_subscribe::<Shm<T>>()
+            .open()
+            .map_err(|e| anyhow!("cannot open service {name}: {e:?}"))?;
+        let publisher = svc
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow!("publisher on {name}: {e:?}"))?;
+        let event = node
+            .service_builder(&service_name(name)?)
+            .event()
+            .open()
+            .map_err(|e| anyhow!("cannot open event service {name}: {e:?}"))?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("notifier on {name}: {e:?}"))?;
+        Ok(Topic {
+            publisher,
+            notifier,
+        })
+    }
+
+    pub fn send(&self, value: T) -> anyhow::Result<()> {
+        self.publisher
+            .send_copy(Shm(value))
+            .map_err(|e| anyhow!("send: {e:?}"))?;
+        self.notifier
+            .notify()
+            .map_err(|e| anyhow!("notify: {e:?}"))?;
+        Ok(())
+    }
+}
+
+/// Receiving side of a topic: a subscriber and, when the reader must be woken, the listener
+/// that wakes it. A reader that drains on its own schedule (the supervisor's recorder, orders
+/// read once per tick) has no listener, so publishing costs no wake-up for it.
+pub struct Inbox<T: std::fmt::Debug + 'static>
+where
+    Shm<T>: ZeroCopySend,
+{
+    subscriber: Subscriber<Svc, Shm<T>, ()>,
+    listener: Option<Listener<Svc>>,
+}
+
+impl<T: std::fmt::Debug + Copy + 'static> Inbox<T>
+where
+    Shm<T>: ZeroCopySend,
+{
+    /// A reader that is woken by every publication.
+    pub fn open(node: &Node<Svc>, name: &str, buffer: usize) -> anyhow::Result<Inbox<T>> {
+        Inbox::open_with(node, name, buffer, true)
+    }
+
+    /// A reader that drains on its own schedule and is never woken.
+    pub fn open_unwoken(node: &Node<Svc>, name: &str, buffer: usize) -> anyhow::Result<Inbox<T>> {
+        Inbox::open_with(node, name, buffer, false)
+    }
+
+    fn open_with(
+        node: &Node<Svc>,
+        name: &str,
+        buffer: usize,
+        wake: bool,
+    ) -> anyhow::Result<Inbox<T>> {
+        let svc = node
+            .service_builder(&service_name(name)?)
+            .publish_subscribe::<Shm<T>>()
+            .open()
+            .map_err(|e| anyhow!("cannot open service {name}: {e:?}"))?;
+        let subscriber = svc
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| anyhow!("subscriber on {name}: {e:?}"))?;
+        let listener = if wake {
+            let event = node
+                .service_builder(&service_name(name)?)
+                .event()
+                .open()
+                .map_err(|e| anyhow!("cannot open event service {name}: {e:?}"))?;
+            Some(
+                event
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| anyhow!("listener on {name}: {e:?}"))?,
+            )
+        } else {
+            None
+        };
+        Ok(Inbox {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// The listener's descriptor to wait on; -1 (ignored by `ppoll`) for an unwoken reader.
+    pub fn fd(&self) -> RawFd {
+        match &self.listener {
+            // SAFETY: the descriptor stays owned by the listener, which outlives every wait on it.
+            Some(l) => unsafe { l.file_descriptor().native_handle() },
+            None => -1,
+        }
+    }
+
+    /// Consumes pending notifications (they coalesce) and hands over every queued sample.
+    pub fn drain(&self, mut f: impl FnMut(T)) -> anyhow::Result<usize> {
+        if let Some(l) = &self.listener {
+            let _ = l.try_wait(|_| {});
+        }
+        let mut n = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| anyhow!("receive: {e:?}"))?
+        {
+            f(sample.0);
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+/// At most this many descriptors in one wait (the plant waits on two).
+const MAX_WAIT_FDS: usize = 4;
+
+/// Waits until one of `fds` is readable or `timeout` passes (None: forever); negative
+/// descriptors (unwoken inboxes) are skipped. Returns whether something is readable; an
+/// interrupting signal returns `Ok(false)`. No allocation: it runs on the plant's tick path.
+pub fn wait_readable(fds: &[RawFd], timeout: Option<Duration>) -> std::io::Result<bool> {
+    let mut valid = [0 as RawFd; MAX_WAIT_FDS];
+    let mut n = 0;
+    for &fd in fds.iter().filter(|&&fd| fd >= 0).take(MAX_WAIT_FDS) {
+        valid[n] = fd;
+        n += 1;
+    }
+    // SAFETY: every descriptor is a listener's, owned by an inbox that outlives this wait.
+    // Slots past `n` repeat one of them (or stdin) and are not passed to the kernel.
+    let mut pfds: [PollFd; MAX_WAIT_FDS] = std::array::from_fn(|i| {
+        PollFd::new(
+            unsafe { BorrowedFd::borrow_raw(valid[i.min(n.saturating_sub(1))]) },
+            PollFlags::POLLIN,
+        )
+    });
+    match nix::poll::ppoll(&mut pfds[..n], timeout.map(Into::into), None) {
+        Ok(ready) => Ok(ready > 0),
+        Err(nix::errno::Errno::EINTR) => Ok(false),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// CLOCK_MONOTONIC in ns: one clock for every process of the host.
+pub fn now_ns() -> u64 {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC).map_or(0, |t| {
+        t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64
+    })
+}
+
+/// Set by SIGINT/SIGTERM; loops poll it (their waits return on the signal).
+#[derive(Clone)]
+pub struct Termination(Arc<AtomicBool>);
+
+impl Termination {
+    pub fn install() -> anyhow::Result<Termination> {
+        let flag = Arc::new(AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, flag.clone())
+                .context("cannot install a signal handler")?;
+        }
+        Ok(Termination(flag))
+    }
+    pub fn requested(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Asks the kernel to send `signal` to this process when its parent dies.
+pub fn die_with_parent(signal: nix::sys::signal::Signal) {
+    let _ = nix::sys::prctl::set_pdeathsig(signal);
+}
+
+/// Removes the files iceoryx2 leaves under `/dev/shm` for a prefix once every node of the group
+/// is gone (one `…global_mgmt` file per prefix, LIBRARY-NOTES).
+pub fn remove_prefix_files(prefix: &str) {
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for entry in dir.flatten() {
+            if entry.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+}

@@ -1,0 +1,364 @@
+//! The plant's loop as named phases: awaiting the start, ticking, paused, finished — then
+//! exit (or, with the supervisor lost, leaving after holding the stop). Each phase is one
+//! method that returns the next phase. The deadline decision inside a tick is the control
+//! core's (`rehab_common::safety::deadline`); this module reads the clock, the ports and the
+//! signals, and hands the times in.
+
+use std::time::Duration;
+
+use rehab_common::config::LoopMode;
+use rehab_common::plant::{Driver, PlantMode};
+use rehab_common::safety::deadline::{clock_stop, next_wait, TickTimes, TickWait};
+use rehab_common::safety::StopReason;
+use rehab_common::samples::{JointState, StageState, SupervisorOrder, TorqueCommand};
+use rehab_ipc::placement::leave_realtime;
+use rehab_ipc::stage::StageContext;
+use rehab_ipc::{self as ipc, now_ns, Inbox, Topic};
+
+/// Where the plant is in its session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Ports open and ready reported: waiting for the supervisor's Start.
+    AwaitingStart,
+    /// Publishing ticks, each ended by its command or by the deadline policy.
+    Ticking,
+    /// The supervisor paused the session: simulated time stands still (a hardware driver
+    /// would hold the posture), the supervisor's heartbeat is still watched.
+    Paused,
+    /// The session's last tick is done: waiting for the supervisor's shutdown (or its loss).
+    Finished,
+    /// Leaving cleanly: the supervisor is told.
+    Exit,
+    /// The supervisor is lost and the stop was held for `orphan_hold_s`: leaving.
+    Orphaned,
+}
+
+/// The supervisor's orders seen in one drain.
+#[derive(Debug, Clone, Copy, Default)]
+struct Orders {
+    heard: bool,
+    start: bool,
+    stop: bool,
+    pause: bool,
+    resume: bool,
+    shutdown: bool,
+}
+
+fn secs_ns(s: f64) -> u64 {
+    (s * 1e9).round() as u64
+}
+
+/// The loop's times, from the session config, in ns.
+struct Timing {
+    mode: LoopMode,
+    period_ns: u64,
+    hold_ns: u64,
+    spin_ns: u64,
+    supervisor_timeout_ns: u64,
+    orphan_hold_ns: u64,
+    startup_timeout_ns: u64,
+    ticks: u64,
+}
+
+pub struct PlantLoop<'a> {
+    ctx: &'a StageContext,
+    driver: Box<dyn Driver>,
+    js_out: Topic<JointState>,
+    commands: Inbox<TorqueCommand>,
+    timing: Timing,
+    /// The tick clock's origin: tick k's deadline is t0 + (k+1)·Δt.
+    t0: u64,
+    /// The sample of the current tick, as published.
+    js: JointState,
+    published_at: u64,
+    last_heard: u64,
+    last_command_at: u64,
+    /// The current tick's command and when it arrived.
+    pending: Option<(TorqueCommand, u64)>,
+    lost_since: Option<u64>,
+    reported_stop: bool,
+    shutdown: bool,
+}
+
+impl<'a> PlantLoop<'a> {
+    pub fn open(ctx: &'a StageContext, driver: Box<dyn Driver>) -> anyhow::Result<PlantLoop<'a>> {
+        let cfg = &ctx.cfg;
+        let pc = &cfg.robot_pc;
+        let timing = Timing {
+            mode: ctx.args.mode,
+            period_ns: secs_ns(cfg.control_period_s),
+            hold_ns: secs_ns(cfg.limits.command_hold_time_s),
+            spin_ns: secs_ns(pc.deadline_spin_s),
+            supervisor_timeout_ns: secs_ns(pc.supervisor_timeout_s),
+            orphan_hold_ns: secs_ns(pc.orphan_hold_s),
+            startup_timeout_ns: secs_ns(pc.startup_timeout_s),
+            ticks: cfg.ticks(),
+        };
+        Ok(PlantLoop {
+            ctx,
+            js_out: Topic::open(&ctx.node, ipc::JOINT_STATE)?,
+            commands: Inbox::open(&ctx.node, ipc::TORQUE_COMMAND, 64)?,
+            js: driver.sample(),
+            driver,
+            timing,
+            t0: 0,
+            published_at: 0,
+            last_heard: 0,
+            last_command_at: 0,
+            pending: None,
+            lost_since: None,
+            reported_stop: false,
+            shutdown: false,
+        })
+    }
+
+    /// Runs the phases to the end.
+    pub fn run(mut self) -> anyhow::Result<()> {
+        self.ctx.enter_realtime()?;
+        self.ctx.report(StageState::Ready, 0, (0, 0))?;
+        self.last_heard = now_ns();
+        let mut phase = Phase::AwaitingStart;
+        loop {
+            phase = match phase {
+                Phase::AwaitingStart => self.await_start()?,
+                Phase::Ticking => self.tick()?,
+                Phase::Paused => self.paused()?,
+                Phase::Finished => self.finished()?,
+                Phase::Exit => {
+                    leave_realtime();
+                    return self.ctx.report(StageState::Exiting, self.js.tick, (0, 0));
+                }
+                Phase::Orphaned => {
+                    tracing::error!(
+                        "supervisor lost; held the protective stop for {} s, exiting",
+                        self.ctx.cfg.robot_pc.orphan_hold_s
+                    );
+                    leave_realtime();
+                    return Ok(());
+                }
+            };
+        }
+    }
+
+    fn orders(&mut self) -> anyhow::Result<Orders> {
+        let mut o = Orders::default();
+        o.heard = self.ctx.supervisor_orders(|order| match order {
+            SupervisorOrder::Start => o.start = true,
+            SupervisorOrder::ProtectiveStop => o.stop = true,
+            SupervisorOrder::Pause => o.pause = true,
+            SupervisorOrder::Resume => o.resume = true,
+            SupervisorOrder::Shutdown => o.shutdown = true,
+            SupervisorOrder::Heartbeat => {}
+        })?;
+        if o.heard {
+            self.last_heard = now_ns();
+        }
+        Ok(o)
+    }
+
+    fn await_start(&mut self) -> anyhow::Result<Phase> {
+        ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(Duration::from_millis(10)))?;
+        let o = self.orders()?;
+        if o.shutdown || self.ctx.termination.requested() {
+            return Ok(Phase::Exit);
+        }
+        if o.start {
+            self.t0 = now_ns();
+            self.js = self.driver.sample();
+            self.publish(self.t0)?;
+            self.last_heard = self.t0;
+            self.last_command_at = self.t0;
+            return Ok(Phase::Ticking);
+        }
+        if now_ns().saturating_sub(self.last_heard) > self.timing.startup_timeout_ns {
+            anyhow::bail!(
+                "no word from the supervisor for {} s before the start; exiting",
+                self.ctx.cfg.robot_pc.startup_timeout_s
+            );
+        }
+        Ok(Phase::AwaitingStart)
+    }
+
+    fn publish(&mut self, at: u64) -> anyhow::Result<()> {
+        self.published_at = at;
+        self.js.timestamp_ns = at;
+        self.js_out.send(self.js)
+    }
+
+    /// Reports a protective stop the moment it is first seen.
+    fn report_stop(&mut self, tick: u64) -> anyhow::Result<()> {
+        if let (PlantMode::ProtectiveStop(reason), false) = (self.driver.mode(), self.reported_stop)
+        {
+            self.reported_stop = true;
+            tracing::warn!("protective stop at tick {tick}: {reason}");
+            self.ctx
+                .report(StageState::ProtectiveStop, tick, reason.encode())?;
+        }
+        Ok(())
+    }
+
+    /// One tick: wait for its command under the deadline policy, then advance the driver and
+    /// publish the next tick.
+    fn tick(&mut self) -> anyhow::Result<Phase> {
+        if self.js.tick >= self.timing.ticks {
+            return Ok(Phase::Finished);
+        }
+        loop {
+            match self.wait_step()? {
+                Some(Phase::Ticking) => break,
+                Some(next) => return Ok(next),
+                None => {}
+            }
+        }
+        let command = self.pending.take();
+        let latency = command.map_or(0, |(_, at)| at.saturating_sub(self.published_at));
+        self.js = self.driver.advance(command.as_ref().map(|(c, _)| c));
+        self.js.command_latency_ns = latency;
+        self.publish(now_ns())?;
+        self.report_stop(self.js.tick)?;
+        if let Some(since) = self.lost_since {
+            if self.published_at.saturating_sub(since) > self.timing.orphan_hold_ns {
+                return Ok(Phase::Orphaned);
+            }
+        }
+        Ok(Phase::Ticking)
+    }
+
+    /// One pass of a tick's wait: `Some(Ticking)` when the tick is over, another phase to
+    /// leave it, `None` to look again.
+    fn wait_step(&mut self) -> anyhow::Result<Option<Phase>> {
+        let k = self.js.tick;
+        let pending = &mut self.pending;
+        let last_command_at = &mut self.last_command_at;
+        self.commands.drain(|c| {
+            if c.tick == k && pending.is_none() {
+                let now = now_ns();
+                *pending = Some((c, now));
+                *last_command_at = now;
+            }
+        })?;
+        let o = self.orders()?;
+        if o.pause && !o.stop && !o.shutdown {
+            return Ok(Some(Phase::Paused));
+        }
+        let now = self.apply_stops(o)?;
+        if self.shutdown {
+            return Ok(Some(Phase::Exit));
+        }
+        let t = &self.timing;
+        let times = TickTimes {
+            now,
+            deadline: self.deadline(k),
+            expiry: self.last_command_at + t.hold_ns,
+            published_at: self.published_at,
+            period_ns: t.period_ns,
+        };
+        let stopped = matches!(self.driver.mode(), PlantMode::ProtectiveStop(_));
+        match next_wait(t.mode, &times, self.pending.is_some(), stopped, t.spin_ns) {
+            TickWait::Advance => return Ok(Some(Phase::Ticking)),
+            TickWait::Recheck => {}
+            TickWait::Spin => std::hint::spin_loop(),
+            // A command or an order wakes the plant earlier.
+            TickWait::Sleep { ns } => {
+                let fds = [self.commands.fd(), self.ctx.supervisor.fd()];
+                ipc::wait_readable(&fds, Some(Duration::from_nanos(ns)))?;
+            }
+        }
+        Ok(None)
+    }
+
+    fn deadline(&self, k: u64) -> u64 {
+        self.t0
+            .saturating_add((k + 1).saturating_mul(self.timing.period_ns))
+    }
+
+    /// The stops of this pass, in order (the first one latches): commanded, the e-stop
+    /// circuit, termination, then the clock's (supervisor lost, command timeout). Returns the
+    /// time they were judged at.
+    fn apply_stops(&mut self, o: Orders) -> anyhow::Result<u64> {
+        if o.stop {
+            self.driver.protective_stop(StopReason::Commanded);
+        }
+        if o.shutdown {
+            self.shutdown = true;
+        }
+        // The hardware e-stop circuit, where the driver has one.
+        if self.driver.estop_open() == Some(true) {
+            self.driver.protective_stop(StopReason::HardwareEstop);
+        }
+        let now = now_ns();
+        if self.ctx.termination.requested() {
+            self.driver.protective_stop(StopReason::Terminated);
+            self.shutdown = true;
+        }
+        let t = &self.timing;
+        let expiry = self.last_command_at + t.hold_ns;
+        let has_command = self.pending.is_some();
+        // A lost supervisor is noted even when the plant already stopped for another reason.
+        if now.saturating_sub(self.last_heard) > t.supervisor_timeout_ns {
+            self.lost_since.get_or_insert(now);
+        }
+        if let Some(reason) = clock_stop(
+            now,
+            self.last_heard,
+            t.supervisor_timeout_ns,
+            has_command,
+            expiry,
+        ) {
+            self.driver.protective_stop(reason);
+        }
+        self.report_stop(self.js.tick)?;
+        Ok(now)
+    }
+
+    /// Holds still until resumed (or stopped, shut down, terminated, or the supervisor is
+    /// lost), then re-anchors the tick clock: the paused tick's window starts now.
+    fn paused(&mut self) -> anyhow::Result<Phase> {
+        let k = self.js.tick;
+        tracing::info!("paused at tick {k}");
+        loop {
+            ipc::wait_readable(&[], Some(Duration::from_millis(5)))?;
+            let o = self.orders()?;
+            if o.stop {
+                self.driver.protective_stop(StopReason::Commanded);
+            }
+            self.shutdown |= o.shutdown;
+            let lost = now_ns().saturating_sub(self.last_heard) > self.timing.supervisor_timeout_ns;
+            if o.resume || o.stop || o.shutdown || lost || self.ctx.termination.requested() {
+                break;
+            }
+        }
+        let now = now_ns();
+        let p = self.timing.period_ns;
+        self.t0 = (now + p).saturating_sub((k + 1).saturating_mul(p));
+        self.last_command_at = now;
+        self.published_at = now;
+        if let Some((_, at)) = self.pending.as_mut() {
+            // A command that came before the pause counts as arriving now.
+            *at = now;
+        }
+        tracing::info!("resumed at tick {k}");
+        Ok(Phase::Ticking)
+    }
+
+    /// The session is over; wait for the supervisor's shutdown (or its loss).
+    fn finished(&mut self) -> anyhow::Result<Phase> {
+        self.ctx
+            .report(StageState::Finished, self.js.tick, (0, 0))?;
+        let t = &self.timing;
+        let give_up_ns = t.supervisor_timeout_ns + t.orphan_hold_ns;
+        let mut last = now_ns();
+        while !self.shutdown && !self.ctx.termination.requested() {
+            ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(Duration::from_millis(10)))?;
+            let o = self.orders()?;
+            self.shutdown |= o.shutdown;
+            if o.heard {
+                last = now_ns();
+            }
+            if now_ns().saturating_sub(last) > give_up_ns {
+                break;
+            }
+        }
+        Ok(Phase::Exit)
+    }
+}

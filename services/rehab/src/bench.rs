@@ -1,0 +1,384 @@
+//! `rehab bench loop`: the process group in real time, its per-tick sensor-to-command latency
+//! beside a baseline measured in the same run and placement — the same three-hop chain with
+//! stages that do no work (the transport's floor) — so the cost the product adds is a ratio.
+
+use rehab_common::config::{LoopMode, PlacementConfig};
+
+use crate::cli::{LoopBenchArgs, TelemetryBenchArgs};
+use rehab_supervisor::{self as supervisor, launch_summary, LaunchOptions, LaunchReport};
+
+/// Flushes what the last run wrote (its ticks.csv is megabytes): on this VM the writeback of
+/// dirty pages stalls both cores for tens of ms, which would land in the next run.
+fn settle() {
+    nix::unistd::sync();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+}
+
+fn check_rate_and_duration(rate: f64, seconds: f64) -> anyhow::Result<()> {
+    if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
+        anyhow::bail!("--rate must be in (0, 10000] Hz, got {rate}");
+    }
+    if !(seconds.is_finite() && seconds > 0.0) {
+        anyhow::bail!("--seconds must be positive, got {seconds}");
+    }
+    Ok(())
+}
+
+pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
+    let (session, rate, seconds, rt_priority) = (&a.session, a.rate, a.seconds, a.rt_priority);
+    let (cpu, deadline_spin_us) = (a.cpu, a.deadline_spin_us);
+    check_rate_and_duration(rate, seconds)?;
+    let cpu = (cpu >= 0).then_some(cpu as usize);
+    let placement = PlacementConfig {
+        plant_cpu: cpu,
+        estimator_cpu: cpu,
+        controller_cpu: cpu,
+        // The supervisor off the loop's core (see PlacementConfig::supervisor_cpu).
+        supervisor_cpu: cpu.map(|c| if c == 0 { 1 } else { 0 }),
+        rt_priority,
+        require_rt: false,
+    };
+    let prefix = a
+        .prefix
+        .clone()
+        .unwrap_or_else(|| format!("rehab_bench_{}_", std::process::id()));
+    let run = |null: bool, tag: &str| -> anyhow::Result<LaunchReport> {
+        supervisor::launch(&LaunchOptions {
+            session: session.to_path_buf(),
+            prefix: Some(format!("{prefix}{tag}_")),
+            mode: Some(LoopMode::Realtime),
+            out: Some(std::path::PathBuf::from(format!("out/bench-loop-{tag}"))),
+            null,
+            placement: Some(placement.clone()),
+            duration_s: Some(seconds),
+            period_s: Some(1.0 / rate),
+            deadline_spin_s: Some(deadline_spin_us * 1e-6),
+            no_telemetry: true,
+            ..Default::default()
+        })
+    };
+    println!(
+        "rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority}, plant spins the last {deadline_spin_us} µs before each deadline"
+    );
+    settle();
+    let floor = run(true, "floor")?;
+    settle();
+    let product = run(false, "product")?;
+    for (name, r) in [
+        ("baseline (null stages, the transport's floor)", &floor),
+        ("product (ESO + controller + plant)", &product),
+    ] {
+        println!("== {name}");
+        println!("{}", launch_summary(r));
+    }
+    print_loop_table(&floor, &product);
+    if product.outcome != supervisor::Outcome::Finished
+        || floor.outcome != supervisor::Outcome::Finished
+    {
+        anyhow::bail!(
+            "a run did not finish: floor {:?}, product {:?}",
+            floor.outcome,
+            product.outcome
+        );
+    }
+    Ok(())
+}
+
+/// Floor and product side by side, and their ratio.
+fn print_loop_table(floor: &LaunchReport, product: &LaunchReport) {
+    let (f, p) = (&floor.timing.latency, &product.timing.latency);
+    let cpu_sum = |r: &LaunchReport| {
+        r.processes
+            .iter()
+            .map(|c| c.cpu_percent_of_one_core)
+            .sum::<f64>()
+    };
+    println!(
+        "{:<28} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+        "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %", "CPU % core"
+    );
+    for (name, r) in [("floor", floor), ("product", product)] {
+        let l = &r.timing.latency;
+        println!(
+            "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3} {:>12.1}",
+            name,
+            l.p50_us,
+            l.p99_us,
+            l.p999_us,
+            l.max_us,
+            100.0 * r.timing.missed_fraction,
+            cpu_sum(r)
+        );
+    }
+    println!(
+        "{:<28} {:>10.2} {:>10.2} {:>10.2} {:>10.2}",
+        "ratio product/floor",
+        p.p50_us / f.p50_us,
+        p.p99_us / f.p99_us,
+        p.p999_us / f.p999_us,
+        p.max_us / f.max_us
+    );
+}
+
+/// One clinic subscriber of the telemetry benchmark: a Zenoh peer listening on loopback (the
+/// robot connects to it) that times every sample's arrival against the supervisor's handover.
+struct ClinicProbe {
+    session: zenoh::Session,
+    locator: String,
+    seen: std::sync::Arc<std::sync::Mutex<ProbeStats>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+#[derive(Default)]
+struct ProbeStats {
+    latencies_ns: Vec<u64>,
+    gaps: rehab_telemetry::wire::GapDetector,
+    samples: u64,
+    rejected: u64,
+    first_ns: u64,
+    last_ns: u64,
+}
+
+impl ClinicProbe {
+    fn open(robot: &str) -> anyhow::Result<ClinicProbe> {
+        use zenoh::Wait;
+        let mut c = zenoh::Config::default();
+        for (k, v) in [
+            ("mode", r#""peer""#),
+            ("scouting/multicast/enabled", "false"),
+            ("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#),
+        ] {
+            c.insert_json5(k, v)
+                .map_err(|e| anyhow::anyhow!("{k}: {e}"))?;
+        }
+        let session = zenoh::open(c).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let locator = session
+            .info()
+            .locators()
+            .wait()
+            .first()
+            .map(|l| l.to_string())
+            .ok_or_else(|| anyhow::anyhow!("the probe has no locator"))?;
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(ProbeStats::default()));
+        let s = seen.clone();
+        // The callback only does arithmetic and pushes into a pre-sized vector.
+        let sub = session
+            .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
+            .callback(move |sample| {
+                let arrival = rehab_telemetry::now_ns();
+                let Ok(mut st) = s.lock() else { return };
+                match rehab_telemetry::wire::Frame::decode(&sample.payload().to_bytes()) {
+                    Ok(f) => {
+                        st.gaps.observe(f.seq);
+                        st.samples += f.samples.len() as u64;
+                        rehab_clinic::dashboard::sample_latencies_ns(
+                            &f,
+                            arrival,
+                            &mut st.latencies_ns,
+                        );
+                        if st.first_ns == 0 {
+                            st.first_ns = arrival;
+                        }
+                        st.last_ns = arrival;
+                    }
+                    Err(_) => st.rejected += 1,
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if let Ok(mut st) = seen.lock() {
+            st.latencies_ns.reserve(200_000);
+        }
+        Ok(ClinicProbe {
+            session,
+            locator,
+            seen,
+            _sub: sub,
+        })
+    }
+
+    fn close(self) {
+        use zenoh::Wait;
+        let _ = self.session.close().wait();
+    }
+}
+
+/// `rehab bench telemetry`: the session published over Zenoh at `rate` with `subscribers`
+/// clinic subscribers attached, against the same session with none, in one run.
+pub fn run_telemetry(a: &TelemetryBenchArgs) -> anyhow::Result<()> {
+    let (rate, seconds, subscribers) = (a.rate, a.seconds, a.subscribers);
+    check_rate_and_duration(rate, seconds)?;
+    if subscribers == 0 || subscribers > 64 {
+        anyhow::bail!("--subscribers must be 1 to 64, got {subscribers}");
+    }
+    let prefix = a
+        .prefix
+        .clone()
+        .unwrap_or_else(|| format!("rehab_tbench_{}_", std::process::id()));
+    let robot = format!("bench{}", std::process::id());
+    let run = |tag: &str, connect: Vec<String>| -> anyhow::Result<LaunchReport> {
+        supervisor::launch(&LaunchOptions {
+            session: a.session.clone(),
+            prefix: Some(format!("{prefix}{tag}_")),
+            mode: Some(LoopMode::Realtime),
+            out: Some(std::path::PathBuf::from(format!(
+                "out/bench-telemetry-{tag}"
+            ))),
+            duration_s: Some(seconds),
+            period_s: Some(1.0 / rate),
+            robot_id: Some(robot.clone()),
+            zenoh_connect: connect,
+            zenoh_listen: vec!["tcp/127.0.0.1:0".into()],
+            ..Default::default()
+        })
+    };
+    println!(
+        "rehab bench telemetry: {rate} Hz for {seconds} s, the robot's default placement; {subscribers} clinic subscribers against none"
+    );
+    let unloaded = with_attempts("unloaded", || Ok((run("none", Vec::new())?, ())))?.0;
+    settle();
+    let (loaded, probes) = with_attempts("loaded", || {
+        let probes: Vec<ClinicProbe> = (0..subscribers)
+            .map(|_| ClinicProbe::open(&robot))
+            .collect::<anyhow::Result<_>>()?;
+        let loaded = run(
+            "subscribed",
+            probes.iter().map(|p| p.locator.clone()).collect(),
+        )?;
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        Ok((loaded, probes))
+    })?;
+    let published = loaded.telemetry.clone().unwrap_or_default();
+    let seen = ProbeTotals::of(&probes, &published)?;
+    for p in probes {
+        p.close();
+    }
+    seen.print(subscribers, &published);
+    print_loaded_table(&unloaded, &loaded, subscribers);
+    if loaded.outcome != supervisor::Outcome::Finished
+        || unloaded.outcome != supervisor::Outcome::Finished
+    {
+        anyhow::bail!(
+            "a run did not finish: unloaded {:?}, loaded {:?}",
+            unloaded.outcome,
+            loaded.outcome
+        );
+    }
+    Ok(())
+}
+
+/// This VM freezes now and then for tens of ms (the plant's own tick stops too); a run that
+/// meets one ends in a protective stop, as it must. Such a run is reported and run again, up
+/// to three attempts.
+fn with_attempts<T>(
+    what: &str,
+    mut run: impl FnMut() -> anyhow::Result<(LaunchReport, T)>,
+) -> anyhow::Result<(LaunchReport, T)> {
+    const ATTEMPTS: usize = 3;
+    let mut attempt = 1;
+    loop {
+        let (report, extra) = run()?;
+        if report.outcome == supervisor::Outcome::Finished || attempt == ATTEMPTS {
+            return Ok((report, extra));
+        }
+        println!(
+            "({what} attempt {attempt} ended: {}; again)",
+            report.failure.as_deref().unwrap_or("?")
+        );
+        drop(extra);
+        attempt += 1;
+        settle();
+    }
+}
+
+/// What the subscribers saw, all together.
+struct ProbeTotals {
+    e2e: supervisor::Percentiles,
+    lost: u64,
+    rejected: u64,
+    /// (frames/s, samples/s) per subscriber.
+    rates: Vec<(f64, f64)>,
+}
+
+impl ProbeTotals {
+    fn of(
+        probes: &[ClinicProbe],
+        published: &rehab_telemetry::TelemetryStats,
+    ) -> anyhow::Result<ProbeTotals> {
+        let mut all = Vec::new();
+        let (mut lost, mut rejected, mut rates) = (0u64, 0u64, Vec::new());
+        for p in probes {
+            let st = p
+                .seen
+                .lock()
+                .map_err(|_| anyhow::anyhow!("probe poisoned"))?;
+            all.extend_from_slice(&st.latencies_ns);
+            lost += published.frames_published.saturating_sub(st.gaps.received) + st.gaps.missing;
+            rejected += st.rejected;
+            let span = (st.last_ns.saturating_sub(st.first_ns)) as f64 * 1e-9;
+            if span > 0.0 {
+                rates.push((st.gaps.received as f64 / span, st.samples as f64 / span));
+            }
+        }
+        Ok(ProbeTotals {
+            e2e: supervisor::Percentiles::of(all),
+            lost,
+            rejected,
+            rates,
+        })
+    }
+
+    fn print(&self, subscribers: usize, published: &rehab_telemetry::TelemetryStats) {
+        let e2e = &self.e2e;
+        println!("== end to end, supervisor handover → clinic subscriber ({} samples over {subscribers} subscribers)", e2e.count);
+        println!(
+            "p50 {:.0} µs, p99 {:.0} µs, p99.9 {:.0} µs, max {:.0} µs",
+            e2e.p50_us, e2e.p99_us, e2e.p999_us, e2e.max_us
+        );
+        let n = self.rates.len().max(1) as f64;
+        let mean = |f: fn(&(f64, f64)) -> f64| self.rates.iter().map(f).sum::<f64>() / n;
+        println!(
+            "published {} frames, {} samples ({:.0} frames/s, {:.0} samples/s per subscriber); lost {} frames over all subscribers, {} rejected, {} items dropped at the queue",
+            published.frames_published,
+            published.samples_published,
+            mean(|r| r.0),
+            mean(|r| r.1),
+            self.lost,
+            self.rejected,
+            published.dropped_items
+        );
+    }
+}
+
+/// The control loop with and without subscribers, and their ratio.
+fn print_loaded_table(unloaded: &LaunchReport, loaded: &LaunchReport, subscribers: usize) {
+    let (u, l) = (&unloaded.timing.latency, &loaded.timing.latency);
+    println!("== the control loop, sensor-to-command latency");
+    println!(
+        "{:<24} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %"
+    );
+    for (name, r) in [
+        ("no subscriber", unloaded),
+        (&*format!("{subscribers} subscribers"), loaded),
+    ] {
+        let t = &r.timing;
+        println!(
+            "{:<24} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3}",
+            name,
+            t.latency.p50_us,
+            t.latency.p99_us,
+            t.latency.p999_us,
+            t.latency.max_us,
+            100.0 * t.missed_fraction
+        );
+    }
+    println!(
+        "{:<24} {:>10.3} {:>10.3} {:>10.3} {:>10.3}",
+        "ratio loaded/unloaded",
+        l.p50_us / u.p50_us,
+        l.p99_us / u.p99_us,
+        l.p999_us / u.p999_us,
+        l.max_us / u.max_us
+    );
+}

@@ -1,0 +1,236 @@
+//! The command line's arguments, one `Args` struct per subcommand; the Zenoh flags a robot
+//! takes are declared once ([`RobotZenohArgs`]).
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand, ValueEnum};
+use rehab_common::config::{ControllerKind, LoopMode};
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ControllerArg {
+    Haipc,
+    Hipc,
+}
+
+impl From<ControllerArg> for ControllerKind {
+    fn from(c: ControllerArg) -> Self {
+        match c {
+            ControllerArg::Haipc => ControllerKind::Haipc,
+            ControllerArg::Hipc => ControllerKind::Hipc,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ModeArg {
+    Realtime,
+    Lockstep,
+}
+
+impl From<ModeArg> for LoopMode {
+    fn from(m: ModeArg) -> Self {
+        match m {
+            ModeArg::Realtime => LoopMode::Realtime,
+            ModeArg::Lockstep => LoopMode::Lockstep,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+pub enum ClinicCommand {
+    /// The clinic service: follows every robot it may see and serves the browser dashboard.
+    Serve(ClinicServeArgs),
+    /// Follows a robot's sessions in the terminal: robots online, frames (with gap detection),
+    /// events, running metrics, the summary.
+    Watch(WatchArgs),
+}
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// The session over Zenoh: end-to-end latency supervisor → clinic, frames and samples per
+    /// second, loss, and the loop's latency with N clinic subscribers against none.
+    Telemetry(TelemetryBenchArgs),
+    /// The loop's sensor-to-command latency in real time, against null stages (the floor).
+    Loop(LoopBenchArgs),
+}
+
+#[derive(Args)]
+pub struct ClinicServeArgs {
+    /// Zenoh configuration (JSON5): a client of the clinic's router (with its
+    /// credentials), or `mode: "router"` to be the router. Default: a client of
+    /// --connect.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Zenoh endpoint of the robot or router (repeatable; default tcp/127.0.0.1:7447
+    /// without --zenoh-config).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Replaces the Zenoh listen endpoints (a router's), e.g. tls/127.0.0.1:0.
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// The dashboard's HTTP address (port 0: any free port; the address is printed).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub http: std::net::SocketAddr,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+}
+
+#[derive(Args)]
+pub struct WatchArgs {
+    /// Zenoh endpoint of the robot or the clinic's router (repeatable).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    /// Robot id, or `*` for every robot.
+    #[arg(long, default_value = "*")]
+    pub robot: String,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+}
+
+#[derive(Args)]
+pub struct TelemetryBenchArgs {
+    #[arg(long, default_value = "config/session/case1.toml")]
+    pub session: PathBuf,
+    #[arg(long, default_value_t = 1000.0)]
+    pub rate: f64,
+    #[arg(long, default_value_t = 30.0)]
+    pub seconds: f64,
+    #[arg(long, default_value_t = 10)]
+    pub subscribers: usize,
+    #[arg(long)]
+    pub prefix: Option<String>,
+}
+
+#[derive(Args)]
+pub struct LoopBenchArgs {
+    #[arg(long, default_value = "config/session/case1.toml")]
+    pub session: PathBuf,
+    /// Loop rate, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    pub rate: f64,
+    #[arg(long, default_value_t = 60.0)]
+    pub seconds: f64,
+    /// CPU for all three stages (the cheap path on a 2-vCPU machine); -1: no pinning.
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
+    pub cpu: i64,
+    /// SCHED_FIFO priority for the stages; 0: default scheduler.
+    #[arg(long, default_value_t = 80)]
+    pub rt_priority: u8,
+    /// The plant sleeps until this long before each deadline, then spins (robot_pc's
+    /// deadline_spin_s): CPU for a wake-up independent of the timer's lateness.
+    #[arg(long, default_value_t = 0.0)]
+    pub deadline_spin_us: f64,
+    #[arg(long)]
+    pub prefix: Option<String>,
+}
+
+#[derive(Args)]
+pub struct CompareArgs {
+    /// Session file.
+    #[arg(default_value = "config/session/case1.toml")]
+    pub session: PathBuf,
+    /// Output directory (default: out/<session name>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Skip the PNG figures.
+    #[arg(long)]
+    pub no_plots: bool,
+    /// Use this controllers file instead of the session's (e.g. `rehab tune`'s output).
+    #[arg(long)]
+    pub controllers: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct SimArgs {
+    #[arg(default_value = "config/session/case1.toml")]
+    pub session: PathBuf,
+    /// Overrides the session file's controller.
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerArg>,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Use this controllers file instead of the session's.
+    #[arg(long)]
+    pub controllers: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct LaunchArgs {
+    #[arg(default_value = "config/session/case1.toml")]
+    pub session: PathBuf,
+    /// iceoryx2 service prefix (default: the robot_pc file's); two groups need two prefixes.
+    #[arg(long)]
+    pub prefix: Option<String>,
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeArg>,
+    /// Output directory (default: out/launch-<session>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Overrides the session's duration.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Overrides the session's controller.
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerArg>,
+    /// Overrides the robot id (the Zenoh key space rehab/<robot>/…).
+    #[arg(long)]
+    pub robot_id: Option<String>,
+    #[command(flatten)]
+    pub zenoh: RobotZenohArgs,
+    /// Publish nothing over Zenoh.
+    #[arg(long)]
+    pub no_telemetry: bool,
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Directory of the session configs the robot offers (every *.toml, validated now).
+    #[arg(default_value = "config/session")]
+    pub sessions: PathBuf,
+    #[arg(long)]
+    pub prefix: Option<String>,
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeArg>,
+    /// Output root (each session in run<N>/).
+    #[arg(long, default_value = "out/serve")]
+    pub out: PathBuf,
+    /// Overrides every session's duration.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    #[arg(long)]
+    pub robot_id: Option<String>,
+    #[command(flatten)]
+    pub zenoh: RobotZenohArgs,
+}
+
+#[derive(Args)]
+pub struct TuneArgs {
+    #[arg(default_value = "config/tune/default.toml")]
+    pub tune: PathBuf,
+    /// Output directory (default: out/tune).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Override the file's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override the file's thread count (0: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// How a robot reaches the clinic over Zenoh (`rehab launch`, `rehab serve`).
+#[derive(Args)]
+pub struct RobotZenohArgs {
+    /// Replaces the robot_pc file's Zenoh configuration (JSON5), e.g. a client of the
+    /// clinic's router over TLS with this robot's credentials.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Zenoh endpoint to connect to, e.g. the clinic's router (repeatable).
+    #[arg(long)]
+    pub zenoh_connect: Vec<String>,
+    /// Replaces the Zenoh listen endpoints (repeatable), e.g. tcp/127.0.0.1:0.
+    #[arg(long)]
+    pub zenoh_listen: Vec<String>,
+}

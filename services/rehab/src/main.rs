@@ -1,0 +1,93 @@
+//! `rehab`: the command line of the rehab robot, a thin dispatcher over the crates.
+//!
+//! - `rehab compare [SESSION]`: HAIPC against HIPC on the simulated robot — the paper's Table 2,
+//!   a second comparison against a pure torque-source patient, CSV and figures 5–11.
+//! - `rehab sim [SESSION] --controller haipc|hipc`: one session.
+//! - `rehab tune [TUNE]`: GA tuning of the PD gains (eq. 18).
+//! - `rehab launch [SESSION]`: the session through the process group over iceoryx2.
+//! - `rehab serve [SESSIONS_DIR]`: the robot's session daemon, commanded from the clinic.
+//! - `rehab clinic serve|watch`: the clinic dashboard (browser) or a terminal view.
+//! - `rehab bench loop|telemetry`: the loop's latency against null stages; the session over
+//!   Zenoh.
+
+use clap::{Parser, Subcommand};
+
+mod bench;
+mod cli;
+mod offline;
+mod robot;
+mod tune;
+
+use cli::{BenchCommand, ClinicCommand};
+
+#[derive(Parser)]
+#[command(
+    name = "rehab",
+    version,
+    about = "Control and telemetry of the desktop upper-limb rehabilitation robot"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// HAIPC against HIPC on the simulated robot: table, CSV, plots.
+    Compare(cli::CompareArgs),
+    /// One session in-process with one controller.
+    Sim(cli::SimArgs),
+    /// Run a session through the robot PC's process group (plant, estimator, controller,
+    /// supervisor over iceoryx2).
+    Launch(cli::LaunchArgs),
+    /// The robot's session daemon: online over Zenoh, runs the sessions clinicians start
+    /// (`start`, `select_controller`, and pause/resume/stop while one runs).
+    Serve(cli::ServeArgs),
+    /// The clinic side: follow robots and sessions over Zenoh.
+    Clinic {
+        #[command(subcommand)]
+        what: ClinicCommand,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// Tune the PD gains with the genetic algorithm (eq. 18).
+    Tune(cli::TuneArgs),
+}
+
+fn main() {
+    rehab_ipc::stage::init_logging();
+    let result = match Cli::parse().command {
+        Command::Compare(a) => {
+            offline::compare(&a.session, a.controllers.as_deref(), a.out, a.no_plots)
+        }
+        Command::Sim(a) => offline::sim(
+            &a.session,
+            a.controllers.as_deref(),
+            a.controller.map(Into::into),
+            a.out,
+        ),
+        Command::Tune(a) => tune::run(&a.tune, a.out, a.seed, a.threads),
+        Command::Launch(a) => robot::launch(a),
+        Command::Serve(a) => robot::serve(a),
+        Command::Clinic {
+            what: ClinicCommand::Serve(a),
+        } => rehab_clinic::watch::zenoh_config(a.zenoh_config.as_deref(), &a.connect, &a.listen)
+            .and_then(|zc| rehab_clinic::dashboard::serve(zc, a.http, a.seconds)),
+        Command::Clinic {
+            what: ClinicCommand::Watch(a),
+        } => rehab_clinic::watch::watch(&a.connect, &a.robot, a.seconds),
+        Command::Bench {
+            what: BenchCommand::Telemetry(a),
+        } => bench::run_telemetry(&a),
+        Command::Bench {
+            what: BenchCommand::Loop(a),
+        } => bench::run_loop(&a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(2);
+    }
+}

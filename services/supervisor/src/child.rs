@@ -1,0 +1,232 @@
+//! The stage processes as the supervisor sees them: where their binaries are, how they are
+//! started (one argument list for every stage), reaped with their CPU time (wait4), and how
+//! they ended in words.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{anyhow, Context};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+use rehab_common::config::{ControllerKind, LoopMode, PlacementConfig};
+use rehab_common::samples::Stage;
+use rehab_ipc::stage::{controller_arg, mode_arg};
+
+pub struct Child {
+    pub stage: Stage,
+    pub pid: libc::pid_t,
+    /// How it ended (in words) and its CPU seconds, once reaped.
+    pub exited: Option<(String, f64)>,
+}
+
+fn describe_status(status: libc::c_int) -> String {
+    if libc::WIFEXITED(status) {
+        format!("exit code {}", libc::WEXITSTATUS(status))
+    } else if libc::WIFSIGNALED(status) {
+        let sig = libc::WTERMSIG(status);
+        let name = match sig {
+            libc::SIGKILL => " (SIGKILL)",
+            libc::SIGTERM => " (SIGTERM)",
+            libc::SIGSEGV => " (SIGSEGV)",
+            libc::SIGABRT => " (SIGABRT)",
+            libc::SIGINT => " (SIGINT)",
+            _ => "",
+        };
+        format!("killed by signal {sig}{name}")
+    } else {
+        format!("status {status}")
+    }
+}
+
+impl Child {
+    /// Reaps the child if it has exited; returns its status in words and CPU seconds.
+    pub fn poll(&mut self, block: bool) -> Option<(String, f64)> {
+        if self.exited.is_none() {
+            let mut status: libc::c_int = 0;
+            // SAFETY: rusage is a plain out-struct.
+            let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+            let flags = if block { 0 } else { libc::WNOHANG };
+            // SAFETY: waits on our own child; pointers are valid.
+            let r = unsafe { libc::wait4(self.pid, &mut status, flags, &mut usage) };
+            if r == self.pid {
+                let cpu = usage.ru_utime.tv_sec as f64
+                    + usage.ru_utime.tv_usec as f64 * 1e-6
+                    + usage.ru_stime.tv_sec as f64
+                    + usage.ru_stime.tv_usec as f64 * 1e-6;
+                self.exited = Some((describe_status(status), cpu));
+            }
+        }
+        self.exited.clone()
+    }
+
+    pub fn signal(&self, sig: Signal) {
+        if self.exited.is_none() {
+            let _ = kill(Pid::from_raw(self.pid), sig);
+        }
+    }
+
+    /// Reaps the child if it is gone within `within` (it may take a moment after iceoryx2
+    /// sees its node dead).
+    pub fn reap_within(&mut self, within: Duration) -> Option<(String, f64)> {
+        let until = std::time::Instant::now() + within;
+        loop {
+            if let Some(e) = self.poll(false) {
+                return Some(e);
+            }
+            if std::time::Instant::now() >= until {
+                return None;
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+}
+
+/// The three stage binaries, checked before anything starts.
+pub fn stage_binaries() -> anyhow::Result<Vec<(Stage, PathBuf)>> {
+    Stage::ALL
+        .iter()
+        .map(|&s| stage_binary(s).map(|p| (s, p)))
+        .collect()
+}
+
+fn stage_binary(stage: Stage) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe().context("cannot find the running executable")?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow!("executable without a directory"))?;
+    let path = dir.join(format!("rehab-{}", stage.name()));
+    if !path.exists() {
+        anyhow::bail!(
+            "stage binary {} not found (build the workspace: cargo build --release)",
+            path.display()
+        );
+    }
+    Ok(path)
+}
+
+/// What every stage of one launch is started with: the same session file and overrides, the
+/// group's prefix and mode, and each stage's placement.
+pub struct StageLaunch<'a> {
+    pub session: &'a Path,
+    pub prefix: &'a str,
+    pub mode: LoopMode,
+    pub placement: &'a PlacementConfig,
+    pub null: bool,
+    pub duration_s: Option<f64>,
+    pub period_s: Option<f64>,
+    pub deadline_spin_s: Option<f64>,
+    pub controller: ControllerKind,
+}
+
+impl StageLaunch<'_> {
+    /// The command line of one stage.
+    pub fn command(&self, stage: Stage, binary: &Path) -> Command {
+        let mut cmd = Command::new(binary);
+        cmd.arg("--session")
+            .arg(self.session)
+            .arg("--prefix")
+            .arg(self.prefix)
+            .arg("--mode")
+            .arg(mode_arg(self.mode));
+        let p = self.placement;
+        let cpu = match stage {
+            Stage::Plant => p.plant_cpu,
+            Stage::Estimator => p.estimator_cpu,
+            Stage::Controller => p.controller_cpu,
+        };
+        if let Some(cpu) = cpu {
+            cmd.arg("--cpu").arg(cpu.to_string());
+        }
+        cmd.arg("--rt-priority").arg(p.rt_priority.to_string());
+        if p.require_rt {
+            cmd.arg("--require-rt");
+        }
+        if self.null {
+            cmd.arg("--null");
+        }
+        for (flag, value) in [
+            ("--duration-s", self.duration_s),
+            ("--period-s", self.period_s),
+            ("--deadline-spin-s", self.deadline_spin_s),
+        ] {
+            if let Some(v) = value {
+                cmd.arg(flag).arg(v.to_string());
+            }
+        }
+        cmd.arg("--controller").arg(controller_arg(self.controller));
+        cmd.stdin(Stdio::null());
+        cmd
+    }
+
+    /// Starts plant, estimator and controller from their binaries ([`stage_binaries`]).
+    pub fn spawn_all(&self, binaries: &[(Stage, PathBuf)]) -> anyhow::Result<Vec<Child>> {
+        let mut children = Vec::new();
+        for (stage, path) in binaries {
+            let stage = *stage;
+            let child = self
+                .command(stage, path)
+                .spawn()
+                .with_context(|| format!("cannot start {}", path.display()))?;
+            children.push(Child {
+                stage,
+                pid: child.id() as libc::pid_t,
+                exited: None,
+            });
+            // The std handle is dropped: we reap with wait4 to read each child's CPU time.
+            drop(child);
+        }
+        Ok(children)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exit_statuses_are_named_in_words() {
+        assert_eq!(describe_status(0), "exit code 0");
+        assert_eq!(describe_status(3 << 8), "exit code 3");
+        assert_eq!(
+            describe_status(libc::SIGKILL),
+            "killed by signal 9 (SIGKILL)"
+        );
+    }
+
+    #[test]
+    fn every_stage_gets_the_same_session_and_its_own_placement() {
+        let placement = PlacementConfig {
+            plant_cpu: Some(1),
+            estimator_cpu: None,
+            controller_cpu: Some(1),
+            supervisor_cpu: Some(0),
+            rt_priority: 80,
+            require_rt: false,
+        };
+        let launch = StageLaunch {
+            session: Path::new("s.toml"),
+            prefix: "p_",
+            mode: LoopMode::Lockstep,
+            placement: &placement,
+            null: false,
+            duration_s: Some(5.0),
+            period_s: None,
+            deadline_spin_s: None,
+            controller: ControllerKind::Hipc,
+        };
+        let args = |stage| {
+            launch
+                .command(stage, Path::new("x"))
+                .get_args()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        assert_eq!(
+            args(Stage::Plant),
+            "--session s.toml --prefix p_ --mode lockstep --cpu 1 --rt-priority 80 --duration-s 5 --controller hipc"
+        );
+        assert!(!args(Stage::Estimator).contains("--cpu"));
+    }
+}

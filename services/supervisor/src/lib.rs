@@ -1,0 +1,23 @@
+//! The supervisor of the robot PC's process group (ARCHITECTURE.md): it launches plant,
+//! estimator and controller, owns the session state, watches every stage, records every tick,
+//! answers clinician commands and ends with the same metrics as the in-process simulation.
+//!
+//! - [`session`]: one session as named phases (prepare → telemetry → group → spawn → watch →
+//!   teardown → report), and the launch options;
+//! - [`watch`]: the watch loop's passes; [`recorder`]: the record of every tick, with the
+//!   overdue and lag detection; [`tracker`]: the session's state and outcome;
+//! - [`child`]: the stage processes (their command line, reaping with CPU time);
+//! - [`publish`]: what goes to the clinic; [`report`]: what a launch reports and writes;
+//! - [`daemon`]: `rehab serve`, the robot's session daemon.
+
+pub mod child;
+pub mod daemon;
+pub mod publish;
+pub mod recorder;
+pub mod report;
+pub mod session;
+pub mod tracker;
+pub mod watch;
+
+pub use report::{launch_summary, LaunchReport, Outcome, Percentiles};
+pub use session::{launch, run_session, DaemonState, LaunchOptions};

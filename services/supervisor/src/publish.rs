@@ -1,0 +1,91 @@
+//! What the supervisor hands its telemetry link during a session and at its end: completed
+//! ticks, transitions and safety events (typed, [`SessionEvent`]), about once a second the
+//! running metrics, and the summary. Never blocks (see [`TelemetryLink::push`]).
+
+use rehab_common::session::{SessionState, Transition};
+use rehab_telemetry::events::{RunningMetrics, SessionEvent};
+use rehab_telemetry::wire::TelemetrySample;
+use rehab_telemetry::{now_ns, Outgoing, TelemetryLink, TelemetryStats};
+
+use crate::recorder::Recorder;
+use crate::report::{LaunchReport, PlantStop};
+
+/// What has gone out to the clinic so far.
+#[derive(Debug, Default)]
+pub struct Published {
+    samples: u64,
+    transitions: usize,
+    plant_stop: bool,
+    next_metrics_ns: u64,
+    limit_ticks: u64,
+}
+
+impl Published {
+    /// Hands the clinic what is new since the last call.
+    pub fn progress(
+        &mut self,
+        t: &TelemetryLink,
+        recorder: &Recorder,
+        transitions: &[Transition],
+        plant_stop: &Option<PlantStop>,
+        now: u64,
+        state: SessionState,
+    ) {
+        for tr in &transitions[self.transitions..] {
+            t.push(Outgoing::Event(SessionEvent::from(tr)));
+        }
+        if transitions.len() > self.transitions {
+            t.update_info(|i| i.state = state);
+        }
+        self.transitions = transitions.len();
+        // Events first: a transition precedes the ticks that follow it.
+        let handed_ns = now_ns();
+        while self.samples < recorder.next_complete {
+            let mut sample = TelemetrySample::from(&recorder.records[self.samples as usize]);
+            sample.supervisor_ns = handed_ns;
+            t.push(Outgoing::Sample(sample));
+            self.samples += 1;
+        }
+        if let (Some(stop), false) = (plant_stop, self.plant_stop) {
+            self.plant_stop = true;
+            t.push(Outgoing::Event(SessionEvent::ProtectiveStop {
+                tick: stop.tick,
+                reason: stop.reason.clone(),
+            }));
+        }
+        if now >= self.next_metrics_ns {
+            self.next_metrics_ns = now.saturating_add(1_000_000_000);
+            let m = recorder.metrics.summary();
+            let limited = m.controller_limited_ticks + m.plant_limited_ticks;
+            if limited > self.limit_ticks {
+                t.push(Outgoing::Event(SessionEvent::Limit {
+                    controller_limited_ticks: m.controller_limited_ticks,
+                    plant_limited_ticks: m.plant_limited_ticks,
+                }));
+                self.limit_ticks = limited;
+            }
+            t.push(Outgoing::Metrics(RunningMetrics {
+                state,
+                tick: recorder.tick(),
+                missed_ticks: recorder.missed,
+                metrics: m,
+            }));
+        }
+    }
+}
+
+/// Ends the session on the link: the summary out (the link adds its own statistics), the
+/// robot's info updated with the outcome; returns the link's statistics.
+pub fn end_session(t: &TelemetryLink, report: &LaunchReport) -> TelemetryStats {
+    let summary = serde_json::to_value(report).unwrap_or_default();
+    let stats = t.end_session(summary);
+    t.update_info(|i| {
+        i.state = report.final_state;
+        i.session_id = None;
+        i.last_outcome = Some(match &report.failure {
+            Some(f) => format!("{}: {:?}, {f}", report.session_id, report.outcome),
+            None => format!("{}: {:?}", report.session_id, report.outcome),
+        });
+    });
+    stats
+}

@@ -1,0 +1,345 @@
+//! What a launch reports: how it ended ([`Outcome`], the exit code), the session's metrics,
+//! the loop's timing, each process's CPU time; printed ([`launch_summary`]) and written as
+//! `summary.json`, beside every tick in `ticks.csv`.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use hdrhistogram::Histogram;
+use rehab_common::commands::Decision;
+use rehab_common::config::{LoopMode, PlacementConfig};
+use rehab_common::metrics::SessionMetrics;
+use rehab_common::safety::StopReason;
+use rehab_common::samples::{StageStatus, TickRecord, TickRow};
+use rehab_common::session::{SessionState, Transition};
+use rehab_telemetry::TelemetryStats;
+use serde::Serialize;
+
+use crate::child::Child;
+
+/// How the launch ended, as an exit code: 0 finished; 3 a stage failed; 4 protective stop;
+/// 130 interrupted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Finished,
+    StageFailed,
+    ProtectiveStop,
+    Interrupted,
+}
+
+impl Outcome {
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Outcome::Finished => 0,
+            Outcome::StageFailed => 3,
+            Outcome::ProtectiveStop => 4,
+            Outcome::Interrupted => 130,
+        }
+    }
+}
+
+/// Latency percentiles, µs (from an HDR histogram: 3 significant digits).
+#[derive(Debug, Clone, Serialize)]
+pub struct Percentiles {
+    pub count: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub p999_us: f64,
+    pub max_us: f64,
+}
+
+/// Latencies in ns, 1 ns to 100 s at 3 significant digits, in fixed memory whatever the
+/// session's length.
+#[derive(Debug, Clone)]
+pub struct LatencyHistogram(Histogram<u64>);
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        LatencyHistogram::new()
+    }
+}
+
+impl LatencyHistogram {
+    pub fn new() -> LatencyHistogram {
+        LatencyHistogram(
+            Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("valid histogram bounds"),
+        )
+    }
+
+    /// Records one latency (clamped into the histogram's range).
+    pub fn record(&mut self, ns: u64) {
+        self.0.saturating_record(ns.max(1));
+    }
+
+    pub fn len(&self) -> u64 {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    pub fn percentiles(&self) -> Percentiles {
+        let h = &self.0;
+        let us = |ns: u64| ns as f64 / 1e3;
+        let at = |q: f64| {
+            if h.is_empty() {
+                0.0
+            } else {
+                us(h.value_at_quantile(q))
+            }
+        };
+        Percentiles {
+            count: h.len() as usize,
+            p50_us: at(0.5),
+            p99_us: at(0.99),
+            p999_us: at(0.999),
+            max_us: if h.is_empty() { 0.0 } else { us(h.max()) },
+        }
+    }
+}
+
+impl Percentiles {
+    /// The percentiles of a set of latencies in ns.
+    pub fn of(ns: impl IntoIterator<Item = u64>) -> Percentiles {
+        let mut h = LatencyHistogram::new();
+        for v in ns {
+            h.record(v);
+        }
+        h.percentiles()
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LoopTiming {
+    pub mode: LoopMode,
+    pub rate_hz: f64,
+    /// Sensor-to-command latency: plant publishes JointState k → plant receives TorqueCommand k.
+    pub latency: Percentiles,
+    pub ticks: u64,
+    pub missed_ticks: u64,
+    pub missed_fraction: f64,
+    /// Ticks the recorder did not see complete (its buffer overflowed or the run ended early).
+    pub unrecorded_ticks: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlantStop {
+    pub tick: u64,
+    /// CLOCK_MONOTONIC, ns.
+    pub timestamp_ns: u64,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct CommandCounts {
+    pub accepted: u64,
+    pub rejected: u64,
+    /// Rejected because they were not a command at all.
+    pub malformed: u64,
+}
+
+impl CommandCounts {
+    /// Counts an answer (malformed ones are counted where they are parsed).
+    pub fn count(&mut self, d: &Decision) {
+        if d.accepted() {
+            self.accepted += 1;
+        } else {
+            self.rejected += 1;
+        }
+    }
+}
+
+impl PlantStop {
+    pub fn from_status(s: &StageStatus) -> PlantStop {
+        PlantStop {
+            tick: s.tick,
+            timestamp_ns: s.timestamp_ns,
+            reason: StopReason::decode(s.detail_code, s.detail)
+                .map(|r| r.to_string())
+                .unwrap_or_default(),
+        }
+    }
+}
+
+impl ProcessCpu {
+    pub fn of(c: &Child, wall_s: f64) -> ProcessCpu {
+        let (exit, cpu) = c.exited.clone().unwrap_or_else(|| ("unknown".into(), 0.0));
+        ProcessCpu {
+            process: c.stage.name().into(),
+            pid: c.pid as u32,
+            cpu_s: cpu,
+            cpu_percent_of_one_core: if wall_s > 0.0 {
+                100.0 * cpu / wall_s
+            } else {
+                0.0
+            },
+            exit,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ProcessCpu {
+    pub process: String,
+    pub pid: u32,
+    pub cpu_s: f64,
+    /// CPU time over the wall time of the session, % of one core.
+    pub cpu_percent_of_one_core: f64,
+    pub exit: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LaunchReport {
+    pub session: String,
+    pub controller: String,
+    pub prefix: String,
+    pub placement: PlacementConfig,
+    pub null_stages: bool,
+    pub outcome: Outcome,
+    pub final_state: SessionState,
+    pub transitions: Vec<Transition>,
+    pub failure: Option<String>,
+    /// Clinician commands answered.
+    pub commands: CommandCounts,
+    /// When and why the plant entered protective stop, as it reported it.
+    pub plant_stop: Option<PlantStop>,
+    pub stale_nodes_cleaned: usize,
+    pub robot_id: String,
+    pub session_id: String,
+    pub metrics: SessionMetrics,
+    pub timing: LoopTiming,
+    pub processes: Vec<ProcessCpu>,
+    pub wall_s: f64,
+    pub out_dir: PathBuf,
+    /// What the Zenoh side published (None: telemetry off).
+    pub telemetry: Option<TelemetryStats>,
+}
+
+/// The supervisor's closing report: the session's metrics (as `rehab sim` computes them),
+/// the loop's timing and each process's CPU time.
+pub fn launch_summary(r: &LaunchReport) -> String {
+    let m = &r.metrics;
+    let t = &r.timing;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Session `{}` with {} through the process group (prefix {}, {:?} mode{})",
+        r.session,
+        r.controller,
+        r.prefix,
+        t.mode,
+        if r.null_stages { ", null stages" } else { "" }
+    );
+    let _ = writeln!(
+        s,
+        "  outcome: {:?} — final state {:?}{}",
+        r.outcome,
+        r.final_state,
+        r.failure
+            .as_ref()
+            .map(|f| format!(": {f}"))
+            .unwrap_or_default()
+    );
+    for tr in &r.transitions {
+        let _ = writeln!(
+            s,
+            "    tick {:>6}: {:?} → {:?} ({})",
+            tr.tick, tr.from, tr.to, tr.reason
+        );
+    }
+    let _ = writeln!(s, "  metrics over {} ticks: control τ SAE {:.4} N·m·s, contact-τ error SAE {:.4} N·m·s, end-point error SAE {:.5} m·s (vs θ_d), {:.5} m·s (vs θ_r)",
+        m.ticks, m.control_torque.sae, m.contact_torque_error.sae, m.endpoint_error_desired.sae, m.endpoint_error_reference.sae);
+    let _ = writeln!(
+        s,
+        "  peak |τ| {:.3} / {:.3} N·m, work {:.4} J; {}",
+        m.peak_torque_nm[0],
+        m.peak_torque_nm[1],
+        m.mechanical_work_j,
+        m.limits_line()
+    );
+    let _ = writeln!(s, "  loop at {:.0} Hz: sensor-to-command latency p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs ({} samples)",
+        t.rate_hz, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, t.latency.count);
+    let _ = writeln!(
+        s,
+        "  missed ticks {} of {} ({:.3} %), unrecorded {}",
+        t.missed_ticks,
+        t.ticks,
+        100.0 * t.missed_fraction,
+        t.unrecorded_ticks
+    );
+    let p = &r.placement;
+    let _ = writeln!(s, "  placement: plant CPU {:?}, estimator CPU {:?}, controller CPU {:?}, SCHED_FIFO priority {}",
+        p.plant_cpu, p.estimator_cpu, p.controller_cpu, p.rt_priority);
+    for c in &r.processes {
+        let _ = writeln!(
+            s,
+            "  {:<10} pid {:>7}: CPU {:.3} s ({:.1} % of one core), {}",
+            c.process, c.pid, c.cpu_s, c.cpu_percent_of_one_core, c.exit
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  samples: {}/ticks.csv, report: {}/summary.json",
+        r.out_dir.display(),
+        r.out_dir.display()
+    );
+    s
+}
+
+/// Every field of every sample of every tick ([`TickRow`]), one row per tick, through the
+/// `csv` crate (floats in their shortest round-trip form: the file proves bit-identity).
+pub fn write_ticks_csv(path: &Path, records: &[TickRecord], parts: &[u8]) -> anyhow::Result<()> {
+    let mut w = csv::Writer::from_path(path)
+        .with_context(|| format!("cannot create {}", path.display()))?;
+    for (r, &p) in records.iter().zip(parts) {
+        w.serialize(TickRow::new(p, r))?;
+    }
+    w.flush()
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_of_a_known_distribution() {
+        // 1..=1000 µs: p50 500, p99 990, p99.9 999, max 1000 (within the histogram's 0.1 %).
+        let p = Percentiles::of((1..=1000u64).map(|us| us * 1000));
+        assert_eq!(p.count, 1000);
+        for (got, want) in [
+            (p.p50_us, 500.0),
+            (p.p99_us, 990.0),
+            (p.p999_us, 999.0),
+            (p.max_us, 1000.0),
+        ] {
+            assert!((got - want).abs() <= want * 1e-3, "{got} vs {want}");
+        }
+        let empty = Percentiles::of([]);
+        assert_eq!((empty.count, empty.p99_us, empty.max_us), (0, 0.0, 0.0));
+        // One outlier shows in the maximum, not in the median.
+        let p = Percentiles::of((0..999).map(|_| 40_000).chain([5_000_000]));
+        assert!((p.p50_us - 40.0).abs() < 0.1 && (p.max_us - 5000.0).abs() < 5.0);
+    }
+
+    #[test]
+    fn the_ticks_csv_has_one_row_per_tick_that_parses_back_bit_identical() {
+        let dir = std::env::temp_dir().join(format!("rehab-ticks-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("ticks.csv");
+        let mut r = TickRecord::default();
+        r.joint_state.tick = 3;
+        r.joint_state.theta = [0.1 + 0.2, -1e-300];
+        r.command.tau = [f64::MIN_POSITIVE, 1.0 / 3.0];
+        write_ticks_csv(&path, &[r, r], &[7, 1]).unwrap();
+        let mut rd = csv::Reader::from_path(&path).unwrap();
+        let rows: Vec<TickRow> = rd.deserialize().map(|x| x.unwrap()).collect();
+        assert_eq!(rows, vec![TickRow::new(7, &r), TickRow::new(1, &r)]);
+        assert_eq!(rows[0].theta1.to_bits(), (0.1f64 + 0.2).to_bits());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

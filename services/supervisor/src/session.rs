@@ -1,0 +1,294 @@
+//! One session through the process group, as named phases:
+//!
+//! 1. **prepare** ([`SessionPlan::prepare`]): load and validate the whole config with the
+//!    launch's overrides, find the stage binaries, create the output directory, place the
+//!    supervisor off the loop's core — nothing starts on an error;
+//! 2. **telemetry**: open the Zenoh link (or use the daemon's) and announce the session;
+//! 3. **group** ([`Group::open`]): clean what crashed processes of this prefix left, create
+//!    every iceoryx2 service with explicit QoS (the stages only open them);
+//! 4. **spawn**: plant, estimator and controller with the same config, placement, overrides;
+//! 5. **watch** ([`Watch::run`]): until the session ends;
+//! 6. **teardown** ([`Watch::teardown`]): make the robot safe, shut the stages down, reap them;
+//! 7. **report**: the metrics, the loop's timing, each process's CPU time; `ticks.csv` and
+//!    `summary.json`; the summary to the clinic.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{anyhow, Context};
+use rehab_common::config::{
+    validate_identifier_str, ControllerKind, LoopMode, PlacementConfig, SessionConfig,
+};
+use rehab_common::samples::{
+    Estimate, JointState, Stage, StageStatus, SupervisorCommand, TorqueCommand,
+};
+use rehab_common::session::SessionState;
+use rehab_ipc::placement::apply_placement;
+use rehab_ipc::stage::load_session;
+use rehab_ipc::{self as ipc, GroupServices, Inbox, Termination, Topic};
+use rehab_telemetry::wire::RobotInfo;
+use rehab_telemetry::TelemetryLink;
+use tracing::info;
+
+use crate::child::{stage_binaries, StageLaunch};
+use crate::report::{write_ticks_csv, LaunchReport};
+use crate::watch::Watch;
+
+#[derive(Debug, Clone, Default)]
+pub struct LaunchOptions {
+    pub session: PathBuf,
+    pub prefix: Option<String>,
+    pub mode: Option<LoopMode>,
+    pub out: Option<PathBuf>,
+    /// Stages that do no work (the transport's floor).
+    pub null: bool,
+    pub placement: Option<PlacementConfig>,
+    pub duration_s: Option<f64>,
+    pub period_s: Option<f64>,
+    /// Overrides robot_pc's deadline_spin_s.
+    pub deadline_spin_s: Option<f64>,
+    pub controller: Option<ControllerKind>,
+    /// Overrides the robot id (the Zenoh key space).
+    pub robot_id: Option<String>,
+    /// Replaces the robot_pc file's Zenoh configuration (e.g. a client of the clinic's router
+    /// over TLS, with this robot's credentials).
+    pub zenoh_config: Option<PathBuf>,
+    /// Extra Zenoh endpoints to connect to (e.g. the clinic's router).
+    pub zenoh_connect: Vec<String>,
+    /// Replaces the Zenoh listen endpoints.
+    pub zenoh_listen: Vec<String>,
+    pub no_telemetry: bool,
+}
+
+/// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
+/// choose the next session's controller while one runs.
+#[derive(Debug, Clone, Default)]
+pub struct DaemonState {
+    pub next_controller: Option<ControllerKind>,
+}
+
+/// Runs one session through the process group, with its own telemetry link (if configured).
+/// Errors before the start (config, services) return `Err` and start nothing.
+pub fn launch(opts: &LaunchOptions) -> anyhow::Result<LaunchReport> {
+    run_session(opts, None, None)
+}
+
+/// Runs one session through the process group. With `link`, the session is published on that
+/// (robot-level) link; otherwise on a link of its own, opened here and closed at the end.
+/// With `daemon`, `select_controller` commands are accepted for the next session.
+pub fn run_session(
+    opts: &LaunchOptions,
+    link: Option<&TelemetryLink>,
+    daemon: Option<&mut DaemonState>,
+) -> anyhow::Result<LaunchReport> {
+    let plan = SessionPlan::prepare(opts, link)?;
+    // Telemetry opens before anything starts: a bad Zenoh config is an error up front.
+    let own_link = match link {
+        None => plan.open_link(opts)?,
+        Some(_) => None,
+    };
+    let telemetry = link.or(own_link.as_ref());
+    if let Some(t) = telemetry {
+        t.begin(&plan.session_id, plan.cfg.control_period_s);
+        t.update_info(|i| {
+            i.state = SessionState::Active;
+            i.session_id = Some(plan.session_id.clone());
+        });
+    }
+    let group = Group::open(&plan.prefix)?;
+    let children = plan.stage_launch(opts).spawn_all(&plan.binaries)?;
+    info!(
+        "launched plant, estimator, controller ({}, {} mode, prefix {})",
+        plan.cfg.controller.name(),
+        ipc::stage::mode_arg(plan.mode),
+        plan.prefix
+    );
+    let mut watch = Watch::new(&plan, &group, children, telemetry, daemon);
+    watch.run()?;
+    let session_end = ipc::now_ns();
+    watch.teardown()?;
+    let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
+    let records = watch.into_records();
+    drop(group);
+    ipc::remove_prefix_files(&plan.prefix);
+    if let Some(t) = telemetry {
+        report.telemetry = Some(crate::publish::end_session(t, &report));
+    }
+    if let Some(l) = own_link {
+        l.close(Duration::from_millis(300));
+    }
+    let rows = records.partial_len();
+    write_ticks_csv(
+        &plan.out_dir.join("ticks.csv"),
+        &records.records[..rows],
+        &records.parts[..rows],
+    )?;
+    std::fs::write(
+        plan.out_dir.join("summary.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    Ok(report)
+}
+
+/// Everything decided before the first process or service exists.
+pub struct SessionPlan {
+    pub cfg: SessionConfig,
+    pub mode: LoopMode,
+    pub prefix: String,
+    /// The stages' placement: the config's in real time; lockstep is an offline mode (it runs
+    /// as fast as the chain allows) and at real-time priority it would monopolise its core.
+    pub placement: PlacementConfig,
+    pub binaries: Vec<(Stage, PathBuf)>,
+    pub out_dir: PathBuf,
+    pub robot_id: String,
+    pub session_id: String,
+    pub termination: Termination,
+}
+
+impl SessionPlan {
+    pub fn prepare(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Result<Self> {
+        let cfg = configure(opts, link)?;
+        let mode = cfg.robot_pc.mode;
+        let prefix = opts
+            .prefix
+            .clone()
+            .unwrap_or_else(|| cfg.robot_pc.service_prefix.clone());
+        validate_identifier_str(&prefix).map_err(|rule| anyhow!("--prefix: {rule}"))?;
+        let binaries = stage_binaries()?;
+        let out_dir = opts
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("out").join(format!("launch-{}", cfg.name)));
+        std::fs::create_dir_all(&out_dir)
+            .with_context(|| format!("cannot create {}", out_dir.display()))?;
+        let termination = Termination::install()?;
+        // Before any thread or child exists: they inherit it (the stages then set their own).
+        if mode == LoopMode::Realtime {
+            if let Some(cpu) = cfg.robot_pc.placement.supervisor_cpu {
+                apply_placement(Some(cpu), 0, cfg.robot_pc.placement.require_rt)?;
+            }
+        }
+        let unix_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis());
+        Ok(SessionPlan {
+            placement: match mode {
+                LoopMode::Realtime => cfg.robot_pc.placement.clone(),
+                LoopMode::Lockstep => PlacementConfig::default(),
+            },
+            mode,
+            prefix,
+            binaries,
+            out_dir,
+            robot_id: cfg.robot_pc.robot_id.clone(),
+            session_id: format!("{}-{unix_ms}", cfg.name),
+            termination,
+            cfg,
+        })
+    }
+
+    /// The session's own telemetry link, unless it is off or the robot_pc file has none.
+    fn open_link(&self, opts: &LaunchOptions) -> anyhow::Result<Option<TelemetryLink>> {
+        let file = opts.zenoh_config.clone().or(self.cfg.zenoh_config_path());
+        let (false, Some(path)) = (opts.no_telemetry, file) else {
+            return Ok(None);
+        };
+        let zc =
+            rehab_telemetry::zenoh_config(Some(&path), &opts.zenoh_connect, &opts.zenoh_listen)?;
+        let info = RobotInfo {
+            robot_id: self.robot_id.clone(),
+            daemon: false,
+            state: SessionState::Idle,
+            session_id: Some(self.session_id.clone()),
+            sessions: vec![self.cfg.name.clone()],
+            next_controller: None,
+            last_outcome: None,
+        };
+        Ok(Some(TelemetryLink::start(
+            zc,
+            info,
+            self.cfg.robot_pc.telemetry_queue,
+        )?))
+    }
+
+    fn stage_launch<'a>(&'a self, opts: &'a LaunchOptions) -> StageLaunch<'a> {
+        StageLaunch {
+            session: &opts.session,
+            prefix: &self.prefix,
+            mode: self.mode,
+            placement: &self.placement,
+            null: opts.null,
+            duration_s: opts.duration_s,
+            period_s: opts.period_s,
+            deadline_spin_s: opts.deadline_spin_s,
+            controller: self.cfg.controller,
+        }
+    }
+}
+
+/// The session file with the launch's overrides, validated again.
+fn configure(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Result<SessionConfig> {
+    let mut cfg = load_session(&opts.session, opts.duration_s, opts.period_s)?;
+    if let Some(s) = opts.deadline_spin_s {
+        cfg.robot_pc.deadline_spin_s = s;
+        cfg.validate()?;
+    }
+    if let Some(p) = &opts.placement {
+        cfg.robot_pc.placement = p.clone();
+    }
+    if let Some(m) = opts.mode {
+        cfg.robot_pc.mode = m;
+    }
+    if let Some(k) = opts.controller {
+        cfg.controller = k;
+    }
+    if let Some(r) = &opts.robot_id {
+        validate_identifier_str(r).map_err(|rule| anyhow!("--robot-id: {rule}"))?;
+        cfg.robot_pc.robot_id = r.clone();
+    }
+    if let Some(l) = link {
+        cfg.robot_pc.robot_id = l.robot_id.clone();
+    }
+    Ok(cfg)
+}
+
+/// The supervisor's side of the group's shared memory: its node, every service (kept alive for
+/// the session), the orders it sends and what it records.
+pub struct Group {
+    /// Dead nodes of an earlier crash whose resources were cleaned.
+    pub stale_cleaned: usize,
+    pub orders: Topic<SupervisorCommand>,
+    // The recorder is not on the control path: it drains every few ms and is never woken per
+    // sample (on a 2-vCPU machine every wake-up competes with the loop).
+    pub js_in: Inbox<JointState>,
+    pub est_in: Inbox<Estimate>,
+    pub cmd_in: Inbox<TorqueCommand>,
+    pub status_in: Inbox<StageStatus>,
+    pub config: ipc::GroupConfig,
+    _services: GroupServices,
+    _node: ipc::GroupNode,
+}
+
+impl Group {
+    pub fn open(prefix: &str) -> anyhow::Result<Group> {
+        let config = ipc::group_config(prefix)?;
+        let (stale, cleaned) = ipc::clean_stale(&config)?;
+        if stale > 0 {
+            info!("cleaned the resources of {cleaned} of {stale} dead iceoryx2 nodes left by an earlier crash");
+        }
+        let node = ipc::node(&config, "supervisor")?;
+        let services = GroupServices::create(&node)?;
+        let buffer = ipc::RECORDER_BUFFER;
+        Ok(Group {
+            stale_cleaned: cleaned,
+            orders: Topic::open(&node, ipc::SUPERVISOR)?,
+            js_in: Inbox::open_unwoken(&node, ipc::JOINT_STATE, buffer)?,
+            est_in: Inbox::open_unwoken(&node, ipc::ESTIMATE, buffer)?,
+            cmd_in: Inbox::open_unwoken(&node, ipc::TORQUE_COMMAND, buffer)?,
+            status_in: Inbox::open(&node, ipc::STATUS, 64)?,
+            config,
+            _services: services,
+            _node: node,
+        })
+    }
+}

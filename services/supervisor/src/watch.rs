@@ -1,0 +1,534 @@
+//! The supervisor's watch over a running session, one pass every few milliseconds
+//! ([`RECORDER_PERIOD_NS`]): drain the record and the stages' statuses, heartbeat the plant,
+//! answer clinician commands (the decision table of `rehab_common::commands`), hand the clinic
+//! what is new, then check for a dead stage (waitpid, iceoryx2 dead nodes), a termination
+//! signal, and advance the session by its state. Any failure: a protective stop is commanded
+//! and the stage is named with the reason.
+
+use std::time::Duration;
+
+use rehab_common::commands::{decide, ClinicianCommand, CommandContext, Decision, Effect};
+use rehab_common::safety::StopReason;
+use rehab_common::samples::{Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder};
+use rehab_common::session::{SessionState, StageFailure, TransitionReason};
+use rehab_ipc::{self as ipc, now_ns};
+use rehab_telemetry::TelemetryLink;
+use tracing::{info, warn};
+
+use crate::child::Child;
+use crate::publish::Published;
+use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
+use crate::report::{CommandCounts, LaunchReport, LoopTiming, Outcome, PlantStop, ProcessCpu};
+use crate::session::{DaemonState, Group, SessionPlan};
+use crate::tracker::Tracker;
+
+/// How long teardown waits for the plant to confirm its protective stop.
+const STOP_CONFIRM_NS: u64 = 100_000_000;
+/// How long teardown waits for the stages to exit after the shutdown order.
+const SHUTDOWN_WAIT_NS: u64 = 2_000_000_000;
+
+pub struct Watch<'a> {
+    plan: &'a SessionPlan,
+    group: &'a Group,
+    children: Vec<Child>,
+    telemetry: Option<&'a TelemetryLink>,
+    daemon: Option<&'a mut DaemonState>,
+    session: Tracker,
+    recorder: Recorder,
+    seq: u64,
+    heartbeat_ns: u64,
+    stage_timeout_ns: u64,
+    next_heartbeat: u64,
+    next_node_check: u64,
+    launched_at: u64,
+    active_since: u64,
+    ready: [bool; 3],
+    plant_finished: bool,
+    plant_stop: Option<PlantStop>,
+    published: Published,
+    command_counts: CommandCounts,
+    stop_commanded: bool,
+    interrupted: bool,
+}
+
+impl<'a> Watch<'a> {
+    pub fn new(
+        plan: &'a SessionPlan,
+        group: &'a Group,
+        children: Vec<Child>,
+        telemetry: Option<&'a TelemetryLink>,
+        daemon: Option<&'a mut DaemonState>,
+    ) -> Watch<'a> {
+        let pc = &plan.cfg.robot_pc;
+        let now = now_ns();
+        Watch {
+            plan,
+            group,
+            children,
+            telemetry,
+            daemon,
+            session: Tracker::default(),
+            recorder: Recorder::new(&plan.cfg),
+            seq: 0,
+            heartbeat_ns: (pc.supervisor_heartbeat_s * 1e9) as u64,
+            stage_timeout_ns: (pc.stage_timeout_s * 1e9) as u64,
+            next_heartbeat: now,
+            next_node_check: now,
+            launched_at: now,
+            active_since: 0,
+            ready: [false; 3],
+            plant_finished: false,
+            plant_stop: None,
+            published: Published::default(),
+            command_counts: CommandCounts::default(),
+            stop_commanded: false,
+            interrupted: false,
+        }
+    }
+
+    fn send(&mut self, order: SupervisorOrder) {
+        self.seq += 1;
+        let _ = self.group.orders.send(SupervisorCommand {
+            seq: self.seq,
+            timestamp_ns: now_ns(),
+            order: order as u8,
+            _reserved: [0; 7],
+        });
+    }
+
+    /// Passes until the session ends.
+    pub fn run(&mut self) -> anyhow::Result<()> {
+        while !self.session.state().is_terminal() {
+            let now = self.drain()?;
+            if now >= self.next_heartbeat {
+                self.send(SupervisorOrder::Heartbeat);
+                self.next_heartbeat = now + self.heartbeat_ns;
+            }
+            self.answer_commands();
+            self.publish(now);
+            if self.session.state().is_terminal() || self.stage_died() {
+                continue;
+            }
+            if now >= self.next_node_check {
+                // Listing nodes reads the file system: every 20 ms is "within a few periods" of
+                // the 50 ms stage timeout without competing with the loop (waitpid: every 5 ms).
+                self.next_node_check = now + 20_000_000;
+                if self.node_dead() {
+                    continue;
+                }
+            }
+            if self.plan.termination.requested() {
+                self.interrupted = true;
+                self.session.outcome = Outcome::Interrupted;
+                self.send(SupervisorOrder::ProtectiveStop);
+                let tick = self.recorder.tick();
+                self.session.go(
+                    SessionState::ProtectiveStop,
+                    TransitionReason::Interrupted,
+                    tick,
+                );
+                continue;
+            }
+            self.advance(now);
+        }
+        Ok(())
+    }
+
+    /// Waits up to the next heartbeat or recorder period (a status wakes it), drains the record
+    /// and the statuses; returns the time of the drain.
+    fn drain(&mut self) -> anyhow::Result<u64> {
+        let now = now_ns();
+        let timeout = Duration::from_nanos(
+            self.next_heartbeat
+                .saturating_sub(now)
+                .clamp(100_000, RECORDER_PERIOD_NS),
+        );
+        ipc::wait_readable(&[self.group.status_in.fd()], Some(timeout))?;
+        let now = now_ns();
+        self.drain_record(now)?;
+        let mut statuses = Vec::new();
+        self.group.status_in.drain(|s| statuses.push(s))?;
+        for s in statuses {
+            self.status(&s);
+        }
+        Ok(now)
+    }
+
+    fn drain_record(&mut self, now: u64) -> anyhow::Result<()> {
+        let (g, r) = (self.group, &mut self.recorder);
+        g.js_in.drain(|js| r.joint_state(js, now))?;
+        g.est_in.drain(|e| r.estimate(e, now))?;
+        g.cmd_in.drain(|c| r.command(c))?;
+        Ok(())
+    }
+
+    fn status(&mut self, s: &StageStatus) {
+        match (Stage::from_code(s.stage), StageState::from_code(s.state)) {
+            (Some(stage), Some(StageState::Ready)) => self.ready[stage as usize - 1] = true,
+            (Some(Stage::Plant), Some(StageState::Finished)) => self.plant_finished = true,
+            (Some(Stage::Plant), Some(StageState::ProtectiveStop)) => {
+                self.plant_stop
+                    .get_or_insert_with(|| PlantStop::from_status(s));
+            }
+            (Some(_), Some(_)) => {}
+            _ => warn!(
+                "ignoring a malformed stage status: stage {} state {}",
+                s.stage, s.state
+            ),
+        }
+    }
+
+    /// Clinician commands, answered against the session state.
+    fn answer_commands(&mut self) {
+        while let Some(q) = self.telemetry.and_then(|t| t.next_command()) {
+            let payload = q.payload();
+            let decision = match ClinicianCommand::parse(&payload) {
+                Err(e) => {
+                    self.command_counts.malformed += 1;
+                    warn!("rejected a malformed clinician command: {e}");
+                    Decision::reject(e)
+                }
+                Ok(cmd) => {
+                    let ctx = CommandContext {
+                        running: Some((self.plan.cfg.name.as_str(), self.session.state())),
+                        offered: &[],
+                        daemon: self.daemon.is_some(),
+                    };
+                    decide(&cmd, &ctx)
+                }
+            };
+            if let Some(effect) = &decision.effect {
+                self.carry_out(effect);
+            }
+            self.command_counts.count(&decision);
+            info!(
+                "clinician command {}: {} ({})",
+                String::from_utf8_lossy(&payload),
+                if decision.accepted() {
+                    "accepted"
+                } else {
+                    "rejected"
+                },
+                decision.reason
+            );
+            q.reply(&decision.reply(self.session.state()));
+        }
+    }
+
+    fn carry_out(&mut self, effect: &Effect) {
+        let tick = self.recorder.tick();
+        match effect {
+            Effect::Pause => {
+                self.send(SupervisorOrder::Pause);
+                let why = TransitionReason::PauseCommanded;
+                self.session.go(SessionState::Paused, why, tick);
+            }
+            Effect::Resume => {
+                self.send(SupervisorOrder::Resume);
+                self.recorder.resumed(now_ns());
+                let why = TransitionReason::ResumeCommanded;
+                self.session.go(SessionState::Active, why, tick);
+            }
+            Effect::Stop => {
+                self.stop_commanded = true;
+                let why = TransitionReason::StopCommanded;
+                self.session.go(SessionState::Finished, why, tick);
+            }
+            Effect::ProtectiveStop => {
+                self.send(SupervisorOrder::ProtectiveStop);
+                let why = TransitionReason::ProtectiveStopCommanded;
+                let words = "protective stop commanded by a clinician".to_string();
+                let (to, outcome) = (SessionState::ProtectiveStop, Outcome::ProtectiveStop);
+                self.session.end(to, why, tick, outcome, words);
+            }
+            Effect::SelectController { controller } => {
+                if let Some(d) = self.daemon.as_deref_mut() {
+                    d.next_controller = Some(*controller);
+                }
+                if let Some(t) = self.telemetry {
+                    t.update_info(|i| i.next_controller = Some(*controller));
+                }
+            }
+            // The table never starts a session, or does nothing, while one runs.
+            Effect::Start { .. } | Effect::Nothing => {}
+        }
+    }
+
+    fn publish(&mut self, now: u64) {
+        if let Some(t) = self.telemetry {
+            self.published.progress(
+                t,
+                &self.recorder,
+                &self.session.transitions,
+                &self.plant_stop,
+                now,
+                self.session.state(),
+            );
+        }
+    }
+
+    /// A child that exited is a failure at any point before the session ends.
+    fn stage_died(&mut self) -> bool {
+        let tick = self.recorder.tick();
+        for child in self.children.iter_mut() {
+            if let Some((status, _)) = child.poll(false) {
+                let words = format!(
+                    "stage `{}` (pid {}) died: {status}",
+                    child.stage.name(),
+                    child.pid
+                );
+                let failure = StageFailure::Exited { status };
+                self.session.stage_failed(child.stage, failure, tick, words);
+                return true;
+            }
+        }
+        false
+    }
+
+    /// A stage whose iceoryx2 node is dead. The process is gone too (iceoryx2 saw it first):
+    /// reap it to say how it died.
+    fn node_dead(&mut self) -> bool {
+        let Some(name) = ipc::dead_nodes(&self.group.config).into_iter().next() else {
+            return false;
+        };
+        let stage = Stage::ALL
+            .into_iter()
+            .find(|s| s.name() == name)
+            .unwrap_or(Stage::Plant);
+        let tick = self.recorder.tick();
+        let reaped = self
+            .children
+            .iter_mut()
+            .find(|c| c.stage == stage)
+            .and_then(|c| Some(c.pid).zip(c.reap_within(Duration::from_millis(2))));
+        match reaped {
+            Some((pid, (status, _))) => {
+                let words = format!(
+                    "stage `{name}` (pid {pid}) died: {status}; iceoryx2 reports its node dead"
+                );
+                let failure = StageFailure::Exited { status };
+                self.session.stage_failed(stage, failure, tick, words);
+            }
+            None => {
+                let words = format!("stage `{name}`: iceoryx2 reports its node dead");
+                self.session
+                    .stage_failed(stage, StageFailure::NodeDead, tick, words);
+            }
+        }
+        true
+    }
+
+    /// The session's next step by its state.
+    fn advance(&mut self, now: u64) {
+        let tick = self.recorder.tick();
+        match self.session.state() {
+            SessionState::Idle => self.start_when_ready(now),
+            SessionState::Paused => {
+                // Time stands still: nothing is overdue. A stop is still seen.
+                if let Some(reason) = self.recorder.last_js.and_then(|j| j.stop_reason()) {
+                    self.session.plant_stopped(reason, tick);
+                }
+            }
+            SessionState::Active => self.watch_active(now),
+            SessionState::Ready
+            | SessionState::Finished
+            | SessionState::ProtectiveStop
+            | SessionState::Fault => {}
+        }
+    }
+
+    fn start_when_ready(&mut self, now: u64) {
+        let startup_timeout_s = self.plan.cfg.robot_pc.startup_timeout_s;
+        if self.ready.iter().all(|&r| r) {
+            self.session
+                .go(SessionState::Ready, TransitionReason::StagesReady, 0);
+            self.send(SupervisorOrder::Start);
+            self.active_since = now_ns();
+            self.session
+                .go(SessionState::Active, TransitionReason::StartCommanded, 0);
+        } else if now - self.launched_at > (startup_timeout_s * 1e9) as u64 {
+            let stage = Stage::ALL[self.ready.iter().position(|r| !r).unwrap_or(0)];
+            let words = format!(
+                "stage `{}` did not report ready within {startup_timeout_s} s",
+                stage.name(),
+            );
+            self.session
+                .stage_failed(stage, StageFailure::NotReady, 0, words);
+        }
+    }
+
+    /// While active: the plant's own stop (naming the stage whose output stopped), the end of
+    /// the session, or an overdue stage.
+    fn watch_active(&mut self, now: u64) {
+        let tick = self.recorder.tick();
+        let r = &self.recorder;
+        if let Some(reason) = r.last_js.and_then(|j| j.stop_reason()) {
+            self.plant_stopped(reason, now);
+        } else if self.plant_finished
+            && (r.all_complete() || now - r.last_js_ns > self.stage_timeout_ns)
+        {
+            // Every tick recorded — or the last samples never arrived complete: end anyway,
+            // counting the gap.
+            self.session.go(
+                SessionState::Finished,
+                TransitionReason::SessionComplete,
+                tick,
+            );
+        } else if let Some((stage, late_ms)) =
+            r.overdue(now, self.stage_timeout_ns, self.plant_finished)
+        {
+            let words = format!(
+                "stage `{}` is hung: its output is {late_ms} ms overdue",
+                stage.name()
+            );
+            self.session
+                .stage_failed(stage, StageFailure::Hung { late_ms }, tick, words);
+        }
+    }
+
+    /// Commands stopped coming and the plant's deadline policy acted before the stage timeout:
+    /// name the stage whose output stopped for about the hold time (the recorder sees inputs up
+    /// to one drain late, so allow two drains). One whose input arrived just now is not hung:
+    /// then the whole group froze (the plant's own tick came late too), and the stop stands as
+    /// the plant's.
+    fn plant_stopped(&mut self, reason: StopReason, now: u64) {
+        let tick = self.recorder.tick();
+        let hold_ns = 1e9 * self.plan.cfg.limits.command_hold_time_s;
+        match (reason, self.recorder.lagging(now)) {
+            (StopReason::CommandTimeout, Some((stage, late_ms)))
+                if late_ms as f64 * 1e6 + 2.0 * RECORDER_PERIOD_NS as f64 >= hold_ns =>
+            {
+                let words = format!(
+                    "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
+                    stage.name()
+                );
+                self.session
+                    .stage_failed(stage, StageFailure::Hung { late_ms }, tick, words);
+            }
+            (StopReason::CommandTimeout, _) => {
+                let gap = self.recorder.recent_plant_gap_ms();
+                self.session.plant_stopped(reason, tick);
+                if gap as f64 * 1e6 >= hold_ns {
+                    self.session.failure = Some(format!(
+                        "plant in protective stop: {reason}; no stage was behind, and the plant's own tick came {gap} ms late: the whole machine stalled"
+                    ));
+                }
+            }
+            _ => self.session.plant_stopped(reason, tick),
+        }
+    }
+
+    /// Makes the robot safe first (unless the session finished on its own), then records what
+    /// the plant did; shuts the stages down and reaps them, killing any that overstays.
+    pub fn teardown(&mut self) -> anyhow::Result<()> {
+        if self.session.state() != SessionState::Finished || self.stop_commanded {
+            self.send(SupervisorOrder::ProtectiveStop);
+            self.await_stop_confirmed()?;
+        }
+        self.send(SupervisorOrder::Shutdown);
+        let deadline = now_ns() + SHUTDOWN_WAIT_NS;
+        while self.children.iter_mut().any(|c| c.poll(false).is_none()) && now_ns() < deadline {
+            self.send(SupervisorOrder::Shutdown);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for c in self.children.iter_mut() {
+            if c.poll(false).is_none() {
+                warn!("stage `{}` did not exit; killing it", c.stage.name());
+                c.signal(nix::sys::signal::Signal::SIGKILL);
+                c.poll(true);
+            }
+        }
+        Ok(())
+    }
+
+    fn await_stop_confirmed(&mut self) -> anyhow::Result<()> {
+        let until = now_ns() + STOP_CONFIRM_NS;
+        while now_ns() < until {
+            ipc::wait_readable(&[self.group.status_in.fd()], Some(Duration::from_millis(5)))?;
+            self.drain_record(now_ns())?;
+            let plant_stop = &mut self.plant_stop;
+            self.group.status_in.drain(|st| {
+                if Stage::from_code(st.stage) == Some(Stage::Plant)
+                    && StageState::from_code(st.state) == Some(StageState::ProtectiveStop)
+                {
+                    plant_stop.get_or_insert_with(|| PlantStop::from_status(&st));
+                }
+            })?;
+            if let Some(reason) = self.recorder.last_js.and_then(|j| j.stop_reason()) {
+                if self.session.state() == SessionState::Fault || self.interrupted {
+                    info!("plant confirms protective stop: {reason}");
+                }
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// The session's report (telemetry statistics are added by the caller).
+    pub fn report(
+        &self,
+        plan: &SessionPlan,
+        null: bool,
+        stale_cleaned: usize,
+        session_end: u64,
+    ) -> LaunchReport {
+        let r = &self.recorder;
+        let start = self.active_since.max(self.launched_at);
+        let wall_s = session_end.saturating_sub(start) as f64 * 1e-9;
+        let ticks_seen = r.tick();
+        LaunchReport {
+            session: plan.cfg.name.clone(),
+            controller: plan.cfg.controller.name().into(),
+            prefix: plan.prefix.clone(),
+            placement: plan.placement.clone(),
+            null_stages: null,
+            outcome: self.session.outcome,
+            final_state: self.session.state(),
+            transitions: self.session.transitions.clone(),
+            failure: self.session.failure.clone(),
+            commands: self.command_counts.clone(),
+            plant_stop: self.plant_stop.clone(),
+            stale_nodes_cleaned: stale_cleaned,
+            robot_id: plan.robot_id.clone(),
+            session_id: plan.session_id.clone(),
+            metrics: r.metrics.summary(),
+            timing: LoopTiming {
+                mode: plan.mode,
+                rate_hz: 1.0 / plan.cfg.control_period_s,
+                latency: r.latencies.percentiles(),
+                ticks: ticks_seen,
+                missed_ticks: r.missed,
+                missed_fraction: if ticks_seen > 0 {
+                    r.missed as f64 / ticks_seen as f64
+                } else {
+                    0.0
+                },
+                unrecorded_ticks: plan.cfg.ticks().saturating_sub(r.next_complete),
+            },
+            processes: self
+                .children
+                .iter()
+                .map(|c| ProcessCpu::of(c, wall_s))
+                .collect(),
+            wall_s,
+            out_dir: plan.out_dir.clone(),
+            telemetry: None,
+        }
+    }
+
+    /// The final progress to the clinic is published by the caller; this hands over the record.
+    pub fn into_records(self) -> Recorder {
+        if let Some(t) = self.telemetry {
+            let mut published = self.published;
+            published.progress(
+                t,
+                &self.recorder,
+                &self.session.transitions,
+                &self.plant_stop,
+                u64::MAX,
+                self.session.state(),
+            );
+        }
+        self.recorder
+    }
+}

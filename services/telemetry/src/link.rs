@@ -1,0 +1,593 @@
+//! The supervisor's Zenoh side: publishes the robot and its sessions to the clinic without
+//! ever blocking the control loop.
+//!
+//! The supervisor hands items to [`TelemetryLink::push`], a `try_send` into a bounded queue;
+//! when the queue is full the item is dropped and counted (reported in the summary). One
+//! thread owns the Zenoh session and does the rest:
+//! - it holds the robot's liveliness token `rehab/<robot>/alive` for as long as the link lives
+//!   (one `rehab launch`, or every session of a `rehab serve` daemon);
+//! - it answers `rehab/<robot>/info` ([`RobotInfo`]) and queues `rehab/<robot>/cmd` queries for
+//!   the supervisor, which owns the session state;
+//! - per session ([`TelemetryLink::begin`]) it batches tick samples into frames, sequence-
+//!   numbered from 0, encoded with postcard and the schema version in the Zenoh encoding, and
+//!   published reliably with congestion control "block" (it may wait, the loop never does). A
+//!   frame goes out once the thread has caught up with the supervisor's latest burst (no new
+//!   item for 0.3 ms), or at [`TICKS_PER_FRAME`] ticks: no tick waits for a batch to fill;
+//! - it publishes events and running metrics (JSON);
+//! - it keeps the session's recent frames and answers `…/session/<id>/history` queries (a
+//!   dashboard that joins late gets them: one reply per frame on the same key, so query with
+//!   `ConsolidationMode::None`), and `…/session/<id>/summary` for every session of this run,
+//!   plus `…/session/latest/summary`.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use anyhow::anyhow;
+use rehab_common::commands::CommandReply;
+
+use crate::events::{RunningMetrics, SessionEvent};
+use crate::wire::{
+    alive_key, command_key, info_key, session_key, Frame, RobotInfo, TelemetrySample,
+    FRAME_ENCODING, FRAME_SCHEMA_VERSION, TICKS_PER_FRAME,
+};
+use serde::Serialize;
+use zenoh::bytes::Encoding;
+use zenoh::key_expr::KeyExpr;
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// Frames kept for late joiners: 10 s at 1 kHz and 20 ticks per frame; at least 2 s when
+/// frames are small.
+pub const HISTORY_FRAMES: usize = 2000;
+
+/// A pause this long in the queue ends a burst of samples (see the publish loop).
+const BURST_GAP: Duration = Duration::from_micros(300);
+
+pub enum Outgoing {
+    /// Opens a session's streams: publishers on `…/session/<id>/…`, sequence from 0.
+    Begin {
+        session_id: String,
+        period_s: f64,
+    },
+    Sample(TelemetrySample),
+    Event(SessionEvent),
+    Metrics(RunningMetrics),
+    /// The final summary; ends the session's stream (remaining samples are flushed first).
+    /// The session's telemetry statistics come back on `stats`.
+    Summary {
+        body: serde_json::Value,
+        /// Items the loop dropped during the session.
+        dropped: u64,
+        stats: SyncSender<TelemetryStats>,
+    },
+}
+
+/// What the telemetry side did for one session, for its summary.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TelemetryStats {
+    pub frames_published: u64,
+    pub samples_published: u64,
+    pub events_published: u64,
+    pub metrics_published: u64,
+    /// Items the loop could not hand over because the queue was full.
+    pub dropped_items: u64,
+    pub publish_errors: u64,
+}
+
+pub struct TelemetryLink {
+    tx: Option<SyncSender<Outgoing>>,
+    /// Clinician commands (queries on `rehab/<robot>/cmd`), for the supervisor to answer.
+    commands: Receiver<zenoh::query::Query>,
+    dropped: Arc<AtomicU64>,
+    info: Arc<Mutex<RobotInfo>>,
+    thread: Option<JoinHandle<()>>,
+    pub robot_id: String,
+}
+
+struct Shared {
+    /// The current (or last) session's id and recent frames.
+    session_id: String,
+    history: VecDeque<Vec<u8>>,
+    /// Summaries of every session of this run, by id.
+    summaries: BTreeMap<String, Vec<u8>>,
+    latest: Option<Vec<u8>>,
+}
+
+impl TelemetryLink {
+    /// Opens the Zenoh session (on this thread, so a bad config or an unreachable router is
+    /// an error before anything starts) and starts the publishing thread.
+    pub fn start(
+        config: zenoh::Config,
+        info: RobotInfo,
+        queue: usize,
+    ) -> anyhow::Result<TelemetryLink> {
+        let session = zenoh::open(config).wait().map_err(|e| {
+            anyhow!(
+                "cannot open the Zenoh session: {}",
+                crate::explain_open_error(&e)
+            )
+        })?;
+        let (tx, rx) = sync_channel(queue);
+        let (cmd_tx, commands) = sync_channel(64);
+        let dropped = Arc::new(AtomicU64::new(0));
+        let robot = info.robot_id.clone();
+        let info = Arc::new(Mutex::new(info));
+        let (r, i) = (robot.clone(), info.clone());
+        let thread = std::thread::Builder::new()
+            .name("telemetry".into())
+            .spawn(move || publish_loop(session, &r, rx, cmd_tx, i))
+            .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
+        Ok(TelemetryLink {
+            commands,
+            tx: Some(tx),
+            dropped,
+            info,
+            thread: Some(thread),
+            robot_id: robot,
+        })
+    }
+
+    /// Starts a session's streams (blocking: called before the loop starts).
+    pub fn begin(&self, session_id: &str, period_s: f64) {
+        self.dropped.store(0, Ordering::Relaxed);
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(Outgoing::Begin {
+                session_id: session_id.into(),
+                period_s,
+            });
+        }
+    }
+
+    /// Updates what `rehab/<robot>/info` answers.
+    pub fn update_info(&self, f: impl FnOnce(&mut RobotInfo)) {
+        if let Ok(mut i) = self.info.lock() {
+            f(&mut i);
+        }
+    }
+
+    /// The next pending clinician command, if any (never blocks).
+    pub fn next_command(&self) -> Option<PendingCommand> {
+        self.commands.try_recv().ok().map(PendingCommand)
+    }
+
+    /// Waits up to `timeout` for a clinician command.
+    pub fn wait_command(&self, timeout: Duration) -> Option<PendingCommand> {
+        self.commands.recv_timeout(timeout).ok().map(PendingCommand)
+    }
+
+    /// Never blocks: a full queue drops the item and counts it.
+    pub fn push(&self, item: Outgoing) {
+        if let Some(tx) = &self.tx {
+            match tx.try_send(item) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Sends the session's summary (blocking: the loop is over) and returns its statistics.
+    pub fn end_session(&self, summary: serde_json::Value) -> TelemetryStats {
+        let (stats_tx, stats_rx) = sync_channel(1);
+        let dropped = self.dropped();
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(Outgoing::Summary {
+                body: summary,
+                dropped,
+                stats: stats_tx,
+            });
+        }
+        let mut stats = stats_rx
+            .recv_timeout(Duration::from_secs(5))
+            .unwrap_or_default();
+        stats.dropped_items = dropped;
+        stats
+    }
+
+    /// Lets subscribers take the last messages, then closes the Zenoh session.
+    pub fn close(mut self, linger: Duration) {
+        std::thread::sleep(linger);
+        self.tx.take();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for TelemetryLink {
+    fn drop(&mut self) {
+        self.tx.take();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A clinician's command (a query on `rehab/<robot>/cmd`) waiting for its answer.
+pub struct PendingCommand(zenoh::query::Query);
+
+impl PendingCommand {
+    /// The command's payload (JSON, to be parsed by the one who answers).
+    pub fn payload(&self) -> Vec<u8> {
+        self.0
+            .payload()
+            .map(|p| p.to_bytes().to_vec())
+            .unwrap_or_default()
+    }
+
+    /// Answers the command.
+    pub fn reply(self, reply: &CommandReply) {
+        let body = serde_json::to_string(reply).unwrap_or_default();
+        let _ = self.0.reply(self.0.key_expr().clone(), body).wait();
+    }
+}
+
+/// The session-specific publishers, declared on `Begin`.
+struct Streams<'a> {
+    session_id: String,
+    period_s: f64,
+    frames: zenoh::pubsub::Publisher<'a>,
+    events: zenoh::pubsub::Publisher<'a>,
+    metrics: zenoh::pubsub::Publisher<'a>,
+    batch: Vec<TelemetrySample>,
+    seq: u64,
+    stats: TelemetryStats,
+}
+
+fn publish_loop(
+    session: zenoh::Session,
+    robot: &str,
+    rx: Receiver<Outgoing>,
+    commands: SyncSender<zenoh::query::Query>,
+    info: Arc<Mutex<RobotInfo>>,
+) {
+    let shared = Arc::new(Mutex::new(Shared {
+        session_id: String::new(),
+        history: VecDeque::with_capacity(HISTORY_FRAMES),
+        summaries: BTreeMap::new(),
+        latest: None,
+    }));
+    let result =
+        RobotPresence::declare(&session, robot, commands, info, &shared).and_then(|_presence| {
+            let mut publisher = Publisher {
+                session: &session,
+                robot,
+                shared: &shared,
+                encoding: Encoding::from(FRAME_ENCODING)
+                    .with_schema(FRAME_SCHEMA_VERSION.to_string()),
+                streams: None,
+            };
+            publisher.run(&rx)
+        });
+    if let Err(e) = result {
+        tracing::error!("telemetry stopped: {e}");
+    }
+    let _ = session.close().wait();
+}
+
+/// What the robot holds while its link lives: the liveliness token and the queryables of
+/// `cmd`, `info`, `…/history` and `…/summary`. Each callback only copies out or queues.
+struct RobotPresence {
+    _token: zenoh::liveliness::LivelinessToken,
+    _queryables: [zenoh::query::Queryable<()>; 4],
+}
+
+impl RobotPresence {
+    fn declare(
+        session: &zenoh::Session,
+        robot: &str,
+        commands: SyncSender<zenoh::query::Query>,
+        info: Arc<Mutex<RobotInfo>>,
+        shared: &Arc<Mutex<Shared>>,
+    ) -> zenoh::Result<RobotPresence> {
+        let token = session
+            .liveliness()
+            .declare_token(alive_key(robot))
+            .wait()?;
+        Ok(RobotPresence {
+            _token: token,
+            _queryables: [
+                command_queryable(session, robot, commands)?,
+                info_queryable(session, robot, info)?,
+                history_queryable(session, robot, shared.clone())?,
+                summary_queryable(session, robot, shared.clone())?,
+            ],
+        })
+    }
+}
+
+/// Commands go to the supervisor, which owns the session state; the callback only queues them
+/// (a full queue answers "busy" at once).
+fn command_queryable(
+    session: &zenoh::Session,
+    robot: &str,
+    commands: SyncSender<zenoh::query::Query>,
+) -> zenoh::Result<zenoh::query::Queryable<()>> {
+    session
+        .declare_queryable(command_key(robot))
+        .callback(move |q| {
+            if let Err(TrySendError::Full(q)) = commands.try_send(q) {
+                let _ = q
+                    .reply_err(r#"{"accepted":false,"reason":"busy: too many pending commands"}"#)
+                    .wait();
+            }
+        })
+        .wait()
+}
+
+fn info_queryable(
+    session: &zenoh::Session,
+    robot: &str,
+    info: Arc<Mutex<RobotInfo>>,
+) -> zenoh::Result<zenoh::query::Queryable<()>> {
+    session
+        .declare_queryable(info_key(robot))
+        .callback(move |q| {
+            let body = info
+                .lock()
+                .ok()
+                .and_then(|i| serde_json::to_string(&*i).ok())
+                .unwrap_or_default();
+            let _ = q
+                .reply(q.key_expr().clone(), body)
+                .encoding(Encoding::APPLICATION_JSON)
+                .wait();
+        })
+        .wait()
+}
+
+/// The current session's recent frames, one reply per frame on the same key.
+fn history_queryable(
+    session: &zenoh::Session,
+    robot: &str,
+    shared: Arc<Mutex<Shared>>,
+) -> zenoh::Result<zenoh::query::Queryable<()>> {
+    let robot = robot.to_string();
+    session
+        .declare_queryable(session_key(&robot, "*", "history"))
+        .callback(move |q| {
+            let (sid, frames) = match shared.lock() {
+                Ok(s) => (
+                    s.session_id.clone(),
+                    s.history.iter().cloned().collect::<Vec<_>>(),
+                ),
+                Err(_) => return,
+            };
+            if sid.is_empty() {
+                return;
+            }
+            let Ok(key) = KeyExpr::try_from(session_key(&robot, &sid, "history")) else {
+                return;
+            };
+            if q.key_expr().intersects(&key) {
+                for f in frames {
+                    let _ = q.reply(key.clone(), f).wait();
+                }
+            }
+        })
+        .wait()
+}
+
+/// The summary of every session of this run, and `latest`.
+fn summary_queryable(
+    session: &zenoh::Session,
+    robot: &str,
+    shared: Arc<Mutex<Shared>>,
+) -> zenoh::Result<zenoh::query::Queryable<()>> {
+    let robot = robot.to_string();
+    session
+        .declare_queryable(session_key(&robot, "*", "summary"))
+        .callback(move |q| {
+            let Ok(s) = shared.lock() else { return };
+            let latest = s.latest.iter().map(|b| ("latest".to_string(), b));
+            let mut answered = false;
+            for (sid, body) in s
+                .summaries
+                .iter()
+                .map(|(k, v)| (k.clone(), v))
+                .chain(latest)
+            {
+                let Ok(key) = KeyExpr::try_from(session_key(&robot, &sid, "summary")) else {
+                    continue;
+                };
+                if q.key_expr().intersects(&key) {
+                    answered = true;
+                    let _ = q
+                        .reply(key, body.clone())
+                        .encoding(Encoding::APPLICATION_JSON)
+                        .wait();
+                }
+            }
+            if !answered {
+                let _ = q
+                    .reply_err("no finished session of this robot matches the query")
+                    .wait();
+            }
+        })
+        .wait()
+}
+
+/// The publishing side of the thread: turns the supervisor's items into frames and messages.
+struct Publisher<'a> {
+    session: &'a zenoh::Session,
+    robot: &'a str,
+    shared: &'a Mutex<Shared>,
+    encoding: Encoding,
+    streams: Option<Streams<'a>>,
+}
+
+impl<'a> Publisher<'a> {
+    /// Until the link closes: take the supervisor's burst (it hands over what it drained every
+    /// 5 ms, item by item), then out with the frame once caught up. The 0.3 ms gap bounds the
+    /// latency it adds and keeps frames at about one burst each.
+    fn run(&mut self, rx: &Receiver<Outgoing>) -> zenoh::Result<()> {
+        loop {
+            let first = match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(item) => item,
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => return Ok(()),
+            };
+            self.handle(first)?;
+            while let Ok(item) = rx.recv_timeout(BURST_GAP) {
+                self.handle(item)?;
+            }
+            self.flush();
+        }
+    }
+
+    fn handle(&mut self, item: Outgoing) -> zenoh::Result<()> {
+        match item {
+            Outgoing::Begin {
+                session_id,
+                period_s,
+            } => self.begin(session_id, period_s)?,
+            Outgoing::Sample(sample) => {
+                if let Some(st) = self.streams.as_mut() {
+                    st.batch.push(sample);
+                    if st.batch.len() == TICKS_PER_FRAME {
+                        self.flush();
+                    }
+                }
+            }
+            Outgoing::Event(e) => {
+                // A frame's ticks precede the event that follows them.
+                self.flush();
+                if let Some(st) = self.streams.as_mut() {
+                    put_json(&st.events, &e, &mut st.stats, |s| &mut s.events_published);
+                }
+            }
+            Outgoing::Metrics(m) => {
+                if let Some(st) = self.streams.as_mut() {
+                    put_json(&st.metrics, &m, &mut st.stats, |s| &mut s.metrics_published);
+                }
+            }
+            Outgoing::Summary {
+                body,
+                dropped,
+                stats,
+            } => self.summary(body, dropped, stats),
+        }
+        Ok(())
+    }
+
+    /// Opens a session's streams: publishers on `…/session/<id>/…`, sequence from 0.
+    fn begin(&mut self, session_id: String, period_s: f64) -> zenoh::Result<()> {
+        let key = |what| session_key(self.robot, &session_id, what);
+        let json = Encoding::APPLICATION_JSON;
+        self.streams = Some(Streams {
+            frames: self
+                .session
+                .declare_publisher(key("frames"))
+                .encoding(self.encoding.clone())
+                .congestion_control(CongestionControl::Block)
+                .wait()?,
+            events: self
+                .session
+                .declare_publisher(key("events"))
+                .encoding(json.clone())
+                .congestion_control(CongestionControl::Block)
+                .wait()?,
+            metrics: self
+                .session
+                .declare_publisher(key("metrics"))
+                .encoding(json)
+                .wait()?,
+            session_id: session_id.clone(),
+            period_s,
+            batch: Vec::with_capacity(TICKS_PER_FRAME),
+            seq: 0,
+            stats: TelemetryStats::default(),
+        });
+        if let Ok(mut s) = self.shared.lock() {
+            s.session_id = session_id;
+            s.history.clear();
+        }
+        Ok(())
+    }
+
+    /// Publishes the batch as one frame and keeps it for late joiners.
+    fn flush(&mut self) {
+        let Some(st) = self.streams.as_mut() else {
+            return;
+        };
+        if st.batch.is_empty() {
+            return;
+        }
+        let frame = Frame {
+            schema_version: FRAME_SCHEMA_VERSION,
+            robot_id: self.robot.into(),
+            session_id: st.session_id.clone(),
+            seq: st.seq,
+            period_s: st.period_s,
+            samples: std::mem::take(&mut st.batch),
+        };
+        st.seq += 1;
+        let bytes = frame.encode();
+        match st.frames.put(bytes.clone()).wait() {
+            Ok(()) => {
+                st.stats.frames_published += 1;
+                st.stats.samples_published += frame.samples.len() as u64;
+            }
+            Err(_) => st.stats.publish_errors += 1,
+        }
+        st.batch = frame.samples;
+        st.batch.clear();
+        if let Ok(mut s) = self.shared.lock() {
+            if s.history.len() == HISTORY_FRAMES {
+                s.history.pop_front();
+            }
+            s.history.push_back(bytes);
+        }
+    }
+
+    /// Ends the session's stream: what is left goes out, then the summary (put, and kept for
+    /// the summary queryable); the statistics go back to the supervisor.
+    fn summary(
+        &mut self,
+        mut body: serde_json::Value,
+        dropped: u64,
+        stats: SyncSender<TelemetryStats>,
+    ) {
+        self.flush();
+        let Some(mut st) = self.streams.take() else {
+            let _ = stats.send(TelemetryStats::default());
+            return;
+        };
+        st.stats.dropped_items = dropped;
+        body["telemetry"] = serde_json::to_value(&st.stats).unwrap_or_default();
+        let bytes = body.to_string().into_bytes();
+        if let Ok(mut sh) = self.shared.lock() {
+            sh.summaries.insert(st.session_id.clone(), bytes.clone());
+            sh.latest = Some(bytes.clone());
+        }
+        let _ = self
+            .session
+            .put(session_key(self.robot, &st.session_id, "summary"), bytes)
+            .encoding(Encoding::APPLICATION_JSON)
+            .wait();
+        let _ = stats.send(st.stats.clone());
+    }
+}
+
+/// Puts a JSON message, counting it (or the error) in the session's statistics.
+fn put_json(
+    publisher: &zenoh::pubsub::Publisher<'_>,
+    message: &impl Serialize,
+    stats: &mut TelemetryStats,
+    counter: fn(&mut TelemetryStats) -> &mut u64,
+) {
+    let body = serde_json::to_string(message).unwrap_or_default();
+    match publisher.put(body).wait() {
+        Ok(()) => *counter(stats) += 1,
+        Err(_) => stats.publish_errors += 1,
+    }
+}
