@@ -54,6 +54,21 @@ pub struct RobotConfig {
     pub integrator_substeps: u32,
 }
 
+impl RobotConfig {
+    /// The same robot with every mass and inertia off by `error` (a fraction: 0.1 is 10 %
+    /// heavier): a controller's or observer's imperfect model of the plant.
+    pub fn with_mass_error(&self, error: f64) -> RobotConfig {
+        let f = 1.0 + error;
+        RobotConfig {
+            link1_inertia_kgm2: self.link1_inertia_kgm2 * f,
+            elbow_mass_kg: self.elbow_mass_kg * f,
+            link2_inertia_kgm2: self.link2_inertia_kgm2 * f,
+            handle_mass_kg: self.handle_mass_kg * f,
+            ..self.clone()
+        }
+    }
+}
+
 /// Which form of the admittance law (eq. 19) to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -12,7 +12,8 @@
 //! - [`safety`]: limits, the command watchdog, the plant's deadline decision, stop reasons;
 //! - [`session`]: the session state machine; [`commands`]: the clinician-command decision table;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
-//! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration.
+//! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration;
+//! - [`sensor`]: optional encoder noise, for robustness studies.
 //!
 //! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
 //! allocation, no I/O. The services only wire stages to transports.
@@ -28,5 +29,6 @@ pub mod plant;
 pub mod robot;
 pub mod safety;
 pub mod samples;
+pub mod sensor;
 pub mod session;
 pub mod sim;

@@ -19,12 +19,27 @@ use crate::patient::TooManyWindows;
 use crate::plant::{PlantMode, SimulatedPlant};
 use crate::robot::RobotModel;
 use crate::samples::TickRecord;
+use crate::sensor::AngleNoise;
+
+/// How a study departs from the ideal session: noise on the measured angles, and the
+/// controller's and observer's model of the masses off from the plant's.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Perturbation {
+    /// Standard deviation of the encoder noise, rad (0: exact).
+    pub angle_noise_rad: f64,
+    /// Fractional error of every mass and inertia in the controller's and observer's model.
+    pub model_error: f64,
+    /// Seed of the noise.
+    pub seed: u64,
+}
 
 #[derive(Debug, Clone)]
 pub struct Simulation {
     pub plant: SimulatedPlant,
     pub estimator: Eso,
     pub controller: Controller,
+    /// The encoders' noise, if any (between the plant and the estimator).
+    pub noise: Option<AngleNoise>,
     metrics: MetricsAccumulator,
     dt: f64,
     ticks: u64,
@@ -59,11 +74,29 @@ impl Simulation {
             plant: SimulatedPlant::new(cfg)?,
             estimator: Eso::from_session(cfg),
             controller: Controller::with_plan(cfg, kind, feedback, plan),
+            noise: None,
             metrics: MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s),
             dt: cfg.control_period_s,
             ticks: cfg.ticks(),
             stop_at_protective_stop: false,
         })
+    }
+
+    /// The session with a [`Perturbation`]: the plant is `cfg`'s robot; the estimator and the
+    /// controller model it with the mass error, and see its angles through the noise. With no
+    /// perturbation this is [`Simulation::new`], bit for bit.
+    pub fn perturbed(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        p: &Perturbation,
+    ) -> Result<Simulation, TooManyWindows> {
+        let mut model_cfg = cfg.clone();
+        model_cfg.robot = cfg.robot.with_mass_error(p.model_error);
+        let mut sim = Simulation::new(&model_cfg, kind)?;
+        sim.plant = SimulatedPlant::new(cfg)?;
+        sim.metrics = MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s);
+        sim.noise = AngleNoise::new(p.angle_noise_rad, p.seed);
+        Ok(sim)
     }
 
     pub fn ticks(&self) -> u64 {
@@ -80,7 +113,10 @@ impl Simulation {
             ..TickRecord::default()
         };
         for _ in 0..self.ticks {
-            record.estimate = self.estimator.step_sample(&record.joint_state, dt);
+            record.estimate = match self.noise.as_mut() {
+                Some(noise) => self.estimator.step_sample(&noise.step(&record.joint_state), dt),
+                None => self.estimator.step_sample(&record.joint_state, dt),
+            };
             record.command = self.controller.step_sample(&record.estimate, dt);
             self.metrics.step(&record);
             on_tick(&record);

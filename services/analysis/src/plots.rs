@@ -317,3 +317,104 @@ fn adaptive_gain_panels(run: &Run, dt: f64) -> Vec<Panel> {
         }),
     ]
 }
+
+/// A grid of values to draw as a heat map: cell (i, j) is x label i, y label j.
+pub struct HeatMap {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub x_ticks: Vec<String>,
+    pub y_ticks: Vec<String>,
+    /// `z[j][i]`; `None` marks a cell where the run went wrong (drawn black with a cross).
+    pub z: Vec<Vec<Option<f64>>>,
+    /// Cells to mark, with their labels (e.g. the paper's cases).
+    pub marks: Vec<(usize, usize, String)>,
+}
+
+/// A diverging colour for `v` against the largest magnitude `m`: red for positive, blue for
+/// negative, white at zero.
+fn diverging(v: f64, m: f64) -> RGBColor {
+    let u = (v / m.max(1e-12)).clamp(-1.0, 1.0);
+    let fade = |c: u8, w: f64| (255.0 - (255.0 - c as f64) * w) as u8;
+    if u >= 0.0 {
+        RGBColor(fade(214, u), fade(39, u), fade(40, u))
+    } else {
+        RGBColor(fade(31, -u), fade(119, -u), fade(180, -u))
+    }
+}
+
+/// Draws a heat map, with each cell's value written in it.
+pub fn draw_heat_map(path: &Path, h: &HeatMap) -> anyhow::Result<()> {
+    let (nx, ny) = (h.x_ticks.len(), h.y_ticks.len());
+    let root = BitMapBackend::new(path, (1100, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(&h.title, ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(90)
+        .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
+        .map_err(|e| anyhow!("{e}"))?;
+    let tick = |ticks: &[String], v: f64| {
+        let i = v.floor() as usize;
+        match ticks.get(i) {
+            Some(t) if (v - i as f64 - 0.5).abs() < 0.26 => t.clone(),
+            _ => String::new(),
+        }
+    };
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(h.x_label.as_str())
+        .y_desc(h.y_label.as_str())
+        .x_labels(2 * nx + 1)
+        .y_labels(2 * ny + 1)
+        .x_label_formatter(&|v| tick(&h.x_ticks, *v))
+        .y_label_formatter(&|v| tick(&h.y_ticks, *v))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    let m = h
+        .z
+        .iter()
+        .flatten()
+        .flatten()
+        .fold(0.0f64, |m, v| m.max(v.abs()));
+    for (j, row) in h.z.iter().enumerate() {
+        for (i, cell) in row.iter().enumerate() {
+            let (x, y) = (i as f64, j as f64);
+            let color = cell.map_or(BLACK, |v| diverging(v, m));
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x, y), (x + 1.0, y + 1.0)],
+                    color.filled(),
+                )))
+                .map_err(|e| anyhow!("{e}"))?;
+            let text = cell.map_or("×".to_string(), |v| format!("{v:.0}"));
+            let style = ("sans-serif", 14)
+                .into_font()
+                .color(if cell.is_some() { &BLACK } else { &WHITE });
+            chart
+                .draw_series(std::iter::once(Text::new(text, (x + 0.35, y + 0.6), style)))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+    }
+    for (i, j, label) in &h.marks {
+        let (x, y) = (*i as f64, *j as f64);
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(x + 0.04, y + 0.04), (x + 0.96, y + 0.96)],
+                BLACK.stroke_width(3),
+            )))
+            .map_err(|e| anyhow!("{e}"))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                label.clone(),
+                (x + 0.08, y + 0.3),
+                ("sans-serif", 13).into_font(),
+            )))
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present()
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))?;
+    Ok(())
+}

@@ -4,7 +4,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
-use rehab_common::config::SessionConfig;
+use rehab_common::config::{PatientModelKind, SessionConfig};
 use rehab_common::metrics::{paper_row, reduction, SessionMetrics};
 use rehab_common::robot::RobotModel;
 use rehab_common::samples::{v, TickRecord};
@@ -17,6 +17,35 @@ pub fn case_amplitude(cfg: &SessionConfig) -> f64 {
         .iter()
         .flat_map(|w| w.amplitude_nm.iter().copied())
         .fold(0.0, |m, a| m.max(a.abs()))
+}
+
+/// A torque source does not relent: a limit at or below its amplitude would clip a comparison
+/// (PARAMETERS.md), so each joint's torque limit under a torque-source patient is raised to
+/// twice its amplitude. Returns what was raised, in words (nothing for a stiff contact).
+pub fn raise_limits_for_torque_source(cfg: &mut SessionConfig) -> Vec<String> {
+    let mut raised = Vec::new();
+    if cfg.patient.model != PatientModelKind::TorqueSource {
+        return raised;
+    }
+    for j in 0..2 {
+        let amp = cfg
+            .patient
+            .window
+            .iter()
+            .map(|w| w.amplitude_nm[j].abs())
+            .fold(0.0, f64::max);
+        let limit = &mut cfg.limits.torque_limit_nm[j];
+        if *limit < 2.0 * amp {
+            raised.push(format!(
+                "joint {} torque limit raised from {} to {} N·m",
+                j + 1,
+                *limit,
+                2.0 * amp
+            ));
+            *limit = 2.0 * amp;
+        }
+    }
+    raised
 }
 
 fn pct(x: f64) -> String {

@@ -140,6 +140,8 @@ pub struct CompareArgs {
     /// Use this controllers file instead of the session's (e.g. `rehab tune`'s output).
     #[arg(long)]
     pub controllers: Option<PathBuf>,
+    #[command(flatten)]
+    pub perturb: PerturbationArgs,
 }
 
 #[derive(Args)]
@@ -154,6 +156,8 @@ pub struct SimArgs {
     /// Use this controllers file instead of the session's.
     #[arg(long)]
     pub controllers: Option<PathBuf>,
+    #[command(flatten)]
+    pub perturb: PerturbationArgs,
 }
 
 #[derive(Args)]
@@ -233,4 +237,55 @@ pub struct RobotZenohArgs {
     /// Replaces the Zenoh listen endpoints (repeatable), e.g. tcp/127.0.0.1:0.
     #[arg(long)]
     pub zenoh_listen: Vec<String>,
+}
+
+/// Noise on the measured angles and a model mismatch (`rehab sim`, `rehab compare`).
+#[derive(Args, Clone, Copy)]
+pub struct PerturbationArgs {
+    /// Standard deviation of Gaussian noise on the measured joint angles, rad.
+    #[arg(long, default_value_t = 0.0)]
+    pub angle_noise_rad: f64,
+    /// Fractional error of every mass and inertia in the controller's and observer's model
+    /// (0.1: modelled 10 % heavier than the plant).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub model_error: f64,
+    /// Seed of the angle noise.
+    #[arg(long, default_value_t = 0)]
+    pub noise_seed: u64,
+}
+
+impl PerturbationArgs {
+    /// The perturbation, checked.
+    pub fn perturbation(&self) -> anyhow::Result<rehab_common::sim::Perturbation> {
+        if !(self.angle_noise_rad.is_finite() && (0.0..=0.1).contains(&self.angle_noise_rad)) {
+            anyhow::bail!("--angle-noise-rad must be in [0, 0.1] rad, got {}", self.angle_noise_rad);
+        }
+        if !(self.model_error.is_finite() && (-0.9..=2.0).contains(&self.model_error)) {
+            anyhow::bail!("--model-error must be in [-0.9, 2], got {}", self.model_error);
+        }
+        Ok(rehab_common::sim::Perturbation {
+            angle_noise_rad: self.angle_noise_rad,
+            model_error: self.model_error,
+            seed: self.noise_seed,
+        })
+    }
+}
+
+#[derive(Args)]
+pub struct SweepArgs {
+    /// The study file.
+    #[arg(default_value = "config/sweep/default.toml")]
+    pub study: PathBuf,
+    /// Output directory (default: out/sweep).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Override the file's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override the file's thread count (0: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Skip the heat maps.
+    #[arg(long)]
+    pub no_plots: bool,
 }

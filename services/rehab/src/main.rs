@@ -4,6 +4,7 @@
 //!   a second comparison against a pure torque-source patient, CSV and figures 5–11.
 //! - `rehab sim [SESSION] --controller haipc|hipc`: one session.
 //! - `rehab tune [TUNE]`: GA tuning of the PD gains (eq. 18).
+//! - `rehab sweep [STUDY]`: where HAIPC pays, over grids of patient, task, noise, model error.
 //! - `rehab launch [SESSION]`: the session through the process group over iceoryx2.
 //! - `rehab serve [SESSIONS_DIR]`: the robot's session daemon, commanded from the clinic.
 //! - `rehab clinic serve|watch`: the clinic dashboard (browser) or a terminal view.
@@ -16,6 +17,7 @@ mod bench;
 mod cli;
 mod offline;
 mod robot;
+mod sweep;
 mod tune;
 
 use cli::{BenchCommand, ClinicCommand};
@@ -55,20 +57,27 @@ enum Command {
     },
     /// Tune the PD gains with the genetic algorithm (eq. 18).
     Tune(cli::TuneArgs),
+    /// Where HAIPC pays: both controllers over grids of patient, task, observer, adaptive-law,
+    /// noise and model-error values; CSV, JSON and heat maps.
+    Sweep(cli::SweepArgs),
 }
 
 fn main() {
     rehab_ipc::stage::init_logging();
     let result = match Cli::parse().command {
-        Command::Compare(a) => {
-            offline::compare(&a.session, a.controllers.as_deref(), a.out, a.no_plots)
-        }
-        Command::Sim(a) => offline::sim(
-            &a.session,
-            a.controllers.as_deref(),
-            a.controller.map(Into::into),
-            a.out,
-        ),
+        Command::Compare(a) => a.perturb.perturbation().and_then(|p| {
+            offline::compare(&a.session, a.controllers.as_deref(), a.out, a.no_plots, &p)
+        }),
+        Command::Sim(a) => a.perturb.perturbation().and_then(|p| {
+            offline::sim(
+                &a.session,
+                a.controllers.as_deref(),
+                a.controller.map(Into::into),
+                a.out,
+                &p,
+            )
+        }),
+        Command::Sweep(a) => sweep::run(&a),
         Command::Tune(a) => tune::run(&a.tune, a.out, a.seed, a.threads),
         Command::Launch(a) => robot::launch(a),
         Command::Serve(a) => robot::serve(a),

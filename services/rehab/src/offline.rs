@@ -8,7 +8,7 @@ use rehab_analysis::report;
 use rehab_common::config::{ControllerKind, PatientModelKind, SessionConfig};
 use rehab_common::metrics::SessionMetrics;
 use rehab_common::samples::TickRecord;
-use rehab_common::sim::Simulation;
+use rehab_common::sim::{Perturbation, Simulation};
 use tracing::info;
 
 fn load(path: &Path, controllers: Option<&Path>) -> anyhow::Result<SessionConfig> {
@@ -23,8 +23,9 @@ fn load(path: &Path, controllers: Option<&Path>) -> anyhow::Result<SessionConfig
 fn run(
     cfg: &SessionConfig,
     kind: ControllerKind,
+    p: &Perturbation,
 ) -> anyhow::Result<(SessionMetrics, Vec<TickRecord>)> {
-    let mut sim = Simulation::new(cfg, kind)?;
+    let mut sim = Simulation::perturbed(cfg, kind, p)?;
     let mut records = Vec::with_capacity(sim.ticks() as usize);
     let metrics = sim.run(|r| records.push(*r));
     Ok((metrics, records))
@@ -41,11 +42,12 @@ pub fn compare(
     controllers: Option<&Path>,
     out: Option<PathBuf>,
     no_plots: bool,
+    p: &Perturbation,
 ) -> anyhow::Result<()> {
     let cfg = load(session, controllers)?;
     let dir = out_dir(&cfg, out)?;
-    let (hipc, hipc_rec) = run(&cfg, ControllerKind::Hipc)?;
-    let (haipc, haipc_rec) = run(&cfg, ControllerKind::Haipc)?;
+    let (hipc, hipc_rec) = run(&cfg, ControllerKind::Hipc, p)?;
+    let (haipc, haipc_rec) = run(&cfg, ControllerKind::Haipc, p)?;
     println!("{}", report::comparison_table(&cfg, &hipc, &haipc));
 
     // The same session against a pure torque source: what the patient model does to the result.
@@ -55,29 +57,9 @@ pub fn compare(
     } else {
         source.patient.model = PatientModelKind::TorqueSource;
     }
-    // A torque source does not relent: a limit at or below its amplitude would clip the
-    // comparison (PARAMETERS.md), so raise it explicitly for this run and say so.
-    let mut raised = Vec::new();
-    for j in 0..2 {
-        let amp = source
-            .patient
-            .window
-            .iter()
-            .map(|w| w.amplitude_nm[j].abs())
-            .fold(0.0, f64::max);
-        let limit = &mut source.limits.torque_limit_nm[j];
-        if source.patient.model == PatientModelKind::TorqueSource && *limit < 2.0 * amp {
-            raised.push(format!(
-                "joint {} torque limit raised from {} to {} N·m",
-                j + 1,
-                *limit,
-                2.0 * amp
-            ));
-            *limit = 2.0 * amp;
-        }
-    }
-    let (hipc_s, _) = run(&source, ControllerKind::Hipc)?;
-    let (haipc_s, _) = run(&source, ControllerKind::Haipc)?;
+    let raised = report::raise_limits_for_torque_source(&mut source);
+    let (hipc_s, _) = run(&source, ControllerKind::Hipc, p)?;
+    let (haipc_s, _) = run(&source, ControllerKind::Haipc, p)?;
     println!("Second comparison, same session with the other patient model:");
     if !raised.is_empty() {
         println!(
@@ -133,11 +115,12 @@ pub fn sim(
     controllers: Option<&Path>,
     controller: Option<ControllerKind>,
     out: Option<PathBuf>,
+    p: &Perturbation,
 ) -> anyhow::Result<()> {
     let cfg = load(session, controllers)?;
     let kind = controller.unwrap_or(cfg.controller);
     let dir = out_dir(&cfg, out)?;
-    let (m, rec) = run(&cfg, kind)?;
+    let (m, rec) = run(&cfg, kind, p)?;
     println!(
         "{} on `{}` ({}):",
         kind.name(),
