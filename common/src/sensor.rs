@@ -50,12 +50,17 @@ mod tests {
         };
         let draws = |seed| {
             let mut n = AngleNoise::new(0.01, seed).unwrap();
-            (0..20_000).map(|_| n.step(&js).theta[0] - 0.5).collect::<Vec<f64>>()
+            (0..20_000)
+                .map(|_| n.step(&js).theta[0] - 0.5)
+                .collect::<Vec<f64>>()
         };
         let d = draws(3);
         let mean = d.iter().sum::<f64>() / d.len() as f64;
         let std = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
-        assert!(mean.abs() < 3e-4 && (std - 0.01).abs() < 3e-4, "{mean} {std}");
+        assert!(
+            mean.abs() < 3e-4 && (std - 0.01).abs() < 3e-4,
+            "{mean} {std}"
+        );
         assert_eq!(d, draws(3));
         assert_ne!(d, draws(4));
     }

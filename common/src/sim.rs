@@ -114,7 +114,9 @@ impl Simulation {
         };
         for _ in 0..self.ticks {
             record.estimate = match self.noise.as_mut() {
-                Some(noise) => self.estimator.step_sample(&noise.step(&record.joint_state), dt),
+                Some(noise) => self
+                    .estimator
+                    .step_sample(&noise.step(&record.joint_state), dt),
                 None => self.estimator.step_sample(&record.joint_state, dt),
             };
             record.command = self.controller.step_sample(&record.estimate, dt);

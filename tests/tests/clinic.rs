@@ -283,10 +283,20 @@ impl Browser {
         })
     }
 
+    /// Clicks the element in one script, as a user's click lands: the dashboard re-renders its
+    /// robot list on every poll, so an element found in one WebDriver call may be replaced
+    /// before a second call clicks it ("stale element reference").
     fn click(&self, css: &str) {
-        self.rt
-            .block_on(async { self.c().find(Locator::Css(css)).await?.click().await })
+        let script = "const e = document.querySelector(arguments[0]); if (e) { e.click(); } return e !== null;";
+        let found = self
+            .rt
+            .block_on(self.c().execute(script, vec![serde_json::json!(css)]))
             .unwrap_or_else(|e| panic!("click {css}: {e}"));
+        assert_eq!(
+            found,
+            serde_json::json!(true),
+            "click {css}: no such element"
+        );
     }
 
     fn wait_for<T>(

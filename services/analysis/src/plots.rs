@@ -373,12 +373,11 @@ pub fn draw_heat_map(path: &Path, h: &HeatMap) -> anyhow::Result<()> {
         .y_label_formatter(&|v| tick(&h.y_ticks, *v))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
-    let m = h
-        .z
-        .iter()
-        .flatten()
-        .flatten()
-        .fold(0.0f64, |m, v| m.max(v.abs()));
+    let m =
+        h.z.iter()
+            .flatten()
+            .flatten()
+            .fold(0.0f64, |m, v| m.max(v.abs()));
     for (j, row) in h.z.iter().enumerate() {
         for (i, cell) in row.iter().enumerate() {
             let (x, y) = (i as f64, j as f64);
@@ -390,9 +389,10 @@ pub fn draw_heat_map(path: &Path, h: &HeatMap) -> anyhow::Result<()> {
                 )))
                 .map_err(|e| anyhow!("{e}"))?;
             let text = cell.map_or("×".to_string(), |v| format!("{v:.0}"));
-            let style = ("sans-serif", 14)
-                .into_font()
-                .color(if cell.is_some() { &BLACK } else { &WHITE });
+            let style =
+                ("sans-serif", 14)
+                    .into_font()
+                    .color(if cell.is_some() { &BLACK } else { &WHITE });
             chart
                 .draw_series(std::iter::once(Text::new(text, (x + 0.35, y + 0.6), style)))
                 .map_err(|e| anyhow!("{e}"))?;

@@ -191,17 +191,19 @@ pub struct Grid {
 impl Grid {
     /// Every point: one value per axis, the last axis varying fastest.
     pub fn points(&self) -> Vec<Vec<(Axis, Value)>> {
-        self.axes.iter().fold(vec![Vec::new()], |acc, (axis, values)| {
-            acc.iter()
-                .flat_map(|p| {
-                    values.iter().map(move |v| {
-                        let mut q = p.clone();
-                        q.push((*axis, v.clone()));
-                        q
+        self.axes
+            .iter()
+            .fold(vec![Vec::new()], |acc, (axis, values)| {
+                acc.iter()
+                    .flat_map(|p| {
+                        values.iter().map(move |v| {
+                            let mut q = p.clone();
+                            q.push((*axis, v.clone()));
+                            q
+                        })
                     })
-                })
-                .collect()
-        })
+                    .collect()
+            })
     }
 }
 
@@ -224,7 +226,8 @@ impl Study {
             field: field.into(),
             rule,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| err("", format!("cannot read: {e}")))?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| err("", format!("cannot read: {e}")))?;
         let file: StudyFile = toml::from_str(&text).map_err(|e| err("", e.to_string()))?;
         let base = path.parent().unwrap_or_else(|| Path::new("."));
         let mut session = SessionConfig::load(&base.join(&file.session))?;
@@ -236,7 +239,10 @@ impl Study {
             session.validate()?;
         }
         if file.threads > 1024 {
-            return Err(err("threads", "must be at most 1024 (0: every core)".into()));
+            return Err(err(
+                "threads",
+                "must be at most 1024 (0: every core)".into(),
+            ));
         }
         if file.grid.is_empty() {
             return Err(err("grid", "the study needs at least one [[grid]]".into()));
@@ -245,7 +251,11 @@ impl Study {
             .grid
             .iter()
             .enumerate()
-            .map(|(g, spec)| grid(spec, &|field, rule| err(&format!("grid[{g}].{field}"), rule)))
+            .map(|(g, spec)| {
+                grid(spec, &|field, rule| {
+                    err(&format!("grid[{g}].{field}"), rule)
+                })
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let study = Study {
             file: path.to_path_buf(),
@@ -300,11 +310,18 @@ fn grid(spec: &GridSpec, err: &dyn Fn(&str, String) -> ConfigError) -> Result<Gr
             let known: Vec<&str> = Axis::ALL.iter().map(|a| a.name()).collect();
             err(
                 &field("axis"),
-                format!("unknown axis `{}`; the axes are: {}", a.axis, known.join(", ")),
+                format!(
+                    "unknown axis `{}`; the axes are: {}",
+                    a.axis,
+                    known.join(", ")
+                ),
             )
         })?;
         if axes.iter().any(|(x, _)| *x == axis) {
-            return Err(err(&field("axis"), format!("`{}` appears twice in this grid", a.axis)));
+            return Err(err(
+                &field("axis"),
+                format!("`{}` appears twice in this grid", a.axis),
+            ));
         }
         let values = axis_values(a).map_err(|(f, rule)| err(&field(f), rule))?;
         check_domain(axis, &values).map_err(|rule| err(&field("values"), rule))?;
@@ -334,7 +351,11 @@ fn axis_values(a: &AxisSpec) -> Result<Vec<Value>, (&'static str, String)> {
             }
             Ok((0..steps)
                 .map(|i| {
-                    let u = if steps == 1 { 0.0 } else { i as f64 / (steps - 1) as f64 };
+                    let u = if steps == 1 {
+                        0.0
+                    } else {
+                        i as f64 / (steps - 1) as f64
+                    };
                     let x = if log {
                         from * (to / from).powf(u)
                     } else {
@@ -357,7 +378,10 @@ fn check_domain(axis: Axis, values: &[Value]) -> Result<(), String> {
         match (axis.domain(), v) {
             (Domain::Number(lo, hi, rule), Value::Number(x)) => {
                 if !(x.is_finite() && *x >= lo && *x <= hi) {
-                    return Err(format!("{} = {x} is out of range: must be {rule}", axis.name()));
+                    return Err(format!(
+                        "{} = {x} is out of range: must be {rule}",
+                        axis.name()
+                    ));
                 }
             }
             (Domain::Names(names), Value::Name(s)) => {
@@ -373,7 +397,11 @@ fn check_domain(axis: Axis, values: &[Value]) -> Result<(), String> {
                 return Err(format!("{} takes numbers, got `{s}`", axis.name()))
             }
             (Domain::Names(names), Value::Number(x)) => {
-                return Err(format!("{} takes one of {}, got {x}", axis.name(), names.join(", ")))
+                return Err(format!(
+                    "{} takes one of {}, got {x}",
+                    axis.name(),
+                    names.join(", ")
+                ))
             }
         }
     }
@@ -541,7 +569,10 @@ pub fn session_values(cfg: &SessionConfig) -> Vec<(Axis, Value)> {
 /// Runs one point: both controllers on the same session (and the same noise).
 pub fn run_point(study: &Study, index: usize, grid: usize, point: &[(Axis, Value)]) -> Row {
     let (mut cfg, mut p) = study.point_config(point);
-    p.seed = study.seed.wrapping_mul(1_000_003).wrapping_add(index as u64);
+    p.seed = study
+        .seed
+        .wrapping_mul(1_000_003)
+        .wrapping_add(index as u64);
     let note = raise_limits_for_torque_source(&mut cfg).join("; ");
     let run = |kind| match Simulation::perturbed(&cfg, kind, &p) {
         Ok(mut sim) => Some(sim.run(|_| {})),
@@ -549,7 +580,10 @@ pub fn run_point(study: &Study, index: usize, grid: usize, point: &[(Axis, Value
     };
     // The windows were checked at load: a session always builds.
     let (hipc, haipc) = (run(ControllerKind::Hipc), run(ControllerKind::Haipc));
-    let (hipc, haipc) = (hipc.unwrap_or_else(|| empty(&cfg)), haipc.unwrap_or_else(|| empty(&cfg)));
+    let (hipc, haipc) = (
+        hipc.unwrap_or_else(|| empty(&cfg)),
+        haipc.unwrap_or_else(|| empty(&cfg)),
+    );
     let mut values = session_values(&cfg);
     for (axis, v) in point {
         if let Some(slot) = values.iter_mut().find(|(a, _)| a == axis) {
@@ -607,14 +641,26 @@ pub fn csv_record(row: &Row) -> Vec<(String, String)> {
         let mut put = |k: &str, v: String| f.push((format!("{name}_{k}"), v));
         put("control_tau_sae", r.control_tau_sae.to_string());
         put("contact_tau_error_sae", r.contact_tau_error_sae.to_string());
-        put("endpoint_error_desired_sae", r.endpoint_error_desired_sae.to_string());
-        put("endpoint_error_reference_sae", r.endpoint_error_reference_sae.to_string());
+        put(
+            "endpoint_error_desired_sae",
+            r.endpoint_error_desired_sae.to_string(),
+        );
+        put(
+            "endpoint_error_reference_sae",
+            r.endpoint_error_reference_sae.to_string(),
+        );
         put("peak_tau_nm", r.peak_tau_nm.to_string());
         put("limits_reached", r.limits_reached.to_string());
-        put("protective_stop", r.protective_stop.clone().unwrap_or_default());
+        put(
+            "protective_stop",
+            r.protective_stop.clone().unwrap_or_default(),
+        );
         put("non_finite_ticks", r.non_finite_ticks.to_string());
     }
-    f.push(("control_tau_reduction_pct".into(), row.control_tau_reduction_pct.to_string()));
+    f.push((
+        "control_tau_reduction_pct".into(),
+        row.control_tau_reduction_pct.to_string(),
+    ));
     for (name, range) in [("d_hat", &row.d_hat_range), ("k_hat", &row.k_hat_range)] {
         for (j, [lo, hi]) in range.iter().enumerate() {
             f.push((format!("{name}{}_min", j + 1), lo.to_string()));
@@ -658,9 +704,11 @@ fn cell_of(values: &[Value], value: &Value) -> Option<usize> {
             Value::Name(_) => None,
         })
         .collect();
-    let (lo, hi) = nums.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &n| {
-        (a.min(n), b.max(n))
-    });
+    let (lo, hi) = nums
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &n| {
+            (a.min(n), b.max(n))
+        });
     if nums.len() != values.len() || *x < lo || *x > hi {
         return None;
     }
@@ -701,10 +749,14 @@ pub fn heat_maps(study: &Study, rows: &[Row], dir: &Path) -> anyhow::Result<Vec<
                 }
             }
         }
-        let value = |case: &[(Axis, Value)], a: Axis| case.iter().find(|(x, _)| *x == a).map(|(_, v)| v.clone());
+        let value = |case: &[(Axis, Value)], a: Axis| {
+            case.iter().find(|(x, _)| *x == a).map(|(_, v)| v.clone())
+        };
         let mut marks: Vec<(usize, usize, String)> = Vec::new();
         for (case, label) in [(&case1, "case I"), (&case2, "case II")] {
-            let (Some(vx), Some(vy)) = (value(case, *xa), value(case, *ya)) else { continue };
+            let (Some(vx), Some(vy)) = (value(case, *xa), value(case, *ya)) else {
+                continue;
+            };
             if let (Some(i), Some(j)) = (cell_of(xs, &vx), cell_of(ys, &vy)) {
                 match marks.iter_mut().find(|(a, b, _)| (*a, *b) == (i, j)) {
                     Some(m) => m.2 = "cases I, II".into(),
@@ -712,7 +764,10 @@ pub fn heat_maps(study: &Study, rows: &[Row], dir: &Path) -> anyhow::Result<Vec<
                 }
             }
         }
-        let path = dir.join(format!("heatmap_{g}_{}.png", grid.name.replace(['/', ' '], "_")));
+        let path = dir.join(format!(
+            "heatmap_{g}_{}.png",
+            grid.name.replace(['/', ' '], "_")
+        ));
         crate::plots::draw_heat_map(
             &path,
             &crate::plots::HeatMap {

@@ -71,12 +71,32 @@ axes = [{ axis = "contact_stiffness_nm_per_rad", values = [100.0] }]
         let m = Simulation::new(&cfg, kind).unwrap().run(|_| {});
         for (name, a, b) in [
             ("control τ SAE", got.control_tau_sae, m.control_torque.sae),
-            ("contact-τ error SAE", got.contact_tau_error_sae, m.contact_torque_error.sae),
-            ("end-point error vs θ_d", got.endpoint_error_desired_sae, m.endpoint_error_desired.sae),
-            ("end-point error vs θ_r", got.endpoint_error_reference_sae, m.endpoint_error_reference.sae),
-            ("peak τ", got.peak_tau_nm, m.peak_torque_nm[0].max(m.peak_torque_nm[1])),
+            (
+                "contact-τ error SAE",
+                got.contact_tau_error_sae,
+                m.contact_torque_error.sae,
+            ),
+            (
+                "end-point error vs θ_d",
+                got.endpoint_error_desired_sae,
+                m.endpoint_error_desired.sae,
+            ),
+            (
+                "end-point error vs θ_r",
+                got.endpoint_error_reference_sae,
+                m.endpoint_error_reference.sae,
+            ),
+            (
+                "peak τ",
+                got.peak_tau_nm,
+                m.peak_torque_nm[0].max(m.peak_torque_nm[1]),
+            ),
         ] {
-            assert_eq!(a.to_bits(), b.to_bits(), "{kind:?} {name}: sweep {a} vs compare {b}");
+            assert_eq!(
+                a.to_bits(),
+                b.to_bits(),
+                "{kind:?} {name}: sweep {a} vs compare {b}"
+            );
         }
     }
     // The saving of case I (README: 33.6 %).
@@ -170,7 +190,11 @@ fn bad_studies_are_rejected_before_any_work_naming_the_file_and_the_field() {
             r#"[[grid]]
 name = "g"
 axes = [{ axis = "stiffness", values = [1.0] }]"#,
-            vec!["grid[0].axes[0].axis", "unknown axis `stiffness`", "contact_stiffness_nm_per_rad"],
+            vec![
+                "grid[0].axes[0].axis",
+                "unknown axis `stiffness`",
+                "contact_stiffness_nm_per_rad",
+            ],
         ),
         (
             r#"[[grid]]
@@ -212,7 +236,10 @@ axes = [{ axis = "window_length_s", values = [8.0] }]"#,
     for (i, (body, words)) in cases.iter().enumerate() {
         let f = StudyFile::new(&format!("bad{i}"), body);
         let e = f.error();
-        assert!(e.contains("study.toml"), "case {i}: the file is not named: {e}");
+        assert!(
+            e.contains("study.toml"),
+            "case {i}: the file is not named: {e}"
+        );
         for w in words {
             assert!(e.contains(w), "case {i}: `{w}` missing from: {e}");
         }
@@ -244,7 +271,10 @@ axes = [
     let mut reseeded = study.clone();
     reseeded.seed = 12;
     let other = run_on(2, &reseeded);
-    assert_eq!(other[0].haipc, rows[0].haipc, "no noise: the seed does not matter");
+    assert_eq!(
+        other[0].haipc, rows[0].haipc,
+        "no noise: the seed does not matter"
+    );
     assert_ne!(other[2].haipc, rows[2].haipc, "noise: it does");
     assert_eq!(rows[2].point[0], (Axis::AngleNoiseRad, Value::Number(1e-3)));
 }

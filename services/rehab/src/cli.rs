@@ -213,7 +213,16 @@ pub struct ServeArgs {
 pub struct TuneArgs {
     #[arg(default_value = "config/tune/default.toml")]
     pub tune: PathBuf,
-    /// Output directory (default: out/tune).
+    /// --out defaults to out/tune.
+    #[command(flatten)]
+    pub job: JobArgs,
+}
+
+/// What a seeded, parallel offline job (`rehab tune`, `rehab sweep`) lets the command line
+/// override.
+#[derive(Args)]
+pub struct JobArgs {
+    /// Output directory.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Override the file's seed.
@@ -258,10 +267,16 @@ impl PerturbationArgs {
     /// The perturbation, checked.
     pub fn perturbation(&self) -> anyhow::Result<rehab_common::sim::Perturbation> {
         if !(self.angle_noise_rad.is_finite() && (0.0..=0.1).contains(&self.angle_noise_rad)) {
-            anyhow::bail!("--angle-noise-rad must be in [0, 0.1] rad, got {}", self.angle_noise_rad);
+            anyhow::bail!(
+                "--angle-noise-rad must be in [0, 0.1] rad, got {}",
+                self.angle_noise_rad
+            );
         }
         if !(self.model_error.is_finite() && (-0.9..=2.0).contains(&self.model_error)) {
-            anyhow::bail!("--model-error must be in [-0.9, 2], got {}", self.model_error);
+            anyhow::bail!(
+                "--model-error must be in [-0.9, 2], got {}",
+                self.model_error
+            );
         }
         Ok(rehab_common::sim::Perturbation {
             angle_noise_rad: self.angle_noise_rad,
@@ -276,15 +291,9 @@ pub struct SweepArgs {
     /// The study file.
     #[arg(default_value = "config/sweep/default.toml")]
     pub study: PathBuf,
-    /// Output directory (default: out/sweep).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Override the file's seed.
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Override the file's thread count (0: every core).
-    #[arg(long)]
-    pub threads: Option<usize>,
+    /// --out defaults to out/sweep.
+    #[command(flatten)]
+    pub job: JobArgs,
     /// Skip the heat maps.
     #[arg(long)]
     pub no_plots: bool,

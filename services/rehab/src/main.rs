@@ -78,7 +78,7 @@ fn main() {
             )
         }),
         Command::Sweep(a) => sweep::run(&a),
-        Command::Tune(a) => tune::run(&a.tune, a.out, a.seed, a.threads),
+        Command::Tune(a) => tune::run(&a.tune, a.job.out, a.job.seed, a.job.threads),
         Command::Launch(a) => robot::launch(a),
         Command::Serve(a) => robot::serve(a),
         Command::Clinic {

@@ -12,13 +12,17 @@ use crate::cli::SweepArgs;
 
 pub fn run(a: &SweepArgs) -> anyhow::Result<()> {
     let mut study = Study::load(&a.study)?;
-    if let Some(seed) = a.seed {
+    if let Some(seed) = a.job.seed {
         study.seed = seed;
     }
-    if let Some(t) = a.threads {
+    if let Some(t) = a.job.threads {
         study.threads = t;
     }
-    let dir = a.out.clone().unwrap_or_else(|| PathBuf::from("out/sweep"));
+    let dir = a
+        .job
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("out/sweep"));
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(study.threads)
@@ -71,7 +75,11 @@ fn print_grid_summary(name: &str, rows: &[&Row]) {
     let by = |r: &&&Row| r.control_tau_reduction_pct;
     let lo = stable.iter().min_by(|a, b| by(a).total_cmp(&by(b)));
     let hi = stable.iter().max_by(|a, b| by(a).total_cmp(&by(b)));
-    println!("grid `{name}`: {} points, {} stable", rows.len(), stable.len());
+    println!(
+        "grid `{name}`: {} points, {} stable",
+        rows.len(),
+        stable.len()
+    );
     if let (Some(lo), Some(hi)) = (lo, hi) {
         println!(
             "  control-τ reduction from {:+.1} % ({}) to {:+.1} % ({})",
@@ -83,10 +91,18 @@ fn print_grid_summary(name: &str, rows: &[&Row]) {
     }
     let negative = stable
         .iter()
-        .filter(|r| r.d_hat_range.iter().chain(&r.k_hat_range).any(|[lo, _]| *lo < 0.0))
+        .filter(|r| {
+            r.d_hat_range
+                .iter()
+                .chain(&r.k_hat_range)
+                .any(|[lo, _]| *lo < 0.0)
+        })
         .count();
     println!("  HAIPC's D̂ or K̂ went negative at {negative} stable points");
-    for r in rows.iter().filter(|r| r.hipc.unstable() || r.haipc.unstable()) {
+    for r in rows
+        .iter()
+        .filter(|r| r.hipc.unstable() || r.haipc.unstable())
+    {
         let why = |c: &sweep::ControllerResult| {
             c.protective_stop
                 .clone()
@@ -95,8 +111,16 @@ fn print_grid_summary(name: &str, rows: &[&Row]) {
         println!(
             "  UNSTABLE at {}: HIPC {}, HAIPC {}",
             varied(r),
-            if r.hipc.unstable() { why(&r.hipc) } else { "ok".into() },
-            if r.haipc.unstable() { why(&r.haipc) } else { "ok".into() },
+            if r.hipc.unstable() {
+                why(&r.hipc)
+            } else {
+                "ok".into()
+            },
+            if r.haipc.unstable() {
+                why(&r.haipc)
+            } else {
+                "ok".into()
+            },
         );
     }
 }

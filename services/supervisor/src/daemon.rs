@@ -13,14 +13,15 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context};
-use rehab_common::commands::{decide, ClinicianCommand, CommandContext, Decision, Effect};
+use rehab_common::commands::{CommandContext, Effect};
 use rehab_common::config::{validate_identifier_str, SessionConfig};
 use rehab_common::session::SessionState;
 use rehab_ipc::Termination;
 use rehab_telemetry::wire::RobotInfo;
 use rehab_telemetry::TelemetryLink;
-use tracing::{error, info, warn};
+use tracing::{error, info};
 
+use crate::commands::judge;
 use crate::report::{launch_summary, CommandCounts, Outcome};
 use crate::session::{run_session, DaemonState, LaunchOptions};
 
@@ -80,32 +81,12 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
             continue;
         };
         let payload = q.payload();
-        let decision = match ClinicianCommand::parse(&payload) {
-            Err(e) => {
-                counts.malformed += 1;
-                warn!("rejected a malformed clinician command: {e}");
-                Decision::reject(e)
-            }
-            Ok(cmd) => decide(
-                &cmd,
-                &CommandContext {
-                    running: None,
-                    offered: &names,
-                    daemon: true,
-                },
-            ),
+        let ctx = CommandContext {
+            running: None,
+            offered: &names,
+            daemon: true,
         };
-        counts.count(&decision);
-        info!(
-            "clinician command {}: {} ({})",
-            String::from_utf8_lossy(&payload),
-            if decision.accepted() {
-                "accepted"
-            } else {
-                "rejected"
-            },
-            decision.reason
-        );
+        let decision = judge(&payload, &ctx, &mut counts);
         q.reply(&decision.reply(SessionState::Idle));
         let start = match decision.effect {
             Some(Effect::Start { session }) => sessions.iter().find(|(n, _)| *n == session),

@@ -7,10 +7,12 @@
 //! - [`watch`]: the watch loop's passes; [`recorder`]: the record of every tick, with the
 //!   overdue and lag detection; [`tracker`]: the session's state and outcome;
 //! - [`child`]: the stage processes (their command line, reaping with CPU time);
+//! - [`commands`]: answering a clinician's command, for the supervisor and the daemon;
 //! - [`publish`]: what goes to the clinic; [`report`]: what a launch reports and writes;
 //! - [`daemon`]: `rehab serve`, the robot's session daemon.
 
 pub mod child;
+pub mod commands;
 pub mod daemon;
 pub mod publish;
 pub mod recorder;

@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use rehab_common::commands::{decide, ClinicianCommand, CommandContext, Decision, Effect};
+use rehab_common::commands::{CommandContext, Effect};
 use rehab_common::safety::StopReason;
 use rehab_common::samples::{Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder};
 use rehab_common::session::{SessionState, StageFailure, TransitionReason};
@@ -16,6 +16,7 @@ use rehab_telemetry::TelemetryLink;
 use tracing::{info, warn};
 
 use crate::child::Child;
+use crate::commands::judge;
 use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
 use crate::report::{CommandCounts, LaunchReport, LoopTiming, Outcome, PlantStop, ProcessCpu};
@@ -182,35 +183,15 @@ impl<'a> Watch<'a> {
     fn answer_commands(&mut self) {
         while let Some(q) = self.telemetry.and_then(|t| t.next_command()) {
             let payload = q.payload();
-            let decision = match ClinicianCommand::parse(&payload) {
-                Err(e) => {
-                    self.command_counts.malformed += 1;
-                    warn!("rejected a malformed clinician command: {e}");
-                    Decision::reject(e)
-                }
-                Ok(cmd) => {
-                    let ctx = CommandContext {
-                        running: Some((self.plan.cfg.name.as_str(), self.session.state())),
-                        offered: &[],
-                        daemon: self.daemon.is_some(),
-                    };
-                    decide(&cmd, &ctx)
-                }
+            let ctx = CommandContext {
+                running: Some((self.plan.cfg.name.as_str(), self.session.state())),
+                offered: &[],
+                daemon: self.daemon.is_some(),
             };
+            let decision = judge(&payload, &ctx, &mut self.command_counts);
             if let Some(effect) = &decision.effect {
                 self.carry_out(effect);
             }
-            self.command_counts.count(&decision);
-            info!(
-                "clinician command {}: {} ({})",
-                String::from_utf8_lossy(&payload),
-                if decision.accepted() {
-                    "accepted"
-                } else {
-                    "rejected"
-                },
-                decision.reason
-            );
             q.reply(&decision.reply(self.session.state()));
         }
     }
