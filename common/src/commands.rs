@@ -28,9 +28,18 @@ pub enum ClinicianCommand {
     },
 }
 
+/// A command's payload may hold at most this many bytes; a longer one is rejected unread.
+pub const MAX_COMMAND_BYTES: usize = 4096;
+
 impl ClinicianCommand {
     /// Parses a payload; a malformed one is an error naming what is wrong.
     pub fn parse(payload: &[u8]) -> Result<ClinicianCommand, String> {
+        if payload.len() > MAX_COMMAND_BYTES {
+            return Err(format!(
+                "the command is {} bytes; at most {MAX_COMMAND_BYTES} are read",
+                payload.len()
+            ));
+        }
         let text = std::str::from_utf8(payload)
             .map_err(|_| "the command is not UTF-8 text".to_string())?;
         serde_json::from_str(text).map_err(|e| format!("malformed command: {e}"))
@@ -215,6 +224,11 @@ mod tests {
         assert!(ClinicianCommand::parse(&[0xff, 0xfe])
             .unwrap_err()
             .contains("UTF-8"));
+        let mut long = br#"{"command":"pause","#.to_vec();
+        long.resize(MAX_COMMAND_BYTES + 1, b' ');
+        assert!(ClinicianCommand::parse(&long)
+            .unwrap_err()
+            .contains("at most 4096"));
     }
 
     #[test]

@@ -277,8 +277,14 @@ pub struct PlacementConfig {
     /// work another process is doing on its core.
     #[serde(default)]
     pub supervisor_cpu: Option<usize>,
-    /// SCHED_FIFO priority 1–99 for the loop's processes; 0 keeps the default scheduler.
+    /// SCHED_FIFO priority 1–99 of the estimator and the controller; 0 keeps the default
+    /// scheduler.
     pub rt_priority: u8,
+    /// SCHED_FIFO priority of the plant, above every other stage's (ARCHITECTURE.md: a stage
+    /// spinning at the plant's own priority on its core would never be preempted, and the
+    /// deadline policy could never fire). 0 keeps the default scheduler.
+    #[serde(default)]
+    pub plant_rt_priority: u8,
     /// Fail the launch when the priority or affinity cannot be set (else: warn and go on).
     pub require_rt: bool,
 }
@@ -332,6 +338,17 @@ impl RobotPcConfig {
         c.positive("supervisor_timeout_s", self.supervisor_timeout_s)?;
         c.positive("startup_timeout_s", self.startup_timeout_s)?;
         c.non_negative("orphan_hold_s", self.orphan_hold_s)?;
+        for (name, v, max) in [
+            ("stage_timeout_s", self.stage_timeout_s, 1.0),
+            ("supervisor_heartbeat_s", self.supervisor_heartbeat_s, 0.1),
+            ("supervisor_timeout_s", self.supervisor_timeout_s, 1.0),
+            ("startup_timeout_s", self.startup_timeout_s, 120.0),
+            ("orphan_hold_s", self.orphan_hold_s, 60.0),
+        ] {
+            if v > max {
+                return Err(c.err(name, &format!("must be at most {max} s")));
+            }
+        }
         if self.supervisor_timeout_s <= 2.0 * self.supervisor_heartbeat_s {
             return Err(c.err(
                 "supervisor_timeout_s",
@@ -358,10 +375,25 @@ impl RobotPcConfig {
         if self.telemetry_queue == 0 || self.telemetry_queue > 1_000_000 {
             return Err(c.err("telemetry_queue", "must be between 1 and 1,000,000 items"));
         }
-        if self.placement.rt_priority > 99 {
+        let p = &self.placement;
+        for (name, prio) in [
+            ("placement.rt_priority", p.rt_priority),
+            ("placement.plant_rt_priority", p.plant_rt_priority),
+        ] {
+            if prio > 99 {
+                return Err(c.err(
+                    name,
+                    "SCHED_FIFO priorities are 1–99 (0: default scheduler)",
+                ));
+            }
+        }
+        if p.rt_priority > 0 && p.plant_rt_priority <= p.rt_priority {
             return Err(c.err(
-                "placement.rt_priority",
-                "SCHED_FIFO priorities are 1–99 (0: default scheduler)",
+                "placement.plant_rt_priority",
+                &format!(
+                    "must be above rt_priority ({}): the plant must preempt any other stage that spins, or it cannot stop the robot",
+                    p.rt_priority
+                ),
             ));
         }
         let cpus = std::thread::available_parallelism()
@@ -652,7 +684,22 @@ impl SessionConfig {
             "protective_stop_damping_nms_per_rad",
             l.protective_stop_damping_nms_per_rad,
         )?;
-        lim.non_negative("command_hold_time_s", l.command_hold_time_s)
+        lim.non_negative("command_hold_time_s", l.command_hold_time_s)?;
+        if l.command_hold_time_s > 0.1 {
+            return Err(lim.err(
+                "command_hold_time_s",
+                "must be at most 0.1 s: longer, a dead controller's last torque stays on the handle too long",
+            ));
+        }
+        for j in 0..2 {
+            if l.torque_limit_nm[j] > 100.0 {
+                return Err(lim.err(
+                    &format!("torque_limit_nm[{j}]"),
+                    "must be at most 100 N·m (a desktop rehabilitation robot)",
+                ));
+            }
+        }
+        Ok(())
     }
 
     fn validate_exercise(&self) -> Result<(), ConfigError> {
@@ -693,6 +740,16 @@ impl SessionConfig {
             p.contact_damping_nms_per_rad,
         )?;
         session.non_negative("patient.edge_duration_s", p.edge_duration_s)?;
+        if p.window.len() > crate::patient::MAX_WINDOWS {
+            return Err(session.err(
+                "patient.window",
+                &format!(
+                    "at most {} active windows, got {}",
+                    crate::patient::MAX_WINDOWS,
+                    p.window.len()
+                ),
+            ));
+        }
         for (i, w) in p.window.iter().enumerate() {
             let field = |name: &str| format!("patient.window[{i}].{name}");
             session.finite(&field("start_s"), w.start_s)?;

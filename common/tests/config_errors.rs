@@ -147,3 +147,87 @@ fn a_deadline_spin_beyond_half_the_period_is_rejected() {
         "{e}"
     );
 }
+
+#[test]
+fn a_stage_at_or_above_the_plants_priority_is_rejected() {
+    for line in ["plant_rt_priority = 80", "plant_rt_priority = 70"] {
+        let s = ScratchConfig::new("prio");
+        s.set("robot_pc.toml", "plant_rt_priority", line);
+        let e = error_of(&s);
+        assert!(
+            e.contains("robot_pc.toml")
+                && e.contains("placement.plant_rt_priority")
+                && e.contains("above rt_priority (80)"),
+            "{line}: {e}"
+        );
+    }
+    let s = ScratchConfig::new("prio99");
+    s.set(
+        "robot_pc.toml",
+        "plant_rt_priority",
+        "plant_rt_priority = 120",
+    );
+    assert!(error_of(&s).contains("1–99"));
+}
+
+#[test]
+fn hold_times_timeouts_torque_limits_and_window_counts_are_bounded() {
+    let cases = [
+        (
+            "limits.toml",
+            "command_hold_time_s",
+            "command_hold_time_s = 1.0e6",
+            "at most 0.1 s",
+        ),
+        (
+            "limits.toml",
+            "torque_limit_nm",
+            "torque_limit_nm = [1000.0, 5.0]",
+            "torque_limit_nm[0]",
+        ),
+        (
+            "robot_pc.toml",
+            "stage_timeout_s",
+            "stage_timeout_s = 30.0",
+            "stage_timeout_s",
+        ),
+        (
+            "robot_pc.toml",
+            "orphan_hold_s",
+            "orphan_hold_s = 1.0e9",
+            "orphan_hold_s",
+        ),
+        (
+            "robot_pc.toml",
+            "startup_timeout_s",
+            "startup_timeout_s = 1.0e9",
+            "startup_timeout_s",
+        ),
+    ];
+    for (file, key, line, words) in cases {
+        let s = ScratchConfig::new("bounds");
+        s.set(file, key, line);
+        let e = error_of(&s);
+        assert!(e.contains(file) && e.contains(words), "{line}: {e}");
+    }
+    // Seventeen windows pass the file's other rules, and are rejected at load.
+    let s = ScratchConfig::new("windows17");
+    let windows: String = (0..17)
+        .map(|i| {
+            format!(
+                "\n[[patient.window]]\nstart_s = {}.0\nend_s = {}.5\namplitude_nm = [1.0, 1.0]\n",
+                i, i
+            )
+        })
+        .collect();
+    s.set("session/case1.toml", "duration_s", "duration_s = 30.0");
+    let path = s.session();
+    let text = std::fs::read_to_string(&path).unwrap();
+    let cut = text.find("[[patient.window]]").unwrap();
+    std::fs::write(&path, format!("{}{windows}", &text[..cut])).unwrap();
+    let e = error_of(&s);
+    assert!(
+        e.contains("patient.window") && e.contains("at most 16"),
+        "{e}"
+    );
+}

@@ -214,14 +214,9 @@ impl Browser {
             .stderr(Stdio::null())
             .spawn()
             .expect("chromedriver (scripts/test installs chromium-driver)");
-        let start = Instant::now();
-        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(
-                start.elapsed() < Duration::from_secs(20),
-                "chromedriver did not listen"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
+        poll_until("chromedriver listens", Duration::from_secs(20), || {
+            std::net::TcpStream::connect(("127.0.0.1", port)).ok()
+        });
         let profile = OutDir::new("chromium-profile");
         let mut caps = serde_json::Map::new();
         caps.insert(
@@ -397,20 +392,18 @@ fn the_page_follows_the_live_session(
 ) -> Result<(), String> {
     let mut live =
         |what: &str, b: &Browser, timeout: Duration, f: &dyn Fn(&Browser) -> Option<u64>| {
-            let start = Instant::now();
-            loop {
-                if let Some(v) = f(b) {
-                    return Ok(v);
+            let waiting = format!("in the browser, {what}");
+            poll_every(Duration::from_millis(100), &waiting, timeout, || {
+                match f(b) {
+                    Some(v) => Some(Ok(v)),
+                    None => match child.try_wait() {
+                        Ok(Some(status)) => {
+                            Some(Err(format!("{what}: the session ended first ({status})")))
+                        }
+                        _ => None,
+                    },
                 }
-                if let Ok(Some(status)) = child.try_wait() {
-                    return Err(format!("{what}: the session ended first ({status})"));
-                }
-                assert!(
-                    start.elapsed() < timeout,
-                    "in the browser, {what}: not within {timeout:?}"
-                );
-                std::thread::sleep(Duration::from_millis(100));
-            }
+            })
         };
     browser.goto(&clinic.http);
     let title = browser.rt.block_on(browser.c().title()).expect("title");

@@ -238,14 +238,12 @@ fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
         assert!(j.stop_reason().is_some(), "a protective stop is latched");
     }
     // The orphaned plant holds the stop for orphan_hold_s (1 s), then exits.
-    let gone = Instant::now();
-    while !pids_with(&["rehab-plant", &prefix.0]).is_empty() {
-        assert!(
-            gone.elapsed() < Duration::from_secs(5),
-            "the orphaned plant (pid {plant}) did not exit"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let what = format!("the orphaned plant (pid {plant}) exits");
+    poll_until(&what, Duration::from_secs(5), || {
+        pids_with(&["rehab-plant", &prefix.0])
+            .is_empty()
+            .then_some(())
+    });
     drop(sub);
     drop(node);
     // The dead supervisor's node is cleaned by the next launch.
@@ -489,4 +487,49 @@ fn an_open_emergency_stop_circuit_stops_the_plant_at_once_and_is_reported() {
         "a tick after the stop was running"
     );
     assert!(summary["timing"]["ticks"].as_u64().unwrap() < 10_000);
+}
+
+#[test]
+fn a_session_whose_zenoh_port_is_taken_runs_to_its_end_and_says_why_nothing_went_out() {
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("zt");
+    let out = OutDir::new("zt");
+    // Something else holds the port the robot's Zenoh peer would listen on.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let endpoint = format!("tcp/{}", taken.local_addr().unwrap());
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &[
+            "--mode",
+            "lockstep",
+            "--seconds",
+            "2",
+            "--zenoh-listen",
+            &endpoint,
+        ],
+    ));
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let summary = out.summary();
+    let why = summary["telemetry_error"].as_str().unwrap_or_default();
+    assert!(why.contains("Zenoh"), "{summary}");
+    assert!(summary["telemetry"].is_null());
+    assert_eq!(summary["outcome"], "finished");
+    // The session is the in-process simulation's, bit for bit.
+    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
+    cfg.duration_s = 2.0;
+    cfg.validate().unwrap();
+    let m = Simulation::new(&cfg, cfg.controller).unwrap().run(|_| {});
+    let sae = summary["metrics"]["control_torque"]["sae"]
+        .as_f64()
+        .unwrap();
+    assert_eq!(
+        sae.to_bits(),
+        m.control_torque.sae.to_bits(),
+        "{sae} vs {}",
+        m.control_torque.sae
+    );
+    assert!(out.ticks().rows.len() >= 2000);
+    drop(taken);
 }

@@ -179,12 +179,19 @@ impl Limits {
         }
     }
 
-    /// Clamps to the torque limit and the rate limit against `prev`.
+    /// Clamps to the torque limit and the rate limit against `prev`. Finite for any input: a
+    /// non-finite `prev` counts as 0, and a non-finite wish holds `prev` (the plant stops on
+    /// a non-finite command before it shapes one; this keeps the function total).
     pub fn shape(&self, desired: &Vec2, prev: &Vec2, dt: f64) -> (Vec2, LimitFlags) {
         let mut flags = 0u8;
         let max_step = self.torque_rate_nm_per_s * dt;
+        let prev = prev.map(|p| if p.is_finite() { p } else { 0.0 });
         let mut out = *desired;
         for j in 0..2 {
+            if !out[j].is_finite() {
+                out[j] = prev[j];
+                flags |= LimitFlags::TORQUE_RATE;
+            }
             let lo = prev[j] - max_step;
             let hi = prev[j] + max_step;
             if out[j] < lo || out[j] > hi {
@@ -225,9 +232,11 @@ impl Limits {
         None
     }
 
-    /// Protective-stop torque: joint damping, within the torque limit.
+    /// Protective-stop torque: joint damping, within the torque limit; zero for a joint whose
+    /// speed is not finite (never a non-finite torque).
     pub fn stop_torque(&self, theta_dot: &Vec2) -> Vec2 {
-        let tau = -theta_dot * self.protective_stop_damping;
+        let speed = theta_dot.map(|w| if w.is_finite() { w } else { 0.0 });
+        let tau = -speed * self.protective_stop_damping;
         Vec2::new(
             tau[0].clamp(-self.torque_nm[0], self.torque_nm[0]),
             tau[1].clamp(-self.torque_nm[1], self.torque_nm[1]),
@@ -323,6 +332,44 @@ mod tests {
             assert_eq!(w.on_tick(None), WatchdogVerdict::Held(Vec2::new(1.0, 2.0)));
         }
         assert_eq!(w.on_tick(None), WatchdogVerdict::Expired);
+    }
+
+    #[test]
+    fn the_limit_functions_are_finite_for_any_input() {
+        let lim = Limits {
+            torque_nm: Vec2::new(10.0, 5.0),
+            torque_rate_nm_per_s: 1000.0,
+            joint_speed_rad_s: 3.0,
+            workspace_x_m: [0.0, 1.0],
+            workspace_y_m: [0.0, 1.0],
+            protective_stop_damping: 0.5,
+            command_hold_time_s: 0.02,
+        };
+        let bad = [
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e300,
+            -1e300,
+            0.0,
+        ];
+        for &a in &bad {
+            for &b in &bad {
+                let (t, _) = lim.shape(&Vec2::new(a, b), &Vec2::new(b, a), 1e-3);
+                assert!(t.iter().all(|v| v.is_finite()), "shape({a}, {b}) = {t:?}");
+                assert!(t[0].abs() <= 10.0 && t[1].abs() <= 5.0);
+                let s = lim.stop_torque(&Vec2::new(a, b));
+                assert!(
+                    s.iter().all(|v| v.is_finite()),
+                    "stop_torque({a}, {b}) = {s:?}"
+                );
+                assert!(s[0].abs() <= 10.0 && s[1].abs() <= 5.0);
+            }
+        }
+        // A non-finite wish holds the last torque.
+        let (t, f) = lim.shape(&Vec2::new(f64::NAN, 1.0), &Vec2::new(0.4, 1.0), 1e-3);
+        assert_eq!(t, Vec2::new(0.4, 1.0));
+        assert!(f.has(LimitFlags::TORQUE_RATE));
     }
 
     #[test]

@@ -156,8 +156,19 @@ impl<'a> PlantLoop<'a> {
         Ok(o)
     }
 
+    /// The hardware e-stop circuit, where the driver has one: open → a protective stop at
+    /// once, whatever the phase. Returns whether the plant is stopped.
+    fn poll_estop(&mut self) -> anyhow::Result<bool> {
+        if self.driver.estop_open() == Some(true) {
+            self.driver.protective_stop(StopReason::HardwareEstop);
+        }
+        self.report_stop(self.js.tick)?;
+        Ok(matches!(self.driver.mode(), PlantMode::ProtectiveStop(_)))
+    }
+
     fn await_start(&mut self) -> anyhow::Result<Phase> {
         ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(Duration::from_millis(10)))?;
+        self.poll_estop()?;
         let o = self.orders()?;
         if o.shutdown || self.ctx.termination.requested() {
             return Ok(Phase::Exit);
@@ -282,10 +293,7 @@ impl<'a> PlantLoop<'a> {
         if o.shutdown {
             self.shutdown = true;
         }
-        // The hardware e-stop circuit, where the driver has one.
-        if self.driver.estop_open() == Some(true) {
-            self.driver.protective_stop(StopReason::HardwareEstop);
-        }
+        self.poll_estop()?;
         let now = now_ns();
         if self.ctx.termination.requested() {
             self.driver.protective_stop(StopReason::Terminated);
@@ -324,7 +332,11 @@ impl<'a> PlantLoop<'a> {
             }
             self.shutdown |= o.shutdown;
             let lost = now_ns().saturating_sub(self.last_heard) > self.timing.supervisor_timeout_ns;
-            if o.resume || o.stop || o.shutdown || lost || self.ctx.termination.requested() {
+            // An e-stop while paused ends the pause: the plant ticks on, stopped, so that the
+            // supervisor sees it.
+            let estop = self.poll_estop()?;
+            if o.resume || o.stop || o.shutdown || lost || estop || self.ctx.termination.requested()
+            {
                 break;
             }
         }
@@ -350,6 +362,7 @@ impl<'a> PlantLoop<'a> {
         let mut last = now_ns();
         while !self.shutdown && !self.ctx.termination.requested() {
             ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(Duration::from_millis(10)))?;
+            self.poll_estop()?;
             let o = self.orders()?;
             self.shutdown |= o.shutdown;
             if o.heard {

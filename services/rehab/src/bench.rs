@@ -36,6 +36,7 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         // The supervisor off the loop's core (see PlacementConfig::supervisor_cpu).
         supervisor_cpu: cpu.map(|c| if c == 0 { 1 } else { 0 }),
         rt_priority,
+        plant_rt_priority: a.plant_rt_priority,
         require_rt: false,
     };
     let prefix = a
@@ -58,7 +59,8 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         })
     };
     println!(
-        "rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority}, plant spins the last {deadline_spin_us} µs before each deadline"
+        "rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority} (plant {}), plant spins the last {deadline_spin_us} µs before each deadline",
+        a.plant_rt_priority
     );
     settle();
     let floor = run(true, "floor")?;

@@ -115,9 +115,12 @@ pub struct LoopBenchArgs {
     /// CPU for all three stages (the cheap path on a 2-vCPU machine); -1: no pinning.
     #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
     pub cpu: i64,
-    /// SCHED_FIFO priority for the stages; 0: default scheduler.
+    /// SCHED_FIFO priority of the estimator and controller; 0: default scheduler.
     #[arg(long, default_value_t = 80)]
     pub rt_priority: u8,
+    /// SCHED_FIFO priority of the plant (above the other stages).
+    #[arg(long, default_value_t = 90)]
+    pub plant_rt_priority: u8,
     /// The plant sleeps until this long before each deadline, then spins (robot_pc's
     /// deadline_spin_s): CPU for a wake-up independent of the timer's lateness.
     #[arg(long, default_value_t = 0.0)]
@@ -186,6 +189,10 @@ pub struct LaunchArgs {
     /// Publish nothing over Zenoh.
     #[arg(long)]
     pub no_telemetry: bool,
+    /// Stages that do no work: the transport's and the platform's floor, to read a session's
+    /// timing against (as `rehab bench loop` does).
+    #[arg(long)]
+    pub null_stages: bool,
 }
 
 #[derive(Args)]

@@ -18,6 +18,7 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         zenoh_connect: a.zenoh.zenoh_connect,
         zenoh_listen: a.zenoh.zenoh_listen,
         no_telemetry: a.no_telemetry,
+        null: a.null_stages,
         ..Default::default()
     };
     let report = supervisor::launch(&opts)?;

@@ -138,7 +138,11 @@ impl StageLaunch<'_> {
         if let Some(cpu) = cpu {
             cmd.arg("--cpu").arg(cpu.to_string());
         }
-        cmd.arg("--rt-priority").arg(p.rt_priority.to_string());
+        let priority = match stage {
+            Stage::Plant => p.plant_rt_priority,
+            Stage::Estimator | Stage::Controller => p.rt_priority,
+        };
+        cmd.arg("--rt-priority").arg(priority.to_string());
         if p.require_rt {
             cmd.arg("--require-rt");
         }
@@ -202,6 +206,7 @@ mod tests {
             controller_cpu: Some(1),
             supervisor_cpu: Some(0),
             rt_priority: 80,
+            plant_rt_priority: 90,
             require_rt: false,
         };
         let launch = StageLaunch {
@@ -225,8 +230,9 @@ mod tests {
         };
         assert_eq!(
             args(Stage::Plant),
-            "--session s.toml --prefix p_ --mode lockstep --cpu 1 --rt-priority 80 --duration-s 5 --controller hipc"
+            "--session s.toml --prefix p_ --mode lockstep --cpu 1 --rt-priority 90 --duration-s 5 --controller hipc"
         );
         assert!(!args(Stage::Estimator).contains("--cpu"));
+        assert!(args(Stage::Controller).contains("--rt-priority 80"));
     }
 }

@@ -216,6 +216,8 @@ pub struct LaunchReport {
     pub out_dir: PathBuf,
     /// What the Zenoh side published (None: telemetry off).
     pub telemetry: Option<TelemetryStats>,
+    /// Why the session had no telemetry although it was configured (Zenoh could not open).
+    pub telemetry_error: Option<String>,
 }
 
 /// The supervisor's closing report: the session's metrics (as `rehab sim` computes them),
@@ -273,12 +275,20 @@ pub fn launch_summary(r: &LaunchReport) -> String {
     let p = &r.placement;
     let _ = writeln!(s, "  placement: plant CPU {:?}, estimator CPU {:?}, controller CPU {:?}, SCHED_FIFO priority {}",
         p.plant_cpu, p.estimator_cpu, p.controller_cpu, p.rt_priority);
+    let _ = writeln!(
+        s,
+        "  the plant at SCHED_FIFO priority {}, above the other stages",
+        p.plant_rt_priority
+    );
     for c in &r.processes {
         let _ = writeln!(
             s,
             "  {:<10} pid {:>7}: CPU {:.3} s ({:.1} % of one core), {}",
             c.process, c.pid, c.cpu_s, c.cpu_percent_of_one_core, c.exit
         );
+    }
+    if let Some(e) = &r.telemetry_error {
+        let _ = writeln!(s, "  telemetry: none, the session ran without it: {e}");
     }
     let _ = writeln!(
         s,

@@ -28,7 +28,7 @@ use rehab_ipc::stage::load_session;
 use rehab_ipc::{self as ipc, GroupServices, Inbox, Termination, Topic};
 use rehab_telemetry::wire::RobotInfo;
 use rehab_telemetry::TelemetryLink;
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::child::{stage_binaries, StageLaunch};
 use crate::report::{write_ticks_csv, LaunchReport};
@@ -82,10 +82,12 @@ pub fn run_session(
     daemon: Option<&mut DaemonState>,
 ) -> anyhow::Result<LaunchReport> {
     let plan = SessionPlan::prepare(opts, link)?;
-    // Telemetry opens before anything starts: a bad Zenoh config is an error up front.
-    let own_link = match link {
+    // A bad Zenoh config is an error up front; a Zenoh that cannot open (its port taken, the
+    // router unreachable, credentials refused) is not: the loop never depends on telemetry,
+    // so the session runs and is recorded here, and the report says why nothing went out.
+    let (own_link, telemetry_error) = match link {
         None => plan.open_link(opts)?,
-        Some(_) => None,
+        Some(_) => (None, None),
     };
     let telemetry = link.or(own_link.as_ref());
     if let Some(t) = telemetry {
@@ -108,6 +110,7 @@ pub fn run_session(
     let session_end = ipc::now_ns();
     watch.teardown()?;
     let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
+    report.telemetry_error = telemetry_error;
     let records = watch.into_records();
     drop(group);
     ipc::remove_prefix_files(&plan.prefix);
@@ -187,11 +190,15 @@ impl SessionPlan {
         })
     }
 
-    /// The session's own telemetry link, unless it is off or the robot_pc file has none.
-    fn open_link(&self, opts: &LaunchOptions) -> anyhow::Result<Option<TelemetryLink>> {
+    /// The session's own telemetry link, unless it is off or the robot_pc file has none; or,
+    /// when Zenoh cannot open, none and why.
+    fn open_link(
+        &self,
+        opts: &LaunchOptions,
+    ) -> anyhow::Result<(Option<TelemetryLink>, Option<String>)> {
         let file = opts.zenoh_config.clone().or(self.cfg.zenoh_config_path());
         let (false, Some(path)) = (opts.no_telemetry, file) else {
-            return Ok(None);
+            return Ok((None, None));
         };
         let zc =
             rehab_telemetry::zenoh_config(Some(&path), &opts.zenoh_connect, &opts.zenoh_listen)?;
@@ -204,11 +211,14 @@ impl SessionPlan {
             next_controller: None,
             last_outcome: None,
         };
-        Ok(Some(TelemetryLink::start(
-            zc,
-            info,
-            self.cfg.robot_pc.telemetry_queue,
-        )?))
+        match TelemetryLink::start(zc, info, self.cfg.robot_pc.telemetry_queue) {
+            Ok(link) => Ok((Some(link), None)),
+            Err(e) => {
+                let why = format!("{e:#}");
+                warn!("no telemetry for this session: {why}; it runs and is recorded locally");
+                Ok((None, Some(why)))
+            }
+        }
     }
 
     fn stage_launch<'a>(&'a self, opts: &'a LaunchOptions) -> StageLaunch<'a> {
@@ -235,6 +245,7 @@ fn configure(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Resu
     }
     if let Some(p) = &opts.placement {
         cfg.robot_pc.placement = p.clone();
+        cfg.validate()?;
     }
     if let Some(m) = opts.mode {
         cfg.robot_pc.mode = m;

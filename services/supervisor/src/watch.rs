@@ -25,8 +25,9 @@ use crate::tracker::Tracker;
 
 /// How long teardown waits for the plant to confirm its protective stop.
 const STOP_CONFIRM_NS: u64 = 100_000_000;
-/// How long teardown waits for the stages to exit after the shutdown order.
-const SHUTDOWN_WAIT_NS: u64 = 2_000_000_000;
+/// How long teardown waits for the stages to exit after the shutdown order, and again after a
+/// SIGKILL: teardown never waits longer for any child, whatever state it is in.
+const SHUTDOWN_WAIT_NS: u64 = 1_000_000_000;
 
 pub struct Watch<'a> {
     plan: &'a SessionPlan,
@@ -416,7 +417,17 @@ impl<'a> Watch<'a> {
             if c.poll(false).is_none() {
                 warn!("stage `{}` did not exit; killing it", c.stage.name());
                 c.signal(nix::sys::signal::Signal::SIGKILL);
-                c.poll(true);
+            }
+        }
+        let deadline = now_ns() + SHUTDOWN_WAIT_NS;
+        for c in self.children.iter_mut() {
+            let left = Duration::from_nanos(deadline.saturating_sub(now_ns()));
+            if c.exited.is_none() && c.reap_within(left).is_none() {
+                warn!(
+                    "gave up on stage `{}` (pid {}): killed, it still has not exited (starved of CPU?)",
+                    c.stage.name(),
+                    c.pid
+                );
             }
         }
         Ok(())
@@ -494,6 +505,7 @@ impl<'a> Watch<'a> {
             wall_s,
             out_dir: plan.out_dir.clone(),
             telemetry: None,
+            telemetry_error: None,
         }
     }
 
