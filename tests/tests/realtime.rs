@@ -135,5 +135,8 @@ fn ten_seconds_at_1khz_with_default_placement() {
     // latency.
     let count = s["timing"]["latency"]["count"].as_u64().unwrap();
     let missed_ticks = s["timing"]["missed_ticks"].as_u64().unwrap();
-    assert!(count > 0 && count + missed_ticks + 1 >= ticks, "{count} latencies, {missed_ticks} missed of {ticks}");
+    assert!(
+        count > 0 && count + missed_ticks + 1 >= ticks,
+        "{count} latencies, {missed_ticks} missed of {ticks}"
+    );
 }
