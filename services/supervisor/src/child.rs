@@ -40,15 +40,15 @@ fn describe_status(status: libc::c_int) -> String {
 }
 
 impl Child {
-    /// Reaps the child if it has exited; returns its status in words and CPU seconds.
-    pub fn poll(&mut self, block: bool) -> Option<(String, f64)> {
+    /// Reaps the child if it has exited; returns its status in words and CPU seconds. Never
+    /// blocks: teardown bounds every wait ([`Child::reap_within`]).
+    pub fn poll(&mut self) -> Option<(String, f64)> {
         if self.exited.is_none() {
             let mut status: libc::c_int = 0;
             // SAFETY: rusage is a plain out-struct.
             let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-            let flags = if block { 0 } else { libc::WNOHANG };
             // SAFETY: waits on our own child; pointers are valid.
-            let r = unsafe { libc::wait4(self.pid, &mut status, flags, &mut usage) };
+            let r = unsafe { libc::wait4(self.pid, &mut status, libc::WNOHANG, &mut usage) };
             if r == self.pid {
                 let cpu = usage.ru_utime.tv_sec as f64
                     + usage.ru_utime.tv_usec as f64 * 1e-6
@@ -71,7 +71,7 @@ impl Child {
     pub fn reap_within(&mut self, within: Duration) -> Option<(String, f64)> {
         let until = std::time::Instant::now() + within;
         loop {
-            if let Some(e) = self.poll(false) {
+            if let Some(e) = self.poll() {
                 return Some(e);
             }
             if std::time::Instant::now() >= until {

@@ -253,7 +253,7 @@ impl<'a> Watch<'a> {
     fn stage_died(&mut self) -> bool {
         let tick = self.recorder.tick();
         for child in self.children.iter_mut() {
-            if let Some((status, _)) = child.poll(false) {
+            if let Some((status, _)) = child.poll() {
                 let words = format!(
                     "stage `{}` (pid {}) died: {status}",
                     child.stage.name(),
@@ -409,12 +409,12 @@ impl<'a> Watch<'a> {
         }
         self.send(SupervisorOrder::Shutdown);
         let deadline = now_ns() + SHUTDOWN_WAIT_NS;
-        while self.children.iter_mut().any(|c| c.poll(false).is_none()) && now_ns() < deadline {
+        while self.children.iter_mut().any(|c| c.poll().is_none()) && now_ns() < deadline {
             self.send(SupervisorOrder::Shutdown);
             std::thread::sleep(Duration::from_millis(5));
         }
         for c in self.children.iter_mut() {
-            if c.poll(false).is_none() {
+            if c.poll().is_none() {
                 warn!("stage `{}` did not exit; killing it", c.stage.name());
                 c.signal(nix::sys::signal::Signal::SIGKILL);
             }
