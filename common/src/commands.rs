@@ -159,9 +159,10 @@ pub fn decide(cmd: &ClinicianCommand, ctx: &CommandContext) -> Decision {
         (C::Resume, Some((_, s))) => Decision::reject(format!("not paused ({s:?})")),
         (C::Stop, Some((_, S::Active | S::Paused))) => Decision::accept(
             Effect::Stop,
-            "stopping: the arm is brought to rest and the session ends",
-            Some(S::Finished),
+            "stopping: the torque ramps to zero, the arm is held, and the session ends",
+            Some(S::Stopping),
         ),
+        (C::Stop, Some((_, S::Stopping))) => Decision::reject("already stopping"),
         (C::Stop, Some((_, s))) => Decision::reject(format!("no session is running ({s:?})")),
         (C::ProtectiveStop, Some(_)) => Decision::accept(
             Effect::ProtectiveStop,

@@ -22,7 +22,8 @@ use nalgebra::Matrix3;
 
 use crate::config::{EsoConfig, EsoForm};
 use crate::robot::{solve2, RobotModel, Vec2};
-use crate::samples::{a, v, Estimate, JointState};
+use crate::safety::EstimatorFault;
+use crate::samples::{a, v, Estimate, JointState, Sample};
 
 /// Continuous observer gains per joint, [b1, b2, b3].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -179,7 +180,16 @@ impl Eso {
 
 impl Eso {
     /// The estimator process's stage: JointState of tick k in, Estimate of tick k out.
+    /// A joint state with a corrupt field is not fed to the observer (its memory would be
+    /// poisoned): the estimate carries the fault instead, and the plant stops.
     pub fn step_sample(&mut self, js: &JointState, dt: f64) -> Estimate {
+        if js.first_corrupt_field().is_some() {
+            return Estimate {
+                tick: js.tick,
+                fault: EstimatorFault::CorruptJointState.code(),
+                ..Estimate::default()
+            };
+        }
         let out = self.step(
             &EsoInput {
                 theta: v(js.theta),
@@ -195,6 +205,7 @@ impl Eso {
             theta_hat_dot: a(&out.theta_hat_dot),
             disturbance_accel: a(&out.disturbance_accel),
             tau_h_hat: a(&out.tau_h_hat),
+            ..Estimate::default()
         }
     }
 

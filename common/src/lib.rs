@@ -13,7 +13,8 @@
 //! - [`session`]: the session state machine; [`commands`]: the clinician-command decision table;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
 //! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration;
-//! - [`sensor`]: optional encoder noise, for robustness studies.
+//! - [`sensor`]: optional encoder noise, for robustness studies; [`faults`]: the fault tests'
+//!   injection plans (off unless a test asks).
 //!
 //! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
 //! allocation, no I/O. The services only wire stages to transports.
@@ -23,6 +24,7 @@ pub mod config;
 pub mod control;
 pub mod estimator;
 pub mod exercise;
+pub mod faults;
 pub mod metrics;
 pub mod patient;
 pub mod plant;

@@ -4,6 +4,7 @@
 //! stable type names; this crate knows no transport); every sample carries its tick and a
 //! monotonic timestamp (0 in the in-process simulation, which has no clock).
 
+use crate::plant::{ControlledStopCause, PlantMode};
 use crate::robot::Vec2;
 use crate::safety::{LimitFlags, StopReason};
 
@@ -18,6 +19,18 @@ pub fn a(v: &Vec2) -> [f64; 2] {
 /// Plant mode as carried on the wire.
 pub const PLANT_RUNNING: u8 = 0;
 pub const PLANT_PROTECTIVE_STOP: u8 = 1;
+/// A controlled stop ramping the torque down (detail: the cause code).
+pub const PLANT_CONTROLLED_STOP: u8 = 2;
+/// A controlled stop done: the drive holds (detail: the cause code).
+pub const PLANT_HOLDING: u8 = 3;
+
+/// Beyond this magnitude no quantity of this arm in SI units is physical (angles, speeds,
+/// torques, accelerations, gains): a sample field past it is corrupt, like a NaN.
+pub const PLAUSIBLE_MAGNITUDE: f64 = 1e9;
+
+pub fn is_plausible(x: f64) -> bool {
+    x.is_finite() && x.abs() <= PLAUSIBLE_MAGNITUDE
+}
 
 /// Step 1: the plant's reading at tick k.
 #[repr(C)]
@@ -38,7 +51,8 @@ pub struct JointState {
     pub tau_h_true: [f64; 2],
     /// 1 when `tau_h_true` is meaningful.
     pub truth_valid: u8,
-    /// [`PLANT_RUNNING`] or [`PLANT_PROTECTIVE_STOP`].
+    /// [`PLANT_RUNNING`], [`PLANT_PROTECTIVE_STOP`], [`PLANT_CONTROLLED_STOP`] or
+    /// [`PLANT_HOLDING`].
     pub plant_mode: u8,
     pub stop_code: u8,
     pub stop_detail: u8,
@@ -50,6 +64,14 @@ pub struct JointState {
     /// Sensor-to-command latency of the previous tick: from publishing its JointState to
     /// receiving its TorqueCommand, ns (0 when the command was missed or in simulation).
     pub command_latency_ns: u64,
+    /// Commands the plant received for a tick already past (late, or a controller repeating
+    /// itself), since the start.
+    pub stale_commands: u32,
+    /// Second commands for the current tick (the first one counts), since the start.
+    pub duplicate_commands: u32,
+    /// Commands for a tick not yet published, since the start.
+    pub future_commands: u32,
+    pub _reserved2: u32,
 }
 
 impl JointState {
@@ -59,6 +81,24 @@ impl JointState {
         } else {
             None
         }
+    }
+
+    /// The plant's mode as carried on the wire (`None`: an unknown code).
+    pub fn mode(&self) -> Option<PlantMode> {
+        let cause = || ControlledStopCause::from_code(self.stop_detail);
+        Some(match self.plant_mode {
+            PLANT_RUNNING => PlantMode::Running,
+            PLANT_PROTECTIVE_STOP => PlantMode::ProtectiveStop(self.stop_reason()?),
+            PLANT_CONTROLLED_STOP => PlantMode::ControlledStop {
+                cause: cause()?,
+                settled: false,
+            },
+            PLANT_HOLDING => PlantMode::ControlledStop {
+                cause: cause()?,
+                settled: true,
+            },
+            _ => return None,
+        })
     }
 }
 
@@ -73,6 +113,9 @@ pub struct Estimate {
     pub theta_hat_dot: [f64; 2],
     pub disturbance_accel: [f64; 2],
     pub tau_h_hat: [f64; 2],
+    /// 0, or an [`crate::safety::EstimatorFault`] code: the controller faults, the plant stops.
+    pub fault: u8,
+    pub _reserved: [u8; 7],
 }
 
 /// Step 3: the controller's command for tick k, plus for the record what it computed.
@@ -159,14 +202,27 @@ pub enum SupervisorOrder {
     Resume = 4,
     /// End of session: every stage exits cleanly.
     Shutdown = 5,
+    /// A controlled stop, commanded (a clinician's Stop): ramp the torque to zero, then hold.
+    ControlledStop = 6,
+    /// A controlled stop because the supervisor was interrupted (Ctrl-C, SIGTERM, SIGHUP).
+    InterruptedStop = 7,
 }
 
 impl SupervisorOrder {
     pub fn from_code(c: u8) -> Option<SupervisorOrder> {
         use SupervisorOrder::*;
-        [Heartbeat, Start, ProtectiveStop, Pause, Resume, Shutdown]
-            .into_iter()
-            .find(|o| *o as u8 == c)
+        [
+            Heartbeat,
+            Start,
+            ProtectiveStop,
+            Pause,
+            Resume,
+            Shutdown,
+            ControlledStop,
+            InterruptedStop,
+        ]
+        .into_iter()
+        .find(|o| *o as u8 == c)
     }
 }
 
@@ -243,6 +299,9 @@ pub struct TickRow {
     pub js_limit_flags: u8,
     pub held_command: u8,
     pub command_latency_ns: u64,
+    pub stale_commands: u32,
+    pub duplicate_commands: u32,
+    pub future_commands: u32,
     pub est_timestamp_ns: u64,
     pub est_theta1: f64,
     pub est_theta2: f64,
@@ -254,6 +313,7 @@ pub struct TickRow {
     pub disturbance2: f64,
     pub tau_h_hat1: f64,
     pub tau_h_hat2: f64,
+    pub est_fault: u8,
     pub cmd_timestamp_ns: u64,
     pub tau1: f64,
     pub tau2: f64,
@@ -301,6 +361,9 @@ impl TickRow {
             js_limit_flags: j.limit_flags,
             held_command: j.held_command,
             command_latency_ns: j.command_latency_ns,
+            stale_commands: j.stale_commands,
+            duplicate_commands: j.duplicate_commands,
+            future_commands: j.future_commands,
             est_timestamp_ns: e.timestamp_ns,
             est_theta1: e.theta[0],
             est_theta2: e.theta[1],
@@ -312,6 +375,7 @@ impl TickRow {
             disturbance2: e.disturbance_accel[1],
             tau_h_hat1: e.tau_h_hat[0],
             tau_h_hat2: e.tau_h_hat[1],
+            est_fault: e.fault,
             cmd_timestamp_ns: c.timestamp_ns,
             tau1: c.tau[0],
             tau2: c.tau[1],
@@ -342,23 +406,108 @@ impl TickRow {
     }
 }
 
-/// What every sample of the loop carries: its tick and a monotonic timestamp.
+/// What every sample of the loop carries: its tick, a monotonic timestamp, and named
+/// two-joint value fields (what the checks and the fault injection address).
 pub trait Sample: Copy {
+    /// The names of the value fields, in layout order.
+    const FIELDS: &'static [&'static str];
     fn tick(&self) -> u64;
+    fn set_tick(&mut self, tick: u64);
     fn set_timestamp_ns(&mut self, ns: u64);
+    fn field(&self, i: usize) -> Option<[f64; 2]>;
+    fn field_mut(&mut self, i: usize) -> Option<&mut [f64; 2]>;
+
+    /// The first value field with a component non-finite or beyond [`PLAUSIBLE_MAGNITUDE`].
+    fn first_corrupt_field(&self) -> Option<usize> {
+        (0..Self::FIELDS.len()).find(|&i| {
+            self.field(i)
+                .is_some_and(|f| !f.iter().all(|&x| is_plausible(x)))
+        })
+    }
 }
 
 macro_rules! impl_sample {
-    ($($t:ty),*) => {$(
+    ($t:ty, [$($f:ident),*]) => {
         impl Sample for $t {
+            const FIELDS: &'static [&'static str] = &[$(stringify!($f)),*];
             fn tick(&self) -> u64 {
                 self.tick
+            }
+            fn set_tick(&mut self, tick: u64) {
+                self.tick = tick;
             }
             fn set_timestamp_ns(&mut self, ns: u64) {
                 self.timestamp_ns = ns;
             }
+            fn field(&self, i: usize) -> Option<[f64; 2]> {
+                [$(self.$f),*].get(i).copied()
+            }
+            fn field_mut(&mut self, i: usize) -> Option<&mut [f64; 2]> {
+                [$(&mut self.$f),*].into_iter().nth(i)
+            }
         }
-    )*};
+    };
 }
 
-impl_sample!(JointState, Estimate, TorqueCommand);
+impl_sample!(
+    JointState,
+    [theta, theta_dot, tau_applied_prev, endpoint, tau_h_true]
+);
+impl_sample!(
+    Estimate,
+    [
+        theta,
+        theta_hat,
+        theta_hat_dot,
+        disturbance_accel,
+        tau_h_hat
+    ]
+);
+impl_sample!(
+    TorqueCommand,
+    [
+        tau,
+        theta_r,
+        endpoint_r,
+        theta_d,
+        theta_d_dot,
+        tau_pd,
+        tau_i,
+        d_hat,
+        k_hat
+    ]
+);
+
+/// A stage's output that can carry a fault code (the estimator's and the controller's): a
+/// stage that finds its input bad publishes a fault sample for the tick it expected, so the
+/// plant stops at that tick.
+pub trait StageOutput: Sample + Default {
+    fn fault(&self) -> u8;
+    fn set_fault(&mut self, code: u8);
+    /// The stage's code for "fault code (injected)", for the fault tests.
+    fn injected_fault_code() -> u8;
+}
+
+impl StageOutput for Estimate {
+    fn fault(&self) -> u8 {
+        self.fault
+    }
+    fn injected_fault_code() -> u8 {
+        crate::safety::EstimatorFault::Injected.code()
+    }
+    fn set_fault(&mut self, code: u8) {
+        self.fault = code;
+    }
+}
+
+impl StageOutput for TorqueCommand {
+    fn fault(&self) -> u8 {
+        self.fault
+    }
+    fn injected_fault_code() -> u8 {
+        crate::safety::ControllerFault::Injected.code()
+    }
+    fn set_fault(&mut self, code: u8) {
+        self.fault = code;
+    }
+}

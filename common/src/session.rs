@@ -17,7 +17,10 @@ pub enum SessionState {
     Ready,
     Active,
     Paused,
-    /// All ticks done.
+    /// A controlled stop (IEC 60204-1 category 2) is ramping the torque to zero; then the
+    /// session is finished.
+    Stopping,
+    /// All ticks done, or a controlled stop settled.
     Finished,
     /// The plant holds the safe state (zero torque plus damping).
     ProtectiveStop,
@@ -149,12 +152,16 @@ impl SessionMachine {
             | (Ready, Active)
             | (Active, Paused)
             | (Paused, Active)
-            | (Active, Finished) => true,
+            | (Active, Finished)
+            | (Active | Paused, Stopping)
+            | (Stopping, Finished) => true,
             // Anything not yet ended may fault or stop protectively.
-            (Idle | Ready | Active | Paused, Fault | ProtectiveStop) => true,
+            (Idle | Ready | Active | Paused | Stopping, Fault | ProtectiveStop) => true,
             // A protective stop that then sees a stage die is still recorded.
             (ProtectiveStop, Fault) => true,
-            (Idle | Ready | Active | Paused | Finished | ProtectiveStop | Fault, _) => false,
+            (Idle | Ready | Active | Paused | Stopping | Finished | ProtectiveStop | Fault, _) => {
+                false
+            }
         }
     }
 

@@ -72,14 +72,19 @@ fn a_nan_estimate_makes_the_controller_fault_and_the_plant_stop() {
         ..Estimate::default()
     };
     let cmd = controller.step_sample(&bad, cfg.control_period_s);
-    assert_eq!(cmd.fault, ControllerFault::NonFiniteTorqueEstimate.code());
+    // The estimate is checked whole before the law sees it.
+    assert_eq!(cmd.fault, ControllerFault::CorruptEstimate.code());
     assert_eq!(cmd.tau, [0.0, 0.0]);
     plant.advance(Some(&cmd));
     assert_eq!(
         plant.mode(),
         PlantMode::ProtectiveStop(StopReason::ControllerFault {
-            fault: ControllerFault::NonFiniteTorqueEstimate.code()
+            fault: ControllerFault::CorruptEstimate.code()
         })
+    );
+    assert_eq!(
+        StopReason::ControllerFault { fault: cmd.fault }.culprit(),
+        Some(rehab_common::samples::Stage::Estimator)
     );
     // The controller's memory was not poisoned: a good estimate gives a finite command again.
     let cmd = controller.step_sample(&Estimate { tick: 2, ..good }, cfg.control_period_s);

@@ -21,8 +21,8 @@ pub mod rls;
 use crate::config::{ControllerKind, SessionConfig};
 use crate::exercise::{Exercise, ExercisePlan, JointReference};
 use crate::robot::{RobotModel, Vec2};
-use crate::safety::{ControllerFault, LimitFlags, Limits};
-use crate::samples::{a, v, Estimate, TorqueCommand};
+use crate::safety::{ControllerFault, EstimatorFault, LimitFlags, Limits};
+use crate::samples::{a, v, Estimate, Sample, TorqueCommand};
 use admittance::{Admittance, AdmittanceInput, DesiredMotion};
 use impedance::{
     AccelerationFeedback, AdaptiveImpedance, FixedImpedance, ImpedanceInput, ImpedanceOutput,
@@ -192,18 +192,41 @@ impl Controller {
     }
 
     /// The controller process's stage: Estimate of tick k in, TorqueCommand of tick k out.
+    /// An estimate that carries a fault code, or any corrupt field (checked whole, not only
+    /// the fields the law reads), is a fault command: zero torque, and the plant stops.
     pub fn step_sample(&mut self, est: &Estimate, dt: f64) -> TorqueCommand {
-        let out = self.step(
-            &ControllerInput {
-                tick: est.tick,
-                theta: v(est.theta),
-                theta_hat_dot: v(est.theta_hat_dot),
-                tau_h_hat: v(est.tau_h_hat),
-            },
-            dt,
-        );
+        let input_fault = match (EstimatorFault::from_code(est.fault), est.fault) {
+            (_, 0) => est
+                .first_corrupt_field()
+                .map(|_| ControllerFault::CorruptEstimate),
+            (Some(e), _) => Some(ControllerFault::Estimator(e)),
+            (None, _) => Some(ControllerFault::CorruptEstimate),
+        };
+        let out = match input_fault {
+            Some(fault) => self.faulted(self.plan.at(est.tick), fault),
+            None => self.step(
+                &ControllerInput {
+                    tick: est.tick,
+                    theta: v(est.theta),
+                    theta_hat_dot: v(est.theta_hat_dot),
+                    tau_h_hat: v(est.tau_h_hat),
+                },
+                dt,
+            ),
+        };
+        self.command(est.tick, &out)
+    }
+
+    /// The fault command for tick `tick`: zero torque with the fault code (a stage relay sends
+    /// it when its input broke sequence).
+    pub fn fault_command(&mut self, tick: u64, fault: ControllerFault) -> TorqueCommand {
+        let out = self.faulted(self.plan.at(tick), fault);
+        self.command(tick, &out)
+    }
+
+    fn command(&self, tick: u64, out: &ControllerOutput) -> TorqueCommand {
         TorqueCommand {
-            tick: est.tick,
+            tick,
             timestamp_ns: 0,
             tau: a(&out.tau),
             theta_r: a(&out.reference.theta_r),

@@ -10,6 +10,8 @@ pub mod deadline;
 
 use serde::Serialize;
 
+use crate::samples::{Sample, Stage, TorqueCommand};
+
 use crate::config::LimitsConfig;
 use crate::robot::Vec2;
 
@@ -40,6 +42,66 @@ pub enum StopReason {
     SupervisorLost,
     /// The plant process was asked to terminate (SIGTERM/SIGINT).
     Terminated,
+    /// A command's torque beyond the torque limit: the controller shapes within it, so this
+    /// is a broken controller, not saturation.
+    CommandOutOfRange { joint: u8 },
+    /// A command's record field (a [`crate::samples::Sample::FIELDS`] index) non-finite or
+    /// implausible.
+    CorruptCommand { field: u8 },
+    /// A command out of sequence: a second one for the tick, or one for a tick not yet
+    /// published.
+    CommandSequence { fault: SequenceFault },
+}
+
+/// How a stream of samples broke its sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SequenceFault {
+    /// A sample for a tick already handled.
+    Stale,
+    /// A second sample for the same tick.
+    Duplicate,
+    /// A sample for a tick not yet due (a tick skipped).
+    Future,
+}
+
+impl SequenceFault {
+    pub fn code(self) -> u8 {
+        match self {
+            SequenceFault::Stale => 1,
+            SequenceFault::Duplicate => 2,
+            SequenceFault::Future => 3,
+        }
+    }
+    pub fn from_code(c: u8) -> Option<SequenceFault> {
+        Some(match c {
+            1 => SequenceFault::Stale,
+            2 => SequenceFault::Duplicate,
+            3 => SequenceFault::Future,
+            _ => return None,
+        })
+    }
+    /// The fault of a sample of tick `got` after the last one handled, `last` (`None`: none
+    /// yet, when any first tick is in sequence). `None`: in sequence (`got == last + 1`).
+    pub fn judge(last: Option<u64>, got: u64) -> Option<SequenceFault> {
+        let Some(last) = last else { return None };
+        match got.cmp(&last.saturating_add(1)) {
+            std::cmp::Ordering::Equal => None,
+            std::cmp::Ordering::Greater => Some(SequenceFault::Future),
+            std::cmp::Ordering::Less if got == last => Some(SequenceFault::Duplicate),
+            std::cmp::Ordering::Less => Some(SequenceFault::Stale),
+        }
+    }
+}
+
+impl std::fmt::Display for SequenceFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SequenceFault::Stale => "stale tick",
+            SequenceFault::Duplicate => "duplicate tick",
+            SequenceFault::Future => "future tick",
+        })
+    }
 }
 
 impl StopReason {
@@ -57,6 +119,9 @@ impl StopReason {
             StopReason::HardwareEstop => (9, 0),
             StopReason::SupervisorLost => (10, 0),
             StopReason::Terminated => (11, 0),
+            StopReason::CommandOutOfRange { joint } => (12, joint),
+            StopReason::CorruptCommand { field } => (13, field),
+            StopReason::CommandSequence { fault } => (14, fault.code()),
         }
     }
 
@@ -74,6 +139,11 @@ impl StopReason {
             9 => StopReason::HardwareEstop,
             10 => StopReason::SupervisorLost,
             11 => StopReason::Terminated,
+            12 => StopReason::CommandOutOfRange { joint: detail },
+            13 => StopReason::CorruptCommand { field: detail },
+            14 => StopReason::CommandSequence {
+                fault: SequenceFault::from_code(detail)?,
+            },
             _ => return None,
         })
     }
@@ -100,23 +170,126 @@ impl std::fmt::Display for StopReason {
             StopReason::HardwareEstop => write!(f, "hardware emergency stop open"),
             StopReason::SupervisorLost => write!(f, "supervisor heartbeat lost"),
             StopReason::Terminated => write!(f, "plant process terminated"),
+            StopReason::CommandOutOfRange { joint } => write!(
+                f,
+                "torque command for joint {} beyond the torque limit",
+                joint + 1
+            ),
+            StopReason::CorruptCommand { field } => {
+                let name = <TorqueCommand as Sample>::FIELDS
+                    .get(*field as usize)
+                    .unwrap_or(&"?");
+                write!(
+                    f,
+                    "torque command with a corrupt `{name}` (non-finite or implausible)"
+                )
+            }
+            StopReason::CommandSequence { fault } => {
+                write!(f, "torque command out of sequence: {fault}")
+            }
         }
     }
 }
 
-/// A non-finite value the controller found, naming the field.
+impl StopReason {
+    /// The stage whose output caused the stop, where the stop itself says so (a command
+    /// timeout does not: the supervisor tells which output stopped).
+    pub fn culprit(self) -> Option<Stage> {
+        match self {
+            StopReason::ControllerFault { fault } => Some(
+                ControllerFault::from_code(fault)
+                    .map_or(Stage::Controller, ControllerFault::culprit),
+            ),
+            StopReason::NonFiniteCommand { .. }
+            | StopReason::CommandOutOfRange { .. }
+            | StopReason::CorruptCommand { .. }
+            | StopReason::CommandSequence { .. } => Some(Stage::Controller),
+            StopReason::NonFiniteState
+            | StopReason::JointSpeedLimit { .. }
+            | StopReason::WorkspaceLimit
+            | StopReason::CommandTimeout
+            | StopReason::Commanded
+            | StopReason::StageFailure
+            | StopReason::HardwareEstop
+            | StopReason::SupervisorLost
+            | StopReason::Terminated => None,
+        }
+    }
+}
+
+/// What the estimator found wrong with its input (or was told to report, in a fault test).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EstimatorFault {
+    /// A JointState field non-finite or implausible.
+    CorruptJointState,
+    /// A JointState out of sequence.
+    JointStateOutOfSequence(SequenceFault),
+    /// A fault code injected by a fault test.
+    Injected,
+}
+
+impl EstimatorFault {
+    pub fn code(self) -> u8 {
+        match self {
+            EstimatorFault::CorruptJointState => 1,
+            EstimatorFault::JointStateOutOfSequence(s) => 1 + s.code(),
+            EstimatorFault::Injected => 9,
+        }
+    }
+    pub fn from_code(c: u8) -> Option<EstimatorFault> {
+        Some(match c {
+            1 => EstimatorFault::CorruptJointState,
+            2..=4 => EstimatorFault::JointStateOutOfSequence(SequenceFault::from_code(c - 1)?),
+            9 => EstimatorFault::Injected,
+            _ => return None,
+        })
+    }
+}
+
+impl std::fmt::Display for EstimatorFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            EstimatorFault::CorruptJointState => f.write_str("corrupt joint state"),
+            EstimatorFault::JointStateOutOfSequence(s) => {
+                write!(f, "joint state out of sequence ({s})")
+            }
+            EstimatorFault::Injected => f.write_str("fault code (injected)"),
+        }
+    }
+}
+
+/// What the controller found wrong, naming the field or the stage (the code travels in
+/// `TorqueCommand::fault`; 100 + the code for an estimator's fault passed on).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ControllerFault {
-    NonFiniteJointAngle = 1,
-    NonFiniteVelocityEstimate = 2,
-    NonFiniteTorqueEstimate = 3,
-    NonFiniteTorque = 4,
+    NonFiniteJointAngle,
+    NonFiniteVelocityEstimate,
+    NonFiniteTorqueEstimate,
+    NonFiniteTorque,
+    /// An Estimate field (a [`crate::samples::Sample::FIELDS`] index) non-finite or implausible.
+    CorruptEstimate,
+    /// An Estimate out of sequence.
+    EstimateOutOfSequence(SequenceFault),
+    /// A fault code injected by a fault test.
+    Injected,
+    /// The estimate carried the estimator's fault.
+    Estimator(EstimatorFault),
 }
 
 impl ControllerFault {
     pub fn code(self) -> u8 {
-        self as u8
+        match self {
+            ControllerFault::NonFiniteJointAngle => 1,
+            ControllerFault::NonFiniteVelocityEstimate => 2,
+            ControllerFault::NonFiniteTorqueEstimate => 3,
+            ControllerFault::NonFiniteTorque => 4,
+            ControllerFault::CorruptEstimate => 5,
+            ControllerFault::EstimateOutOfSequence(s) => 5 + s.code(),
+            ControllerFault::Injected => 9,
+            ControllerFault::Estimator(e) => 100 + e.code(),
+        }
     }
     pub fn from_code(c: u8) -> Option<ControllerFault> {
         Some(match c {
@@ -124,19 +297,49 @@ impl ControllerFault {
             2 => ControllerFault::NonFiniteVelocityEstimate,
             3 => ControllerFault::NonFiniteTorqueEstimate,
             4 => ControllerFault::NonFiniteTorque,
+            5 => ControllerFault::CorruptEstimate,
+            6..=8 => ControllerFault::EstimateOutOfSequence(SequenceFault::from_code(c - 5)?),
+            9 => ControllerFault::Injected,
+            101..=255 => ControllerFault::Estimator(EstimatorFault::from_code(c - 100)?),
             _ => return None,
         })
+    }
+    /// The stage whose output was wrong.
+    pub fn culprit(self) -> Stage {
+        match self {
+            ControllerFault::NonFiniteTorque | ControllerFault::Injected => Stage::Controller,
+            ControllerFault::NonFiniteJointAngle
+            | ControllerFault::NonFiniteVelocityEstimate
+            | ControllerFault::NonFiniteTorqueEstimate
+            | ControllerFault::CorruptEstimate
+            | ControllerFault::EstimateOutOfSequence(_)
+            | ControllerFault::Estimator(_) => Stage::Estimator,
+        }
     }
 }
 
 impl std::fmt::Display for ControllerFault {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            ControllerFault::NonFiniteJointAngle => "non-finite joint angle θ in the estimate",
-            ControllerFault::NonFiniteVelocityEstimate => "non-finite velocity estimate θ̂̇",
-            ControllerFault::NonFiniteTorqueEstimate => "non-finite patient torque estimate τ̂_h",
-            ControllerFault::NonFiniteTorque => "non-finite computed torque",
-        })
+        match self {
+            ControllerFault::NonFiniteJointAngle => {
+                f.write_str("non-finite joint angle θ in the estimate")
+            }
+            ControllerFault::NonFiniteVelocityEstimate => {
+                f.write_str("non-finite velocity estimate θ̂̇")
+            }
+            ControllerFault::NonFiniteTorqueEstimate => {
+                f.write_str("non-finite patient torque estimate τ̂_h")
+            }
+            ControllerFault::NonFiniteTorque => f.write_str("non-finite computed torque"),
+            ControllerFault::CorruptEstimate => {
+                f.write_str("corrupt estimate (a field non-finite or implausible)")
+            }
+            ControllerFault::EstimateOutOfSequence(s) => {
+                write!(f, "estimate out of sequence ({s})")
+            }
+            ControllerFault::Injected => f.write_str("fault code (injected)"),
+            ControllerFault::Estimator(e) => write!(f, "the estimator reported: {e}"),
+        }
     }
 }
 

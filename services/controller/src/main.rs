@@ -2,6 +2,7 @@
 //! TorqueCommand of tick k out, already shaped by the limits. Woken by the Estimate event.
 
 use rehab_common::control::Controller;
+use rehab_common::safety::ControllerFault;
 use rehab_common::samples::{Estimate, Stage, TorqueCommand};
 use rehab_ipc as ipc;
 use rehab_ipc::stage::{exit_on_error, init_logging, relay, StageContext};
@@ -15,7 +16,7 @@ fn run() -> anyhow::Result<()> {
     // If the supervisor dies, so do we; the plant then stops on the missing commands.
     ipc::die_with_parent(nix::sys::signal::Signal::SIGKILL);
     let ctx = StageContext::open(Stage::Controller)?;
-    let mut controller = Controller::new(&ctx.cfg, ctx.cfg.controller);
+    let controller = std::cell::RefCell::new(Controller::new(&ctx.cfg, ctx.cfg.controller));
     let dt = ctx.cfg.control_period_s;
     let null = ctx.args.null;
     relay(
@@ -29,8 +30,13 @@ fn run() -> anyhow::Result<()> {
                     ..TorqueCommand::default()
                 }
             } else {
-                controller.step_sample(est, dt)
+                controller.borrow_mut().step_sample(est, dt)
             }
+        },
+        |tick, fault| {
+            controller
+                .borrow_mut()
+                .fault_command(tick, ControllerFault::EstimateOutOfSequence(fault))
         },
     )
 }

@@ -2,6 +2,7 @@
 //! tick k out. Woken by the JointState event; never busy-polls.
 
 use rehab_common::estimator::Eso;
+use rehab_common::safety::EstimatorFault;
 use rehab_common::samples::{Estimate, JointState, Stage};
 use rehab_ipc as ipc;
 use rehab_ipc::stage::{exit_on_error, init_logging, relay, StageContext};
@@ -18,15 +19,25 @@ fn run() -> anyhow::Result<()> {
     let mut eso = Eso::from_session(&ctx.cfg);
     let dt = ctx.cfg.control_period_s;
     let null = ctx.args.null;
-    relay(&ctx, ipc::JOINT_STATE, ipc::ESTIMATE, |js: &JointState| {
-        if null {
-            Estimate {
-                tick: js.tick,
-                theta: js.theta,
-                ..Estimate::default()
+    relay(
+        &ctx,
+        ipc::JOINT_STATE,
+        ipc::ESTIMATE,
+        |js: &JointState| {
+            if null {
+                Estimate {
+                    tick: js.tick,
+                    theta: js.theta,
+                    ..Estimate::default()
+                }
+            } else {
+                eso.step_sample(js, dt)
             }
-        } else {
-            eso.step_sample(js, dt)
-        }
-    })
+        },
+        |tick, fault| Estimate {
+            tick,
+            fault: EstimatorFault::JointStateOutOfSequence(fault).code(),
+            ..Estimate::default()
+        },
+    )
 }

@@ -8,8 +8,10 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::ZeroCopySend;
 use rehab_common::config::{ControllerKind, LoopMode, SessionConfig};
+use rehab_common::faults::{FaultPlan, ProcessFault};
+use rehab_common::safety::SequenceFault;
 use rehab_common::samples::{
-    Sample, Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder,
+    Sample, Stage, StageOutput, StageState, StageStatus, SupervisorCommand, SupervisorOrder,
 };
 
 use crate::placement;
@@ -49,6 +51,9 @@ pub struct StageArgs {
     /// Overrides robot_pc's deadline_spin_s (the plant's spin before each deadline).
     #[arg(long)]
     pub deadline_spin_s: Option<f64>,
+    /// Fault tests only: misbehave from a tick on (`rehab_common::faults`, KIND[:FIELD]@TICK).
+    #[arg(long, hide = true)]
+    pub inject_fault: Option<String>,
 }
 
 fn parse_controller(s: &str) -> Result<ControllerKind, String> {
@@ -153,6 +158,17 @@ impl StageContext {
 
     /// Applies the placement (CPU, SCHED_FIFO) and precise timers: call once every port is
     /// open, right before reporting ready.
+    /// The fault test's plan for this stage's output `S`, if one was given.
+    pub fn fault_plan<S: Sample>(&self) -> anyhow::Result<Option<FaultPlan>> {
+        let Some(text) = &self.args.inject_fault else {
+            return Ok(None);
+        };
+        let plan =
+            FaultPlan::parse::<S>(text).with_context(|| format!("--inject-fault {text:?}"))?;
+        tracing::warn!("fault injection armed: {plan:?}");
+        Ok(Some(plan))
+    }
+
     pub fn enter_realtime(&self) -> anyhow::Result<()> {
         placement::apply_placement(self.args.cpu, self.args.rt_priority, self.args.require_rt)?;
         placement::precise_timers();
@@ -195,60 +211,111 @@ impl StageContext {
 }
 
 /// The loop of a stage that turns every sample of one topic into one sample of another (the
-/// estimator, the controller): woken by the input's event, never busy-polling; a sample whose
-/// tick is not after the last one is rejected and counted; it exits cleanly on the
-/// supervisor's shutdown or a termination signal.
+/// estimator, the controller): woken by the input's event, never busy-polling. An input out of
+/// sequence (not the tick after the last one: stale, duplicate or future) is not stepped: the
+/// stage publishes `on_sequence_fault`'s fault sample for the tick it expected, and the plant
+/// stops on it. It exits cleanly on the supervisor's shutdown or a termination signal.
 pub fn relay<In, Out>(
     ctx: &StageContext,
     input: &str,
     output: &str,
     mut step: impl FnMut(&In) -> Out,
+    mut on_sequence_fault: impl FnMut(u64, SequenceFault) -> Out,
 ) -> anyhow::Result<()>
 where
     In: Sample + std::fmt::Debug + 'static,
-    Out: Sample + std::fmt::Debug + 'static,
+    Out: StageOutput + std::fmt::Debug + 'static,
     Shm<In>: ZeroCopySend,
     Shm<Out>: ZeroCopySend,
 {
+    let fault_plan = ctx.fault_plan::<Out>()?;
     let inbox: Inbox<In> = Inbox::open(&ctx.node, input, 64)?;
     let out: Topic<Out> = Topic::open(&ctx.node, output)?;
     ctx.enter_realtime()?;
     ctx.report(StageState::Ready, 0, (0, 0))?;
     let mut last_tick: Option<u64> = None;
-    let mut rejected = 0u64;
+    let mut out_of_sequence = 0u64;
+    let pc = &ctx.cfg.robot_pc;
+    // The supervisor silent this long (stopped, frozen): the plant has stopped on its own and
+    // is leaving; so does this stage.
+    let orphaned_ns = ((pc.supervisor_timeout_s + pc.orphan_hold_s) * 1e9) as u64;
+    let mut last_heard = ipc::now_ns();
     loop {
         // The timeout only bounds how late a shutdown is seen while no samples flow.
         ipc::wait_readable(&[inbox.fd()], Some(Duration::from_millis(20)))?;
         let mut shutdown = false;
-        ctx.supervisor_orders(|o| shutdown |= o == SupervisorOrder::Shutdown)?;
+        if ctx.supervisor_orders(|o| shutdown |= o == SupervisorOrder::Shutdown)? {
+            last_heard = ipc::now_ns();
+        }
+        if ipc::now_ns().saturating_sub(last_heard) > orphaned_ns {
+            placement::leave_realtime();
+            anyhow::bail!(
+                "no word from the supervisor for {} s: exiting",
+                pc.supervisor_timeout_s + pc.orphan_hold_s
+            );
+        }
         if shutdown || ctx.termination.requested() {
-            if rejected > 0 {
-                tracing::warn!("rejected {rejected} out-of-order samples on {input}");
+            if out_of_sequence > 0 {
+                tracing::warn!("{out_of_sequence} samples out of sequence on {input}");
             }
             placement::leave_realtime();
             return ctx.report(StageState::Exiting, last_tick.unwrap_or(0), (0, 0));
         }
         let mut failed = None;
         inbox.drain(|sample| {
-            if last_tick.is_some_and(|t| sample.tick() <= t) {
-                rejected += 1;
-                tracing::warn!(
-                    "rejecting the sample of tick {} on {input} after tick {:?}",
-                    sample.tick(),
-                    last_tick
-                );
-                return;
+            if let Some(f) = fault_plan.and_then(|p| p.process_fault(sample.tick())) {
+                carry_out(f);
             }
-            last_tick = Some(sample.tick());
-            let mut result = step(&sample);
+            let mut result = match SequenceFault::judge(last_tick, sample.tick()) {
+                None => {
+                    last_tick = Some(sample.tick());
+                    step(&sample)
+                }
+                Some(fault) => {
+                    out_of_sequence += 1;
+                    let expected = last_tick.map_or(0, |t| t.saturating_add(1));
+                    tracing::warn!(
+                        "the sample of tick {} on {input} is out of sequence ({fault}) after tick {:?}: publishing a fault",
+                        sample.tick(),
+                        last_tick
+                    );
+                    on_sequence_fault(expected, fault)
+                }
+            };
+            let copies = fault_plan.map_or(1, |p| {
+                p.corrupt(&mut result, |r| r.set_fault(Out::injected_fault_code()))
+            });
             result.set_timestamp_ns(ipc::now_ns());
-            if let Err(e) = out.send(result) {
-                failed = Some(e);
+            for _ in 0..copies {
+                if let Err(e) = out.send(result) {
+                    failed = Some(e);
+                }
             }
         })?;
         if let Some(e) = failed {
             return Err(e);
         }
+    }
+}
+
+/// Does to this process what a fault test planned. Never returns for a spin, a hang, an exit
+/// or a SIGKILL; returns after a SIGSTOP once continued.
+pub fn carry_out(fault: ProcessFault) {
+    tracing::warn!("fault injection: {fault:?}");
+    match fault {
+        ProcessFault::Sigkill => {
+            let _ = nix::sys::signal::raise(nix::sys::signal::Signal::SIGKILL);
+        }
+        ProcessFault::Sigstop => {
+            let _ = nix::sys::signal::raise(nix::sys::signal::Signal::SIGSTOP);
+        }
+        ProcessFault::Spin => loop {
+            std::hint::spin_loop();
+        },
+        ProcessFault::Hang => loop {
+            std::thread::sleep(Duration::from_secs(3600));
+        },
+        ProcessFault::Exit => std::process::exit(1),
     }
 }
 

@@ -353,14 +353,18 @@ pub fn now_ns() -> u64 {
     })
 }
 
-/// Set by SIGINT/SIGTERM; loops poll it (their waits return on the signal).
+/// Set by SIGINT/SIGTERM/SIGHUP; loops poll it (their waits return on the signal).
 #[derive(Clone)]
 pub struct Termination(Arc<AtomicBool>);
 
 impl Termination {
     pub fn install() -> anyhow::Result<Termination> {
         let flag = Arc::new(AtomicBool::new(false));
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        for sig in [
+            signal_hook::consts::SIGINT,
+            signal_hook::consts::SIGTERM,
+            signal_hook::consts::SIGHUP,
+        ] {
             signal_hook::flag::register(sig, flag.clone())
                 .context("cannot install a signal handler")?;
         }

@@ -1,60 +1,35 @@
-//! The drivers the plant process runs behind `rehab_common::plant::Driver`: the simulated robot
-//! (the embedded default) and the transport's floor for `rehab bench loop`. A hardware driver
-//! would be a third, bringing only its I/O.
+//! The drivers the plant process runs behind `rehab_common::plant::Driver` — I/O only; the
+//! enforcement layer (`rehab_common::plant::Enforced`) wraps each: the simulated robot (the
+//! embedded default) and the transport's floor for `rehab bench loop`. A hardware driver would
+//! be a third, bringing only its I/O and arming its drive's watchdog (the `Driver` contract).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use rehab_common::plant::{Driver, PlantMode, SimulatedPlant};
-use rehab_common::safety::StopReason;
-use rehab_common::samples::{JointState, TorqueCommand, PLANT_PROTECTIVE_STOP};
+use rehab_common::plant::{Driver, Reading, SimulatedArm};
+use rehab_common::robot::Vec2;
 
-/// The transport's floor for `rehab bench loop`: ticks, no physics.
+/// The transport's floor for `rehab bench loop`: a still arm at one posture, no physics.
 #[derive(Debug)]
 pub struct NullDriver {
-    tick: u64,
-    mode: PlantMode,
-    held: bool,
+    theta: Vec2,
 }
 
 impl NullDriver {
-    pub fn new() -> NullDriver {
-        NullDriver {
-            tick: 0,
-            mode: PlantMode::Running,
-            held: false,
-        }
+    pub fn new(theta: Vec2) -> NullDriver {
+        NullDriver { theta }
     }
 }
 
 impl Driver for NullDriver {
-    fn sample(&self) -> JointState {
-        let (plant_mode, (stop_code, stop_detail)) = match self.mode {
-            PlantMode::Running => (0, (0, 0)),
-            PlantMode::ProtectiveStop(r) => (PLANT_PROTECTIVE_STOP, r.encode()),
-        };
-        JointState {
-            tick: self.tick,
-            plant_mode,
-            stop_code,
-            stop_detail,
-            held_command: self.held as u8,
-            ..JointState::default()
+    fn read(&self) -> Reading {
+        Reading {
+            theta: self.theta,
+            theta_dot: Vec2::zeros(),
+            tau_h_true: None,
         }
     }
-    fn advance(&mut self, command: Option<&TorqueCommand>) -> JointState {
-        self.held = command.is_none();
-        self.tick += 1;
-        self.sample()
-    }
-    fn protective_stop(&mut self, reason: StopReason) {
-        if self.mode == PlantMode::Running {
-            self.mode = PlantMode::ProtectiveStop(reason);
-        }
-    }
-    fn mode(&self) -> PlantMode {
-        self.mode
-    }
+    fn apply(&mut self, _tau: &Vec2) {}
     fn estop_open(&self) -> Option<bool> {
         None
     }
@@ -64,22 +39,16 @@ impl Driver for NullDriver {
 /// trainer's e-stop button, latched like a real one: the arm stays stopped until the process
 /// ends). The plant checks it every pass, as it would read a hardware circuit.
 pub struct SimulatedRobot {
-    pub plant: SimulatedPlant,
+    pub arm: SimulatedArm,
     pub estop_open: Arc<AtomicBool>,
 }
 
 impl Driver for SimulatedRobot {
-    fn sample(&self) -> JointState {
-        self.plant.sample()
+    fn read(&self) -> Reading {
+        self.arm.read()
     }
-    fn advance(&mut self, command: Option<&TorqueCommand>) -> JointState {
-        self.plant.advance(command)
-    }
-    fn protective_stop(&mut self, reason: StopReason) {
-        self.plant.protective_stop(reason)
-    }
-    fn mode(&self) -> PlantMode {
-        self.plant.mode()
+    fn apply(&mut self, tau: &Vec2) {
+        self.arm.apply(tau)
     }
     fn estop_open(&self) -> Option<bool> {
         Some(self.estop_open.load(Ordering::Relaxed))

@@ -1,7 +1,8 @@
 //! The plant process: owns the tick and the safe state.
 //!
-//! Behind the [`Driver`] trait sits the simulated arm with its virtual patient (the embedded
-//! default, the same model as `rehab sim`) or real hardware. At tick k it publishes
+//! Behind the [`Driver`] trait (I/O only) sits the simulated arm with its virtual patient (the
+//! embedded default, the same model as `rehab sim`) or real hardware; the enforcement layer
+//! ([`Enforced`]: limits, checks, watchdog, stops) wraps whichever it is. At tick k it publishes
 //! JointState k, then waits — on the command's event, with a nanosecond timeout (see
 //! `ipc::wait_readable`) — for TorqueCommand k:
 //!
@@ -22,7 +23,13 @@
 //!
 //! It also stops on its own when the supervisor's heartbeat is silent for
 //! `supervisor_timeout_s`, holds the stop for `orphan_hold_s` and exits. A protective stop is
-//! latched: zero motor torque plus joint damping until the process ends.
+//! latched: zero motor torque plus joint damping until the process ends. A clinician's Stop or
+//! an interrupted supervisor is a controlled stop: the torque ramps to zero within the rate
+//! limit, then the drive holds.
+//!
+//! Commands out of sequence are counted in every JointState: stale ones (late, for a tick
+//! already past) are dropped; a duplicate or a future one is a protective stop, as is any
+//! command carrying a fault code, whatever its tick.
 
 mod drivers;
 mod plant_loop;
@@ -30,7 +37,7 @@ mod plant_loop;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
-use rehab_common::plant::{Driver, SimulatedPlant};
+use rehab_common::plant::{Driver, Enforced, SimulatedArm};
 use rehab_common::samples::Stage;
 use rehab_ipc::stage::{exit_on_error, init_logging, StageContext};
 
@@ -44,15 +51,13 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> anyhow::Result<()> {
     let ctx = StageContext::open(Stage::Plant)?;
+    let arm = SimulatedArm::new(&ctx.cfg)?;
     let driver: Box<dyn Driver> = if ctx.args.null {
-        Box::new(NullDriver::new())
+        Box::new(NullDriver::new(arm.state().theta))
     } else {
         let estop_open = Arc::new(AtomicBool::new(false));
         signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_open.clone())?;
-        Box::new(SimulatedRobot {
-            plant: SimulatedPlant::new(&ctx.cfg)?,
-            estop_open,
-        })
+        Box::new(SimulatedRobot { arm, estop_open })
     };
-    PlantLoop::open(&ctx, driver)?.run()
+    PlantLoop::open(&ctx, Enforced::wrap(driver, &ctx.cfg))?.run()
 }

@@ -7,12 +7,13 @@
 use std::time::Duration;
 
 use rehab_common::config::LoopMode;
-use rehab_common::plant::{Driver, PlantMode};
+use rehab_common::faults::FaultPlan;
+use rehab_common::plant::{ControlledStopCause, Driver, Enforced, PlantMode};
 use rehab_common::safety::deadline::{clock_stop, next_wait, TickTimes, TickWait};
-use rehab_common::safety::StopReason;
+use rehab_common::safety::{SequenceFault, StopReason};
 use rehab_common::samples::{JointState, StageState, SupervisorOrder, TorqueCommand};
 use rehab_ipc::placement::leave_realtime;
-use rehab_ipc::stage::StageContext;
+use rehab_ipc::stage::{carry_out, StageContext};
 use rehab_ipc::{self as ipc, now_ns, Inbox, Topic};
 
 /// Where the plant is in its session.
@@ -42,6 +43,15 @@ struct Orders {
     pause: bool,
     resume: bool,
     shutdown: bool,
+    controlled_stop: Option<ControlledStopCause>,
+}
+
+/// Commands out of sequence, counted since the start (published in every JointState).
+#[derive(Debug, Clone, Copy, Default)]
+struct SequenceCounts {
+    stale: u32,
+    duplicate: u32,
+    future: u32,
 }
 
 fn secs_ns(s: f64) -> u64 {
@@ -62,7 +72,9 @@ struct Timing {
 
 pub struct PlantLoop<'a> {
     ctx: &'a StageContext,
-    driver: Box<dyn Driver>,
+    plant: Enforced<Box<dyn Driver>>,
+    fault_plan: Option<FaultPlan>,
+    counts: SequenceCounts,
     js_out: Topic<JointState>,
     commands: Inbox<TorqueCommand>,
     timing: Timing,
@@ -78,10 +90,14 @@ pub struct PlantLoop<'a> {
     lost_since: Option<u64>,
     reported_stop: bool,
     shutdown: bool,
+    heard_once: bool,
 }
 
 impl<'a> PlantLoop<'a> {
-    pub fn open(ctx: &'a StageContext, driver: Box<dyn Driver>) -> anyhow::Result<PlantLoop<'a>> {
+    pub fn open(
+        ctx: &'a StageContext,
+        plant: Enforced<Box<dyn Driver>>,
+    ) -> anyhow::Result<PlantLoop<'a>> {
         let cfg = &ctx.cfg;
         let pc = &cfg.robot_pc;
         let timing = Timing {
@@ -98,8 +114,10 @@ impl<'a> PlantLoop<'a> {
             ctx,
             js_out: Topic::open(&ctx.node, ipc::JOINT_STATE)?,
             commands: Inbox::open(&ctx.node, ipc::TORQUE_COMMAND, 64)?,
-            js: driver.sample(),
-            driver,
+            js: plant.sample(),
+            plant,
+            fault_plan: ctx.fault_plan::<JointState>()?,
+            counts: SequenceCounts::default(),
             timing,
             t0: 0,
             published_at: 0,
@@ -109,6 +127,7 @@ impl<'a> PlantLoop<'a> {
             lost_since: None,
             reported_stop: false,
             shutdown: false,
+            heard_once: false,
         })
     }
 
@@ -148,10 +167,17 @@ impl<'a> PlantLoop<'a> {
             SupervisorOrder::Pause => o.pause = true,
             SupervisorOrder::Resume => o.resume = true,
             SupervisorOrder::Shutdown => o.shutdown = true,
+            SupervisorOrder::ControlledStop => {
+                o.controlled_stop = Some(ControlledStopCause::Commanded)
+            }
+            SupervisorOrder::InterruptedStop => {
+                o.controlled_stop = Some(ControlledStopCause::Interrupted)
+            }
             SupervisorOrder::Heartbeat => {}
         })?;
         if o.heard {
             self.last_heard = now_ns();
+            self.heard_once = true;
         }
         Ok(o)
     }
@@ -159,11 +185,9 @@ impl<'a> PlantLoop<'a> {
     /// The hardware e-stop circuit, where the driver has one: open → a protective stop at
     /// once, whatever the phase. Returns whether the plant is stopped.
     fn poll_estop(&mut self) -> anyhow::Result<bool> {
-        if self.driver.estop_open() == Some(true) {
-            self.driver.protective_stop(StopReason::HardwareEstop);
-        }
+        let stopped = self.plant.poll_estop();
         self.report_stop(self.js.tick)?;
-        Ok(matches!(self.driver.mode(), PlantMode::ProtectiveStop(_)))
+        Ok(stopped)
     }
 
     fn await_start(&mut self) -> anyhow::Result<Phase> {
@@ -174,12 +198,24 @@ impl<'a> PlantLoop<'a> {
             return Ok(Phase::Exit);
         }
         if o.start {
+            // A stop that came with the start (in the same drain) still counts.
+            if o.stop {
+                self.plant.protective_stop(StopReason::Commanded);
+            }
+            if let Some(cause) = o.controlled_stop {
+                self.plant.controlled_stop(cause);
+            }
             self.t0 = now_ns();
-            self.js = self.driver.sample();
+            self.js = self.plant.sample();
             self.publish(self.t0)?;
             self.last_heard = self.t0;
             self.last_command_at = self.t0;
             return Ok(Phase::Ticking);
+        }
+        // Once heard, a supervisor silent for its timeout plus the orphan hold is gone.
+        let gone_ns = self.timing.supervisor_timeout_ns + self.timing.orphan_hold_ns;
+        if self.heard_once && now_ns().saturating_sub(self.last_heard) > gone_ns {
+            anyhow::bail!("the supervisor went silent before the start; exiting");
         }
         if now_ns().saturating_sub(self.last_heard) > self.timing.startup_timeout_ns {
             anyhow::bail!(
@@ -198,7 +234,7 @@ impl<'a> PlantLoop<'a> {
 
     /// Reports a protective stop the moment it is first seen.
     fn report_stop(&mut self, tick: u64) -> anyhow::Result<()> {
-        if let (PlantMode::ProtectiveStop(reason), false) = (self.driver.mode(), self.reported_stop)
+        if let (PlantMode::ProtectiveStop(reason), false) = (self.plant.mode(), self.reported_stop)
         {
             self.reported_stop = true;
             tracing::warn!("protective stop at tick {tick}: {reason}");
@@ -214,6 +250,9 @@ impl<'a> PlantLoop<'a> {
         if self.js.tick >= self.timing.ticks {
             return Ok(Phase::Finished);
         }
+        if let Some(f) = self.fault_plan.and_then(|p| p.process_fault(self.js.tick)) {
+            carry_out(f);
+        }
         loop {
             match self.wait_step()? {
                 Some(Phase::Ticking) => break,
@@ -223,8 +262,11 @@ impl<'a> PlantLoop<'a> {
         }
         let command = self.pending.take();
         let latency = command.map_or(0, |(_, at)| at.saturating_sub(self.published_at));
-        self.js = self.driver.advance(command.as_ref().map(|(c, _)| c));
+        self.js = self.plant.advance(command.as_ref().map(|(c, _)| c));
         self.js.command_latency_ns = latency;
+        self.js.stale_commands = self.counts.stale;
+        self.js.duplicate_commands = self.counts.duplicate;
+        self.js.future_commands = self.counts.future;
         self.publish(now_ns())?;
         self.report_stop(self.js.tick)?;
         if let Some(since) = self.lost_since {
@@ -241,13 +283,39 @@ impl<'a> PlantLoop<'a> {
         let k = self.js.tick;
         let pending = &mut self.pending;
         let last_command_at = &mut self.last_command_at;
+        let counts = &mut self.counts;
+        let mut stop = None;
         self.commands.drain(|c| {
-            if c.tick == k && pending.is_none() {
-                let now = now_ns();
-                *pending = Some((c, now));
-                *last_command_at = now;
+            if c.fault != 0 {
+                // A stage reports a fault: stop, whatever tick it came for.
+                stop.get_or_insert(StopReason::ControllerFault { fault: c.fault });
             }
+            let fault = match (c.tick.cmp(&k), pending.is_some()) {
+                (std::cmp::Ordering::Equal, false) => {
+                    let now = now_ns();
+                    *pending = Some((c, now));
+                    *last_command_at = now;
+                    return;
+                }
+                (std::cmp::Ordering::Less, _) => {
+                    // Late for a tick already past (real time): dropped, counted.
+                    counts.stale = counts.stale.saturating_add(1);
+                    return;
+                }
+                (std::cmp::Ordering::Equal, true) => {
+                    counts.duplicate = counts.duplicate.saturating_add(1);
+                    SequenceFault::Duplicate
+                }
+                (std::cmp::Ordering::Greater, _) => {
+                    counts.future = counts.future.saturating_add(1);
+                    SequenceFault::Future
+                }
+            };
+            stop.get_or_insert(StopReason::CommandSequence { fault });
         })?;
+        if let Some(reason) = stop {
+            self.plant.protective_stop(reason);
+        }
         let o = self.orders()?;
         if o.pause && !o.stop && !o.shutdown {
             return Ok(Some(Phase::Paused));
@@ -264,7 +332,8 @@ impl<'a> PlantLoop<'a> {
             published_at: self.published_at,
             period_ns: t.period_ns,
         };
-        let stopped = matches!(self.driver.mode(), PlantMode::ProtectiveStop(_));
+        // Stopping or stopped: nothing waits for commands.
+        let stopped = !self.plant.mode().is_running();
         match next_wait(t.mode, &times, self.pending.is_some(), stopped, t.spin_ns) {
             TickWait::Advance => return Ok(Some(Phase::Ticking)),
             TickWait::Recheck => {}
@@ -288,7 +357,10 @@ impl<'a> PlantLoop<'a> {
     /// time they were judged at.
     fn apply_stops(&mut self, o: Orders) -> anyhow::Result<u64> {
         if o.stop {
-            self.driver.protective_stop(StopReason::Commanded);
+            self.plant.protective_stop(StopReason::Commanded);
+        }
+        if let Some(cause) = o.controlled_stop {
+            self.plant.controlled_stop(cause);
         }
         if o.shutdown {
             self.shutdown = true;
@@ -296,12 +368,13 @@ impl<'a> PlantLoop<'a> {
         self.poll_estop()?;
         let now = now_ns();
         if self.ctx.termination.requested() {
-            self.driver.protective_stop(StopReason::Terminated);
+            self.plant.protective_stop(StopReason::Terminated);
             self.shutdown = true;
         }
         let t = &self.timing;
         let expiry = self.last_command_at + t.hold_ns;
-        let has_command = self.pending.is_some();
+        // A stopping plant needs no commands: only a running one can time out.
+        let has_command = self.pending.is_some() || !self.plant.mode().is_running();
         // A lost supervisor is noted even when the plant already stopped for another reason.
         if now.saturating_sub(self.last_heard) > t.supervisor_timeout_ns {
             self.lost_since.get_or_insert(now);
@@ -313,7 +386,7 @@ impl<'a> PlantLoop<'a> {
             has_command,
             expiry,
         ) {
-            self.driver.protective_stop(reason);
+            self.plant.protective_stop(reason);
         }
         self.report_stop(self.js.tick)?;
         Ok(now)
@@ -324,18 +397,30 @@ impl<'a> PlantLoop<'a> {
     fn paused(&mut self) -> anyhow::Result<Phase> {
         let k = self.js.tick;
         tracing::info!("paused at tick {k}");
+        self.plant.hold();
         loop {
             ipc::wait_readable(&[], Some(Duration::from_millis(5)))?;
             let o = self.orders()?;
             if o.stop {
-                self.driver.protective_stop(StopReason::Commanded);
+                self.plant.protective_stop(StopReason::Commanded);
+            }
+            // A controlled stop ends the pause: the plant ticks on to ramp the torque down.
+            if let Some(cause) = o.controlled_stop {
+                self.plant.controlled_stop(cause);
             }
             self.shutdown |= o.shutdown;
             let lost = now_ns().saturating_sub(self.last_heard) > self.timing.supervisor_timeout_ns;
             // An e-stop while paused ends the pause: the plant ticks on, stopped, so that the
             // supervisor sees it.
             let estop = self.poll_estop()?;
-            if o.resume || o.stop || o.shutdown || lost || estop || self.ctx.termination.requested()
+            let stopping = o.controlled_stop.is_some();
+            if o.resume
+                || o.stop
+                || stopping
+                || o.shutdown
+                || lost
+                || estop
+                || self.ctx.termination.requested()
             {
                 break;
             }

@@ -193,6 +193,10 @@ pub struct LaunchArgs {
     /// timing against (as `rehab bench loop` does).
     #[arg(long)]
     pub null_stages: bool,
+    /// Fault tests only: STAGE=KIND[:FIELD]@TICK makes that stage misbehave from the tick on
+    /// (`rehab_common::faults`). Recorded in the report.
+    #[arg(long, hide = true)]
+    pub inject_fault: Option<String>,
 }
 
 #[derive(Args)]

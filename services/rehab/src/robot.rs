@@ -19,6 +19,7 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         zenoh_listen: a.zenoh.zenoh_listen,
         no_telemetry: a.no_telemetry,
         null: a.null_stages,
+        inject_fault: a.inject_fault,
         ..Default::default()
     };
     let report = supervisor::launch(&opts)?;

@@ -18,6 +18,30 @@ pub struct Child {
     pub pid: libc::pid_t,
     /// How it ended (in words) and its CPU seconds, once reaped.
     pub exited: Option<(String, f64)>,
+    /// Its main thread's CPU time (ns) at recent watch passes, oldest first: (wall, cpu).
+    cpu_samples: [(u64, u64); CPU_SAMPLES],
+    /// Its main thread's run-queue wait (ns) at the same passes: (wall, waited).
+    wait_samples: [(u64, u64); CPU_SAMPLES],
+}
+
+const CPU_SAMPLES: usize = 4;
+
+/// A process's main thread's scheduler statistics (`/proc/PID/schedstat`): its CPU time and
+/// its time runnable but waiting for a CPU, ns.
+fn main_thread_schedstat(pid: libc::pid_t) -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/schedstat")).ok()?;
+    let mut fields = text.split_whitespace().map(|f| f.parse::<u64>().ok());
+    Some((fields.next()??, fields.next()??))
+}
+
+fn main_thread_cpu_ns(pid: libc::pid_t) -> Option<u64> {
+    main_thread_schedstat(pid).map(|s| s.0)
+}
+
+/// The share of one core used between two (wall, cpu) samples, if they span `min_ns`.
+pub fn cpu_share(old: (u64, u64), new: (u64, u64), min_ns: u64) -> Option<f64> {
+    let wall = new.0.checked_sub(old.0)?;
+    (wall >= min_ns && old.0 > 0).then(|| new.1.saturating_sub(old.1) as f64 / wall as f64)
 }
 
 fn describe_status(status: libc::c_int) -> String {
@@ -40,6 +64,44 @@ fn describe_status(status: libc::c_int) -> String {
 }
 
 impl Child {
+    pub fn new(stage: Stage, pid: libc::pid_t) -> Child {
+        Child {
+            stage,
+            pid,
+            exited: None,
+            cpu_samples: [(0, 0); CPU_SAMPLES],
+            wait_samples: [(0, 0); CPU_SAMPLES],
+        }
+    }
+
+    /// Takes a CPU-time sample (the watch does, every node check).
+    pub fn sample_cpu(&mut self, now: u64) {
+        if let Some((cpu, waited)) = main_thread_schedstat(self.pid) {
+            self.cpu_samples.rotate_left(1);
+            self.cpu_samples[CPU_SAMPLES - 1] = (now, cpu);
+            self.wait_samples.rotate_left(1);
+            self.wait_samples[CPU_SAMPLES - 1] = (now, waited);
+        }
+    }
+
+    /// How long its main thread was runnable but not running over the oldest sampled window
+    /// (up to ~80 ms) ending now, ns: the platform starving it.
+    pub fn recent_run_wait_ns(&self, now: u64) -> Option<u64> {
+        let (_, waited) = main_thread_schedstat(self.pid)?;
+        let &(_, old) = self.wait_samples.iter().find(|s| s.0 > 0 && s.0 < now)?;
+        Some(waited.saturating_sub(old))
+    }
+
+    /// The share of a core its main thread used over the most recent window of at least
+    /// `min_ns`, ending now.
+    pub fn recent_cpu_share(&self, now: u64, min_ns: u64) -> Option<f64> {
+        let cpu = main_thread_cpu_ns(self.pid)?;
+        self.cpu_samples
+            .iter()
+            .rev()
+            .find_map(|&old| cpu_share(old, (now, cpu), min_ns))
+    }
+
     /// Reaps the child if it has exited; returns its status in words and CPU seconds. Never
     /// blocks: teardown bounds every wait ([`Child::reap_within`]).
     pub fn poll(&mut self) -> Option<(String, f64)> {
@@ -117,6 +179,8 @@ pub struct StageLaunch<'a> {
     pub period_s: Option<f64>,
     pub deadline_spin_s: Option<f64>,
     pub controller: ControllerKind,
+    /// A fault test's plan for one stage.
+    pub inject_fault: Option<(Stage, &'a str)>,
 }
 
 impl StageLaunch<'_> {
@@ -159,6 +223,9 @@ impl StageLaunch<'_> {
             }
         }
         cmd.arg("--controller").arg(controller_arg(self.controller));
+        if let Some((_, plan)) = self.inject_fault.filter(|(s, _)| *s == stage) {
+            cmd.arg("--inject-fault").arg(plan);
+        }
         cmd.stdin(Stdio::null());
         cmd
     }
@@ -172,11 +239,7 @@ impl StageLaunch<'_> {
                 .command(stage, path)
                 .spawn()
                 .with_context(|| format!("cannot start {}", path.display()))?;
-            children.push(Child {
-                stage,
-                pid: child.id() as libc::pid_t,
-                exited: None,
-            });
+            children.push(Child::new(stage, child.id() as libc::pid_t));
             // The std handle is dropped: we reap with wait4 to read each child's CPU time.
             drop(child);
         }
@@ -219,6 +282,7 @@ mod tests {
             period_s: None,
             deadline_spin_s: None,
             controller: ControllerKind::Hipc,
+            inject_fault: Some((Stage::Controller, "spin@5")),
         };
         let args = |stage| {
             launch

@@ -77,9 +77,11 @@ impl Recorder {
         self.complete();
     }
 
+    /// The first sample of a tick is the record's; a repeat (a stage out of sequence) is not
+    /// recorded over it, and the latest tick seen never goes back.
     pub fn estimate(&mut self, est: Estimate, now: u64) {
-        self.last_est_tick = Some(est.tick);
-        if let Some(i) = self.slot(est.tick) {
+        self.last_est_tick = Some(self.last_est_tick.map_or(est.tick, |t| t.max(est.tick)));
+        if let Some(i) = self.slot(est.tick).filter(|&i| self.parts[i] & 2 == 0) {
             self.records[i].estimate = est;
             self.est_arrival_ns[i] = now;
             self.parts[i] |= 2;
@@ -88,8 +90,8 @@ impl Recorder {
     }
 
     pub fn command(&mut self, cmd: TorqueCommand) {
-        self.last_cmd_tick = Some(cmd.tick);
-        if let Some(i) = self.slot(cmd.tick) {
+        self.last_cmd_tick = Some(self.last_cmd_tick.map_or(cmd.tick, |t| t.max(cmd.tick)));
+        if let Some(i) = self.slot(cmd.tick).filter(|&i| self.parts[i] & 4 == 0) {
             self.records[i].command = cmd;
             self.parts[i] |= 4;
         }
@@ -113,7 +115,9 @@ impl Recorder {
         let Some(last) = self.last_js.map(|j| j.tick as usize) else {
             return 0;
         };
-        (last.saturating_sub(8).max(1)..=last.min(self.records.len().saturating_sub(1)))
+        // After a stall the plant publishes the overdue ticks at once (each a miss), so the
+        // gap lies up to a hold time's worth of ticks back: look 64 ticks back.
+        (last.saturating_sub(64).max(1)..=last.min(self.records.len().saturating_sub(1)))
             .map(|i| {
                 let (a, b) = (
                     &self.records[i - 1].joint_state,
@@ -123,6 +127,16 @@ impl Recorder {
             })
             .max()
             .unwrap_or(0)
+    }
+
+    /// How many commands the plant counted stale (for a tick already past) over the last 64
+    /// ticks: a controller whose every command comes late.
+    pub fn recent_stale_commands(&self) -> u32 {
+        let Some(last) = self.last_js else { return 0 };
+        let back = self
+            .slot(last.tick.saturating_sub(64))
+            .map_or(0, |i| self.records[i].joint_state.stale_commands);
+        last.stale_commands.saturating_sub(back)
     }
 
     /// After a pause nothing pending is late: restart the clocks of what is awaited.

@@ -11,7 +11,7 @@ use rehab_common::commands::Decision;
 use rehab_common::config::{LoopMode, PlacementConfig};
 use rehab_common::metrics::SessionMetrics;
 use rehab_common::safety::StopReason;
-use rehab_common::samples::{StageStatus, TickRecord, TickRow};
+use rehab_common::samples::{Stage, StageStatus, TickRecord, TickRow};
 use rehab_common::session::{SessionState, Transition};
 use rehab_telemetry::TelemetryStats;
 use serde::Serialize;
@@ -218,6 +218,27 @@ pub struct LaunchReport {
     pub telemetry: Option<TelemetryStats>,
     /// Why the session had no telemetry although it was configured (Zenoh could not open).
     pub telemetry_error: Option<String>,
+    /// The stage at fault, where the supervisor or the plant's stop reason names one.
+    pub culprit: Option<Stage>,
+    /// The supervisor diagnosed the machine, not a stage, as what stopped the loop (a stage
+    /// starved of CPU at its real-time priority, or the plant's own tick late). Tests retry
+    /// such a session once, visibly; nothing else.
+    pub machine_stall: bool,
+    /// Commands the plant received out of sequence (its counts in its last JointState).
+    pub commands_out_of_sequence: SequenceCounts,
+    /// A fault test's injection (`--inject-fault`), if any: never in a therapy session.
+    pub injected_fault: Option<String>,
+}
+
+/// Commands out of sequence, as the plant counted them.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct SequenceCounts {
+    /// Late (for a tick already past): dropped.
+    pub stale: u32,
+    /// A second one for the tick: protective stop.
+    pub duplicate: u32,
+    /// For a tick not yet published: protective stop.
+    pub future: u32,
 }
 
 /// The supervisor's closing report: the session's metrics (as `rehab sim` computes them),

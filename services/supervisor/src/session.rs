@@ -19,6 +19,7 @@ use anyhow::{anyhow, Context};
 use rehab_common::config::{
     validate_identifier_str, ControllerKind, LoopMode, PlacementConfig, SessionConfig,
 };
+use rehab_common::faults::FaultPlan;
 use rehab_common::samples::{
     Estimate, JointState, Stage, StageStatus, SupervisorCommand, TorqueCommand,
 };
@@ -58,6 +59,8 @@ pub struct LaunchOptions {
     /// Replaces the Zenoh listen endpoints.
     pub zenoh_listen: Vec<String>,
     pub no_telemetry: bool,
+    /// Fault tests only: `STAGE=KIND[:FIELD]@TICK` (`rehab_common::faults`).
+    pub inject_fault: Option<String>,
 }
 
 /// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
@@ -146,6 +149,29 @@ pub struct SessionPlan {
     pub robot_id: String,
     pub session_id: String,
     pub termination: Termination,
+    /// A fault test's injection: the stage and its plan (checked against the stage's output).
+    pub injected_fault: Option<String>,
+    fault_stage: Option<(Stage, String)>,
+}
+
+/// `STAGE=KIND[:FIELD]@TICK`, the plan checked against the fields of that stage's output.
+fn parse_injection(text: &str) -> anyhow::Result<(Stage, String)> {
+    let (stage, plan) = text
+        .split_once('=')
+        .ok_or_else(|| anyhow!("--inject-fault: STAGE=KIND[:FIELD]@TICK, got {text:?}"))?;
+    let stage = Stage::ALL
+        .into_iter()
+        .find(|s| s.name() == stage)
+        .ok_or_else(|| {
+            anyhow!("--inject-fault: unknown stage {stage:?} (plant, estimator, controller)")
+        })?;
+    let checked = match stage {
+        Stage::Plant => FaultPlan::parse::<JointState>(plan).map(|_| ()),
+        Stage::Estimator => FaultPlan::parse::<Estimate>(plan).map(|_| ()),
+        Stage::Controller => FaultPlan::parse::<TorqueCommand>(plan).map(|_| ()),
+    };
+    checked.map_err(|e| anyhow!("--inject-fault: {e}"))?;
+    Ok((stage, plan.to_string()))
 }
 
 impl SessionPlan {
@@ -157,6 +183,14 @@ impl SessionPlan {
             .clone()
             .unwrap_or_else(|| cfg.robot_pc.service_prefix.clone());
         validate_identifier_str(&prefix).map_err(|rule| anyhow!("--prefix: {rule}"))?;
+        let fault_stage = opts
+            .inject_fault
+            .as_deref()
+            .map(parse_injection)
+            .transpose()?;
+        if let Some((stage, plan)) = &fault_stage {
+            warn!("FAULT TEST: stage `{}` will inject {plan}", stage.name());
+        }
         let binaries = stage_binaries()?;
         let out_dir = opts
             .out
@@ -186,6 +220,8 @@ impl SessionPlan {
             robot_id: cfg.robot_pc.robot_id.clone(),
             session_id: format!("{}-{unix_ms}", cfg.name),
             termination,
+            injected_fault: opts.inject_fault.clone(),
+            fault_stage,
             cfg,
         })
     }
@@ -232,6 +268,7 @@ impl SessionPlan {
             period_s: opts.period_s,
             deadline_spin_s: opts.deadline_spin_s,
             controller: self.cfg.controller,
+            inject_fault: self.fault_stage.as_ref().map(|(s, p)| (*s, p.as_str())),
         }
     }
 }

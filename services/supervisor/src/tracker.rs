@@ -17,6 +17,11 @@ pub struct Tracker {
     pub transitions: Vec<Transition>,
     pub outcome: Outcome,
     pub failure: Option<String>,
+    /// The stage at fault, where one is known.
+    pub culprit: Option<Stage>,
+    /// The supervisor's diagnosis that the machine, not a stage, stopped the loop: a stage
+    /// runnable but not run for a large part of the hold time, or the plant's own tick late.
+    pub machine_stall: bool,
 }
 
 impl Default for Tracker {
@@ -26,6 +31,8 @@ impl Default for Tracker {
             transitions: Vec::new(),
             outcome: Outcome::Finished,
             failure: None,
+            culprit: None,
+            machine_stall: false,
         }
     }
 }
@@ -67,6 +74,7 @@ impl Tracker {
 
     /// A stage died or hung: Fault, naming it.
     pub fn stage_failed(&mut self, stage: Stage, failure: StageFailure, tick: u64, words: String) {
+        self.culprit.get_or_insert(stage);
         self.end(
             SessionState::Fault,
             TransitionReason::StageFailed { stage, failure },
@@ -78,7 +86,16 @@ impl Tracker {
 
     /// The plant entered protective stop (on its own or on command).
     pub fn plant_stopped(&mut self, reason: StopReason, tick: u64) {
-        let words = format!("plant in protective stop: {reason}");
+        let words = match reason.culprit() {
+            Some(stage) => {
+                self.culprit.get_or_insert(stage);
+                format!(
+                    "plant in protective stop: {reason}; the fault is stage `{}`'s",
+                    stage.name()
+                )
+            }
+            None => format!("plant in protective stop: {reason}"),
+        };
         self.end(
             SessionState::ProtectiveStop,
             TransitionReason::PlantStopped { stop: reason },

@@ -8,6 +8,7 @@
 use std::time::Duration;
 
 use rehab_common::commands::{CommandContext, Effect};
+use rehab_common::plant::PlantMode;
 use rehab_common::safety::StopReason;
 use rehab_common::samples::{Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder};
 use rehab_common::session::{SessionState, StageFailure, TransitionReason};
@@ -19,12 +20,24 @@ use crate::child::Child;
 use crate::commands::judge;
 use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
-use crate::report::{CommandCounts, LaunchReport, LoopTiming, Outcome, PlantStop, ProcessCpu};
+use crate::report::{
+    CommandCounts, LaunchReport, LoopTiming, Outcome, PlantStop, ProcessCpu, SequenceCounts,
+};
 use crate::session::{DaemonState, Group, SessionPlan};
 use crate::tracker::Tracker;
 
 /// How long teardown waits for the plant to confirm its protective stop.
 const STOP_CONFIRM_NS: u64 = 100_000_000;
+/// How long a controlled stop may take to settle beyond its ramp (max torque / rate limit)
+/// before the supervisor makes it a protective stop.
+const CONTROLLED_STOP_MARGIN_NS: u64 = 100_000_000;
+/// A stage using this share of a core over [`SPIN_WINDOW_NS`] is spinning (the loop's stages
+/// use a few per cent at 1 kHz).
+const SPIN_SHARE: f64 = 0.8;
+const SPIN_WINDOW_NS: u64 = 15_000_000;
+/// A stage runnable but not run this long within ~80 ms was starved by the machine (at 1 kHz
+/// a stage runs well under a millisecond per tick).
+const STARVED_NS: u64 = 5_000_000;
 /// How long teardown waits for the stages to exit after the shutdown order, and again after a
 /// SIGKILL: teardown never waits longer for any child, whatever state it is in.
 const SHUTDOWN_WAIT_NS: u64 = 1_000_000_000;
@@ -49,7 +62,8 @@ pub struct Watch<'a> {
     plant_stop: Option<PlantStop>,
     published: Published,
     command_counts: CommandCounts,
-    stop_commanded: bool,
+    /// A controlled stop under way: since when, and why (the transition once settled).
+    stopping: Option<(u64, TransitionReason)>,
     interrupted: bool,
 }
 
@@ -83,7 +97,7 @@ impl<'a> Watch<'a> {
             plant_stop: None,
             published: Published::default(),
             command_counts: CommandCounts::default(),
-            stop_commanded: false,
+            stopping: None,
             interrupted: false,
         }
     }
@@ -115,20 +129,29 @@ impl<'a> Watch<'a> {
                 // Listing nodes reads the file system: every 20 ms is "within a few periods" of
                 // the 50 ms stage timeout without competing with the loop (waitpid: every 5 ms).
                 self.next_node_check = now + 20_000_000;
+                for c in self.children.iter_mut() {
+                    c.sample_cpu(now);
+                }
                 if self.node_dead() {
                     continue;
                 }
             }
-            if self.plan.termination.requested() {
+            if self.plan.termination.requested() && !self.interrupted {
+                // Ctrl-C, SIGTERM, SIGHUP: a controlled stop, as a clinician's Stop.
                 self.interrupted = true;
                 self.session.outcome = Outcome::Interrupted;
-                self.send(SupervisorOrder::ProtectiveStop);
-                let tick = self.recorder.tick();
-                self.session.go(
-                    SessionState::ProtectiveStop,
-                    TransitionReason::Interrupted,
-                    tick,
-                );
+                match self.session.state() {
+                    SessionState::Active | SessionState::Paused => self.begin_controlled_stop(
+                        SupervisorOrder::InterruptedStop,
+                        TransitionReason::Interrupted,
+                    ),
+                    // Not started yet, or already stopping: nothing to ramp down.
+                    _ => self.session.go(
+                        SessionState::ProtectiveStop,
+                        TransitionReason::Interrupted,
+                        self.recorder.tick(),
+                    ),
+                }
                 continue;
             }
             self.advance(now);
@@ -212,9 +235,10 @@ impl<'a> Watch<'a> {
                 self.session.go(SessionState::Active, why, tick);
             }
             Effect::Stop => {
-                self.stop_commanded = true;
-                let why = TransitionReason::StopCommanded;
-                self.session.go(SessionState::Finished, why, tick);
+                if self.stopping.is_none() {
+                    let why = TransitionReason::StopCommanded;
+                    self.begin_controlled_stop(SupervisorOrder::ControlledStop, why);
+                }
             }
             Effect::ProtectiveStop => {
                 self.send(SupervisorOrder::ProtectiveStop);
@@ -300,6 +324,47 @@ impl<'a> Watch<'a> {
         true
     }
 
+    /// Orders a controlled stop (the plant ramps the torque down, then holds); the session is
+    /// Stopping until the plant reports it settled.
+    fn begin_controlled_stop(&mut self, order: SupervisorOrder, why: TransitionReason) {
+        self.send(order);
+        self.stopping = Some((now_ns(), why.clone()));
+        self.session
+            .go(SessionState::Stopping, why, self.recorder.tick());
+    }
+
+    /// While stopping: settled → Finished (for the reason the stop was asked); a protective
+    /// stop meanwhile is the plant's; one that does not settle in time is made protective.
+    fn watch_stopping(&mut self, now: u64) {
+        let tick = self.recorder.tick();
+        let Some((since, why)) = self.stopping.clone() else {
+            return;
+        };
+        let js = self.recorder.last_js;
+        let limits = &self.plan.cfg.limits;
+        let peak = limits.torque_limit_nm[0].max(limits.torque_limit_nm[1]);
+        let ramp_ns = (peak / limits.torque_rate_limit_nm_per_s * 1e9) as u64;
+        match js.and_then(|j| j.mode()) {
+            Some(PlantMode::ControlledStop { settled: true, .. }) => {
+                info!("controlled stop settled at tick {tick}");
+                self.session.go(SessionState::Finished, why, tick);
+            }
+            Some(PlantMode::ProtectiveStop(reason)) => self.session.plant_stopped(reason, tick),
+            _ if now.saturating_sub(since) > ramp_ns + CONTROLLED_STOP_MARGIN_NS => {
+                self.send(SupervisorOrder::ProtectiveStop);
+                let words = format!(
+                    "the controlled stop did not settle within {} ms: protective stop",
+                    (ramp_ns + CONTROLLED_STOP_MARGIN_NS) / 1_000_000
+                );
+                let outcome = Outcome::ProtectiveStop;
+                let to = SessionState::ProtectiveStop;
+                let reason = TransitionReason::ProtectiveStopCommanded;
+                self.session.end(to, reason, tick, outcome, words);
+            }
+            _ => {}
+        }
+    }
+
     /// The session's next step by its state.
     fn advance(&mut self, now: u64) {
         let tick = self.recorder.tick();
@@ -312,6 +377,7 @@ impl<'a> Watch<'a> {
                 }
             }
             SessionState::Active => self.watch_active(now),
+            SessionState::Stopping => self.watch_stopping(now),
             SessionState::Ready
             | SessionState::Finished
             | SessionState::ProtectiveStop
@@ -363,8 +429,66 @@ impl<'a> Watch<'a> {
                 "stage `{}` is hung: its output is {late_ms} ms overdue",
                 stage.name()
             );
-            self.session
-                .stage_failed(stage, StageFailure::Hung { late_ms }, tick, words);
+            self.hung(stage, late_ms, words, now);
+        }
+    }
+
+    /// A stage whose main thread used nearly a whole core over the last ~15 ms: a stage stuck
+    /// in a loop (at real-time priority it starves the others on its core, so the first
+    /// stage that stopped answering need not be the one at fault).
+    fn spinning(&self, now: u64) -> Option<(Stage, u32)> {
+        self.children.iter().find_map(|c| {
+            let share = c.recent_cpu_share(now, SPIN_WINDOW_NS)?;
+            (share >= SPIN_SHARE).then_some((c.stage, (share * 100.0).round() as u32))
+        })
+    }
+
+    /// A stage of the loop that was runnable but waited at least [`STARVED_NS`] for a CPU in
+    /// the last ~80 ms: the machine (hypervisor, kernel) starved it, at its real-time priority.
+    fn starved(&self, now: u64) -> Option<(Stage, u64)> {
+        self.children
+            .iter()
+            .filter_map(|c| Some((c.stage, c.recent_run_wait_ns(now)?)))
+            .filter(|&(_, w)| w >= STARVED_NS)
+            .max_by_key(|&(_, w)| w)
+    }
+
+    /// Adds the starvation diagnosis to the failure, if the machine starved a stage.
+    fn diagnose_starvation(&mut self, now: u64) {
+        if let Some((stage, waited)) = self.starved(now) {
+            self.session.machine_stall = true;
+            let words = format!(
+                "; stage `{}` was runnable but waited {} ms for a CPU: the machine starved the loop",
+                stage.name(),
+                waited / 1_000_000
+            );
+            if let Some(f) = self.session.failure.as_mut() {
+                f.push_str(&words);
+            }
+            warn!("machine stall diagnosed{words}");
+        }
+    }
+
+    /// A hung stage's failure: the spinning one if any (it starved the one that stopped), else
+    /// the one whose output stopped.
+    fn hung(&mut self, stage: Stage, late_ms: u64, words: String, now: u64) {
+        let tick = self.recorder.tick();
+        match self.spinning(now) {
+            Some((spinner, percent)) => {
+                let words = format!(
+                    "stage `{}` is spinning: {percent} % of a core over the last {} ms (stage `{}`'s output stopped {late_ms} ms ago)",
+                    spinner.name(),
+                    SPIN_WINDOW_NS / 1_000_000,
+                    stage.name()
+                );
+                let failure = StageFailure::Hung { late_ms };
+                self.session.stage_failed(spinner, failure, tick, words);
+            }
+            None => {
+                let failure = StageFailure::Hung { late_ms };
+                self.session.stage_failed(stage, failure, tick, words);
+                self.diagnose_starvation(now);
+            }
         }
     }
 
@@ -384,16 +508,29 @@ impl<'a> Watch<'a> {
                     "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
                     stage.name()
                 );
-                self.session
-                    .stage_failed(stage, StageFailure::Hung { late_ms }, tick, words);
+                self.hung(stage, late_ms, words, now);
             }
             (StopReason::CommandTimeout, _) => {
                 let gap = self.recorder.recent_plant_gap_ms();
                 self.session.plant_stopped(reason, tick);
-                if gap as f64 * 1e6 >= hold_ns {
+                // Half the hold time of the plant's own silence, with no stage behind: the
+                // misses around it make up the rest.
+                let stale = self.recorder.recent_stale_commands();
+                let hold_ticks = hold_ns * 1e-9 / self.plan.cfg.control_period_s;
+                if gap as f64 * 1e6 >= 0.5 * hold_ns {
+                    self.session.machine_stall = true;
                     self.session.failure = Some(format!(
                         "plant in protective stop: {reason}; no stage was behind, and the plant's own tick came {gap} ms late: the whole machine stalled"
                     ));
+                } else if stale as f64 >= 0.5 * hold_ticks {
+                    let words = format!(
+                        "stage `controller` sends stale commands: {stale} of the last 64 were for ticks already past, and the plant stopped on the missing ones"
+                    );
+                    let failure = StageFailure::Hung { late_ms: gap };
+                    self.session
+                        .stage_failed(Stage::Controller, failure, tick, words);
+                } else {
+                    self.diagnose_starvation(now);
                 }
             }
             _ => self.session.plant_stopped(reason, tick),
@@ -403,7 +540,25 @@ impl<'a> Watch<'a> {
     /// Makes the robot safe first (unless the session finished on its own), then records what
     /// the plant did; shuts the stages down and reaps them, killing any that overstays.
     pub fn teardown(&mut self) -> anyhow::Result<()> {
-        if self.session.state() != SessionState::Finished || self.stop_commanded {
+        // A hung stage (spinning, stopped, deadlocked) will not obey a shutdown: kill it now,
+        // so that teardown does not wait for it, and a spinner frees its core for the plant.
+        let hung = self
+            .session
+            .transitions
+            .last()
+            .and_then(|t| match &t.reason {
+                TransitionReason::StageFailed {
+                    stage,
+                    failure: StageFailure::Hung { .. },
+                } => Some(*stage),
+                _ => None,
+            });
+        for c in self.children.iter_mut().filter(|c| Some(c.stage) == hung) {
+            warn!("killing hung stage `{}` (pid {})", c.stage.name(), c.pid);
+            c.signal(nix::sys::signal::Signal::SIGKILL);
+        }
+        // Finished: every tick done, or a controlled stop settled and holding.
+        if self.session.state() != SessionState::Finished {
             self.send(SupervisorOrder::ProtectiveStop);
             self.await_stop_confirmed()?;
         }
@@ -506,6 +661,16 @@ impl<'a> Watch<'a> {
             out_dir: plan.out_dir.clone(),
             telemetry: None,
             telemetry_error: None,
+            culprit: self.session.culprit,
+            machine_stall: self.session.machine_stall,
+            commands_out_of_sequence: r.last_js.map_or(SequenceCounts::default(), |j| {
+                SequenceCounts {
+                    stale: j.stale_commands,
+                    duplicate: j.duplicate_commands,
+                    future: j.future_commands,
+                }
+            }),
+            injected_fault: plan.injected_fault.clone(),
         }
     }
 

@@ -1,0 +1,260 @@
+//! The enforcement layer every driver runs behind (ARCHITECTURE.md, "Safety"; STYLE.md: the
+//! libfranka contract). Per tick, in order:
+//!
+//! 1. the e-stop circuit: open → protective stop;
+//! 2. the command, while running: a fault code, a non-finite torque, a torque beyond the limit
+//!    (the controller shapes within it, so more is a broken controller, never saturation), or
+//!    any other field non-finite or implausible ([`crate::samples::Sample::first_corrupt_field`])
+//!    → protective stop; a missing command is held for the hold time, then expires → stop;
+//! 3. the torque: running — the torque and rate limits against the last applied torque;
+//!    controlled stop — a ramp to zero within the rate limit, then the damped hold (still
+//!    rate-limited); protective stop — joint damping at once;
+//! 4. the driver applies it; the new reading is checked (finite, joint speed, workspace), and a
+//!    non-finite reading is never published: the last finite one stands, at rest.
+//!
+//! A protective stop is latched (the first reason stays) and overrides a controlled stop; a
+//! controlled stop never returns to running.
+
+use super::{ControlledStopCause, Driver, PlantMode, Reading};
+use crate::config::SessionConfig;
+use crate::robot::{RobotModel, Vec2};
+use crate::safety::{CommandWatchdog, Limits, StopReason, WatchdogVerdict};
+use crate::samples::{
+    a, v, JointState, Sample, TorqueCommand, PLANT_CONTROLLED_STOP, PLANT_HOLDING,
+    PLANT_PROTECTIVE_STOP, PLANT_RUNNING,
+};
+
+/// Relative slack on the torque-limit check of a command: the controller's shaping and the
+/// plant's compare the same f64 limit, so only rounding can differ.
+const TORQUE_LIMIT_SLACK: f64 = 1e-9;
+
+#[derive(Debug, Clone)]
+pub struct Enforced<D> {
+    driver: D,
+    model: RobotModel,
+    limits: Limits,
+    watchdog: CommandWatchdog,
+    dt: f64,
+    tick: u64,
+    /// The reading published for the current tick (always finite).
+    reading: Reading,
+    endpoint: Vec2,
+    applied: Vec2,
+    limit_flags: u8,
+    held: bool,
+    mode: PlantMode,
+}
+
+impl<D: Driver> Enforced<D> {
+    /// Wraps a driver with the session's limits and hold time.
+    pub fn wrap(driver: D, cfg: &SessionConfig) -> Enforced<D> {
+        let model = RobotModel::new(&cfg.robot);
+        let reading = driver.read();
+        Enforced {
+            endpoint: model.forward(&reading.theta),
+            reading,
+            driver,
+            model,
+            limits: Limits::new(&cfg.limits),
+            watchdog: CommandWatchdog::new(cfg.limits.command_hold_time_s, cfg.control_period_s),
+            dt: cfg.control_period_s,
+            tick: 0,
+            applied: Vec2::zeros(),
+            limit_flags: 0,
+            held: false,
+            mode: PlantMode::Running,
+        }
+    }
+
+    pub fn driver(&self) -> &D {
+        &self.driver
+    }
+
+    pub fn mode(&self) -> PlantMode {
+        self.mode
+    }
+
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    pub fn reading(&self) -> Reading {
+        self.reading
+    }
+
+    /// The torque applied over the last period.
+    pub fn applied(&self) -> Vec2 {
+        self.applied
+    }
+
+    pub fn watchdog(&self) -> &CommandWatchdog {
+        &self.watchdog
+    }
+
+    /// Enters protective stop (latched: the first reason stays; it overrides a controlled stop).
+    pub fn protective_stop(&mut self, reason: StopReason) {
+        if self.mode.protective_stop().is_none() {
+            self.mode = PlantMode::ProtectiveStop(reason);
+        }
+    }
+
+    /// Begins a controlled stop (nothing changes if the plant is already stopping or stopped).
+    pub fn controlled_stop(&mut self, cause: ControlledStopCause) {
+        if self.mode.is_running() {
+            self.mode = PlantMode::ControlledStop {
+                cause,
+                settled: false,
+            };
+        }
+    }
+
+    /// Reads the e-stop circuit: open → protective stop. Returns whether the plant is in
+    /// protective stop. The plant process calls it in every phase.
+    pub fn poll_estop(&mut self) -> bool {
+        if self.driver.estop_open() == Some(true) {
+            self.protective_stop(StopReason::HardwareEstop);
+        }
+        self.mode.protective_stop().is_some()
+    }
+
+    /// Pause: the driver holds; the tick clock stands still.
+    pub fn hold(&mut self) {
+        self.driver.hold();
+    }
+
+    /// Step 1 of the current tick.
+    pub fn sample(&self) -> JointState {
+        let (plant_mode, (stop_code, stop_detail)) = match self.mode {
+            PlantMode::Running => (PLANT_RUNNING, (0, 0)),
+            PlantMode::ControlledStop { cause, settled } => {
+                let mode = if settled {
+                    PLANT_HOLDING
+                } else {
+                    PLANT_CONTROLLED_STOP
+                };
+                (mode, (0, cause.code()))
+            }
+            PlantMode::ProtectiveStop(r) => (PLANT_PROTECTIVE_STOP, r.encode()),
+        };
+        let r = &self.reading;
+        JointState {
+            tick: self.tick,
+            theta: a(&r.theta),
+            theta_dot: a(&r.theta_dot),
+            tau_applied_prev: a(&self.applied),
+            endpoint: a(&self.endpoint),
+            tau_h_true: a(&r.tau_h_true.unwrap_or_else(Vec2::zeros)),
+            truth_valid: r.tau_h_true.is_some() as u8,
+            plant_mode,
+            stop_code,
+            stop_detail,
+            limit_flags: self.limit_flags,
+            held_command: self.held as u8,
+            ..JointState::default()
+        }
+    }
+
+    /// The command's checks: its torque, or the protective stop it calls for.
+    fn check(&self, c: &TorqueCommand) -> Result<Vec2, StopReason> {
+        if c.fault != 0 {
+            return Err(StopReason::ControllerFault { fault: c.fault });
+        }
+        for j in 0..2 {
+            if !c.tau[j].is_finite() {
+                return Err(StopReason::NonFiniteCommand { joint: j as u8 });
+            }
+        }
+        for j in 0..2 {
+            if c.tau[j].abs() > self.limits.torque_nm[j] * (1.0 + TORQUE_LIMIT_SLACK) {
+                return Err(StopReason::CommandOutOfRange { joint: j as u8 });
+            }
+        }
+        match c.first_corrupt_field() {
+            Some(field) => Err(StopReason::CorruptCommand { field: field as u8 }),
+            None => Ok(v(c.tau)),
+        }
+    }
+
+    /// The torque wished for this tick while running: the checked command, or the held one.
+    fn wanted(&mut self, command: Option<&TorqueCommand>) -> Vec2 {
+        let checked = match command.map(|c| self.check(c)) {
+            Some(Err(reason)) => {
+                self.protective_stop(reason);
+                return Vec2::zeros();
+            }
+            Some(Ok(tau)) => Some(tau),
+            None => None,
+        };
+        match self.watchdog.on_tick(checked) {
+            WatchdogVerdict::Fresh(tau) => tau,
+            WatchdogVerdict::Held(tau) => {
+                self.held = true;
+                tau
+            }
+            WatchdogVerdict::Expired => {
+                self.protective_stop(StopReason::CommandTimeout);
+                Vec2::zeros()
+            }
+        }
+    }
+
+    /// The torque of this tick under the mode.
+    fn torque(&mut self, wanted: Vec2) -> Vec2 {
+        let speed = self.reading.theta_dot;
+        let (tau, flags) = match &mut self.mode {
+            PlantMode::Running => self.limits.shape(&wanted, &self.applied, self.dt),
+            PlantMode::ControlledStop { settled, .. } => {
+                let target = if *settled {
+                    self.limits.stop_torque(&speed)
+                } else {
+                    Vec2::zeros()
+                };
+                let shaped = self.limits.shape(&target, &self.applied, self.dt);
+                if shaped.0 == Vec2::zeros() {
+                    *settled = true;
+                }
+                shaped
+            }
+            PlantMode::ProtectiveStop(_) => (self.limits.stop_torque(&speed), Default::default()),
+        };
+        self.limit_flags = flags.0;
+        tau
+    }
+
+    /// Step 4: applies the command for the current tick (or `None`: it did not arrive in time),
+    /// through the driver, and returns the next tick's sample.
+    pub fn advance(&mut self, command: Option<&TorqueCommand>) -> JointState {
+        self.poll_estop();
+        self.held = false;
+        let wanted = match self.mode {
+            PlantMode::Running => self.wanted(command),
+            PlantMode::ControlledStop { .. } | PlantMode::ProtectiveStop(_) => Vec2::zeros(),
+        };
+        let tau = self.torque(wanted);
+        self.applied = tau;
+        self.driver.apply(&tau);
+        self.tick += 1;
+        let reading = self.driver.read();
+        let finite = reading
+            .theta
+            .iter()
+            .chain(reading.theta_dot.iter())
+            .chain(reading.tau_h_true.iter().flatten())
+            .all(|x| x.is_finite());
+        if finite {
+            self.reading = reading;
+            self.endpoint = self.model.forward(&reading.theta);
+            if let Some(reason) =
+                self.limits
+                    .check_state(&self.endpoint, &reading.theta, &reading.theta_dot)
+            {
+                self.protective_stop(reason);
+            }
+        } else {
+            // Never publish NaN: the arm where it last was finite, at rest.
+            self.protective_stop(StopReason::NonFiniteState);
+            self.reading.theta_dot = Vec2::zeros();
+        }
+        self.sample()
+    }
+}

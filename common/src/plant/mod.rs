@@ -1,0 +1,145 @@
+//! The plant side of the loop (ARCHITECTURE.md: the plant owns the safe state), in two layers:
+//!
+//! - a [`Driver`] brings only I/O: read the sensors, apply a torque for one period, report the
+//!   e-stop circuit, hold the posture. [`simulated::SimulatedArm`] is one (the two-link arm of
+//!   eq. 10/13/15 with its virtual patient, integrated by RK4); a hardware driver is another.
+//! - [`enforcement::Enforced`] wraps any driver with everything safety needs, once: the
+//!   command checks (fault code, finite and plausible fields, torque within the limit), the
+//!   hold-time watchdog (deadline policy), the torque and rate limits, the state limits (finite
+//!   state, joint speed, workspace), the e-stop, and the stops — latched.
+//!
+//! Stops are named as IEC 60204-1 names them:
+//! - a **protective stop** (a fault; category 0 in effect on the motor torque): zero motor
+//!   torque plus joint damping at once, latched until the process ends;
+//! - a **controlled stop** (category 2: the drive stays powered): a clinician's Stop, the end
+//!   of a session, an interrupt. The torque ramps to zero within the rate limit, then the
+//!   drive holds (joint damping, still rate-limited). A fault during the ramp is a protective
+//!   stop.
+//! - **pause** is the driver's hold with the tick clock standing still ([`Driver::hold`]).
+//!
+//! Tick semantics: [`Enforced::sample`] is step 1 of tick k (θ_k and the torque applied over
+//! the previous period); [`Enforced::advance`] is step 4 — it applies the command of tick k
+//! over [t_k, t_{k+1}] and returns the sample of tick k+1.
+
+pub mod enforcement;
+pub mod simulated;
+
+use crate::robot::Vec2;
+use crate::safety::StopReason;
+
+pub use enforcement::Enforced;
+pub use simulated::SimulatedArm;
+
+/// The simulated robot behind the enforcement layer, as every tool runs it.
+pub type SimulatedPlant = Enforced<SimulatedArm>;
+
+/// What a driver reads at a tick boundary.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// Joint angles θ_k (encoders), rad.
+    pub theta: Vec2,
+    /// Joint velocity as the driver knows it, rad/s.
+    pub theta_dot: Vec2,
+    /// The patient's true torque where the driver knows it (the simulation), N·m.
+    pub tau_h_true: Option<Vec2>,
+}
+
+/// The robot's I/O, and nothing else: [`Enforced`] does the safety for every driver.
+///
+/// **The contract a hardware driver must also keep.** At start it arms the drive's own command
+/// watchdog with a timeout no longer than the session's hold time (`command_hold_time_s`), and
+/// every [`Driver::apply`] re-arms it; a drive whose watchdog expires removes motor torque on
+/// its own. So a plant process that dies, is stopped or is starved of CPU means no torque
+/// within the hold time, whatever the software does. The simulation has no drive to arm.
+pub trait Driver {
+    /// The sensors at the current tick boundary.
+    fn read(&self) -> Reading;
+    /// Applies `tau` (already checked and limited) over the next period: hardware writes the
+    /// motor torques; the simulation integrates one period.
+    fn apply(&mut self, tau: &Vec2);
+    /// The emergency-stop circuit: `Some(true)` when open, `None` when there is none.
+    fn estop_open(&self) -> Option<bool>;
+    /// Holds the posture while the tick clock stands still (pause): hardware engages the
+    /// drive's hold; the simulation's time simply stands still.
+    fn hold(&mut self) {}
+}
+
+impl<D: Driver + ?Sized> Driver for Box<D> {
+    fn read(&self) -> Reading {
+        (**self).read()
+    }
+    fn apply(&mut self, tau: &Vec2) {
+        (**self).apply(tau)
+    }
+    fn estop_open(&self) -> Option<bool> {
+        (**self).estop_open()
+    }
+    fn hold(&mut self) {
+        (**self).hold()
+    }
+}
+
+/// Why a controlled stop was asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControlledStopCause {
+    /// A clinician's (or the supervisor's) Stop.
+    Commanded,
+    /// The session's last tick was done.
+    SessionEnd,
+    /// The supervisor was interrupted (Ctrl-C, SIGTERM, SIGHUP).
+    Interrupted,
+}
+
+impl ControlledStopCause {
+    pub fn code(self) -> u8 {
+        match self {
+            ControlledStopCause::Commanded => 1,
+            ControlledStopCause::SessionEnd => 2,
+            ControlledStopCause::Interrupted => 3,
+        }
+    }
+    pub fn from_code(c: u8) -> Option<ControlledStopCause> {
+        Some(match c {
+            1 => ControlledStopCause::Commanded,
+            2 => ControlledStopCause::SessionEnd,
+            3 => ControlledStopCause::Interrupted,
+            _ => return None,
+        })
+    }
+}
+
+impl std::fmt::Display for ControlledStopCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ControlledStopCause::Commanded => "stop commanded",
+            ControlledStopCause::SessionEnd => "end of the session",
+            ControlledStopCause::Interrupted => "supervisor interrupted",
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PlantMode {
+    Running,
+    /// Controlled stop (IEC 60204-1 category 2); `settled` once the torque reached zero and
+    /// the drive holds.
+    ControlledStop {
+        cause: ControlledStopCause,
+        settled: bool,
+    },
+    /// Protective stop, latched: the first reason stays.
+    ProtectiveStop(StopReason),
+}
+
+impl PlantMode {
+    /// Whether commands are still applied (only while running).
+    pub fn is_running(self) -> bool {
+        matches!(self, PlantMode::Running)
+    }
+    pub fn protective_stop(self) -> Option<StopReason> {
+        match self {
+            PlantMode::ProtectiveStop(r) => Some(r),
+            PlantMode::Running | PlantMode::ControlledStop { .. } => None,
+        }
+    }
+}

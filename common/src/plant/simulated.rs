@@ -1,0 +1,101 @@
+//! The simulated arm: the two-link dynamics (eq. 10/13/15, corrected per ERRATA) with the
+//! virtual patient (eq. 32 or a torque source), integrated by RK4 with the torque held over the
+//! period. A [`Driver`]: it reads and applies, and knows nothing of limits or stops.
+
+use super::{Driver, Reading};
+use crate::config::SessionConfig;
+use crate::patient::{TooManyWindows, VirtualPatient};
+use crate::robot::{rk4_step, ArmState, RobotModel, Vec2};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimulatedArm {
+    model: RobotModel,
+    patient: VirtualPatient,
+    state: ArmState,
+    /// sin/cos of θ2 of `state`, for the next step.
+    sc2: (f64, f64),
+    tick: u64,
+    dt: f64,
+    substeps: u32,
+}
+
+impl SimulatedArm {
+    /// The arm at rest at θ(0) = θ_r(0) (PARAMETERS.md).
+    pub fn new(cfg: &SessionConfig) -> Result<SimulatedArm, TooManyWindows> {
+        let model = RobotModel::new(&cfg.robot);
+        let exercise = crate::exercise::Exercise::new(&cfg.exercise, &model);
+        let theta0 = exercise.reference(0.0).theta_r;
+        let state = ArmState {
+            theta: theta0,
+            theta_dot: Vec2::zeros(),
+        };
+        let mut patient = VirtualPatient::new(&cfg.patient)?;
+        patient.begin_tick(0.0, &state);
+        Ok(SimulatedArm {
+            model,
+            patient,
+            state,
+            sc2: theta0[1].sin_cos(),
+            tick: 0,
+            dt: cfg.control_period_s,
+            substeps: cfg.robot.integrator_substeps,
+        })
+    }
+
+    pub fn state(&self) -> ArmState {
+        self.state
+    }
+}
+
+impl Driver for SimulatedArm {
+    fn read(&self) -> Reading {
+        let t = self.tick as f64 * self.dt;
+        Reading {
+            theta: self.state.theta,
+            theta_dot: self.state.theta_dot,
+            tau_h_true: Some(self.patient.torque(t, &self.state)),
+        }
+    }
+
+    fn apply(&mut self, tau: &Vec2) {
+        let t0 = self.tick as f64 * self.dt;
+        let h = self.dt / self.substeps as f64;
+        let patient = &self.patient;
+        for i in 0..self.substeps {
+            let sc2 = if i == 0 {
+                self.sc2
+            } else {
+                self.state.theta[1].sin_cos()
+            };
+            self.state = rk4_step(
+                &self.model,
+                &self.state,
+                sc2,
+                t0 + i as f64 * h,
+                h,
+                tau,
+                |t, s| patient.torque(t, s),
+            );
+        }
+        self.tick += 1;
+        self.sc2 = self.state.theta[1].sin_cos();
+        self.patient
+            .begin_tick(self.tick as f64 * self.dt, &self.state);
+    }
+
+    fn estop_open(&self) -> Option<bool> {
+        None
+    }
+}
+
+impl super::Enforced<SimulatedArm> {
+    /// The simulated robot behind the enforcement layer.
+    pub fn new(cfg: &SessionConfig) -> Result<Self, TooManyWindows> {
+        Ok(super::Enforced::wrap(SimulatedArm::new(cfg)?, cfg))
+    }
+
+    /// The simulated arm's true state.
+    pub fn state(&self) -> ArmState {
+        self.driver().state()
+    }
+}
