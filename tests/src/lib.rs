@@ -16,6 +16,31 @@ pub fn realtime_lock() -> std::sync::MutexGuard<'static, ()> {
     REALTIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// Whether the supervisor diagnosed a machine stall in a session's summary: the one cause a
+/// test may retry for (a stage starved of CPU at real-time priority, the plant's tick late).
+pub fn machine_stall(summary: &serde_json::Value) -> bool {
+    summary["machine_stall"] == true
+}
+
+/// Says that a test runs again and why, where the test command's output shows it (straight
+/// to fd 2: the harness captures `println!` of passing tests), and appends it to
+/// `$REHAB_RETRY_LOG`, which `scripts/test` counts at the end.
+pub fn note_retry(test: &str, why: &str) {
+    let line = format!("RETRY {test}: {}\n", why.replace('\n', " "));
+    // SAFETY: writes a valid buffer to fd 2.
+    unsafe { libc::write(2, line.as_ptr().cast(), line.len()) };
+    if let Ok(path) = std::env::var("REHAB_RETRY_LOG") {
+        use std::io::Write;
+        if let Ok(mut f) = std::fs::OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(path)
+        {
+            let _ = f.write_all(line.as_bytes());
+        }
+    }
+}
+
 /// `target/release/<name>`, next to the test executable's `deps/` directory.
 pub fn release_bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");

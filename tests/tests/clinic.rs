@@ -126,43 +126,25 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         .expect("POST");
     assert_eq!(refused.status().as_u16(), 415);
 
-    // Choose HIPC, then start case2: it runs with HIPC.
-    let (_, r) = clinic.command(
-        &robot,
-        r#"{"command":"select_controller","controller":"hipc"}"#,
-    );
-    assert_eq!(r["accepted"], true, "{r}");
-    clinic.wait_for("next_controller in the info", Duration::from_secs(3), |c| {
-        c.robot(&robot)
-            .filter(|r| r["info"]["next_controller"] == "hipc")
-    });
-    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case2"}"#);
-    assert_eq!(r["accepted"], true, "{r}");
-    let sid = clinic.wait_for(
-        "the session on the dashboard",
-        Duration::from_secs(15),
-        |c| {
-            let v = c.get(&format!("/api/robots/{robot}/view"));
-            let sid = v["session_id"].as_str()?.to_string();
-            (v["samples_received"].as_u64()? > 0).then_some(sid)
-        },
-    );
-    assert!(sid.starts_with("case2-"), "{sid}");
-    // While it runs another start is refused, naming the running session.
-    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
-    assert_eq!(r["accepted"], false, "{r}");
-    assert!(
-        r["reason"].as_str().unwrap().contains("`case2` is running"),
-        "{r}"
-    );
-    let summary = clinic.wait_for(
-        "the summary on the dashboard",
-        Duration::from_secs(20),
-        |c| {
-            let v = c.get(&format!("/api/robots/{robot}/view"));
-            (!v["summary"].is_null()).then(|| v["summary"].clone())
-        },
-    );
+    // Choose HIPC, then start case2: it runs with HIPC. A session the supervisor diagnosed as
+    // stopped by a machine stall is noted and run once more.
+    let mut attempt = 1;
+    let mut previous: Option<String> = None;
+    let summary = loop {
+        let summary = hipc_case2(&clinic, &robot, previous.as_deref());
+        previous = summary["session_id"].as_str().map(String::from);
+        if summary["final_state"] == "finished" || attempt == 2 || !machine_stall(&summary) {
+            break summary;
+        }
+        note_retry(
+            "the_daemon_starts_sessions",
+            &summary["failure"].to_string(),
+        );
+        attempt += 1;
+        clinic.wait_for("idle again", Duration::from_secs(5), |c| {
+            c.robot(&robot).filter(|r| r["info"]["state"] == "idle")
+        });
+    };
     assert_eq!(summary["session"], "case2", "{summary}");
     assert_eq!(summary["controller"], "HIPC", "{summary}");
     assert_eq!(summary["final_state"], "finished", "{summary}");
@@ -330,8 +312,8 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
     let prefix = Prefix::new("cc");
     let browser = Browser::start();
     // The session must be live while the page is checked. On this VM a freeze longer than the
-    // 20 ms hold time now and then ends a session protectively (as it must); such an attempt is
-    // printed and run again with a new robot, once.
+    // 20 ms hold time now and then ends a session protectively (as it must); an attempt the
+    // supervisor diagnosed as a machine stall is noted and run again with a new robot, once.
     let mut attempt = 1;
     let (_robot, child, out) = loop {
         let robot = robot_id(&format!("c{attempt}"));
@@ -346,7 +328,14 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
             Ok(()) => break (robot, child, out),
             Err(why) if attempt == 1 => {
                 let o = child.wait_with_output().expect("output");
-                println!("attempt 1: {why}:\n{}", stderr(&o));
+                let summary = out.summary();
+                if !machine_stall(&summary) {
+                    panic!("{why}: {summary}\n{}", stderr(&o));
+                }
+                note_retry(
+                    "the_dashboard_in_headless_chromium",
+                    &format!("{why}: {}", summary["failure"]),
+                );
                 attempt += 1;
             }
             Err(why) => panic!("{why}"),
@@ -460,4 +449,46 @@ fn the_page_follows_the_live_session(
     assert!(later > first);
     browser.screenshot(&out.0.join("dashboard.png"));
     Ok(())
+}
+
+/// Selects HIPC for the next session, starts case2, checks it runs and refuses another start,
+/// and returns its summary from the dashboard.
+fn hipc_case2(clinic: &ClinicService, robot: &str, previous: Option<&str>) -> serde_json::Value {
+    let (_, r) = clinic.command(
+        &robot,
+        r#"{"command":"select_controller","controller":"hipc"}"#,
+    );
+    assert_eq!(r["accepted"], true, "{r}");
+    clinic.wait_for("next_controller in the info", Duration::from_secs(3), |c| {
+        c.robot(&robot)
+            .filter(|r| r["info"]["next_controller"] == "hipc")
+    });
+    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case2"}"#);
+    assert_eq!(r["accepted"], true, "{r}");
+    let sid = clinic.wait_for(
+        "the session on the dashboard",
+        Duration::from_secs(15),
+        |c| {
+            let v = c.get(&format!("/api/robots/{robot}/view"));
+            let sid = v["session_id"].as_str()?.to_string();
+            let new = previous.is_none_or(|p| p != sid);
+            (new && v["samples_received"].as_u64()? > 0).then_some(sid)
+        },
+    );
+    assert!(sid.starts_with("case2-"), "{sid}");
+    // While it runs another start is refused, naming the running session.
+    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
+    assert_eq!(r["accepted"], false, "{r}");
+    assert!(
+        r["reason"].as_str().unwrap().contains("`case2` is running"),
+        "{r}"
+    );
+    clinic.wait_for(
+        "the summary on the dashboard",
+        Duration::from_secs(20),
+        |c| {
+            let v = c.get(&format!("/api/robots/{robot}/view"));
+            (v["summary"]["session_id"] == sid.as_str()).then(|| v["summary"].clone())
+        },
+    )
 }

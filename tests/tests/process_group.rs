@@ -93,7 +93,7 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
     let out = OutDir::new("kc");
     // The session must still be running at the kill. On this VM a freeze of the whole machine
     // longer than the 20 ms hold time now and then stops a session protectively before that
-    // (as it must); such an attempt is printed and run again, once.
+    // (as it must); an attempt the supervisor diagnosed so is noted and run again, once.
     let mut attempt = 1;
     let child = loop {
         let mut child = spawn(launch_cmd(
@@ -109,10 +109,15 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
             break child;
         }
         let o = child.wait_with_output().expect("output");
-        println!(
-            "attempt {attempt}: the session ended before the kill (exit {:?}):\n{}",
-            o.status.code(),
+        let summary = out.summary();
+        assert!(
+            machine_stall(&summary),
+            "the session ended before the kill, and not for a machine stall: {summary}\n{}",
             stderr(&o)
+        );
+        note_retry(
+            "sigkill_of_the_controller",
+            &format!("the session ended before the kill: {}", summary["failure"]),
         );
         attempt += 1;
     };

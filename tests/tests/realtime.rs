@@ -68,6 +68,10 @@ fn ten_seconds_at_1khz_with_default_placement() {
             );
             break (out, report, (s.unwrap(), bound));
         }
+        note_retry(
+            "ten_seconds_at_1khz_with_default_placement",
+            attempts.last().map_or("", |a| a.as_str()),
+        );
     };
     let (s, bound) = s;
     assert_eq!(s["outcome"], "finished", "attempts {attempts:?}");

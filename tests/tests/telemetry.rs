@@ -40,29 +40,31 @@ fn frames_of(samples: &[Vec<u8>]) -> BTreeMap<u64, Frame> {
         .collect()
 }
 
-/// A real-time session that a VM freeze ended in a protective stop (exit 4, as it must) is
-/// not what these tests check: such an attempt is printed and run once more.
-fn with_one_retry(f: fn(&str) -> Result<(), String>) {
+/// A real-time session that the supervisor diagnosed as stopped by a machine stall (the
+/// machine starved the loop: it stopped protectively, as it must) is not what these tests
+/// check: such an attempt is noted where the test command's output shows it, and run once more.
+fn with_one_retry(name: &str, f: fn(&str) -> Result<(), String>) {
     let _one_at_a_time = realtime_lock();
     if let Err(why) = f("1") {
-        println!("attempt 1: {why}\nonce more");
+        note_retry(name, &why);
         f("2").unwrap_or_else(|e| panic!("attempt 2: {e}"));
     }
 }
 
-fn stopped_by_a_freeze(o: &std::process::Output) -> Result<(), String> {
-    match o.status.code() {
-        Some(4) => Err(format!(
-            "the session ended in a protective stop:\n{}",
-            stderr(o)
-        )),
-        _ => Ok(()),
+fn stopped_by_a_freeze(o: &std::process::Output, out: &OutDir) -> Result<(), String> {
+    let s = out.summary();
+    match machine_stall(&s) {
+        true => Err(format!("machine stall diagnosed: {}", s["failure"])),
+        false => {
+            let _ = o;
+            Ok(())
+        }
     }
 }
 
 #[test]
 fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
-    with_one_retry(every_frame_and_the_summary);
+    with_one_retry("every_frame_and_the_summary", every_frame_and_the_summary);
 }
 
 fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
@@ -91,7 +93,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
         &out,
         &telemetry_args("5", &robot, &loc),
     ));
-    stopped_by_a_freeze(&o)?;
+    stopped_by_a_freeze(&o, &out)?;
     assert!(o.status.success(), "{}", stderr(&o));
 
     let mut raw = Vec::new();
@@ -166,7 +168,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
 
 #[test]
 fn a_subscriber_that_joins_mid_session_receives_the_history() {
-    with_one_retry(history_then_live);
+    with_one_retry("history_then_live", history_then_live);
 }
 
 fn history_then_live(attempt: &str) -> Result<(), String> {
@@ -197,7 +199,7 @@ fn history_then_live(attempt: &str) -> Result<(), String> {
         .filter_map(|r| r.result().ok().map(|s| s.payload().to_bytes().to_vec()))
         .collect();
     let o = wait_output(child, Duration::from_secs(20));
-    stopped_by_a_freeze(&o)?;
+    stopped_by_a_freeze(&o, &out)?;
     assert!(o.status.success(), "{}", stderr(&o));
     let mut later = Vec::new();
     while let Ok(Some(s)) = live.recv_timeout(Duration::from_millis(300)) {

@@ -1,0 +1,502 @@
+//! The fault matrix: whatever a stage does (dies, stops, spins, hangs, exits or lies), the
+//! plant stops, the supervisor names the stage and the fault, `rehab launch` exits with its
+//! documented code within 1.5 s, and nothing is left behind. Real processes on the shipped
+//! placement (`config/robot_pc.toml`: the three stages on CPU 1, the plant at SCHED_FIFO 90
+//! above the others at 80); the faults are injected by the stages themselves from tick 500 on
+//! (`--inject-fault`, `rehab_common::faults`), or sent by the test to the supervisor.
+
+use std::time::{Duration, Instant};
+
+use rehab_tests::*;
+
+/// The tick the stage starts misbehaving at (0.5 s into the session).
+const FAULT_TICK: u64 = 500;
+const PERIOD_NS: u64 = 1_000_000;
+const HOLD_NS: u64 = 20_000_000;
+const DAMPING: f64 = 0.5;
+const TORQUE_LIMIT: [f64; 2] = [10.0, 5.0];
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid out-pointer.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// How the plant must have stopped.
+#[derive(Clone, Copy, Debug)]
+enum Expect {
+    /// A bad sample: the plant stops within 2 periods of it; exit code 4.
+    BadSample(&'static str),
+    /// The stage went silent (or died): the plant stops within the hold time + 2 periods of the
+    /// last good command; exit code 3.
+    Silent(&'static str),
+}
+
+struct Faulted {
+    summary: serde_json::Value,
+    ticks: Csv,
+    code: Option<i32>,
+    exited_at_ns: u64,
+    stderr: String,
+}
+
+/// A session with a fault from [`FAULT_TICK`]; run once more (noted) if the supervisor
+/// diagnosed a machine stall that stopped it before the fault.
+fn launch_with(tag: &str, fault: &str) -> (Faulted, Prefix) {
+    let (f, prefix) = launch_once(tag, fault);
+    let early = f.summary["plant_stop"]["tick"]
+        .as_u64()
+        .is_some_and(|t| t < FAULT_TICK);
+    if early && machine_stall(&f.summary) {
+        note_retry(
+            &format!("faults {fault}"),
+            &f.summary["failure"].to_string(),
+        );
+        drop(prefix);
+        return launch_once(&format!("{tag}r"), fault);
+    }
+    (f, prefix)
+}
+
+fn launch_once(tag: &str, fault: &str) -> (Faulted, Prefix) {
+    let prefix = Prefix::new(tag);
+    let out = OutDir::new(tag);
+    let mut cmd = launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &[
+            "--seconds",
+            "1.5",
+            "--no-telemetry",
+            "--inject-fault",
+            fault,
+        ],
+    );
+    cmd.env("RUST_LOG", "warn");
+    let o = wait_output(spawn(cmd), Duration::from_secs(20));
+    let exited_at_ns = monotonic_ns();
+    let f = Faulted {
+        summary: out.summary(),
+        ticks: out.ticks(),
+        code: o.status.code(),
+        exited_at_ns,
+        stderr: stderr(&o),
+    };
+    (f, prefix)
+}
+
+fn row_of(ticks: &Csv, tick: u64) -> Option<usize> {
+    (0..ticks.rows.len()).find(|&r| ticks.u64(r, "tick") == tick)
+}
+
+/// One estimator or controller cell: the checks of the fault matrix.
+fn cell(stage: &str, fault: &str, expect: Expect) {
+    let _one_at_a_time = realtime_lock();
+    let tag = format!("f{}{}", &stage[..1], fault.len());
+    let plan = format!("{stage}={fault}@{FAULT_TICK}");
+    let (f, prefix) = launch_with(&tag, &plan);
+    let s = &f.summary;
+    let ctx = format!("{plan}: {s}\n{}", f.stderr);
+    let (words, code) = match expect {
+        Expect::BadSample(w) => (w, 4),
+        Expect::Silent(w) => (w, 3),
+    };
+    assert_eq!(f.code, Some(code), "exit code: {ctx}");
+    assert_eq!(s["culprit"], stage, "the stage named: {ctx}");
+    let failure = s["failure"].as_str().unwrap_or_default();
+    assert!(
+        failure.contains(words),
+        "the fault named ({words:?}): {ctx}"
+    );
+    assert_eq!(s["injected_fault"], plan.as_str());
+
+    // The plant stopped in time.
+    let stop = &s["plant_stop"];
+    let stop_tick = stop["tick"].as_u64().expect("the plant reported its stop");
+    let stop_ns = stop["timestamp_ns"].as_u64().unwrap();
+    let t = &f.ticks;
+    match expect {
+        Expect::BadSample(_) => assert!(
+            (FAULT_TICK..=FAULT_TICK + 2).contains(&stop_tick),
+            "stopped at tick {stop_tick}, the bad sample at {FAULT_TICK}: {ctx}"
+        ),
+        Expect::Silent(_) => {
+            let last_good = (0..t.rows.len())
+                .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") < FAULT_TICK)
+                .map(|r| t.u64(r, "cmd_timestamp_ns"))
+                .max()
+                .expect("good commands before the fault");
+            let after = stop_ns.saturating_sub(last_good);
+            assert!(
+                after <= HOLD_NS + 2 * PERIOD_NS,
+                "stopped {} ms after the last good command: {ctx}",
+                after as f64 / 1e6
+            );
+        }
+    }
+    // First stop latched, and every later tick's torque is the stop torque: damping on the
+    // previous tick's speed.
+    let first = row_of(t, stop_tick + 1).expect("the tick after the stop is in the record");
+    for r in first..t.rows.len() {
+        if t.u64(r, "parts") & 1 == 0 || t.u64(r - 1, "parts") & 1 == 0 {
+            continue;
+        }
+        assert_eq!(
+            t.u64(r, "plant_mode"),
+            1,
+            "tick {} in protective stop",
+            t.u64(r, "tick")
+        );
+        for j in 1..=2 {
+            let speed = t.f64(r - 1, &format!("theta_dot{j}"));
+            let want = (-DAMPING * speed).clamp(-TORQUE_LIMIT[j - 1], TORQUE_LIMIT[j - 1]);
+            let got = t.f64(r, &format!("tau_applied_prev{j}"));
+            assert!(
+                (got - want).abs() < 1e-12,
+                "tick {} joint {j}: {got} is not the stop torque {want}",
+                t.u64(r, "tick")
+            );
+        }
+    }
+    // Every tick the plant published is in the record.
+    let last_js = (0..t.rows.len())
+        .filter(|&r| t.u64(r, "parts") & 1 != 0)
+        .map(|r| t.u64(r, "tick"))
+        .max()
+        .unwrap();
+    for k in 0..=last_js {
+        let r = row_of(t, k).unwrap_or_else(|| panic!("tick {k} missing from the record"));
+        assert!(t.u64(r, "parts") & 1 != 0, "tick {k}'s joint state missing");
+    }
+    // Out within 1.5 s of the fault, nothing left.
+    let fault_at = t.u64(row_of(t, FAULT_TICK).unwrap(), "js_timestamp_ns");
+    let exit_after = f.exited_at_ns.saturating_sub(fault_at);
+    assert!(
+        exit_after <= 1_500_000_000,
+        "`rehab launch` exited {} ms after the fault: {ctx}",
+        exit_after / 1_000_000
+    );
+    assert_eq!(
+        pids_with(&[&prefix.0]),
+        Vec::<i32>::new(),
+        "processes left: {ctx}"
+    );
+    assert_eq!(
+        prefix.shm_files(),
+        Vec::<String>::new(),
+        "shared memory left"
+    );
+}
+
+macro_rules! cells {
+    ($($name:ident: $stage:literal, $fault:literal, $expect:expr;)*) => {$(
+        #[test]
+        fn $name() {
+            cell($stage, $fault, $expect);
+        }
+    )*};
+}
+
+use Expect::{BadSample, Silent};
+
+cells! {
+    estimator_sigkill: "estimator", "sigkill", Silent("died: killed by signal 9");
+    estimator_sigstop: "estimator", "sigstop", Silent("hung");
+    estimator_spin: "estimator", "spin", Silent("spinning");
+    estimator_exit: "estimator", "exit", Silent("died: exit code 1");
+    estimator_nan: "estimator", "nan:tau_h_hat", BadSample("corrupt estimate");
+    estimator_inf: "estimator", "inf:theta_hat", BadSample("corrupt estimate");
+    estimator_huge: "estimator", "huge:disturbance_accel", BadSample("corrupt estimate");
+    estimator_stale: "estimator", "stale", BadSample("estimate out of sequence (stale tick)");
+    estimator_duplicate: "estimator", "duplicate", BadSample("estimate out of sequence (duplicate tick)");
+    estimator_future: "estimator", "future", BadSample("estimate out of sequence (future tick)");
+    estimator_fault_code: "estimator", "fault_code", BadSample("the estimator reported: fault code");
+    controller_sigkill: "controller", "sigkill", Silent("died: killed by signal 9");
+    controller_sigstop: "controller", "sigstop", Silent("hung");
+    controller_spin: "controller", "spin", Silent("spinning");
+    controller_exit: "controller", "exit", Silent("died: exit code 1");
+    controller_nan: "controller", "nan:tau", BadSample("non-finite torque command");
+    controller_inf: "controller", "inf:k_hat", BadSample("corrupt `k_hat`");
+    controller_huge: "controller", "huge:tau", BadSample("beyond the torque limit");
+    controller_stale: "controller", "stale", Silent("sends stale commands");
+    controller_duplicate: "controller", "duplicate", BadSample("out of sequence: duplicate tick");
+    controller_future: "controller", "future", BadSample("out of sequence: future tick");
+    controller_fault_code: "controller", "fault_code", BadSample("controller fault: fault code");
+}
+
+/// Every field of both stages' outputs, NaN, ±inf and 1e300: each a stop naming the stage.
+#[test]
+fn every_published_field_corrupted_stops_the_plant_naming_the_stage() {
+    let _one_at_a_time = realtime_lock();
+    let fields: [(&str, &[&str]); 2] = [
+        (
+            "estimator",
+            <rehab_common::samples::Estimate as rehab_common::samples::Sample>::FIELDS,
+        ),
+        (
+            "controller",
+            <rehab_common::samples::TorqueCommand as rehab_common::samples::Sample>::FIELDS,
+        ),
+    ];
+    for (stage, names) in fields {
+        for (i, field) in names.iter().enumerate() {
+            // One kind per field, rotating, keeps the matrix to one session per field.
+            let kind = ["nan", "inf", "neg_inf", "huge"][i % 4];
+            let plan = format!("{stage}={kind}:{field}@{FAULT_TICK}");
+            let (f, prefix) = launch_with(&format!("fv{i}{}", &stage[..1]), &plan);
+            let s = &f.summary;
+            assert_eq!(f.code, Some(4), "{plan}: {s}");
+            assert_eq!(s["culprit"], stage, "{plan}: {s}");
+            let stop_tick = s["plant_stop"]["tick"].as_u64().unwrap();
+            assert!(
+                stop_tick <= FAULT_TICK + 2,
+                "{plan}: stopped at {stop_tick}"
+            );
+            assert_eq!(prefix.shm_files(), Vec::<String>::new());
+        }
+    }
+}
+
+fn plant_cell(fault: &str, words: &str) {
+    let _one_at_a_time = realtime_lock();
+    let plan = format!("plant={fault}@{FAULT_TICK}");
+    let (f, prefix) = launch_with(&format!("fp{}", fault.len()), &plan);
+    let s = &f.summary;
+    let ctx = format!("{plan}: {s}\n{}", f.stderr);
+    assert_eq!(f.code, Some(3), "{ctx}");
+    assert_eq!(s["culprit"], "plant", "{ctx}");
+    assert!(s["failure"].as_str().unwrap().contains(words), "{ctx}");
+    let t = &f.ticks;
+    let fault_at = t.u64(row_of(t, FAULT_TICK - 1).unwrap(), "js_timestamp_ns");
+    let exit_after = f.exited_at_ns.saturating_sub(fault_at);
+    assert!(
+        exit_after <= 1_500_000_000,
+        "exited {} ms after: {ctx}",
+        exit_after / 1_000_000
+    );
+    assert_eq!(
+        pids_with(&[&prefix.0]),
+        Vec::<i32>::new(),
+        "processes left: {ctx}"
+    );
+    assert_eq!(prefix.shm_files(), Vec::<String>::new());
+}
+
+/// The plant process gone, stopped or spinning: no software can act for it; the drive's own
+/// watchdog must (README, "The drive-watchdog contract"). The supervisor reports it.
+#[test]
+fn plant_sigkill() {
+    plant_cell("sigkill", "died: killed by signal 9");
+}
+
+#[test]
+fn plant_sigstop() {
+    plant_cell("sigstop", "plant` is hung");
+}
+
+#[test]
+fn plant_spin() {
+    plant_cell("spin", "plant` is spinning");
+}
+
+/// A `rehab launch` of 3 s whose log is read as it comes.
+struct Running {
+    child: std::process::Child,
+    log: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+impl Running {
+    fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+    /// Waits for the exit, at most `timeout`; the exit code.
+    fn wait(&mut self, timeout: Duration) -> Option<i32> {
+        let start = Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return status.code();
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "no exit within {timeout:?}:\n{}",
+                self.log()
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+/// A session launched for 3 s, once the supervisor logged it active.
+fn running_session(tag: &str) -> (Running, Prefix, OutDir) {
+    use std::io::BufRead;
+    let prefix = Prefix::new(tag);
+    let out = OutDir::new(tag);
+    let cmd = launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "3", "--no-telemetry"],
+    );
+    let mut child = spawn(cmd);
+    let err = child.stderr.take().expect("stderr");
+    let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+    let sink = log.clone();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+            let mut l = sink.lock().unwrap();
+            l.push_str(&line);
+            l.push('\n');
+        }
+    });
+    let running = Running { child, log };
+    poll_until("the session active", Duration::from_secs(10), || {
+        running.log().contains("→ Active").then_some(())
+    });
+    // The fault comes mid-session, 0.3 s in (not a synchronisation: any time would do).
+    std::thread::sleep(Duration::from_millis(300));
+    (running, prefix, out)
+}
+
+/// SIGTERM and SIGHUP end the session as Ctrl-C does: a controlled stop (the torque ramps to
+/// zero within the rate limit, checked tick by tick), the record written, exit code 130.
+fn supervisor_signalled(sig: i32, tag: &str) {
+    let _one_at_a_time = realtime_lock();
+    let (mut launched, prefix, out) = running_session(tag);
+    kill(launched.child.id() as i32, sig);
+    let code = launched.wait(Duration::from_secs(10));
+    let s = out.summary();
+    assert_eq!(code, Some(130), "{s}\n{}", launched.log());
+    assert_eq!(s["outcome"], "interrupted", "{s}");
+    assert_eq!(s["final_state"], "finished", "{s}");
+    let states: Vec<&str> = s["transitions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|t| t["to"].as_str())
+        .collect();
+    assert!(states.contains(&"stopping"), "{states:?}");
+    // The ramp, tick by tick: within the rate limit, to zero, then held (plant modes 2 → 3).
+    let t = out.ticks();
+    let rate = 1000.0 * 1e-3;
+    let first = (1..t.rows.len())
+        .find(|&r| matches!(t.u64(r, "plant_mode"), 2 | 3))
+        .expect("ticks of the controlled stop in the record");
+    let settled = (first..t.rows.len())
+        .find(|&r| t.u64(r, "plant_mode") == 3)
+        .expect("the controlled stop settled");
+    for r in first..=(settled + 5).min(t.rows.len() - 1) {
+        for j in 1..=2 {
+            let (a, b) = (
+                t.f64(r - 1, &format!("tau_applied_prev{j}")),
+                t.f64(r, &format!("tau_applied_prev{j}")),
+            );
+            assert!(
+                (b - a).abs() <= rate + 1e-12,
+                "tick {}: {a} → {b}",
+                t.u64(r, "tick")
+            );
+        }
+    }
+    for j in 1..=2 {
+        assert_eq!(t.f64(settled, &format!("tau_applied_prev{j}")), 0.0);
+    }
+    assert!(
+        settled - first <= 10,
+        "settled in {} ticks",
+        settled - first
+    );
+    assert!(pids_with(&[&prefix.0]).is_empty());
+    assert!(prefix.shm_files().is_empty());
+}
+
+#[test]
+fn supervisor_sigterm() {
+    supervisor_signalled(libc::SIGTERM, "fst");
+}
+
+#[test]
+fn supervisor_sighup() {
+    supervisor_signalled(libc::SIGHUP, "fsh");
+}
+
+/// After SIGKILL (or during SIGSTOP) of the supervisor the plant stops on its own, the stages
+/// exit, and the next launch with the same prefix starts clean.
+fn supervisor_lost(sig: i32, tag: &str) {
+    let _one_at_a_time = realtime_lock();
+    let (mut launched, prefix, out) = running_session(tag);
+    let supervisor = launched.child.id() as i32;
+    let killed = Instant::now();
+    kill(supervisor, sig);
+    // supervisor_timeout_s 0.1 + orphan_hold_s 1.0: then every stage is gone.
+    poll_until("the stages gone", Duration::from_secs(5), || {
+        pids_with(&["rehab-", &prefix.0])
+            .into_iter()
+            .all(|p| p == supervisor)
+            .then_some(())
+    });
+    let gone_after = killed.elapsed();
+    assert!(
+        gone_after <= Duration::from_millis(2500),
+        "stages gone after {gone_after:?}"
+    );
+    if sig == libc::SIGSTOP {
+        kill(supervisor, libc::SIGCONT);
+    }
+    let _ = launched.child.kill();
+    let _ = launched.child.wait();
+    let log = launched.log();
+    // The plant stopped on its own (on the missing commands when the estimator and controller
+    // died with the supervisor, else on the silent heartbeat), held it, and left.
+    assert!(
+        log.contains("protective stop at tick")
+            && log.contains("supervisor lost; held the protective stop"),
+        "the plant stopped on its own:\n{log}"
+    );
+    // The next launch starts clean.
+    let out2 = OutDir::new(&format!("{tag}2"));
+    let o2 = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out2,
+        &["--seconds", "0.3", "--no-telemetry"],
+    ));
+    assert!(o2.status.success(), "{}", stderr(&o2));
+    drop(out);
+}
+
+#[test]
+fn supervisor_sigkill() {
+    supervisor_lost(libc::SIGKILL, "fsk");
+}
+
+#[test]
+fn supervisor_sigstop() {
+    supervisor_lost(libc::SIGSTOP, "fss");
+}
+
+#[test]
+fn a_bad_fault_plan_is_refused_naming_what_is_wrong() {
+    let prefix = Prefix::new("fbad");
+    let out = OutDir::new("fbad");
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &[
+            "--no-telemetry",
+            "--inject-fault",
+            "controller=nan:tau_h_hat@5",
+        ],
+    ));
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("unknown field \"tau_h_hat\": one of tau, theta_r"),
+        "{}",
+        stderr(&o)
+    );
+}
