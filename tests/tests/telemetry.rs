@@ -367,10 +367,11 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
     let r = command(&clinic, &robot, r#"{"command":"resume"}"#);
     assert_eq!(r["accepted"], false, "resume while active: {r}");
 
+    // Stop is a controlled stop: the session is Stopping until the torque has ramped down.
     let r = command(&clinic, &robot, r#"{"command":"stop"}"#);
     assert_eq!(
         (r["accepted"].as_bool(), r["state"].as_str()),
-        (Some(true), Some("finished")),
+        (Some(true), Some("stopping")),
         "{r}"
     );
     let o = wait_output(child, Duration::from_secs(20));
@@ -390,9 +391,16 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
         (Some(3), Some(4), Some(1))
     );
     // The pause did not trip any watchdog, and the session ended well before its 30 s.
-    // The stop brought the arm to rest by a commanded protective stop, nothing else.
+    // The stop was a controlled one: no protective stop at all, the plant holding at the end.
     let stop = &s["metrics"]["protective_stop"];
-    assert!(stop.is_null() || stop[1]["reason"] == "commanded", "{stop}");
+    assert!(stop.is_null(), "{stop}");
+    let states: Vec<&str> = s["transitions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|t| t["to"].as_str())
+        .collect();
+    assert!(states.ends_with(&["stopping", "finished"]), "{states:?}");
     assert_eq!(s["outcome"], "finished");
     assert!(s["metrics"]["ticks"].as_u64().unwrap() < 30_000);
     clinic.close().wait().unwrap();
