@@ -248,6 +248,7 @@ impl<'a> PlantLoop<'a> {
     /// publish the next tick.
     fn tick(&mut self) -> anyhow::Result<Phase> {
         if self.js.tick >= self.timing.ticks {
+            self.ramp_down();
             return Ok(Phase::Finished);
         }
         if let Some(f) = self.fault_plan.and_then(|p| p.process_fault(self.js.tick)) {
@@ -436,6 +437,34 @@ impl<'a> PlantLoop<'a> {
         }
         tracing::info!("resumed at tick {k}");
         Ok(Phase::Ticking)
+    }
+
+    /// The end of the session is a controlled stop: the torque ramps to zero within the rate
+    /// limit (at most 10 ticks from the 10 N·m limit at 1 N·m per ms), then the drive holds.
+    /// The ramp's ticks go to the driver, paced at the period, not to the chain: the session's
+    /// record ends at its last tick.
+    fn ramp_down(&mut self) {
+        if !self.plant.mode().is_running() {
+            return;
+        }
+        self.plant.controlled_stop(ControlledStopCause::SessionEnd);
+        let from = self.plant.applied();
+        let period = Duration::from_nanos(self.timing.period_ns);
+        let mut ticks = 0;
+        while matches!(
+            self.plant.mode(),
+            PlantMode::ControlledStop { settled: false, .. }
+        ) && ticks < 1000
+        {
+            std::thread::sleep(period);
+            self.plant.advance(None);
+            ticks += 1;
+        }
+        tracing::info!(
+            "end of session: the torque ramped from [{:.3}, {:.3}] N·m to zero in {ticks} ticks; the drive holds",
+            from[0],
+            from[1]
+        );
     }
 
     /// The session is over; wait for the supervisor's shutdown (or its loss).
