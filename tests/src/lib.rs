@@ -22,6 +22,14 @@ pub fn machine_stall(summary: &serde_json::Value) -> bool {
     summary["machine_stall"] == true
 }
 
+/// The session states a summary's transitions entered, in order.
+pub fn states_entered(summary: &serde_json::Value) -> Vec<&str> {
+    summary["transitions"]
+        .as_array()
+        .map(|ts| ts.iter().filter_map(|t| t["to"].as_str()).collect())
+        .unwrap_or_default()
+}
+
 /// Says that a test runs again and why, where the test command's output shows it (straight
 /// to fd 2: the harness captures `println!` of passing tests), and appends it to
 /// `$REHAB_RETRY_LOG`, which `scripts/test` counts at the end.

@@ -90,6 +90,14 @@ fn launch_once(tag: &str, fault: &str) -> (Faulted, Prefix) {
     (f, prefix)
 }
 
+/// When the first command for a tick at or after `tick` was sent.
+fn first_command_sent_from(t: &Csv, tick: u64) -> Option<u64> {
+    (0..t.rows.len())
+        .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") >= tick)
+        .map(|r| t.u64(r, "cmd_timestamp_ns"))
+        .min()
+}
+
 fn row_of(ticks: &Csv, tick: u64) -> Option<usize> {
     (0..ticks.rows.len()).find(|&r| ticks.u64(r, "tick") == tick)
 }
@@ -121,10 +129,18 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
     let stop_ns = stop["timestamp_ns"].as_u64().unwrap();
     let t = &f.ticks;
     match expect {
-        Expect::BadSample(_) => assert!(
-            (FAULT_TICK..=FAULT_TICK + 2).contains(&stop_tick),
-            "stopped at tick {stop_tick}, the bad sample at {FAULT_TICK}: {ctx}"
-        ),
+        Expect::BadSample(_) => {
+            // Within 2 periods of the bad sample reaching the plant: the first command sent
+            // from the fault's tick on is the bad one (or the controller's fault command).
+            assert!(stop_tick >= FAULT_TICK, "stopped before the fault: {ctx}");
+            let sent = first_command_sent_from(t, FAULT_TICK).expect("a command after the fault");
+            let after = stop_ns.saturating_sub(sent);
+            assert!(
+                after <= 2 * PERIOD_NS,
+                "stopped {} ms after the bad sample was sent (tick {stop_tick}): {ctx}",
+                after as f64 / 1e6
+            );
+        }
         Expect::Silent(_) => {
             let last_good = (0..t.rows.len())
                 .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") < FAULT_TICK)
@@ -252,10 +268,12 @@ fn every_published_field_corrupted_stops_the_plant_naming_the_stage() {
             let s = &f.summary;
             assert_eq!(f.code, Some(4), "{plan}: {s}");
             assert_eq!(s["culprit"], stage, "{plan}: {s}");
-            let stop_tick = s["plant_stop"]["tick"].as_u64().unwrap();
+            let stop_ns = s["plant_stop"]["timestamp_ns"].as_u64().unwrap();
+            let sent = first_command_sent_from(&f.ticks, FAULT_TICK).unwrap();
             assert!(
-                stop_tick <= FAULT_TICK + 2,
-                "{plan}: stopped at {stop_tick}"
+                stop_ns.saturating_sub(sent) <= 2 * PERIOD_NS,
+                "{plan}: stopped {} ms after the bad sample: {s}",
+                stop_ns.saturating_sub(sent) as f64 / 1e6
             );
             assert_eq!(prefix.shm_files(), Vec::<String>::new());
         }
@@ -373,12 +391,7 @@ fn supervisor_signalled(sig: i32, tag: &str) {
     assert_eq!(code, Some(130), "{s}\n{}", launched.log());
     assert_eq!(s["outcome"], "interrupted", "{s}");
     assert_eq!(s["final_state"], "finished", "{s}");
-    let states: Vec<&str> = s["transitions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|t| t["to"].as_str())
-        .collect();
+    let states = states_entered(&s);
     assert!(states.contains(&"stopping"), "{states:?}");
     // The ramp, tick by tick: within the rate limit, to zero, then held (plant modes 2 → 3).
     let t = out.ticks();

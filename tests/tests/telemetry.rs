@@ -394,12 +394,7 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
     // The stop was a controlled one: no protective stop at all, the plant holding at the end.
     let stop = &s["metrics"]["protective_stop"];
     assert!(stop.is_null(), "{stop}");
-    let states: Vec<&str> = s["transitions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|t| t["to"].as_str())
-        .collect();
+    let states = states_entered(&s);
     assert!(states.ends_with(&["stopping", "finished"]), "{states:?}");
     assert_eq!(s["outcome"], "finished");
     assert!(s["metrics"]["ticks"].as_u64().unwrap() < 30_000);

@@ -154,8 +154,10 @@ impl<D: Driver> Enforced<D> {
         }
     }
 
-    /// The command's checks: its torque, or the protective stop it calls for.
-    fn check(&self, c: &TorqueCommand) -> Result<Vec2, StopReason> {
+    /// The command's checks: its torque, or the protective stop it calls for. The plant
+    /// process also checks every command it receives, late ones included: a corrupt command
+    /// says the controller is broken, whenever it comes.
+    pub fn check(&self, c: &TorqueCommand) -> Result<Vec2, StopReason> {
         if c.fault != 0 {
             return Err(StopReason::ControllerFault { fault: c.fault });
         }

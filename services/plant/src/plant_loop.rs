@@ -285,11 +285,14 @@ impl<'a> PlantLoop<'a> {
         let pending = &mut self.pending;
         let last_command_at = &mut self.last_command_at;
         let counts = &mut self.counts;
+        let plant = &self.plant;
+        let running = plant.mode().is_running();
         let mut stop = None;
         self.commands.drain(|c| {
-            if c.fault != 0 {
-                // A stage reports a fault: stop, whatever tick it came for.
-                stop.get_or_insert(StopReason::ControllerFault { fault: c.fault });
+            // A fault code or a corrupt command: stop, whatever tick it came for (a stopping
+            // plant applies no command, and its ramp goes on).
+            if let (true, Err(reason)) = (running, plant.check(&c)) {
+                stop.get_or_insert(reason);
             }
             let fault = match (c.tick.cmp(&k), pending.is_some()) {
                 (std::cmp::Ordering::Equal, false) => {

@@ -18,9 +18,8 @@ pub struct Child {
     pub pid: libc::pid_t,
     /// How it ended (in words) and its CPU seconds, once reaped.
     pub exited: Option<(String, f64)>,
-    /// Its main thread's CPU time (ns) at recent watch passes, oldest first: (wall, cpu).
-    cpu_samples: [(u64, u64); CPU_SAMPLES],
-    /// Its main thread's run-queue wait (ns) at the same passes: (wall, waited).
+    /// Its main thread's run-queue wait (ns) at recent watch passes, oldest first: (wall,
+    /// waited).
     wait_samples: [(u64, u64); CPU_SAMPLES],
 }
 
@@ -69,16 +68,13 @@ impl Child {
             stage,
             pid,
             exited: None,
-            cpu_samples: [(0, 0); CPU_SAMPLES],
             wait_samples: [(0, 0); CPU_SAMPLES],
         }
     }
 
-    /// Takes a CPU-time sample (the watch does, every node check).
+    /// Takes a scheduler sample (the watch does, every node check).
     pub fn sample_cpu(&mut self, now: u64) {
-        if let Some((cpu, waited)) = main_thread_schedstat(self.pid) {
-            self.cpu_samples.rotate_left(1);
-            self.cpu_samples[CPU_SAMPLES - 1] = (now, cpu);
+        if let Some((_, waited)) = main_thread_schedstat(self.pid) {
             self.wait_samples.rotate_left(1);
             self.wait_samples[CPU_SAMPLES - 1] = (now, waited);
         }
@@ -92,14 +88,9 @@ impl Child {
         Some(waited.saturating_sub(old))
     }
 
-    /// The share of a core its main thread used over the most recent window of at least
-    /// `min_ns`, ending now.
-    pub fn recent_cpu_share(&self, now: u64, min_ns: u64) -> Option<f64> {
-        let cpu = main_thread_cpu_ns(self.pid)?;
-        self.cpu_samples
-            .iter()
-            .rev()
-            .find_map(|&old| cpu_share(old, (now, cpu), min_ns))
+    /// Its main thread's CPU time now, ns.
+    pub fn cpu_ns(&self) -> Option<u64> {
+        main_thread_cpu_ns(self.pid)
     }
 
     /// Reaps the child if it has exited; returns its status in words and CPU seconds. Never

@@ -16,7 +16,7 @@ use rehab_ipc::{self as ipc, now_ns};
 use rehab_telemetry::TelemetryLink;
 use tracing::{info, warn};
 
-use crate::child::Child;
+use crate::child::{cpu_share, Child};
 use crate::commands::judge;
 use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
@@ -33,8 +33,8 @@ const STOP_CONFIRM_NS: u64 = 100_000_000;
 const CONTROLLED_STOP_MARGIN_NS: u64 = 100_000_000;
 /// A stage using this share of a core over [`SPIN_WINDOW_NS`] is spinning (the loop's stages
 /// use a few per cent at 1 kHz).
-const SPIN_SHARE: f64 = 0.8;
-const SPIN_WINDOW_NS: u64 = 15_000_000;
+const SPIN_SHARE: f64 = 0.7;
+const SPIN_WINDOW_NS: u64 = 40_000_000;
 /// A stage runnable but not run this long within ~80 ms was starved by the machine (at 1 kHz
 /// a stage runs well under a millisecond per tick).
 const STARVED_NS: u64 = 5_000_000;
@@ -433,14 +433,24 @@ impl<'a> Watch<'a> {
         }
     }
 
-    /// A stage whose main thread used nearly a whole core over the last ~15 ms: a stage stuck
-    /// in a loop (at real-time priority it starves the others on its core, so the first
-    /// stage that stopped answering need not be the one at fault).
-    fn spinning(&self, now: u64) -> Option<(Stage, u32)> {
-        self.children.iter().find_map(|c| {
-            let share = c.recent_cpu_share(now, SPIN_WINDOW_NS)?;
-            (share >= SPIN_SHARE).then_some((c.stage, (share * 100.0).round() as u32))
-        })
+    /// A stage whose main thread uses nearly a whole core, measured now over
+    /// [`SPIN_WINDOW_NS`]: a stage stuck in a loop (at real-time priority it starves the others
+    /// on its core, so the first stage that stopped answering need not be the one at fault).
+    /// Called once, when a stage is found hung: the plant has stopped already.
+    fn spinning(&self) -> Option<(Stage, u32)> {
+        let before: Vec<_> = self
+            .children
+            .iter()
+            .map(|c| (now_ns(), c.cpu_ns()))
+            .collect();
+        std::thread::sleep(Duration::from_nanos(SPIN_WINDOW_NS));
+        self.children
+            .iter()
+            .zip(before)
+            .find_map(|(c, (t0, cpu0))| {
+                let share = cpu_share((t0, cpu0?), (now_ns(), c.cpu_ns()?), 1)?;
+                (share >= SPIN_SHARE).then_some((c.stage, (share * 100.0).round() as u32))
+            })
     }
 
     /// A stage of the loop that was runnable but waited at least [`STARVED_NS`] for a CPU in
@@ -473,7 +483,7 @@ impl<'a> Watch<'a> {
     /// the one whose output stopped.
     fn hung(&mut self, stage: Stage, late_ms: u64, words: String, now: u64) {
         let tick = self.recorder.tick();
-        match self.spinning(now) {
+        match self.spinning() {
             Some((spinner, percent)) => {
                 let words = format!(
                     "stage `{}` is spinning: {percent} % of a core over the last {} ms (stage `{}`'s output stopped {late_ms} ms ago)",
