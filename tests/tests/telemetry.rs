@@ -51,14 +51,11 @@ fn with_one_retry(name: &str, f: fn(&str) -> Result<(), String>) {
     }
 }
 
-fn stopped_by_a_freeze(o: &std::process::Output, out: &OutDir) -> Result<(), String> {
+fn stopped_by_a_freeze(out: &OutDir) -> Result<(), String> {
     let s = out.summary();
     match machine_stall(&s) {
         true => Err(format!("machine stall diagnosed: {}", s["failure"])),
-        false => {
-            let _ = o;
-            Ok(())
-        }
+        false => Ok(()),
     }
 }
 
@@ -93,7 +90,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
         &out,
         &telemetry_args("5", &robot, &loc),
     ));
-    stopped_by_a_freeze(&o, &out)?;
+    stopped_by_a_freeze(&out)?;
     assert!(o.status.success(), "{}", stderr(&o));
 
     let mut raw = Vec::new();
@@ -199,7 +196,7 @@ fn history_then_live(attempt: &str) -> Result<(), String> {
         .filter_map(|r| r.result().ok().map(|s| s.payload().to_bytes().to_vec()))
         .collect();
     let o = wait_output(child, Duration::from_secs(20));
-    stopped_by_a_freeze(&o, &out)?;
+    stopped_by_a_freeze(&out)?;
     assert!(o.status.success(), "{}", stderr(&o));
     let mut later = Vec::new();
     while let Ok(Some(s)) = live.recv_timeout(Duration::from_millis(300)) {
