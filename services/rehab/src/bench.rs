@@ -1,6 +1,7 @@
 //! `rehab bench loop`: the process group in real time, its per-tick sensor-to-command latency
-//! beside a baseline measured in the same run and placement — the same three-hop chain with
-//! stages that do no work (the transport's floor) — so the cost the product adds is a ratio.
+//! beside two baselines measured in the same run and placement — the same three-hop chain with
+//! stages that do no work (the transport's floor), and a bare timer loop (no IPC, the plant's
+//! CPU and priority: the platform's floor) — so the cost the product adds is a ratio.
 
 use rehab_common::config::{LoopMode, PlacementConfig};
 
@@ -63,6 +64,8 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         a.plant_rt_priority
     );
     settle();
+    let timer = bare_timer(rate, seconds, cpu, a.plant_rt_priority)?;
+    settle();
     let floor = run(true, "floor")?;
     settle();
     let product = run(false, "product")?;
@@ -74,6 +77,7 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         println!("{}", launch_summary(r));
     }
     print_loop_table(&floor, &product);
+    print_timer_line(&timer, &floor, &product, rate);
     if product.outcome != supervisor::Outcome::Finished
         || floor.outcome != supervisor::Outcome::Finished
     {
@@ -84,6 +88,89 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The bare timer's wake-up lateness per tick, ns (a thread at the plant's CPU and priority
+/// sleeping to each absolute deadline t0 + (k+1)·Δt, nothing else).
+struct BareTimer {
+    lateness_ns: Vec<u64>,
+}
+
+fn bare_timer(
+    rate: f64,
+    seconds: f64,
+    cpu: Option<usize>,
+    priority: u8,
+) -> anyhow::Result<BareTimer> {
+    let period_ns = (1e9 / rate).round() as u64;
+    let ticks = (seconds * rate).round() as u64;
+    std::thread::spawn(move || -> anyhow::Result<BareTimer> {
+        rehab_ipc::placement::apply_placement(cpu, priority, false)?;
+        rehab_ipc::placement::precise_timers();
+        let mut lateness_ns = Vec::with_capacity(ticks as usize);
+        let t0 = rehab_ipc::now_ns();
+        for k in 0..ticks {
+            let deadline = t0 + (k + 1) * period_ns;
+            let ts = libc::timespec {
+                tv_sec: (deadline / 1_000_000_000) as libc::time_t,
+                tv_nsec: (deadline % 1_000_000_000) as libc::c_long,
+            };
+            // SAFETY: a valid timespec; no remainder is needed for an absolute sleep.
+            unsafe {
+                libc::clock_nanosleep(
+                    libc::CLOCK_MONOTONIC,
+                    libc::TIMER_ABSTIME,
+                    &ts,
+                    std::ptr::null_mut(),
+                )
+            };
+            lateness_ns.push(rehab_ipc::now_ns().saturating_sub(deadline));
+        }
+        rehab_ipc::placement::leave_realtime();
+        Ok(BareTimer { lateness_ns })
+    })
+    .join()
+    .map_err(|_| anyhow::anyhow!("the bare timer thread panicked"))?
+}
+
+/// The bare timer against both runs: a tick it woke for later than the period less the
+/// floor's median chain latency is one the product would miss even on the transport's floor.
+fn print_timer_line(timer: &BareTimer, floor: &LaunchReport, product: &LaunchReport, rate: f64) {
+    let period_ns = 1e9 / rate;
+    let budget_ns = period_ns - floor.timing.latency.p50_us * 1e3;
+    let n = timer.lateness_ns.len().max(1) as f64;
+    let missed = timer
+        .lateness_ns
+        .iter()
+        .filter(|&&l| l as f64 > budget_ns)
+        .count() as f64
+        / n;
+    let mut sorted = timer.lateness_ns.clone();
+    sorted.sort_unstable();
+    let pct = |q: f64| {
+        sorted
+            .get(((sorted.len() as f64 - 1.0) * q).round() as usize)
+            .map_or(0.0, |&v| v as f64 / 1e3)
+    };
+    println!(
+        "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3}   (wake-up lateness; missed: later than {:.0} µs)",
+        "bare timer (no IPC)",
+        pct(0.5),
+        pct(0.99),
+        pct(0.999),
+        pct(1.0),
+        100.0 * missed,
+        budget_ns / 1e3
+    );
+    let ratio = |r: &LaunchReport| match missed {
+        m if m > 0.0 => format!("{:.2}", r.timing.missed_fraction / m),
+        _ => "n/a (the bare timer missed none)".to_string(),
+    };
+    println!(
+        "missed ticks against the bare timer: floor {}×, product {}×",
+        ratio(floor),
+        ratio(product)
+    );
 }
 
 /// Floor and product side by side, and their ratio.
