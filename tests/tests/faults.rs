@@ -98,6 +98,29 @@ fn first_command_sent_from(t: &Csv, tick: u64) -> Option<u64> {
         .min()
 }
 
+/// `rehab launch` out within 1.5 s of the tick `fault_tick`'s JointState, and no process and
+/// no shared memory of its prefix left.
+fn exited_in_time_leaving_nothing(f: &Faulted, prefix: &Prefix, fault_tick: u64, ctx: &str) {
+    let t = &f.ticks;
+    let fault_at = t.u64(row_of(t, fault_tick).unwrap(), "js_timestamp_ns");
+    let exit_after = f.exited_at_ns.saturating_sub(fault_at);
+    assert!(
+        exit_after <= 1_500_000_000,
+        "`rehab launch` exited {} ms after the fault: {ctx}",
+        exit_after / 1_000_000
+    );
+    assert_eq!(
+        pids_with(&[&prefix.0]),
+        Vec::<i32>::new(),
+        "processes left: {ctx}"
+    );
+    assert_eq!(
+        prefix.shm_files(),
+        Vec::<String>::new(),
+        "shared memory left"
+    );
+}
+
 fn row_of(ticks: &Csv, tick: u64) -> Option<usize> {
     (0..ticks.rows.len()).find(|&r| ticks.u64(r, "tick") == tick)
 }
@@ -189,24 +212,7 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
         let r = row_of(t, k).unwrap_or_else(|| panic!("tick {k} missing from the record"));
         assert!(t.u64(r, "parts") & 1 != 0, "tick {k}'s joint state missing");
     }
-    // Out within 1.5 s of the fault, nothing left.
-    let fault_at = t.u64(row_of(t, FAULT_TICK).unwrap(), "js_timestamp_ns");
-    let exit_after = f.exited_at_ns.saturating_sub(fault_at);
-    assert!(
-        exit_after <= 1_500_000_000,
-        "`rehab launch` exited {} ms after the fault: {ctx}",
-        exit_after / 1_000_000
-    );
-    assert_eq!(
-        pids_with(&[&prefix.0]),
-        Vec::<i32>::new(),
-        "processes left: {ctx}"
-    );
-    assert_eq!(
-        prefix.shm_files(),
-        Vec::<String>::new(),
-        "shared memory left"
-    );
+    exited_in_time_leaving_nothing(&f, &prefix, FAULT_TICK, &ctx);
 }
 
 macro_rules! cells {
@@ -289,20 +295,8 @@ fn plant_cell(fault: &str, words: &str) {
     assert_eq!(f.code, Some(3), "{ctx}");
     assert_eq!(s["culprit"], "plant", "{ctx}");
     assert!(s["failure"].as_str().unwrap().contains(words), "{ctx}");
-    let t = &f.ticks;
-    let fault_at = t.u64(row_of(t, FAULT_TICK - 1).unwrap(), "js_timestamp_ns");
-    let exit_after = f.exited_at_ns.saturating_sub(fault_at);
-    assert!(
-        exit_after <= 1_500_000_000,
-        "exited {} ms after: {ctx}",
-        exit_after / 1_000_000
-    );
-    assert_eq!(
-        pids_with(&[&prefix.0]),
-        Vec::<i32>::new(),
-        "processes left: {ctx}"
-    );
-    assert_eq!(prefix.shm_files(), Vec::<String>::new());
+    // The plant's own last tick before the fault: it publishes none from the fault on.
+    exited_in_time_leaving_nothing(&f, &prefix, FAULT_TICK - 1, &ctx);
 }
 
 /// The plant process gone, stopped or spinning: no software can act for it; the drive's own
