@@ -71,7 +71,9 @@ pub struct JointState {
     pub duplicate_commands: u32,
     /// Commands for a tick not yet published, since the start.
     pub future_commands: u32,
-    pub _reserved2: u32,
+    /// Periods the plant's own loop lost since the start (it woke a whole period or more
+    /// late): its tick clock re-anchored instead of publishing the overdue ticks in a burst.
+    pub overrun_ticks: u32,
 }
 
 impl JointState {
@@ -302,6 +304,7 @@ pub struct TickRow {
     pub stale_commands: u32,
     pub duplicate_commands: u32,
     pub future_commands: u32,
+    pub overrun_ticks: u32,
     pub est_timestamp_ns: u64,
     pub est_theta1: f64,
     pub est_theta2: f64,
@@ -364,6 +367,7 @@ impl TickRow {
             stale_commands: j.stale_commands,
             duplicate_commands: j.duplicate_commands,
             future_commands: j.future_commands,
+            overrun_ticks: j.overrun_ticks,
             est_timestamp_ns: e.timestamp_ns,
             est_theta1: e.theta[0],
             est_theta2: e.theta[1],

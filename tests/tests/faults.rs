@@ -507,3 +507,45 @@ fn a_bad_fault_plan_is_refused_naming_what_is_wrong() {
         stderr(&o)
     );
 }
+
+/// The machine stalls the plant itself for 40 ms (SIGSTOP, then SIGCONT: what a VM's host
+/// does to a guest). On waking the plant does not publish the overdue ticks in a burst, each
+/// too soon for any command: it re-anchors its tick clock, counts the lost periods, and the
+/// session runs to its end. (Before, the burst of held ticks ran the command watchdog out
+/// and the plant stopped on "no torque command within the hold time".)
+#[test]
+fn a_plant_stalled_by_the_machine_re_anchors_its_clock_and_the_session_runs_on() {
+    let _one_at_a_time = realtime_lock();
+    let (mut launched, prefix, out) = running_session("fpo");
+    let plant = poll_until("the plant's pid", Duration::from_secs(5), || {
+        pids_with(&["rehab-plant", &prefix.0]).first().copied()
+    });
+    kill(plant, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(40));
+    kill(plant, libc::SIGCONT);
+    let code = launched.wait(Duration::from_secs(15));
+    let s = out.summary();
+    assert_eq!(code, Some(0), "{s}\n{}", launched.log());
+    assert_eq!(s["outcome"], "finished", "{s}");
+    let lost = s["timing"]["plant_overrun_ticks"]
+        .as_u64()
+        .expect("overruns");
+    assert!(
+        lost >= 35,
+        "the plant counted {lost} lost periods for a 40 ms stall: {s}"
+    );
+    assert!(
+        s["timing"]["missed_ticks"].as_u64().unwrap() >= lost,
+        "the lost periods are missed ticks: {s}"
+    );
+    assert!(
+        launched.log().contains("plant overrun at tick"),
+        "{}",
+        launched.log()
+    );
+    // The record has every tick, each once, in order.
+    let t = out.ticks();
+    for r in 1..t.rows.len() {
+        assert_eq!(t.u64(r, "tick"), t.u64(r - 1, "tick") + 1);
+    }
+}

@@ -54,6 +54,17 @@ struct SequenceCounts {
     future: u32,
 }
 
+/// The plant's own overruns: periods its loop lost waking late, since the start.
+#[derive(Debug, Clone, Copy, Default)]
+struct Overruns {
+    /// Times the tick clock was re-anchored.
+    count: u32,
+    /// Periods lost in all.
+    periods: u32,
+    /// The longest lateness, ns.
+    worst_ns: u64,
+}
+
 fn secs_ns(s: f64) -> u64 {
     (s * 1e9).round() as u64
 }
@@ -75,6 +86,7 @@ pub struct PlantLoop<'a> {
     plant: Enforced<Box<dyn Driver>>,
     fault_plan: Option<FaultPlan>,
     counts: SequenceCounts,
+    overruns: Overruns,
     js_out: Topic<JointState>,
     commands: Inbox<TorqueCommand>,
     timing: Timing,
@@ -118,6 +130,7 @@ impl<'a> PlantLoop<'a> {
             plant,
             fault_plan: ctx.fault_plan::<JointState>()?,
             counts: SequenceCounts::default(),
+            overruns: Overruns::default(),
             timing,
             t0: 0,
             published_at: 0,
@@ -268,7 +281,9 @@ impl<'a> PlantLoop<'a> {
         self.js.stale_commands = self.counts.stale;
         self.js.duplicate_commands = self.counts.duplicate;
         self.js.future_commands = self.counts.future;
+        self.js.overrun_ticks = self.overruns.periods;
         self.publish(now_ns())?;
+        self.re_anchor_after_overrun(command.is_some());
         self.report_stop(self.js.tick)?;
         if let Some(since) = self.lost_since {
             if self.published_at.saturating_sub(since) > self.timing.orphan_hold_ns {
@@ -351,6 +366,49 @@ impl<'a> PlantLoop<'a> {
         Ok(None)
     }
 
+    /// An overrun of the plant's own loop: the tick just published is already past its
+    /// deadline (the plant woke a whole period or more late — the machine stalled it). The
+    /// overdue ticks are not published in a burst, each one too soon for any command and so
+    /// held: the tick clock re-anchors, and this tick gets its full period (ros2_control's
+    /// loop does the same on an overrun). The lost periods are counted in every JointState
+    /// (`overrun_ticks`) and in the session's missed ticks. When the tick just ended had its
+    /// command, the hold time starts again now: the stall was the plant's, not the
+    /// controller's (a controller already silent before it stays timed from its last command).
+    /// Real time only: in lockstep the commands pace the ticks.
+    fn re_anchor_after_overrun(&mut self, had_command: bool) {
+        let k = self.js.tick;
+        let deadline = self.deadline(k);
+        if self.timing.mode != LoopMode::Realtime || self.published_at < deadline {
+            return;
+        }
+        let late_ns = self.published_at - deadline;
+        let lost = late_ns / self.timing.period_ns + 1;
+        let o = &mut self.overruns;
+        o.count = o.count.saturating_add(1);
+        o.periods = o.periods.saturating_add(lost.min(u32::MAX as u64) as u32);
+        o.worst_ns = o.worst_ns.max(late_ns + self.timing.period_ns);
+        if o.count.is_power_of_two() {
+            tracing::warn!(
+                "plant overrun at tick {k}: woke {:.1} ms late, {lost} period(s) lost; the tick clock re-anchors ({} overrun(s), {} period(s), worst {:.1} ms so far)",
+                (late_ns + self.timing.period_ns) as f64 / 1e6,
+                o.count,
+                o.periods,
+                o.worst_ns as f64 / 1e6
+            );
+        }
+        self.anchor_tick_at(self.published_at);
+        if had_command {
+            self.last_command_at = self.published_at;
+        }
+    }
+
+    /// Re-anchors the tick clock: the current tick's window starts at `now`.
+    fn anchor_tick_at(&mut self, now: u64) {
+        let p = self.timing.period_ns;
+        let k = self.js.tick;
+        self.t0 = (now + p).saturating_sub((k + 1).saturating_mul(p));
+    }
+
     fn deadline(&self, k: u64) -> u64 {
         self.t0
             .saturating_add((k + 1).saturating_mul(self.timing.period_ns))
@@ -430,8 +488,7 @@ impl<'a> PlantLoop<'a> {
             }
         }
         let now = now_ns();
-        let p = self.timing.period_ns;
-        self.t0 = (now + p).saturating_sub((k + 1).saturating_mul(p));
+        self.anchor_tick_at(now);
         self.last_command_at = now;
         self.published_at = now;
         if let Some((_, at)) = self.pending.as_mut() {

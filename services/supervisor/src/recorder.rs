@@ -31,8 +31,11 @@ pub struct Recorder {
     last_cmd_tick: Option<u64>,
     /// When the last JointState was drained (the supervisor's clock).
     pub last_js_ns: u64,
-    /// Ticks whose command came late (the plant held the last one).
+    /// Ticks whose command came late (the plant held the last one), and periods the plant's
+    /// own loop lost to overruns (it re-anchored its clock: no command could be in time).
     pub missed: u64,
+    /// Periods the plant's own loop lost to overruns (part of `missed`).
+    pub plant_overrun_ticks: u64,
 }
 
 impl Recorder {
@@ -51,6 +54,7 @@ impl Recorder {
             last_cmd_tick: None,
             last_js_ns: 0,
             missed: 0,
+            plant_overrun_ticks: 0,
         }
     }
 
@@ -61,6 +65,12 @@ impl Recorder {
 
     pub fn joint_state(&mut self, js: JointState, now: u64) {
         self.last_js_ns = now;
+        // The plant's count only grows; a sample out of order adds nothing.
+        let overruns = u64::from(js.overrun_ticks);
+        if overruns > self.plant_overrun_ticks {
+            self.missed += overruns - self.plant_overrun_ticks;
+            self.plant_overrun_ticks = overruns;
+        }
         if js.tick > 0 {
             if js.held_command == 1 {
                 self.missed += 1;

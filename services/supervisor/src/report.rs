@@ -121,6 +121,9 @@ pub struct LoopTiming {
     pub ticks: u64,
     pub missed_ticks: u64,
     pub missed_fraction: f64,
+    /// Periods the plant's own loop lost waking late (counted in `missed_ticks`): the machine
+    /// stalled the plant, which re-anchored its tick clock.
+    pub plant_overrun_ticks: u64,
     /// Ticks the recorder did not see complete (its buffer overflowed or the run ended early).
     pub unrecorded_ticks: u64,
 }
@@ -287,10 +290,11 @@ pub fn launch_summary(r: &LaunchReport) -> String {
         t.rate_hz, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, t.latency.count);
     let _ = writeln!(
         s,
-        "  missed ticks {} of {} ({:.3} %), unrecorded {}",
+        "  missed ticks {} of {} ({:.3} %; {} of them periods the plant itself lost to overruns), unrecorded {}",
         t.missed_ticks,
         t.ticks,
         100.0 * t.missed_fraction,
+        t.plant_overrun_ticks,
         t.unrecorded_ticks
     );
     let p = &r.placement;

@@ -655,6 +655,7 @@ impl<'a> Watch<'a> {
                 latency: r.latencies.percentiles(),
                 ticks: ticks_seen,
                 missed_ticks: r.missed,
+                plant_overrun_ticks: r.plant_overrun_ticks,
                 missed_fraction: if ticks_seen > 0 {
                     r.missed as f64 / ticks_seen as f64
                 } else {
