@@ -1,0 +1,88 @@
+//! The record as ticks: the three samples of each tick joined (the first of each kind per
+//! tick, as the supervisor records them), in tick order, streaming over a bounded window —
+//! the source of `ticks.csv` and of the metrics recomputed from a file.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Context;
+use rehab_common::samples::{TickRecord, TickRow};
+
+use crate::read::{Contents, Recorded, RecordingFile};
+
+/// Ticks this far behind the newest JointState are complete or never will be.
+const WINDOW_TICKS: u64 = 8192;
+
+/// Joins a recording's samples into ticks: `on_tick(parts, record)` for every tick from 0 to
+/// the last JointState's, in order (`parts`: 1 joint state, 2 estimate, 4 command; a tick
+/// nothing arrived for has parts 0).
+pub fn ticks(
+    file: &RecordingFile,
+    mut on_tick: impl FnMut(u8, &TickRecord) -> anyhow::Result<()>,
+) -> anyhow::Result<Contents> {
+    let mut pending: BTreeMap<u64, (u8, TickRecord)> = BTreeMap::new();
+    let mut next = 0u64;
+    let mut newest_js: Option<u64> = None;
+    let mut emit_before = |limit: u64,
+                           pending: &mut BTreeMap<u64, (u8, TickRecord)>,
+                           next: &mut u64|
+     -> anyhow::Result<()> {
+        while *next < limit {
+            let (parts, r) = pending.remove(next).unwrap_or_default();
+            on_tick(parts, &r)?;
+            *next += 1;
+        }
+        Ok(())
+    };
+    let contents = file.walk(|m, _, _| {
+        let (tick, bit) = match m {
+            Recorded::JointState(j) => (j.tick, 1),
+            Recorded::Estimate(e) => (e.tick, 2),
+            Recorded::Command(c) => (c.tick, 4),
+            _ => return Ok(()),
+        };
+        if tick < next {
+            return Ok(()); // a sample for a tick already written out (late or repeated)
+        }
+        let slot = pending.entry(tick).or_default();
+        if slot.0 & bit == 0 {
+            slot.0 |= bit;
+            match m {
+                Recorded::JointState(j) => slot.1.joint_state = *j,
+                Recorded::Estimate(e) => slot.1.estimate = *e,
+                Recorded::Command(c) => slot.1.command = *c,
+                _ => {}
+            }
+        }
+        if bit == 1 {
+            newest_js = Some(newest_js.map_or(tick, |n| n.max(tick)));
+        }
+        if let Some(n) = newest_js {
+            emit_before(n.saturating_sub(WINDOW_TICKS), &mut pending, &mut next)?;
+        }
+        // A flood of samples for far-future ticks (a lying stage) cannot grow the window.
+        while pending.len() as u64 > 4 * WINDOW_TICKS {
+            pending.pop_last();
+        }
+        Ok(())
+    })?;
+    if let Some(n) = newest_js {
+        emit_before(n + 1, &mut pending, &mut next)?;
+    }
+    Ok(contents)
+}
+
+/// Writes `ticks.csv` from a recording: one row per tick, every field ([`TickRow`]).
+pub fn write_ticks_csv(file: &RecordingFile, csv_path: &Path) -> anyhow::Result<u64> {
+    let mut w = csv::Writer::from_path(csv_path)
+        .with_context(|| format!("cannot create {}", csv_path.display()))?;
+    let mut rows = 0;
+    ticks(file, |parts, r| {
+        w.serialize(TickRow::new(parts, r))?;
+        rows += 1;
+        Ok(())
+    })?;
+    w.flush()
+        .with_context(|| format!("cannot write {}", csv_path.display()))?;
+    Ok(rows)
+}

@@ -1,0 +1,156 @@
+//! Recovering a recording a crash left as `NAME.mcap.part`: every record up to the last
+//! complete chunk (CRCs checked) is copied into a finished `NAME.mcap` with its summary and
+//! indexes; the `.part` is removed once the copy is on disk.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use enumset::enum_set;
+use mcap::records::{MessageHeader, Record};
+
+/// What a recovery kept.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Recovered {
+    pub from: PathBuf,
+    pub to: PathBuf,
+    pub messages: u64,
+    /// The last plant tick in the copy (of `/joint_state`), if any.
+    pub last_tick: Option<u64>,
+    /// Why the copy stopped where it did (the crash's cut).
+    pub cut: Option<String>,
+}
+
+/// `NAME.mcap.part` → `NAME.mcap`; another name gets `.recovered.mcap`.
+pub fn recovered_path(part: &Path) -> PathBuf {
+    let s = part.to_string_lossy();
+    match s.strip_suffix(".part") {
+        Some(stem) if stem.ends_with(".mcap") => PathBuf::from(stem),
+        _ => PathBuf::from(format!("{s}.recovered.mcap")),
+    }
+}
+
+/// Recovers `part` into `recovered_path(part)`, refusing to overwrite a file there.
+pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
+    let to = recovered_path(part);
+    anyhow::ensure!(
+        !to.exists(),
+        "{} already exists: not overwriting it",
+        to.display()
+    );
+    let file = File::open(part).with_context(|| format!("opening {}", part.display()))?;
+    // SAFETY: read only; nobody writes a `.part` whose writer is gone.
+    let map = unsafe { memmap2::Mmap::map(&file) }?;
+    anyhow::ensure!(
+        map.len() >= 8 && &map[..8] == b"\x89MCAP0\r\n",
+        "{} is not an MCAP file (no MCAP magic)",
+        part.display()
+    );
+    let tmp = PathBuf::from(format!("{}.recovering", to.display()));
+    let out = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .profile("")
+        .create(BufWriter::new(out))?;
+    let mut schema_ids: HashMap<u16, u16> = HashMap::new();
+    let mut channel_ids: HashMap<u16, u16> = HashMap::new();
+    let mut joint_state_channel = None;
+    let mut messages = 0;
+    let mut last_tick = None;
+    let mut cut = None;
+    let reader = mcap::read::ChunkFlattener::new_with_options(
+        &map,
+        enum_set!(mcap::read::Options::IgnoreEndMagic),
+    )?;
+    for record in reader {
+        let record = match record {
+            Ok(r) => r,
+            Err(e) => {
+                cut = Some(e.to_string());
+                break;
+            }
+        };
+        match record {
+            Record::Schema { header, data } => {
+                let id = w.add_schema(&header.name, &header.encoding, &data)?;
+                schema_ids.insert(header.id, id);
+            }
+            Record::Channel(c) => {
+                let sid = schema_ids.get(&c.schema_id).copied().unwrap_or(0);
+                let id = w.add_channel(sid, &c.topic, &c.message_encoding, &c.metadata)?;
+                channel_ids.insert(c.id, id);
+                if c.topic == crate::schema::JOINT_STATE_TOPIC {
+                    joint_state_channel = Some(c.id);
+                }
+            }
+            Record::Message { header, data } => {
+                let Some(&id) = channel_ids.get(&header.channel_id) else {
+                    cut = Some(format!(
+                        "a message on channel {} that was never announced",
+                        header.channel_id
+                    ));
+                    break;
+                };
+                if Some(header.channel_id) == joint_state_channel && data.len() >= 12 {
+                    let mut tick = [0u8; 8];
+                    tick.copy_from_slice(&data[4..12]);
+                    last_tick = Some(u64::from_le_bytes(tick));
+                }
+                w.write_to_known_channel(
+                    &MessageHeader {
+                        channel_id: id,
+                        ..header
+                    },
+                    &data,
+                )?;
+                messages += 1;
+            }
+            Record::Attachment { header, data, .. } => {
+                w.attach(&mcap::Attachment {
+                    log_time: header.log_time,
+                    create_time: header.create_time,
+                    name: header.name,
+                    media_type: header.media_type,
+                    data,
+                })?;
+            }
+            Record::Metadata(m) => w.write_metadata(&m)?,
+            _ => {}
+        }
+    }
+    let mut meta = BTreeMap::new();
+    meta.insert("recovered_from".to_string(), part.display().to_string());
+    meta.insert("messages".to_string(), messages.to_string());
+    meta.insert("cut".to_string(), cut.clone().unwrap_or_default());
+    w.write_metadata(&mcap::records::Metadata {
+        name: "recovery".into(),
+        metadata: meta,
+    })?;
+    w.finish()?;
+    let out = w.into_inner().into_inner().map_err(|e| e.into_error())?;
+    out.sync_all()?;
+    drop(out);
+    std::fs::rename(&tmp, &to)?;
+    std::fs::remove_file(part)?;
+    Ok(Recovered {
+        from: part.to_path_buf(),
+        to,
+        messages,
+        last_tick,
+        cut,
+    })
+}
+
+/// Recovers every `*.mcap.part` in `dir` (what a crash of the last session left).
+pub fn recover_dir(dir: &Path) -> Vec<anyhow::Result<Recovered>> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().ends_with(".mcap.part"))
+        .map(|p| recover(&p))
+        .collect()
+}
