@@ -1,13 +1,16 @@
-//! Reading a recording back, finished or cut short by a crash: the file is mapped, its records
-//! walked in order (chunks decompressed, their CRCs checked), each message decoded by its
-//! channel's schema. A file without its footer reads up to its last complete chunk.
+//! Reading a recording back, finished or cut short by a crash: the file is streamed (one
+//! chunk in memory at a time, whatever the file's size), its records walked in order (chunks
+//! decompressed, their CRCs checked before any of their messages is used), each message decoded
+//! by its channel's schema. A file without its footer reads up to its last complete chunk.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
+use std::io::{Read, Seek, SeekFrom};
+
 use anyhow::Context;
-use enumset::enum_set;
 use mcap::records::Record;
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use rehab_common::samples::{Estimate, JointState, TorqueCommand};
 
 use crate::cdr::CdrRecord;
@@ -28,7 +31,51 @@ pub enum Recorded {
 /// A recording opened for reading.
 pub struct RecordingFile {
     pub path: PathBuf,
-    map: memmap2::Mmap,
+    finished: bool,
+}
+
+/// Whether a walk goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    Stop,
+}
+
+/// Every record of the MCAP file at `path`, in order, chunks flattened and CRC-checked;
+/// returns why the walk ended early (a truncated or damaged record: a crash's cut), if it did.
+pub fn for_each_record(
+    path: &Path,
+    mut on_record: impl FnMut(Record<'_>) -> anyhow::Result<Flow>,
+) -> anyhow::Result<Option<String>> {
+    let mut file =
+        std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(256 << 20),
+    );
+    while let Some(event) = reader.next_event() {
+        match event {
+            Err(e) => return Ok(Some(e.to_string())),
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let got = file
+                    .read(reader.insert(need))
+                    .with_context(|| format!("reading {}", path.display()))?;
+                reader.notify_read(got);
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                let record = match mcap::parse_record(opcode, data) {
+                    Ok(r) => r,
+                    Err(e) => return Ok(Some(e.to_string())),
+                };
+                if on_record(record)? == Flow::Stop {
+                    return Ok(None);
+                }
+            }
+        }
+    }
+    Ok(None)
 }
 
 /// What the walk found besides the messages.
@@ -46,24 +93,28 @@ pub struct Contents {
 
 impl RecordingFile {
     pub fn open(path: &Path) -> anyhow::Result<RecordingFile> {
-        let file =
+        let mut file =
             std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-        // SAFETY: the file is only read; a recording is not modified while it is read (the
-        // writer writes a `.part` and renames it once finished).
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .with_context(|| format!("mapping {}", path.display()))?;
-        if map.len() < 8 || &map[..8] != b"\x89MCAP0\r\n" {
+        let mut magic = [0u8; 8];
+        let len = file.metadata()?.len();
+        if len < 8 || file.read_exact(&mut magic).is_err() || &magic != MAGIC {
             anyhow::bail!("{} is not an MCAP file (no MCAP magic)", path.display());
+        }
+        let mut finished = false;
+        if len >= 16 {
+            file.seek(SeekFrom::End(-8))?;
+            file.read_exact(&mut magic)?;
+            finished = &magic == MAGIC;
         }
         Ok(RecordingFile {
             path: path.to_path_buf(),
-            map,
+            finished,
         })
     }
 
     /// Whether the file has its end: the footer and the closing magic.
     pub fn has_end(&self) -> bool {
-        self.map.len() >= 16 && &self.map[self.map.len() - 8..] == b"\x89MCAP0\r\n"
+        self.finished
     }
 
     /// Walks every record in order; `on_message` gets each decoded message with its log time
@@ -77,21 +128,10 @@ impl RecordingFile {
             finished: self.has_end(),
             ..Contents::default()
         };
-        let reader = mcap::read::ChunkFlattener::new_with_options(
-            &self.map,
-            enum_set!(mcap::read::Options::IgnoreEndMagic),
-        )
-        .with_context(|| format!("reading {}", self.path.display()))?;
         let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
         let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
-        for record in reader {
-            let record = match record {
-                Ok(r) => r,
-                Err(e) => {
-                    contents.cut = Some(e.to_string());
-                    break;
-                }
-            };
+        let path = self.path.clone();
+        let cut = for_each_record(&self.path, |record| {
             match record {
                 Record::Schema { header, data } => {
                     schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
@@ -114,14 +154,14 @@ impl RecordingFile {
                     let Some(ch) = channels.get(&header.channel_id) else {
                         anyhow::bail!(
                             "{}: a message on channel {} that was never announced",
-                            self.path.display(),
+                            path.display(),
                             header.channel_id
                         );
                     };
                     let decoded = decode(&ch.topic, &data).with_context(|| {
                         format!(
                             "{}: message {} on {}",
-                            self.path.display(),
+                            path.display(),
                             contents.messages,
                             ch.topic
                         )
@@ -143,28 +183,30 @@ impl RecordingFile {
                 }
                 _ => {}
             }
-        }
+            Ok(Flow::Continue)
+        })?;
+        contents.cut = cut;
         Ok(contents)
     }
 
-    /// An attachment by name (ours come before the first message).
+    /// An attachment by name (ours come before the first message, so the walk ends early;
+    /// another writer's may be anywhere).
     pub fn attachment(&self, name: &str) -> anyhow::Result<Vec<u8>> {
-        let reader = mcap::read::ChunkFlattener::new_with_options(
-            &self.map,
-            enum_set!(mcap::read::Options::IgnoreEndMagic),
-        )?;
-        for record in reader {
-            match record {
-                Ok(Record::Attachment { header, data, .. }) if header.name == name => {
-                    return Ok(data.into_owned());
+        let mut found = None;
+        for_each_record(&self.path, |record| {
+            Ok(match record {
+                Record::Attachment { header, data, .. } if header.name == name => {
+                    found = Some(data.into_owned());
+                    Flow::Stop
                 }
-                Ok(Record::Message { .. }) | Err(_) => break,
-                Ok(_) => {}
-            }
-        }
-        anyhow::bail!("{} has no attachment `{name}`", self.path.display())
+                _ => Flow::Continue,
+            })
+        })?;
+        found.with_context(|| format!("{} has no attachment `{name}`", self.path.display()))
     }
 }
+
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 
 /// A channel as announced in the file.
 #[derive(Debug, Clone)]

@@ -8,8 +8,9 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use enumset::enum_set;
 use mcap::records::{MessageHeader, Record};
+
+use crate::read::{for_each_record, Flow, RecordingFile};
 
 /// What a recovery kept.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -40,14 +41,7 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
         "{} already exists: not overwriting it",
         to.display()
     );
-    let file = File::open(part).with_context(|| format!("opening {}", part.display()))?;
-    // SAFETY: read only; nobody writes a `.part` whose writer is gone.
-    let map = unsafe { memmap2::Mmap::map(&file) }?;
-    anyhow::ensure!(
-        map.len() >= 8 && &map[..8] == b"\x89MCAP0\r\n",
-        "{} is not an MCAP file (no MCAP magic)",
-        part.display()
-    );
+    RecordingFile::open(part)?;
     let tmp = PathBuf::from(format!("{}.recovering", to.display()));
     let out = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let mut w = mcap::WriteOptions::new()
@@ -59,18 +53,7 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
     let mut messages = 0;
     let mut last_tick = None;
     let mut cut = None;
-    let reader = mcap::read::ChunkFlattener::new_with_options(
-        &map,
-        enum_set!(mcap::read::Options::IgnoreEndMagic),
-    )?;
-    for record in reader {
-        let record = match record {
-            Ok(r) => r,
-            Err(e) => {
-                cut = Some(e.to_string());
-                break;
-            }
-        };
+    let walked = for_each_record(part, |record| {
         match record {
             Record::Schema { header, data } => {
                 let id = w.add_schema(&header.name, &header.encoding, &data)?;
@@ -90,7 +73,7 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
                         "a message on channel {} that was never announced",
                         header.channel_id
                     ));
-                    break;
+                    return Ok(Flow::Stop);
                 };
                 if Some(header.channel_id) == joint_state_channel && data.len() >= 12 {
                     let mut tick = [0u8; 8];
@@ -118,7 +101,9 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
             Record::Metadata(m) => w.write_metadata(&m)?,
             _ => {}
         }
-    }
+        Ok(Flow::Continue)
+    })?;
+    cut = cut.or(walked);
     let mut meta = BTreeMap::new();
     meta.insert("recovered_from".to_string(), part.display().to_string());
     meta.insert("messages".to_string(), messages.to_string());

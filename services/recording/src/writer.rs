@@ -301,7 +301,8 @@ impl WriterThread {
     ) {
         let Some(w) = self.w.as_mut() else { return };
         if let Err(e) = f(w) {
-            let text = format!("{what}: {e}");
+            // The chain down to the system's error (EFBIG, ENOSPC…).
+            let text = format!("{what}: {:#}", anyhow::Error::new(e));
             tracing::error!(
                 "recording {}: {text}; the rest of the session is not recorded",
                 self.part.display()

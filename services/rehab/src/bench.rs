@@ -44,8 +44,9 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         .prefix
         .clone()
         .unwrap_or_else(|| format!("rehab_bench_{}_", std::process::id()));
-    let run = |null: bool, tag: &str| -> anyhow::Result<LaunchReport> {
+    let run = |null: bool, record: bool, tag: &str| -> anyhow::Result<LaunchReport> {
         supervisor::launch(&LaunchOptions {
+            no_record: !record,
             session: session.to_path_buf(),
             prefix: Some(format!("{prefix}{tag}_")),
             mode: Some(LoopMode::Realtime),
@@ -66,9 +67,11 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
     settle();
     let timer = bare_timer(rate, seconds, cpu, a.plant_rt_priority)?;
     settle();
-    let floor = run(true, "floor")?;
+    let floor = run(true, true, "floor")?;
     settle();
-    let product = run(false, "product")?;
+    let product = run(false, true, "product")?;
+    settle();
+    let unrecorded = run(false, false, "unrecorded")?;
     for (name, r) in [
         ("baseline (null stages, the transport's floor)", &floor),
         ("product (ESO + controller + plant)", &product),
@@ -76,17 +79,43 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
         println!("== {name}");
         println!("{}", launch_summary(r));
     }
-    print_loop_table(&floor, &product);
+    print_loop_table(&floor, &product, &unrecorded);
     print_timer_line(&timer, &floor, &product, rate);
-    if product.outcome != supervisor::Outcome::Finished
-        || floor.outcome != supervisor::Outcome::Finished
-    {
-        anyhow::bail!(
-            "a run did not finish: floor {:?}, product {:?}",
-            floor.outcome,
-            product.outcome
-        );
+    print_recording_lines(&product, seconds)?;
+    for (name, r) in [
+        ("floor", &floor),
+        ("product", &product),
+        ("unrecorded", &unrecorded),
+    ] {
+        if r.outcome != supervisor::Outcome::Finished {
+            anyhow::bail!("the {name} run did not finish: {:?}", r.outcome);
+        }
     }
+    Ok(())
+}
+
+/// The recorder's cost: its thread's CPU time, the file per minute of session, and how fast
+/// the file replays.
+fn print_recording_lines(product: &LaunchReport, seconds: f64) -> anyhow::Result<()> {
+    let Some(rec) = &product.recording else {
+        return Ok(());
+    };
+    println!(
+        "recording: {} messages, {:.2} MiB ({:.1} MiB per minute of session, zstd), recorder thread CPU {:.3} s ({:.2} % of one core){}",
+        rec.messages_written,
+        rec.bytes as f64 / (1024.0 * 1024.0),
+        rec.bytes as f64 / (1024.0 * 1024.0) / seconds * 60.0,
+        rec.cpu_s,
+        100.0 * rec.cpu_s / seconds,
+        if rec.complete { "" } else { " — INCOMPLETE" }
+    );
+    let file = rehab_recording::RecordingFile::open(&rec.path)?;
+    let r = rehab_recording::replay::replay(&file)?;
+    println!(
+        "replay: {:.0} ticks per second (both stages, bit-identical: {})",
+        r.ticks_per_s,
+        r.estimator_stage.identical() && r.controller_stage.identical()
+    );
     Ok(())
 }
 
@@ -173,8 +202,8 @@ fn print_timer_line(timer: &BareTimer, floor: &LaunchReport, product: &LaunchRep
     );
 }
 
-/// Floor and product side by side, and their ratio.
-fn print_loop_table(floor: &LaunchReport, product: &LaunchReport) {
+/// Floor and product (recorded, and not) side by side, and their ratio.
+fn print_loop_table(floor: &LaunchReport, product: &LaunchReport, unrecorded: &LaunchReport) {
     let (f, p) = (&floor.timing.latency, &product.timing.latency);
     let cpu_sum = |r: &LaunchReport| {
         r.processes
@@ -186,7 +215,11 @@ fn print_loop_table(floor: &LaunchReport, product: &LaunchReport) {
         "{:<28} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
         "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %", "CPU % core"
     );
-    for (name, r) in [("floor", floor), ("product", product)] {
+    for (name, r) in [
+        ("floor", floor),
+        ("product", product),
+        ("product, recording off", unrecorded),
+    ] {
         let l = &r.timing.latency;
         println!(
             "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3} {:>12.1}",

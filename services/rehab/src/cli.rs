@@ -46,6 +46,43 @@ pub enum ClinicCommand {
 }
 
 #[derive(Subcommand)]
+pub enum RecordCommand {
+    /// Recovers a recording a crash left (`NAME.mcap.part`) into `NAME.mcap`, up to its last
+    /// complete chunk.
+    Recover { file: PathBuf },
+    /// What a recording holds: channels, messages, ticks, the session and its summary.
+    Info { file: PathBuf },
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// The recording (`.mcap`, or a crash's `.mcap.part`: read up to its last chunk).
+    pub file: PathBuf,
+    /// Write every tick, every field, here (`ticks.csv`).
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+    /// Write the recorded summary (`summary.json`) here.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct ReplayArgs {
+    /// The recording.
+    pub file: PathBuf,
+    /// What-if: the recorded estimates through this controller too (repeatable).
+    #[arg(long)]
+    pub controller: Vec<ControllerArg>,
+    /// What-if: the recorded estimates through the recorded controller with these gains
+    /// (e.g. the tuning's output).
+    #[arg(long)]
+    pub controllers: Option<PathBuf>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Subcommand)]
 pub enum BenchCommand {
     /// The session over Zenoh: end-to-end latency supervisor → clinic, frames and samples per
     /// second, loss, and the loop's latency with N clinic subscribers against none.
@@ -189,6 +226,10 @@ pub struct LaunchArgs {
     /// Publish nothing over Zenoh.
     #[arg(long)]
     pub no_telemetry: bool,
+    /// Do not record the session (no MCAP file, no ticks.csv): for benchmarks against the
+    /// recorder's cost only.
+    #[arg(long)]
+    pub no_record: bool,
     /// Stages that do no work: the transport's and the platform's floor, to read a session's
     /// timing against (as `rehab bench loop` does).
     #[arg(long)]

@@ -8,6 +8,8 @@
 //! - `rehab launch [SESSION]`: the session through the process group over iceoryx2.
 //! - `rehab serve [SESSIONS_DIR]`: the robot's session daemon, commanded from the clinic.
 //! - `rehab clinic serve|watch`: the clinic dashboard (browser) or a terminal view.
+//! - `rehab record recover|info FILE`, `rehab export FILE --csv`, `rehab replay FILE`: the
+//!   session's MCAP recording — recover a crash's, export its ticks, replay its stages.
 //! - `rehab bench loop|telemetry`: the loop's latency against null stages; the session over
 //!   Zenoh.
 
@@ -16,11 +18,12 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod cli;
 mod offline;
+mod recording;
 mod robot;
 mod sweep;
 mod tune;
 
-use cli::{BenchCommand, ClinicCommand};
+use cli::{BenchCommand, ClinicCommand, RecordCommand};
 
 #[derive(Parser)]
 #[command(
@@ -50,6 +53,16 @@ enum Command {
         #[command(subcommand)]
         what: ClinicCommand,
     },
+    /// The session's recording: recover a crash's, or show what it holds.
+    Record {
+        #[command(subcommand)]
+        what: RecordCommand,
+    },
+    /// A recording's ticks as CSV (every field) and its summary as JSON.
+    Export(cli::ExportArgs),
+    /// Replays a recording: each stage fed its recorded inputs must reproduce its recorded
+    /// outputs bit for bit; the metrics recomputed; what-ifs through other controllers.
+    Replay(cli::ReplayArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -88,6 +101,14 @@ fn main() {
         Command::Clinic {
             what: ClinicCommand::Watch(a),
         } => rehab_clinic::watch::watch(&a.connect, &a.robot, a.seconds),
+        Command::Record {
+            what: RecordCommand::Recover { file },
+        } => recording::recover(&file),
+        Command::Record {
+            what: RecordCommand::Info { file },
+        } => recording::info(&file),
+        Command::Export(a) => recording::export(&a),
+        Command::Replay(a) => recording::replay(&a),
         Command::Bench {
             what: BenchCommand::Telemetry(a),
         } => bench::run_telemetry(&a),

@@ -18,6 +18,7 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         zenoh_connect: a.zenoh.zenoh_connect,
         zenoh_listen: a.zenoh.zenoh_listen,
         no_telemetry: a.no_telemetry,
+        no_record: a.no_record,
         null: a.null_stages,
         inject_fault: a.inject_fault,
         ..Default::default()

@@ -218,6 +218,26 @@ impl StageLaunch<'_> {
             cmd.arg("--inject-fault").arg(plan);
         }
         cmd.stdin(Stdio::null());
+        // A file-size limit set on the supervisor (RLIMIT_FSIZE: a cap on the session's
+        // recording) is not the stages': their shared-memory segments are files under
+        // /dev/shm, and a stage that cannot create one cannot run. Each stage lifts its soft
+        // limit to the hard one; the supervisor's own writes keep the cap.
+        // SAFETY: getrlimit/setrlimit are async-signal-safe; nothing else runs in the hook.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                let mut lim = libc::rlimit {
+                    rlim_cur: 0,
+                    rlim_max: 0,
+                };
+                if libc::getrlimit(libc::RLIMIT_FSIZE, &mut lim) == 0 && lim.rlim_cur < lim.rlim_max
+                {
+                    lim.rlim_cur = lim.rlim_max;
+                    libc::setrlimit(libc::RLIMIT_FSIZE, &lim);
+                }
+                Ok(())
+            });
+        }
         cmd
     }
 

@@ -15,6 +15,7 @@ pub mod child;
 pub mod commands;
 pub mod daemon;
 pub mod publish;
+pub mod record;
 pub mod recorder;
 pub mod report;
 pub mod session;

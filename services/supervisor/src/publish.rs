@@ -41,9 +41,12 @@ impl Published {
         // Events first: a transition precedes the ticks that follow it.
         let handed_ns = now_ns();
         while self.samples < recorder.next_complete {
-            let mut sample = TelemetrySample::from(&recorder.records[self.samples as usize]);
-            sample.supervisor_ns = handed_ns;
-            t.push(Outgoing::Sample(sample));
+            // Complete ticks are handed on within a pass or two: far inside the window.
+            if let Some(r) = recorder.record(self.samples) {
+                let mut sample = TelemetrySample::from(r);
+                sample.supervisor_ns = handed_ns;
+                t.push(Outgoing::Sample(sample));
+            }
             self.samples += 1;
         }
         if let (Some(stop), false) = (plant_stop, self.plant_stop) {

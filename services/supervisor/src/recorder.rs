@@ -1,12 +1,15 @@
-//! The supervisor's record of the session: every tick's three samples, indexed by tick,
-//! drained from shared memory every few milliseconds (never woken per sample). It feeds the
-//! complete ticks, in order, to the same metrics as the in-process simulation, and tells which
-//! stage is behind the plant and for how long (the watch's overdue and hung checks).
+//! The supervisor's view of the session: the last few seconds of ticks (a window of
+//! [`WINDOW_TICKS`], whatever the session's length — the whole session goes to the recording,
+//! `rehab_recording`, as it arrives), drained from shared memory every few milliseconds (never
+//! woken per sample). It feeds the complete ticks, in order, to the same metrics as the
+//! in-process simulation, and tells which stage is behind the plant and for how long (the
+//! watch's overdue and hung checks).
 
 use rehab_common::config::SessionConfig;
 use rehab_common::metrics::MetricsAccumulator;
 use rehab_common::robot::RobotModel;
 use rehab_common::samples::{Estimate, JointState, Stage, TickRecord, TorqueCommand};
+use rehab_recording::Recording;
 
 use crate::report::LatencyHistogram;
 
@@ -14,13 +17,40 @@ use crate::report::LatencyHistogram;
 /// stage timeout, and 5 ticks of samples per drain at 1 kHz).
 pub const RECORDER_PERIOD_NS: u64 = 5_000_000;
 
-/// Prepared samples of the session, indexed by tick.
+/// Ticks the supervisor keeps (16 s at 1 kHz, about 7 MiB): a tick further behind the newest
+/// than this is complete (and handed on) or never will be.
+pub const WINDOW_TICKS: usize = 16_384;
+
+const EMPTY: u64 = u64::MAX;
+
+/// One tick's place in the window.
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    tick: u64,
+    record: TickRecord,
+    /// Which samples of the tick arrived: 1 joint state, 2 estimate, 4 command.
+    parts: u8,
+    js_arrival_ns: u64,
+    est_arrival_ns: u64,
+}
+
+impl Slot {
+    fn empty(tick: u64) -> Slot {
+        Slot {
+            tick,
+            record: TickRecord::default(),
+            parts: 0,
+            js_arrival_ns: 0,
+            est_arrival_ns: 0,
+        }
+    }
+}
+
+/// The window of recent ticks, and what the whole session added up to.
 pub struct Recorder {
-    pub records: Vec<TickRecord>,
-    /// Which samples of each tick arrived: 1 joint state, 2 estimate, 4 command.
-    pub parts: Vec<u8>,
-    js_arrival_ns: Vec<u64>,
-    est_arrival_ns: Vec<u64>,
+    window: Vec<Slot>,
+    /// The session's ticks: 0..=`last_tick` (tick N, the last, has no command of the session).
+    last_tick: u64,
     /// Sensor-to-command latency of every tick whose command came in time.
     pub latencies: LatencyHistogram,
     pub metrics: MetricsAccumulator,
@@ -36,16 +66,15 @@ pub struct Recorder {
     pub missed: u64,
     /// Periods the plant's own loop lost to overruns (part of `missed`).
     pub plant_overrun_ticks: u64,
+    /// Where every sample goes as it arrives (none in unit tests).
+    pub recording: Option<Recording>,
 }
 
 impl Recorder {
     pub fn new(cfg: &SessionConfig) -> Recorder {
-        let n = cfg.ticks() as usize + 1;
         Recorder {
-            records: vec![TickRecord::default(); n],
-            parts: vec![0; n],
-            js_arrival_ns: vec![0; n],
-            est_arrival_ns: vec![0; n],
+            window: vec![Slot::empty(EMPTY); WINDOW_TICKS],
+            last_tick: cfg.ticks(),
             latencies: LatencyHistogram::new(),
             metrics: MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s),
             next_complete: 0,
@@ -55,15 +84,42 @@ impl Recorder {
             last_js_ns: 0,
             missed: 0,
             plant_overrun_ticks: 0,
+            recording: None,
         }
     }
 
-    fn slot(&self, tick: u64) -> Option<usize> {
-        let i = tick as usize;
-        (i < self.records.len()).then_some(i)
+    /// The slot holding `tick`, if the window still does.
+    fn slot(&self, tick: u64) -> Option<&Slot> {
+        let s = &self.window[(tick % WINDOW_TICKS as u64) as usize];
+        (s.tick == tick).then_some(s)
+    }
+
+    /// The slot for a sample of `tick`: a session tick not older than what its place in the
+    /// window holds (a newer tick evicts an older one).
+    fn slot_for(&mut self, tick: u64) -> Option<&mut Slot> {
+        if tick > self.last_tick {
+            return None;
+        }
+        let s = &mut self.window[(tick % WINDOW_TICKS as u64) as usize];
+        match s.tick {
+            t if t == tick => Some(s),
+            t if t == EMPTY || t < tick => {
+                *s = Slot::empty(tick);
+                Some(s)
+            }
+            _ => None,
+        }
+    }
+
+    /// A complete tick still in the window.
+    pub fn record(&self, tick: u64) -> Option<&TickRecord> {
+        self.slot(tick).filter(|s| s.parts == 7).map(|s| &s.record)
     }
 
     pub fn joint_state(&mut self, js: JointState, now: u64) {
+        if let Some(r) = &self.recording {
+            r.joint_state(&js);
+        }
         self.last_js_ns = now;
         // The plant's count only grows; a sample out of order adds nothing.
         let overruns = u64::from(js.overrun_ticks);
@@ -79,10 +135,10 @@ impl Recorder {
             }
         }
         self.last_js = Some(js);
-        if let Some(i) = self.slot(js.tick) {
-            self.records[i].joint_state = js;
-            self.js_arrival_ns[i] = now;
-            self.parts[i] |= 1;
+        if let Some(s) = self.slot_for(js.tick).filter(|s| s.parts & 1 == 0) {
+            s.record.joint_state = js;
+            s.js_arrival_ns = now;
+            s.parts |= 1;
         }
         self.complete();
     }
@@ -90,51 +146,57 @@ impl Recorder {
     /// The first sample of a tick is the record's; a repeat (a stage out of sequence) is not
     /// recorded over it, and the latest tick seen never goes back.
     pub fn estimate(&mut self, est: Estimate, now: u64) {
+        if let Some(r) = &self.recording {
+            r.estimate(&est);
+        }
         self.last_est_tick = Some(self.last_est_tick.map_or(est.tick, |t| t.max(est.tick)));
-        if let Some(i) = self.slot(est.tick).filter(|&i| self.parts[i] & 2 == 0) {
-            self.records[i].estimate = est;
-            self.est_arrival_ns[i] = now;
-            self.parts[i] |= 2;
+        if let Some(s) = self.slot_for(est.tick).filter(|s| s.parts & 2 == 0) {
+            s.record.estimate = est;
+            s.est_arrival_ns = now;
+            s.parts |= 2;
         }
         self.complete();
     }
 
     pub fn command(&mut self, cmd: TorqueCommand) {
+        if let Some(r) = &self.recording {
+            r.command(&cmd);
+        }
         self.last_cmd_tick = Some(self.last_cmd_tick.map_or(cmd.tick, |t| t.max(cmd.tick)));
-        if let Some(i) = self.slot(cmd.tick).filter(|&i| self.parts[i] & 4 == 0) {
-            self.records[i].command = cmd;
-            self.parts[i] |= 4;
+        if let Some(s) = self.slot_for(cmd.tick).filter(|s| s.parts & 4 == 0) {
+            s.record.command = cmd;
+            s.parts |= 4;
         }
         self.complete();
     }
 
-    /// Feeds complete ticks, in order, to the metrics (the last slot, tick N, has no command
-    /// of the session and is not counted, exactly as in the simulation).
+    /// Feeds complete ticks, in order, to the metrics (the last tick, N, has no command of the
+    /// session and is not counted, exactly as in the simulation).
     fn complete(&mut self) {
-        while (self.next_complete as usize) + 1 < self.records.len()
-            && self.parts[self.next_complete as usize] == 7
-        {
-            self.metrics
-                .step(&self.records[self.next_complete as usize]);
+        while self.next_complete < self.last_tick {
+            let Some(r) = self.record(self.next_complete).copied() else {
+                break;
+            };
+            self.metrics.step(&r);
             self.next_complete += 1;
         }
     }
 
     /// The longest interval between the plant's last few JointStates, ms (its own lateness).
     pub fn recent_plant_gap_ms(&self) -> u64 {
-        let Some(last) = self.last_js.map(|j| j.tick as usize) else {
+        let Some(last) = self.last_js.map(|j| j.tick) else {
             return 0;
         };
-        // After a stall the plant publishes the overdue ticks at once (each a miss), so the
-        // gap lies up to a hold time's worth of ticks back: look 64 ticks back.
-        (last.saturating_sub(64).max(1)..=last.min(self.records.len().saturating_sub(1)))
-            .map(|i| {
-                let (a, b) = (
-                    &self.records[i - 1].joint_state,
-                    &self.records[i].joint_state,
-                );
-                b.timestamp_ns.saturating_sub(a.timestamp_ns) / 1_000_000
-            })
+        // A stall shows as one long gap (the plant re-anchors its clock), or, from a plant
+        // that published the overdue ticks at once, up to a hold time's worth of ticks back:
+        // look 64 ticks back.
+        let js = |t: u64| {
+            self.slot(t)
+                .filter(|s| s.parts & 1 != 0)
+                .map(|s| s.record.joint_state.timestamp_ns)
+        };
+        (last.saturating_sub(64).max(1)..=last)
+            .filter_map(|t| Some(js(t)?.saturating_sub(js(t - 1)?) / 1_000_000))
             .max()
             .unwrap_or(0)
     }
@@ -145,34 +207,43 @@ impl Recorder {
         let Some(last) = self.last_js else { return 0 };
         let back = self
             .slot(last.tick.saturating_sub(64))
-            .map_or(0, |i| self.records[i].joint_state.stale_commands);
+            .filter(|s| s.parts & 1 != 0)
+            .map_or(0, |s| s.record.joint_state.stale_commands);
         last.stale_commands.saturating_sub(back)
     }
 
     /// After a pause nothing pending is late: restart the clocks of what is awaited.
     pub fn resumed(&mut self, now: u64) {
         self.last_js_ns = now;
-        if let Some(i) = self.last_js.and_then(|j| self.slot(j.tick)) {
-            self.js_arrival_ns[i] = now;
-            self.est_arrival_ns[i] = now;
+        if let Some(t) = self.last_js.map(|j| j.tick) {
+            let i = (t % WINDOW_TICKS as u64) as usize;
+            if self.window[i].tick == t {
+                self.window[i].js_arrival_ns = now;
+                self.window[i].est_arrival_ns = now;
+            }
         }
+    }
+
+    fn js_arrival(&self, tick: u64) -> Option<u64> {
+        self.slot(tick).map(|s| s.js_arrival_ns)
+    }
+
+    fn est_arrival(&self, tick: u64) -> Option<u64> {
+        self.slot(tick).map(|s| s.est_arrival_ns)
     }
 
     /// The stage furthest behind the plant, if one is (with how long its output has been
     /// missing, ms).
     pub fn lagging(&self, now: u64) -> Option<(Stage, u64)> {
         let js_tick = self.last_js.map(|j| j.tick)?;
-        let since = |arrival: &[u64], tick: u64| {
-            self.slot(tick)
-                .map_or(0, |i| now.saturating_sub(arrival[i]) / 1_000_000)
-        };
+        let since = |arrival: Option<u64>| arrival.map_or(0, |a| now.saturating_sub(a) / 1_000_000);
         let next_est = self.last_est_tick.map_or(0, |t| t + 1);
         if next_est < js_tick {
-            return Some((Stage::Estimator, since(&self.js_arrival_ns, next_est)));
+            return Some((Stage::Estimator, since(self.js_arrival(next_est))));
         }
         let next_cmd = self.last_cmd_tick.map_or(0, |t| t + 1);
         if self.last_est_tick.is_some_and(|e| next_cmd < e) {
-            return Some((Stage::Controller, since(&self.est_arrival_ns, next_cmd)));
+            return Some((Stage::Controller, since(self.est_arrival(next_cmd))));
         }
         None
     }
@@ -183,17 +254,17 @@ impl Recorder {
         let late = |since: u64| now.saturating_sub(since);
         let next_est = self.last_est_tick.map_or(0, |t| t + 1);
         if next_est <= js_tick {
-            if let Some(i) = self.slot(next_est) {
-                if late(self.js_arrival_ns[i]) > timeout_ns {
-                    return Some((Stage::Estimator, late(self.js_arrival_ns[i]) / 1_000_000));
+            if let Some(at) = self.js_arrival(next_est) {
+                if late(at) > timeout_ns {
+                    return Some((Stage::Estimator, late(at) / 1_000_000));
                 }
             }
         }
         let next_cmd = self.last_cmd_tick.map_or(0, |t| t + 1);
         if next_cmd <= self.last_est_tick.unwrap_or(0) && self.last_est_tick.is_some() {
-            if let Some(i) = self.slot(next_cmd) {
-                if late(self.est_arrival_ns[i]) > timeout_ns {
-                    return Some((Stage::Controller, late(self.est_arrival_ns[i]) / 1_000_000));
+            if let Some(at) = self.est_arrival(next_cmd) {
+                if late(at) > timeout_ns {
+                    return Some((Stage::Controller, late(at) / 1_000_000));
                 }
             }
         }
@@ -203,18 +274,9 @@ impl Recorder {
         None
     }
 
-    /// After a failure the incomplete tail matters too: every tick whose JointState arrived.
-    pub fn partial_len(&self) -> usize {
-        self.parts
-            .iter()
-            .rposition(|&p| p & 1 != 0)
-            .map_or(0, |i| i + 1)
-            .min(self.records.len())
-    }
-
     /// Whether every tick of the session is complete.
     pub fn all_complete(&self) -> bool {
-        self.next_complete + 1 >= self.records.len() as u64
+        self.next_complete >= self.last_tick
     }
 
     /// The plant's last tick seen (0 before the first).
@@ -276,8 +338,7 @@ mod tests {
         r.estimate(est(0), 0);
         assert_eq!(r.next_complete, 2);
         assert_eq!(r.metrics.summary().ticks, 2);
-        assert_eq!(&r.parts[..3], &[7, 7, 0]);
-        assert_eq!(r.partial_len(), 2);
+        assert!(r.record(0).is_some() && r.record(1).is_some() && r.record(2).is_none());
         // Tick 1's command latency was recorded (tick 0 has no command before it).
         assert_eq!(r.latencies.len(), 1);
     }
@@ -346,5 +407,57 @@ mod tests {
             r.joint_state(js(k as u64, at * MS), at * MS);
         }
         assert_eq!(r.recent_plant_gap_ms(), 28);
+    }
+}
+
+#[cfg(test)]
+mod window {
+    use super::*;
+
+    #[test]
+    fn a_session_longer_than_the_window_keeps_only_the_window_and_counts_every_tick() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../config/session/case1.toml");
+        let mut cfg = SessionConfig::load(&path).expect("case1");
+        cfg.duration_s = 60.0;
+        let mut r = Recorder::new(&cfg);
+        let n = 3 * WINDOW_TICKS as u64;
+        for k in 0..n {
+            let at = k * 1_000_000;
+            r.joint_state(
+                JointState {
+                    tick: k,
+                    timestamp_ns: at,
+                    ..JointState::default()
+                },
+                at,
+            );
+            r.estimate(
+                Estimate {
+                    tick: k,
+                    ..Estimate::default()
+                },
+                at,
+            );
+            r.command(TorqueCommand {
+                tick: k,
+                ..TorqueCommand::default()
+            });
+        }
+        assert_eq!(r.next_complete, n);
+        assert_eq!(r.metrics.summary().ticks, n);
+        assert!(r.record(n - 1).is_some());
+        assert!(r.record(n - 1 - WINDOW_TICKS as u64).is_none(), "evicted");
+        assert_eq!(r.window.len(), WINDOW_TICKS);
+        // A stale sample for an evicted tick changes nothing.
+        r.estimate(
+            Estimate {
+                tick: 5,
+                ..Estimate::default()
+            },
+            0,
+        );
+        assert!(r.record(5).is_none());
+        assert!(r.record(n - 1).is_some());
     }
 }

@@ -3,15 +3,14 @@
 //! `summary.json`, beside every tick in `ticks.csv`.
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::Context;
 use hdrhistogram::Histogram;
 use rehab_common::commands::Decision;
 use rehab_common::config::{LoopMode, PlacementConfig};
 use rehab_common::metrics::SessionMetrics;
 use rehab_common::safety::StopReason;
-use rehab_common::samples::{Stage, StageStatus, TickRecord, TickRow};
+use rehab_common::samples::{Stage, StageStatus};
 use rehab_common::session::{SessionState, Transition};
 use rehab_telemetry::TelemetryStats;
 use serde::Serialize;
@@ -27,6 +26,9 @@ pub enum Outcome {
     StageFailed,
     ProtectiveStop,
     Interrupted,
+    /// The session ran to its end, but its recording lost samples (the disk full or too
+    /// slow): what was written stays readable.
+    RecordIncomplete,
 }
 
 impl Outcome {
@@ -36,6 +38,7 @@ impl Outcome {
             Outcome::StageFailed => 3,
             Outcome::ProtectiveStop => 4,
             Outcome::Interrupted => 130,
+            Outcome::RecordIncomplete => 5,
         }
     }
 }
@@ -231,6 +234,25 @@ pub struct LaunchReport {
     pub commands_out_of_sequence: SequenceCounts,
     /// A fault test's injection (`--inject-fault`), if any: never in a therapy session.
     pub injected_fault: Option<String>,
+    /// The session's MCAP file: where, whether complete, its size (None before it ended).
+    pub recording: Option<rehab_recording::RecordOutcome>,
+    /// A recording a crashed earlier session left in this directory, recovered at launch.
+    pub recovered: Vec<rehab_recording::recover::Recovered>,
+    /// The supervisor's peak resident memory (VmHWM) when the session's files were written,
+    /// KiB: bounded whatever the session's length.
+    pub supervisor_peak_rss_kib: u64,
+}
+
+/// This process's peak resident set (VmHWM), KiB (0 where /proc does not say).
+pub fn peak_rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        })
+        .unwrap_or(0)
 }
 
 /// Commands out of sequence, as the plant counted them.
@@ -315,6 +337,45 @@ pub fn launch_summary(r: &LaunchReport) -> String {
     if let Some(e) = &r.telemetry_error {
         let _ = writeln!(s, "  telemetry: none, the session ran without it: {e}");
     }
+    match &r.recording {
+        Some(rec) => {
+            let _ = writeln!(
+                s,
+                "  recording: {} ({}, {:.1} MiB, {} messages{}{})",
+                rec.path.display(),
+                if rec.complete {
+                    "complete"
+                } else {
+                    "INCOMPLETE"
+                },
+                rec.bytes as f64 / (1024.0 * 1024.0),
+                rec.messages_written,
+                match rec.messages_dropped {
+                    0 => String::new(),
+                    n => format!(", {n} dropped"),
+                },
+                rec.error
+                    .as_ref()
+                    .map_or(String::new(), |e| format!(": {e}"))
+            );
+        }
+        None => {
+            let _ = writeln!(s, "  recording: none");
+        }
+    }
+    let _ = writeln!(
+        s,
+        "  supervisor peak resident memory {:.1} MiB",
+        r.supervisor_peak_rss_kib as f64 / 1024.0
+    );
+    for rec in &r.recovered {
+        let _ = writeln!(
+            s,
+            "  recovered an earlier session's recording: {} ({} messages)",
+            rec.to.display(),
+            rec.messages
+        );
+    }
     let _ = writeln!(
         s,
         "  samples: {}/ticks.csv, report: {}/summary.json",
@@ -322,19 +383,6 @@ pub fn launch_summary(r: &LaunchReport) -> String {
         r.out_dir.display()
     );
     s
-}
-
-/// Every field of every sample of every tick ([`TickRow`]), one row per tick, through the
-/// `csv` crate (floats in their shortest round-trip form: the file proves bit-identity).
-pub fn write_ticks_csv(path: &Path, records: &[TickRecord], parts: &[u8]) -> anyhow::Result<()> {
-    let mut w = csv::Writer::from_path(path)
-        .with_context(|| format!("cannot create {}", path.display()))?;
-    for (r, &p) in records.iter().zip(parts) {
-        w.serialize(TickRow::new(p, r))?;
-    }
-    w.flush()
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
 }
 
 #[cfg(test)]
@@ -359,22 +407,5 @@ mod tests {
         // One outlier shows in the maximum, not in the median.
         let p = Percentiles::of((0..999).map(|_| 40_000).chain([5_000_000]));
         assert!((p.p50_us - 40.0).abs() < 0.1 && (p.max_us - 5000.0).abs() < 5.0);
-    }
-
-    #[test]
-    fn the_ticks_csv_has_one_row_per_tick_that_parses_back_bit_identical() {
-        let dir = std::env::temp_dir().join(format!("rehab-ticks-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("ticks.csv");
-        let mut r = TickRecord::default();
-        r.joint_state.tick = 3;
-        r.joint_state.theta = [0.1 + 0.2, -1e-300];
-        r.command.tau = [f64::MIN_POSITIVE, 1.0 / 3.0];
-        write_ticks_csv(&path, &[r, r], &[7, 1]).unwrap();
-        let mut rd = csv::Reader::from_path(&path).unwrap();
-        let rows: Vec<TickRow> = rd.deserialize().map(|x| x.unwrap()).collect();
-        assert_eq!(rows, vec![TickRow::new(7, &r), TickRow::new(1, &r)]);
-        assert_eq!(rows[0].theta1.to_bits(), (0.1f64 + 0.2).to_bits());
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }

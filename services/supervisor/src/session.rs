@@ -9,8 +9,9 @@
 //! 4. **spawn**: plant, estimator and controller with the same config, placement, overrides;
 //! 5. **watch** ([`Watch::run`]): until the session ends;
 //! 6. **teardown** ([`Watch::teardown`]): make the robot safe, shut the stages down, reap them;
-//! 7. **report**: the metrics, the loop's timing, each process's CPU time; `ticks.csv` and
-//!    `summary.json`; the summary to the clinic.
+//! 7. **report**: the metrics, the loop's timing, each process's CPU time; the recording
+//!    finished (`crate::record`), `ticks.csv` exported from it, and `summary.json`; the summary
+//!    to the clinic.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -32,7 +33,7 @@ use rehab_telemetry::TelemetryLink;
 use tracing::{info, warn};
 
 use crate::child::{stage_binaries, StageLaunch};
-use crate::report::{write_ticks_csv, LaunchReport};
+use crate::report::LaunchReport;
 use crate::watch::Watch;
 
 #[derive(Debug, Clone, Default)]
@@ -59,6 +60,8 @@ pub struct LaunchOptions {
     /// Replaces the Zenoh listen endpoints.
     pub zenoh_listen: Vec<String>,
     pub no_telemetry: bool,
+    /// No recording (benchmarks of the recorder's cost only): no MCAP file, no ticks.csv.
+    pub no_record: bool,
     /// Fault tests only: `STAGE=KIND[:FIELD]@TICK` (`rehab_common::faults`).
     pub inject_fault: Option<String>,
 }
@@ -85,6 +88,15 @@ pub fn run_session(
     daemon: Option<&mut DaemonState>,
 ) -> anyhow::Result<LaunchReport> {
     let plan = SessionPlan::prepare(opts, link)?;
+    // A file-size limit (RLIMIT_FSIZE) or a full disk fails the recording's writes (EFBIG,
+    // ENOSPC) and makes the record incomplete; it must not kill the supervisor (SIGXFSZ).
+    // SAFETY: setting a signal's disposition to "ignore" has no handler to be unsafe.
+    unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
+    let recovered = crate::record::recover_leftovers(&plan.out_dir);
+    let recording = match opts.no_record {
+        false => Some(crate::record::start(&plan, opts.null)?),
+        true => None,
+    };
     // A bad Zenoh config is an error up front; a Zenoh that cannot open (its port taken, the
     // router unreachable, credentials refused) is not: the loop never depends on telemetry,
     // so the session runs and is recorded here, and the report says why nothing went out.
@@ -109,26 +121,28 @@ pub fn run_session(
         plan.prefix
     );
     let mut watch = Watch::new(&plan, &group, children, telemetry, daemon);
+    if let Some(r) = recording {
+        watch.record_to(r);
+    }
     watch.run()?;
     let session_end = ipc::now_ns();
     watch.teardown()?;
     let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
     report.telemetry_error = telemetry_error;
-    let records = watch.into_records();
+    report.recovered = recovered;
+    let mut records = watch.into_records();
     drop(group);
     ipc::remove_prefix_files(&plan.prefix);
+    if let Some(recording) = records.recording.take() {
+        crate::record::finish(recording, &mut report);
+    }
     if let Some(t) = telemetry {
         report.telemetry = Some(crate::publish::end_session(t, &report));
     }
     if let Some(l) = own_link {
         l.close(Duration::from_millis(300));
     }
-    let rows = records.partial_len();
-    write_ticks_csv(
-        &plan.out_dir.join("ticks.csv"),
-        &records.records[..rows],
-        &records.parts[..rows],
-    )?;
+    report.supervisor_peak_rss_kib = crate::report::peak_rss_kib();
     std::fs::write(
         plan.out_dir.join("summary.json"),
         serde_json::to_string_pretty(&report)?,

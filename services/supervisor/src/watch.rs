@@ -65,6 +65,16 @@ pub struct Watch<'a> {
     /// A controlled stop under way: since when, and why (the transition once settled).
     stopping: Option<(u64, TransitionReason)>,
     interrupted: bool,
+    /// What went to the recording besides the samples.
+    recorded: RecordedSoFar,
+}
+
+/// The events and timing handed to the recording so far.
+#[derive(Debug, Default)]
+struct RecordedSoFar {
+    transitions: usize,
+    plant_stop: bool,
+    next_timing_ns: u64,
 }
 
 impl<'a> Watch<'a> {
@@ -99,6 +109,61 @@ impl<'a> Watch<'a> {
             command_counts: CommandCounts::default(),
             stopping: None,
             interrupted: false,
+            recorded: RecordedSoFar::default(),
+        }
+    }
+
+    /// Every sample the recorder drains goes on to `recording` too.
+    pub fn record_to(&mut self, recording: rehab_recording::Recording) {
+        self.recorder.recording = Some(recording);
+    }
+
+    fn record_event(&self, kind: &str, text: String) {
+        if let Some(r) = &self.recorder.recording {
+            let tick = self.recorder.tick();
+            r.event(rehab_recording::schema::SessionEvent {
+                tick,
+                timestamp_ns: self
+                    .recorder
+                    .last_js
+                    .map_or_else(now_ns, |j| j.timestamp_ns),
+                kind: kind.to_string(),
+                text,
+            });
+        }
+    }
+
+    /// Hands the recording the transitions and the plant's stop as they happen, and the loop's
+    /// timing once a second.
+    fn record_progress(&mut self, now: u64) {
+        let Some(r) = &self.recorder.recording else {
+            return;
+        };
+        let new: Vec<String> = self.session.transitions[self.recorded.transitions..]
+            .iter()
+            .map(|t| format!("{:?} → {:?}: {}", t.from, t.to, t.reason))
+            .collect();
+        self.recorded.transitions = self.session.transitions.len();
+        for text in new {
+            self.record_event("transition", text);
+        }
+        if let (Some(stop), false) = (&self.plant_stop, self.recorded.plant_stop) {
+            self.recorded.plant_stop = true;
+            let text = format!("protective stop at tick {}: {}", stop.tick, stop.reason);
+            self.record_event("protective_stop", text);
+        }
+        if now >= self.recorded.next_timing_ns {
+            self.recorded.next_timing_ns = now + 1_000_000_000;
+            let p = self.recorder.latencies.percentiles();
+            r.timing(rehab_recording::schema::LoopTimingSample {
+                tick: self.recorder.tick(),
+                timestamp_ns: self.recorder.last_js.map_or(now, |j| j.timestamp_ns),
+                latency_p50_us: p.p50_us,
+                latency_p99_us: p.p99_us,
+                latency_max_us: p.max_us,
+                missed_ticks: self.recorder.missed,
+                plant_overrun_ticks: self.recorder.plant_overrun_ticks,
+            });
         }
     }
 
@@ -216,7 +281,16 @@ impl<'a> Watch<'a> {
             if let Some(effect) = &decision.effect {
                 self.carry_out(effect);
             }
-            q.reply(&decision.reply(self.session.state()));
+            let reply = decision.reply(self.session.state());
+            self.record_event(
+                "clinician_command",
+                format!(
+                    "{} → {}",
+                    String::from_utf8_lossy(&payload),
+                    serde_json::to_string(&reply).unwrap_or_default()
+                ),
+            );
+            q.reply(&reply);
         }
     }
 
@@ -261,6 +335,7 @@ impl<'a> Watch<'a> {
     }
 
     fn publish(&mut self, now: u64) {
+        self.record_progress(now);
         if let Some(t) = self.telemetry {
             self.published.progress(
                 t,
@@ -682,11 +757,16 @@ impl<'a> Watch<'a> {
                 }
             }),
             injected_fault: plan.injected_fault.clone(),
+            recording: None,
+            recovered: Vec::new(),
+            supervisor_peak_rss_kib: 0,
         }
     }
 
     /// The final progress to the clinic is published by the caller; this hands over the record.
-    pub fn into_records(self) -> Recorder {
+    pub fn into_records(mut self) -> Recorder {
+        // The last transitions (the session's end) go to the recording too.
+        self.record_progress(now_ns());
         if let Some(t) = self.telemetry {
             let mut published = self.published;
             published.progress(

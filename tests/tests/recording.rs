@@ -1,0 +1,372 @@
+//! The session's recording (MCAP), through the real binaries: replay proves what each stage
+//! did, bit for bit, for real-time and lockstep sessions and both controllers; a one-bit edit
+//! is named; a SIGKILLed supervisor's file is recovered to within a second of the kill; a full
+//! disk leaves the loop running and the record "incomplete" but readable; and the supervisor's
+//! memory does not grow with the session's length.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use rehab_tests::*;
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid out-pointer.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+fn recording_of(summary: &serde_json::Value) -> PathBuf {
+    PathBuf::from(
+        summary["recording"]["path"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no recording in {summary}")),
+    )
+}
+
+/// `rehab replay FILE --json`: (exit success, the report).
+fn replay_json(file: &Path, extra: &[&str]) -> (bool, serde_json::Value, String) {
+    let mut c = std::process::Command::new(release_bin("rehab"));
+    c.arg("replay").arg(file).arg("--json").args(extra);
+    let o = run(c);
+    let text = stdout(&o);
+    let v = serde_json::from_str(&text).unwrap_or(serde_json::Value::Null);
+    (o.status.success(), v, format!("{text}\n{}", stderr(&o)))
+}
+
+/// Every message of a file through the mcap crate's own reader (CRCs checked), and its
+/// summary section with the indexes.
+fn mcap_full_read(file: &Path) -> (usize, mcap::Summary) {
+    let bytes = std::fs::read(file).expect("the recording");
+    let n = mcap::MessageStream::new(&bytes)
+        .expect("a valid MCAP file")
+        .map(|m| m.expect("every message reads, CRCs valid"))
+        .count();
+    let summary = mcap::Summary::read(&bytes)
+        .expect("the summary reads")
+        .expect("a summary section");
+    assert!(!summary.chunk_indexes.is_empty(), "chunk indexes");
+    (n, summary)
+}
+
+/// The plant's ticks in a file, in file order: (tick, timestamp).
+fn joint_state_ticks(bytes: &[u8], lenient: bool) -> Vec<(u64, u64)> {
+    let opts = if lenient {
+        enumset::enum_set!(mcap::read::Options::IgnoreEndMagic)
+    } else {
+        enumset::EnumSet::empty()
+    };
+    let mut out = Vec::new();
+    for m in mcap::MessageStream::new_with_options(bytes, opts).expect("MCAP") {
+        let Ok(m) = m else { break };
+        if m.channel.topic == "/joint_state" {
+            let d = &m.data;
+            let tick = u64::from_le_bytes(d[4..12].try_into().unwrap());
+            let ts = u64::from_le_bytes(d[12..20].try_into().unwrap());
+            out.push((tick, ts));
+        }
+    }
+    out
+}
+
+/// A session for replay; a real-time one the supervisor says a machine stall stopped runs
+/// once more (noted).
+fn recorded_session(tag: &str, args: &[&str]) -> (OutDir, serde_json::Value) {
+    let _one_at_a_time = realtime_lock();
+    for attempt in 0..2 {
+        let prefix = Prefix::new(&format!("{tag}{attempt}"));
+        let out = OutDir::new(&format!("{tag}{attempt}"));
+        let mut all = vec!["--no-telemetry"];
+        all.extend_from_slice(args);
+        let o = wait_output(
+            spawn(launch_cmd(&session("case1"), &prefix, &out, &all)),
+            Duration::from_secs(120),
+        );
+        let s = out.summary();
+        if attempt == 0 && !o.status.success() && machine_stall(&s) {
+            note_retry(&format!("recording {tag}"), &s["failure"].to_string());
+            continue;
+        }
+        assert!(o.status.success(), "{s}\n{}", stderr(&o));
+        return (out, s);
+    }
+    unreachable!()
+}
+
+fn assert_replays_bit_identical(tag: &str, args: &[&str], controller: &str) {
+    let (out, s) = recorded_session(tag, args);
+    assert_eq!(s["controller"], controller, "{s}");
+    let file = recording_of(&s);
+    assert_eq!(s["recording"]["complete"], true, "{s}");
+    let (ok, r, text) = replay_json(&file, &[]);
+    assert!(ok, "{text}");
+    let ticks = s["metrics"]["ticks"].as_u64().unwrap();
+    for stage in ["estimator_stage", "controller_stage"] {
+        let st = &r["replay"][stage];
+        assert_eq!(
+            st["first_difference"],
+            serde_json::Value::Null,
+            "{stage}: {text}"
+        );
+        assert_eq!(st["unmatched"], 0, "{stage}: {text}");
+        assert!(
+            st["compared"].as_u64().unwrap() > ticks,
+            "{stage} compared every tick's output: {text}"
+        );
+    }
+    // The metrics recomputed from the file are the session's, to the bit.
+    assert_eq!(r["replay"]["metrics"], s["metrics"], "{text}");
+    // ticks.csv came from the file: one row per tick.
+    assert_eq!(out.ticks().rows.len() as u64, ticks + 1);
+    let (n, summary) = mcap_full_read(&file);
+    assert_eq!(summary.stats.expect("statistics").message_count as usize, n);
+}
+
+#[test]
+fn a_30_s_real_time_haipc_recording_replays_bit_identical() {
+    assert_replays_bit_identical(
+        "rrh",
+        &["--seconds", "30", "--controller", "haipc"],
+        "HAIPC",
+    );
+}
+
+#[test]
+fn a_30_s_real_time_hipc_recording_replays_bit_identical() {
+    assert_replays_bit_identical("rrp", &["--seconds", "30", "--controller", "hipc"], "HIPC");
+}
+
+#[test]
+fn lockstep_recordings_of_both_controllers_replay_bit_identical() {
+    for c in ["haipc", "hipc"] {
+        assert_replays_bit_identical(
+            &format!("rl{c}"),
+            &["--seconds", "30", "--mode", "lockstep", "--controller", c],
+            &c.to_uppercase(),
+        );
+    }
+}
+
+/// A copy of `from` with one bit of tick `tick`'s command torque τ₁ flipped.
+fn flip_one_command_bit(from: &Path, to: &Path, tick: u64) {
+    let bytes = std::fs::read(from).unwrap();
+    let mut w =
+        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(to).unwrap())).unwrap();
+    let mut flipped = false;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let mut data = m.data.to_vec();
+        if m.channel.topic == "/torque_command"
+            && u64::from_le_bytes(data[4..12].try_into().unwrap()) == tick
+            && !flipped
+        {
+            // τ₁ is the float after tick and timestamp: bytes 20..28; flip its lowest bit.
+            data[20] ^= 1;
+            flipped = true;
+        }
+        w.write(&mcap::Message {
+            data: std::borrow::Cow::Owned(data),
+            ..m
+        })
+        .unwrap();
+    }
+    // The attachments (the config replay needs) come along.
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    for idx in &summary.attachment_indexes {
+        let a = mcap::read::attachment(&bytes, idx).unwrap();
+        w.attach(&a).unwrap();
+    }
+    w.finish().unwrap();
+    assert!(flipped);
+}
+
+#[test]
+fn a_recording_edited_by_one_bit_in_a_command_makes_replay_name_that_tick() {
+    let (out, s) = recorded_session("red", &["--seconds", "3", "--mode", "lockstep"]);
+    let edited = out.0.join("edited.mcap");
+    flip_one_command_bit(&recording_of(&s), &edited, 1234);
+    let (ok, r, text) = replay_json(&edited, &[]);
+    assert!(!ok, "replay must fail on an edited recording: {text}");
+    let d = &r["replay"]["controller_stage"]["first_difference"];
+    assert_eq!(d["tick"], 1234, "{text}");
+    assert_eq!(d["field"], "tau", "{text}");
+    assert_eq!(
+        r["replay"]["estimator_stage"]["first_difference"],
+        serde_json::Value::Null,
+        "the estimator's outputs were not edited: {text}"
+    );
+    // The text report names it too.
+    let mut c = std::process::Command::new(release_bin("rehab"));
+    c.arg("replay").arg(&edited);
+    let o = run(c);
+    assert!(
+        stdout(&o).contains("DIFFERS at tick 1234") && stdout(&o).contains("`tau`"),
+        "{}",
+        stdout(&o)
+    );
+}
+
+#[test]
+fn sigkill_of_the_supervisor_at_10_s_leaves_a_recording_recovered_to_within_1_s_of_the_kill() {
+    use std::io::BufRead;
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("rsk");
+    let out = OutDir::new("rsk");
+    let mut child = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "30", "--no-telemetry"],
+    ));
+    let err = child.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+            if line.contains("→ Active") {
+                let _ = tx.send(());
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs(15))
+        .expect("the session active");
+    // 10 s into the session (the kill's time, not a synchronisation).
+    std::thread::sleep(Duration::from_secs(10));
+    kill(child.id() as i32, libc::SIGKILL);
+    let killed_at = monotonic_ns();
+    let _ = child.wait();
+    poll_until("the stages gone", Duration::from_secs(5), || {
+        pids_with(&["rehab-", &prefix.0]).is_empty().then_some(())
+    });
+    let part = std::fs::read_dir(&out.0)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().ends_with(".mcap.part"))
+        .expect("the crashed session's .mcap.part");
+    // `rehab record recover` on a copy…
+    let copy = out.0.join("copy.mcap.part");
+    std::fs::copy(&part, &copy).unwrap();
+    let mut c = std::process::Command::new(release_bin("rehab"));
+    c.arg("record").arg("recover").arg(&copy);
+    let o = run(c);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let recovered = out.0.join("copy.mcap");
+    assert!(stdout(&o).contains("recovered"), "{}", stdout(&o));
+    // …and the next launch into the same directory recovers the original by itself.
+    let o2 = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "0.3", "--no-telemetry", "--mode", "lockstep"],
+    ));
+    assert!(o2.status.success(), "{}", stderr(&o2));
+    let s2 = out.summary();
+    let auto = PathBuf::from(
+        s2["recovered"][0]["to"]
+            .as_str()
+            .unwrap_or_else(|| panic!("{s2}")),
+    );
+    assert!(!part.exists());
+    for file in [&recovered, &auto] {
+        let (n, _) = mcap_full_read(file);
+        let ticks = joint_state_ticks(&std::fs::read(file).unwrap(), false);
+        assert!(n > ticks.len() * 2);
+        for (i, (t, _)) in ticks.iter().enumerate() {
+            assert_eq!(*t, i as u64, "every tick, in order: {}", file.display());
+        }
+        let (last, at) = *ticks.last().expect("ticks");
+        let before_kill = killed_at.saturating_sub(at);
+        assert!(
+            before_kill <= 1_000_000_000,
+            "{}: the last tick recovered ({last}) is {} ms before the kill",
+            file.display(),
+            before_kill / 1_000_000
+        );
+        assert!(last >= 8_000, "10 s in, tick {last}");
+    }
+}
+
+#[test]
+fn a_full_disk_leaves_the_loop_running_and_the_record_incomplete_but_readable() {
+    use std::os::unix::process::CommandExt;
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("rdf");
+    let out = OutDir::new("rdf");
+    let mut cmd = launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "8", "--no-telemetry"],
+    );
+    // The disk "fills" at 1.5 MB (RLIMIT_FSIZE on the supervisor's files; writes past it fail
+    // with EFBIG), about 4 s into the recording.
+    // SAFETY: setrlimit is async-signal-safe.
+    unsafe {
+        cmd.pre_exec(|| {
+            let lim = libc::rlimit {
+                rlim_cur: 1_500_000,
+                rlim_max: libc::RLIM_INFINITY,
+            };
+            libc::setrlimit(libc::RLIMIT_FSIZE, &lim);
+            Ok(())
+        });
+    }
+    let o = wait_output(spawn(cmd), Duration::from_secs(60));
+    let s = out.summary();
+    if o.status.code() != Some(5) && machine_stall(&s) {
+        // A stall stopped the loop before the disk filled: not what this test is about.
+        note_retry("recording full disk", &s["failure"].to_string());
+        drop(out);
+        return a_full_disk_leaves_the_loop_running_and_the_record_incomplete_but_readable();
+    }
+    assert_eq!(o.status.code(), Some(5), "{s}\n{}", stderr(&o));
+    assert_eq!(s["outcome"], "record_incomplete", "{s}");
+    assert_eq!(s["final_state"], "finished", "the loop ran to its end: {s}");
+    assert_eq!(s["metrics"]["ticks"], 8000, "{s}");
+    assert!(s["metrics"]["protective_stop"].is_null(), "{s}");
+    let rec = &s["recording"];
+    assert_eq!(rec["complete"], false, "{s}");
+    assert!(
+        rec["error"].as_str().unwrap_or("").contains("too large"),
+        "the error names the cause: {s}"
+    );
+    assert!(stderr(&o).contains("record incomplete"), "{}", stderr(&o));
+    // What was written reads, in order, up to the failure.
+    let file = recording_of(&s);
+    assert!(file.to_string_lossy().ends_with(".mcap.part"), "{s}");
+    let ticks = joint_state_ticks(&std::fs::read(&file).unwrap(), true);
+    assert!(ticks.len() >= 1000, "{} ticks readable", ticks.len());
+    for (i, (t, _)) in ticks.iter().enumerate() {
+        assert_eq!(*t, i as u64);
+    }
+}
+
+#[test]
+fn the_supervisors_memory_does_not_grow_with_the_sessions_length() {
+    let _one_at_a_time = realtime_lock();
+    let rss = |seconds: &str, tag: &str| {
+        let prefix = Prefix::new(tag);
+        let out = OutDir::new(tag);
+        let o = run(launch_cmd(
+            &session("case1"),
+            &prefix,
+            &out,
+            &["--seconds", seconds, "--no-telemetry", "--mode", "lockstep"],
+        ));
+        let s = out.summary();
+        assert!(o.status.success(), "{s}");
+        s["supervisor_peak_rss_kib"].as_u64().expect("peak RSS")
+    };
+    let short = rss("20", "rm1");
+    // 150 s is 9 times the supervisor's window of ticks; kept whole, its ticks alone would
+    // take 60 MiB more.
+    let long = rss("150", "rm2");
+    assert!(long < 64 * 1024, "peak resident memory {long} KiB");
+    assert!(
+        long < short + 8 * 1024,
+        "20 s: {short} KiB, 150 s: {long} KiB — it grows with the session"
+    );
+}
