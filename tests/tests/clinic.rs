@@ -492,3 +492,151 @@ fn hipc_case2(clinic: &ClinicService, robot: &str, previous: Option<&str>) -> se
         },
     )
 }
+
+/// Decodes a CDR message by a ros2msg schema of flat fields (the types the recording uses):
+/// (field name, its values as f64, or the string).
+fn decode_by_schema(schema: &str, data: &[u8]) -> Vec<(String, Vec<f64>, String)> {
+    assert_eq!(&data[..4], &[0, 1, 0, 0], "CDR little endian");
+    let mut pos = 4usize;
+    let take = |pos: &mut usize, n: usize| -> &[u8] {
+        while (*pos - 4) % n.min(8) != 0 {
+            *pos += 1;
+        }
+        let s = &data[*pos..*pos + n];
+        *pos += n;
+        s
+    };
+    let mut out = Vec::new();
+    for line in schema.lines().filter(|l| !l.trim().is_empty()) {
+        let (ty, name) = line.split_once(' ').expect("`type name`");
+        let (values, text) = match ty {
+            "uint8" => (vec![take(&mut pos, 1)[0] as f64], String::new()),
+            "uint32" => (
+                vec![u32::from_le_bytes(take(&mut pos, 4).try_into().unwrap()) as f64],
+                String::new(),
+            ),
+            "uint64" => (
+                vec![u64::from_le_bytes(take(&mut pos, 8).try_into().unwrap()) as f64],
+                String::new(),
+            ),
+            "float64" => (
+                vec![f64::from_le_bytes(take(&mut pos, 8).try_into().unwrap())],
+                String::new(),
+            ),
+            "float64[2]" => (
+                (0..2)
+                    .map(|_| f64::from_le_bytes(take(&mut pos, 8).try_into().unwrap()))
+                    .collect(),
+                String::new(),
+            ),
+            "string" => {
+                let n = u32::from_le_bytes(take(&mut pos, 4).try_into().unwrap()) as usize;
+                let s = String::from_utf8(data[pos..pos + n - 1].to_vec()).unwrap();
+                pos += n;
+                (Vec::new(), s)
+            }
+            other => panic!("unexpected type {other}"),
+        };
+        out.push((name.to_string(), values, text));
+    }
+    assert!(data.len() - pos < 8, "the whole message was read");
+    out
+}
+
+#[test]
+fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_schema() {
+    use tungstenite::client::IntoClientRequest;
+    let _one_at_a_time = realtime_lock();
+    let clinic = clinic_peer();
+    let robot = robot_id("f");
+    let (prefix, out) = (Prefix::new("cf"), OutDir::new("cf"));
+    let _launched = KillOnDrop(Some(spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &telemetry_args("20", &robot, &clinic.locators[0]),
+    ))));
+    clinic.wait_for(
+        "the robot online on the dashboard",
+        Duration::from_secs(15),
+        |c| c.robot(&robot).filter(|r| r["online"] == true),
+    );
+    clinic.wait_for("samples on the dashboard", Duration::from_secs(15), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        (v["samples_received"].as_u64().unwrap_or(0) > 100).then_some(())
+    });
+    let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
+    let mut req = url.as_str().into_client_request().unwrap();
+    req.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        "foxglove.websocket.v1".parse().unwrap(),
+    );
+    let (mut ws, resp) = tungstenite::connect(req).expect("the Foxglove WebSocket");
+    assert_eq!(
+        resp.headers()["sec-websocket-protocol"],
+        "foxglove.websocket.v1"
+    );
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    }
+    let mut read = || ws.read().expect("a message within 5 s");
+    let hello: serde_json::Value = match read() {
+        tungstenite::Message::Text(t) => serde_json::from_str(t.as_str()).unwrap(),
+        m => panic!("expected serverInfo, got {m:?}"),
+    };
+    assert_eq!(hello["op"], "serverInfo");
+    // The robot's channels are advertised (at once, or as its next frame comes).
+    let topic = format!("/{robot}/joint_state");
+    let mut channel = None;
+    let start = Instant::now();
+    while channel.is_none() {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no {topic} advertised"
+        );
+        if let tungstenite::Message::Text(t) = read() {
+            let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+            if v["op"] == "advertise" {
+                channel = v["channels"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .find(|c| c["topic"] == topic)
+                    .cloned();
+            }
+        }
+    }
+    let channel = channel.unwrap();
+    assert_eq!(channel["encoding"], "cdr");
+    assert_eq!(channel["schemaEncoding"], "ros2msg");
+    assert_eq!(channel["schemaName"], "rehab_msgs/msg/JointState");
+    let schema = channel["schema"].as_str().unwrap().to_string();
+    let subscribe = serde_json::json!({
+        "op": "subscribe",
+        "subscriptions": [{"id": 7, "channelId": channel["id"]}],
+    });
+    ws.send(tungstenite::Message::Text(subscribe.to_string().into()))
+        .unwrap();
+    let mut ticks = Vec::new();
+    while ticks.len() < 200 {
+        match ws.read().expect("a message within 5 s") {
+            tungstenite::Message::Binary(b) => {
+                assert_eq!(b[0], 0x01, "message data");
+                assert_eq!(u32::from_le_bytes(b[1..5].try_into().unwrap()), 7);
+                let fields = decode_by_schema(&schema, &b[13..]);
+                let get = |n: &str| fields.iter().find(|f| f.0 == n).unwrap().1.clone();
+                let theta = get("theta");
+                assert!(
+                    theta.iter().all(|x| x.is_finite() && x.abs() < 4.0),
+                    "{fields:?}"
+                );
+                ticks.push(get("tick")[0] as u64);
+            }
+            tungstenite::Message::Text(_) => {} // more advertisements
+            m => panic!("unexpected {m:?}"),
+        }
+    }
+    // A live session's ticks, in order (the frames carry consecutive ticks).
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
+    assert!(ticks[0] > 0);
+}

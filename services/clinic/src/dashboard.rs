@@ -12,6 +12,7 @@
 //!   changed since the browser's last poll, and sends commands with
 //!   `POST /api/robots/{robot}/cmd`, forwarded as a Zenoh query on `rehab/<robot>/cmd` with the
 //!   clinic session's credentials (the router's access control decides).
+//! - The live view for Foxglove: `ws://<address>/foxglove` (`crate::foxglove`).
 
 use std::collections::{BTreeMap, VecDeque};
 use std::net::SocketAddr;
@@ -204,6 +205,8 @@ pub struct Clinic {
     pub session: zenoh::Session,
     /// Time a command waits for the robot's answer.
     pub command_timeout: Duration,
+    /// The live view for Foxglove (`/foxglove`).
+    pub foxglove: Arc<crate::foxglove::Hub>,
 }
 
 /// Opens the Zenoh side and starts the threads that feed the state.
@@ -235,12 +238,13 @@ pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
                 follow_liveliness(&s, &sample);
             }
         })?;
-    let (s, zs) = (state.clone(), session.clone());
+    let foxglove = Arc::new(crate::foxglove::Hub::default());
+    let (s, zs, fx) = (state.clone(), session.clone(), foxglove.clone());
     std::thread::Builder::new()
         .name("clinic-data".into())
         .spawn(move || {
             while let Ok(sample) = data.recv() {
-                take_session_sample(&zs, &s, &sample);
+                take_session_sample(&zs, &s, &fx, &sample);
             }
         })?;
     let (s, zs) = (state.clone(), session.clone());
@@ -251,6 +255,7 @@ pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
         state,
         session,
         command_timeout: Duration::from_secs(3),
+        foxglove,
     }))
 }
 
@@ -275,6 +280,7 @@ fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample)
 fn take_session_sample(
     session: &zenoh::Session,
     state: &Arc<Mutex<ClinicState>>,
+    foxglove: &crate::foxglove::Hub,
     sample: &zenoh::sample::Sample,
 ) {
     let key = sample.key_expr().as_str().to_string();
@@ -285,6 +291,7 @@ fn take_session_sample(
     if what != "frames" {
         match serde_json::from_slice::<Value>(&bytes) {
             Ok(v) => {
+                foxglove.event(robot, what, &v);
                 if let Ok(mut st) = state.lock() {
                     st.message(robot, sid, what, v);
                 }
@@ -295,6 +302,7 @@ fn take_session_sample(
     }
     let rejected = match Frame::decode(&bytes) {
         Ok(f) if f.robot_id == robot && f.session_id == sid => {
+            foxglove.frame(&f);
             let fetch = state
                 .lock()
                 .map(|mut st| st.frame(f, false))
@@ -573,6 +581,7 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         .route("/api/robots", get(robots))
         .route("/api/robots/{robot}/view", get(view))
         .route("/api/robots/{robot}/cmd", post(command))
+        .route("/foxglove", get(crate::foxglove::upgrade))
         .with_state(clinic)
 }
 
@@ -601,6 +610,7 @@ pub fn serve(config: zenoh::Config, http: SocketAddr, seconds: Option<f64>) -> a
             .collect();
         println!("zenoh locators: {}", locators.join(" "));
         println!("dashboard at http://{addr}/");
+        println!("foxglove live view at ws://{addr}/foxglove");
         info!("clinic dashboard at http://{addr}/");
         let started = Instant::now();
         axum::serve(listener, app)

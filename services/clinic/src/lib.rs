@@ -3,9 +3,12 @@
 //!
 //! - [`dashboard`]: `rehab clinic serve`, the clinic service with the browser dashboard (axum,
 //!   assets embedded) and the command forwarding;
+//! - [`foxglove`]: the live view for Foxglove, Lichtblick and PlotJuggler over the Foxglove
+//!   WebSocket protocol, on the recording's channels and schemas;
 //! - [`watch`]: `rehab clinic watch`, the same sessions in a terminal.
 
 pub mod dashboard;
+pub mod foxglove;
 pub mod watch;
 
 use std::sync::atomic::{AtomicBool, Ordering};
