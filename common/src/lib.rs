@@ -12,6 +12,7 @@
 //! - [`safety`]: limits, the command watchdog, the plant's deadline decision, stop reasons;
 //! - [`session`]: the session state machine; [`commands`]: the clinician-command decision table;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
+//! - [`stages`]: the estimator and controller as their processes run them (and replay);
 //! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration;
 //! - [`sensor`]: optional encoder noise, for robustness studies; [`faults`]: the fault tests'
 //!   injection plans (off unless a test asks).
@@ -34,3 +35,4 @@ pub mod samples;
 pub mod sensor;
 pub mod session;
 pub mod sim;
+pub mod stages;

@@ -12,6 +12,19 @@ fn robot_id(tag: &str) -> String {
     format!("c{tag}{}", std::process::id())
 }
 
+/// Waits until the dashboard shows the robot online and its session live (100 samples in).
+fn wait_until_live(clinic: &ClinicService, robot: &str) {
+    clinic.wait_for(
+        "the robot online on the dashboard",
+        Duration::from_secs(15),
+        |c| c.robot(robot).filter(|r| r["online"] == true),
+    );
+    clinic.wait_for("samples on the dashboard", Duration::from_secs(10), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        (v["samples_received"].as_u64().unwrap_or(0) > 100).then_some(())
+    });
+}
+
 /// The clinic service as a peer listening on a random loopback port.
 fn clinic_peer() -> ClinicService {
     let cfg = config_dir().join("zenoh/clinic-peer.json5");
@@ -35,16 +48,7 @@ fn the_dashboard_sees_a_robot_appear_and_vanish_within_100_ms_of_a_sigkill() {
         &out,
         &telemetry_args("20", &robot, &clinic.locators[0]),
     ));
-    clinic.wait_for(
-        "the robot online on the dashboard",
-        Duration::from_secs(15),
-        |c| c.robot(&robot).filter(|r| r["online"] == true),
-    );
-    // Its session is live there too.
-    clinic.wait_for("samples on the dashboard", Duration::from_secs(10), |c| {
-        let v = c.get(&format!("/api/robots/{robot}/view"));
-        (v["samples_received"].as_u64().unwrap_or(0) > 100).then_some(())
-    });
+    wait_until_live(&clinic, &robot);
     kill(child.id() as i32, libc::SIGKILL);
     let killed = Instant::now();
     clinic.wait_for(
@@ -556,15 +560,7 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
         &out,
         &telemetry_args("20", &robot, &clinic.locators[0]),
     ))));
-    clinic.wait_for(
-        "the robot online on the dashboard",
-        Duration::from_secs(15),
-        |c| c.robot(&robot).filter(|r| r["online"] == true),
-    );
-    clinic.wait_for("samples on the dashboard", Duration::from_secs(15), |c| {
-        let v = c.get(&format!("/api/robots/{robot}/view"));
-        (v["samples_received"].as_u64().unwrap_or(0) > 100).then_some(())
-    });
+    wait_until_live(&clinic, &robot);
     let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
     let mut req = url.as_str().into_client_request().unwrap();
     req.headers_mut().insert(

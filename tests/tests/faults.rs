@@ -16,16 +16,6 @@ const HOLD_NS: u64 = 20_000_000;
 const DAMPING: f64 = 0.5;
 const TORQUE_LIMIT: [f64; 2] = [10.0, 5.0];
 
-fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: a valid out-pointer.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 /// How the plant must have stopped.
 #[derive(Clone, Copy, Debug)]
 enum Expect {

@@ -9,16 +9,6 @@ use std::time::Duration;
 
 use rehab_tests::*;
 
-fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: a valid out-pointer.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 fn recording_of(summary: &serde_json::Value) -> PathBuf {
     PathBuf::from(
         summary["recording"]["path"]
@@ -186,6 +176,23 @@ fn flip_one_command_bit(from: &Path, to: &Path, tick: u64) {
 #[test]
 fn a_recording_edited_by_one_bit_in_a_command_makes_replay_name_that_tick() {
     let (out, s) = recorded_session("red", &["--seconds", "3", "--mode", "lockstep"]);
+    // The what-if first, on the intact file: the recorded controller reproduces its commands
+    // (no difference), HIPC on the same estimates commands other torques.
+    let (ok, r, text) = replay_json(&recording_of(&s), &["--controller", "hipc"]);
+    assert!(ok, "{text}");
+    let w = r["what_if"].as_array().expect("what-if rows");
+    assert_eq!(w.len(), 2, "{text}");
+    assert_eq!(w[0]["label"], "recorded");
+    assert_eq!(
+        w[0]["rms_difference_nm"],
+        serde_json::json!([0.0, 0.0]),
+        "{text}"
+    );
+    assert_eq!(w[1]["controller"], "hipc", "{text}");
+    assert!(
+        w[1]["rms_difference_nm"][0].as_f64().unwrap() > 0.0,
+        "{text}"
+    );
     let edited = out.0.join("edited.mcap");
     flip_one_command_bit(&recording_of(&s), &edited, 1234);
     let (ok, r, text) = replay_json(&edited, &[]);

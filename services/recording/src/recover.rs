@@ -42,6 +42,15 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
         to.display()
     );
     RecordingFile::open(part)?;
+    // A `.part` whose writer is alive (another session recording into this directory) is
+    // not a crash's: leave it.
+    let held = File::open(part)?;
+    if crate::writer::lock_exclusive(&held, true).is_err() {
+        anyhow::bail!(
+            "{} is being written by a running session: not recovering it",
+            part.display()
+        );
+    }
     let tmp = PathBuf::from(format!("{}.recovering", to.display()));
     let out = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let mut w = mcap::WriteOptions::new()

@@ -9,12 +9,11 @@ use std::collections::{BTreeMap, VecDeque};
 
 use anyhow::Context;
 use rehab_common::config::{ControllerKind, SessionConfig};
-use rehab_common::control::Controller;
-use rehab_common::estimator::Eso;
 use rehab_common::metrics::{MetricsAccumulator, SessionMetrics};
 use rehab_common::robot::RobotModel;
-use rehab_common::safety::{ControllerFault, EstimatorFault, SequenceFault};
+use rehab_common::safety::SequenceFault;
 use rehab_common::samples::{Estimate, JointState, Sample, TickRecord, TorqueCommand};
+use rehab_common::stages::{ControllerStage, EstimatorStage};
 
 use crate::cdr::CdrRecord;
 use crate::read::{Recorded, RecordingFile};
@@ -72,76 +71,47 @@ pub struct ReplayReport {
 
 /// A stage as the relay runs it: a sample in sequence is stepped, one out of sequence yields
 /// the stage's fault sample for the tick it expected (`rehab_ipc::stage::relay`).
-struct Relayed<In, Out> {
+struct Relayed<S> {
     last_tick: Option<u64>,
-    step: Box<dyn FnMut(&In) -> Out>,
-    on_fault: Box<dyn FnMut(u64, SequenceFault) -> Out>,
+    stage: S,
 }
 
-impl<In: Sample, Out> Relayed<In, Out> {
-    fn feed(&mut self, input: &In) -> Out {
+impl<S> Relayed<S> {
+    fn new(stage: S) -> Relayed<S> {
+        Relayed {
+            last_tick: None,
+            stage,
+        }
+    }
+
+    fn feed<In: Sample, Out>(
+        &mut self,
+        input: &In,
+        step: impl FnOnce(&mut S, &In) -> Out,
+        on_fault: impl FnOnce(&mut S, u64, SequenceFault) -> Out,
+    ) -> Out {
         match SequenceFault::judge(self.last_tick, input.tick()) {
             None => {
                 self.last_tick = Some(input.tick());
-                (self.step)(input)
+                step(&mut self.stage, input)
             }
             Some(fault) => {
                 let expected = self.last_tick.map_or(0, |t| t.saturating_add(1));
-                (self.on_fault)(expected, fault)
+                on_fault(&mut self.stage, expected, fault)
             }
         }
     }
 }
 
-fn estimator_stage(cfg: &SessionConfig, null: bool) -> Relayed<JointState, Estimate> {
-    let mut eso = Eso::from_session(cfg);
-    let dt = cfg.control_period_s;
-    Relayed {
-        last_tick: None,
-        step: Box::new(move |js: &JointState| {
-            if null {
-                Estimate {
-                    tick: js.tick,
-                    theta: js.theta,
-                    ..Estimate::default()
-                }
-            } else {
-                eso.step_sample(js, dt)
-            }
-        }),
-        on_fault: Box::new(|tick, fault| Estimate {
-            tick,
-            fault: EstimatorFault::JointStateOutOfSequence(fault).code(),
-            ..Estimate::default()
-        }),
+impl Relayed<EstimatorStage> {
+    fn estimate(&mut self, js: &JointState) -> Estimate {
+        self.feed(js, |s, js| s.step(js), |s, t, f| s.out_of_sequence(t, f))
     }
 }
 
-fn controller_stage(
-    cfg: &SessionConfig,
-    kind: ControllerKind,
-    null: bool,
-) -> Relayed<Estimate, TorqueCommand> {
-    let controller = std::rc::Rc::new(std::cell::RefCell::new(Controller::new(cfg, kind)));
-    let for_fault = controller.clone();
-    let dt = cfg.control_period_s;
-    Relayed {
-        last_tick: None,
-        step: Box::new(move |est: &Estimate| {
-            if null {
-                TorqueCommand {
-                    tick: est.tick,
-                    ..TorqueCommand::default()
-                }
-            } else {
-                controller.borrow_mut().step_sample(est, dt)
-            }
-        }),
-        on_fault: Box::new(move |tick, fault| {
-            for_fault
-                .borrow_mut()
-                .fault_command(tick, ControllerFault::EstimateOutOfSequence(fault))
-        }),
+impl Relayed<ControllerStage> {
+    fn command(&mut self, est: &Estimate) -> TorqueCommand {
+        self.feed(est, |s, e| s.step(e), |s, t, f| s.out_of_sequence(t, f))
     }
 }
 
@@ -229,15 +199,15 @@ pub fn replay(file: &RecordingFile) -> anyhow::Result<ReplayReport> {
     let cfg = session_config(file)?;
     let null = session_flag(file, "null_stages")?;
     let started = std::time::Instant::now();
-    let mut estimator = estimator_stage(&cfg, null);
-    let mut controller = controller_stage(&cfg, cfg.controller, null);
+    let mut estimator = Relayed::new(EstimatorStage::new(&cfg, null));
+    let mut controller = Relayed::new(ControllerStage::new(&cfg, cfg.controller, null));
     let mut est_cmp = Comparison::<Estimate>::new();
     let mut cmd_cmp = Comparison::<TorqueCommand>::new();
     file.walk(|m, _, _| {
         match m {
             Recorded::JointState(js) => {
                 est_cmp.result.inputs += 1;
-                let out = estimator.feed(js);
+                let out = estimator.estimate(js);
                 est_cmp.replayed.push_back(out);
                 est_cmp.settle();
             }
@@ -245,7 +215,7 @@ pub fn replay(file: &RecordingFile) -> anyhow::Result<ReplayReport> {
                 est_cmp.recorded.push_back(*e);
                 est_cmp.settle();
                 cmd_cmp.result.inputs += 1;
-                let out = controller.feed(e);
+                let out = controller.command(e);
                 cmd_cmp.replayed.push_back(out);
                 cmd_cmp.settle();
             }
@@ -320,13 +290,14 @@ pub fn what_if(
     alternatives: &[(String, SessionConfig, ControllerKind)],
 ) -> anyhow::Result<Vec<WhatIf>> {
     let cfg = session_config(file)?;
-    let mut runs: Vec<(String, ControllerKind, Relayed<Estimate, TorqueCommand>)> = vec![(
+    let stage = |c: &SessionConfig, kind| Relayed::new(ControllerStage::new(c, kind, false));
+    let mut runs: Vec<(String, ControllerKind, Relayed<ControllerStage>)> = vec![(
         "recorded".to_string(),
         cfg.controller,
-        controller_stage(&cfg, cfg.controller, false),
+        stage(&cfg, cfg.controller),
     )];
     for (label, c, kind) in alternatives {
-        runs.push((label.clone(), *kind, controller_stage(c, *kind, false)));
+        runs.push((label.clone(), *kind, stage(c, *kind)));
     }
     let mut sums = vec![([0.0f64; 2], [0.0f64; 2], [0.0f64; 2], 0u64); runs.len()];
     let mut recorded: BTreeMap<u64, [f64; 2]> = BTreeMap::new();
@@ -354,7 +325,7 @@ pub fn what_if(
         match m {
             Recorded::Estimate(e) => {
                 for (o, run) in outputs.iter_mut().zip(runs.iter_mut()) {
-                    let c = run.2.feed(e);
+                    let c = run.2.command(e);
                     o.entry(c.tick).or_insert(c.tau);
                 }
             }

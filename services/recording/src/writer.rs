@@ -76,6 +76,17 @@ pub struct Recording {
     thread: Option<JoinHandle<RecordOutcome>>,
 }
 
+/// An advisory lock on a whole file (`flock`); `try_only`: fail at once if another holds it.
+pub fn lock_exclusive(file: &File, try_only: bool) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let op = libc::LOCK_EX | if try_only { libc::LOCK_NB } else { 0 };
+    // SAFETY: a valid open descriptor.
+    match unsafe { libc::flock(file.as_raw_fd(), op) } {
+        0 => Ok(()),
+        _ => Err(std::io::Error::last_os_error()),
+    }
+}
+
 /// `NAME.mcap` → `NAME.mcap.part`.
 pub fn part_path(path: &Path) -> PathBuf {
     let mut s = path.as_os_str().to_owned();
@@ -116,6 +127,9 @@ impl Recording {
     pub fn create(start: RecordingStart) -> anyhow::Result<Recording> {
         let part = part_path(&start.path);
         let file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
+        // Held while the session records (the kernel drops it when the process dies): a
+        // recovery never takes a live recording for a crashed one.
+        lock_exclusive(&file, false).with_context(|| format!("locking {}", part.display()))?;
         let sink = SyncedFile {
             inner: BufWriter::with_capacity(256 * 1024, file),
             fsync: true,

@@ -118,6 +118,9 @@ fn a_recording_cut_by_a_crash_recovers_everything_up_to_its_last_flush() {
     }
     // More than one flush period: ticks 0..500 are on disk.
     std::thread::sleep(Duration::from_millis(400));
+    // A live recording is not a crash's: recovery refuses it, naming why.
+    let e = recover(&part_path(&path)).unwrap_err().to_string();
+    assert!(e.contains("running session"), "{e}");
     for k in 500..600 {
         tick(&rec, k);
     }
