@@ -377,3 +377,66 @@ fn the_supervisors_memory_does_not_grow_with_the_sessions_length() {
         "20 s: {short} KiB, 150 s: {long} KiB — it grows with the session"
     );
 }
+
+/// An independent decoder: Python's official MCAP reader with its ROS 2 support
+/// (`mcap_ros2`, installed by `scripts/test` when missing) decodes every channel by the
+/// ros2msg schema in the file, as Foxglove and PlotJuggler do, to the same values.
+#[test]
+fn the_official_python_reader_decodes_every_channel_by_its_schema() {
+    let (out, s) = recorded_session("rpy", &["--seconds", "2", "--mode", "lockstep"]);
+    let script = r#"
+import json, sys
+from mcap_ros2.reader import read_ros2_messages
+counts, first, tf = {}, {}, None
+for m in read_ros2_messages(sys.argv[1]):
+    t = m.channel.topic
+    counts[t] = counts.get(t, 0) + 1
+    if t == "/joint_state" and m.ros_msg.tick == 1000:
+        first["js"] = {"theta": list(m.ros_msg.theta), "tau": list(m.ros_msg.tau_applied_prev)}
+    if t == "/torque_command" and m.ros_msg.tick == 1000:
+        first["cmd"] = {"tau": list(m.ros_msg.tau), "k_hat": list(m.ros_msg.k_hat)}
+    if t == "/tf" and tf is None:
+        tf = [[x.parent_frame_id, x.child_frame_id, x.translation.x] for x in m.ros_msg.transforms]
+print(json.dumps({"counts": counts, "first": first, "tf": tf}))
+"#;
+    let o = run({
+        let mut c = std::process::Command::new("python3");
+        c.arg("-c").arg(script).arg(recording_of(&s));
+        c
+    });
+    assert!(o.status.success(), "python3 mcap_ros2: {}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("JSON from python");
+    let ticks = s["metrics"]["ticks"].as_u64().unwrap();
+    for topic in ["/joint_state", "/estimate", "/torque_command"] {
+        assert_eq!(v["counts"][topic].as_u64(), Some(ticks + 1), "{topic}: {v}");
+    }
+    assert!(v["counts"]["/session/event"].as_u64().unwrap() >= 3, "{v}");
+    assert_eq!(
+        v["tf"],
+        serde_json::json!([
+            ["base", "link1", 0.0],
+            ["link1", "link2", 0.3],
+            ["link2", "handle", 0.25]
+        ]),
+        "{v}"
+    );
+    // The same values as ticks.csv (which comes from our own reader), to the bit.
+    let t = out.ticks();
+    let r = (0..t.rows.len())
+        .find(|&r| t.u64(r, "tick") == 1000)
+        .unwrap();
+    for (json, col) in [
+        (&v["first"]["js"]["theta"][0], "theta1"),
+        (&v["first"]["js"]["theta"][1], "theta2"),
+        (&v["first"]["js"]["tau"][0], "tau_applied_prev1"),
+        (&v["first"]["cmd"]["tau"][1], "tau2"),
+        (&v["first"]["cmd"]["k_hat"][0], "k_hat1"),
+    ] {
+        assert_eq!(
+            json.as_f64().unwrap().to_bits(),
+            t.f64(r, col).to_bits(),
+            "{col}: python {json}, ticks.csv {}",
+            t.f64(r, col)
+        );
+    }
+}
