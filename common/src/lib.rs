@@ -12,6 +12,8 @@
 //! - [`safety`]: limits, the command watchdog, the plant's deadline decision, stop reasons;
 //! - [`session`]: the session state machine; [`commands`]: the clinician-command decision table;
 //! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
+//! - [`outcomes`]: the measures therapists report per movement (SPARC, LDLJ, range of motion,
+//!   workspace area, assistance);
 //! - [`stages`]: the estimator and controller as their processes run them (and replay);
 //! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration;
 //! - [`sensor`]: optional encoder noise, for robustness studies; [`faults`]: the fault tests'
@@ -27,6 +29,7 @@ pub mod estimator;
 pub mod exercise;
 pub mod faults;
 pub mod metrics;
+pub mod outcomes;
 pub mod patient;
 pub mod plant;
 pub mod robot;

@@ -109,6 +109,17 @@ fn assert_replays_bit_identical(tag: &str, args: &[&str], controller: &str) {
     }
     // The metrics recomputed from the file are the session's, to the bit.
     assert_eq!(r["replay"]["metrics"], s["metrics"], "{text}");
+    // The outcome measures: three 10 s movements of the exercise in 30 s, each smooth enough to
+    // have a finite, negative SPARC, the robot's share of the work a fraction.
+    let o = &s["outcomes"];
+    assert_eq!(o["repetitions"], 3, "{o}");
+    for m in o["movements"].as_array().unwrap() {
+        let sparc = m["sparc"].as_f64().unwrap();
+        assert!(sparc < 0.0 && sparc > -20.0, "{m}");
+        let share = m["robot_work_share"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&share), "{m}");
+        assert!(m["range_of_motion_rad"][0].as_f64().unwrap() > 0.1, "{m}");
+    }
     // ticks.csv came from the file: one row per tick.
     assert_eq!(out.ticks().rows.len() as u64, ticks + 1);
     let (n, summary) = mcap_full_read(&file);

@@ -7,6 +7,7 @@ use rehab_analysis::plots::{self, Run};
 use rehab_analysis::report;
 use rehab_common::config::{ControllerKind, PatientModelKind, SessionConfig};
 use rehab_common::metrics::SessionMetrics;
+use rehab_common::outcomes::OutcomeAccumulator;
 use rehab_common::samples::TickRecord;
 use rehab_common::sim::{Perturbation, Simulation};
 use tracing::info;
@@ -49,6 +50,18 @@ pub fn compare(
     let (hipc, hipc_rec) = run(&cfg, ControllerKind::Hipc, p)?;
     let (haipc, haipc_rec) = run(&cfg, ControllerKind::Haipc, p)?;
     println!("{}", report::comparison_table(&cfg, &hipc, &haipc));
+    let outcomes = |rec: &[TickRecord]| {
+        let mut acc = OutcomeAccumulator::from_session(&cfg);
+        rec.iter().for_each(|r| acc.step_record(r));
+        acc.summary()
+    };
+    let (hipc_out, haipc_out) = (outcomes(&hipc_rec), outcomes(&haipc_rec));
+    println!("Outcome measures (per movement, one lap of the exercise):");
+    for (name, o) in [("HIPC", &hipc_out), ("HAIPC", &haipc_out)] {
+        println!("{name}");
+        print!("{}", rehab_supervisor::report::outcome_lines(o));
+    }
+    println!();
 
     // The same session against a pure torque source: what the patient model does to the result.
     let mut source = cfg.clone();
@@ -83,6 +96,7 @@ pub fn compare(
         "session": cfg.name,
         "patient_model": cfg.patient.model,
         "hipc": hipc, "haipc": haipc,
+        "outcomes": { "hipc": hipc_out, "haipc": haipc_out },
         "torque_source": { "patient_model": source.patient.model, "hipc": hipc_s, "haipc": haipc_s },
     });
     std::fs::write(

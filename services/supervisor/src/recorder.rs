@@ -7,6 +7,7 @@
 
 use rehab_common::config::SessionConfig;
 use rehab_common::metrics::MetricsAccumulator;
+use rehab_common::outcomes::OutcomeAccumulator;
 use rehab_common::robot::RobotModel;
 use rehab_common::samples::{Estimate, JointState, Stage, TickRecord, TorqueCommand};
 use rehab_recording::Recording;
@@ -54,6 +55,8 @@ pub struct Recorder {
     /// Sensor-to-command latency of every tick whose command came in time.
     pub latencies: LatencyHistogram,
     pub metrics: MetricsAccumulator,
+    /// The outcome measures, per movement, over the same complete ticks.
+    pub outcomes: OutcomeAccumulator,
     /// The first tick not yet complete (every tick before it has all three samples).
     pub next_complete: u64,
     pub last_js: Option<JointState>,
@@ -77,6 +80,7 @@ impl Recorder {
             last_tick: cfg.ticks(),
             latencies: LatencyHistogram::new(),
             metrics: MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s),
+            outcomes: OutcomeAccumulator::from_session(cfg),
             next_complete: 0,
             last_js: None,
             last_est_tick: None,
@@ -178,6 +182,7 @@ impl Recorder {
                 break;
             };
             self.metrics.step(&r);
+            self.outcomes.step_record(&r);
             self.next_complete += 1;
         }
     }

@@ -241,6 +241,46 @@ pub struct LaunchReport {
     /// The supervisor's peak resident memory (VmHWM) when the session's files were written,
     /// KiB: bounded whatever the session's length.
     pub supervisor_peak_rss_kib: u64,
+    /// The outcome measures therapists report, per movement and for the session.
+    pub outcomes: rehab_common::outcomes::OutcomeSummary,
+}
+
+/// The outcome measures in a few lines: the session's, then each movement's smoothness and
+/// assistance.
+pub fn outcome_lines(o: &rehab_common::outcomes::OutcomeSummary) -> String {
+    let mut s = String::new();
+    let Some(m) = &o.session else {
+        return s;
+    };
+    let _ = writeln!(
+        s,
+        "  outcome: {} movement(s), active {:.1} s; ROM {:.1}° / {:.1}°, workspace {:.1} cm², path ratio {:.3}, tracking error {:.1} mm (RMS {:.1}); robot's share of the positive work {:.0} % ({:.3} J robot, {:.3} J patient)",
+        o.repetitions,
+        o.active_time_s,
+        m.range_of_motion_rad[0].to_degrees(),
+        m.range_of_motion_rad[1].to_degrees(),
+        m.workspace_area_m2 * 1e4,
+        m.path_length_ratio,
+        m.tracking_error_mean_m * 1e3,
+        m.tracking_error_rms_m * 1e3,
+        100.0 * m.robot_work_share,
+        m.robot_positive_work_j,
+        m.patient_positive_work_j
+    );
+    for mv in &o.movements {
+        let _ = writeln!(
+            s,
+            "    movement {}: {:.1} s, SPARC {:.3}, LDLJ {:.2}, {} speed peak(s), peak {:.3} m/s, robot share {:.0} %",
+            mv.index + 1,
+            mv.movement_time_s,
+            mv.sparc,
+            mv.ldlj,
+            mv.speed_peaks,
+            mv.peak_speed_m_per_s,
+            100.0 * mv.robot_work_share
+        );
+    }
+    s
 }
 
 /// This process's peak resident set (VmHWM), KiB (0 where /proc does not say).
@@ -363,6 +403,7 @@ pub fn launch_summary(r: &LaunchReport) -> String {
             let _ = writeln!(s, "  recording: none");
         }
     }
+    s.push_str(&outcome_lines(&r.outcomes));
     let _ = writeln!(
         s,
         "  supervisor peak resident memory {:.1} MiB",

@@ -760,6 +760,7 @@ impl<'a> Watch<'a> {
             recording: None,
             recovered: Vec::new(),
             supervisor_peak_rss_kib: 0,
+            outcomes: r.outcomes.summary(),
         }
     }
 
