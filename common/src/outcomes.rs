@@ -167,30 +167,29 @@ pub fn speed_peaks(speed: &[f64], dt: f64) -> u32 {
     count
 }
 
-/// Area of the convex hull of planar points, m².
-pub fn convex_hull_area(points: &[[f64; 2]]) -> f64 {
+/// The vertices of the convex hull of planar points, counter-clockwise (monotone chain).
+pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     let mut p: Vec<[f64; 2]> = points
         .iter()
         .copied()
         .filter(|q| q[0].is_finite() && q[1].is_finite())
         .collect();
-    if p.len() < 3 {
-        return 0.0;
-    }
     p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
     p.dedup();
+    if p.len() < 3 {
+        return p;
+    }
     let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
         (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
     };
     let mut hull: Vec<[f64; 2]> = Vec::with_capacity(2 * p.len());
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
-            Box::new(p.iter())
-        } else {
-            Box::new(p.iter().rev())
+        let ordered: Vec<[f64; 2]> = match pass {
+            0 => p.clone(),
+            _ => p.iter().rev().copied().collect(),
         };
-        for &q in iter {
+        for q in ordered {
             while hull.len() >= start + 2
                 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0
             {
@@ -200,6 +199,12 @@ pub fn convex_hull_area(points: &[[f64; 2]]) -> f64 {
         }
         hull.pop();
     }
+    hull
+}
+
+/// Area of the convex hull of planar points, m² (shoelace over its vertices).
+pub fn convex_hull_area(points: &[[f64; 2]]) -> f64 {
+    let hull = convex_hull(points);
     let n = hull.len();
     if n < 3 {
         return 0.0;
@@ -268,8 +273,11 @@ pub struct OutcomeSummary {
 struct Window {
     start_tick: u64,
     ticks: u64,
-    /// Block means of the speed at `profile_rate_hz`.
+    /// Block means of the speed at `profile_rate_hz` (a movement's only: the session's
+    /// smoothness is its movements').
     profile: Vec<f64>,
+    keep_profile: bool,
+    peak_speed: f64,
     block_sum: f64,
     block_n: u32,
     speed_sum: f64,
@@ -306,9 +314,10 @@ const PROFILE_RATE_HZ: f64 = 100.0;
 const MAX_MOVEMENTS: usize = 10_000;
 
 impl Window {
-    fn new(start_tick: u64) -> Window {
+    fn new(start_tick: u64, keep_profile: bool) -> Window {
         Window {
             start_tick,
+            keep_profile,
             theta_min: [f64::INFINITY; 2],
             theta_max: [f64::NEG_INFINITY; 2],
             ..Window::default()
@@ -335,7 +344,11 @@ impl Window {
         self.block_sum += speed;
         self.block_n += 1;
         if self.block_n >= block {
-            self.profile.push(self.block_sum / self.block_n as f64);
+            let mean = self.block_sum / self.block_n as f64;
+            self.peak_speed = self.peak_speed.max(mean);
+            if self.keep_profile {
+                self.profile.push(mean);
+            }
             self.points.push(x.endpoint);
             self.block_sum = 0.0;
             self.block_n = 0;
@@ -355,7 +368,7 @@ impl Window {
             start_tick: self.start_tick,
             movement_time_s: t,
             mean_speed_m_per_s: self.speed_sum / n,
-            peak_speed_m_per_s: self.profile.iter().cloned().fold(0.0, f64::max),
+            peak_speed_m_per_s: self.peak_speed,
             speed_peaks: speed_peaks(&self.profile, 1.0 / PROFILE_RATE_HZ),
             sparc: sparc(&self.profile, PROFILE_RATE_HZ, params),
             ldlj: ldlj(&self.profile, 1.0 / PROFILE_RATE_HZ),
@@ -385,8 +398,8 @@ impl OutcomeAccumulator {
             lap_ticks: ((lap_s / dt).round() as u64).max(1),
             block: ((1.0 / (PROFILE_RATE_HZ * dt)).round() as u32).max(1),
             params,
-            lap: Window::new(0),
-            whole: Window::new(0),
+            lap: Window::new(0, true),
+            whole: Window::new(0, false),
             last: None,
             active_ticks: 0,
             movements: Vec::new(),
@@ -450,7 +463,12 @@ impl OutcomeAccumulator {
                 self.movements
                     .push(self.lap.measures(index, self.dt, &self.params));
             }
-            self.lap = Window::new(self.tick);
+            // The session's end points shrink to their hull (the area is the same): its
+            // memory does not grow with the session.
+            let mut all = std::mem::take(&mut self.whole.points);
+            all.extend_from_slice(&self.lap.points);
+            self.whole.points = convex_hull(&all);
+            self.lap = Window::new(self.tick, true);
         }
     }
 
@@ -461,8 +479,32 @@ impl OutcomeAccumulator {
             repetitions: self.movements.len() as u32,
             active_time_s: self.active_ticks as f64 * self.dt,
             movements: self.movements.clone(),
-            session: (self.whole.ticks > 0).then(|| self.whole.measures(0, self.dt, &self.params)),
+            session: (self.whole.ticks > 0).then(|| self.session_measures()),
         }
+    }
+
+    /// The session as one: its own path, range, area and work; the smoothness of its
+    /// movements (their mean SPARC and LDLJ, their speed peaks summed), or of the movement
+    /// under way when none is complete.
+    fn session_measures(&self) -> MovementMeasures {
+        let mut whole = self.whole.clone();
+        whole.points.extend_from_slice(&self.lap.points);
+        let mut m = whole.measures(0, self.dt, &self.params);
+        match self.movements.len() {
+            0 => {
+                let lap = self.lap.measures(0, self.dt, &self.params);
+                (m.sparc, m.ldlj, m.speed_peaks) = (lap.sparc, lap.ldlj, lap.speed_peaks);
+            }
+            n => {
+                let mean = |f: fn(&MovementMeasures) -> f64| {
+                    self.movements.iter().map(f).sum::<f64>() / n as f64
+                };
+                m.sparc = mean(|x| x.sparc);
+                m.ldlj = mean(|x| x.ldlj);
+                m.speed_peaks = self.movements.iter().map(|x| x.speed_peaks).sum();
+            }
+        }
+        m
     }
 }
 
@@ -606,6 +648,23 @@ mod tests {
         // Two speed peaks per lap (out and back).
         assert_eq!(m.speed_peaks, 2, "{m:?}");
         assert!((s.active_time_s - 6.0).abs() < 0.2, "{}", s.active_time_s);
-        assert!(s.session.as_ref().unwrap().workspace_area_m2 > 0.0);
+        let whole = s.session.as_ref().unwrap();
+        assert!(whole.workspace_area_m2 > 0.0);
+        // The session's area is its laps' (the same arc each time), from the hull it keeps.
+        assert!(
+            (whole.workspace_area_m2 - m.workspace_area_m2).abs() < 1e-6,
+            "{whole:?}"
+        );
+        assert_eq!(whole.speed_peaks, 3 * m.speed_peaks);
+        assert!(
+            (whole.sparc - s.movements.iter().map(|x| x.sparc).sum::<f64>() / 3.0).abs() < 1e-12
+        );
+        // Of the 600 end points seen (100 Hz), only the hull's vertices are kept: on this
+        // convex arc the laps repeat the same positions, so about half.
+        assert!(
+            acc.whole.points.len() <= 310,
+            "{} hull points kept",
+            acc.whole.points.len()
+        );
     }
 }

@@ -33,6 +33,70 @@ pub fn recovered_path(part: &Path) -> PathBuf {
     }
 }
 
+/// The copy under way: the new file, and the old file's schema and channel ids mapped to it.
+struct Copy {
+    w: mcap::Writer<BufWriter<File>>,
+    schema_ids: HashMap<u16, u16>,
+    channel_ids: HashMap<u16, u16>,
+    joint_state_channel: Option<u16>,
+    messages: u64,
+    last_tick: Option<u64>,
+    cut: Option<String>,
+}
+
+impl Copy {
+    fn record(&mut self, record: Record<'_>) -> anyhow::Result<Flow> {
+        match record {
+            Record::Schema { header, data } => {
+                let id = self.w.add_schema(&header.name, &header.encoding, &data)?;
+                self.schema_ids.insert(header.id, id);
+            }
+            Record::Channel(c) => {
+                let sid = self.schema_ids.get(&c.schema_id).copied().unwrap_or(0);
+                let id = self
+                    .w
+                    .add_channel(sid, &c.topic, &c.message_encoding, &c.metadata)?;
+                self.channel_ids.insert(c.id, id);
+                if c.topic == crate::schema::JOINT_STATE_TOPIC {
+                    self.joint_state_channel = Some(c.id);
+                }
+            }
+            Record::Message { header, data } => {
+                let Some(&id) = self.channel_ids.get(&header.channel_id) else {
+                    self.cut = Some(format!(
+                        "a message on channel {} that was never announced",
+                        header.channel_id
+                    ));
+                    return Ok(Flow::Stop);
+                };
+                if Some(header.channel_id) == self.joint_state_channel && data.len() >= 12 {
+                    let mut tick = [0u8; 8];
+                    tick.copy_from_slice(&data[4..12]);
+                    self.last_tick = Some(u64::from_le_bytes(tick));
+                }
+                let header = MessageHeader {
+                    channel_id: id,
+                    ..header
+                };
+                self.w.write_to_known_channel(&header, &data)?;
+                self.messages += 1;
+            }
+            Record::Attachment { header, data, .. } => {
+                self.w.attach(&mcap::Attachment {
+                    log_time: header.log_time,
+                    create_time: header.create_time,
+                    name: header.name,
+                    media_type: header.media_type,
+                    data,
+                })?;
+            }
+            Record::Metadata(m) => self.w.write_metadata(&m)?,
+            _ => {}
+        }
+        Ok(Flow::Continue)
+    }
+}
+
 /// Recovers `part` into `recovered_path(part)`, refusing to overwrite a file there.
 pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
     let to = recovered_path(part);
@@ -53,70 +117,25 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
     }
     let tmp = PathBuf::from(format!("{}.recovering", to.display()));
     let out = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    let mut w = mcap::WriteOptions::new()
-        .profile("")
-        .create(BufWriter::new(out))?;
-    let mut schema_ids: HashMap<u16, u16> = HashMap::new();
-    let mut channel_ids: HashMap<u16, u16> = HashMap::new();
-    let mut joint_state_channel = None;
-    let mut messages = 0;
-    let mut last_tick = None;
-    let mut cut = None;
-    let walked = for_each_record(part, |record| {
-        match record {
-            Record::Schema { header, data } => {
-                let id = w.add_schema(&header.name, &header.encoding, &data)?;
-                schema_ids.insert(header.id, id);
-            }
-            Record::Channel(c) => {
-                let sid = schema_ids.get(&c.schema_id).copied().unwrap_or(0);
-                let id = w.add_channel(sid, &c.topic, &c.message_encoding, &c.metadata)?;
-                channel_ids.insert(c.id, id);
-                if c.topic == crate::schema::JOINT_STATE_TOPIC {
-                    joint_state_channel = Some(c.id);
-                }
-            }
-            Record::Message { header, data } => {
-                let Some(&id) = channel_ids.get(&header.channel_id) else {
-                    cut = Some(format!(
-                        "a message on channel {} that was never announced",
-                        header.channel_id
-                    ));
-                    return Ok(Flow::Stop);
-                };
-                if Some(header.channel_id) == joint_state_channel && data.len() >= 12 {
-                    let mut tick = [0u8; 8];
-                    tick.copy_from_slice(&data[4..12]);
-                    last_tick = Some(u64::from_le_bytes(tick));
-                }
-                w.write_to_known_channel(
-                    &MessageHeader {
-                        channel_id: id,
-                        ..header
-                    },
-                    &data,
-                )?;
-                messages += 1;
-            }
-            Record::Attachment { header, data, .. } => {
-                w.attach(&mcap::Attachment {
-                    log_time: header.log_time,
-                    create_time: header.create_time,
-                    name: header.name,
-                    media_type: header.media_type,
-                    data,
-                })?;
-            }
-            Record::Metadata(m) => w.write_metadata(&m)?,
-            _ => {}
-        }
-        Ok(Flow::Continue)
-    })?;
-    cut = cut.or(walked);
-    let mut meta = BTreeMap::new();
-    meta.insert("recovered_from".to_string(), part.display().to_string());
-    meta.insert("messages".to_string(), messages.to_string());
-    meta.insert("cut".to_string(), cut.clone().unwrap_or_default());
+    let mut copy = Copy {
+        w: mcap::WriteOptions::new()
+            .profile("")
+            .create(BufWriter::new(out))?,
+        schema_ids: HashMap::new(),
+        channel_ids: HashMap::new(),
+        joint_state_channel: None,
+        messages: 0,
+        last_tick: None,
+        cut: None,
+    };
+    let walked = for_each_record(part, |record| copy.record(record))?;
+    let cut = copy.cut.take().or(walked);
+    let meta = BTreeMap::from([
+        ("recovered_from".to_string(), part.display().to_string()),
+        ("messages".to_string(), copy.messages.to_string()),
+        ("cut".to_string(), cut.clone().unwrap_or_default()),
+    ]);
+    let mut w = copy.w;
     w.write_metadata(&mcap::records::Metadata {
         name: "recovery".into(),
         metadata: meta,
@@ -130,8 +149,8 @@ pub fn recover(part: &Path) -> anyhow::Result<Recovered> {
     Ok(Recovered {
         from: part.to_path_buf(),
         to,
-        messages,
-        last_tick,
+        messages: copy.messages,
+        last_tick: copy.last_tick,
         cut,
     })
 }

@@ -245,6 +245,52 @@ pub struct LaunchReport {
     pub outcomes: rehab_common::outcomes::OutcomeSummary,
 }
 
+/// The recording, the outcome measures, the supervisor's memory and any recovery, in lines.
+fn recording_lines(r: &LaunchReport) -> String {
+    let mut s = String::new();
+    match &r.recording {
+        Some(rec) => {
+            let _ = writeln!(
+                s,
+                "  recording: {} ({}, {:.1} MiB, {} messages{}{})",
+                rec.path.display(),
+                if rec.complete {
+                    "complete"
+                } else {
+                    "INCOMPLETE"
+                },
+                rec.bytes as f64 / (1024.0 * 1024.0),
+                rec.messages_written,
+                match rec.messages_dropped {
+                    0 => String::new(),
+                    n => format!(", {n} dropped"),
+                },
+                rec.error
+                    .as_ref()
+                    .map_or(String::new(), |e| format!(": {e}"))
+            );
+        }
+        None => {
+            let _ = writeln!(s, "  recording: none");
+        }
+    }
+    s.push_str(&outcome_lines(&r.outcomes));
+    let _ = writeln!(
+        s,
+        "  supervisor peak resident memory {:.1} MiB",
+        r.supervisor_peak_rss_kib as f64 / 1024.0
+    );
+    for rec in &r.recovered {
+        let _ = writeln!(
+            s,
+            "  recovered an earlier session's recording: {} ({} messages)",
+            rec.to.display(),
+            rec.messages
+        );
+    }
+    s
+}
+
 /// The outcome measures in a few lines: the session's, then each movement's smoothness and
 /// assistance.
 pub fn outcome_lines(o: &rehab_common::outcomes::OutcomeSummary) -> String {
@@ -377,46 +423,7 @@ pub fn launch_summary(r: &LaunchReport) -> String {
     if let Some(e) = &r.telemetry_error {
         let _ = writeln!(s, "  telemetry: none, the session ran without it: {e}");
     }
-    match &r.recording {
-        Some(rec) => {
-            let _ = writeln!(
-                s,
-                "  recording: {} ({}, {:.1} MiB, {} messages{}{})",
-                rec.path.display(),
-                if rec.complete {
-                    "complete"
-                } else {
-                    "INCOMPLETE"
-                },
-                rec.bytes as f64 / (1024.0 * 1024.0),
-                rec.messages_written,
-                match rec.messages_dropped {
-                    0 => String::new(),
-                    n => format!(", {n} dropped"),
-                },
-                rec.error
-                    .as_ref()
-                    .map_or(String::new(), |e| format!(": {e}"))
-            );
-        }
-        None => {
-            let _ = writeln!(s, "  recording: none");
-        }
-    }
-    s.push_str(&outcome_lines(&r.outcomes));
-    let _ = writeln!(
-        s,
-        "  supervisor peak resident memory {:.1} MiB",
-        r.supervisor_peak_rss_kib as f64 / 1024.0
-    );
-    for rec in &r.recovered {
-        let _ = writeln!(
-            s,
-            "  recovered an earlier session's recording: {} ({} messages)",
-            rec.to.display(),
-            rec.messages
-        );
-    }
+    s.push_str(&recording_lines(r));
     let _ = writeln!(
         s,
         "  samples: {}/ticks.csv, report: {}/summary.json",

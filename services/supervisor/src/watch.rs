@@ -235,9 +235,12 @@ impl<'a> Watch<'a> {
         );
         ipc::wait_readable(&[self.group.status_in.fd()], Some(timeout))?;
         let now = now_ns();
-        self.drain_record(now)?;
+        // Statuses first, then the samples: whatever a stage published before a status it
+        // sent (the plant's last JointState before its Finished) is then drained in this
+        // same pass, however long the supervisor was descheduled between the two drains.
         let mut statuses = Vec::new();
         self.group.status_in.drain(|s| statuses.push(s))?;
+        self.drain_record(now)?;
         for s in statuses {
             self.status(&s);
         }
