@@ -8,7 +8,7 @@
 //!   field by field; PlotJuggler opens them from files and, unlike JSON or protobuf channels,
 //!   also from a live Foxglove WebSocket; floats are their 8 bytes, so replay compares bits.
 //! - **Writing** (`writer`): a thread of its own behind a bounded queue — the loop never
-//!   waits for the disk; chunks closed and fsynced at least every second; `NAME.mcap.part`
+//!   waits for the disk; chunks closed and their writeback started every 0.5 s (the finished file fsynced); `NAME.mcap.part`
 //!   renamed to `NAME.mcap` when finished; the session config attached, the summary as
 //!   metadata.
 //! - **Recovery** (`recover`), **reading** (`read`), **ticks and `ticks.csv`** (`export`) and

@@ -2,7 +2,8 @@
 //! own. The supervisor hands it each sample with a non-blocking send into a bounded queue: a
 //! slow or full disk never stalls the loop — the queue fills, samples are counted as dropped,
 //! and the session ends "record incomplete". The file is written as `NAME.mcap.part`, its
-//! chunks closed and fsynced at least every `flush_every` (a crash loses at most that much),
+//! chunks closed and handed to the disk at least every `flush_every` (a crash of the process
+//! loses at most that much),
 //! and renamed to `NAME.mcap` once finished with its summary, indexes and CRCs. Memory is
 //! bounded: the queue, one open chunk (≤ 1 MiB), and the writer's indexes (a few bytes per
 //! message).
@@ -39,7 +40,7 @@ pub struct RecordingStart {
     pub tf_every_ticks: u64,
     /// Queue depth, in messages.
     pub queue_len: usize,
-    /// Chunks are closed and fsynced at least this often.
+    /// Chunks are closed and their writeback started at least this often.
     pub flush_every: Duration,
 }
 
@@ -95,10 +96,14 @@ pub fn part_path(path: &Path) -> PathBuf {
 }
 
 /// The file under the writer: buffered, and `flush` (which the MCAP writer calls when it
-/// closes a chunk) also reaches the disk.
+/// closes a chunk) hands the bytes to the kernel and starts their writeback to the disk at
+/// once (`sync_file_range`, not waiting for it). A killed process loses nothing the kernel
+/// has; the writeback goes out in small pieces every flush period rather than in bursts. (On
+/// this VM, lockstep sessions recorded with an fsync every 0.5 s stopped on 20–30 ms
+/// machine-wide stalls; an fsync's flush of the virtual disk is the suspect, not proven.) The
+/// finished file is fsynced.
 struct SyncedFile {
     inner: BufWriter<File>,
-    fsync: bool,
 }
 
 impl Write for SyncedFile {
@@ -106,11 +111,21 @@ impl Write for SyncedFile {
         self.inner.write(buf)
     }
     fn flush(&mut self) -> std::io::Result<()> {
+        use std::os::fd::AsRawFd;
         self.inner.flush()?;
-        if self.fsync {
-            self.inner.get_ref().sync_data()?;
+        // SAFETY: a valid descriptor; offset 0 and length 0 mean the whole file.
+        let r = unsafe {
+            libc::sync_file_range(
+                self.inner.get_ref().as_raw_fd(),
+                0,
+                0,
+                libc::SYNC_FILE_RANGE_WRITE,
+            )
+        };
+        match r {
+            0 => Ok(()),
+            _ => Err(std::io::Error::last_os_error()),
         }
-        Ok(())
     }
 }
 
@@ -132,7 +147,6 @@ impl Recording {
         lock_exclusive(&file, false).with_context(|| format!("locking {}", part.display()))?;
         let sink = SyncedFile {
             inner: BufWriter::with_capacity(256 * 1024, file),
-            fsync: true,
         };
         let mut w = mcap::WriteOptions::new()
             .profile("")
@@ -410,7 +424,7 @@ impl WriterThread {
         let finished = self.w.take().map(|w| w.into_inner());
         let mut path = self.part.clone();
         if let Some(mut f) = finished {
-            let synced = f.flush();
+            let synced = f.flush().and_then(|_| f.inner.get_ref().sync_all());
             match synced.and_then(|_| std::fs::rename(&self.part, &self.start.path)) {
                 Ok(()) => {
                     path = self.start.path.clone();
