@@ -49,17 +49,6 @@ pub fn note_retry(test: &str, why: &str) {
     }
 }
 
-/// CLOCK_MONOTONIC, ns: the clock the stages stamp their samples with.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: a valid out-pointer.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 /// `target/release/<name>`, next to the test executable's `deps/` directory.
 pub fn release_bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");

@@ -69,7 +69,7 @@ fn launch_once(tag: &str, fault: &str) -> (Faulted, Prefix) {
     );
     cmd.env("RUST_LOG", "warn");
     let o = wait_output(spawn(cmd), Duration::from_secs(20));
-    let exited_at_ns = monotonic_ns();
+    let exited_at_ns = rehab_ipc::now_ns();
     let f = Faulted {
         summary: out.summary(),
         ticks: out.ticks(),

@@ -256,7 +256,7 @@ fn sigkill_of_the_supervisor_at_10_s_leaves_a_recording_recovered_to_within_1_s_
     // 10 s into the session (the kill's time, not a synchronisation).
     std::thread::sleep(Duration::from_secs(10));
     kill(child.id() as i32, libc::SIGKILL);
-    let killed_at = monotonic_ns();
+    let killed_at = rehab_ipc::now_ns();
     let _ = child.wait();
     poll_until("the stages gone", Duration::from_secs(5), || {
         pids_with(&["rehab-", &prefix.0]).is_empty().then_some(())

@@ -239,14 +239,21 @@ pub fn replay(file: &RecordingFile) -> anyhow::Result<ReplayReport> {
     })
 }
 
-/// A boolean of the recording's `session` metadata (absent: false).
+/// A boolean of the recording's `session` metadata (absent: false). It is written before the
+/// first message, so the walk stops there.
 fn session_flag(file: &RecordingFile, key: &str) -> anyhow::Result<bool> {
-    let mut meta = BTreeMap::new();
-    let contents = file.walk(|_, _, _| Ok(()))?;
-    if let Some(m) = contents.metadata.get("session") {
-        meta = m.clone();
-    }
-    Ok(meta.get(key).is_some_and(|v| v == "true"))
+    let mut value = false;
+    crate::read::for_each_record(&file.path, |record| {
+        Ok(match record {
+            mcap::records::Record::Metadata(m) if m.name == "session" => {
+                value = m.metadata.get(key).is_some_and(|v| v == "true");
+                crate::read::Flow::Stop
+            }
+            mcap::records::Record::Message { .. } => crate::read::Flow::Stop,
+            _ => crate::read::Flow::Continue,
+        })
+    })?;
+    Ok(value)
 }
 
 /// The session's metrics from the recorded ticks: every complete tick in order, up to the first

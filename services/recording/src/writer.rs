@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -73,7 +73,6 @@ enum Entry {
 pub struct Recording {
     tx: SyncSender<Entry>,
     dropped: Arc<AtomicU64>,
-    failed: Arc<AtomicBool>,
     thread: Option<JoinHandle<RecordOutcome>>,
 }
 
@@ -175,10 +174,8 @@ impl Recording {
             .with_context(|| format!("writing {}", part.display()))?;
         let (tx, rx) = sync_channel(start.queue_len.max(16));
         let dropped = Arc::new(AtomicU64::new(0));
-        let failed = Arc::new(AtomicBool::new(false));
         let thread = {
             let dropped = dropped.clone();
-            let failed = failed.clone();
             let channels: [u16; 6] = ids
                 .try_into()
                 .map_err(|_| anyhow::anyhow!("six channels expected"))?;
@@ -194,7 +191,6 @@ impl Recording {
                         sequence: [0; 6],
                         js_times: vec![(u64::MAX, 0); 4096],
                         error: None,
-                        failed,
                         dropped,
                     }
                     .run(rx)
@@ -203,7 +199,6 @@ impl Recording {
         Ok(Recording {
             tx,
             dropped,
-            failed,
             thread: Some(thread),
         })
     }
@@ -235,11 +230,6 @@ impl Recording {
 
     pub fn timing(&self, t: LoopTimingSample) {
         self.send(Entry::Timing(t));
-    }
-
-    /// Whether nothing was lost so far (no drop, no write error).
-    pub fn intact(&self) -> bool {
-        self.dropped.load(Ordering::Relaxed) == 0 && !self.failed.load(Ordering::Relaxed)
     }
 
     /// Ends the recording: the summary as metadata, the MCAP summary section, fsync, rename.
@@ -279,7 +269,6 @@ struct WriterThread {
     /// tick's estimate and command.
     js_times: Vec<(u64, u64)>,
     error: Option<String>,
-    failed: Arc<AtomicBool>,
     dropped: Arc<AtomicU64>,
 }
 
@@ -336,7 +325,6 @@ impl WriterThread {
                 self.part.display()
             );
             self.error = Some(text);
-            self.failed.store(true, Ordering::Relaxed);
             // No more writes: the file stays readable up to its last closed chunk (dropping
             // the writer tries to finish it, and that fails the same way, harmlessly).
             self.w = None;
