@@ -13,9 +13,16 @@ use crate::session::SessionState;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "command", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ClinicianCommand {
-    /// Start a session from one of the robot's session configs.
+    /// Start a session from one of the robot's session configs (the exercise), for a patient
+    /// and with the plan's controller and duration where given.
     Start {
         session: String,
+        #[serde(default)]
+        patient_id: Option<String>,
+        #[serde(default)]
+        controller: Option<ControllerKind>,
+        #[serde(default)]
+        duration_s: Option<f64>,
     },
     Pause,
     Resume,
@@ -28,10 +35,62 @@ pub enum ClinicianCommand {
     },
 }
 
+/// What a session is for and how it runs, beyond its exercise (the session config): the
+/// pseudonymous patient it is for and the therapy plan's controller and duration. Each field
+/// left out keeps the robot's own (its session config, or the clinician's selected controller).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TherapyPlan {
+    /// A pseudonym (1–32 of `A-Za-z0-9_-`), never a name: the clinic keeps who it is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patient_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<ControllerKind>,
+    /// The session's length; at most [`MAX_PLAN_DURATION_S`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+}
+
+/// The longest session a plan may ask for: one hour.
+pub const MAX_PLAN_DURATION_S: f64 = 3600.0;
+
+impl TherapyPlan {
+    /// What is wrong with the plan, if anything, in words naming the field.
+    pub fn check(&self) -> Result<(), String> {
+        if let Some(p) = &self.patient_id {
+            crate::config::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
+        }
+        if let Some(d) = self.duration_s {
+            if !(d.is_finite() && d > 0.0 && d <= MAX_PLAN_DURATION_S) {
+                return Err(format!(
+                    "duration_s must be above 0 and at most {MAX_PLAN_DURATION_S} s, got {d}"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A command's payload may hold at most this many bytes; a longer one is rejected unread.
 pub const MAX_COMMAND_BYTES: usize = 4096;
 
 impl ClinicianCommand {
+    /// A start's patient and plan (a default plan for every other command).
+    pub fn plan(&self) -> TherapyPlan {
+        match self {
+            ClinicianCommand::Start {
+                patient_id,
+                controller,
+                duration_s,
+                ..
+            } => TherapyPlan {
+                patient_id: patient_id.clone(),
+                controller: *controller,
+                duration_s: *duration_s,
+            },
+            _ => TherapyPlan::default(),
+        }
+    }
+
     /// Parses a payload; a malformed one is an error naming what is wrong.
     pub fn parse(payload: &[u8]) -> Result<ClinicianCommand, String> {
         if payload.len() > MAX_COMMAND_BYTES {
@@ -78,9 +137,10 @@ pub enum Effect {
     /// A controlled end of the running session.
     Stop,
     ProtectiveStop,
-    /// Start the named session (its config is offered).
+    /// Start the named session (its config is offered) with the plan (checked).
     Start {
         session: String,
+        plan: TherapyPlan,
     },
     /// The next session runs this controller.
     SelectController {
@@ -178,14 +238,21 @@ pub fn decide(cmd: &ClinicianCommand, ctx: &CommandContext) -> Decision {
             "no session is running: the motors are unpowered",
             None,
         ),
-        (C::Start { session }, None) if ctx.offered.contains(session) => Decision::accept(
+        (C::Start { .. }, None) if cmd.plan().check().is_err() => {
+            Decision::reject(cmd.plan().check().err().unwrap_or_default())
+        }
+        (C::Start { session, .. }, None) if ctx.offered.contains(session) => Decision::accept(
             Effect::Start {
                 session: session.clone(),
+                plan: cmd.plan(),
             },
-            format!("starting session `{session}`"),
+            match &cmd.plan().patient_id {
+                Some(p) => format!("starting session `{session}` for patient {p}"),
+                None => format!("starting session `{session}`"),
+            },
             Some(S::Ready),
         ),
-        (C::Start { session }, None) => Decision::reject(format!(
+        (C::Start { session, .. }, None) => Decision::reject(format!(
             "unknown session `{session}`; this robot offers: {}",
             ctx.offered.join(", ")
         )),
@@ -272,7 +339,12 @@ mod tests {
             offered: &offered,
             daemon: true,
         };
-        let start = |s: &str| ClinicianCommand::Start { session: s.into() };
+        let start = |s: &str| ClinicianCommand::Start {
+            session: s.into(),
+            patient_id: None,
+            controller: None,
+            duration_s: None,
+        };
         let d = decide(&start("case2"), &idle);
         assert_eq!(d.reply(SessionState::Idle).state, SessionState::Ready);
         let d = decide(&start("case9"), &idle);
@@ -291,5 +363,40 @@ mod tests {
             Some(Effect::Nothing)
         );
         assert!(!decide(&ClinicianCommand::Pause, &idle).accepted());
+    }
+
+    #[test]
+    fn a_start_carries_its_patient_and_plan_and_a_bad_plan_is_rejected_naming_the_field() {
+        let offered = ["case1".to_string()];
+        let idle = CommandContext {
+            running: None,
+            offered: &offered,
+            daemon: true,
+        };
+        let cmd = ClinicianCommand::parse(
+            br#"{"command":"start","session":"case1","patient_id":"P-007","controller":"hipc","duration_s":20}"#,
+        )
+        .unwrap();
+        let d = decide(&cmd, &idle);
+        let Some(Effect::Start { plan, .. }) = &d.effect else {
+            panic!("{d:?}")
+        };
+        assert_eq!(plan.patient_id.as_deref(), Some("P-007"));
+        assert_eq!(plan.controller, Some(ControllerKind::Hipc));
+        assert_eq!(plan.duration_s, Some(20.0));
+        assert!(d.reason.contains("P-007"));
+        for (body, field) in [
+            (r#""patient_id":"Jane Doe""#, "patient_id"),
+            (r#""duration_s":0"#, "duration_s"),
+            (r#""duration_s":86400"#, "duration_s"),
+        ] {
+            let text = format!(r#"{{"command":"start","session":"case1",{body}}}"#);
+            let d = decide(&ClinicianCommand::parse(text.as_bytes()).unwrap(), &idle);
+            assert!(!d.accepted() && d.reason.contains(field), "{text}: {d:?}");
+        }
+        assert!(ClinicianCommand::parse(
+            br#"{"command":"start","session":"case1","controller":"pid"}"#
+        )
+        .is_err());
     }
 }

@@ -472,6 +472,11 @@ impl OutcomeAccumulator {
         }
     }
 
+    /// The movements completed so far, in order.
+    pub fn movements(&self) -> &[MovementMeasures] {
+        &self.movements
+    }
+
     pub fn summary(&self) -> OutcomeSummary {
         OutcomeSummary {
             sparc_params: self.params,

@@ -89,7 +89,10 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
         let decision = judge(&payload, &ctx, &mut counts);
         q.reply(&decision.reply(SessionState::Idle));
         let start = match decision.effect {
-            Some(Effect::Start { session }) => sessions.iter().find(|(n, _)| *n == session),
+            Some(Effect::Start { session, plan }) => sessions
+                .iter()
+                .find(|(n, _)| *n == session)
+                .map(|(_, p)| (p, plan)),
             Some(Effect::SelectController { controller }) => {
                 daemon.next_controller = Some(controller);
                 link.update_info(|i| i.next_controller = Some(controller));
@@ -101,14 +104,20 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
             | Some(Effect::ProtectiveStop)
             | None => None,
         };
-        let Some((_, path)) = start else { continue };
+        let Some((path, plan)) = start else { continue };
         run += 1;
         let mut o = opts.launch.clone();
         o.session = path.clone();
         o.robot_id = Some(robot_id.clone());
-        if let Some(c) = daemon.next_controller.take() {
+        // The plan's controller, else the one the clinician selected, else the session's.
+        let selected = daemon.next_controller.take();
+        if let Some(c) = plan.controller.or(selected) {
             o.controller = Some(c);
         }
+        if plan.duration_s.is_some() {
+            o.duration_s = plan.duration_s;
+        }
+        o.patient_id = plan.patient_id;
         link.update_info(|i| i.next_controller = None);
         o.out = Some(opts.out.join(format!("run{run}")));
         if run_one(&o, &link, &mut daemon) == Some(Outcome::Interrupted) {
@@ -181,6 +190,7 @@ fn open_link(
         sessions: names.to_vec(),
         next_controller: None,
         last_outcome: None,
+        patient_id: None,
     };
     let link = TelemetryLink::start(zc, info, first.robot_pc.telemetry_queue)?;
     Ok((link, robot_id))

@@ -18,6 +18,7 @@ pub struct Published {
     plant_stop: bool,
     next_metrics_ns: u64,
     limit_ticks: u64,
+    movements: usize,
 }
 
 impl Published {
@@ -56,6 +57,14 @@ impl Published {
                 reason: stop.reason.clone(),
             }));
         }
+        // Each movement's measures once, as its lap completes.
+        let done = recorder.outcomes.movements();
+        for m in done.get(self.movements..).unwrap_or_default() {
+            t.push(Outgoing::Event(SessionEvent::Movement {
+                measures: m.clone(),
+            }));
+        }
+        self.movements = done.len();
         if now >= self.next_metrics_ns {
             self.next_metrics_ns = now.saturating_add(1_000_000_000);
             let m = recorder.metrics.summary();
@@ -85,6 +94,7 @@ pub fn end_session(t: &TelemetryLink, report: &LaunchReport) -> TelemetryStats {
     t.update_info(|i| {
         i.state = report.final_state;
         i.session_id = None;
+        i.patient_id = None;
         i.last_outcome = Some(match &report.failure {
             Some(f) => format!("{}: {:?}, {f}", report.session_id, report.outcome),
             None => format!("{}: {:?}", report.session_id, report.outcome),

@@ -71,6 +71,10 @@ pub fn start(plan: &SessionPlan, null_stages: bool) -> anyhow::Result<Recording>
         ("robot_id".to_string(), plan.robot_id.clone()),
         ("session_id".to_string(), plan.session_id.clone()),
         ("session".to_string(), cfg.name.clone()),
+        (
+            "patient_id".to_string(),
+            plan.patient_id.clone().unwrap_or_default(),
+        ),
         ("controller".to_string(), cfg.controller.name().to_string()),
         (
             "mode".to_string(),

@@ -215,6 +215,13 @@ pub struct LaunchReport {
     pub stale_nodes_cleaned: usize,
     pub robot_id: String,
     pub session_id: String,
+    /// The pseudonymous patient the session was for, if any.
+    pub patient_id: Option<String>,
+    /// Wall-clock start and end, ms since the Unix epoch.
+    pub started_unix_ms: u64,
+    pub ended_unix_ms: u64,
+    /// The session's planned length (its config's, or the plan's).
+    pub duration_s: f64,
     pub metrics: SessionMetrics,
     pub timing: LoopTiming,
     pub processes: Vec<ProcessCpu>,
@@ -329,6 +336,13 @@ pub fn outcome_lines(o: &rehab_common::outcomes::OutcomeSummary) -> String {
     s
 }
 
+/// The wall clock, ms since the Unix epoch.
+pub fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
 /// This process's peak resident set (VmHWM), KiB (0 where /proc does not say).
 pub fn peak_rss_kib() -> u64 {
     std::fs::read_to_string("/proc/self/status")
@@ -367,6 +381,9 @@ pub fn launch_summary(r: &LaunchReport) -> String {
         t.mode,
         if r.null_stages { ", null stages" } else { "" }
     );
+    if let Some(p) = &r.patient_id {
+        let _ = writeln!(s, "  for patient {p}");
+    }
     let _ = writeln!(
         s,
         "  outcome: {:?} — final state {:?}{}",

@@ -64,6 +64,8 @@ pub struct LaunchOptions {
     pub no_record: bool,
     /// Fault tests only: `STAGE=KIND[:FIELD]@TICK` (`rehab_common::faults`).
     pub inject_fault: Option<String>,
+    /// The pseudonymous patient the session is for (the clinician's start), if any.
+    pub patient_id: Option<String>,
 }
 
 /// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
@@ -110,6 +112,7 @@ pub fn run_session(
         t.update_info(|i| {
             i.state = SessionState::Active;
             i.session_id = Some(plan.session_id.clone());
+            i.patient_id = plan.patient_id.clone();
         });
     }
     let group = Group::open(&plan.prefix)?;
@@ -130,19 +133,21 @@ pub fn run_session(
     let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
     report.telemetry_error = telemetry_error;
     report.recovered = recovered;
+    report.ended_unix_ms = crate::report::unix_ms();
     let mut records = watch.into_records();
     drop(group);
     ipc::remove_prefix_files(&plan.prefix);
     if let Some(recording) = records.recording.take() {
         crate::record::finish(recording, &mut report);
     }
+    // Before the summary goes out: the clinic stores exactly what summary.json holds.
+    report.supervisor_peak_rss_kib = crate::report::peak_rss_kib();
     if let Some(t) = telemetry {
         report.telemetry = Some(crate::publish::end_session(t, &report));
     }
     if let Some(l) = own_link {
         l.close(Duration::from_millis(300));
     }
-    report.supervisor_peak_rss_kib = crate::report::peak_rss_kib();
     std::fs::write(
         plan.out_dir.join("summary.json"),
         serde_json::to_string_pretty(&report)?,
@@ -162,6 +167,9 @@ pub struct SessionPlan {
     pub out_dir: PathBuf,
     pub robot_id: String,
     pub session_id: String,
+    pub patient_id: Option<String>,
+    /// Wall-clock start, ms since the Unix epoch (the clinic's history orders by it).
+    pub started_unix_ms: u64,
     pub termination: Termination,
     /// A fault test's injection: the stage and its plan (checked against the stage's output).
     pub injected_fault: Option<String>,
@@ -197,6 +205,9 @@ impl SessionPlan {
             .clone()
             .unwrap_or_else(|| cfg.robot_pc.service_prefix.clone());
         validate_identifier_str(&prefix).map_err(|rule| anyhow!("--prefix: {rule}"))?;
+        if let Some(p) = &opts.patient_id {
+            validate_identifier_str(p).map_err(|rule| anyhow!("--patient-id: {rule}"))?;
+        }
         let fault_stage = opts
             .inject_fault
             .as_deref()
@@ -233,6 +244,8 @@ impl SessionPlan {
             out_dir,
             robot_id: cfg.robot_pc.robot_id.clone(),
             session_id: format!("{}-{unix_ms}", cfg.name),
+            patient_id: opts.patient_id.clone(),
+            started_unix_ms: unix_ms as u64,
             termination,
             injected_fault: opts.inject_fault.clone(),
             fault_stage,
@@ -260,6 +273,7 @@ impl SessionPlan {
             sessions: vec![self.cfg.name.clone()],
             next_controller: None,
             last_outcome: None,
+            patient_id: self.patient_id.clone(),
         };
         match TelemetryLink::start(zc, info, self.cfg.robot_pc.telemetry_queue) {
             Ok(link) => Ok((Some(link), None)),

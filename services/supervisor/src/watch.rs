@@ -726,6 +726,10 @@ impl<'a> Watch<'a> {
             stale_nodes_cleaned: stale_cleaned,
             robot_id: plan.robot_id.clone(),
             session_id: plan.session_id.clone(),
+            patient_id: plan.patient_id.clone(),
+            started_unix_ms: plan.started_unix_ms,
+            ended_unix_ms: 0,
+            duration_s: plan.cfg.duration_s,
             metrics: r.metrics.summary(),
             timing: LoopTiming {
                 mode: plan.mode,

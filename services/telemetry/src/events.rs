@@ -2,6 +2,7 @@
 //! the session's events on `…/session/<id>/events` and its running metrics on `…/metrics`.
 
 use rehab_common::metrics::SessionMetrics;
+use rehab_common::outcomes::MovementMeasures;
 use rehab_common::session::{SessionState, Transition, TransitionReason};
 use serde::Serialize;
 
@@ -25,6 +26,8 @@ pub enum SessionEvent {
         controller_limited_ticks: u64,
         plant_limited_ticks: u64,
     },
+    /// A movement (one lap of the exercise path) completed, with its outcome measures.
+    Movement { measures: MovementMeasures },
     /// Frames were lost on the way (the clinic's own event, from the sequence numbers).
     Gap { text: String },
 }

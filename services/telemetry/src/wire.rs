@@ -56,6 +56,9 @@ pub struct RobotInfo {
     pub next_controller: Option<rehab_common::config::ControllerKind>,
     /// How the last session ended, in words.
     pub last_outcome: Option<String>,
+    /// The pseudonymous patient of the running session, if it was started for one.
+    #[serde(default)]
+    pub patient_id: Option<String>,
 }
 
 /// One tick as the clinic sees it: what the dashboard plots.
