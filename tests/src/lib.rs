@@ -323,13 +323,38 @@ pub struct ClinicService {
     /// Its Zenoh locators (a peer's or a router's listen endpoints).
     pub locators: Vec<String>,
     pub lines: std::sync::mpsc::Receiver<String>,
+    /// The login cookie (`rehab_login=…`) its API calls carry.
+    pub cookie: Option<String>,
+    /// Its data directory (the history database), removed when dropped unless kept.
+    pub data: std::sync::Arc<OutDir>,
+}
+
+/// The committed example accounts' passwords (`config/clinic/users.example.toml`).
+pub fn example_password(user: &str) -> String {
+    format!("{user}-example")
 }
 
 impl ClinicService {
-    /// Starts `rehab clinic serve --http 127.0.0.1:0 ARGS…` and waits for its addresses.
+    /// Starts `rehab clinic serve --http 127.0.0.1:0 ARGS…` with the committed clinic config
+    /// in development mode (its example accounts) and a data directory of its own, waits for
+    /// its addresses, and logs in as the example admin.
     pub fn start(args: &[&str]) -> ClinicService {
+        let data = std::sync::Arc::new(OutDir::new(&format!("clinic-data-{}", free_port())));
+        let config = config_dir().join("clinic/clinic.toml");
+        let mut c = ClinicService::spawn(&config, &data, &[args, &["--dev"]].concat());
+        let status = c.login("admin", &example_password("admin"));
+        assert_eq!(status, 200, "the example admin logs in");
+        c
+    }
+
+    /// Starts it with this config and data directory (kept across restarts), not logged in.
+    pub fn spawn(config: &Path, data: &std::sync::Arc<OutDir>, args: &[&str]) -> ClinicService {
         let mut c = Command::new(release_bin("rehab"));
         c.args(["clinic", "serve", "--http", "127.0.0.1:0"])
+            .arg("--config")
+            .arg(config)
+            .arg("--data-dir")
+            .arg(&data.0)
             .args(args)
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
@@ -364,16 +389,55 @@ impl ClinicService {
             http: http.unwrap_or_default(),
             locators: locators.unwrap_or_default(),
             lines,
+            cookie: None,
+            data: data.clone(),
         }
     }
 
+    /// Logs in through the API; keeps the cookie on success. Returns the HTTP status.
+    pub fn login(&mut self, user: &str, password: &str) -> u16 {
+        let body = serde_json::json!({"user": user, "password": password}).to_string();
+        let r = ureq::post(format!("{}/api/login", self.http))
+            .config()
+            .http_status_as_error(false)
+            .build()
+            .header("content-type", "application/json")
+            .send(&body)
+            .expect("POST /api/login");
+        if r.status() == 200 {
+            let set = r
+                .headers()
+                .get("set-cookie")
+                .and_then(|v| v.to_str().ok())
+                .expect("a login sets its cookie");
+            self.cookie = set.split(';').next().map(String::from);
+        }
+        r.status().as_u16()
+    }
+
+    /// GET with the login cookie; returns (HTTP status, body as JSON or as a JSON string).
+    pub fn get_status(&self, path: &str, headers: &[(&str, &str)]) -> (u16, serde_json::Value) {
+        let mut req = ureq::get(format!("{}{path}", self.http))
+            .config()
+            .http_status_as_error(false)
+            .build();
+        if let Some(c) = &self.cookie {
+            req = req.header("cookie", c);
+        }
+        for (k, v) in headers {
+            req = req.header(*k, *v);
+        }
+        let mut r = req.call().unwrap_or_else(|e| panic!("GET {path}: {e}"));
+        let status = r.status().as_u16();
+        let text = r.body_mut().read_to_string().unwrap_or_default();
+        let body = serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text));
+        (status, body)
+    }
+
     pub fn get(&self, path: &str) -> serde_json::Value {
-        ureq::get(format!("{}{path}", self.http))
-            .call()
-            .unwrap_or_else(|e| panic!("GET {path}: {e}"))
-            .body_mut()
-            .read_json()
-            .expect("JSON")
+        let (status, body) = self.get_status(path, &[]);
+        assert_eq!(status, 200, "GET {path}: {body}");
+        body
     }
 
     /// The dashboard's view of one robot (None before the robot is seen).
@@ -387,12 +451,15 @@ impl ClinicService {
 
     /// POSTs a command through the dashboard's API; returns (HTTP status, reply).
     pub fn command(&self, robot: &str, body: &str) -> (u16, serde_json::Value) {
-        let r = ureq::post(format!("{}/api/robots/{robot}/cmd", self.http))
+        let mut req = ureq::post(format!("{}/api/robots/{robot}/cmd", self.http))
             .config()
             .http_status_as_error(false)
             .build()
-            .header("content-type", "application/json")
-            .send(body);
+            .header("content-type", "application/json");
+        if let Some(c) = &self.cookie {
+            req = req.header("cookie", c);
+        }
+        let r = req.send(body);
         let mut r = r.expect("POST cmd");
         let status = r.status().as_u16();
         (status, r.body_mut().read_json().expect("a JSON reply"))
@@ -459,4 +526,60 @@ impl Drop for KillOnDrop {
             let _ = c.wait();
         }
     }
+}
+
+/// A clinic config in `dir` with these accounts (name, role, robots), each with the password
+/// `<name>-pw-for-tests`; returns the config's path. The history goes to `dir/data`.
+pub fn clinic_config_with_users(dir: &OutDir, users: &[(&str, &str, &[&str])]) -> PathBuf {
+    use std::io::Write;
+    std::fs::create_dir_all(&dir.0).expect("config dir");
+    let mut text = String::new();
+    for (name, role, robots) in users {
+        let mut c = Command::new(release_bin("rehab"))
+            .args(["clinic", "hash-password"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("rehab clinic hash-password");
+        writeln!(c.stdin.take().expect("stdin"), "{}", test_password(name)).expect("password");
+        let out = c.wait_with_output().expect("hash");
+        assert!(out.status.success(), "hash-password failed");
+        let hash = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        let robots: Vec<String> = robots.iter().map(|r| format!("{r:?}")).collect();
+        text += &format!(
+            "[[user]]\nname = {name:?}\nrole = {role:?}\nrobots = [{}]\npassword_argon2 = {hash:?}\n\n",
+            robots.join(", ")
+        );
+    }
+    std::fs::write(dir.0.join("users.toml"), text).expect("users.toml");
+    let config = dir.0.join("clinic.toml");
+    std::fs::write(
+        &config,
+        "users_file = \"users.toml\"\ndata_dir = \"data\"\nserver_names = [\"127.0.0.1\", \"localhost\"]\n\
+         login_failures_per_minute = 5\nlogin_idle_timeout_s = 600.0\nlogin_max_age_s = 3600.0\n",
+    )
+    .expect("clinic.toml");
+    config
+}
+
+pub fn test_password(user: &str) -> String {
+    format!("{user}-pw-for-tests")
+}
+
+/// One raw HTTP/1.1 request to `http://host:port` (headers exactly as given, e.g. a foreign
+/// Host); returns the status and the response's head and body as text.
+pub fn raw_http(http: &str, request: &str) -> (u16, String) {
+    use std::io::{Read, Write};
+    let addr = http.trim_start_matches("http://");
+    let mut s = std::net::TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(10))).ok();
+    s.write_all(request.as_bytes()).expect("send");
+    let mut text = String::new();
+    let _ = s.read_to_string(&mut text);
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (status, text)
 }

@@ -126,6 +126,7 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         .http_status_as_error(false)
         .build()
         .header("content-type", "application/x-www-form-urlencoded")
+        .header("cookie", clinic.cookie.as_deref().expect("logged in"))
         .send(r#"{"command":"start","session":"case1"}"#)
         .expect("POST");
     assert_eq!(refused.status().as_u16(), 415);
@@ -280,6 +281,41 @@ impl Browser {
         );
     }
 
+    /// Logs in through the page's form (a no-op when this user is logged in already).
+    fn login(&self, user: &str, password: &str) {
+        if self
+            .text("#who")
+            .is_some_and(|w| w.starts_with(&format!("{user} ")))
+        {
+            return;
+        }
+        self.wait_for("the login form", Duration::from_secs(10), |b| {
+            b.text("#login-submit").filter(|t| !t.is_empty())
+        });
+        let script = "document.getElementById('login-user').value = arguments[0]; \
+                      document.getElementById('login-password').value = arguments[1]; \
+                      document.getElementById('login-submit').click(); return true;";
+        self.rt
+            .block_on(self.c().execute(
+                script,
+                vec![serde_json::json!(user), serde_json::json!(password)],
+            ))
+            .expect("fill in the login form");
+        let who = format!("{user} (");
+        self.wait_for(
+            &format!("logged in as {user}"),
+            Duration::from_secs(10),
+            |b| b.text("#who").filter(|w| w.starts_with(&who)),
+        );
+    }
+
+    /// Runs a script in the page; returns its value.
+    fn script(&self, js: &str) -> serde_json::Value {
+        self.rt
+            .block_on(self.c().execute(js, vec![]))
+            .unwrap_or_else(|e| panic!("script {js}: {e}"))
+    }
+
     fn wait_for<T>(
         &self,
         what: &str,
@@ -401,6 +437,7 @@ fn the_page_follows_the_live_session(
     browser.goto(&clinic.http);
     let title = browser.rt.block_on(browser.c().title()).expect("title");
     assert!(title.contains("Rehab clinic"), "{title}");
+    browser.login("admin", &example_password("admin"));
 
     // The robot appears in the list, online; selecting it shows it.
     let item = format!(r#"li[data-robot="{robot}"].online button"#);
@@ -567,6 +604,20 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
         "Sec-WebSocket-Protocol",
         "foxglove.websocket.v1".parse().unwrap(),
     );
+    // Without a login the live view is refused; with the admin's cookie it opens.
+    match tungstenite::connect(req.clone()) {
+        Err(tungstenite::Error::Http(r)) => assert_eq!(r.status().as_u16(), 401),
+        other => panic!("a Foxglove client without a login got {other:?}"),
+    }
+    req.headers_mut().insert(
+        "Cookie",
+        clinic
+            .cookie
+            .as_deref()
+            .expect("logged in")
+            .parse()
+            .unwrap(),
+    );
     let (mut ws, resp) = tungstenite::connect(req).expect("the Foxglove WebSocket");
     assert_eq!(
         resp.headers()["sec-websocket-protocol"],
@@ -635,4 +686,224 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
     // A live session's ticks, in order (the frames carry consecutive ticks).
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
     assert!(ticks[0] > 0);
+}
+
+/// A session daemon for `robot` in lockstep (a session is over in about a second), connected
+/// to the clinic.
+fn lockstep_daemon(robot: &str, prefix: &Prefix, out: &OutDir, connect: &str) -> KillOnDrop {
+    let mut daemon = Command::new(release_bin("rehab"));
+    daemon
+        .arg("serve")
+        .arg(config_dir().join("session"))
+        .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
+        .args(["--mode", "lockstep"])
+        .args(telemetry_args("3", robot, connect))
+        .arg("--out")
+        .arg(&out.0)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null());
+    KillOnDrop(Some(spawn(daemon)))
+}
+
+/// The browser's answer line to its last command, once it has one for `command`.
+fn command_answer(browser: &Browser, command: &str) -> String {
+    let prefix = format!("{command}: ");
+    browser.wait_for("the command's answer", Duration::from_secs(10), |b| {
+        b.text("#cmd-result").filter(|t| t.starts_with(&prefix))
+    })
+}
+
+#[test]
+fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_page_shows_the_sessions_run(
+) {
+    let (visible, hidden) = (robot_id("va"), robot_id("hi"));
+    let patient = format!("P-{}", std::process::id());
+    let cfg_dir = OutDir::new("ch-config");
+    let config = clinic_config_with_users(
+        &cfg_dir,
+        &[
+            ("thera", "therapist", &[visible.as_str()]),
+            ("watcher", "viewer", &[visible.as_str()]),
+            ("boss", "admin", &["*"]),
+        ],
+    );
+    let data = std::sync::Arc::new(OutDir::new("ch-data"));
+    let peer = config_dir().join("zenoh/clinic-peer.json5");
+    let mut clinic = ClinicService::spawn(
+        &config,
+        &data,
+        &[
+            "--zenoh-config",
+            peer.to_str().unwrap(),
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ],
+    );
+    assert_eq!(clinic.login("boss", &test_password("boss")), 200);
+    let (pa, pb) = (Prefix::new("cva"), Prefix::new("cvb"));
+    let (oa, ob) = (OutDir::new("cva"), OutDir::new("cvb"));
+    let _a = lockstep_daemon(&visible, &pa, &oa, &clinic.locators[0]);
+    let _b = lockstep_daemon(&hidden, &pb, &ob, &clinic.locators[0]);
+    for r in [&visible, &hidden] {
+        clinic.wait_for(
+            "both robots online (the admin sees all)",
+            Duration::from_secs(15),
+            |c| {
+                c.robot(r)
+                    .filter(|v| v["online"] == true && v["info"]["daemon"] == true)
+            },
+        );
+    }
+    let boss = clinic.cookie.clone();
+
+    // The viewer: sees only its robot; its Start is rejected; the other robot's API is a 403.
+    let browser = Browser::start();
+    browser.goto(&clinic.http);
+    browser.login("watcher", &test_password("watcher"));
+    let item = format!(r#"li[data-robot="{visible}"].online button"#);
+    browser.wait_for(
+        "the viewer's robot in the list",
+        Duration::from_secs(10),
+        |b| b.text(&item),
+    );
+    let listed = browser.script(
+        "return [...document.querySelectorAll('li[data-robot]')].map(e => e.dataset.robot);",
+    );
+    assert_eq!(
+        listed,
+        serde_json::json!([visible]),
+        "the viewer sees only its robot"
+    );
+    assert_eq!(clinic.login("watcher", &test_password("watcher")), 200);
+    let (status, body) = clinic.get_status(&format!("/api/robots/{hidden}/view"), &[]);
+    assert_eq!(status, 403, "{body}");
+    let (status, _) = clinic.command(&hidden, r#"{"command":"stop"}"#);
+    assert_eq!(status, 403);
+    browser.click(&item);
+    browser.wait_for("the robot's title", Duration::from_secs(5), |b| {
+        b.text("#robot-title").filter(|t| *t == visible)
+    });
+    browser.script(&format!(
+        "document.getElementById('plan-patient').value = '{patient}'; return 0;"
+    ));
+    browser.click("#cmd-start");
+    let answer = command_answer(&browser, "start");
+    assert!(
+        answer.starts_with("start: rejected") && answer.contains("may not"),
+        "{answer}"
+    );
+
+    // The therapist: two sessions for the patient, one with the plan's HIPC.
+    browser.click("#logout");
+    browser.login("thera", &test_password("thera"));
+    browser.wait_for("the therapist's robot", Duration::from_secs(10), |b| {
+        b.text(&item)
+    });
+    browser.click(&item);
+    clinic.cookie = boss;
+    for (run, controller) in [(1, ""), (2, "hipc")] {
+        browser.script(&format!(
+            "document.getElementById('plan-patient').value = '{patient}'; \
+             document.getElementById('plan-duration').value = '12'; \
+             document.getElementById('plan-controller').value = '{controller}'; \
+             document.getElementById('cmd-result').textContent = ''; return 0;"
+        ));
+        browser.click("#cmd-start");
+        let answer = command_answer(&browser, "start");
+        assert!(
+            answer.starts_with("start: accepted") && answer.contains(&patient),
+            "{answer}"
+        );
+        clinic.wait_for(
+            "the session in the patient's history",
+            Duration::from_secs(30),
+            |c| {
+                let list = c.get(&format!("/api/patients/{patient}/sessions"));
+                (list.as_array()?.len() == run).then_some(())
+            },
+        );
+    }
+    let sessions = clinic.get(&format!("/api/patients/{patient}/sessions"));
+    let controllers: Vec<&str> = sessions
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["controller"].as_str().unwrap())
+        .collect();
+    assert_eq!(controllers, ["HAIPC", "HIPC"], "{sessions}");
+    for s in sessions.as_array().unwrap() {
+        assert_eq!(
+            (s["robot_id"].as_str(), s["source"].as_str()),
+            (Some(visible.as_str()), Some("live"))
+        );
+        assert_eq!(s["plan"]["duration_s"], 12.0, "{s}");
+        assert!(
+            s["measures"]["repetitions"].as_u64() >= Some(1),
+            "a 12 s session has a 10 s lap: {s}"
+        );
+        assert!(
+            s["measures"]["session"]["sparc"]
+                .as_f64()
+                .is_some_and(|x| x < 0.0),
+            "{s}"
+        );
+    }
+
+    // The patient page: both sessions, with their measures and trends.
+    browser.goto(&format!("{}/#patient/{patient}", clinic.http));
+    browser.wait_for(
+        "both sessions on the patient page",
+        Duration::from_secs(10),
+        |b| {
+            b.attr("#patient-sessions", "data-sessions")
+                .filter(|n| n == "2")
+        },
+    );
+    let sparc = browser.script("return [...document.querySelectorAll('tr.stored-session')].map(tr => tr.children[7].textContent);");
+    let sparc: Vec<f64> = sparc
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap().parse().expect("a SPARC figure"))
+        .collect();
+    assert!(sparc.iter().all(|x| *x < 0.0 && *x > -10.0), "{sparc:?}");
+    assert_eq!(
+        browser.attr("#trend-sparc", "data-points").as_deref(),
+        Some("2")
+    );
+    browser.screenshot(&data.0.join("patient-page.png"));
+
+    // The audit: who sent what, and the answer.
+    let audit = clinic.get("/api/audit/commands");
+    let starts: Vec<(String, bool, String)> = audit
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["command"]["command"] == "start")
+        .map(|a| {
+            (
+                a["user"].as_str().unwrap().to_string(),
+                a["accepted"].as_bool().unwrap(),
+                a["answer"]["reason"].as_str().unwrap_or("").to_string(),
+            )
+        })
+        .collect();
+    assert_eq!(starts.len(), 3, "{audit}");
+    assert_eq!(
+        (starts[2].0.as_str(), starts[2].1),
+        ("watcher", false),
+        "oldest last: {starts:?}"
+    );
+    assert!(
+        starts[..2]
+            .iter()
+            .all(|(u, ok, why)| u == "thera" && *ok && why.contains(&patient)),
+        "{starts:?}"
+    );
+    assert_eq!(clinic.login("watcher", &test_password("watcher")), 200);
+    assert_eq!(
+        clinic.get_status("/api/audit/commands", &[]).0,
+        403,
+        "the audit is for admins"
+    );
 }

@@ -201,8 +201,20 @@ fn unauthenticated_and_wrong_password_clients_cannot_connect_and_are_told_why() 
     );
     let wrong = clinic.client_config("alice", "not-her-password");
     let started = Instant::now();
+    let data = OutDir::new("sec-wrong-data");
     let o = Command::new(release_bin("rehab"))
-        .args(["clinic", "serve", "--http", "127.0.0.1:0", "--zenoh-config"])
+        .args([
+            "clinic",
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--dev",
+            "--config",
+        ])
+        .arg(config_dir().join("clinic/clinic.toml"))
+        .arg("--data-dir")
+        .arg(&data.0)
+        .arg("--zenoh-config")
         .arg(&wrong)
         .output()
         .unwrap();

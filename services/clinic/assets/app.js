@@ -14,11 +14,72 @@ function el(tag, attrs, text) {
 
 async function getJson(url) {
   const r = await fetch(url, { cache: "no-store" });
+  if (r.status === 401) { showLogin("your login lapsed: log in again"); throw new Error("not logged in"); }
   if (!r.ok) throw new Error(`${url}: HTTP ${r.status}`);
   return r.json();
 }
 
+// --- Login: the service keeps the login in an HttpOnly cookie; the page only asks who it is.
+let me = null;
+
+function showLogin(why) {
+  me = null;
+  $("login-panel").hidden = false;
+  $("live-panel").hidden = true;
+  $("patients-panel").hidden = true;
+  $("logout").hidden = true;
+  $("who").textContent = "";
+  if (why) $("login-result").textContent = why;
+}
+
+function showApp(who) {
+  me = who;
+  $("login-panel").hidden = true;
+  $("logout").hidden = false;
+  $("who").textContent = `${who.user} (${who.role})`;
+  route();
+}
+
+async function boot() {
+  const r = await fetch("/api/me", { cache: "no-store" });
+  if (r.ok) showApp(await r.json()); else showLogin("");
+}
+
+$("login-form").onsubmit = async (ev) => {
+  ev.preventDefault();
+  const out = $("login-result");
+  out.textContent = "logging in…";
+  const r = await fetch("/api/login", {
+    method: "POST", headers: { "content-type": "application/json" },
+    body: JSON.stringify({ user: $("login-user").value, password: $("login-password").value }),
+  });
+  $("login-password").value = "";
+  if (r.ok) { out.textContent = ""; showApp(await r.json()); return; }
+  const a = await r.json().catch(() => ({}));
+  out.textContent = `login refused — ${a.reason || "HTTP " + r.status}`;
+};
+
+$("logout").onclick = async () => {
+  await fetch("/api/logout", { method: "POST" });
+  showLogin("logged out");
+};
+
+// --- Pages: the live view (#live) and the patients' history (#patient/<id>).
+function route() {
+  if (!me) return;
+  const h = location.hash;
+  const patients = h.startsWith("#patient");
+  $("live-panel").hidden = patients;
+  $("patients-panel").hidden = !patients;
+  if (patients) {
+    const id = h.startsWith("#patient/") ? decodeURIComponent(h.slice(9)) : null;
+    refreshPatients(id);
+  }
+}
+window.addEventListener("hashchange", route);
+
 async function refreshRobots() {
+  if (!me || $("live-panel").hidden) return;
   let list;
   try {
     list = await getJson("/api/robots");
@@ -90,6 +151,9 @@ function render(u) {
   $("state").textContent = state;
   $("state").className = "badge " + state;
   $("session-id").textContent = u.session_id || "—";
+  const patient = u.info && u.info.patient_id;
+  $("patient-link").textContent = patient || "—";
+  $("patient-link").href = patient ? `#patient/${encodeURIComponent(patient)}` : "#patients";
   $("frames").textContent = u.frames_received;
   $("missing").textContent = u.frames_missing;
   $("history").textContent = u.frames_from_history;
@@ -99,6 +163,7 @@ function render(u) {
     sel.replaceChildren(...offered.map((s) => el("option", { value: s }, s)));
   }
   drawAll();
+  renderMovements();
   const ol = $("events");
   ol.replaceChildren(...view.events.slice(-200).reverse().map((e) =>
     el("li", { class: e.type }, `${e.tick !== undefined ? "tick " + e.tick + ": " : ""}${e.text || e.reason || e.type}`)));
@@ -114,6 +179,88 @@ function render(u) {
     }
   }
   $("summary").textContent = u.summary ? JSON.stringify(u.summary.metrics || u.summary, null, 1) : "the session has not finished";
+}
+
+// The measures of each completed movement (one lap), from the session's movement events.
+const MEASURES = [
+  ["#", (m) => m.index + 1], ["time (s)", (m) => m.movement_time_s], ["SPARC", (m) => m.sparc],
+  ["LDLJ", (m) => m.ldlj], ["speed peaks", (m) => m.speed_peaks],
+  ["peak speed (m/s)", (m) => m.peak_speed_m_per_s], ["path ratio", (m) => m.path_length_ratio],
+  ["tracking RMS (mm)", (m) => 1000 * m.tracking_error_rms_m],
+  ["ROM j1 (°)", (m) => m.range_of_motion_rad[0] * 180 / Math.PI],
+  ["ROM j2 (°)", (m) => m.range_of_motion_rad[1] * 180 / Math.PI],
+  ["robot's work share (%)", (m) => 100 * m.robot_work_share],
+];
+
+function measuresTable(table, rows, lead) {
+  table.replaceChildren();
+  const head = el("tr");
+  for (const [k] of lead) head.append(el("th", {}, k));
+  for (const [k] of MEASURES.slice(1)) head.append(el("th", {}, k));
+  table.append(head);
+  for (const r of rows) {
+    const tr = el("tr", r.attrs || {});
+    for (const [, f] of lead) tr.append(el("td", {}, String(f(r))));
+    for (const [, f] of MEASURES.slice(1)) {
+      const v = r.m ? f(r.m) : NaN;
+      tr.append(el("td", { class: "num" }, Number.isFinite(v) ? fmt(v) : "—"));
+    }
+    table.append(tr);
+  }
+}
+
+function renderMovements() {
+  const ms = view.events.filter((e) => e.type === "movement").map((e) => e.measures);
+  const t = $("movements");
+  t.dataset.movements = String(ms.length);
+  if (ms.length === 0) {
+    t.replaceChildren(el("tr", {}, ""));
+    t.firstChild.append(el("td", { class: "muted" }, "no movement completed yet"));
+    return;
+  }
+  measuresTable(t, ms.map((m) => ({ m, attrs: { class: "movement" } })), [["movement", (r) => r.m.index + 1]]);
+}
+
+// --- The patients' history and trends.
+async function refreshPatients(selected) {
+  let list;
+  try { list = await getJson("/api/patients"); } catch (e) { return; }
+  const ul = $("patients");
+  ul.replaceChildren();
+  if (list.length === 0) ul.append(el("li", { class: "muted" }, "no session stored yet"));
+  for (const p of list) {
+    const li = el("li", { "data-patient": p.patient_id, class: p.patient_id === selected ? "selected" : "" });
+    const a = el("a", { href: `#patient/${encodeURIComponent(p.patient_id)}` }, `${p.patient_id} (${p.sessions})`);
+    li.append(a);
+    ul.append(li);
+  }
+  if (selected) showPatient(selected);
+}
+
+async function showPatient(id) {
+  $("patient-title").textContent = `Patient ${id}`;
+  let sessions;
+  try { sessions = await getJson(`/api/patients/${encodeURIComponent(id)}/sessions`); } catch (e) { return; }
+  const rows = sessions.map((s) => ({
+    s, m: s.measures && s.measures.session,
+    attrs: { class: "stored-session", "data-session": s.session_id },
+  }));
+  measuresTable($("patient-sessions"), rows, [
+    ["started", (r) => new Date(r.s.started_ms).toLocaleString()], ["robot", (r) => r.s.robot_id],
+    ["exercise", (r) => r.s.exercise], ["controller", (r) => r.s.controller],
+    ["outcome", (r) => r.s.outcome], ["movements", (r) => (r.s.measures && r.s.measures.repetitions) || 0],
+  ]);
+  $("patient-sessions").dataset.sessions = String(sessions.length);
+  const xs = sessions.map((_, i) => i + 1);
+  const pts = sessions.map((s, i) => ({ tick: i }));
+  const m = (f) => sessions.map((s) => (s.measures && s.measures.session ? f(s.measures.session) : NaN));
+  plot($("trend-sparc"), pts, xs, [{ label: "SPARC", color: COLORS.act, ys: m((x) => x.sparc) }]);
+  plot($("trend-rom"), pts, xs, [
+    { label: "joint 1", color: COLORS.j1, ys: m((x) => x.range_of_motion_rad[0] * 180 / Math.PI) },
+    { label: "joint 2", color: COLORS.j2, ys: m((x) => x.range_of_motion_rad[1] * 180 / Math.PI) },
+  ]);
+  plot($("trend-share"), pts, xs, [{ label: "robot's share", color: COLORS.des, ys: m((x) => 100 * x.robot_work_share) }]);
+  plot($("trend-tracking"), pts, xs, [{ label: "RMS", color: COLORS.est, ys: m((x) => 1000 * x.tracking_error_rms_m) }]);
 }
 
 function fmt(v) {
@@ -233,13 +380,22 @@ async function command(body) {
   poll();
 }
 
-$("cmd-start").onclick = () => command({ command: "start", session: $("session-select").value });
+$("cmd-start").onclick = () => {
+  // The therapy plan: who the session is for, and the controller and duration if chosen.
+  const body = { command: "start", session: $("session-select").value };
+  const patient = $("plan-patient").value.trim();
+  if (patient) body.patient_id = patient;
+  if ($("plan-controller").value) body.controller = $("plan-controller").value;
+  const d = parseFloat($("plan-duration").value);
+  if (Number.isFinite(d)) body.duration_s = d;
+  command(body);
+};
 $("cmd-select").onclick = () => command({ command: "select_controller", controller: $("controller-select").value });
 $("cmd-pause").onclick = () => command({ command: "pause" });
 $("cmd-resume").onclick = () => command({ command: "resume" });
 $("cmd-stop").onclick = () => command({ command: "stop" });
 $("cmd-pstop").onclick = () => command({ command: "protective_stop" });
 
-refreshRobots();
+boot();
 setInterval(refreshRobots, 1000);
-setInterval(poll, 250);
+setInterval(() => { if (me && !$("live-panel").hidden) poll(); }, 250);

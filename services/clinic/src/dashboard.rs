@@ -13,6 +13,10 @@
 //!   `POST /api/robots/{robot}/cmd`, forwarded as a Zenoh query on `rehab/<robot>/cmd` with the
 //!   clinic session's credentials (the router's access control decides).
 //! - The live view for Foxglove: `ws://<address>/foxglove` (`crate::foxglove`).
+//! - Every request passes [`crate::guard`] (Host, Origin, security headers); every API call
+//!   needs a login, and shows and commands only the robots the user may see. Commands are
+//!   checked against the user's role and audited with the robot's answer.
+//! - Each session summary is stored in the history ([`crate::history`]).
 
 use std::collections::{BTreeMap, VecDeque};
 use std::net::SocketAddr;
@@ -30,8 +34,10 @@ use rehab_telemetry::wire::{
     command_key, info_key, session_key, Frame, GapDetector, TelemetrySample,
 };
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
+use serde_json::{json, Value};
 use tracing::{info, warn};
+
+use crate::guard::{refuse, Access};
 use zenoh::handlers::FifoChannel;
 use zenoh::query::ConsolidationMode;
 use zenoh::sample::SampleKind;
@@ -79,6 +85,9 @@ pub struct RobotView {
     pub history_frames: u64,
     /// Sessions of this robot whose history was asked for.
     history_asked: Vec<String>,
+    /// Summaries the robot gave when last asked for the sessions it ran (checked against the
+    /// history, missing ones filled in); None until it answered.
+    pub summaries_checked: Option<u64>,
 }
 
 impl RobotView {
@@ -101,11 +110,11 @@ pub struct ClinicState {
 }
 
 impl ClinicState {
-    fn robot(&mut self, id: &str) -> &mut RobotView {
+    pub(crate) fn robot(&mut self, id: &str) -> &mut RobotView {
         self.robots.entry(id.to_string()).or_default()
     }
 
-    fn bump(&mut self) -> u64 {
+    pub(crate) fn bump(&mut self) -> u64 {
         self.version += 1;
         self.version
     }
@@ -202,6 +211,8 @@ fn parse_session_key(key: &str) -> Option<(&str, &str, &str)> {
 
 pub struct Clinic {
     pub state: Arc<Mutex<ClinicState>>,
+    pub store: Arc<Mutex<crate::store::Store>>,
+    pub accounts: crate::guard::Accounts,
     pub session: zenoh::Session,
     /// Time a command waits for the robot's answer.
     pub command_timeout: Duration,
@@ -209,8 +220,24 @@ pub struct Clinic {
     pub foxglove: Arc<crate::foxglove::Hub>,
 }
 
-/// Opens the Zenoh side and starts the threads that feed the state.
-pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
+impl Clinic {
+    /// A login attempt in the audit trail.
+    pub fn audit_login(&self, user: &str, remote: SocketAddr, outcome: &str) {
+        if let Ok(s) = self.store.lock() {
+            if let Err(e) = s.audit_login(user, &remote.ip().to_string(), outcome) {
+                warn!("a login not audited: {e}");
+            }
+        }
+    }
+}
+
+/// Opens the Zenoh side and starts the threads that feed the state and the history.
+pub fn start(
+    config: zenoh::Config,
+    store: crate::store::Store,
+    accounts: crate::guard::Accounts,
+) -> anyhow::Result<Arc<Clinic>> {
+    let store = Arc::new(Mutex::new(store));
     let session = zenoh::open(config).wait().map_err(|e| {
         anyhow!(
             "cannot open the clinic's Zenoh session: {}",
@@ -230,21 +257,28 @@ pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
         .with(FifoChannel::new(65_536))
         .wait()
         .map_err(|e| anyhow!("session subscriber: {e}"))?;
-    let s = state.clone();
+    let (s, zs, db) = (state.clone(), session.clone(), store.clone());
     std::thread::Builder::new()
         .name("clinic-alive".into())
         .spawn(move || {
             while let Ok(sample) = alive.recv() {
-                follow_liveliness(&s, &sample);
+                if let Some(robot) = follow_liveliness(&s, &sample) {
+                    crate::history::fill_in(zs.clone(), db.clone(), s.clone(), robot);
+                }
             }
         })?;
     let foxglove = Arc::new(crate::foxglove::Hub::default());
-    let (s, zs, fx) = (state.clone(), session.clone(), foxglove.clone());
+    let (s, zs, fx, db) = (
+        state.clone(),
+        session.clone(),
+        foxglove.clone(),
+        store.clone(),
+    );
     std::thread::Builder::new()
         .name("clinic-data".into())
         .spawn(move || {
             while let Ok(sample) = data.recv() {
-                take_session_sample(&zs, &s, &fx, &sample);
+                take_session_sample(&zs, &s, &fx, &db, &sample);
             }
         })?;
     let (s, zs) = (state.clone(), session.clone());
@@ -253,18 +287,20 @@ pub fn start(config: zenoh::Config) -> anyhow::Result<Arc<Clinic>> {
         .spawn(move || refresh_info(&zs, &s))?;
     Ok(Arc::new(Clinic {
         state,
+        store,
+        accounts,
         session,
         command_timeout: Duration::from_secs(3),
         foxglove,
     }))
 }
 
-/// A robot came online or went away.
-fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample) {
+/// A robot came online or went away; returns the robot that came online.
+fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample) -> Option<String> {
     let key = sample.key_expr().as_str();
-    let Some(robot) = key.strip_prefix("rehab/").and_then(|k| k.split('/').next()) else {
-        return;
-    };
+    let robot = key
+        .strip_prefix("rehab/")
+        .and_then(|k| k.split('/').next())?;
     let online = sample.kind() == SampleKind::Put;
     info!(
         "robot `{robot}` {}",
@@ -273,6 +309,7 @@ fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample)
     if let Ok(mut st) = state.lock() {
         st.alive(robot, online);
     }
+    online.then(|| robot.to_string())
 }
 
 /// A frame or a JSON message of a session; a frame whose ids do not match its key, or that
@@ -281,6 +318,7 @@ fn take_session_sample(
     session: &zenoh::Session,
     state: &Arc<Mutex<ClinicState>>,
     foxglove: &crate::foxglove::Hub,
+    store: &Mutex<crate::store::Store>,
     sample: &zenoh::sample::Sample,
 ) {
     let key = sample.key_expr().as_str().to_string();
@@ -292,6 +330,9 @@ fn take_session_sample(
         match serde_json::from_slice::<Value>(&bytes) {
             Ok(v) => {
                 foxglove.event(robot, what, &v);
+                if what == "summary" && sid != "latest" {
+                    crate::history::store(store, &v, crate::store::Source::Live);
+                }
                 if let Ok(mut st) = state.lock() {
                     st.message(robot, sid, what, v);
                 }
@@ -414,19 +455,22 @@ struct RobotSummary {
     online: bool,
     session_id: Option<String>,
     info: Option<Value>,
+    summaries_checked: Option<u64>,
 }
 
-async fn robots(State(c): State<Arc<Clinic>>) -> Json<Vec<RobotSummary>> {
+async fn robots(State(c): State<Arc<Clinic>>, access: Access) -> Json<Vec<RobotSummary>> {
     let st = c.state.lock().map_err(|_| ()).ok();
     Json(
         st.map(|st| {
             st.robots
                 .iter()
+                .filter(|(id, _)| access.0.may_see(id))
                 .map(|(id, r)| RobotSummary {
                     robot_id: id.clone(),
                     online: r.online,
                     session_id: r.session_id.clone(),
                     info: r.info.clone(),
+                    summaries_checked: r.summaries_checked,
                 })
                 .collect()
         })
@@ -461,9 +505,13 @@ struct ViewUpdate {
 
 async fn view(
     State(c): State<Arc<Clinic>>,
+    access: Access,
     Path(robot): Path<String>,
     Query(q): Query<Since>,
 ) -> Response {
+    if let Err(r) = access.robot(&robot) {
+        return r;
+    }
     let Ok(st) = c.state.lock() else {
         return (StatusCode::INTERNAL_SERVER_ERROR, "state poisoned").into_response();
     };
@@ -503,30 +551,55 @@ async fn view(
     .into_response()
 }
 
-/// Forwards a command as a Zenoh query and returns the robot's answer. No answer in time is
-/// a 504 naming the likely causes (a denied query vanishes silently).
+/// Forwards a command as a Zenoh query and returns the robot's answer, if the user may send
+/// it to this robot; audited either way. No answer in time is a 504 naming the likely causes
+/// (a denied query vanishes silently).
 async fn command(
     State(c): State<Arc<Clinic>>,
+    access: Access,
     Path(robot): Path<String>,
     headers: axum::http::HeaderMap,
     body: String,
 ) -> Response {
-    // A JSON content type cannot be sent cross-origin without a CORS preflight (which this
-    // server never grants): another web page open in the clinician's browser cannot post
-    // commands.
-    let json = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/json"));
-    if !json {
-        return (
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            Json(serde_json::json!({"accepted": false, "reason": "commands must be sent as content-type application/json"})),
-        )
-            .into_response();
+    if let Err(r) = crate::guard::require_json(&headers) {
+        return r;
     }
     if rehab_common::config::validate_identifier_str(&robot).is_err() {
-        return (StatusCode::BAD_REQUEST, Json(serde_json::json!({"accepted": false, "reason": format!("`{robot}` is not a robot id")}))).into_response();
+        return refuse(
+            StatusCode::BAD_REQUEST,
+            format!("`{robot}` is not a robot id"),
+        );
+    }
+    if let Err(r) = access.robot(&robot) {
+        return r;
+    }
+    let user = &access.0;
+    let audited = serde_json::from_str::<Value>(&body).unwrap_or(Value::String(body.clone()));
+    let audit = |accepted: bool, answer: &Value| {
+        if let Ok(s) = c.store.lock() {
+            if let Err(e) = s.audit_command(
+                &user.name,
+                user.role.name(),
+                &robot,
+                &audited,
+                accepted,
+                answer,
+            ) {
+                warn!("a command not audited: {e}");
+            }
+        }
+    };
+    // The robot parses and judges the command too; here only the role is checked.
+    if let Ok(cmd) = rehab_common::commands::ClinicianCommand::parse(body.as_bytes()) {
+        if !crate::auth::permits(user.role, &cmd) {
+            let why = format!(
+                "user {} ({}) may not send this command",
+                user.name,
+                user.role.name()
+            );
+            audit(false, &json!({"reason": why}));
+            return refuse(StatusCode::FORBIDDEN, why);
+        }
     }
     let session = c.session.clone();
     let timeout = c.command_timeout;
@@ -537,15 +610,15 @@ async fn command(
             .ok()
             .flatten();
     match answer {
-        Some(v) => Json(v).into_response(),
-        None => (
-            StatusCode::GATEWAY_TIMEOUT,
-            Json(serde_json::json!({
-                "accepted": false,
-                "reason": format!("no answer from robot `{robot}` within {} s: it is offline, or this clinic is not allowed to command it", timeout.as_secs_f64()),
-            })),
-        )
-            .into_response(),
+        Some(v) => {
+            audit(v["accepted"].as_bool().unwrap_or(false), &v);
+            Json(v).into_response()
+        }
+        None => {
+            let why = format!("no answer from robot `{robot}` within {} s: it is offline, or this clinic is not allowed to command it", timeout.as_secs_f64());
+            audit(false, &json!({"reason": why}));
+            refuse(StatusCode::GATEWAY_TIMEOUT, why)
+        }
     }
 }
 
@@ -578,16 +651,49 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
             "/style.css",
             get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }),
         )
+        .route("/api/login", post(crate::guard::login))
+        .route("/api/logout", post(crate::guard::logout))
+        .route("/api/me", get(crate::guard::me))
         .route("/api/robots", get(robots))
         .route("/api/robots/{robot}/view", get(view))
         .route("/api/robots/{robot}/cmd", post(command))
+        .route("/api/patients", get(crate::history::patients))
+        .route(
+            "/api/patients/{patient}/sessions",
+            get(crate::history::patient_sessions),
+        )
+        .route("/api/sessions/{session}", get(crate::history::session))
+        .route("/api/audit/commands", get(crate::history::audit_commands))
+        .route("/api/audit/logins", get(crate::history::audit_logins))
         .route("/foxglove", get(crate::foxglove::upgrade))
+        .layer(axum::middleware::from_fn_with_state(
+            clinic.clone(),
+            crate::guard::guard,
+        ))
         .with_state(clinic)
 }
 
 /// Serves the dashboard until Ctrl-C (or `seconds`); prints the address it listens on.
-pub fn serve(config: zenoh::Config, http: SocketAddr, seconds: Option<f64>) -> anyhow::Result<()> {
-    let clinic = start(config)?;
+/// How `rehab clinic serve` runs.
+pub struct ServeOptions {
+    pub clinic: crate::config::ClinicConfig,
+    pub http: SocketAddr,
+    pub seconds: Option<f64>,
+    /// Development mode: the committed example accounts are allowed, on loopback only.
+    pub development: bool,
+}
+
+pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
+    let (http, seconds) = (o.http, o.seconds);
+    o.clinic
+        .check_exposure(http, o.development)
+        .map_err(|e| anyhow!("the clinic service will not start: {e}"))?;
+    if o.development {
+        warn!("DEVELOPMENT MODE: example accounts allowed, on loopback only");
+    }
+    let store = crate::store::Store::open(&o.clinic.database_path())?;
+    info!("history in {}", o.clinic.database_path().display());
+    let clinic = start(config, store, crate::guard::Accounts::new(o.clinic, false))?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -613,16 +719,19 @@ pub fn serve(config: zenoh::Config, http: SocketAddr, seconds: Option<f64>) -> a
         println!("foxglove live view at ws://{addr}/foxglove");
         info!("clinic dashboard at http://{addr}/");
         let started = Instant::now();
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                while !termination.requested()
-                    && seconds.is_none_or(|s| started.elapsed().as_secs_f64() < s)
-                {
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                }
-            })
-            .await
-            .context("the HTTP server failed")
+        axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move {
+            while !termination.requested()
+                && seconds.is_none_or(|s| started.elapsed().as_secs_f64() < s)
+            {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+        .await
+        .context("the HTTP server failed")
     })?;
     drop(runtime);
     let _ = clinic.session.close().wait();

@@ -184,8 +184,10 @@ pub fn samples_of(s: &TelemetrySample) -> (JointState, Estimate, TorqueCommand) 
 
 pub async fn upgrade(
     State(clinic): State<Arc<crate::dashboard::Clinic>>,
+    access: crate::guard::Access,
     ws: WebSocketUpgrade,
 ) -> Response {
+    tracing::info!("foxglove client of user {}", access.0.name);
     let hub = clinic.foxglove.clone();
     ws.protocols([SUBPROTOCOL])
         .on_upgrade(move |socket| serve_client(socket, hub))

@@ -5,10 +5,18 @@
 //!   assets embedded) and the command forwarding;
 //! - [`foxglove`]: the live view for Foxglove, Lichtblick and PlotJuggler over the Foxglove
 //!   WebSocket protocol, on the recording's channels and schemas;
-//! - [`watch`]: `rehab clinic watch`, the same sessions in a terminal.
+//! - [`watch`]: `rehab clinic watch`, the same sessions in a terminal;
+//! - [`config`], [`auth`], [`guard`]: the accounts, roles, logins and the checks every
+//!   request passes;
+//! - [`store`], [`history`]: the sessions and the audit trail in SQLite, and their API.
 
+pub mod auth;
+pub mod config;
 pub mod dashboard;
 pub mod foxglove;
+pub mod guard;
+pub mod history;
+pub mod store;
 pub mod watch;
 
 use std::sync::atomic::{AtomicBool, Ordering};

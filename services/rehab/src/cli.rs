@@ -43,6 +43,9 @@ pub enum ClinicCommand {
     /// Follows a robot's sessions in the terminal: robots online, frames (with gap detection),
     /// events, running metrics, the summary.
     Watch(WatchArgs),
+    /// Prints the argon2 hash of the password read from standard input (one line), for a
+    /// user's `password_argon2` in the clinic's users file.
+    HashPassword,
 }
 
 #[derive(Subcommand)]
@@ -111,6 +114,15 @@ pub struct ClinicServeArgs {
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     pub seconds: Option<f64>,
+    /// The clinic's config: accounts, names it answers to, data directory.
+    #[arg(long, default_value = "config/clinic/clinic.toml")]
+    pub config: PathBuf,
+    /// Replaces the config's data directory (the history database lives there).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Development mode: allows the committed example accounts, on a loopback --http only.
+    #[arg(long)]
+    pub dev: bool,
 }
 
 #[derive(Args)]
@@ -238,6 +250,10 @@ pub struct LaunchArgs {
     /// (`rehab_common::faults`). Recorded in the report.
     #[arg(long, hide = true)]
     pub inject_fault: Option<String>,
+    /// The pseudonymous patient the session is for (1–32 of A-Za-z0-9_-): in its summary,
+    /// recording and telemetry.
+    #[arg(long)]
+    pub patient_id: Option<String>,
 }
 
 #[derive(Args)]

@@ -96,8 +96,10 @@ fn main() {
         Command::Serve(a) => robot::serve(a),
         Command::Clinic {
             what: ClinicCommand::Serve(a),
-        } => rehab_clinic::watch::zenoh_config(a.zenoh_config.as_deref(), &a.connect, &a.listen)
-            .and_then(|zc| rehab_clinic::dashboard::serve(zc, a.http, a.seconds)),
+        } => clinic_serve(a),
+        Command::Clinic {
+            what: ClinicCommand::HashPassword,
+        } => hash_password(),
         Command::Clinic {
             what: ClinicCommand::Watch(a),
         } => rehab_clinic::watch::watch(&a.connect, &a.robot, a.seconds),
@@ -120,4 +122,35 @@ fn main() {
         eprintln!("error: {e:#}");
         std::process::exit(2);
     }
+}
+
+/// `rehab clinic serve`: the config loaded and checked before anything opens.
+fn clinic_serve(a: cli::ClinicServeArgs) -> anyhow::Result<()> {
+    let mut clinic = rehab_clinic::config::ClinicConfig::load(&a.config)?;
+    if let Some(d) = a.data_dir {
+        clinic.data_dir = d;
+    }
+    let zc = rehab_clinic::watch::zenoh_config(a.zenoh_config.as_deref(), &a.connect, &a.listen)?;
+    rehab_clinic::dashboard::serve(
+        zc,
+        rehab_clinic::dashboard::ServeOptions {
+            clinic,
+            http: a.http,
+            seconds: a.seconds,
+            development: a.dev,
+        },
+    )
+}
+
+/// `rehab clinic hash-password`: one line from standard input, its argon2 hash out.
+fn hash_password() -> anyhow::Result<()> {
+    let mut line = String::new();
+    std::io::stdin().read_line(&mut line)?;
+    let password = line.trim_end_matches(['\r', '\n']);
+    if password.chars().count() < 12 {
+        anyhow::bail!("the password must have at least 12 characters");
+    }
+    let hash = rehab_clinic::auth::hash_password(password).map_err(|e| anyhow::anyhow!(e))?;
+    println!("{hash}");
+    Ok(())
 }

@@ -21,6 +21,7 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         no_record: a.no_record,
         null: a.null_stages,
         inject_fault: a.inject_fault,
+        patient_id: a.patient_id,
         ..Default::default()
     };
     let report = supervisor::launch(&opts)?;

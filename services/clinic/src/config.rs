@@ -1,0 +1,291 @@
+//! The clinic service's configuration (`config/clinic/clinic.toml`) and its accounts
+//! (`users_file`), one typed config validated at load: a bad file is an error naming the file
+//! and the field, before the service opens anything.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// What a user may do. Each role includes the one before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Sees the robots it is given and their patients' histories; may press the protective
+    /// stop (a safety action anyone watching a session must be able to take), nothing else.
+    Viewer,
+    /// Also starts, pauses, resumes and stops sessions and chooses controllers.
+    Therapist,
+    /// Also reads the audit trail; sees every robot whatever its list says.
+    Admin,
+}
+
+impl Role {
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Viewer => "viewer",
+            Role::Therapist => "therapist",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+/// One account.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct User {
+    pub name: String,
+    pub role: Role,
+    /// The robots this user may see and command (by id); `"*"` is every robot.
+    pub robots: Vec<String>,
+    /// The password's argon2 hash in PHC form (`rehab clinic hash-password` prints one).
+    pub password_argon2: String,
+}
+
+impl User {
+    pub fn may_see(&self, robot: &str) -> bool {
+        self.role == Role::Admin || self.robots.iter().any(|r| r == "*" || r == robot)
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct UsersFile {
+    user: Vec<User>,
+}
+
+/// The clinic service's settings.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClinicConfig {
+    /// The accounts (relative to this file).
+    pub users_file: PathBuf,
+    /// Where the database lives (relative to this file): `<data_dir>/clinic.sqlite3`.
+    pub data_dir: PathBuf,
+    /// The names this service answers to: a request whose Host (or Origin) names another is
+    /// refused (DNS rebinding). Host names or IP addresses, without port.
+    pub server_names: Vec<String>,
+    /// Other origins allowed to open the Foxglove live view (e.g. `https://app.foxglove.dev`).
+    #[serde(default)]
+    pub extra_origins: Vec<String>,
+    /// Failed logins allowed per minute, per remote address and per user name.
+    pub login_failures_per_minute: u32,
+    /// A login lapses after this long without a request.
+    pub login_idle_timeout_s: f64,
+    /// A login lapses this long after it was made, used or not.
+    pub login_max_age_s: f64,
+    #[serde(skip)]
+    pub users: Vec<User>,
+}
+
+/// Passwords committed in the repository's example accounts: the service refuses any
+/// account using one, except in development mode on loopback.
+pub const EXAMPLE_PASSWORDS: &[&str] = &["admin-example", "therapist-example", "viewer-example"];
+
+impl ClinicConfig {
+    /// Loads and validates the config and its users file.
+    pub fn load(path: &Path) -> anyhow::Result<ClinicConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            anyhow::anyhow!("cannot read the clinic config {}: {e}", path.display())
+        })?;
+        let mut c: ClinicConfig = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        c.users_file = base.join(&c.users_file);
+        c.data_dir = base.join(&c.data_dir);
+        let text = std::fs::read_to_string(&c.users_file).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: users_file {}: {e}",
+                path.display(),
+                c.users_file.display()
+            )
+        })?;
+        let users: UsersFile = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", c.users_file.display(), e.message()))?;
+        c.users = users.user;
+        c.validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(c)
+    }
+
+    /// Each rule, naming the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.server_names.is_empty() {
+            return Err("server_names: name at least one (e.g. \"localhost\")".into());
+        }
+        if let Some(n) = self
+            .server_names
+            .iter()
+            .find(|n| n.is_empty() || n.contains(['/', ':']) && !n.contains("::"))
+        {
+            return Err(format!(
+                "server_names: {n:?} is not a host name or address (no scheme, no port)"
+            ));
+        }
+        if let Some(o) = self
+            .extra_origins
+            .iter()
+            .find(|o| !(o.starts_with("http://") || o.starts_with("https://")))
+        {
+            return Err(format!(
+                "extra_origins: {o:?} is not an origin (scheme://host[:port])"
+            ));
+        }
+        if !(1..=1000).contains(&self.login_failures_per_minute) {
+            return Err(format!(
+                "login_failures_per_minute must be 1 to 1000, got {}",
+                self.login_failures_per_minute
+            ));
+        }
+        for (field, v) in [
+            ("login_idle_timeout_s", self.login_idle_timeout_s),
+            ("login_max_age_s", self.login_max_age_s),
+        ] {
+            if !(v.is_finite() && v >= 10.0 && v <= 7.0 * 86400.0) {
+                return Err(format!("{field} must be 10 s to 7 days, got {v}"));
+            }
+        }
+        if self.users.is_empty() {
+            return Err(format!("{}: no [[user]]", self.users_file.display()));
+        }
+        for (i, u) in self.users.iter().enumerate() {
+            let at = format!(
+                "{}: user {} ({:?})",
+                self.users_file.display(),
+                i + 1,
+                u.name
+            );
+            rehab_common::config::validate_identifier_str(&u.name)
+                .map_err(|e| format!("{at}: name {e}"))?;
+            if self.users[..i].iter().any(|o| o.name == u.name) {
+                return Err(format!("{at}: the name is taken by an earlier user"));
+            }
+            if u.robots.is_empty() {
+                return Err(format!("{at}: robots is empty (list robot ids, or \"*\")"));
+            }
+            if let Some(r) = u
+                .robots
+                .iter()
+                .find(|r| *r != "*" && rehab_common::config::validate_identifier_str(r).is_err())
+            {
+                return Err(format!("{at}: robots: {r:?} is not a robot id"));
+            }
+            argon2::PasswordHash::new(&u.password_argon2).map_err(|e| {
+                format!("{at}: password_argon2 is not an argon2 PHC hash ({e}); `rehab clinic hash-password` makes one")
+            })?;
+        }
+        Ok(())
+    }
+
+    pub fn database_path(&self) -> PathBuf {
+        self.data_dir.join("clinic.sqlite3")
+    }
+
+    /// Whether `addr` may serve these accounts: an account with a committed example password
+    /// only in development mode and on loopback. The error names the account.
+    pub fn check_exposure(&self, addr: SocketAddr, development: bool) -> Result<(), String> {
+        let Some(u) = self
+            .users
+            .iter()
+            .find(|u| crate::auth::verify_any(&u.password_argon2, EXAMPLE_PASSWORDS))
+        else {
+            return Ok(());
+        };
+        match (development, addr.ip().is_loopback()) {
+            (true, true) => Ok(()),
+            (false, _) => Err(format!(
+                "user {:?} in {} has a committed example password: give every account its own \
+                 (`rehab clinic hash-password`), or run with --dev on a loopback address",
+                u.name,
+                self.users_file.display()
+            )),
+            (true, false) => Err(format!(
+                "user {:?} in {} has a committed example password and {addr} is not a loopback \
+                 address: development mode serves only 127.0.0.1 or ::1",
+                u.name,
+                self.users_file.display()
+            )),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(users: Vec<User>) -> ClinicConfig {
+        ClinicConfig {
+            users_file: "users.toml".into(),
+            data_dir: ".".into(),
+            server_names: vec!["localhost".into()],
+            extra_origins: vec![],
+            login_failures_per_minute: 5,
+            login_idle_timeout_s: 600.0,
+            login_max_age_s: 3600.0,
+            users,
+        }
+    }
+
+    fn user(name: &str, password: &str) -> User {
+        User {
+            name: name.into(),
+            role: Role::Therapist,
+            robots: vec!["robot1".into()],
+            password_argon2: crate::auth::hash_password(password).unwrap(),
+        }
+    }
+
+    #[test]
+    fn the_committed_config_loads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/clinic/clinic.toml");
+        let c = ClinicConfig::load(&dir).unwrap();
+        assert!(c.users.iter().any(|u| u.role == Role::Admin));
+        assert!(c.users.iter().any(|u| u.role == Role::Viewer));
+    }
+
+    #[test]
+    fn example_passwords_serve_only_in_development_on_loopback() {
+        let c = config(vec![
+            user("ana", "a-real-secret-1"),
+            user("bo", "therapist-example"),
+        ]);
+        let lo: SocketAddr = "127.0.0.1:8080".parse().unwrap();
+        let lan: SocketAddr = "192.168.1.20:8080".parse().unwrap();
+        assert!(c.check_exposure(lo, true).is_ok());
+        let e = c.check_exposure(lo, false).unwrap_err();
+        assert!(
+            e.contains("\"bo\"") && e.contains("example password"),
+            "{e}"
+        );
+        assert!(c
+            .check_exposure(lan, true)
+            .unwrap_err()
+            .contains("loopback"));
+        let c = config(vec![user("ana", "a-real-secret-1")]);
+        assert!(c.check_exposure(lan, false).is_ok());
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let mut c = config(vec![user("ana", "x-secret-123")]);
+        c.login_failures_per_minute = 0;
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .contains("login_failures_per_minute"));
+        let mut c = config(vec![
+            user("ana", "x-secret-123"),
+            user("ana", "y-secret-123"),
+        ]);
+        assert!(c.validate().unwrap_err().contains("taken"));
+        c.users.pop();
+        c.users[0].password_argon2 = "hunter2".into();
+        assert!(c.validate().unwrap_err().contains("password_argon2"));
+        let mut c = config(vec![user("ana", "x-secret-123")]);
+        c.users[0].robots = vec!["robot 1".into()];
+        assert!(c.validate().unwrap_err().contains("robots"));
+        let mut c = config(vec![user("ana", "x-secret-123")]);
+        c.server_names = vec!["http://evil".into()];
+        assert!(c.validate().unwrap_err().contains("server_names"));
+    }
+}

@@ -1,0 +1,522 @@
+//! The clinic's database (SQLite, `<data_dir>/clinic.sqlite3`): every session the clinic saw
+//! with its patient, plan, outcome and measures, and the audit trail of logins and commands.
+//!
+//! - The schema is versioned by `PRAGMA user_version`; [`MIGRATIONS`] brings any older file up
+//!   to date at open, each step in its own transaction.
+//! - A session is keyed by its id: stored from the robot's live summary or filled in from its
+//!   `…/session/*/summary` queryable after the clinic was down, it appears once.
+//! - WAL journal with `synchronous = FULL`: a stored session survives a power cut.
+
+use std::path::Path;
+
+use rusqlite::{params, Connection, OptionalExtension};
+use serde::Serialize;
+use serde_json::Value;
+
+/// Schema steps; `MIGRATIONS[k]` takes the file from version k to k + 1.
+pub const MIGRATIONS: &[&str] = &[
+    // 1: sessions and the command audit.
+    "CREATE TABLE sessions (
+        session_id   TEXT PRIMARY KEY,
+        robot_id     TEXT NOT NULL,
+        patient_id   TEXT,
+        exercise     TEXT NOT NULL,
+        controller   TEXT NOT NULL,
+        started_ms   INTEGER NOT NULL,
+        ended_ms     INTEGER NOT NULL,
+        outcome      TEXT NOT NULL,
+        measures     TEXT NOT NULL,
+        recording    TEXT,
+        summary      TEXT NOT NULL,
+        source       TEXT NOT NULL,
+        stored_ms    INTEGER NOT NULL
+    );
+    CREATE INDEX sessions_by_patient ON sessions (patient_id, started_ms);
+    CREATE TABLE command_audit (
+        id          INTEGER PRIMARY KEY AUTOINCREMENT,
+        at_ms       INTEGER NOT NULL,
+        user_name   TEXT NOT NULL,
+        role        TEXT NOT NULL,
+        robot_id    TEXT NOT NULL,
+        command     TEXT NOT NULL,
+        accepted    INTEGER NOT NULL,
+        answer      TEXT NOT NULL
+    );",
+    // 2: the plan each session ran, and the login audit.
+    "ALTER TABLE sessions ADD COLUMN plan TEXT NOT NULL DEFAULT '{}';
+    CREATE TABLE login_audit (
+        id          INTEGER PRIMARY KEY AUTOINCREMENT,
+        at_ms       INTEGER NOT NULL,
+        user_name   TEXT NOT NULL,
+        remote      TEXT NOT NULL,
+        outcome     TEXT NOT NULL
+    );",
+];
+
+/// Where a stored session came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The robot's summary as it was published.
+    Live,
+    /// The robot's summary asked for later (the clinic was down when it ended).
+    FilledIn,
+}
+
+impl Source {
+    fn name(self) -> &'static str {
+        match self {
+            Source::Live => "live",
+            Source::FilledIn => "filled_in",
+        }
+    }
+}
+
+/// One stored session, as the API returns it.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StoredSession {
+    pub session_id: String,
+    pub robot_id: String,
+    pub patient_id: Option<String>,
+    pub exercise: String,
+    pub controller: String,
+    pub plan: Value,
+    pub started_ms: i64,
+    pub ended_ms: i64,
+    pub outcome: String,
+    /// The outcome measures (`OutcomeSummary`): per movement and for the session.
+    pub measures: Value,
+    pub recording: Option<String>,
+    pub source: String,
+}
+
+/// One audited command.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct AuditedCommand {
+    pub at_ms: i64,
+    pub user: String,
+    pub role: String,
+    pub robot_id: String,
+    pub command: Value,
+    pub accepted: bool,
+    pub answer: Value,
+}
+
+pub struct Store {
+    db: Connection,
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// The fields of a robot's summary (`LaunchReport` JSON) the history keeps; None when it is
+/// not a session summary (an error names the missing field).
+fn session_row(summary: &Value) -> Result<StoredSession, String> {
+    let text = |k: &str| {
+        summary[k]
+            .as_str()
+            .map(String::from)
+            .ok_or_else(|| format!("the summary has no `{k}`"))
+    };
+    let session_id = text("session_id")?;
+    rehab_common::config::validate_identifier_str(&session_id).or_else(|_| {
+        // Session ids are `<session name>-<unix ms>`: up to 32 + 14 characters.
+        if session_id.len() <= 64
+            && session_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            Ok(())
+        } else {
+            Err(format!("session_id {session_id:?} is not a session id"))
+        }
+    })?;
+    let duration = summary["timing"]["ticks"].as_f64().unwrap_or(0.0)
+        / summary["timing"]["rate_hz"]
+            .as_f64()
+            .unwrap_or(1.0)
+            .max(1e-9);
+    Ok(StoredSession {
+        session_id,
+        robot_id: text("robot_id")?,
+        patient_id: summary["patient_id"].as_str().map(String::from),
+        exercise: text("session")?,
+        controller: text("controller")?,
+        plan: serde_json::json!({
+            "exercise": summary["session"],
+            "controller": summary["controller"],
+            "patient_id": summary["patient_id"],
+            "duration_s": summary["duration_s"].as_f64().unwrap_or(duration),
+        }),
+        started_ms: summary["started_unix_ms"].as_i64().unwrap_or(0),
+        ended_ms: summary["ended_unix_ms"].as_i64().unwrap_or(0),
+        outcome: summary["outcome"]
+            .as_str()
+            .map(String::from)
+            .unwrap_or_else(|| summary["outcome"].to_string()),
+        measures: summary["outcomes"].clone(),
+        recording: summary["recording"]["path"].as_str().map(String::from),
+        source: String::new(),
+    })
+}
+
+impl Store {
+    /// Opens (creating) the database and migrates it to the current schema.
+    pub fn open(path: &Path) -> anyhow::Result<Store> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+        }
+        let db = Connection::open(path)
+            .map_err(|e| anyhow::anyhow!("cannot open the database {}: {e}", path.display()))?;
+        let mut s = Store { db };
+        s.migrate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(s)
+    }
+
+    pub fn open_in_memory() -> anyhow::Result<Store> {
+        let mut s = Store {
+            db: Connection::open_in_memory()?,
+        };
+        s.migrate()?;
+        Ok(s)
+    }
+
+    pub fn schema_version(&self) -> rusqlite::Result<usize> {
+        self.db
+            .pragma_query_value(None, "user_version", |r| r.get::<_, i64>(0))
+            .map(|v| v as usize)
+    }
+
+    fn migrate(&mut self) -> anyhow::Result<()> {
+        self.db.pragma_update(None, "journal_mode", "WAL")?;
+        self.db.pragma_update(None, "synchronous", "FULL")?;
+        self.db.busy_timeout(std::time::Duration::from_secs(5))?;
+        let at = self.schema_version()?;
+        if at > MIGRATIONS.len() {
+            anyhow::bail!(
+                "the database is at schema version {at}, newer than this clinic service knows ({}): run a newer one",
+                MIGRATIONS.len()
+            );
+        }
+        for (k, sql) in MIGRATIONS.iter().enumerate().skip(at) {
+            let tx = self.db.transaction()?;
+            tx.execute_batch(sql)
+                .map_err(|e| anyhow::anyhow!("migration to version {}: {e}", k + 1))?;
+            tx.pragma_update(None, "user_version", (k + 1) as i64)?;
+            tx.commit()?;
+        }
+        Ok(())
+    }
+
+    /// Stores a session from the robot's summary unless it is stored already; returns whether
+    /// it was new.
+    pub fn store_summary(&self, summary: &Value, source: Source) -> Result<bool, String> {
+        let s = session_row(summary)?;
+        let n = self
+            .db
+            .execute(
+                "INSERT INTO sessions (session_id, robot_id, patient_id, exercise, controller, plan,
+                     started_ms, ended_ms, outcome, measures, recording, summary, source, stored_ms)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)
+                 ON CONFLICT (session_id) DO NOTHING",
+                params![
+                    s.session_id,
+                    s.robot_id,
+                    s.patient_id,
+                    s.exercise,
+                    s.controller,
+                    s.plan.to_string(),
+                    s.started_ms,
+                    s.ended_ms,
+                    s.outcome,
+                    s.measures.to_string(),
+                    s.recording,
+                    summary.to_string(),
+                    source.name(),
+                    now_ms(),
+                ],
+            )
+            .map_err(|e| format!("cannot store session {}: {e}", s.session_id))?;
+        Ok(n == 1)
+    }
+
+    fn sessions_where(&self, clause: &str, arg: &str) -> rusqlite::Result<Vec<StoredSession>> {
+        let sql = format!(
+            "SELECT session_id, robot_id, patient_id, exercise, controller, plan, started_ms,
+                    ended_ms, outcome, measures, recording, source
+             FROM sessions WHERE {clause} ORDER BY started_ms, session_id"
+        );
+        let mut q = self.db.prepare(&sql)?;
+        let rows = q.query_map([arg], |r| {
+            let json = |i: usize| -> rusqlite::Result<Value> {
+                let t: String = r.get(i)?;
+                Ok(serde_json::from_str(&t).unwrap_or(Value::Null))
+            };
+            Ok(StoredSession {
+                session_id: r.get(0)?,
+                robot_id: r.get(1)?,
+                patient_id: r.get(2)?,
+                exercise: r.get(3)?,
+                controller: r.get(4)?,
+                plan: json(5)?,
+                started_ms: r.get(6)?,
+                ended_ms: r.get(7)?,
+                outcome: r.get(8)?,
+                measures: json(9)?,
+                recording: r.get(10)?,
+                source: r.get(11)?,
+            })
+        })?;
+        rows.collect()
+    }
+
+    /// A patient's sessions, oldest first.
+    pub fn patient_sessions(&self, patient: &str) -> rusqlite::Result<Vec<StoredSession>> {
+        self.sessions_where("patient_id = ?1", patient)
+    }
+
+    pub fn robot_sessions(&self, robot: &str) -> rusqlite::Result<Vec<StoredSession>> {
+        self.sessions_where("robot_id = ?1", robot)
+    }
+
+    pub fn session(&self, id: &str) -> rusqlite::Result<Option<StoredSession>> {
+        Ok(self.sessions_where("session_id = ?1", id)?.pop())
+    }
+
+    /// The robot's whole summary of a stored session.
+    pub fn summary(&self, id: &str) -> rusqlite::Result<Option<Value>> {
+        self.db
+            .query_row(
+                "SELECT summary FROM sessions WHERE session_id = ?1",
+                [id],
+                |r| r.get::<_, String>(0),
+            )
+            .optional()
+            .map(|t| t.and_then(|t| serde_json::from_str(&t).ok()))
+    }
+
+    /// Patients with sessions on the given robots (`None`: every robot), with their session
+    /// counts and last session time.
+    pub fn patients(&self, robots: Option<&[String]>) -> rusqlite::Result<Vec<(String, i64, i64)>> {
+        let mut q = self.db.prepare(
+            "SELECT patient_id, robot_id, started_ms FROM sessions WHERE patient_id IS NOT NULL
+             ORDER BY patient_id",
+        )?;
+        let rows = q.query_map([], |r| {
+            Ok((
+                r.get::<_, String>(0)?,
+                r.get::<_, String>(1)?,
+                r.get::<_, i64>(2)?,
+            ))
+        })?;
+        let mut out: Vec<(String, i64, i64)> = Vec::new();
+        for row in rows {
+            let (p, robot, at) = row?;
+            if robots.is_some_and(|rs| !rs.contains(&robot)) {
+                continue;
+            }
+            match out.last_mut() {
+                Some(last) if last.0 == p => {
+                    last.1 += 1;
+                    last.2 = last.2.max(at);
+                }
+                _ => out.push((p, 1, at)),
+            }
+        }
+        Ok(out)
+    }
+
+    pub fn audit_command(
+        &self,
+        user: &str,
+        role: &str,
+        robot: &str,
+        command: &Value,
+        accepted: bool,
+        answer: &Value,
+    ) -> rusqlite::Result<()> {
+        self.db.execute(
+            "INSERT INTO command_audit (at_ms, user_name, role, robot_id, command, accepted, answer)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                now_ms(),
+                user,
+                role,
+                robot,
+                command.to_string(),
+                accepted,
+                answer.to_string()
+            ],
+        )?;
+        Ok(())
+    }
+
+    pub fn audit_login(&self, user: &str, remote: &str, outcome: &str) -> rusqlite::Result<()> {
+        self.db.execute(
+            "INSERT INTO login_audit (at_ms, user_name, remote, outcome) VALUES (?1, ?2, ?3, ?4)",
+            params![now_ms(), user, remote, outcome],
+        )?;
+        Ok(())
+    }
+
+    /// The last `limit` audited commands, newest first.
+    pub fn commands(&self, limit: u32) -> rusqlite::Result<Vec<AuditedCommand>> {
+        let mut q = self.db.prepare(
+            "SELECT at_ms, user_name, role, robot_id, command, accepted, answer FROM command_audit
+             ORDER BY id DESC LIMIT ?1",
+        )?;
+        let rows = q.query_map([limit], |r| {
+            let json = |i: usize| -> rusqlite::Result<Value> {
+                let t: String = r.get(i)?;
+                Ok(serde_json::from_str(&t).unwrap_or(Value::String(t)))
+            };
+            Ok(AuditedCommand {
+                at_ms: r.get(0)?,
+                user: r.get(1)?,
+                role: r.get(2)?,
+                robot_id: r.get(3)?,
+                command: json(4)?,
+                accepted: r.get(5)?,
+                answer: json(6)?,
+            })
+        })?;
+        rows.collect()
+    }
+
+    /// Logins audited (user, outcome), oldest first.
+    pub fn logins(&self) -> rusqlite::Result<Vec<(String, String)>> {
+        let mut q = self
+            .db
+            .prepare("SELECT user_name, outcome FROM login_audit ORDER BY id")?;
+        let rows = q.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        rows.collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(id: &str, patient: Option<&str>, started: i64) -> Value {
+        serde_json::json!({
+            "session_id": id, "robot_id": "robot1", "patient_id": patient, "session": "case1",
+            "controller": "HAIPC", "started_unix_ms": started, "ended_unix_ms": started + 30_000,
+            "outcome": "Finished", "timing": {"ticks": 30000, "rate_hz": 1000.0},
+            "outcomes": {"repetitions": 3, "session": {"sparc": -1.6}},
+            "recording": {"path": format!("out/{id}.mcap")},
+        })
+    }
+
+    #[test]
+    fn a_session_is_stored_once_whether_live_or_filled_in() {
+        let s = Store::open_in_memory().unwrap();
+        let a = summary("case1-1000", Some("P-1"), 1000);
+        assert_eq!(s.store_summary(&a, Source::Live), Ok(true));
+        assert_eq!(s.store_summary(&a, Source::FilledIn), Ok(false));
+        assert_eq!(
+            s.store_summary(&summary("case1-900", Some("P-1"), 900), Source::FilledIn),
+            Ok(true)
+        );
+        let got = s.patient_sessions("P-1").unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!(got[0].session_id, "case1-900", "oldest first");
+        assert_eq!(
+            (got[0].source.as_str(), got[1].source.as_str()),
+            ("filled_in", "live")
+        );
+        assert_eq!(got[1].measures["session"]["sparc"], -1.6);
+        assert_eq!(got[1].plan["duration_s"], 30.0);
+        assert_eq!(got[1].recording.as_deref(), Some("out/case1-1000.mcap"));
+        assert_eq!(
+            s.summary("case1-1000").unwrap().unwrap()["outcome"],
+            "Finished"
+        );
+        assert_eq!(
+            s.patients(None).unwrap(),
+            vec![("P-1".to_string(), 2, 1000)]
+        );
+        assert!(s
+            .patients(Some(&["robot2".to_string()]))
+            .unwrap()
+            .is_empty());
+    }
+
+    #[test]
+    fn a_summary_without_its_ids_is_refused_naming_the_field() {
+        let s = Store::open_in_memory().unwrap();
+        let e = s
+            .store_summary(&serde_json::json!({"robot_id": "r"}), Source::Live)
+            .unwrap_err();
+        assert!(e.contains("session_id"), "{e}");
+        let mut bad = summary("x", None, 0);
+        bad["session_id"] = "../../etc".into();
+        assert!(s
+            .store_summary(&bad, Source::Live)
+            .unwrap_err()
+            .contains("not a session id"));
+    }
+
+    #[test]
+    fn an_older_database_is_migrated_and_keeps_its_rows_and_a_newer_one_is_refused() {
+        let dir = std::env::temp_dir().join(format!("rehab-store-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = dir.join("clinic.sqlite3");
+        {
+            // A version-1 file with one session, as the first release wrote it.
+            std::fs::create_dir_all(&dir).unwrap();
+            let db = Connection::open(&path).unwrap();
+            db.execute_batch(MIGRATIONS[0]).unwrap();
+            db.pragma_update(None, "user_version", 1).unwrap();
+            db.execute(
+                "INSERT INTO sessions VALUES ('case1-1', 'robot1', 'P-2', 'case1', 'HIPC', 1, 2,
+                 'Finished', '{}', NULL, '{}', 'live', 3)",
+                [],
+            )
+            .unwrap();
+        }
+        let s = Store::open(&path).unwrap();
+        assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len());
+        let got = s.patient_sessions("P-2").unwrap();
+        assert_eq!((got.len(), &got[0].plan), (1, &serde_json::json!({})));
+        s.audit_login("ana", "127.0.0.1", "ok").unwrap();
+        drop(s);
+        let db = Connection::open(&path).unwrap();
+        db.pragma_update(None, "user_version", 99).unwrap();
+        drop(db);
+        let e = Store::open(&path).err().unwrap().to_string();
+        assert!(e.contains("version 99"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn commands_are_audited_with_who_what_and_the_answer() {
+        let s = Store::open_in_memory().unwrap();
+        let cmd = serde_json::json!({"command": "pause"});
+        s.audit_command(
+            "ana",
+            "therapist",
+            "robot1",
+            &cmd,
+            true,
+            &serde_json::json!({"accepted": true}),
+        )
+        .unwrap();
+        s.audit_command(
+            "bo",
+            "viewer",
+            "robot1",
+            &cmd,
+            false,
+            &serde_json::json!({"reason": "role"}),
+        )
+        .unwrap();
+        let got = s.commands(10).unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!((got[0].user.as_str(), got[0].accepted), ("bo", false));
+        assert_eq!(got[1].command, cmd);
+    }
+}
