@@ -470,3 +470,63 @@ print(json.dumps({"counts": counts, "first": first, "tf": tf}))
         );
     }
 }
+
+/// `rehab report FILE --out PAGE`: the page's text.
+fn report_page(file: &Path, page: &Path) -> String {
+    let mut c = std::process::Command::new(release_bin("rehab"));
+    c.arg("report").arg(file).arg("--out").arg(page);
+    let o = run(c);
+    assert!(
+        o.status.success(),
+        "rehab report {}: {}",
+        file.display(),
+        stderr(&o)
+    );
+    std::fs::read_to_string(page).expect("the page")
+}
+
+#[test]
+fn a_report_of_a_recording_and_of_its_summary_shows_the_plots_the_measures_per_movement_and_the_events(
+) {
+    let (out, s) = recorded_session(
+        "rp",
+        &[
+            "--seconds",
+            "25",
+            "--mode",
+            "lockstep",
+            "--patient-id",
+            "P-report",
+        ],
+    );
+    let file = recording_of(&s);
+    let page = report_page(&file, &out.0.join("from-recording.html"));
+    let laps = s["outcomes"]["repetitions"].as_u64().unwrap();
+    assert_eq!(laps, 2, "25 s of a 10 s ellipse: {s}");
+    assert_eq!(page.matches("<tr class=\"movement\">").count(), 2);
+    assert!(page.contains("<svg"), "inline plots");
+    assert!(
+        !page.contains("<script") && !page.contains("src=\"http"),
+        "self-contained"
+    );
+    assert!(page.contains("P-report"), "the patient");
+    // The measures recomputed from the recorded ticks are the supervisor's own.
+    let sparc = format!(
+        "{:.4}",
+        s["outcomes"]["movements"][0]["sparc"].as_f64().unwrap()
+    );
+    assert!(
+        page.contains(&format!("<td class=\"num\">{sparc}</td>")),
+        "movement 1 SPARC {sparc}"
+    );
+    let transitions = s["transitions"].as_array().unwrap().len();
+    assert!(page.matches("<tr class=\"event\">").count() >= transitions);
+    // From the summary: the same measures, its transitions, and the recording's plots.
+    let page2 = report_page(
+        &out.0.join("summary.json"),
+        &out.0.join("from-summary.html"),
+    );
+    assert!(page2.contains(&format!("<td class=\"num\">{sparc}</td>")));
+    assert_eq!(page2.matches("<tr class=\"event\">").count(), transitions);
+    assert!(page2.contains("<svg"));
+}

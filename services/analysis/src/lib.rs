@@ -9,5 +9,6 @@
 
 pub mod plots;
 pub mod report;
+pub mod session_report;
 pub mod sweep;
 pub mod tuning;

@@ -63,6 +63,31 @@ fn bounds(panel: &Panel) -> (f64, f64, f64, f64) {
 pub fn draw(path: &Path, panels: &[Panel]) -> anyhow::Result<()> {
     let height = 360 * panels.len() as u32;
     let root = BitMapBackend::new(path, (1100, height)).into_drawing_area();
+    draw_on(&root, panels)?;
+    root.present()
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))?;
+    Ok(())
+}
+
+/// The same panels as an SVG document (for a self-contained HTML page).
+pub fn draw_svg(panels: &[Panel], width: u32, panel_height: u32) -> anyhow::Result<String> {
+    let mut svg = String::new();
+    {
+        let size = (width, panel_height * panels.len() as u32);
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        draw_on(&root, panels)?;
+        root.present().map_err(|e| anyhow!("{e}"))?;
+    }
+    Ok(svg)
+}
+
+fn draw_on<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    panels: &[Panel],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let areas = root.split_evenly((panels.len(), 1));
     for (area, panel) in areas.iter().zip(panels) {
@@ -101,8 +126,6 @@ pub fn draw(path: &Path, panels: &[Panel]) -> anyhow::Result<()> {
             .draw()
             .map_err(|e| anyhow!("{e}"))?;
     }
-    root.present()
-        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))?;
     Ok(())
 }
 

@@ -74,6 +74,10 @@ pub struct ClinicConfig {
     pub login_idle_timeout_s: f64,
     /// A login lapses this long after it was made, used or not.
     pub login_max_age_s: f64,
+    /// The service is reached over HTTPS (a TLS-terminating proxy in front): the login cookie
+    /// carries `Secure` and responses `Strict-Transport-Security`.
+    #[serde(default)]
+    pub secure_cookies: bool,
     #[serde(skip)]
     pub users: Vec<User>,
 }
@@ -222,6 +226,7 @@ mod tests {
             login_failures_per_minute: 5,
             login_idle_timeout_s: 600.0,
             login_max_age_s: 3600.0,
+            secure_cookies: false,
             users,
         }
     }

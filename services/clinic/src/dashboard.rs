@@ -693,7 +693,8 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
     }
     let store = crate::store::Store::open(&o.clinic.database_path())?;
     info!("history in {}", o.clinic.database_path().display());
-    let clinic = start(config, store, crate::guard::Accounts::new(o.clinic, false))?;
+    let secure = o.clinic.secure_cookies;
+    let clinic = start(config, store, crate::guard::Accounts::new(o.clinic, secure))?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

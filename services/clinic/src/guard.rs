@@ -316,6 +316,7 @@ mod tests {
             login_failures_per_minute: 5,
             login_idle_timeout_s: 60.0,
             login_max_age_s: 600.0,
+            secure_cookies: false,
             users: vec![],
         }
     }

@@ -58,6 +58,15 @@ pub enum RecordCommand {
 }
 
 #[derive(Args)]
+pub struct ReportArgs {
+    /// A recording (.mcap) or a stored session's summary (JSON).
+    pub file: PathBuf,
+    /// The page (default: FILE with the extension .html).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Args)]
 pub struct ExportArgs {
     /// The recording (`.mcap`, or a crash's `.mcap.part`: read up to its last chunk).
     pub file: PathBuf,

@@ -60,6 +60,10 @@ enum Command {
     },
     /// A recording's ticks as CSV (every field) and its summary as JSON.
     Export(cli::ExportArgs),
+    /// One session as a self-contained HTML page: plots, the measures per movement, the
+    /// events. FILE: a recording (.mcap), or a stored session's summary (summary.json, or the
+    /// clinic's /api/sessions/<id> answer).
+    Report(cli::ReportArgs),
     /// Replays a recording: each stage fed its recorded inputs must reproduce its recorded
     /// outputs bit for bit; the metrics recomputed; what-ifs through other controllers.
     Replay(cli::ReplayArgs),
@@ -110,6 +114,7 @@ fn main() {
             what: RecordCommand::Info { file },
         } => recording::info(&file),
         Command::Export(a) => recording::export(&a),
+        Command::Report(a) => report(&a),
         Command::Replay(a) => recording::replay(&a),
         Command::Bench {
             what: BenchCommand::Telemetry(a),
@@ -152,5 +157,18 @@ fn hash_password() -> anyhow::Result<()> {
     }
     let hash = rehab_clinic::auth::hash_password(password).map_err(|e| anyhow::anyhow!(e))?;
     println!("{hash}");
+    Ok(())
+}
+
+/// `rehab report FILE [--out PAGE.html]`.
+fn report(a: &cli::ReportArgs) -> anyhow::Result<()> {
+    let page = rehab_analysis::session_report::SessionReport::of_file(&a.file)?.html()?;
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| a.file.with_extension("html"));
+    std::fs::write(&out, page)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
+    println!("wrote {}", out.display());
     Ok(())
 }
