@@ -907,3 +907,66 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         "the audit is for admins"
     );
 }
+
+#[test]
+fn two_clinic_routers_joined_carry_robots_on_each_to_one_dashboard_that_sees_and_commands_all() {
+    let _one_at_a_time = realtime_lock();
+    let plain = config_dir().join("zenoh/clinic-router-plain.json5");
+    let plain = plain.to_str().unwrap();
+    let a = ClinicService::start(&["--zenoh-config", plain, "--listen", "tcp/127.0.0.1:0"]);
+    let b = ClinicService::start(&[
+        "--zenoh-config",
+        plain,
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--connect",
+        &a.locators[0],
+    ]);
+    let (r1, r2) = (robot_id("ra"), robot_id("rb"));
+    let (p1, p2) = (Prefix::new("cra"), Prefix::new("crb"));
+    let (o1, o2) = (OutDir::new("cra"), OutDir::new("crb"));
+    // Robot 1 on router A, robot 2 on router B.
+    let _s1 = KillOnDrop(Some(spawn(launch_cmd(
+        &session("case1"),
+        &p1,
+        &o1,
+        &telemetry_args("20", &r1, &a.locators[0]),
+    ))));
+    let _s2 = KillOnDrop(Some(spawn(launch_cmd(
+        &session("case1"),
+        &p2,
+        &o2,
+        &telemetry_args("20", &r2, &b.locators[0]),
+    ))));
+    // Router A's dashboard follows both, and so does B's.
+    for clinic in [&a, &b] {
+        for r in [&r1, &r2] {
+            wait_until_live(clinic, r);
+        }
+    }
+    // A command from A's dashboard reaches the robot behind B, and its answer comes back.
+    let (status, answer) = a.command(&r2, r#"{"command":"pause"}"#);
+    assert_eq!(
+        (status, &answer["accepted"]),
+        (200, &serde_json::json!(true)),
+        "{answer}"
+    );
+    let (_, answer) = a.command(&r2, r#"{"command":"resume"}"#);
+    assert_eq!(answer["accepted"], true, "{answer}");
+    // Frames keep coming from both on A, without gaps.
+    let before = a.get(&format!("/api/robots/{r2}/view"))["samples_received"]
+        .as_u64()
+        .unwrap();
+    a.wait_for(
+        "robot 2's samples advancing on A",
+        Duration::from_secs(5),
+        |c| {
+            let v = c.get(&format!("/api/robots/{r2}/view"));
+            (v["samples_received"].as_u64().unwrap_or(0) > before + 500).then_some(())
+        },
+    );
+    for r in [&r1, &r2] {
+        let v = a.get(&format!("/api/robots/{r}/view"));
+        assert_eq!(v["frames_missing"], 0, "{r}: {}", v["frames_missing"]);
+    }
+}

@@ -107,6 +107,52 @@ impl RobotView {
 pub struct ClinicState {
     pub robots: BTreeMap<String, RobotView>,
     pub version: u64,
+    /// Every robot's frames since the last `GET /api/stats?reset=true`.
+    pub stats: ClinicStats,
+}
+
+/// What the clinic took in: frames, samples, losses, and each frame's end-to-end latency (its
+/// first sample's handover on the robot to the clinic's state, same-host clocks only).
+#[derive(Debug)]
+pub struct ClinicStats {
+    pub frames: u64,
+    pub samples: u64,
+    pub missing: u64,
+    pub latency_us: hdrhistogram::Histogram<u64>,
+}
+
+impl Default for ClinicStats {
+    fn default() -> Self {
+        ClinicStats {
+            frames: 0,
+            samples: 0,
+            missing: 0,
+            // 1 µs to 100 s, 3 significant figures.
+            latency_us: hdrhistogram::Histogram::new_with_bounds(1, 100_000_000, 3)
+                .expect("valid histogram bounds"),
+        }
+    }
+}
+
+impl ClinicStats {
+    fn frame(&mut self, f: &Frame, missing: u64, arrival_ns: u64) {
+        self.frames += 1;
+        self.samples += f.samples.len() as u64;
+        self.missing += missing;
+        if let Some(s) = f.samples.first().filter(|s| s.supervisor_ns > 0) {
+            let us = arrival_ns.saturating_sub(s.supervisor_ns) / 1000;
+            let _ = self.latency_us.record(us.clamp(1, 100_000_000));
+        }
+    }
+
+    pub fn report(&self) -> Value {
+        let h = &self.latency_us;
+        json!({
+            "frames": self.frames, "samples": self.samples, "frames_missing": self.missing,
+            "latency_us": {"count": h.len(), "p50": h.value_at_quantile(0.5),
+                "p99": h.value_at_quantile(0.99), "max": h.max()},
+        })
+    }
 }
 
 impl ClinicState {
@@ -121,8 +167,9 @@ impl ClinicState {
 
     /// A frame, live (`history` false) or from the history queryable. Returns true when
     /// the session was first seen mid-way and its history should be fetched.
-    fn frame(&mut self, f: Frame, history: bool) -> bool {
+    fn frame(&mut self, f: Frame, history: bool, arrival_ns: u64) -> bool {
         let v = self.bump();
+        let mut lost = 0;
         let r = self.robot(&f.robot_id);
         if r.session_id.as_deref() != Some(&f.session_id) {
             if history {
@@ -139,6 +186,7 @@ impl ClinicState {
                 fetch = true;
             }
             let missing = r.gaps.observe(f.seq);
+            lost = missing;
             if missing > 0 {
                 warn!(
                     "robot `{}` session {}: {missing} frame(s) lost before frame {}",
@@ -159,6 +207,9 @@ impl ClinicState {
         }
         while r.points.len() > MAX_POINTS {
             r.points.pop_first();
+        }
+        if !history {
+            self.stats.frame(&f, lost, arrival_ns);
         }
         fetch
     }
@@ -321,6 +372,7 @@ fn take_session_sample(
     store: &Mutex<crate::store::Store>,
     sample: &zenoh::sample::Sample,
 ) {
+    let arrival_ns = rehab_telemetry::now_ns();
     let key = sample.key_expr().as_str().to_string();
     let Some((robot, sid, what)) = parse_session_key(&key) else {
         return;
@@ -346,7 +398,7 @@ fn take_session_sample(
             foxglove.frame(&f);
             let fetch = state
                 .lock()
-                .map(|mut st| st.frame(f, false))
+                .map(|mut st| st.frame(f, false, arrival_ns))
                 .unwrap_or(false);
             if fetch {
                 fetch_history(
@@ -440,7 +492,7 @@ fn fetch_history(
                     if let Ok(f) = Frame::decode(&s.payload().to_bytes()) {
                         n += 1;
                         if let Ok(mut st) = state.lock() {
-                            st.frame(f, true);
+                            st.frame(f, true, 0);
                         }
                     }
                 }
@@ -476,6 +528,36 @@ async fn robots(State(c): State<Arc<Clinic>>, access: Access) -> Json<Vec<RobotS
         })
         .unwrap_or_default(),
     )
+}
+
+#[derive(Deserialize)]
+struct StatsQuery {
+    #[serde(default)]
+    reset: bool,
+}
+
+/// `GET /api/stats[?reset=true]` (admins): what the clinic took in since the last reset, and
+/// how many robots are online.
+async fn stats(
+    State(c): State<Arc<Clinic>>,
+    access: Access,
+    Query(q): Query<StatsQuery>,
+) -> Response {
+    if access.0.role != crate::config::Role::Admin {
+        return refuse(
+            StatusCode::FORBIDDEN,
+            "the service's statistics are for admins",
+        );
+    }
+    let Ok(mut st) = c.state.lock() else {
+        return refuse(StatusCode::INTERNAL_SERVER_ERROR, "state poisoned");
+    };
+    let mut v = st.stats.report();
+    v["robots_online"] = json!(st.robots.values().filter(|r| r.online).count());
+    if q.reset {
+        st.stats = ClinicStats::default();
+    }
+    Json(v).into_response()
 }
 
 #[derive(Deserialize)]
@@ -655,6 +737,7 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         .route("/api/logout", post(crate::guard::logout))
         .route("/api/me", get(crate::guard::me))
         .route("/api/robots", get(robots))
+        .route("/api/stats", get(stats))
         .route("/api/robots/{robot}/view", get(view))
         .route("/api/robots/{robot}/cmd", post(command))
         .route("/api/patients", get(crate::history::patients))
@@ -715,9 +798,15 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
             .iter()
             .map(|l| l.to_string())
             .collect();
-        println!("zenoh locators: {}", locators.join(" "));
-        println!("dashboard at http://{addr}/");
-        println!("foxglove live view at ws://{addr}/foxglove");
+        // Written, not printed: a closed stdout (its reader gone) must not end the service.
+        {
+            use std::io::Write;
+            let mut out = std::io::stdout();
+            let _ = writeln!(out, "zenoh locators: {}", locators.join(" "));
+            let _ = writeln!(out, "dashboard at http://{addr}/");
+            let _ = writeln!(out, "foxglove live view at ws://{addr}/foxglove");
+            let _ = out.flush();
+        }
         info!("clinic dashboard at http://{addr}/");
         let started = Instant::now();
         axum::serve(

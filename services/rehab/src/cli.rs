@@ -101,6 +101,9 @@ pub enum BenchCommand {
     Telemetry(TelemetryBenchArgs),
     /// The loop's sensor-to-command latency in real time, against null stages (the floor).
     Loop(LoopBenchArgs),
+    /// Many robots per clinic: N robots' telemetry at the real rate into one clinic service;
+    /// its end-to-end latency, loss, CPU and memory for each N.
+    Clinic(ClinicBenchArgs),
 }
 
 #[derive(Args)]
@@ -159,6 +162,16 @@ pub struct TelemetryBenchArgs {
     pub subscribers: usize,
     #[arg(long)]
     pub prefix: Option<String>,
+}
+
+#[derive(Args)]
+pub struct ClinicBenchArgs {
+    /// The robot counts, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,5,10,20,50")]
+    pub robots: Vec<usize>,
+    /// Seconds measured per N (after a 2 s warm-up).
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
 }
 
 #[derive(Args)]

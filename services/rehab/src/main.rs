@@ -16,6 +16,7 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_clinic;
 mod cli;
 mod offline;
 mod recording;
@@ -122,6 +123,9 @@ fn main() {
         Command::Bench {
             what: BenchCommand::Loop(a),
         } => bench::run_loop(&a),
+        Command::Bench {
+            what: BenchCommand::Clinic(a),
+        } => bench_clinic::run(&a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
