@@ -529,8 +529,13 @@ impl Drop for KillOnDrop {
 }
 
 /// A clinic config in `dir` with these accounts (name, role, robots), each with the password
-/// `<name>-pw-for-tests`; returns the config's path. The history goes to `dir/data`.
-pub fn clinic_config_with_users(dir: &OutDir, users: &[(&str, &str, &[&str])]) -> PathBuf {
+/// `<name>-pw-for-tests`, answering to 127.0.0.1 only, plus `extra` lines; returns the
+/// config's path. The history goes to `dir/data`.
+pub fn clinic_config_with_users(
+    dir: &OutDir,
+    users: &[(&str, &str, &[&str])],
+    extra: &str,
+) -> PathBuf {
     use std::io::Write;
     std::fs::create_dir_all(&dir.0).expect("config dir");
     let mut text = String::new();
@@ -555,8 +560,10 @@ pub fn clinic_config_with_users(dir: &OutDir, users: &[(&str, &str, &[&str])]) -
     let config = dir.0.join("clinic.toml");
     std::fs::write(
         &config,
-        "users_file = \"users.toml\"\ndata_dir = \"data\"\nserver_names = [\"127.0.0.1\", \"localhost\"]\n\
-         login_failures_per_minute = 5\nlogin_idle_timeout_s = 600.0\nlogin_max_age_s = 3600.0\n",
+        format!(
+            "users_file = \"users.toml\"\ndata_dir = \"data\"\nserver_names = [\"127.0.0.1\"]\n\
+             login_failures_per_minute = 5\nlogin_idle_timeout_s = 600.0\nlogin_max_age_s = 3600.0\n{extra}\n"
+        ),
     )
     .expect("clinic.toml");
     config

@@ -726,6 +726,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
             ("watcher", "viewer", &[visible.as_str()]),
             ("boss", "admin", &["*"]),
         ],
+        "",
     );
     let data = std::sync::Arc::new(OutDir::new("ch-data"));
     let peer = config_dir().join("zenoh/clinic-peer.json5");
@@ -755,6 +756,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         );
     }
     let boss = clinic.cookie.clone();
+    let boss_cookie = boss.clone();
 
     // The viewer: sees only its robot; its Start is rejected; the other robot's API is a 403.
     let browser = Browser::start();
@@ -905,6 +907,33 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         clinic.get_status("/api/audit/commands", &[]).0,
         403,
         "the audit is for admins"
+    );
+
+    // The same service under a name it does not answer to (a DNS-rebinding page): refused,
+    // and what that page posts to the real name reaches no login (its Origin is foreign, and
+    // it cannot send JSON without a preflight the service never grants).
+    let port = clinic.http.rsplit(':').next().unwrap().to_string();
+    browser.goto(&format!("http://localhost:{port}/"));
+    let body = browser.text("body").unwrap_or_default();
+    assert!(
+        body.contains("is not a name of this clinic service"),
+        "{body}"
+    );
+    clinic.cookie = boss_cookie;
+    let logins_before = clinic.get("/api/audit/logins").as_array().unwrap().len();
+    let posted = browser.rt.block_on(browser.c().execute_async(
+        &format!(
+            "const done = arguments[arguments.length - 1]; \
+             fetch('http://127.0.0.1:{port}/api/login', {{method: 'POST', mode: 'no-cors', body: JSON.stringify({{user: 'boss', password: 'boss-pw-for-tests'}})}}) \
+               .then(() => done('sent'), (e) => done('failed: ' + e));"
+        ),
+        vec![],
+    ));
+    assert!(posted.is_ok(), "{posted:?}");
+    let logins_after = clinic.get("/api/audit/logins").as_array().unwrap().len();
+    assert_eq!(
+        logins_after, logins_before,
+        "the foreign page's post reached no login"
     );
 }
 
