@@ -4,6 +4,7 @@
 //! Hosts and Origins, and too many failed logins; its responses forbid framing.
 //! Real processes: `rehab serve`, `rehab clinic serve`, Zenoh on loopback.
 
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
@@ -256,5 +257,95 @@ fn foreign_hosts_and_origins_are_refused_and_responses_forbid_framing_and_logins
             "rate_limited"
         ],
         "{logins}"
+    );
+}
+
+/// One HTTPS request to 127.0.0.1:`port`, trusting only the test CA in `ca_pem`.
+fn raw_https(port: &str, ca_pem: &Path, request: &str) -> Result<(u16, String), String> {
+    use rustls_pki_types::pem::PemObject;
+    use std::io::{Read, Write};
+    let ca = rustls_pki_types::CertificateDer::from_pem_file(ca_pem).map_err(|e| e.to_string())?;
+    let mut roots = rustls::RootCertStore::empty();
+    roots.add(ca).map_err(|e| e.to_string())?;
+    #[allow(deprecated)]
+    let provider = rustls::crypto::ring::default_provider();
+    let config = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
+        .with_safe_default_protocol_versions()
+        .map_err(|e| e.to_string())?
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    let name = rustls_pki_types::ServerName::try_from("localhost").map_err(|e| e.to_string())?;
+    let conn = rustls::ClientConnection::new(Arc::new(config), name).map_err(|e| e.to_string())?;
+    let tcp =
+        std::net::TcpStream::connect(format!("127.0.0.1:{port}")).map_err(|e| e.to_string())?;
+    tcp.set_read_timeout(Some(Duration::from_secs(10))).ok();
+    let mut tls = rustls::StreamOwned::new(conn, tcp);
+    tls.write_all(request.as_bytes())
+        .map_err(|e| e.to_string())?;
+    let mut text = String::new();
+    let _ = tls.read_to_string(&mut text);
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    Ok((status, text))
+}
+
+#[test]
+fn with_a_certificate_the_service_speaks_https_only_and_its_login_cookie_is_secure() {
+    let dir = OutDir::new("htls");
+    let config = clinic_config_with_users(
+        &dir,
+        &[("nurse", "therapist", &["*"])],
+        "tls_cert_file = \"router.pem\"\ntls_key_file = \"router-key.pem\"",
+    );
+    write_certs(&dir.0);
+    let data = Arc::new(OutDir::new("htls-data"));
+    let clinic = ClinicService::spawn(&config, &data, &["--connect", "tcp/127.0.0.1:1"]);
+    assert!(clinic.http.starts_with("https://"), "{}", clinic.http);
+    let port = clinic.http.rsplit(':').next().unwrap().to_string();
+    let ca = dir.0.join("ca.pem");
+    let body = format!(
+        r#"{{"user":"nurse","password":"{}"}}"#,
+        test_password("nurse")
+    );
+    let (status, text) = raw_https(
+        &port,
+        &ca,
+        &format!(
+            "POST /api/login HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+    .expect("an HTTPS exchange");
+    assert_eq!(status, 200, "{text}");
+    let head = text.to_ascii_lowercase();
+    let cookie = head
+        .lines()
+        .find(|l| l.starts_with("set-cookie:"))
+        .unwrap_or("");
+    assert!(
+        cookie.contains("; secure") && cookie.contains("httponly"),
+        "{cookie}"
+    );
+    assert!(
+        head.contains("strict-transport-security: max-age="),
+        "{head}"
+    );
+    // Plain HTTP on the same port gets no page.
+    let (status, _) = raw_http(
+        &format!("http://127.0.0.1:{port}"),
+        &format!("GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n"),
+    );
+    assert_eq!(status, 0, "plain HTTP was answered");
+    // A certificate the client does not trust ends the handshake (here: another CA).
+    let other = OutDir::new("htls-other");
+    std::fs::create_dir_all(&other.0).unwrap();
+    write_certs(&other.0);
+    let r = raw_https(&port, &other.0.join("ca.pem"), "GET / HTTP/1.1\r\n\r\n");
+    assert!(
+        r.as_ref().is_err_and(|e| e.contains("certificate")),
+        "{r:?}"
     );
 }

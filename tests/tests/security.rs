@@ -3,7 +3,7 @@
 //! (`rehab serve`) and clinicians as clients built from the committed client configs. Only the
 //! certificates (made here with rcgen), the passwords, paths and ports are the test's own.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -19,25 +19,6 @@ struct SecureClinic {
     dir: OutDir,
     router: ClinicService,
     port: u16,
-}
-
-fn write_certs(dir: &Path) {
-    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, KeyPair};
-    let ca_key = KeyPair::generate().unwrap();
-    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca.distinguished_name
-        .push(DnType::CommonName, "rehab test CA");
-    let ca_cert = ca.self_signed(&ca_key).unwrap();
-    let key = KeyPair::generate().unwrap();
-    let mut params = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
-    params
-        .distinguished_name
-        .push(DnType::CommonName, "localhost");
-    let cert = params.signed_by(&key, &ca_cert, &ca_key).unwrap();
-    std::fs::write(dir.join("ca.pem"), ca_cert.pem()).unwrap();
-    std::fs::write(dir.join("router.pem"), cert.pem()).unwrap();
-    std::fs::write(dir.join("router-key.pem"), key.serialize_pem()).unwrap();
 }
 
 fn committed(name: &str) -> String {

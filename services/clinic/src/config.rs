@@ -78,6 +78,12 @@ pub struct ClinicConfig {
     /// carries `Secure` and responses `Strict-Transport-Security`.
     #[serde(default)]
     pub secure_cookies: bool,
+    /// HTTPS served by the service itself (rustls): the certificate chain and its private key,
+    /// PEM, relative to this file. Both or neither.
+    #[serde(default)]
+    pub tls_cert_file: Option<PathBuf>,
+    #[serde(default)]
+    pub tls_key_file: Option<PathBuf>,
     #[serde(skip)]
     pub users: Vec<User>,
 }
@@ -97,6 +103,8 @@ impl ClinicConfig {
         let base = path.parent().unwrap_or(Path::new("."));
         c.users_file = base.join(&c.users_file);
         c.data_dir = base.join(&c.data_dir);
+        c.tls_cert_file = c.tls_cert_file.map(|p| base.join(p));
+        c.tls_key_file = c.tls_key_file.map(|p| base.join(p));
         let text = std::fs::read_to_string(&c.users_file).map_err(|e| {
             anyhow::anyhow!(
                 "{}: users_file {}: {e}",
@@ -148,6 +156,9 @@ impl ClinicConfig {
             if !(v.is_finite() && v >= 10.0 && v <= 7.0 * 86400.0) {
                 return Err(format!("{field} must be 10 s to 7 days, got {v}"));
             }
+        }
+        if self.tls_cert_file.is_some() != self.tls_key_file.is_some() {
+            return Err("tls_cert_file and tls_key_file: give both or neither".into());
         }
         if self.users.is_empty() {
             return Err(format!("{}: no [[user]]", self.users_file.display()));
@@ -227,6 +238,8 @@ mod tests {
             login_idle_timeout_s: 600.0,
             login_max_age_s: 3600.0,
             secure_cookies: false,
+            tls_cert_file: None,
+            tls_key_file: None,
             users,
         }
     }

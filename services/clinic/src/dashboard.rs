@@ -774,9 +774,14 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
     if o.development {
         warn!("DEVELOPMENT MODE: example accounts allowed, on loopback only");
     }
+    // HTTPS when the config names a certificate: its cookies then carry Secure.
+    let tls = match (&o.clinic.tls_cert_file, &o.clinic.tls_key_file) {
+        (Some(c), Some(k)) => Some(crate::tls::acceptor(c, k)?),
+        _ => None,
+    };
     let store = crate::store::Store::open(&o.clinic.database_path())?;
     info!("history in {}", o.clinic.database_path().display());
-    let secure = o.clinic.secure_cookies;
+    let secure = o.clinic.secure_cookies || tls.is_some();
     let clinic = start(config, store, crate::guard::Accounts::new(o.clinic, secure))?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -784,48 +789,68 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
         .build()
         .context("cannot start the HTTP runtime")?;
     let termination = crate::Termination::install()?;
-    let app = router(clinic.clone());
+    let app = router(clinic.clone()).into_make_service_with_connect_info::<SocketAddr>();
     let session = clinic.session.clone();
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(http)
             .await
             .with_context(|| format!("cannot listen on {http}"))?;
         let addr = listener.local_addr()?;
-        let locators: Vec<String> = session
-            .info()
-            .locators()
-            .await
-            .iter()
-            .map(|l| l.to_string())
-            .collect();
-        // Written, not printed: a closed stdout (its reader gone) must not end the service.
-        {
-            use std::io::Write;
-            let mut out = std::io::stdout();
-            let _ = writeln!(out, "zenoh locators: {}", locators.join(" "));
-            let _ = writeln!(out, "dashboard at http://{addr}/");
-            let _ = writeln!(out, "foxglove live view at ws://{addr}/foxglove");
-            let _ = out.flush();
-        }
-        info!("clinic dashboard at http://{addr}/");
+        announce(&session, addr, tls.is_some()).await;
         let started = Instant::now();
-        axum::serve(
-            listener,
-            app.into_make_service_with_connect_info::<SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move {
+        let shutdown = async move {
             while !termination.requested()
                 && seconds.is_none_or(|s| started.elapsed().as_secs_f64() < s)
             {
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
-        })
-        .await
+        };
+        match tls {
+            Some(acceptor) => {
+                let l = crate::tls::TlsListener {
+                    tcp: listener,
+                    acceptor,
+                };
+                // Tapped: axum then gives handlers the peer address of any listener.
+                use axum::serve::ListenerExt;
+                axum::serve(l.tap_io(|_| {}), app)
+                    .with_graceful_shutdown(shutdown)
+                    .await
+            }
+            None => {
+                axum::serve(listener, app)
+                    .with_graceful_shutdown(shutdown)
+                    .await
+            }
+        }
         .context("the HTTP server failed")
     })?;
     drop(runtime);
     let _ = clinic.session.close().wait();
     Ok(())
+}
+
+/// Prints the addresses (written, not printed: a closed stdout must not end the service).
+async fn announce(session: &zenoh::Session, addr: SocketAddr, tls: bool) {
+    use std::io::Write;
+    let locators: Vec<String> = session
+        .info()
+        .locators()
+        .await
+        .iter()
+        .map(|l| l.to_string())
+        .collect();
+    let (http, ws) = if tls {
+        ("https", "wss")
+    } else {
+        ("http", "ws")
+    };
+    let mut out = std::io::stdout();
+    let _ = writeln!(out, "zenoh locators: {}", locators.join(" "));
+    let _ = writeln!(out, "dashboard at {http}://{addr}/");
+    let _ = writeln!(out, "foxglove live view at {ws}://{addr}/foxglove");
+    let _ = out.flush();
+    info!("clinic dashboard at {http}://{addr}/");
 }
 
 /// Latency bookkeeping of the benchmark: per sample, arrival − the supervisor's handover.

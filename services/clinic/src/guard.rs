@@ -317,6 +317,8 @@ mod tests {
             login_idle_timeout_s: 60.0,
             login_max_age_s: 600.0,
             secure_cookies: false,
+            tls_cert_file: None,
+            tls_key_file: None,
             users: vec![],
         }
     }

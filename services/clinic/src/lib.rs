@@ -17,6 +17,7 @@ pub mod foxglove;
 pub mod guard;
 pub mod history;
 pub mod store;
+pub mod tls;
 pub mod watch;
 
 use std::sync::atomic::{AtomicBool, Ordering};
