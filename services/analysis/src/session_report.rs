@@ -70,16 +70,11 @@ fn facts_of(summary: &Value) -> Vec<(String, String)> {
     ]
 }
 
-/// The plots and measures of a recording's ticks, and its events.
-fn read_recording(
-    path: &Path,
-) -> anyhow::Result<(Vec<Panel>, Value, Vec<(u64, String, String)>, Option<Value>)> {
-    let file = RecordingFile::open(path)?;
-    let cfg = rehab_recording::replay::session_config(&file)?;
-    let dt = cfg.control_period_s;
-    let mut acc = OutcomeAccumulator::from_session(&cfg);
-    let mut s: Vec<Series> = Vec::new();
-    let names = [
+/// The series the report plots, filled tick by tick.
+struct Traces(Vec<Series>);
+
+impl Traces {
+    const NAMES: [(&'static str, plotters::style::RGBColor); 14] = [
         ("θ1", REFERENCE),
         ("θ_d1", EXTRA),
         ("θ_r1", TRUTH),
@@ -95,49 +90,93 @@ fn read_recording(
         ("τ_h2", EXTRA),
         ("τ̂_h2", HIPC),
     ];
-    for (n, c) in names {
-        s.push(Series {
-            name: n.into(),
-            color: c,
-            points: Vec::new(),
-        });
+
+    fn new() -> Traces {
+        Traces(
+            Self::NAMES
+                .iter()
+                .map(|(n, c)| Series {
+                    name: n.to_string(),
+                    color: *c,
+                    points: Vec::new(),
+                })
+                .collect(),
+        )
     }
-    rehab_recording::export::ticks(&file, |parts, r: &TickRecord| {
-        if parts & 1 == 0 {
-            return Ok(());
-        }
-        acc.step_record(r);
-        let tick = r.joint_state.tick;
-        if tick % DECIMATE != 0 {
-            return Ok(());
-        }
-        let t = tick as f64 * dt;
+
+    fn push(&mut self, r: &TickRecord, dt: f64) {
+        let t = r.joint_state.tick as f64 * dt;
         let (j, e, c) = (&r.joint_state, &r.estimate, &r.command);
-        let ys = [
-            j.theta[0],
-            c.theta_d[0],
-            c.theta_r[0],
-            j.theta[1],
-            c.theta_d[1],
-            c.theta_r[1],
+        let over_time = [
+            (0, j.theta[0]),
+            (1, c.theta_d[0]),
+            (2, c.theta_r[0]),
+            (3, j.theta[1]),
+            (4, c.theta_d[1]),
+            (5, c.theta_r[1]),
+            (8, c.tau[0]),
+            (9, c.tau[1]),
+            (10, j.tau_h_true[0]),
+            (11, e.tau_h_hat[0]),
+            (12, j.tau_h_true[1]),
+            (13, e.tau_h_hat[1]),
         ];
-        for (k, y) in ys.into_iter().enumerate() {
-            s[k].points.push((t, y));
+        for (k, y) in over_time {
+            self.0[k].points.push((t, y));
         }
-        s[6].points.push((j.endpoint[0], j.endpoint[1]));
-        s[7].points.push((c.endpoint_r[0], c.endpoint_r[1]));
-        for (k, y) in [
-            c.tau[0],
-            c.tau[1],
-            j.tau_h_true[0],
-            e.tau_h_hat[0],
-            j.tau_h_true[1],
-            e.tau_h_hat[1],
+        self.0[6].points.push((j.endpoint[0], j.endpoint[1]));
+        self.0[7].points.push((c.endpoint_r[0], c.endpoint_r[1]));
+    }
+
+    fn panels(self) -> Vec<Panel> {
+        let mut s = self.0.into_iter();
+        let mut take = |n: usize| s.by_ref().take(n).collect::<Vec<_>>();
+        let mut panel = |title: &str, x: &str, y: &str, n: usize| Panel {
+            title: title.into(),
+            x_label: x.into(),
+            y_label: y.into(),
+            series: take(n),
+        };
+        vec![
+            panel("Joint 1 angle", "t (s)", "rad", 3),
+            panel("Joint 2 angle", "t (s)", "rad", 3),
+            panel(
+                "End-point path against the exercise path",
+                "x (m)",
+                "y (m)",
+                2,
+            ),
+            panel("Motor torques", "t (s)", "N·m", 2),
+            panel(
+                "Patient torque: applied τ_h and estimated τ̂_h",
+                "t (s)",
+                "N·m",
+                4,
+            ),
         ]
-        .into_iter()
-        .enumerate()
-        {
-            s[8 + k].points.push((t, y));
+    }
+}
+
+/// What a recording gives the report.
+struct FromRecording {
+    panels: Vec<Panel>,
+    outcomes: Value,
+    events: Vec<(u64, String, String)>,
+    summary: Option<Value>,
+}
+
+/// The plots and measures of a recording's ticks, its events and its final summary.
+fn read_recording(path: &Path) -> anyhow::Result<FromRecording> {
+    let file = RecordingFile::open(path)?;
+    let cfg = rehab_recording::replay::session_config(&file)?;
+    let mut acc = OutcomeAccumulator::from_session(&cfg);
+    let mut traces = Traces::new();
+    rehab_recording::export::ticks(&file, |parts, r: &TickRecord| {
+        if parts & 1 != 0 {
+            acc.step_record(r);
+            if r.joint_state.tick % DECIMATE == 0 {
+                traces.push(r, cfg.control_period_s);
+            }
         }
         Ok(())
     })?;
@@ -153,33 +192,12 @@ fn read_recording(
         .get("summary")
         .and_then(|m| m.get("summary_json"))
         .and_then(|t| serde_json::from_str(t).ok());
-    let mut s = s.into_iter();
-    let mut take = |n: usize| s.by_ref().take(n).collect::<Vec<_>>();
-    let panel = |title: &str, x: &str, y: &str, series| Panel {
-        title: title.into(),
-        x_label: x.into(),
-        y_label: y.into(),
-        series,
-    };
-    let panels = vec![
-        panel("Joint 1 angle", "t (s)", "rad", take(3)),
-        panel("Joint 2 angle", "t (s)", "rad", take(3)),
-        panel(
-            "End-point path against the exercise path",
-            "x (m)",
-            "y (m)",
-            take(2),
-        ),
-        panel("Motor torques", "t (s)", "N·m", take(2)),
-        panel(
-            "Patient torque: applied τ_h and estimated τ̂_h",
-            "t (s)",
-            "N·m",
-            take(4),
-        ),
-    ];
-    let outcomes = serde_json::to_value(acc.summary())?;
-    Ok((panels, outcomes, events, summary))
+    Ok(FromRecording {
+        panels: traces.panels(),
+        outcomes: serde_json::to_value(acc.summary())?,
+        events,
+        summary,
+    })
 }
 
 impl SessionReport {
@@ -188,8 +206,8 @@ impl SessionReport {
     pub fn of_file(path: &Path) -> anyhow::Result<SessionReport> {
         let is_mcap = path.extension().is_some_and(|e| e == "mcap");
         if is_mcap {
-            let (panels, outcomes, events, summary) = read_recording(path)?;
-            let summary = summary.unwrap_or(Value::Null);
+            let r = read_recording(path)?;
+            let summary = r.summary.unwrap_or(Value::Null);
             return Ok(SessionReport {
                 title: format!(
                     "Session {}",
@@ -198,9 +216,9 @@ impl SessionReport {
                         .unwrap_or("(recovered recording)")
                 ),
                 facts: facts_of(&summary),
-                panels,
-                outcomes,
-                events,
+                panels: r.panels,
+                outcomes: r.outcomes,
+                events: r.events,
                 no_plots: None,
             });
         }
@@ -237,7 +255,7 @@ impl SessionReport {
             .collect();
         let recording = summary["recording"]["path"].as_str().map(Path::new);
         let (panels, no_plots) = match recording {
-            Some(r) if r.exists() => (read_recording(r)?.0, None),
+            Some(r) if r.exists() => (read_recording(r)?.panels, None),
             Some(r) => (
                 Vec::new(),
                 Some(format!("its recording {} is not at hand", r.display())),

@@ -467,6 +467,29 @@ fn query_json(
     }
 }
 
+/// Every successful reply to a query on `key` (all of them, unconsolidated), as (key, payload);
+/// none when the query cannot be sent. Waits up to 3 s.
+pub(crate) fn query_all(session: &zenoh::Session, key: &str) -> Vec<(String, Vec<u8>)> {
+    let Ok(replies) = session
+        .get(key)
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(3))
+        .wait()
+    else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(s) = reply.result() {
+            out.push((
+                s.key_expr().as_str().to_string(),
+                s.payload().to_bytes().to_vec(),
+            ));
+        }
+    }
+    out
+}
+
 /// Fills in what a dashboard that joined late missed, from the robot's history queryable.
 fn fetch_history(
     session: zenoh::Session,
@@ -477,23 +500,12 @@ fn fetch_history(
     let _ = std::thread::Builder::new()
         .name("clinic-history".into())
         .spawn(move || {
-            let key = session_key(&robot, &sid, "history");
-            let Ok(replies) = session
-                .get(&key)
-                .consolidation(ConsolidationMode::None)
-                .timeout(Duration::from_secs(3))
-                .wait()
-            else {
-                return;
-            };
             let mut n = 0;
-            while let Ok(reply) = replies.recv() {
-                if let Ok(s) = reply.result() {
-                    if let Ok(f) = Frame::decode(&s.payload().to_bytes()) {
-                        n += 1;
-                        if let Ok(mut st) = state.lock() {
-                            st.frame(f, true, 0);
-                        }
+            for (_, payload) in query_all(&session, &session_key(&robot, &sid, "history")) {
+                if let Ok(f) = Frame::decode(&payload) {
+                    n += 1;
+                    if let Ok(mut st) = state.lock() {
+                        st.frame(f, true, 0);
                     }
                 }
             }

@@ -8,7 +8,6 @@
 //! - `GET /api/audit/commands`, `GET /api/audit/logins`: the audit trail (admins).
 
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
@@ -16,8 +15,6 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::{json, Value};
 use tracing::{info, warn};
-use zenoh::query::ConsolidationMode;
-use zenoh::Wait;
 
 use crate::config::Role;
 use crate::dashboard::Clinic;
@@ -50,21 +47,12 @@ pub fn fill_in(
         .name("clinic-fill-in".into())
         .spawn(move || {
             let key = rehab_telemetry::wire::session_key(&robot, "*", "summary");
-            let Ok(replies) = session
-                .get(&key)
-                .consolidation(ConsolidationMode::None)
-                .timeout(Duration::from_secs(3))
-                .wait()
-            else {
-                return;
-            };
             let mut n = 0;
-            while let Ok(reply) = replies.recv() {
-                let Ok(s) = reply.result() else { continue };
-                if s.key_expr().as_str().ends_with("/latest/summary") {
+            for (key, payload) in crate::dashboard::query_all(&session, &key) {
+                if key.ends_with("/latest/summary") {
                     continue;
                 }
-                match serde_json::from_slice::<Value>(&s.payload().to_bytes()) {
+                match serde_json::from_slice::<Value>(&payload) {
                     Ok(v) => {
                         n += 1;
                         self::store(&store, &v, Source::FilledIn);
