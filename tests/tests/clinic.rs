@@ -619,6 +619,23 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
             .unwrap(),
     );
     let (mut ws, resp) = tungstenite::connect(req).expect("the Foxglove WebSocket");
+    // The dashboard's link for Foxglove's own app: a one-time ticket, no cookie needed.
+    let link = clinic.get("/api/foxglove");
+    let url = link["url"].as_str().expect("a link").to_string();
+    assert!(url.contains("/foxglove?ticket="), "{url}");
+    let mut by_ticket = url.as_str().into_client_request().unwrap();
+    by_ticket.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        "foxglove.websocket.v1".parse().unwrap(),
+    );
+    let (other, _) = tungstenite::connect(by_ticket.clone()).expect("the live view by ticket");
+    drop(other);
+    match tungstenite::connect(by_ticket) {
+        Err(tungstenite::Error::Http(r)) => {
+            assert_eq!(r.status().as_u16(), 401, "a ticket is good once")
+        }
+        other => panic!("a used ticket opened the live view: {other:?}"),
+    }
     assert_eq!(
         resp.headers()["sec-websocket-protocol"],
         "foxglove.websocket.v1"

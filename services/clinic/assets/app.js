@@ -28,6 +28,8 @@ function showLogin(why) {
   $("live-panel").hidden = true;
   $("patients-panel").hidden = true;
   $("logout").hidden = true;
+  $("foxglove-link").hidden = true;
+  $("foxglove-url").textContent = "";
   $("who").textContent = "";
   if (why) $("login-result").textContent = why;
 }
@@ -36,6 +38,7 @@ function showApp(who) {
   me = who;
   $("login-panel").hidden = true;
   $("logout").hidden = false;
+  $("foxglove-link").hidden = false;
   $("who").textContent = `${who.user} (${who.role})`;
   route();
 }
@@ -57,6 +60,10 @@ $("login-form").onsubmit = async (ev) => {
   if (r.ok) { out.textContent = ""; showApp(await r.json()); return; }
   const a = await r.json().catch(() => ({}));
   out.textContent = `login refused — ${a.reason || "HTTP " + r.status}`;
+};
+
+$("foxglove-link").onclick = async () => {
+  try { $("foxglove-url").textContent = (await getJson("/api/foxglove")).url; } catch (e) { $("foxglove-url").textContent = e.message; }
 };
 
 $("logout").onclick = async () => {

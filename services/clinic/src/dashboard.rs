@@ -748,6 +748,7 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         .route("/api/login", post(crate::guard::login))
         .route("/api/logout", post(crate::guard::logout))
         .route("/api/me", get(crate::guard::me))
+        .route("/api/foxglove", get(crate::guard::foxglove_link))
         .route("/api/robots", get(robots))
         .route("/api/stats", get(stats))
         .route("/api/robots/{robot}/view", get(view))

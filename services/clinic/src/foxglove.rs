@@ -13,7 +13,7 @@
 use std::sync::{Arc, Mutex};
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::State;
+use axum::extract::{Query, State};
 use axum::response::Response;
 use rehab_common::samples::{Estimate, JointState, TorqueCommand};
 use rehab_recording::cdr::CdrRecord;
@@ -32,6 +32,8 @@ pub const BACKLOG: usize = 8192;
 #[derive(Debug, Clone)]
 pub struct Channel {
     pub id: u32,
+    /// The robot whose data it carries: only users who may see that robot get it.
+    pub robot: String,
     pub topic: String,
     pub schema_name: &'static str,
     pub schema: String,
@@ -83,7 +85,13 @@ impl Default for Hub {
 
 impl Hub {
     /// The channel of `topic`, advertised to every client the first time it is used.
-    fn channel(&self, topic: String, schema_name: &'static str, schema: fn() -> String) -> u32 {
+    fn channel(
+        &self,
+        robot: &str,
+        topic: String,
+        schema_name: &'static str,
+        schema: fn() -> String,
+    ) -> u32 {
         let Ok(mut chans) = self.channels.lock() else {
             return 0;
         };
@@ -92,6 +100,7 @@ impl Hub {
         }
         let c = Channel {
             id: chans.len() as u32 + 1,
+            robot: robot.to_string(),
             topic,
             schema_name,
             schema: schema(),
@@ -107,7 +116,7 @@ impl Hub {
         if self.tx.receiver_count() == 0 {
             return;
         }
-        let id = self.channel(format!("/{robot}/{name}"), T::SCHEMA_NAME, T::schema);
+        let id = self.channel(robot, format!("/{robot}/{name}"), T::SCHEMA_NAME, T::schema);
         let _ = self.tx.send(Live::Message {
             channel: id,
             time_ns,
@@ -182,24 +191,47 @@ pub fn samples_of(s: &TelemetrySample) -> (JointState, Estimate, TorqueCommand) 
     )
 }
 
+#[derive(serde::Deserialize)]
+pub struct TicketQuery {
+    ticket: Option<String>,
+}
+
+/// `GET /foxglove`: the WebSocket, for a logged-in user (the dashboard's cookie) or the holder
+/// of a one-time ticket (`GET /api/foxglove`: Foxglove's own app has no cookie of ours). The
+/// client gets only the channels of robots its user may see.
 pub async fn upgrade(
     State(clinic): State<Arc<crate::dashboard::Clinic>>,
-    access: crate::guard::Access,
+    headers: axum::http::HeaderMap,
+    Query(q): Query<TicketQuery>,
     ws: WebSocketUpgrade,
 ) -> Response {
-    tracing::info!("foxglove client of user {}", access.0.name);
+    let user = match &q.ticket {
+        Some(t) => clinic.accounts.redeem_ticket(t),
+        None => clinic.accounts.logged_in(&headers),
+    };
+    let Some(user) = user else {
+        return crate::guard::refuse(
+            axum::http::StatusCode::UNAUTHORIZED,
+            "log in first, or open the link the dashboard gives (its ticket is good once, for 60 s)",
+        );
+    };
+    info!("foxglove client of user {}", user.name);
     let hub = clinic.foxglove.clone();
     ws.protocols([SUBPROTOCOL])
-        .on_upgrade(move |socket| serve_client(socket, hub))
+        .on_upgrade(move |socket| serve_client(socket, hub, user))
 }
+
+/// Subscriptions one client may hold at most.
+const MAX_SUBSCRIPTIONS: usize = 4096;
 
 /// The subscriptions of one client: subscription id → channel id.
 #[derive(Default)]
 struct Subscriptions(Vec<(u32, u32)>);
 
 impl Subscriptions {
-    /// A client's text message: subscribe / unsubscribe; anything else is ignored (logged).
-    fn apply(&mut self, text: &str) {
+    /// A client's text message: subscribe / unsubscribe; anything else is ignored (logged). A
+    /// channel not advertised to this client (`visible`) cannot be subscribed to.
+    fn apply(&mut self, text: &str, visible: &[u32]) {
         let Ok(v) = serde_json::from_str::<Value>(text) else {
             warn!("foxglove client: a message that is not JSON, ignored");
             return;
@@ -208,8 +240,15 @@ impl Subscriptions {
             Some("subscribe") => {
                 for s in v["subscriptions"].as_array().into_iter().flatten() {
                     if let (Some(id), Some(ch)) = (s["id"].as_u64(), s["channelId"].as_u64()) {
-                        self.0.retain(|(sid, _)| *sid != id as u32);
-                        self.0.push((id as u32, ch as u32));
+                        let (id, ch) = (id as u32, ch as u32);
+                        if !visible.contains(&ch) {
+                            warn!("foxglove client: channel {ch} is not this user's, ignored");
+                            continue;
+                        }
+                        self.0.retain(|(sid, _)| *sid != id);
+                        if self.0.len() < MAX_SUBSCRIPTIONS {
+                            self.0.push((id, ch));
+                        }
                     }
                 }
             }
@@ -227,8 +266,13 @@ impl Subscriptions {
     }
 }
 
-async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>) {
+async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::config::User) {
     let (channels, mut rx) = hub.snapshot();
+    let channels: Vec<Channel> = channels
+        .into_iter()
+        .filter(|c| user.may_see(&c.robot))
+        .collect();
+    let mut visible: Vec<u32> = channels.iter().map(|c| c.id).collect();
     let hello = json!({
         "op": "serverInfo",
         "name": "rehab clinic",
@@ -256,15 +300,19 @@ async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>) {
     loop {
         tokio::select! {
             incoming = socket.recv() => match incoming {
-                Some(Ok(Message::Text(t))) => subs.apply(t.as_str()),
+                Some(Ok(Message::Text(t))) => subs.apply(t.as_str(), &visible),
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 Some(Ok(_)) => {}
             },
             live = rx.recv() => {
                 let out = match live {
-                    Ok(Live::Advertise(c)) => Some(Message::Text(
-                        json!({"op": "advertise", "channels": [c.advertisement()]}).to_string().into(),
-                    )),
+                    Ok(Live::Advertise(c)) if user.may_see(&c.robot) => {
+                        visible.push(c.id);
+                        Some(Message::Text(
+                            json!({"op": "advertise", "channels": [c.advertisement()]}).to_string().into(),
+                        ))
+                    }
+                    Ok(Live::Advertise(_)) => None,
                     Ok(Live::Message { channel, time_ns, data }) => {
                         subs.0.iter().find(|(_, ch)| *ch == channel).map(|(sid, _)| {
                             let mut b = Vec::with_capacity(13 + data.len());
@@ -291,4 +339,43 @@ async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>) {
         }
     }
     info!("foxglove client gone ({lost} message(s) dropped)");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Role, User};
+
+    #[test]
+    fn a_client_sees_and_subscribes_to_only_the_channels_of_its_users_robots() {
+        let hub = Hub::default();
+        let _listener = hub.tx.subscribe();
+        hub.event("robotA", "events", &json!({"tick": 1}));
+        hub.event("robotB", "events", &json!({"tick": 1}));
+        let user = User {
+            name: "ana".into(),
+            role: Role::Viewer,
+            robots: vec!["robotA".into()],
+            password_argon2: String::new(),
+        };
+        let (channels, _) = hub.snapshot();
+        assert_eq!(channels.len(), 2);
+        let visible: Vec<u32> = channels
+            .iter()
+            .filter(|c| user.may_see(&c.robot))
+            .map(|c| c.id)
+            .collect();
+        assert_eq!(visible.len(), 1);
+        let b = channels.iter().find(|c| c.robot == "robotB").unwrap().id;
+        let mut subs = Subscriptions::default();
+        let text = json!({"op": "subscribe", "subscriptions": [
+            {"id": 1, "channelId": visible[0]}, {"id": 2, "channelId": b}]})
+        .to_string();
+        subs.apply(&text, &visible);
+        assert_eq!(
+            subs.0,
+            vec![(1, visible[0])],
+            "robot B's channel is refused"
+        );
+    }
 }

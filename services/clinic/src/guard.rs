@@ -28,7 +28,12 @@ pub struct Accounts {
     pub limiter: std::sync::Mutex<LoginLimiter>,
     /// Cookies carry `Secure` (the service speaks HTTPS).
     pub secure_cookies: bool,
+    /// One-time tickets for the Foxglove live view: token → (user, issued).
+    pub tickets: std::sync::Mutex<std::collections::HashMap<String, (String, Instant)>>,
 }
+
+/// A Foxglove ticket is good once, for this long.
+const TICKET_LIFE: std::time::Duration = std::time::Duration::from_secs(60);
 
 impl Accounts {
     pub fn new(config: ClinicConfig, secure_cookies: bool) -> Accounts {
@@ -40,7 +45,36 @@ impl Accounts {
             limiter: std::sync::Mutex::new(LoginLimiter::new(config.login_failures_per_minute)),
             config,
             secure_cookies,
+            tickets: std::sync::Mutex::new(std::collections::HashMap::new()),
         }
+    }
+
+    /// The user of a request's login cookie, if it is in force.
+    pub fn logged_in(&self, headers: &HeaderMap) -> Option<User> {
+        let token = cookie_token(headers)?;
+        let name = self.logins.lock().ok()?.user(&token, Instant::now())?;
+        self.user(&name).cloned()
+    }
+
+    /// A one-time ticket for `user` (the Foxglove link).
+    pub fn issue_ticket(&self, user: &str) -> Option<String> {
+        let mut t = self.tickets.lock().ok()?;
+        let now = Instant::now();
+        t.retain(|_, (_, at)| now.duration_since(*at) < TICKET_LIFE);
+        if t.len() >= 10_000 {
+            return None;
+        }
+        let token = auth::new_token();
+        t.insert(token.clone(), (user.to_string(), now));
+        Some(token)
+    }
+
+    /// The user of a ticket, used up; None when unknown, used or lapsed.
+    pub fn redeem_ticket(&self, token: &str) -> Option<User> {
+        let (name, at) = self.tickets.lock().ok()?.remove(token)?;
+        (at.elapsed() < TICKET_LIFE)
+            .then(|| self.user(&name).cloned())
+            .flatten()
     }
 
     fn user(&self, name: &str) -> Option<&User> {
@@ -153,14 +187,7 @@ impl FromRequestParts<Arc<Clinic>> for Access {
     type Rejection = Response;
 
     async fn from_request_parts(parts: &mut Parts, c: &Arc<Clinic>) -> Result<Self, Response> {
-        let name = cookie_token(&parts.headers).and_then(|t| {
-            c.accounts
-                .logins
-                .lock()
-                .ok()
-                .and_then(|mut l| l.user(&t, Instant::now()))
-        });
-        match name.and_then(|n| c.accounts.user(&n).cloned()) {
+        match c.accounts.logged_in(&parts.headers) {
             Some(u) => Ok(Access(u)),
             None => Err(refuse(StatusCode::UNAUTHORIZED, "log in first")),
         }
@@ -283,6 +310,33 @@ pub async fn login(
 
 fn me_of(u: &User) -> serde_json::Value {
     json!({"user": u.name, "role": u.role, "robots": u.robots})
+}
+
+/// `GET /api/foxglove`: a link for Foxglove's own app to the live view, good once for 60 s,
+/// showing the robots this user may see.
+pub async fn foxglove_link(
+    State(c): State<Arc<Clinic>>,
+    access: Access,
+    headers: HeaderMap,
+) -> Response {
+    let Some(ticket) = c.accounts.issue_ticket(&access.0.name) else {
+        return refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too many open tickets: try again in a minute",
+        );
+    };
+    // The Host was checked against the service's names by the guard.
+    let host = headers
+        .get(header::HOST)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("localhost");
+    let scheme = if c.accounts.secure_cookies {
+        "wss"
+    } else {
+        "ws"
+    };
+    Json(json!({"url": format!("{scheme}://{host}/foxglove?ticket={ticket}"), "valid_s": TICKET_LIFE.as_secs()}))
+        .into_response()
 }
 
 /// `GET /api/me`: who is logged in.
