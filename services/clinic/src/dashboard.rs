@@ -167,7 +167,7 @@ impl ClinicState {
 
     /// A frame, live (`history` false) or from the history queryable. Returns true when
     /// the session was first seen mid-way and its history should be fetched.
-    fn frame(&mut self, f: Frame, history: bool, arrival_ns: u64) -> bool {
+    pub fn take_frame(&mut self, f: Frame, history: bool, arrival_ns: u64) -> bool {
         let v = self.bump();
         let mut lost = 0;
         let r = self.robot(&f.robot_id);
@@ -398,7 +398,7 @@ fn take_session_sample(
             foxglove.frame(&f);
             let fetch = state
                 .lock()
-                .map(|mut st| st.frame(f, false, arrival_ns))
+                .map(|mut st| st.take_frame(f, false, arrival_ns))
                 .unwrap_or(false);
             if fetch {
                 fetch_history(
@@ -505,7 +505,7 @@ fn fetch_history(
                 if let Ok(f) = Frame::decode(&payload) {
                     n += 1;
                     if let Ok(mut st) = state.lock() {
-                        st.frame(f, true, 0);
+                        st.take_frame(f, true, 0);
                     }
                 }
             }
