@@ -397,3 +397,68 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
     assert!(s["metrics"]["ticks"].as_u64().unwrap() < 30_000);
     clinic.close().wait().unwrap();
 }
+
+#[test]
+fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_telemetry() {
+    use rehab_common::config::SessionConfig;
+    use rehab_common::sim::Simulation;
+    let _one_at_a_time = realtime_lock();
+    // The clinic's router (the clinic service in router mode), killed while the robot streams.
+    let plain = config_dir().join("zenoh/clinic-router-plain.json5");
+    let router = ClinicService::start(&[
+        "--zenoh-config",
+        plain.to_str().unwrap(),
+        "--listen",
+        "tcp/127.0.0.1:0",
+    ]);
+    let robot = robot_id("rk");
+    let (prefix, out) = (Prefix::new("rk"), OutDir::new("rk"));
+    let mut args = telemetry_args("60", &robot, &router.locators[0]);
+    args.extend(["--mode".to_string(), "lockstep".to_string()]);
+    let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &args));
+    router.wait_for(
+        "the robot's frames at the router",
+        Duration::from_secs(15),
+        |c| {
+            let v = c.get_status(&format!("/api/robots/{robot}/view"), &[]).1;
+            (v["samples_received"].as_u64().unwrap_or(0) > 100).then_some(())
+        },
+    );
+    kill(router.child.id() as i32, libc::SIGKILL);
+    let killed_at = Instant::now();
+    let o = wait_output(child, Duration::from_secs(120));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary = out.summary();
+    assert_eq!(summary["final_state"], "finished", "{summary}");
+    assert!(
+        summary["timing"]["ticks"].as_u64() == Some(60_000),
+        "{summary}"
+    );
+    assert!(
+        killed_at.elapsed() > Duration::from_millis(500),
+        "the router died before the session ended"
+    );
+    // The loop never depended on the router: the metrics are the simulation's, bit for bit.
+    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
+    cfg.duration_s = 60.0;
+    cfg.validate().unwrap();
+    let m = Simulation::new(&cfg, cfg.controller).unwrap().run(|_| {});
+    let sae = summary["metrics"]["control_torque"]["sae"]
+        .as_f64()
+        .unwrap();
+    assert_eq!(
+        sae.to_bits(),
+        m.control_torque.sae.to_bits(),
+        "{sae} vs {}",
+        m.control_torque.sae
+    );
+    // What went out before the kill is counted; nothing blocked.
+    assert!(
+        summary["telemetry"]["frames_published"]
+            .as_u64()
+            .unwrap_or(0)
+            > 0,
+        "{summary}"
+    );
+    drop(router);
+}
