@@ -82,6 +82,9 @@ pub struct TelemetryLink {
     tx: Option<SyncSender<Outgoing>>,
     /// Clinician commands (queries on `rehab/<robot>/cmd`), for the supervisor to answer.
     commands: Receiver<zenoh::query::Query>,
+    /// Answers on their way out, sent by a thread of their own: the supervisor's watch loop
+    /// never waits on the network to reply.
+    replies: SyncSender<(zenoh::query::Query, String)>,
     dropped: Arc<AtomicU64>,
     info: Arc<Mutex<RobotInfo>>,
     thread: Option<JoinHandle<()>>,
@@ -121,8 +124,18 @@ impl TelemetryLink {
             .name("telemetry".into())
             .spawn(move || publish_loop(session, &r, rx, cmd_tx, i))
             .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
+        let (replies, pending) = sync_channel::<(zenoh::query::Query, String)>(64);
+        std::thread::Builder::new()
+            .name("telemetry-replies".into())
+            .spawn(move || {
+                while let Ok((q, body)) = pending.recv() {
+                    let _ = q.reply(q.key_expr().clone(), body).wait();
+                }
+            })
+            .map_err(|e| anyhow!("cannot start the reply thread: {e}"))?;
         Ok(TelemetryLink {
             commands,
+            replies,
             tx: Some(tx),
             dropped,
             info,
@@ -151,12 +164,18 @@ impl TelemetryLink {
 
     /// The next pending clinician command, if any (never blocks).
     pub fn next_command(&self) -> Option<PendingCommand> {
-        self.commands.try_recv().ok().map(PendingCommand)
+        self.commands
+            .try_recv()
+            .ok()
+            .map(|q| PendingCommand(q, self.replies.clone()))
     }
 
     /// Waits up to `timeout` for a clinician command.
     pub fn wait_command(&self, timeout: Duration) -> Option<PendingCommand> {
-        self.commands.recv_timeout(timeout).ok().map(PendingCommand)
+        self.commands
+            .recv_timeout(timeout)
+            .ok()
+            .map(|q| PendingCommand(q, self.replies.clone()))
     }
 
     /// Never blocks: a full queue drops the item and counts it.
@@ -213,7 +232,10 @@ impl Drop for TelemetryLink {
 }
 
 /// A clinician's command (a query on `rehab/<robot>/cmd`) waiting for its answer.
-pub struct PendingCommand(zenoh::query::Query);
+pub struct PendingCommand(
+    zenoh::query::Query,
+    SyncSender<(zenoh::query::Query, String)>,
+);
 
 impl PendingCommand {
     /// The command's payload (JSON, to be parsed by the one who answers).
@@ -224,10 +246,11 @@ impl PendingCommand {
             .unwrap_or_default()
     }
 
-    /// Answers the command.
+    /// Answers the command: handed to the reply thread, never waiting (a full queue of 64
+    /// answers drops this one; the clinic's query then times out).
     pub fn reply(self, reply: &CommandReply) {
         let body = serde_json::to_string(reply).unwrap_or_default();
-        let _ = self.0.reply(self.0.key_expr().clone(), body).wait();
+        let _ = self.1.try_send((self.0, body));
     }
 }
 
