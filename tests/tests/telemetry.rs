@@ -462,3 +462,59 @@ fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_tele
     );
     drop(router);
 }
+
+#[test]
+fn a_subscriber_too_slow_for_the_stream_slows_nothing_on_the_robot() {
+    use rehab_common::config::SessionConfig;
+    use rehab_common::sim::Simulation;
+    let _one_at_a_time = realtime_lock();
+    let (clinic, locator) = clinic_peer();
+    let robot = robot_id("sl");
+    // A subscriber that takes 20 ms per frame: a twentieth of what a 1 kHz robot sends.
+    let taken = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let t = taken.clone();
+    let _slow = clinic
+        .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
+        .callback(move |_| {
+            std::thread::sleep(Duration::from_millis(20));
+            t.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        })
+        .wait()
+        .unwrap();
+    let (prefix, out) = (Prefix::new("sl"), OutDir::new("sl"));
+    let mut args = telemetry_args("30", &robot, &locator);
+    args.extend(["--mode".to_string(), "lockstep".to_string()]);
+    let o = wait_output(
+        spawn(launch_cmd(&session("case1"), &prefix, &out, &args)),
+        Duration::from_secs(120),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary = out.summary();
+    assert_eq!(summary["final_state"], "finished", "{summary}");
+    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
+    cfg.duration_s = 30.0;
+    cfg.validate().unwrap();
+    let m = Simulation::new(&cfg, cfg.controller).unwrap().run(|_| {});
+    let sae = summary["metrics"]["control_torque"]["sae"]
+        .as_f64()
+        .unwrap();
+    assert_eq!(
+        sae.to_bits(),
+        m.control_torque.sae.to_bits(),
+        "the loop is the simulation's"
+    );
+    let published = summary["telemetry"]["frames_published"]
+        .as_u64()
+        .unwrap_or(0);
+    let got = taken.load(std::sync::atomic::Ordering::Relaxed);
+    assert!(
+        published > 0 && got < published,
+        "published {published}, the slow one took {got}"
+    );
+    // The lockstep session ran at its own pace: far faster than the subscriber could follow.
+    let wall = summary["wall_s"].as_f64().unwrap();
+    assert!(
+        wall < published as f64 * 0.020,
+        "{wall} s of wall time for {published} frames"
+    );
+}
