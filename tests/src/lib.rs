@@ -611,3 +611,27 @@ pub fn write_certs(dir: &Path) {
     std::fs::write(dir.join("router.pem"), cert.pem()).unwrap();
     std::fs::write(dir.join("router-key.pem"), key.serialize_pem()).unwrap();
 }
+
+/// A session's control-torque SAE is, bit for bit, the in-process simulation's of the same
+/// session config cut to `duration_s` (its loop never depended on what was around it).
+pub fn assert_metrics_are_the_simulations(
+    summary: &serde_json::Value,
+    session_name: &str,
+    duration_s: f64,
+) {
+    let mut cfg = rehab_common::config::SessionConfig::load(&session(session_name)).unwrap();
+    cfg.duration_s = duration_s;
+    cfg.validate().unwrap();
+    let m = rehab_common::sim::Simulation::new(&cfg, cfg.controller)
+        .unwrap()
+        .run(|_| {});
+    let sae = summary["metrics"]["control_torque"]["sae"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("no control-torque SAE in {summary}"));
+    assert_eq!(
+        sae.to_bits(),
+        m.control_torque.sae.to_bits(),
+        "{sae} vs the simulation's {}",
+        m.control_torque.sae
+    );
+}

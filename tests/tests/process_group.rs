@@ -522,19 +522,7 @@ fn a_session_whose_zenoh_port_is_taken_runs_to_its_end_and_says_why_nothing_went
     assert!(summary["telemetry"].is_null());
     assert_eq!(summary["outcome"], "finished");
     // The session is the in-process simulation's, bit for bit.
-    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
-    cfg.duration_s = 2.0;
-    cfg.validate().unwrap();
-    let m = Simulation::new(&cfg, cfg.controller).unwrap().run(|_| {});
-    let sae = summary["metrics"]["control_torque"]["sae"]
-        .as_f64()
-        .unwrap();
-    assert_eq!(
-        sae.to_bits(),
-        m.control_torque.sae.to_bits(),
-        "{sae} vs {}",
-        m.control_torque.sae
-    );
+    assert_metrics_are_the_simulations(&summary, "case1", 2.0);
     assert!(out.ticks().rows.len() >= 2000);
     drop(taken);
 }

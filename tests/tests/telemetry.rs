@@ -400,8 +400,6 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
 
 #[test]
 fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_telemetry() {
-    use rehab_common::config::SessionConfig;
-    use rehab_common::sim::Simulation;
     let _one_at_a_time = realtime_lock();
     // The clinic's router (the clinic service in router mode), killed while the robot streams.
     let plain = config_dir().join("zenoh/clinic-router-plain.json5");
@@ -439,19 +437,7 @@ fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_tele
         "the router died before the session ended"
     );
     // The loop never depended on the router: the metrics are the simulation's, bit for bit.
-    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
-    cfg.duration_s = 60.0;
-    cfg.validate().unwrap();
-    let m = Simulation::new(&cfg, cfg.controller).unwrap().run(|_| {});
-    let sae = summary["metrics"]["control_torque"]["sae"]
-        .as_f64()
-        .unwrap();
-    assert_eq!(
-        sae.to_bits(),
-        m.control_torque.sae.to_bits(),
-        "{sae} vs {}",
-        m.control_torque.sae
-    );
+    assert_metrics_are_the_simulations(&summary, "case1", 60.0);
     // What went out before the kill is counted; nothing blocked.
     assert!(
         summary["telemetry"]["frames_published"]
@@ -465,8 +451,6 @@ fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_tele
 
 #[test]
 fn a_subscriber_too_slow_for_the_stream_slows_nothing_on_the_robot() {
-    use rehab_common::config::SessionConfig;
-    use rehab_common::sim::Simulation;
     let _one_at_a_time = realtime_lock();
     let (clinic, locator) = clinic_peer();
     let robot = robot_id("sl");
@@ -491,18 +475,7 @@ fn a_subscriber_too_slow_for_the_stream_slows_nothing_on_the_robot() {
     assert!(o.status.success(), "{}", stderr(&o));
     let summary = out.summary();
     assert_eq!(summary["final_state"], "finished", "{summary}");
-    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
-    cfg.duration_s = 30.0;
-    cfg.validate().unwrap();
-    let m = Simulation::new(&cfg, cfg.controller).unwrap().run(|_| {});
-    let sae = summary["metrics"]["control_torque"]["sae"]
-        .as_f64()
-        .unwrap();
-    assert_eq!(
-        sae.to_bits(),
-        m.control_torque.sae.to_bits(),
-        "the loop is the simulation's"
-    );
+    assert_metrics_are_the_simulations(&summary, "case1", 30.0);
     let published = summary["telemetry"]["frames_published"]
         .as_u64()
         .unwrap_or(0);
