@@ -335,8 +335,8 @@ pub async fn foxglove_link(
     } else {
         "ws"
     };
-    Json(json!({"url": format!("{scheme}://{host}/foxglove?ticket={ticket}"), "valid_s": TICKET_LIFE.as_secs()}))
-        .into_response()
+    let url = format!("{scheme}://{host}/foxglove?ticket={ticket}");
+    Json(json!({"url": url, "valid_s": TICKET_LIFE.as_secs()})).into_response()
 }
 
 /// `GET /api/me`: who is logged in.
