@@ -555,11 +555,8 @@ async fn stats(
     access: Access,
     Query(q): Query<StatsQuery>,
 ) -> Response {
-    if access.0.role != crate::config::Role::Admin {
-        return refuse(
-            StatusCode::FORBIDDEN,
-            "the service's statistics are for admins",
-        );
+    if let Err(r) = access.admin("the service's statistics are for admins") {
+        return r;
     }
     let Ok(mut st) = c.state.lock() else {
         return refuse(StatusCode::INTERNAL_SERVER_ERROR, "state poisoned");

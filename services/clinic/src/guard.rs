@@ -195,6 +195,16 @@ impl FromRequestParts<Arc<Clinic>> for Access {
 }
 
 impl Access {
+    /// A 403 with `reason` unless the user is an admin.
+    pub fn admin(&self, reason: &str) -> Result<(), Response> {
+        match self.0.role {
+            crate::config::Role::Admin => Ok(()),
+            crate::config::Role::Viewer | crate::config::Role::Therapist => {
+                Err(refuse(StatusCode::FORBIDDEN, reason.to_string()))
+            }
+        }
+    }
+
     /// A 403 unless the user may see the robot.
     pub fn robot(&self, robot: &str) -> Result<(), Response> {
         match self.0.may_see(robot) {

@@ -147,8 +147,8 @@ pub async fn session(
 }
 
 pub async fn audit_logins(State(c): State<Arc<Clinic>>, access: Access) -> Response {
-    if access.0.role != Role::Admin {
-        return refuse(StatusCode::FORBIDDEN, "the audit trail is for admins");
+    if let Err(r) = access.admin("the audit trail is for admins") {
+        return r;
     }
     let Ok(s) = c.store.lock() else {
         return db_error("poisoned");
@@ -165,8 +165,8 @@ pub async fn audit_logins(State(c): State<Arc<Clinic>>, access: Access) -> Respo
 }
 
 pub async fn audit_commands(State(c): State<Arc<Clinic>>, access: Access) -> Response {
-    if access.0.role != Role::Admin {
-        return refuse(StatusCode::FORBIDDEN, "the audit trail is for admins");
+    if let Err(r) = access.admin("the audit trail is for admins") {
+        return r;
     }
     let Ok(s) = c.store.lock() else {
         return db_error("poisoned");
