@@ -22,6 +22,56 @@ pub fn machine_stall(summary: &serde_json::Value) -> bool {
     summary["machine_stall"] == true
 }
 
+/// Whether the product diagnosed the platform as unable to hold real-time deadlines: the
+/// hypervisor took at least 1 % of the loop's CPU during the session (its steal time).
+pub fn noisy_platform(summary: &serde_json::Value) -> bool {
+    summary["timing"]["loop_cpu_steal_fraction"]
+        .as_f64()
+        .is_some_and(|f| f >= 0.01)
+}
+
+/// A real-time session's missed ticks within the platform's noise: at most 2 %, or, where the
+/// hypervisor took more of the loop's CPU than that (the steal time the product reports), at
+/// most that share: a stolen slice of the CPU misses the ticks in it, whatever we do.
+pub fn missed_within_noise(summary: &serde_json::Value) -> Result<(), String> {
+    let t = &summary["timing"];
+    let missed = t["missed_fraction"].as_f64().ok_or("no missed fraction")?;
+    let steal = t["loop_cpu_steal_fraction"].as_f64().unwrap_or(0.0);
+    let bound = steal.max(0.02);
+    match missed <= bound {
+        true => Ok(()),
+        false => Err(format!(
+            "missed {:.2} % of ticks, bound {:.2} % (the hypervisor took {:.2} % of the loop's CPU)",
+            100.0 * missed,
+            100.0 * bound,
+            100.0 * steal
+        )),
+    }
+}
+
+/// The recording a session's summary names.
+pub fn recording_of(summary: &serde_json::Value) -> PathBuf {
+    PathBuf::from(
+        summary["recording"]["path"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no recording in {summary}")),
+    )
+}
+
+/// `rehab report FILE --out PAGE`: the page's text.
+pub fn report_page(file: &Path, page: &Path) -> String {
+    let mut c = Command::new(release_bin("rehab"));
+    c.arg("report").arg(file).arg("--out").arg(page);
+    let o = run(c);
+    assert!(
+        o.status.success(),
+        "rehab report {}: {}",
+        file.display(),
+        stderr(&o)
+    );
+    std::fs::read_to_string(page).expect("the page")
+}
+
 /// The session states a summary's transitions entered, in order.
 pub fn states_entered(summary: &serde_json::Value) -> Vec<&str> {
     summary["transitions"]
@@ -200,6 +250,79 @@ pub fn row_fields(row: &rehab_common::samples::TickRow) -> Vec<(String, String)>
         .map(String::from)
         .zip(values.split(',').map(String::from))
         .collect()
+}
+
+/// A `rehab launch` (or any child) whose stderr, the supervisor's log, is read as it comes: a
+/// test waits on the session's state in it rather than sleeping.
+pub struct Running {
+    pub child: Child,
+    log: std::sync::Arc<std::sync::Mutex<String>>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Running {
+    pub fn start(cmd: Command) -> Running {
+        use std::io::BufRead;
+        let mut child = spawn(cmd);
+        let err = child.stderr.take().expect("stderr piped");
+        let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let sink = log.clone();
+        let reader = std::thread::spawn(move || {
+            for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+                let mut l = sink.lock().unwrap_or_else(|e| e.into_inner());
+                l.push_str(&line);
+                l.push('\n');
+            }
+        });
+        Running {
+            child,
+            log,
+            reader: Some(reader),
+        }
+    }
+
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Waits until the log holds `needle` (at most `timeout`).
+    pub fn wait_for_log(&self, what: &str, needle: &str, timeout: Duration) {
+        poll_until(what, timeout, || self.log().contains(needle).then_some(()));
+    }
+
+    /// Waits until the supervisor logged the session active.
+    pub fn wait_active(&self) {
+        self.wait_for_log("the session active", "→ Active", Duration::from_secs(15));
+    }
+
+    /// Whether the child has exited.
+    pub fn exited(&mut self) -> bool {
+        self.child.try_wait().expect("try_wait").is_some()
+    }
+
+    /// Waits for the exit, at most `timeout`; the exit code.
+    pub fn wait(&mut self, timeout: Duration) -> Option<i32> {
+        let start = Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return status.code();
+            }
+            if start.elapsed() > timeout {
+                let _ = self.child.kill();
+                panic!("no exit within {timeout:?}:\n{}", self.log());
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Waits for the exit and for the whole log: (exit code, log).
+    pub fn finish(mut self, timeout: Duration) -> (Option<i32>, String) {
+        let code = self.wait(timeout);
+        if let Some(r) = self.reader.take() {
+            let _ = r.join();
+        }
+        (code, self.log())
+    }
 }
 
 /// The arguments of a session that publishes to a clinic: its length, the robot's id and the

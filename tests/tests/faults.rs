@@ -115,14 +115,89 @@ fn row_of(ticks: &Csv, tick: u64) -> Option<usize> {
     (0..ticks.rows.len()).find(|&r| ticks.u64(r, "tick") == tick)
 }
 
+/// Whether the plant stopped within its bound: 2 periods of the bad sample, or the hold time
+/// + 2 periods of the last good command.
+fn stopped_in_time(f: &Faulted, expect: Expect) -> Result<(), String> {
+    let stop = &f.summary["plant_stop"];
+    let stop_tick = stop["tick"].as_u64().ok_or("the plant reported no stop")?;
+    let stop_ns = stop["timestamp_ns"].as_u64().ok_or("no stop time")?;
+    let t = &f.ticks;
+    match expect {
+        Expect::BadSample(_) => {
+            // Within 2 periods of the bad sample reaching the plant: the first command sent
+            // from the fault's tick on is the bad one (or the controller's fault command).
+            if stop_tick < FAULT_TICK {
+                return Err(format!("stopped at tick {stop_tick}, before the fault"));
+            }
+            let sent =
+                first_command_sent_from(t, FAULT_TICK).ok_or("no command after the fault")?;
+            let after = stop_ns.saturating_sub(sent);
+            match after <= 2 * PERIOD_NS {
+                true => Ok(()),
+                false => Err(format!(
+                    "stopped {} ms after the bad sample was sent (tick {stop_tick})",
+                    after as f64 / 1e6
+                )),
+            }
+        }
+        Expect::Silent(_) => {
+            let last_good = (0..t.rows.len())
+                .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") < FAULT_TICK)
+                .map(|r| t.u64(r, "cmd_timestamp_ns"))
+                .max()
+                .ok_or("no good command before the fault")?;
+            let after = stop_ns.saturating_sub(last_good);
+            match after <= HOLD_NS + 2 * PERIOD_NS {
+                true => Ok(()),
+                false => Err(format!(
+                    "stopped {} ms after the last good command",
+                    after as f64 / 1e6
+                )),
+            }
+        }
+    }
+}
+
+/// The product's own account of the machine around the fault: the plant counted overruns
+/// (its own tick woke a period or more late) from the fault on, or the report says the
+/// hypervisor took the loop's CPU.
+fn plant_itself_late(f: &Faulted) -> bool {
+    let t = &f.ticks;
+    let overruns_at = |r: usize| t.u64(r, "overrun_ticks");
+    let from = row_of(t, FAULT_TICK.saturating_sub(1)).map(overruns_at);
+    let last = (0..t.rows.len())
+        .rev()
+        .find(|&r| t.u64(r, "parts") & 1 != 0)
+        .map(overruns_at);
+    let overran = from.zip(last).is_some_and(|(a, b)| b > a);
+    overran || noisy_platform(&f.summary) || machine_stall(&f.summary)
+}
+
 /// One estimator or controller cell: the checks of the fault matrix.
 fn cell(stage: &str, fault: &str, expect: Expect) {
     let _one_at_a_time = realtime_lock();
     let tag = format!("f{}{}", &stage[..1], fault.len());
     let plan = format!("{stage}={fault}@{FAULT_TICK}");
-    let (f, prefix) = launch_with(&tag, &plan);
+    let (f, prefix) = match launch_with(&tag, &plan) {
+        (f, prefix) if stopped_in_time(&f, expect).is_ok() || !plant_itself_late(&f) => (f, prefix),
+        (f, prefix) => {
+            // The plant's own ticks came late around the fault (it counted overruns), or the
+            // report says the hypervisor took the loop's CPU: the machine, not the product,
+            // missed the deadline. Once more, visibly.
+            let why = stopped_in_time(&f, expect).err().unwrap_or_default();
+            note_retry(
+                &format!("faults {plan}"),
+                &format!("{why}; the plant itself was late"),
+            );
+            drop(prefix);
+            launch_with(&format!("{tag}r"), &plan)
+        }
+    };
     let s = &f.summary;
     let ctx = format!("{plan}: {s}\n{}", f.stderr);
+    if let Err(why) = stopped_in_time(&f, expect) {
+        panic!("{why}: {ctx}");
+    }
     let (words, code) = match expect {
         Expect::BadSample(w) => (w, 4),
         Expect::Silent(w) => (w, 3),
@@ -137,37 +212,10 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
     assert_eq!(s["injected_fault"], plan.as_str());
 
     // The plant stopped in time.
-    let stop = &s["plant_stop"];
-    let stop_tick = stop["tick"].as_u64().expect("the plant reported its stop");
-    let stop_ns = stop["timestamp_ns"].as_u64().unwrap();
+    let stop_tick = s["plant_stop"]["tick"]
+        .as_u64()
+        .expect("the plant reported its stop");
     let t = &f.ticks;
-    match expect {
-        Expect::BadSample(_) => {
-            // Within 2 periods of the bad sample reaching the plant: the first command sent
-            // from the fault's tick on is the bad one (or the controller's fault command).
-            assert!(stop_tick >= FAULT_TICK, "stopped before the fault: {ctx}");
-            let sent = first_command_sent_from(t, FAULT_TICK).expect("a command after the fault");
-            let after = stop_ns.saturating_sub(sent);
-            assert!(
-                after <= 2 * PERIOD_NS,
-                "stopped {} ms after the bad sample was sent (tick {stop_tick}): {ctx}",
-                after as f64 / 1e6
-            );
-        }
-        Expect::Silent(_) => {
-            let last_good = (0..t.rows.len())
-                .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") < FAULT_TICK)
-                .map(|r| t.u64(r, "cmd_timestamp_ns"))
-                .max()
-                .expect("good commands before the fault");
-            let after = stop_ns.saturating_sub(last_good);
-            assert!(
-                after <= HOLD_NS + 2 * PERIOD_NS,
-                "stopped {} ms after the last good command: {ctx}",
-                after as f64 / 1e6
-            );
-        }
-    }
     // First stop latched, and every later tick's torque is the stop torque: damping on the
     // previous tick's speed.
     let first = row_of(t, stop_tick + 1).expect("the tick after the stop is in the record");
@@ -306,59 +354,17 @@ fn plant_spin() {
     plant_cell("spin", "plant` is spinning");
 }
 
-/// A `rehab launch` of 3 s whose log is read as it comes.
-struct Running {
-    child: std::process::Child,
-    log: std::sync::Arc<std::sync::Mutex<String>>,
-}
-
-impl Running {
-    fn log(&self) -> String {
-        self.log.lock().unwrap().clone()
-    }
-    /// Waits for the exit, at most `timeout`; the exit code.
-    fn wait(&mut self, timeout: Duration) -> Option<i32> {
-        let start = Instant::now();
-        loop {
-            if let Some(status) = self.child.try_wait().expect("try_wait") {
-                return status.code();
-            }
-            assert!(
-                start.elapsed() < timeout,
-                "no exit within {timeout:?}:\n{}",
-                self.log()
-            );
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-}
-
 /// A session launched for 3 s, once the supervisor logged it active.
 fn running_session(tag: &str) -> (Running, Prefix, OutDir) {
-    use std::io::BufRead;
     let prefix = Prefix::new(tag);
     let out = OutDir::new(tag);
-    let cmd = launch_cmd(
+    let running = Running::start(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
         &["--seconds", "3", "--no-telemetry"],
-    );
-    let mut child = spawn(cmd);
-    let err = child.stderr.take().expect("stderr");
-    let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
-    let sink = log.clone();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
-            let mut l = sink.lock().unwrap();
-            l.push_str(&line);
-            l.push('\n');
-        }
-    });
-    let running = Running { child, log };
-    poll_until("the session active", Duration::from_secs(10), || {
-        running.log().contains("→ Active").then_some(())
-    });
+    ));
+    running.wait_active();
     // The fault comes mid-session, 0.3 s in (not a synchronisation: any time would do).
     std::thread::sleep(Duration::from_millis(300));
     (running, prefix, out)

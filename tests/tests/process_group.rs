@@ -95,25 +95,26 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
     // longer than the 20 ms hold time now and then stops a session protectively before that
     // (as it must); an attempt the supervisor diagnosed so is noted and run again, once.
     let mut attempt = 1;
-    let child = loop {
-        let mut child = spawn(launch_cmd(
+    let running = loop {
+        let mut running = Running::start(launch_cmd(
             &session("case1"),
             &prefix,
             &out,
             &["--seconds", "20"],
         ));
         let pid = wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
-        std::thread::sleep(Duration::from_millis(1500));
-        if child.try_wait().expect("try_wait").is_none() || attempt == 2 {
+        running.wait_active();
+        // The kill half a second into the session (its time, not a synchronisation).
+        std::thread::sleep(Duration::from_millis(500));
+        if !running.exited() || attempt == 2 {
             kill(pid, libc::SIGKILL);
-            break child;
+            break running;
         }
-        let o = child.wait_with_output().expect("output");
+        let (_, log) = running.finish(Duration::from_secs(5));
         let summary = out.summary();
         assert!(
             machine_stall(&summary),
-            "the session ended before the kill, and not for a machine stall: {summary}\n{}",
-            stderr(&o)
+            "the session ended before the kill, and not for a machine stall: {summary}\n{log}"
         );
         note_retry(
             "sigkill_of_the_controller",
@@ -121,9 +122,8 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
         );
         attempt += 1;
     };
-    let o = wait_output(child, Duration::from_secs(20));
-    let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(3), "exit code; stderr:\n{err}");
+    let (code, err) = running.finish(Duration::from_secs(20));
+    assert_eq!(code, Some(3), "exit code; stderr:\n{err}");
     assert!(
         err.contains("controller") && err.contains("SIGKILL"),
         "the supervisor must name the stage and why:\n{err}"
@@ -188,7 +188,7 @@ fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
     let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("ks");
     let out = OutDir::new("ks");
-    let mut child = spawn(launch_cmd(
+    let mut running = Running::start(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
@@ -203,11 +203,11 @@ fn sigkill_of_the_supervisor_leaves_the_plant_to_stop_on_its_own() {
         Duration::from_secs(10),
         || Inbox::open_unwoken(&node, rehab_ipc::JOINT_STATE, 2048).ok(),
     );
-    std::thread::sleep(Duration::from_millis(1000));
+    running.wait_active();
     sub.drain(|_| {}).unwrap();
-    kill(child.id() as i32, libc::SIGKILL);
+    kill(running.child.id() as i32, libc::SIGKILL);
     let killed = Instant::now();
-    let _ = child.wait();
+    let _ = running.child.wait();
     let mut stopped: Option<(JointState, Duration)> = None;
     let mut after_stop = Vec::new();
     while killed.elapsed() < Duration::from_secs(3) {
@@ -271,21 +271,19 @@ fn a_launch_after_everything_was_sigkilled_cleans_the_stale_shared_memory() {
     let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("ka");
     let out = OutDir::new("ka");
-    let mut child = spawn(launch_cmd(
+    let mut running = Running::start(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
         &["--seconds", "20"],
     ));
-    wait_for_process(&["rehab-plant", &prefix.0], Duration::from_secs(10));
-    wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
-    std::thread::sleep(Duration::from_millis(500));
+    running.wait_active();
     let mut pids = pids_with(&["rehab-", &prefix.0]);
-    pids.push(child.id() as i32);
+    pids.push(running.child.id() as i32);
     for p in &pids {
         kill(*p, libc::SIGKILL);
     }
-    let _ = child.wait();
+    let _ = running.child.wait();
     let start = Instant::now();
     while !pids_with(&["rehab-", &prefix.0]).is_empty() {
         assert!(start.elapsed() < Duration::from_secs(5));
@@ -409,19 +407,18 @@ fn a_stalled_estimator_is_named_and_the_plant_stops() {
     let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("st");
     let out = OutDir::new("st");
-    let child = spawn(launch_cmd(
+    let running = Running::start(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
         &["--seconds", "20"],
     ));
     let pid = wait_for_process(&["rehab-estimator", &prefix.0], Duration::from_secs(10));
-    std::thread::sleep(Duration::from_millis(1200));
+    running.wait_active();
     // Stall it (it stays alive): only the data flow shows the failure.
     kill(pid, libc::SIGSTOP);
-    let o = wait_output(child, Duration::from_secs(20));
-    let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(3), "{err}");
+    let (code, err) = running.finish(Duration::from_secs(20));
+    assert_eq!(code, Some(3), "{err}");
     assert!(
         err.contains("estimator") && err.contains("hung"),
         "the supervisor must name the stalled stage:\n{err}"
@@ -433,9 +430,12 @@ fn a_stalled_estimator_is_named_and_the_plant_stops() {
         "the plant must be in protective stop: {}",
         s["plant_stop"]
     );
-    // The stalled process was not left behind.
-    std::thread::sleep(Duration::from_millis(100));
-    assert!(pids_with(&["rehab-estimator", &prefix.0]).is_empty());
+    // The stalled process was not left behind (its zombie reaped within a moment).
+    poll_until("the estimator gone", Duration::from_secs(2), || {
+        pids_with(&["rehab-estimator", &prefix.0])
+            .is_empty()
+            .then_some(())
+    });
 }
 
 #[test]
@@ -443,14 +443,14 @@ fn an_open_emergency_stop_circuit_stops_the_plant_at_once_and_is_reported() {
     let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("es");
     let out = OutDir::new("es");
-    let child = spawn(launch_cmd(
+    let running = Running::start(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
         &["--seconds", "20"],
     ));
     let plant = wait_for_process(&["rehab-plant", &prefix.0], Duration::from_secs(10));
-    std::thread::sleep(Duration::from_millis(1500));
+    running.wait_active();
     // Press the simulated robot's e-stop button: its circuit opens.
     let mut ts = libc::timespec {
         tv_sec: 0,
@@ -460,10 +460,9 @@ fn an_open_emergency_stop_circuit_stops_the_plant_at_once_and_is_reported() {
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     let pressed_ns = ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64;
     kill(plant, libc::SIGUSR1);
-    let o = wait_output(child, Duration::from_secs(20));
-    let err = stderr(&o);
+    let (code, err) = running.finish(Duration::from_secs(20));
     assert_eq!(
-        o.status.code(),
+        code,
         Some(4),
         "exit code of a protective stop; stderr:\n{err}"
     );
@@ -519,7 +518,14 @@ fn a_session_whose_zenoh_port_is_taken_runs_to_its_end_and_says_why_nothing_went
     let summary = out.summary();
     let why = summary["telemetry_error"].as_str().unwrap_or_default();
     assert!(why.contains("Zenoh"), "{summary}");
-    assert!(summary["telemetry"].is_null());
+    // Nothing went out, and the session's record says so: the link's first note.
+    assert_eq!(summary["telemetry"]["frames_published"], 0, "{summary}");
+    let first_note = summary["telemetry_notes"][0].as_str().unwrap_or_default();
+    assert!(
+        first_note.contains("telemetry is offline") && first_note.contains("trying again"),
+        "{summary}"
+    );
+    assert!(stdout(&o).contains("telemetry: offline at the start"));
     assert_eq!(summary["outcome"], "finished");
     // The session is the in-process simulation's, bit for bit.
     assert_metrics_are_the_simulations(&summary, "case1", 2.0);

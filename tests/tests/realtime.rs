@@ -19,7 +19,9 @@ fn ten_seconds_at_1khz_with_default_placement() {
     // another morning), and it stalls a vCPU for over 20 ms now and then. So each attempt
     // first measures the floor: the same 10 s with stages that do no work, in the same
     // placement. The product passes at ≤ 2 % missed, or, on a noisier platform, at no more
-    // than twice the floor it just measured. Up to three attempts, each printed with both.
+    // than twice the floor it just measured. An attempt that fails is retried (up to three,
+    // each printed with both) only when the product itself diagnosed the machine: a stall,
+    // or the hypervisor taking at least 1 % of the loop's CPU (the report's steal time).
     let mut attempts = Vec::new();
     let (_out, report, s) = loop {
         let floor_out = OutDir::new(&format!("rtf{}", attempts.len()));
@@ -56,11 +58,19 @@ fn ten_seconds_at_1khz_with_default_placement() {
         let good = s.as_ref().is_some_and(|s| {
             s["outcome"] == "finished" && s["metrics"]["protective_stop"].is_null()
         }) && missed.is_some_and(|m| m <= bound);
+        // A retry only where the product itself names the machine: the supervisor diagnosed
+        // a stall, or the report says the hypervisor took the loop's CPU (steal time).
+        let diagnosed = s
+            .as_ref()
+            .is_some_and(|s| machine_stall(s) || noisy_platform(s));
+        let steal = s
+            .as_ref()
+            .and_then(|s| s["timing"]["loop_cpu_steal_fraction"].as_f64());
         attempts.push(format!(
-            "{}: missed {missed:?} against bound {bound} (floor {floor_missed:?})",
+            "{}: missed {missed:?} against bound {bound} (floor {floor_missed:?}); the hypervisor took {steal:?} of the loop's CPU",
             o.status
         ));
-        if good || attempts.len() == 3 {
+        if good || !diagnosed || attempts.len() == 3 {
             assert!(
                 o.status.success(),
                 "attempts {attempts:?}\n{report}\n{}",

@@ -9,14 +9,6 @@ use std::time::Duration;
 
 use rehab_tests::*;
 
-fn recording_of(summary: &serde_json::Value) -> PathBuf {
-    PathBuf::from(
-        summary["recording"]["path"]
-            .as_str()
-            .unwrap_or_else(|| panic!("no recording in {summary}")),
-    )
-}
-
 /// `rehab replay FILE --json`: (exit success, the report).
 fn replay_json(file: &Path, extra: &[&str]) -> (bool, serde_json::Value, String) {
     let mut c = std::process::Command::new(release_bin("rehab"));
@@ -469,20 +461,6 @@ print(json.dumps({"counts": counts, "first": first, "tf": tf}))
             t.f64(r, col)
         );
     }
-}
-
-/// `rehab report FILE --out PAGE`: the page's text.
-fn report_page(file: &Path, page: &Path) -> String {
-    let mut c = std::process::Command::new(release_bin("rehab"));
-    c.arg("report").arg(file).arg("--out").arg(page);
-    let o = run(c);
-    assert!(
-        o.status.success(),
-        "rehab report {}: {}",
-        file.display(),
-        stderr(&o)
-    );
-    std::fs::read_to_string(page).expect("the page")
 }
 
 #[test]

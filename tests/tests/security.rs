@@ -265,6 +265,7 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
         command(&alice, "robot2", r#"{"command":"start","session":"case1"}"#),
         None
     );
+    // An absence is seen only over time: 0.7 s for a command to have had an effect.
     std::thread::sleep(Duration::from_millis(700));
     let r2 = router.robot("robot2").unwrap();
     assert_eq!(r2["info"]["state"], "idle", "{r2}");
@@ -313,7 +314,8 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
         Duration::from_secs(5),
         |c| c.robot("robot2").filter(|v| v["session_id"] == "own"),
     );
-    std::thread::sleep(Duration::from_millis(300));
+    // The forged messages went out before the control, from the same session and in order:
+    // had the router let them through, they would be there by now.
     let r1 = router.get("/api/robots/robot1/view");
     assert!(
         r1["session_id"].is_null(),

@@ -173,13 +173,16 @@ fn history_then_live(attempt: &str) -> Result<(), String> {
     let robot = robot_id(&format!("b{attempt}"));
     let prefix = Prefix::new(&format!("zb{attempt}"));
     let out = OutDir::new(&format!("zb{attempt}"));
-    let child = spawn(launch_cmd(
+    let running = Running::start(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
         &telemetry_args("5", &robot, &loc),
     ));
-    std::thread::sleep(Duration::from_millis(2500));
+    running.wait_active();
+    // The subscriber joins 1.5 s into the session (the late join's time, not a
+    // synchronisation).
+    std::thread::sleep(Duration::from_millis(1500));
     let live = clinic
         .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
         .with(FifoChannel::new(100_000))
@@ -195,9 +198,9 @@ fn history_then_live(attempt: &str) -> Result<(), String> {
         .iter()
         .filter_map(|r| r.result().ok().map(|s| s.payload().to_bytes().to_vec()))
         .collect();
-    let o = wait_output(child, Duration::from_secs(20));
+    let (code, log) = running.finish(Duration::from_secs(20));
     stopped_by_a_freeze(&out)?;
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(code, Some(0), "{log}");
     let mut later = Vec::new();
     while let Ok(Some(s)) = live.recv_timeout(Duration::from_millis(300)) {
         later.push(s.payload().to_bytes().to_vec());
@@ -260,6 +263,7 @@ fn a_robot_appears_and_disappears_within_100_ms_of_a_sigkill() {
         .expect("the robot never appeared");
     assert_eq!(appeared.kind(), SampleKind::Put);
     assert_eq!(appeared.key_expr().as_str(), format!("rehab/{robot}/alive"));
+    // The kill half a second after it appeared (the fault's time, not a synchronisation).
     std::thread::sleep(Duration::from_millis(500));
     kill(child.id() as i32, libc::SIGKILL);
     let killed = Instant::now();
@@ -346,6 +350,17 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
     let r = command(&clinic, &robot, "{nope");
     assert_eq!(r["accepted"], false);
     assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
+    // A megabyte of command is not read: rejected as it stands, counted with the malformed.
+    let huge = format!(r#"{{"command":"pause","x":"{}"}}"#, "a".repeat(1 << 20));
+    let r = command(&clinic, &robot, &huge);
+    assert_eq!(r["accepted"], false);
+    assert!(
+        r["reason"]
+            .as_str()
+            .unwrap()
+            .contains("at most 4096 are read"),
+        "{r}"
+    );
     let r = command(&clinic, &robot, r#"{"command":"start","session":"case2"}"#);
     assert_eq!(r["accepted"], false);
     assert!(!r["reason"].as_str().unwrap().is_empty());
@@ -385,7 +400,7 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
             s["commands"]["rejected"].as_u64(),
             s["commands"]["malformed"].as_u64()
         ),
-        (Some(3), Some(4), Some(1))
+        (Some(3), Some(5), Some(2))
     );
     // The pause did not trip any watchdog, and the session ended well before its 30 s.
     // The stop was a controlled one: no protective stop at all, the plant holding at the end.
@@ -490,4 +505,136 @@ fn a_subscriber_too_slow_for_the_stream_slows_nothing_on_the_robot() {
         wall < published as f64 * 0.020,
         "{wall} s of wall time for {published} frames"
     );
+}
+
+/// A loopback port free at this moment, for a service that must come back on the same one.
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+/// The notes of a summary's telemetry link, in order.
+fn telemetry_notes(summary: &serde_json::Value) -> Vec<String> {
+    summary["telemetry_notes"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|n| n.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn a_robot_whose_zenoh_port_frees_up_mid_session_goes_online_and_streams_the_rest() {
+    with_one_retry("port_frees_up", port_frees_up);
+}
+
+fn port_frees_up(attempt: &str) -> Result<(), String> {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let endpoint = format!("tcp/{}", taken.local_addr().unwrap());
+    let robot = robot_id(&format!("pf{attempt}"));
+    let (clinic, loc) = clinic_peer();
+    let frames = clinic
+        .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
+        .with(FifoChannel::new(10_000))
+        .wait()
+        .unwrap();
+    let (prefix, out) = (Prefix::new("pf"), OutDir::new(&format!("pf{attempt}")));
+    let mut args = telemetry_args("10", &robot, &loc);
+    args.extend(["--mode", "realtime", "--zenoh-listen", &endpoint].map(String::from));
+    let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &args));
+    // The fault: the port the robot listens on is held for the first 2 s of the run.
+    std::thread::sleep(Duration::from_secs(2));
+    drop(taken);
+    let first = frames
+        .recv_timeout(Duration::from_secs(8))
+        .ok()
+        .flatten()
+        .map(|s| Frame::decode(&s.payload().to_bytes()).expect("a frame"));
+    let o = wait_output(child, Duration::from_secs(30));
+    assert!(o.status.success(), "{}", stderr(&o));
+    stopped_by_a_freeze(&out)?;
+    let summary = out.summary();
+    assert_eq!(summary["outcome"], "finished", "{summary}");
+    let first = first.expect("no frame reached the clinic after the port was let go");
+    // It went online mid-session: its first frame is from well into the run.
+    let first_tick = first.samples[0].tick;
+    assert!(first_tick > 500, "first frame at tick {first_tick}");
+    let notes = telemetry_notes(&summary);
+    assert!(
+        notes.first().is_some_and(|n| n.contains("offline"))
+            && notes.iter().any(|n| n.contains("telemetry is online")),
+        "{notes:?}"
+    );
+    assert!(
+        summary["telemetry_error"]
+            .as_str()
+            .is_some_and(|e| e.contains("Zenoh")),
+        "{summary}"
+    );
+    assert!(
+        summary["telemetry"]["frames_published"]
+            .as_u64()
+            .is_some_and(|n| n > 0),
+        "{summary}"
+    );
+    assert!(summary["metrics"]["protective_stop"].is_null(), "{summary}");
+    missed_within_noise(&summary).map_err(|e| panic!("{e}"))
+}
+
+#[test]
+fn a_router_killed_at_5_s_of_a_real_time_session_comes_back_and_the_robot_reconnects() {
+    with_one_retry("router_comes_back", router_comes_back);
+}
+
+fn router_comes_back(attempt: &str) -> Result<(), String> {
+    let plain = config_dir().join("zenoh/clinic-router-plain.json5");
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let args = [
+        "--zenoh-config",
+        plain.to_str().unwrap(),
+        "--listen",
+        &listen,
+    ];
+    let router = ClinicService::start(&args);
+    let robot = robot_id(&format!("rb{attempt}"));
+    let (prefix, out) = (Prefix::new("rb"), OutDir::new(&format!("rb{attempt}")));
+    let mut launch = telemetry_args("15", &robot, &router.locators[0]);
+    launch.extend(["--mode".to_string(), "realtime".to_string()]);
+    let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &launch));
+    let received = |c: &ClinicService| {
+        let v = c.get_status(&format!("/api/robots/{robot}/view"), &[]).1;
+        v["samples_received"].as_u64().unwrap_or(0)
+    };
+    // The fault: the router is killed 5 s into the session, and started again on its port.
+    router.wait_for("5 s of the session", Duration::from_secs(20), |c| {
+        (received(c) >= 5000).then_some(())
+    });
+    kill(router.child.id() as i32, libc::SIGKILL);
+    drop(router);
+    let router = ClinicService::start(&args);
+    router.wait_for(
+        "the robot's frames at the restarted router",
+        Duration::from_secs(8),
+        |c| (received(c) > 0).then_some(()),
+    );
+    let o = wait_output(child, Duration::from_secs(40));
+    assert!(o.status.success(), "{}", stderr(&o));
+    stopped_by_a_freeze(&out)?;
+    let summary = out.summary();
+    assert_eq!(summary["outcome"], "finished", "{summary}");
+    assert_eq!(summary["timing"]["ticks"], 15_000, "{summary}");
+    assert!(summary["metrics"]["protective_stop"].is_null(), "{summary}");
+    let notes = telemetry_notes(&summary);
+    let lost = notes.iter().position(|n| n.contains("lost its connection"));
+    let back = notes.iter().position(|n| n.contains("reconnected"));
+    assert!(lost.is_some() && back.is_some() && lost < back, "{notes:?}");
+    // The events are in the session's own recording too (its report lists them).
+    let page = report_page(&recording_of(&summary), &out.0.join("report.html"));
+    assert!(
+        page.contains("telemetry lost its connection") && page.contains("telemetry reconnected"),
+        "the recording's events"
+    );
+    missed_within_noise(&summary).map_err(|e| panic!("{e}"))
 }

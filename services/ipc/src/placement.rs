@@ -2,8 +2,8 @@
 //! SCHED_FIFO is the cheap path on a 2-vCPU machine): CPU affinity, the real-time priority,
 //! timer slack. Not permitted → a warning, or an error when the config requires it.
 //!
-//! nix covers affinity and the prctl calls; `sched_setscheduler` has no nix or rustix wrapper,
-//! so it is the one libc call here.
+//! nix covers affinity and the prctl calls; `sched_setscheduler` and `sysconf(_SC_CLK_TCK)`
+//! (for the steal time of `/proc/stat`) are the libc calls here.
 
 use anyhow::anyhow;
 use nix::sched::{sched_setaffinity, CpuSet};
@@ -82,4 +82,49 @@ pub fn apply_placement(
         tracing::warn!("{w}; running with the default placement");
     }
     Ok(report)
+}
+
+/// Time the hypervisor took from `cpu` so far (the `steal` column of `/proc/stat`), in ns;
+/// `None` where the kernel does not report it. On a virtual machine this is the loop's CPU
+/// running someone else: no process of ours, at any priority, gets it back.
+pub fn cpu_steal_ns(cpu: usize) -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    steal_from_proc_stat(&stat, cpu, clock_ticks_per_second()?)
+}
+
+fn clock_ticks_per_second() -> Option<u64> {
+    // SAFETY: sysconf reads a constant of the system; no memory is passed.
+    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    u64::try_from(ticks).ok().filter(|&t| t > 0)
+}
+
+/// The steal column (the 8th value) of the `cpu<N>` line, converted from clock ticks to ns.
+fn steal_from_proc_stat(stat: &str, cpu: usize, ticks_per_s: u64) -> Option<u64> {
+    let name = format!("cpu{cpu}");
+    let line = stat
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(name.as_str()))?;
+    let steal: u64 = line.split_whitespace().nth(8)?.parse().ok()?;
+    steal.checked_mul(1_000_000_000 / ticks_per_s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_steal_column_of_the_named_cpu_is_read_in_ns() {
+        let stat = "cpu  5747082 3389 367443 2403740 31955 0 25611 140421 0 0\n\
+                    cpu0 2855168 1765 179459 1232690 13699 0 10862 64938 0 0\n\
+                    cpu1 2891913 1624 187983 1171049 18256 0 14749 75482 0 0\n";
+        assert_eq!(steal_from_proc_stat(stat, 1, 100), Some(754_820_000_000));
+        assert_eq!(steal_from_proc_stat(stat, 0, 100), Some(649_380_000_000));
+        assert_eq!(steal_from_proc_stat(stat, 2, 100), None);
+        assert_eq!(steal_from_proc_stat("cpu1 1 2 3", 1, 100), None);
+    }
+
+    #[test]
+    fn this_machine_reports_steal_for_its_first_cpu() {
+        assert!(cpu_steal_ns(0).is_some());
+    }
 }

@@ -80,13 +80,12 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
         let Some(q) = link.wait_command(Duration::from_millis(100)) else {
             continue;
         };
-        let payload = q.payload();
         let ctx = CommandContext {
             running: None,
             offered: &names,
             daemon: true,
         };
-        let decision = judge(&payload, &ctx, &mut counts);
+        let decision = judge(&q.command, &q.text, &ctx, &mut counts);
         q.reply(&decision.reply(SessionState::Idle));
         let start = match decision.effect {
             Some(Effect::Start { session, plan }) => sessions

@@ -129,6 +129,24 @@ pub struct LoopTiming {
     pub plant_overrun_ticks: u64,
     /// Ticks the recorder did not see complete (its buffer overflowed or the run ended early).
     pub unrecorded_ticks: u64,
+    /// The share of the plant's CPU the hypervisor ran something else on during the session
+    /// (steal time, `/proc/stat`): no process of ours, at any priority, gets that time back.
+    /// At or above [`NOISY_PLATFORM_STEAL`] the report names the platform as the cause of
+    /// missed ticks. `None`: the plant not pinned, or no steal reported.
+    pub loop_cpu_steal_fraction: Option<f64>,
+}
+
+/// Steal on the loop's CPU from which the report says the platform cannot hold real-time
+/// deadlines: 1 % of the CPU taken in slices of milliseconds misses ticks whatever we do.
+pub const NOISY_PLATFORM_STEAL: f64 = 0.01;
+
+impl LoopTiming {
+    /// The platform's own diagnosis: the hypervisor took at least [`NOISY_PLATFORM_STEAL`] of
+    /// the loop's CPU.
+    pub fn noisy_platform(&self) -> bool {
+        self.loop_cpu_steal_fraction
+            .is_some_and(|f| f >= NOISY_PLATFORM_STEAL)
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -231,6 +249,9 @@ pub struct LaunchReport {
     pub telemetry: Option<TelemetryStats>,
     /// Why the session had no telemetry although it was configured (Zenoh could not open).
     pub telemetry_error: Option<String>,
+    /// What the telemetry link noted about its connection during the session (offline at
+    /// the start, lost, reconnected), in order; also events in the recording.
+    pub telemetry_notes: Vec<String>,
     /// The stage at fault, where the supervisor or the plant's stop reason names one.
     pub culprit: Option<Stage>,
     /// The supervisor diagnosed the machine, not a stage, as what stopped the loop (a stage
@@ -422,6 +443,17 @@ pub fn launch_summary(r: &LaunchReport) -> String {
         t.plant_overrun_ticks,
         t.unrecorded_ticks
     );
+    if let (Some(f), Some(cpu)) = (t.loop_cpu_steal_fraction, r.placement.plant_cpu) {
+        let verdict = match t.noisy_platform() {
+            true => ": this platform cannot hold real-time deadlines (a virtual machine's host is busy), missed ticks are its",
+            false => "",
+        };
+        let _ = writeln!(
+            s,
+            "  the hypervisor took {:.2} % of CPU {cpu} (steal time){verdict}",
+            100.0 * f
+        );
+    }
     let p = &r.placement;
     let _ = writeln!(s, "  placement: plant CPU {:?}, estimator CPU {:?}, controller CPU {:?}, SCHED_FIFO priority {}",
         p.plant_cpu, p.estimator_cpu, p.controller_cpu, p.rt_priority);
@@ -438,7 +470,13 @@ pub fn launch_summary(r: &LaunchReport) -> String {
         );
     }
     if let Some(e) = &r.telemetry_error {
-        let _ = writeln!(s, "  telemetry: none, the session ran without it: {e}");
+        let _ = writeln!(
+            s,
+            "  telemetry: offline at the start, the session ran without it: {e}"
+        );
+    }
+    for n in &r.telemetry_notes {
+        let _ = writeln!(s, "  {n}");
     }
     s.push_str(&recording_lines(r));
     let _ = writeln!(

@@ -101,7 +101,8 @@ pub fn run_session(
     };
     // A bad Zenoh config is an error up front; a Zenoh that cannot open (its port taken, the
     // router unreachable, credentials refused) is not: the loop never depends on telemetry,
-    // so the session runs and is recorded here, and the report says why nothing went out.
+    // so the session runs and is recorded here, the report says why, and the link keeps
+    // trying to open (what it notes is recorded as the session's events).
     let (own_link, telemetry_error) = match link {
         None => plan.open_link(opts)?,
         Some(_) => (None, None),
@@ -275,14 +276,9 @@ impl SessionPlan {
             last_outcome: None,
             patient_id: self.patient_id.clone(),
         };
-        match TelemetryLink::start(zc, info, self.cfg.robot_pc.telemetry_queue) {
-            Ok(link) => Ok((Some(link), None)),
-            Err(e) => {
-                let why = format!("{e:#}");
-                warn!("no telemetry for this session: {why}; it runs and is recorded locally");
-                Ok((None, Some(why)))
-            }
-        }
+        let (link, why) =
+            TelemetryLink::start_or_retry(zc, info, self.cfg.robot_pc.telemetry_queue)?;
+        Ok((Some(link), why))
     }
 
     fn stage_launch<'a>(&'a self, opts: &'a LaunchOptions) -> StageLaunch<'a> {

@@ -41,6 +41,8 @@ const STARVED_NS: u64 = 5_000_000;
 /// How long teardown waits for the stages to exit after the shutdown order, and again after a
 /// SIGKILL: teardown never waits longer for any child, whatever state it is in.
 const SHUTDOWN_WAIT_NS: u64 = 1_000_000_000;
+/// Telemetry connection notes kept for the report (all of them go to the recording).
+const MAX_TELEMETRY_NOTES: usize = 32;
 
 pub struct Watch<'a> {
     plan: &'a SessionPlan,
@@ -67,6 +69,10 @@ pub struct Watch<'a> {
     interrupted: bool,
     /// What went to the recording besides the samples.
     recorded: RecordedSoFar,
+    /// What the telemetry link noted about its connection, in order.
+    telemetry_notes: Vec<String>,
+    /// The plant's CPU's steal time at launch (CLOCK_MONOTONIC ns, steal ns).
+    steal_at_launch: Option<(u64, u64)>,
 }
 
 /// The events and timing handed to the recording so far.
@@ -110,6 +116,12 @@ impl<'a> Watch<'a> {
             stopping: None,
             interrupted: false,
             recorded: RecordedSoFar::default(),
+            telemetry_notes: Vec::new(),
+            steal_at_launch: plan
+                .placement
+                .plant_cpu
+                .and_then(rehab_ipc::placement::cpu_steal_ns)
+                .map(|steal| (now, steal)),
         }
     }
 
@@ -186,6 +198,7 @@ impl<'a> Watch<'a> {
                 self.next_heartbeat = now + self.heartbeat_ns;
             }
             self.answer_commands();
+            self.record_telemetry_notes();
             self.publish(now);
             if self.session.state().is_terminal() || self.stage_died() {
                 continue;
@@ -271,16 +284,35 @@ impl<'a> Watch<'a> {
         }
     }
 
+    /// The share of the plant's CPU the hypervisor took since launch (`None`: not pinned, or
+    /// no steal reported).
+    fn steal_fraction(&self, plan: &SessionPlan) -> Option<f64> {
+        let (t0, s0) = self.steal_at_launch?;
+        let s1 = rehab_ipc::placement::cpu_steal_ns(plan.placement.plant_cpu?)?;
+        let wall = now_ns().checked_sub(t0).filter(|&w| w > 0)?;
+        Some(s1.saturating_sub(s0) as f64 / wall as f64)
+    }
+
+    /// What the telemetry link noted about its connection (offline, lost, back): recorded here,
+    /// on the robot, as events, and kept for the report.
+    fn record_telemetry_notes(&mut self) {
+        while let Some(note) = self.telemetry.and_then(|t| t.next_note()) {
+            self.record_event("telemetry", note.clone());
+            if self.telemetry_notes.len() < MAX_TELEMETRY_NOTES {
+                self.telemetry_notes.push(note);
+            }
+        }
+    }
+
     /// Clinician commands, answered against the session state.
     fn answer_commands(&mut self) {
         while let Some(q) = self.telemetry.and_then(|t| t.next_command()) {
-            let payload = q.payload();
             let ctx = CommandContext {
                 running: Some((self.plan.cfg.name.as_str(), self.session.state())),
                 offered: &[],
                 daemon: self.daemon.is_some(),
             };
-            let decision = judge(&payload, &ctx, &mut self.command_counts);
+            let decision = judge(&q.command, &q.text, &ctx, &mut self.command_counts);
             if let Some(effect) = &decision.effect {
                 self.carry_out(effect);
             }
@@ -289,7 +321,7 @@ impl<'a> Watch<'a> {
                 "clinician_command",
                 format!(
                     "{} → {}",
-                    String::from_utf8_lossy(&payload),
+                    q.text,
                     serde_json::to_string(&reply).unwrap_or_default()
                 ),
             );
@@ -744,6 +776,7 @@ impl<'a> Watch<'a> {
                     0.0
                 },
                 unrecorded_ticks: plan.cfg.ticks().saturating_sub(r.next_complete),
+                loop_cpu_steal_fraction: self.steal_fraction(plan),
             },
             processes: self
                 .children
@@ -754,6 +787,7 @@ impl<'a> Watch<'a> {
             out_dir: plan.out_dir.clone(),
             telemetry: None,
             telemetry_error: None,
+            telemetry_notes: self.telemetry_notes.clone(),
             culprit: self.session.culprit,
             machine_stall: self.session.machine_stall,
             commands_out_of_sequence: r.last_js.map_or(SequenceCounts::default(), |j| {

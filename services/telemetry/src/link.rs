@@ -6,8 +6,9 @@
 //! thread owns the Zenoh session and does the rest:
 //! - it holds the robot's liveliness token `rehab/<robot>/alive` for as long as the link lives
 //!   (one `rehab launch`, or every session of a `rehab serve` daemon);
-//! - it answers `rehab/<robot>/info` ([`RobotInfo`]) and queues `rehab/<robot>/cmd` queries for
-//!   the supervisor, which owns the session state;
+//! - it answers `rehab/<robot>/info` ([`RobotInfo`]); it parses `rehab/<robot>/cmd` queries
+//!   (at most 4 KiB read) and queues them for the supervisor, which owns the session state and
+//!   only decides; answers go out on a thread of their own;
 //! - per session ([`TelemetryLink::begin`]) it batches tick samples into frames, sequence-
 //!   numbered from 0, encoded with postcard and the schema version in the Zenoh encoding, and
 //!   published reliably with congestion control "block" (it may wait, the loop never does). A
@@ -24,10 +25,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::anyhow;
-use rehab_common::commands::CommandReply;
+use rehab_common::commands::{ClinicianCommand, CommandReply, MAX_COMMAND_BYTES};
 
 use crate::events::{RunningMetrics, SessionEvent};
 use crate::wire::{
@@ -46,6 +47,35 @@ pub const HISTORY_FRAMES: usize = 2000;
 
 /// A pause this long in the queue ends a burst of samples (see the publish loop).
 const BURST_GAP: Duration = Duration::from_micros(300);
+
+/// How often a link that could not open its Zenoh session tries again.
+const RETRY_OPEN: Duration = Duration::from_secs(1);
+
+/// How often the publishing thread looks whether any router or peer is still connected.
+const CONNECTION_CHECK: Duration = Duration::from_millis(250);
+
+/// Connection notes kept for the supervisor to record (older ones are dropped, counted).
+const MAX_NOTES: usize = 32;
+
+/// What the telemetry thread has to say about its connection (lost, back, opened at last),
+/// for the supervisor to record in the session, locally: a bounded queue it polls without
+/// ever waiting.
+#[derive(Default)]
+struct Notes {
+    pending: VecDeque<String>,
+    dropped: u64,
+}
+
+fn note(notes: &Mutex<Notes>, text: String) {
+    tracing::warn!("{text}");
+    if let Ok(mut n) = notes.lock() {
+        if n.pending.len() == MAX_NOTES {
+            n.pending.pop_front();
+            n.dropped += 1;
+        }
+        n.pending.push_back(text);
+    }
+}
 
 pub enum Outgoing {
     /// Opens a session's streams: publishers on `…/session/<id>/…`, sequence from 0.
@@ -80,15 +110,25 @@ pub struct TelemetryStats {
 
 pub struct TelemetryLink {
     tx: Option<SyncSender<Outgoing>>,
-    /// Clinician commands (queries on `rehab/<robot>/cmd`), for the supervisor to answer.
-    commands: Receiver<zenoh::query::Query>,
+    /// Clinician commands (queries on `rehab/<robot>/cmd`), parsed on Zenoh's thread, for
+    /// the supervisor to decide and answer.
+    commands: Receiver<ReceivedCommand>,
     /// Answers on their way out, sent by a thread of their own: the supervisor's watch loop
     /// never waits on the network to reply.
     replies: SyncSender<(zenoh::query::Query, String)>,
     dropped: Arc<AtomicU64>,
     info: Arc<Mutex<RobotInfo>>,
+    notes: Arc<Mutex<Notes>>,
     thread: Option<JoinHandle<()>>,
     pub robot_id: String,
+}
+
+/// How the publishing thread gets its Zenoh session.
+enum Opening {
+    Open(zenoh::Session),
+    /// It could not open (port taken, router unreachable, credentials refused): it tries
+    /// again every [`RETRY_OPEN`], dropping what the loop hands it meanwhile.
+    Retry(zenoh::Config),
 }
 
 struct Shared {
@@ -114,15 +154,53 @@ impl TelemetryLink {
                 crate::explain_open_error(&e)
             )
         })?;
+        Self::spawn(Opening::Open(session), info, queue, Arc::default())
+    }
+
+    /// As [`start`](Self::start), but a Zenoh that cannot open is no error: the link comes
+    /// up without a session, says why (returned, and as its first note), and its thread
+    /// tries again every second until it opens. A session's loop never depends on telemetry.
+    pub fn start_or_retry(
+        config: zenoh::Config,
+        info: RobotInfo,
+        queue: usize,
+    ) -> anyhow::Result<(TelemetryLink, Option<String>)> {
+        match zenoh::open(config.clone()).wait() {
+            Ok(session) => Ok((
+                Self::spawn(Opening::Open(session), info, queue, Arc::default())?,
+                None,
+            )),
+            Err(e) => {
+                let why = format!(
+                    "cannot open the Zenoh session: {}",
+                    crate::explain_open_error(&e)
+                );
+                let notes = Arc::new(Mutex::new(Notes::default()));
+                note(
+                    &notes,
+                    format!("telemetry is offline: {why}; the session runs and is recorded here; trying again every {} s", RETRY_OPEN.as_secs()),
+                );
+                let link = Self::spawn(Opening::Retry(config), info, queue, notes)?;
+                Ok((link, Some(why)))
+            }
+        }
+    }
+
+    fn spawn(
+        opening: Opening,
+        info: RobotInfo,
+        queue: usize,
+        notes: Arc<Mutex<Notes>>,
+    ) -> anyhow::Result<TelemetryLink> {
         let (tx, rx) = sync_channel(queue);
         let (cmd_tx, commands) = sync_channel(64);
         let dropped = Arc::new(AtomicU64::new(0));
         let robot = info.robot_id.clone();
         let info = Arc::new(Mutex::new(info));
-        let (r, i) = (robot.clone(), info.clone());
+        let (r, i, n) = (robot.clone(), info.clone(), notes.clone());
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
-            .spawn(move || publish_loop(session, &r, rx, cmd_tx, i))
+            .spawn(move || publish_loop(opening, &r, rx, cmd_tx, i, &n))
             .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
         let (replies, pending) = sync_channel::<(zenoh::query::Query, String)>(64);
         std::thread::Builder::new()
@@ -139,9 +217,16 @@ impl TelemetryLink {
             tx: Some(tx),
             dropped,
             info,
+            notes,
             thread: Some(thread),
             robot_id: robot,
         })
+    }
+
+    /// The next thing the telemetry thread noted about its connection (never waits: a note
+    /// the thread is writing comes on the next call).
+    pub fn next_note(&self) -> Option<String> {
+        self.notes.try_lock().ok()?.pending.pop_front()
     }
 
     /// Starts a session's streams (blocking: called before the loop starts).
@@ -167,7 +252,7 @@ impl TelemetryLink {
         self.commands
             .try_recv()
             .ok()
-            .map(|q| PendingCommand(q, self.replies.clone()))
+            .map(|c| PendingCommand::new(c, self.replies.clone()))
     }
 
     /// Waits up to `timeout` for a clinician command.
@@ -175,7 +260,7 @@ impl TelemetryLink {
         self.commands
             .recv_timeout(timeout)
             .ok()
-            .map(|q| PendingCommand(q, self.replies.clone()))
+            .map(|c| PendingCommand::new(c, self.replies.clone()))
     }
 
     /// Never blocks: a full queue drops the item and counts it.
@@ -231,26 +316,74 @@ impl Drop for TelemetryLink {
     }
 }
 
-/// A clinician's command (a query on `rehab/<robot>/cmd`) waiting for its answer.
-pub struct PendingCommand(
-    zenoh::query::Query,
-    SyncSender<(zenoh::query::Query, String)>,
-);
+/// A command as Zenoh's thread hands it over: the query, the command parsed (or why not),
+/// and its text for the log.
+struct ReceivedCommand {
+    query: zenoh::query::Query,
+    command: Result<ClinicianCommand, String>,
+    text: String,
+}
+
+/// The payload text kept for the log and the recorded event, in characters.
+const LOGGED_COMMAND_CHARS: usize = 256;
+
+impl ReceivedCommand {
+    /// Parses the query's payload, here, on Zenoh's thread: the supervisor's watch loop never
+    /// parses. A payload over [`MAX_COMMAND_BYTES`] is not even copied: it is rejected as it
+    /// stands (the supervisor counts it with the malformed ones).
+    fn of(query: zenoh::query::Query) -> ReceivedCommand {
+        let payload = query.payload();
+        let len = payload.map_or(0, |p| p.len());
+        let (command, text) = match payload {
+            Some(_) if len > MAX_COMMAND_BYTES => (
+                Err(format!(
+                    "the command is {len} bytes; at most {MAX_COMMAND_BYTES} are read"
+                )),
+                format!("({len} bytes, not read)"),
+            ),
+            Some(p) => {
+                let bytes = p.to_bytes();
+                let text: String = String::from_utf8_lossy(&bytes)
+                    .chars()
+                    .take(LOGGED_COMMAND_CHARS)
+                    .collect();
+                (ClinicianCommand::parse(&bytes), text)
+            }
+            None => (ClinicianCommand::parse(&[]), String::new()),
+        };
+        ReceivedCommand {
+            query,
+            command,
+            text,
+        }
+    }
+}
+
+/// A clinician's command (a query on `rehab/<robot>/cmd`), parsed, waiting for its answer.
+pub struct PendingCommand {
+    query: zenoh::query::Query,
+    replies: SyncSender<(zenoh::query::Query, String)>,
+    /// The command, or why it is not one (malformed, too long, not UTF-8).
+    pub command: Result<ClinicianCommand, String>,
+    /// The payload as text, at most 256 characters, for the log and the recorded event.
+    pub text: String,
+}
 
 impl PendingCommand {
-    /// The command's payload (JSON, to be parsed by the one who answers).
-    pub fn payload(&self) -> Vec<u8> {
-        self.0
-            .payload()
-            .map(|p| p.to_bytes().to_vec())
-            .unwrap_or_default()
+    fn new(c: ReceivedCommand, replies: SyncSender<(zenoh::query::Query, String)>) -> Self {
+        PendingCommand {
+            query: c.query,
+            replies,
+            command: c.command,
+            text: c.text,
+        }
     }
 
     /// Answers the command: handed to the reply thread, never waiting (a full queue of 64
     /// answers drops this one; the clinic's query then times out).
     pub fn reply(self, reply: &CommandReply) {
         let body = serde_json::to_string(reply).unwrap_or_default();
-        let _ = self.1.try_send((self.0, body));
+        let _ = self.replies.try_send((self.query, body));
     }
 }
 
@@ -267,11 +400,12 @@ struct Streams<'a> {
 }
 
 fn publish_loop(
-    session: zenoh::Session,
+    opening: Opening,
     robot: &str,
     rx: Receiver<Outgoing>,
-    commands: SyncSender<zenoh::query::Query>,
+    commands: SyncSender<ReceivedCommand>,
     info: Arc<Mutex<RobotInfo>>,
+    notes: &Mutex<Notes>,
 ) {
     let shared = Arc::new(Mutex::new(Shared {
         session_id: String::new(),
@@ -279,6 +413,13 @@ fn publish_loop(
         summaries: BTreeMap::new(),
         latest: None,
     }));
+    let (session, running) = match opening {
+        Opening::Open(session) => (session, None),
+        Opening::Retry(config) => match open_when_possible(config, &rx, &shared, notes) {
+            Some(opened) => opened,
+            None => return,
+        },
+    };
     let result =
         RobotPresence::declare(&session, robot, commands, info, &shared).and_then(|_presence| {
             let mut publisher = Publisher {
@@ -288,13 +429,118 @@ fn publish_loop(
                 encoding: Encoding::from(FRAME_ENCODING)
                     .with_schema(FRAME_SCHEMA_VERSION.to_string()),
                 streams: None,
+                connection: ConnectionWatch::new(notes),
             };
+            if let Some((session_id, period_s)) = running {
+                publisher.begin(session_id, period_s)?;
+            }
             publisher.run(&rx)
         });
     if let Err(e) = result {
         tracing::error!("telemetry stopped: {e}");
     }
     let _ = session.close().wait();
+}
+
+/// Offline: tries to open the session every [`RETRY_OPEN`]; meanwhile takes what the loop
+/// hands over (nobody to send it to), remembering the running session and keeping finished
+/// sessions' summaries for the `…/summary` queryable once online. Returns the session and the
+/// running session's id and period, or `None` when the link closes first.
+fn open_when_possible(
+    config: zenoh::Config,
+    rx: &Receiver<Outgoing>,
+    shared: &Mutex<Shared>,
+    notes: &Mutex<Notes>,
+) -> Option<(zenoh::Session, Option<(String, f64)>)> {
+    let mut running = None;
+    for attempt in 2u64.. {
+        let until = Instant::now() + RETRY_OPEN;
+        while let Some(left) = until.checked_duration_since(Instant::now()) {
+            match rx.recv_timeout(left) {
+                Ok(Outgoing::Begin {
+                    session_id,
+                    period_s,
+                }) => running = Some((session_id, period_s)),
+                Ok(Outgoing::Summary {
+                    mut body,
+                    dropped,
+                    stats,
+                }) => {
+                    let st = TelemetryStats {
+                        dropped_items: dropped,
+                        ..TelemetryStats::default()
+                    };
+                    body["telemetry"] = serde_json::to_value(&st).unwrap_or_default();
+                    if let Some((sid, _)) = running.take() {
+                        keep_summary(shared, &sid, body.to_string().into_bytes());
+                    }
+                    let _ = stats.send(st);
+                }
+                Ok(Outgoing::Sample(_) | Outgoing::Event(_) | Outgoing::Metrics(_)) => {}
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => return None,
+            }
+        }
+        if let Ok(session) = zenoh::open(config.clone()).wait() {
+            note(
+                notes,
+                format!("telemetry is online: its Zenoh session opened on attempt {attempt}"),
+            );
+            return Some((session, running));
+        }
+    }
+    None
+}
+
+/// A finished session's summary, for the `…/summary` queryable (and `latest`).
+fn keep_summary(shared: &Mutex<Shared>, session_id: &str, bytes: Vec<u8>) {
+    if let Ok(mut sh) = shared.lock() {
+        sh.summaries.insert(session_id.to_string(), bytes.clone());
+        sh.latest = Some(bytes);
+    }
+}
+
+/// Whether any router or peer is connected, looked at every [`CONNECTION_CHECK`]: losing the
+/// last one, and getting one back after that, are noted for the session's record.
+struct ConnectionWatch<'n> {
+    notes: &'n Mutex<Notes>,
+    connected: bool,
+    lost: bool,
+    next_check: Instant,
+}
+
+impl<'n> ConnectionWatch<'n> {
+    fn new(notes: &'n Mutex<Notes>) -> Self {
+        ConnectionWatch {
+            notes,
+            connected: false,
+            lost: false,
+            next_check: Instant::now(),
+        }
+    }
+
+    fn check(&mut self, session: &zenoh::Session) {
+        if Instant::now() < self.next_check {
+            return;
+        }
+        self.next_check = Instant::now() + CONNECTION_CHECK;
+        let info = session.info();
+        let routers = info.routers_zid().wait().count();
+        let peers = info.peers_zid().wait().count();
+        let now_connected = routers + peers > 0;
+        match (self.connected, now_connected) {
+            (true, false) => {
+                self.lost = true;
+                note(self.notes, "telemetry lost its connection: no router or peer is connected; the session goes on and is recorded here; Zenoh reconnects when it can".to_string());
+            }
+            (false, true) if self.lost => note(
+                self.notes,
+                format!("telemetry reconnected: {routers} router(s), {peers} peer(s)"),
+            ),
+            _ => {}
+        }
+        self.connected = now_connected;
+    }
 }
 
 /// What the robot holds while its link lives: the liveliness token and the queryables of
@@ -308,7 +554,7 @@ impl RobotPresence {
     fn declare(
         session: &zenoh::Session,
         robot: &str,
-        commands: SyncSender<zenoh::query::Query>,
+        commands: SyncSender<ReceivedCommand>,
         info: Arc<Mutex<RobotInfo>>,
         shared: &Arc<Mutex<Shared>>,
     ) -> zenoh::Result<RobotPresence> {
@@ -333,13 +579,14 @@ impl RobotPresence {
 fn command_queryable(
     session: &zenoh::Session,
     robot: &str,
-    commands: SyncSender<zenoh::query::Query>,
+    commands: SyncSender<ReceivedCommand>,
 ) -> zenoh::Result<zenoh::query::Queryable<()>> {
     session
         .declare_queryable(command_key(robot))
         .callback(move |q| {
-            if let Err(TrySendError::Full(q)) = commands.try_send(q) {
-                let _ = q
+            if let Err(TrySendError::Full(c)) = commands.try_send(ReceivedCommand::of(q)) {
+                let _ = c
+                    .query
                     .reply_err(r#"{"accepted":false,"reason":"busy: too many pending commands"}"#)
                     .wait();
             }
@@ -446,6 +693,7 @@ struct Publisher<'a> {
     shared: &'a Mutex<Shared>,
     encoding: Encoding,
     streams: Option<Streams<'a>>,
+    connection: ConnectionWatch<'a>,
 }
 
 impl<'a> Publisher<'a> {
@@ -454,6 +702,7 @@ impl<'a> Publisher<'a> {
     /// latency it adds and keeps frames at about one burst each.
     fn run(&mut self, rx: &Receiver<Outgoing>) -> zenoh::Result<()> {
         loop {
+            self.connection.check(self.session);
             let first = match rx.recv_timeout(Duration::from_millis(100)) {
                 Ok(item) => item,
                 Err(RecvTimeoutError::Timeout) => continue,
@@ -588,10 +837,7 @@ impl<'a> Publisher<'a> {
         st.stats.dropped_items = dropped;
         body["telemetry"] = serde_json::to_value(&st.stats).unwrap_or_default();
         let bytes = body.to_string().into_bytes();
-        if let Ok(mut sh) = self.shared.lock() {
-            sh.summaries.insert(st.session_id.clone(), bytes.clone());
-            sh.latest = Some(bytes.clone());
-        }
+        keep_summary(self.shared, &st.session_id, bytes.clone());
         let _ = self
             .session
             .put(session_key(self.robot, &st.session_id, "summary"), bytes)
