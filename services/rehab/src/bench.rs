@@ -60,38 +60,136 @@ pub fn run_loop(a: &LoopBenchArgs) -> anyhow::Result<()> {
             ..Default::default()
         })
     };
-    println!(
-        "rehab bench loop: {rate} Hz for {seconds} s, placement CPU {cpu:?}, SCHED_FIFO {rt_priority} (plant {}), plant spins the last {deadline_spin_us} µs before each deadline",
-        a.plant_rt_priority
-    );
-    settle();
-    let timer = bare_timer(rate, seconds, cpu, a.plant_rt_priority)?;
-    settle();
-    let floor = run(true, true, "floor")?;
-    settle();
-    let product = run(false, true, "product")?;
-    settle();
-    let unrecorded = run(false, false, "unrecorded")?;
-    for (name, r) in [
-        ("baseline (null stages, the transport's floor)", &floor),
-        ("product (ESO + controller + plant)", &product),
-    ] {
-        println!("== {name}");
-        println!("{}", launch_summary(r));
+    if !(1..=100).contains(&a.rounds) {
+        anyhow::bail!("--rounds must be in 1..=100, got {}", a.rounds);
     }
-    print_loop_table(&floor, &product, &unrecorded);
-    print_timer_line(&timer, &floor, &product, rate);
-    print_recording_lines(&product, seconds)?;
-    for (name, r) in [
-        ("floor", &floor),
-        ("product", &product),
-        ("unrecorded", &unrecorded),
-    ] {
-        if r.outcome != supervisor::Outcome::Finished {
-            anyhow::bail!("the {name} run did not finish: {:?}", r.outcome);
+    println!(
+        "rehab bench loop: {rate} Hz for {seconds} s × {} round(s), placement CPU {cpu:?}, SCHED_FIFO {rt_priority} (plant {}), plant spins the last {deadline_spin_us} µs before each deadline",
+        a.rounds, a.plant_rt_priority
+    );
+    let mut pooled = PooledMisses::default();
+    for round in 1..=a.rounds {
+        settle();
+        let timer = bare_timer(rate, seconds, cpu, a.plant_rt_priority)?;
+        settle();
+        let floor = run(true, true, "floor")?;
+        settle();
+        let product = run(false, true, "product")?;
+        // The unrecorded product once: it answers what the recorder costs, not the noise.
+        let unrecorded = match round {
+            1 => {
+                settle();
+                Some(run(false, false, "unrecorded")?)
+            }
+            _ => None,
+        };
+        if a.rounds > 1 {
+            println!("== round {round} of {}", a.rounds);
         }
+        if round == 1 {
+            for (name, r) in [
+                ("baseline (null stages, the transport's floor)", &floor),
+                ("product (ESO + controller + plant)", &product),
+            ] {
+                println!("== {name}");
+                println!("{}", launch_summary(r));
+            }
+        }
+        print_loop_table(&floor, &product, unrecorded.as_ref());
+        let timer_missed = print_timer_line(&timer, &floor, &product, rate);
+        if let Some(u) = &unrecorded {
+            print_recording_lines(&product, seconds)?;
+            check_finished("unrecorded", u)?;
+        }
+        check_finished("floor", &floor)?;
+        check_finished("product", &product)?;
+        let timer_row = (
+            timer_missed,
+            timer.lateness_ns.len() as u64,
+            timer.steal_fraction,
+        );
+        pooled.add(timer_row, &floor, &product);
+    }
+    if a.rounds > 1 {
+        pooled.print(a.rounds);
     }
     Ok(())
+}
+
+fn check_finished(name: &str, r: &LaunchReport) -> anyhow::Result<()> {
+    match r.outcome {
+        supervisor::Outcome::Finished => Ok(()),
+        other => anyhow::bail!("the {name} run did not finish: {other:?}"),
+    }
+}
+
+/// Missed ticks summed over interleaved rounds: (missed, ticks) per row.
+#[derive(Default)]
+struct PooledMisses {
+    timer: (u64, u64),
+    floor: (u64, u64),
+    product: (u64, u64),
+    /// The steal fractions of every row, summed (for their mean).
+    steal: [f64; 3],
+}
+
+impl PooledMisses {
+    fn add(
+        &mut self,
+        (timer_missed, timer_ticks, timer_steal): (u64, u64, Option<f64>),
+        floor: &LaunchReport,
+        product: &LaunchReport,
+    ) {
+        let add = |acc: &mut (u64, u64), m: u64, n: u64| {
+            acc.0 += m;
+            acc.1 += n;
+        };
+        add(&mut self.timer, timer_missed, timer_ticks);
+        for (acc, f) in self.steal.iter_mut().zip([
+            timer_steal,
+            floor.timing.loop_cpu_steal_fraction,
+            product.timing.loop_cpu_steal_fraction,
+        ]) {
+            *acc += f.unwrap_or(0.0);
+        }
+        add(
+            &mut self.floor,
+            floor.timing.missed_ticks,
+            floor.timing.ticks,
+        );
+        add(
+            &mut self.product,
+            product.timing.missed_ticks,
+            product.timing.ticks,
+        );
+    }
+
+    fn print(&self, rounds: u32) {
+        let frac = |(m, n): (u64, u64)| m as f64 / n.max(1) as f64;
+        println!("== pooled over {rounds} interleaved rounds: missed ticks");
+        let rows = [
+            ("bare timer (no IPC)", self.timer),
+            ("floor (null stages)", self.floor),
+            ("product", self.product),
+        ];
+        for ((name, row), steal) in rows.into_iter().zip(self.steal) {
+            println!(
+                "{name:<28} {:>8} of {:>8} ({:.3} %), mean steal {:.2} %",
+                row.0,
+                row.1,
+                100.0 * frac(row),
+                100.0 * steal / f64::from(rounds)
+            );
+        }
+        match frac(self.timer) {
+            t if t > 0.0 => println!(
+                "pooled against the bare timer: floor {:.2}×, product {:.2}×",
+                frac(self.floor) / t,
+                frac(self.product) / t
+            ),
+            _ => println!("pooled against the bare timer: n/a (the bare timer missed none)"),
+        }
+    }
 }
 
 /// The recorder's cost: its thread's CPU time, the file per minute of session, and how fast
@@ -123,6 +221,8 @@ fn print_recording_lines(product: &LaunchReport, seconds: f64) -> anyhow::Result
 /// sleeping to each absolute deadline t0 + (k+1)·Δt, nothing else).
 struct BareTimer {
     lateness_ns: Vec<u64>,
+    /// The share of its CPU the hypervisor took meanwhile (steal time).
+    steal_fraction: Option<f64>,
 }
 
 fn bare_timer(
@@ -137,6 +237,7 @@ fn bare_timer(
         rehab_ipc::placement::apply_placement(cpu, priority, false)?;
         rehab_ipc::placement::precise_timers();
         let mut lateness_ns = Vec::with_capacity(ticks as usize);
+        let steal0 = cpu.and_then(rehab_ipc::placement::cpu_steal_ns);
         let t0 = rehab_ipc::now_ns();
         for k in 0..ticks {
             let deadline = t0 + (k + 1) * period_ns;
@@ -155,8 +256,16 @@ fn bare_timer(
             };
             lateness_ns.push(rehab_ipc::now_ns().saturating_sub(deadline));
         }
+        let wall = rehab_ipc::now_ns().saturating_sub(t0).max(1);
+        let steal1 = cpu.and_then(rehab_ipc::placement::cpu_steal_ns);
         rehab_ipc::placement::leave_realtime();
-        Ok(BareTimer { lateness_ns })
+        let steal_fraction = steal0
+            .zip(steal1)
+            .map(|(a, b)| b.saturating_sub(a) as f64 / wall as f64);
+        Ok(BareTimer {
+            lateness_ns,
+            steal_fraction,
+        })
     })
     .join()
     .map_err(|_| anyhow::anyhow!("the bare timer thread panicked"))?
@@ -164,16 +273,21 @@ fn bare_timer(
 
 /// The bare timer against both runs: a tick it woke for later than the period less the
 /// floor's median chain latency is one the product would miss even on the transport's floor.
-fn print_timer_line(timer: &BareTimer, floor: &LaunchReport, product: &LaunchReport, rate: f64) {
+fn print_timer_line(
+    timer: &BareTimer,
+    floor: &LaunchReport,
+    product: &LaunchReport,
+    rate: f64,
+) -> u64 {
     let period_ns = 1e9 / rate;
     let budget_ns = period_ns - floor.timing.latency.p50_us * 1e3;
     let n = timer.lateness_ns.len().max(1) as f64;
-    let missed = timer
+    let missed_ticks = timer
         .lateness_ns
         .iter()
         .filter(|&&l| l as f64 > budget_ns)
-        .count() as f64
-        / n;
+        .count() as u64;
+    let missed = missed_ticks as f64 / n;
     let mut sorted = timer.lateness_ns.clone();
     sorted.sort_unstable();
     let pct = |q: f64| {
@@ -182,13 +296,15 @@ fn print_timer_line(timer: &BareTimer, floor: &LaunchReport, product: &LaunchRep
             .map_or(0.0, |&v| v as f64 / 1e3)
     };
     println!(
-        "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3}   (wake-up lateness; missed: later than {:.0} µs)",
+        "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3} {:>12} {:>8}   (wake-up lateness; missed: later than {:.0} µs)",
         "bare timer (no IPC)",
         pct(0.5),
         pct(0.99),
         pct(0.999),
         pct(1.0),
         100.0 * missed,
+        "",
+        steal_percent(timer.steal_fraction),
         budget_ns / 1e3
     );
     let ratio = |r: &LaunchReport| match missed {
@@ -200,10 +316,20 @@ fn print_timer_line(timer: &BareTimer, floor: &LaunchReport, product: &LaunchRep
         ratio(floor),
         ratio(product)
     );
+    missed_ticks
+}
+
+/// The hypervisor's share of the loop's CPU, in %, or "n/a".
+fn steal_percent(f: Option<f64>) -> String {
+    f.map_or("n/a".to_string(), |f| format!("{:.2}", 100.0 * f))
 }
 
 /// Floor and product (recorded, and not) side by side, and their ratio.
-fn print_loop_table(floor: &LaunchReport, product: &LaunchReport, unrecorded: &LaunchReport) {
+fn print_loop_table(
+    floor: &LaunchReport,
+    product: &LaunchReport,
+    unrecorded: Option<&LaunchReport>,
+) {
     let (f, p) = (&floor.timing.latency, &product.timing.latency);
     let cpu_sum = |r: &LaunchReport| {
         r.processes
@@ -212,24 +338,26 @@ fn print_loop_table(floor: &LaunchReport, product: &LaunchReport, unrecorded: &L
             .sum::<f64>()
     };
     println!(
-        "{:<28} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
-        "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %", "CPU % core"
+        "{:<28} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12} {:>8}",
+        "", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "missed %", "CPU % core", "steal %"
     );
-    for (name, r) in [
-        ("floor", floor),
-        ("product", product),
+    let rows = [
+        ("floor", Some(floor)),
+        ("product", Some(product)),
         ("product, recording off", unrecorded),
-    ] {
+    ];
+    for (name, r) in rows.into_iter().filter_map(|(n, r)| Some((n, r?))) {
         let l = &r.timing.latency;
         println!(
-            "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3} {:>12.1}",
+            "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.3} {:>12.1} {:>8}",
             name,
             l.p50_us,
             l.p99_us,
             l.p999_us,
             l.max_us,
             100.0 * r.timing.missed_fraction,
-            cpu_sum(r)
+            cpu_sum(r),
+            steal_percent(r.timing.loop_cpu_steal_fraction)
         );
     }
     println!(

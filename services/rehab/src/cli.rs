@@ -196,6 +196,11 @@ pub struct LoopBenchArgs {
     /// deadline_spin_s): CPU for a wake-up independent of the timer's lateness.
     #[arg(long, default_value_t = 0.0)]
     pub deadline_spin_us: f64,
+    /// Rounds of bare timer, floor and product, interleaved, each `--seconds` long: the
+    /// machine's noise, which changes by the minute, then falls on all three alike, and the
+    /// missed ticks are also pooled over the rounds.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: u32,
     #[arg(long)]
     pub prefix: Option<String>,
 }
