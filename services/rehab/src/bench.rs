@@ -6,6 +6,7 @@
 use rehab_common::config::{LoopMode, PlacementConfig};
 
 use crate::cli::{LoopBenchArgs, TelemetryBenchArgs};
+use rehab_supervisor::report::NOISY_PLATFORM_STEAL;
 use rehab_supervisor::{self as supervisor, launch_summary, LaunchOptions, LaunchReport};
 
 /// Flushes what the last run wrote (its ticks.csv is megabytes): on this VM the writeback of
@@ -123,15 +124,45 @@ fn check_finished(name: &str, r: &LaunchReport) -> anyhow::Result<()> {
     }
 }
 
-/// Missed ticks summed over interleaved rounds: (missed, ticks) per row.
-#[derive(Default)]
-struct PooledMisses {
-    timer: (u64, u64),
-    floor: (u64, u64),
-    product: (u64, u64),
-    /// The steal fractions of every row, summed (for their mean).
-    steal: [f64; 3],
+/// One kind of row's missed ticks, summed over interleaved rounds: all of its rounds, and the
+/// quiet ones (the hypervisor took under [`NOISY_PLATFORM_STEAL`] of the CPU meanwhile).
+#[derive(Default, Clone, Copy)]
+struct Pool {
+    missed: u64,
+    ticks: u64,
+    steal_sum: f64,
+    rounds: u32,
+    quiet_missed: u64,
+    quiet_ticks: u64,
+    quiet_rounds: u32,
 }
+
+impl Pool {
+    fn add(&mut self, missed: u64, ticks: u64, steal: Option<f64>) {
+        let steal = steal.unwrap_or(0.0);
+        self.missed += missed;
+        self.ticks += ticks;
+        self.steal_sum += steal;
+        self.rounds += 1;
+        if steal < NOISY_PLATFORM_STEAL {
+            self.quiet_missed += missed;
+            self.quiet_ticks += ticks;
+            self.quiet_rounds += 1;
+        }
+    }
+
+    fn fraction(&self) -> f64 {
+        self.missed as f64 / self.ticks.max(1) as f64
+    }
+
+    fn quiet_fraction(&self) -> Option<f64> {
+        (self.quiet_ticks > 0).then(|| self.quiet_missed as f64 / self.quiet_ticks as f64)
+    }
+}
+
+/// Missed ticks pooled over the rounds: the bare timer, the floor, the product.
+#[derive(Default)]
+struct PooledMisses([Pool; 3]);
 
 impl PooledMisses {
     fn add(
@@ -140,54 +171,44 @@ impl PooledMisses {
         floor: &LaunchReport,
         product: &LaunchReport,
     ) {
-        let add = |acc: &mut (u64, u64), m: u64, n: u64| {
-            acc.0 += m;
-            acc.1 += n;
-        };
-        add(&mut self.timer, timer_missed, timer_ticks);
-        for (acc, f) in self.steal.iter_mut().zip([
-            timer_steal,
-            floor.timing.loop_cpu_steal_fraction,
-            product.timing.loop_cpu_steal_fraction,
-        ]) {
-            *acc += f.unwrap_or(0.0);
+        self.0[0].add(timer_missed, timer_ticks, timer_steal);
+        for (pool, r) in self.0[1..].iter_mut().zip([floor, product]) {
+            let t = &r.timing;
+            pool.add(t.missed_ticks, t.ticks, t.loop_cpu_steal_fraction);
         }
-        add(
-            &mut self.floor,
-            floor.timing.missed_ticks,
-            floor.timing.ticks,
-        );
-        add(
-            &mut self.product,
-            product.timing.missed_ticks,
-            product.timing.ticks,
-        );
     }
 
     fn print(&self, rounds: u32) {
-        let frac = |(m, n): (u64, u64)| m as f64 / n.max(1) as f64;
         println!("== pooled over {rounds} interleaved rounds: missed ticks");
-        let rows = [
-            ("bare timer (no IPC)", self.timer),
-            ("floor (null stages)", self.floor),
-            ("product", self.product),
-        ];
-        for ((name, row), steal) in rows.into_iter().zip(self.steal) {
+        let names = ["bare timer (no IPC)", "floor (null stages)", "product"];
+        for (name, p) in names.iter().zip(&self.0) {
+            let quiet = p.quiet_fraction().map_or("none".to_string(), |f| {
+                format!("{:.3} % over {} round(s)", 100.0 * f, p.quiet_rounds)
+            });
             println!(
-                "{name:<28} {:>8} of {:>8} ({:.3} %), mean steal {:.2} %",
-                row.0,
-                row.1,
-                100.0 * frac(row),
-                100.0 * steal / f64::from(rounds)
+                "{name:<28} {:>8} of {:>8} ({:.3} %), mean steal {:.2} %; in rounds with steal under {:.0} %: {quiet}",
+                p.missed,
+                p.ticks,
+                100.0 * p.fraction(),
+                100.0 * p.steal_sum / f64::from(p.rounds.max(1)),
+                100.0 * NOISY_PLATFORM_STEAL
             );
         }
-        match frac(self.timer) {
+        let [timer, floor, product] = &self.0;
+        match timer.fraction() {
             t if t > 0.0 => println!(
                 "pooled against the bare timer: floor {:.2}×, product {:.2}×",
-                frac(self.floor) / t,
-                frac(self.product) / t
+                floor.fraction() / t,
+                product.fraction() / t
             ),
             _ => println!("pooled against the bare timer: n/a (the bare timer missed none)"),
+        }
+        match (timer.quiet_fraction(), product.quiet_fraction()) {
+            (Some(t), Some(p)) if t > 0.0 => println!(
+                "quiet rounds only, against the bare timer: product {:.2}×",
+                p / t
+            ),
+            _ => println!("quiet rounds only: not enough quiet rounds of both to compare"),
         }
     }
 }
