@@ -387,6 +387,43 @@ pub struct SequenceCounts {
     pub future: u32,
 }
 
+/// The loop's timing, the platform's noise and the placement, for the closing report.
+fn timing_lines(r: &LaunchReport) -> String {
+    let t = &r.timing;
+    let mut s = String::new();
+    let _ = writeln!(s, "  loop at {:.0} Hz: sensor-to-command latency p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs ({} samples)",
+        t.rate_hz, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, t.latency.count);
+    let _ = writeln!(
+        s,
+        "  missed ticks {} of {} ({:.3} %; {} of them periods the plant itself lost to overruns), unrecorded {}",
+        t.missed_ticks,
+        t.ticks,
+        100.0 * t.missed_fraction,
+        t.plant_overrun_ticks,
+        t.unrecorded_ticks
+    );
+    if let (Some(f), Some(cpu)) = (t.loop_cpu_steal_fraction, r.placement.plant_cpu) {
+        let verdict = match t.noisy_platform() {
+            true => ": this platform cannot hold real-time deadlines (a virtual machine's host is busy), missed ticks are its",
+            false => "",
+        };
+        let _ = writeln!(
+            s,
+            "  the hypervisor took {:.2} % of CPU {cpu} (steal time){verdict}",
+            100.0 * f
+        );
+    }
+    let p = &r.placement;
+    let _ = writeln!(s, "  placement: plant CPU {:?}, estimator CPU {:?}, controller CPU {:?}, SCHED_FIFO priority {}",
+        p.plant_cpu, p.estimator_cpu, p.controller_cpu, p.rt_priority);
+    let _ = writeln!(
+        s,
+        "  the plant at SCHED_FIFO priority {}, above the other stages",
+        p.plant_rt_priority
+    );
+    s
+}
+
 /// The supervisor's closing report: the session's metrics (as `rehab sim` computes them),
 /// the loop's timing and each process's CPU time.
 pub fn launch_summary(r: &LaunchReport) -> String {
@@ -432,36 +469,7 @@ pub fn launch_summary(r: &LaunchReport) -> String {
         m.mechanical_work_j,
         m.limits_line()
     );
-    let _ = writeln!(s, "  loop at {:.0} Hz: sensor-to-command latency p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs ({} samples)",
-        t.rate_hz, t.latency.p50_us, t.latency.p99_us, t.latency.p999_us, t.latency.max_us, t.latency.count);
-    let _ = writeln!(
-        s,
-        "  missed ticks {} of {} ({:.3} %; {} of them periods the plant itself lost to overruns), unrecorded {}",
-        t.missed_ticks,
-        t.ticks,
-        100.0 * t.missed_fraction,
-        t.plant_overrun_ticks,
-        t.unrecorded_ticks
-    );
-    if let (Some(f), Some(cpu)) = (t.loop_cpu_steal_fraction, r.placement.plant_cpu) {
-        let verdict = match t.noisy_platform() {
-            true => ": this platform cannot hold real-time deadlines (a virtual machine's host is busy), missed ticks are its",
-            false => "",
-        };
-        let _ = writeln!(
-            s,
-            "  the hypervisor took {:.2} % of CPU {cpu} (steal time){verdict}",
-            100.0 * f
-        );
-    }
-    let p = &r.placement;
-    let _ = writeln!(s, "  placement: plant CPU {:?}, estimator CPU {:?}, controller CPU {:?}, SCHED_FIFO priority {}",
-        p.plant_cpu, p.estimator_cpu, p.controller_cpu, p.rt_priority);
-    let _ = writeln!(
-        s,
-        "  the plant at SCHED_FIFO priority {}, above the other stages",
-        p.plant_rt_priority
-    );
+    s.push_str(&timing_lines(r));
     for c in &r.processes {
         let _ = writeln!(
             s,
@@ -472,7 +480,7 @@ pub fn launch_summary(r: &LaunchReport) -> String {
     if let Some(e) = &r.telemetry_error {
         let _ = writeln!(
             s,
-            "  telemetry: offline at the start, the session ran without it: {e}"
+            "  telemetry: offline at the start (the session ran regardless): {e}"
         );
     }
     for n in &r.telemetry_notes {
