@@ -820,7 +820,14 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
     });
     browser.click(&item);
     clinic.cookie = boss;
-    for (run, controller) in [(1, ""), (2, "hipc")] {
+    // A session the machine stopped (the robot's own summary says so: a stall, or the
+    // hypervisor's steal) is noted and run once more; it stays in the history, counted below.
+    let mut retries = 0;
+    let plan = [("", "HAIPC"), ("hipc", "HIPC")];
+    let mut next = 0;
+    while next < plan.len() {
+        let (controller, _) = plan[next];
+        let stored = next + 1 + retries;
         browser.script(&format!(
             "document.getElementById('plan-patient').value = '{patient}'; \
              document.getElementById('plan-duration').value = '12'; \
@@ -833,24 +840,40 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
             answer.starts_with("start: accepted") && answer.contains(&patient),
             "{answer}"
         );
-        clinic.wait_for(
+        let newest = clinic.wait_for(
             "the session in the patient's history",
             Duration::from_secs(30),
             |c| {
                 let list = c.get(&format!("/api/patients/{patient}/sessions"));
-                (list.as_array()?.len() == run).then_some(())
+                let list = list.as_array()?;
+                (list.len() == stored).then(|| list[stored - 1].clone())
             },
         );
+        if newest["outcome"] != "finished" && retries == 0 {
+            let id = newest["session_id"].as_str().unwrap_or_default();
+            let summary = &clinic.get(&format!("/api/sessions/{id}"))["summary"];
+            if machine_stall(summary) || noisy_platform(summary) {
+                note_retry(
+                    "the_patient_page_in_headless_chromium",
+                    &format!("{}: {}", newest["outcome"], summary["failure"]),
+                );
+                retries += 1;
+                continue;
+            }
+        }
+        next += 1;
     }
     let sessions = clinic.get(&format!("/api/patients/{patient}/sessions"));
-    let controllers: Vec<&str> = sessions
-        .as_array()
-        .unwrap()
+    let all = sessions.as_array().unwrap();
+    assert_eq!(all.len(), plan.len() + retries, "{sessions}");
+    let finished: Vec<&serde_json::Value> =
+        all.iter().filter(|s| s["outcome"] == "finished").collect();
+    let controllers: Vec<&str> = finished
         .iter()
         .map(|s| s["controller"].as_str().unwrap())
         .collect();
     assert_eq!(controllers, ["HAIPC", "HIPC"], "{sessions}");
-    for s in sessions.as_array().unwrap() {
+    for s in finished {
         assert_eq!(
             (s["robot_id"].as_str(), s["source"].as_str()),
             (Some(visible.as_str()), Some("live"))
@@ -875,7 +898,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         Duration::from_secs(10),
         |b| {
             b.attr("#patient-sessions", "data-sessions")
-                .filter(|n| n == "2")
+                .filter(|n| *n == (plan.len() + retries).to_string())
         },
     );
     let sparc = browser.script("return [...document.querySelectorAll('tr.stored-session')].map(tr => tr.children[7].textContent);");
@@ -887,8 +910,8 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         .collect();
     assert!(sparc.iter().all(|x| *x < 0.0 && *x > -10.0), "{sparc:?}");
     assert_eq!(
-        browser.attr("#trend-sparc", "data-points").as_deref(),
-        Some("2")
+        browser.attr("#trend-sparc", "data-points"),
+        Some((plan.len() + retries).to_string())
     );
     browser.screenshot(&data.0.join("patient-page.png"));
 
@@ -907,14 +930,18 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
             )
         })
         .collect();
-    assert_eq!(starts.len(), 3, "{audit}");
+    let therapist_starts = plan.len() + retries;
+    assert_eq!(starts.len(), therapist_starts + 1, "{audit}");
     assert_eq!(
-        (starts[2].0.as_str(), starts[2].1),
+        (
+            starts[therapist_starts].0.as_str(),
+            starts[therapist_starts].1
+        ),
         ("watcher", false),
         "oldest last: {starts:?}"
     );
     assert!(
-        starts[..2]
+        starts[..therapist_starts]
             .iter()
             .all(|(u, ok, why)| u == "thera" && *ok && why.contains(&patient)),
         "{starts:?}"

@@ -47,11 +47,10 @@ fn ten_seconds_at_1khz_with_default_placement() {
             "attempt {}: floor (null stages) missed {floor_missed:?}, bound {bound}\n{report}",
             attempts.len() + 1
         );
-        let s = if o.status.success() {
-            Some(out.summary())
-        } else {
-            None
-        };
+        // The summary is written whatever the outcome (a protective stop too).
+        let s = std::fs::read_to_string(out.0.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
         let missed = s
             .as_ref()
             .and_then(|s| s["timing"]["missed_fraction"].as_f64());
