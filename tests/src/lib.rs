@@ -30,6 +30,12 @@ pub fn noisy_platform(summary: &serde_json::Value) -> bool {
         .is_some_and(|f| f >= 0.01)
 }
 
+/// Whether a session's own report blames the machine: a stall the supervisor diagnosed, or
+/// the hypervisor's steal of the loop's CPU. The one cause a test may retry for.
+pub fn machine_blamed(summary: &serde_json::Value) -> bool {
+    machine_stall(summary) || noisy_platform(summary)
+}
+
 /// A real-time session's missed ticks within the platform's noise: at most 2 %, or, where the
 /// hypervisor took more of the loop's CPU than that (the steal time the product reports), at
 /// most that share: a stolen slice of the CPU misses the ticks in it, whatever we do.

@@ -852,7 +852,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         if newest["outcome"] != "finished" && retries == 0 {
             let id = newest["session_id"].as_str().unwrap_or_default();
             let summary = &clinic.get(&format!("/api/sessions/{id}"))["summary"];
-            if machine_stall(summary) || noisy_platform(summary) {
+            if machine_blamed(summary) {
                 note_retry(
                     "the_patient_page_in_headless_chromium",
                     &format!("{}: {}", newest["outcome"], summary["failure"]),

@@ -170,7 +170,7 @@ fn plant_itself_late(f: &Faulted) -> bool {
         .find(|&r| t.u64(r, "parts") & 1 != 0)
         .map(overruns_at);
     let overran = from.zip(last).is_some_and(|(a, b)| b > a);
-    overran || noisy_platform(&f.summary) || machine_stall(&f.summary)
+    overran || machine_blamed(&f.summary)
 }
 
 /// One estimator or controller cell: the checks of the fault matrix.
@@ -312,13 +312,9 @@ fn every_published_field_corrupted_stops_the_plant_naming_the_stage() {
             let s = &f.summary;
             assert_eq!(f.code, Some(4), "{plan}: {s}");
             assert_eq!(s["culprit"], stage, "{plan}: {s}");
-            let stop_ns = s["plant_stop"]["timestamp_ns"].as_u64().unwrap();
-            let sent = first_command_sent_from(&f.ticks, FAULT_TICK).unwrap();
-            assert!(
-                stop_ns.saturating_sub(sent) <= 2 * PERIOD_NS,
-                "{plan}: stopped {} ms after the bad sample: {s}",
-                stop_ns.saturating_sub(sent) as f64 / 1e6
-            );
+            if let Err(why) = stopped_in_time(&f, Expect::BadSample(kind)) {
+                panic!("{plan}: {why}: {s}");
+            }
             assert_eq!(prefix.shm_files(), Vec::<String>::new());
         }
     }

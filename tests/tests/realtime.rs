@@ -59,9 +59,7 @@ fn ten_seconds_at_1khz_with_default_placement() {
         }) && missed.is_some_and(|m| m <= bound);
         // A retry only where the product itself names the machine: the supervisor diagnosed
         // a stall, or the report says the hypervisor took the loop's CPU (steal time).
-        let diagnosed = s
-            .as_ref()
-            .is_some_and(|s| machine_stall(s) || noisy_platform(s));
+        let diagnosed = s.as_ref().is_some_and(machine_blamed);
         let steal = s
             .as_ref()
             .and_then(|s| s["timing"]["loop_cpu_steal_fraction"].as_f64());

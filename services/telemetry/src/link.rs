@@ -123,6 +123,14 @@ pub struct TelemetryLink {
     pub robot_id: String,
 }
 
+/// Why a Zenoh session did not open, in words.
+fn open_error(e: &zenoh::Error) -> String {
+    format!(
+        "cannot open the Zenoh session: {}",
+        crate::explain_open_error(e)
+    )
+}
+
 /// How the publishing thread gets its Zenoh session.
 enum Opening {
     Open(zenoh::Session),
@@ -148,12 +156,9 @@ impl TelemetryLink {
         info: RobotInfo,
         queue: usize,
     ) -> anyhow::Result<TelemetryLink> {
-        let session = zenoh::open(config).wait().map_err(|e| {
-            anyhow!(
-                "cannot open the Zenoh session: {}",
-                crate::explain_open_error(&e)
-            )
-        })?;
+        let session = zenoh::open(config)
+            .wait()
+            .map_err(|e| anyhow!(open_error(&e)))?;
         Self::spawn(Opening::Open(session), info, queue, Arc::default())
     }
 
@@ -171,10 +176,7 @@ impl TelemetryLink {
                 None,
             )),
             Err(e) => {
-                let why = format!(
-                    "cannot open the Zenoh session: {}",
-                    crate::explain_open_error(&e)
-                );
+                let why = open_error(&e);
                 let notes = Arc::new(Mutex::new(Notes::default()));
                 note(
                     &notes,
