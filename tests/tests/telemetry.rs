@@ -602,15 +602,25 @@ fn router_comes_back(attempt: &str) -> Result<(), String> {
     let (prefix, out) = (Prefix::new("rb"), OutDir::new(&format!("rb{attempt}")));
     let mut launch = telemetry_args("15", &robot, &router.locators[0]);
     launch.extend(["--mode".to_string(), "realtime".to_string()]);
-    let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &launch));
+    let mut child = spawn(launch_cmd(&session("case1"), &prefix, &out, &launch));
     let received = |c: &ClinicService| {
         let v = c.get_status(&format!("/api/robots/{robot}/view"), &[]).1;
         v["samples_received"].as_u64().unwrap_or(0)
     };
     // The fault: the router is killed 5 s into the session, and started again on its port.
-    router.wait_for("5 s of the session", Duration::from_secs(20), |c| {
-        (received(c) >= 5000).then_some(())
-    });
+    // A session that ended before (a protective stop) is judged by its own diagnosis.
+    let ended_early = router.wait_for(
+        "5 s of the session",
+        Duration::from_secs(20),
+        |c| match child.try_wait().expect("try_wait") {
+            Some(_) => Some(true),
+            None => (received(c) >= 5000).then_some(false),
+        },
+    );
+    if ended_early {
+        stopped_by_a_freeze(&out)?;
+        panic!("the session ended before 5 s: {}", out.summary());
+    }
     kill(router.child.id() as i32, libc::SIGKILL);
     drop(router);
     let router = ClinicService::start(&args);
