@@ -4,8 +4,12 @@
 //! - `GET /api/patients`: the patients with sessions on robots the user may see.
 //! - `GET /api/patients/{patient}/sessions`: their sessions, oldest first, with the plan, the
 //!   outcome and the measures (per movement and for the session): the trends are these.
-//! - `GET /api/sessions/{session}`: one session with the robot's whole summary.
+//! - `GET /api/sessions/{session}`: one session with the robot's whole summary; a session on a
+//!   robot the user may not see is answered as one that does not exist (404).
 //! - `GET /api/audit/commands`, `GET /api/audit/logins`: the audit trail (admins).
+//!
+//! A session belongs to the robot its Zenoh key names, and the robot PC's file paths
+//! (its output directory, the recording's path) are shown to admins only ([`for_user`]).
 
 use std::sync::{Arc, Mutex};
 
@@ -21,17 +25,53 @@ use crate::dashboard::Clinic;
 use crate::guard::{refuse, Access};
 use crate::store::{Source, Store};
 
-/// Stores a summary (live or filled in); a bad one is logged and dropped.
-pub fn store(store: &Mutex<Store>, summary: &Value, source: Source) {
-    let Ok(s) = store.lock() else { return };
-    match s.store_summary(summary, source) {
-        Ok(true) => info!(
-            "stored session {} of robot `{}` ({source:?})",
-            summary["session_id"].as_str().unwrap_or("?"),
-            summary["robot_id"].as_str().unwrap_or("?")
+/// Stores a summary (live or filled in) of `robot`'s session `session`, as its key named
+/// them; a bad one, or one whose ids are not its key's, is logged and dropped. Returns
+/// whether it was refused.
+pub fn store(
+    store: &Mutex<Store>,
+    robot: &str,
+    session: &str,
+    summary: &Value,
+    source: Source,
+) -> bool {
+    let Ok(s) = store.lock() else { return true };
+    match s.store_summary(robot, session, summary, source) {
+        Ok(true) => {
+            info!("stored session {session} of robot `{robot}` ({source:?})");
+            false
+        }
+        Ok(false) => false,
+        Err(e) => {
+            warn!("a session summary on robot `{robot}`'s key not stored: {e}");
+            true
+        }
+    }
+}
+
+/// The keys of a summary that hold the robot PC's file paths: its output directory, the
+/// recording's path, and the files a launch recovered (each a `from` and a `to` path).
+const PATH_KEYS: &[&str] = &["out_dir", "path", "recovered", "summary_json"];
+
+/// What `user` may see of a robot's summary or description: admins all of it; everyone else
+/// without the robot PC's file paths (wherever they are nested).
+pub fn for_user(v: &Value, user: &crate::config::User) -> Value {
+    match user.role {
+        Role::Admin => v.clone(),
+        Role::Viewer | Role::Therapist => without_paths(v),
+    }
+}
+
+fn without_paths(v: &Value) -> Value {
+    match v {
+        Value::Object(m) => Value::Object(
+            m.iter()
+                .filter(|(k, _)| !PATH_KEYS.contains(&k.as_str()))
+                .map(|(k, x)| (k.clone(), without_paths(x)))
+                .collect(),
         ),
-        Ok(false) => {}
-        Err(e) => warn!("a session summary not stored: {e}"),
+        Value::Array(a) => Value::Array(a.iter().map(without_paths).collect()),
+        other => other.clone(),
     }
 }
 
@@ -49,13 +89,18 @@ pub fn fill_in(
             let key = rehab_telemetry::wire::session_key(&robot, "*", "summary");
             let mut n = 0;
             for (key, payload) in crate::dashboard::query_all(&session, &key) {
-                if key.ends_with("/latest/summary") {
+                // The reply's key names the robot and session (the router lets only that
+                // robot answer under it); another robot's reply is not this robot's.
+                let Some((r, sid, "summary")) = crate::dashboard::parse_session_key(&key) else {
+                    continue;
+                };
+                if r != robot || sid == "latest" {
                     continue;
                 }
                 match serde_json::from_slice::<Value>(&payload) {
                     Ok(v) => {
                         n += 1;
-                        self::store(&store, &v, Source::FilledIn);
+                        self::store(&store, r, sid, &v, Source::FilledIn);
                     }
                     Err(e) => warn!("robot `{robot}`: a summary that is not JSON ({e})"),
                 }
@@ -118,6 +163,7 @@ pub async fn patient_sessions(
         Ok(list) => Json(
             list.into_iter()
                 .filter(|x| access.0.may_see(&x.robot_id))
+                .map(|x| shown(x, &access))
                 .collect::<Vec<_>>(),
         )
         .into_response(),
@@ -125,24 +171,42 @@ pub async fn patient_sessions(
     }
 }
 
+/// A stored session as this user may see it: the recording's path for admins only.
+fn shown(mut x: crate::store::StoredSession, access: &Access) -> crate::store::StoredSession {
+    if access.0.role != Role::Admin {
+        x.recording = None;
+    }
+    x
+}
+
 pub async fn session(
     State(c): State<Arc<Clinic>>,
     access: Access,
     Path(id): Path<String>,
 ) -> Response {
+    if crate::store::validate_session_id(&id).is_err() {
+        return refuse(StatusCode::BAD_REQUEST, "that is not a session id");
+    }
     let Ok(s) = c.store.lock() else {
         return db_error("poisoned");
     };
-    match (s.session(&id), s.summary(&id)) {
-        (Ok(Some(row)), Ok(summary)) => match access.robot(&row.robot_id) {
-            Ok(()) => Json(json!({"session": row, "summary": summary})).into_response(),
-            Err(r) => r,
-        },
-        (Ok(None), _) => refuse(
+    // Another robot's session is answered as none: a 403 would confirm that it exists.
+    let row = match s.sessions_with_id(&id) {
+        Ok(rows) => rows.into_iter().find(|r| access.0.may_see(&r.robot_id)),
+        Err(e) => return db_error(e),
+    };
+    let Some(row) = row else {
+        return refuse(
             StatusCode::NOT_FOUND,
-            format!("no session {id:?} is stored"),
-        ),
-        (Err(e), _) | (_, Err(e)) => db_error(e),
+            format!("no session {id:?} is stored on a robot you may see"),
+        );
+    };
+    match s.summary(&row.robot_id, &id) {
+        Ok(summary) => {
+            let summary = summary.map(|v| for_user(&v, &access.0));
+            Json(json!({"session": shown(row, &access), "summary": summary})).into_response()
+        }
+        Err(e) => db_error(e),
     }
 }
 

@@ -3,8 +3,11 @@
 //!
 //! - The schema is versioned by `PRAGMA user_version`; [`MIGRATIONS`] brings any older file up
 //!   to date at open, each step in its own transaction.
-//! - A session is keyed by its id: stored from the robot's live summary or filled in from its
-//!   `…/session/*/summary` queryable after the clinic was down, it appears once.
+//! - A session is keyed by its robot and its id: stored from the robot's live summary or filled
+//!   in from its `…/session/*/summary` queryable after the clinic was down, it appears once.
+//!   The robot is the one the Zenoh key names (what the router's access control authorised),
+//!   never the one a payload claims: a summary whose own ids disagree with its key is refused,
+//!   and one robot cannot take another's session id, since ids are per robot.
 //! - WAL journal with `synchronous = FULL`: a stored session survives a power cut.
 
 use std::path::Path;
@@ -51,6 +54,32 @@ pub const MIGRATIONS: &[&str] = &[
         remote      TEXT NOT NULL,
         outcome     TEXT NOT NULL
     );",
+    // 3: sessions keyed by (robot, id): a robot cannot pre-empt another robot's session id.
+    "CREATE TABLE sessions_v3 (
+        session_id   TEXT NOT NULL,
+        robot_id     TEXT NOT NULL,
+        patient_id   TEXT,
+        exercise     TEXT NOT NULL,
+        controller   TEXT NOT NULL,
+        started_ms   INTEGER NOT NULL,
+        ended_ms     INTEGER NOT NULL,
+        outcome      TEXT NOT NULL,
+        measures     TEXT NOT NULL,
+        recording    TEXT,
+        summary      TEXT NOT NULL,
+        source       TEXT NOT NULL,
+        stored_ms    INTEGER NOT NULL,
+        plan         TEXT NOT NULL DEFAULT '{}',
+        PRIMARY KEY (robot_id, session_id)
+    );
+    INSERT INTO sessions_v3 (session_id, robot_id, patient_id, exercise, controller, started_ms,
+        ended_ms, outcome, measures, recording, summary, source, stored_ms, plan)
+      SELECT session_id, robot_id, patient_id, exercise, controller, started_ms, ended_ms,
+        outcome, measures, recording, summary, source, stored_ms, plan FROM sessions;
+    DROP TABLE sessions;
+    ALTER TABLE sessions_v3 RENAME TO sessions;
+    CREATE INDEX sessions_by_patient ON sessions (patient_id, started_ms);
+    CREATE INDEX sessions_by_id ON sessions (session_id);",
 ];
 
 /// Where a stored session came from.
@@ -111,28 +140,61 @@ fn now_ms() -> i64 {
         .map_or(0, |d| d.as_millis() as i64)
 }
 
-/// The fields of a robot's summary (`LaunchReport` JSON) the history keeps; None when it is
-/// not a session summary (an error names the missing field).
-fn session_row(summary: &Value) -> Result<StoredSession, String> {
+/// A session id as robots make them (`<session name>-<unix ms>`): up to 64 ASCII letters,
+/// digits, `-` and `_`.
+pub fn validate_session_id(id: &str) -> Result<(), String> {
+    let ok = !id.is_empty()
+        && id.len() <= 64
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    match ok {
+        true => Ok(()),
+        false => Err(format!("session_id {:?} is not a session id", excerpt(id, 80))),
+    }
+}
+
+/// At most `max` characters of an untrusted text, for a log line or an error.
+pub fn excerpt(text: &str, max: usize) -> String {
+    match text.char_indices().nth(max) {
+        Some((at, _)) => format!("{}…", &text[..at]),
+        None => text.to_string(),
+    }
+}
+
+/// The fields of a robot's summary (`LaunchReport` JSON) the history keeps, for the robot and
+/// session its key named; an error names the field that is missing, malformed, or disagrees
+/// with the key.
+fn session_row(robot: &str, session: &str, summary: &Value) -> Result<StoredSession, String> {
     let text = |k: &str| {
         summary[k]
             .as_str()
             .map(String::from)
             .ok_or_else(|| format!("the summary has no `{k}`"))
     };
+    rehab_common::config::validate_identifier_str(robot)
+        .map_err(|e| format!("the key's robot id {e}"))?;
+    validate_session_id(session)?;
     let session_id = text("session_id")?;
-    rehab_common::config::validate_identifier_str(&session_id).or_else(|_| {
-        // Session ids are `<session name>-<unix ms>`: up to 32 + 14 characters.
-        if session_id.len() <= 64
-            && session_id
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        {
-            Ok(())
-        } else {
-            Err(format!("session_id {session_id:?} is not a session id"))
+    validate_session_id(&session_id)?;
+    let robot_id = text("robot_id")?;
+    if robot_id != robot || session_id != session {
+        return Err(format!(
+            "the summary says robot {:?} session {:?} but came from robot `{robot}` session \
+             {session}: a robot files only its own sessions",
+            excerpt(&robot_id, 40),
+            excerpt(&session_id, 80)
+        ));
+    }
+    let patient_id = match &summary["patient_id"] {
+        Value::Null => None,
+        Value::String(p) => {
+            rehab_common::config::validate_identifier_str(p)
+                .map_err(|e| format!("patient_id {e}"))?;
+            Some(p.clone())
         }
-    })?;
+        other => return Err(format!("patient_id is not a text: {}", excerpt(&other.to_string(), 40))),
+    };
     let duration = summary["timing"]["ticks"].as_f64().unwrap_or(0.0)
         / summary["timing"]["rate_hz"]
             .as_f64()
@@ -140,8 +202,8 @@ fn session_row(summary: &Value) -> Result<StoredSession, String> {
             .max(1e-9);
     Ok(StoredSession {
         session_id,
-        robot_id: text("robot_id")?,
-        patient_id: summary["patient_id"].as_str().map(String::from),
+        robot_id,
+        patient_id,
         exercise: text("session")?,
         controller: text("controller")?,
         plan: serde_json::json!({
@@ -212,17 +274,24 @@ impl Store {
         Ok(())
     }
 
-    /// Stores a session from the robot's summary unless it is stored already; returns whether
-    /// it was new.
-    pub fn store_summary(&self, summary: &Value, source: Source) -> Result<bool, String> {
-        let s = session_row(summary)?;
+    /// Stores a session of `robot` (the robot the Zenoh key named) from its summary unless it
+    /// is stored already; returns whether it was new. A summary whose ids are not the key's,
+    /// or whose ids are malformed, is refused, naming why.
+    pub fn store_summary(
+        &self,
+        robot: &str,
+        session: &str,
+        summary: &Value,
+        source: Source,
+    ) -> Result<bool, String> {
+        let s = session_row(robot, session, summary)?;
         let n = self
             .db
             .execute(
                 "INSERT INTO sessions (session_id, robot_id, patient_id, exercise, controller, plan,
                      started_ms, ended_ms, outcome, measures, recording, summary, source, stored_ms)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)
-                 ON CONFLICT (session_id) DO NOTHING",
+                 ON CONFLICT (robot_id, session_id) DO NOTHING",
                 params![
                     s.session_id,
                     s.robot_id,
@@ -283,16 +352,17 @@ impl Store {
         self.sessions_where("robot_id = ?1", robot)
     }
 
-    pub fn session(&self, id: &str) -> rusqlite::Result<Option<StoredSession>> {
-        Ok(self.sessions_where("session_id = ?1", id)?.pop())
+    /// The sessions stored under this id (one per robot that ran a session of that id).
+    pub fn sessions_with_id(&self, id: &str) -> rusqlite::Result<Vec<StoredSession>> {
+        self.sessions_where("session_id = ?1", id)
     }
 
-    /// The robot's whole summary of a stored session.
-    pub fn summary(&self, id: &str) -> rusqlite::Result<Option<Value>> {
+    /// The robot's whole summary of one of its stored sessions.
+    pub fn summary(&self, robot: &str, id: &str) -> rusqlite::Result<Option<Value>> {
         self.db
             .query_row(
-                "SELECT summary FROM sessions WHERE session_id = ?1",
-                [id],
+                "SELECT summary FROM sessions WHERE robot_id = ?1 AND session_id = ?2",
+                [robot, id],
                 |r| r.get::<_, String>(0),
             )
             .optional()
@@ -363,6 +433,18 @@ impl Store {
         Ok(())
     }
 
+    /// Several login rows (user, remote, outcome) in one transaction.
+    pub fn audit_logins(&mut self, rows: &[(String, String, String)]) -> rusqlite::Result<()> {
+        let tx = self.db.transaction()?;
+        for (user, remote, outcome) in rows {
+            tx.execute(
+                "INSERT INTO login_audit (at_ms, user_name, remote, outcome) VALUES (?1, ?2, ?3, ?4)",
+                params![now_ms(), user, remote, outcome],
+            )?;
+        }
+        tx.commit()
+    }
+
     /// The last `limit` audited commands, newest first.
     pub fn commands(&self, limit: u32) -> rusqlite::Result<Vec<AuditedCommand>> {
         let mut q = self.db.prepare(
@@ -415,12 +497,10 @@ mod tests {
     fn a_session_is_stored_once_whether_live_or_filled_in() {
         let s = Store::open_in_memory().unwrap();
         let a = summary("case1-1000", Some("P-1"), 1000);
-        assert_eq!(s.store_summary(&a, Source::Live), Ok(true));
-        assert_eq!(s.store_summary(&a, Source::FilledIn), Ok(false));
-        assert_eq!(
-            s.store_summary(&summary("case1-900", Some("P-1"), 900), Source::FilledIn),
-            Ok(true)
-        );
+        assert_eq!(s.store_summary("robot1", "case1-1000", &a, Source::Live), Ok(true));
+        assert_eq!(s.store_summary("robot1", "case1-1000", &a, Source::FilledIn), Ok(false));
+        let b = summary("case1-900", Some("P-1"), 900);
+        assert_eq!(s.store_summary("robot1", "case1-900", &b, Source::FilledIn), Ok(true));
         let got = s.patient_sessions("P-1").unwrap();
         assert_eq!(got.len(), 2);
         assert_eq!(got[0].session_id, "case1-900", "oldest first");
@@ -432,7 +512,7 @@ mod tests {
         assert_eq!(got[1].plan["duration_s"], 30.0);
         assert_eq!(got[1].recording.as_deref(), Some("out/case1-1000.mcap"));
         assert_eq!(
-            s.summary("case1-1000").unwrap().unwrap()["outcome"],
+            s.summary("robot1", "case1-1000").unwrap().unwrap()["outcome"],
             "Finished"
         );
         assert_eq!(
@@ -449,15 +529,55 @@ mod tests {
     fn a_summary_without_its_ids_is_refused_naming_the_field() {
         let s = Store::open_in_memory().unwrap();
         let e = s
-            .store_summary(&serde_json::json!({"robot_id": "r"}), Source::Live)
+            .store_summary("r", "x", &serde_json::json!({"robot_id": "r"}), Source::Live)
             .unwrap_err();
         assert!(e.contains("session_id"), "{e}");
         let mut bad = summary("x", None, 0);
         bad["session_id"] = "../../etc".into();
         assert!(s
-            .store_summary(&bad, Source::Live)
+            .store_summary("robot1", "x", &bad, Source::Live)
             .unwrap_err()
             .contains("not a session id"));
+        let mut bad = summary("x", None, 0);
+        bad["patient_id"] = "P 1; DROP".into();
+        assert!(s
+            .store_summary("robot1", "x", &bad, Source::Live)
+            .unwrap_err()
+            .contains("patient_id"));
+        assert!(s
+            .store_summary("robot 1", "x", &summary("x", None, 0), Source::Live)
+            .unwrap_err()
+            .contains("robot id"));
+    }
+
+    #[test]
+    fn a_robot_files_only_its_own_sessions_and_cannot_take_another_robots_id() {
+        let s = Store::open_in_memory().unwrap();
+        // robot2 publishes, under its own key, a summary claiming robot1 and robot1's patient.
+        let forged = summary("case1-5", Some("P-1"), 5);
+        let e = s
+            .store_summary("robot2", "case1-5", &forged, Source::Live)
+            .unwrap_err();
+        assert!(e.contains("robot2") && e.contains("its own"), "{e}");
+        // A summary whose session id is not its key's.
+        let e = s
+            .store_summary("robot1", "case1-6", &forged, Source::Live)
+            .unwrap_err();
+        assert!(e.contains("case1-6"), "{e}");
+        assert!(s.patient_sessions("P-1").unwrap().is_empty());
+        // robot2 stores its own session under robot1's coming id first: robot1's still lands.
+        let mut own = summary("case1-7", Some("P-9"), 7);
+        own["robot_id"] = "robot2".into();
+        assert_eq!(s.store_summary("robot2", "case1-7", &own, Source::Live), Ok(true));
+        let real = summary("case1-7", Some("P-1"), 7);
+        assert_eq!(s.store_summary("robot1", "case1-7", &real, Source::Live), Ok(true));
+        let got = s.patient_sessions("P-1").unwrap();
+        assert_eq!((got.len(), got[0].robot_id.as_str()), (1, "robot1"));
+        assert_eq!(s.sessions_with_id("case1-7").unwrap().len(), 2);
+        assert_eq!(
+            s.summary("robot2", "case1-7").unwrap().unwrap()["patient_id"],
+            "P-9"
+        );
     }
 
     #[test]
@@ -482,6 +602,7 @@ mod tests {
         assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len());
         let got = s.patient_sessions("P-2").unwrap();
         assert_eq!((got.len(), &got[0].plan), (1, &serde_json::json!({})));
+        assert_eq!(got[0].robot_id, "robot1", "the row kept through every step");
         s.audit_login("ana", "127.0.0.1", "ok").unwrap();
         drop(s);
         let db = Connection::open(&path).unwrap();
