@@ -35,6 +35,12 @@ fn replace_once(text: &str, from: &str, to: &str) -> String {
 
 impl SecureClinic {
     fn start(tag: &str) -> SecureClinic {
+        SecureClinic::start_with(tag, None)
+    }
+
+    /// The router with the committed clinic config (development mode, the example admin
+    /// logged in), or with `accounts`' config (logged in as nobody).
+    fn start_with(tag: &str, accounts: Option<&std::path::Path>) -> SecureClinic {
         let dir = OutDir::new(tag);
         std::fs::create_dir_all(&dir.0).unwrap();
         write_certs(&dir.0);
@@ -49,12 +55,19 @@ impl SecureClinic {
         );
         let path = dir.0.join("router.json5");
         std::fs::write(&path, router).unwrap();
-        let router = ClinicService::start(&[
+        let args = [
             "--zenoh-config",
             path.to_str().unwrap(),
             "--listen",
             "tls/127.0.0.1:0",
-        ]);
+        ];
+        let router = match accounts {
+            None => ClinicService::start(&args),
+            Some(config) => {
+                let data = std::sync::Arc::new(OutDir::new(&format!("{tag}-data")));
+                ClinicService::spawn(config, &data, &args)
+            }
+        };
         let port = router.locators[0]
             .rsplit(':')
             .next()
@@ -374,4 +387,308 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
         let o = robot.wait_with_output().unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
     }
+}
+
+/// A robot's summary of one session, as the history stores it.
+fn summary_of(robot: &str, session: &str, patient: &str) -> String {
+    serde_json::json!({
+        "session_id": session, "robot_id": robot, "patient_id": patient, "session": "case1",
+        "controller": "HAIPC", "started_unix_ms": 1_000, "ended_unix_ms": 31_000,
+        "outcome": "Finished", "timing": {"ticks": 30_000, "rate_hz": 1000.0},
+        "outcomes": {"repetitions": 3}, "out_dir": "/srv/robot/out",
+        "recording": {"path": "/srv/robot/out/session.mcap", "complete": true},
+    })
+    .to_string()
+}
+
+#[test]
+fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its_session_id() {
+    let accounts_dir = OutDir::new("sc-accounts");
+    let accounts = clinic_config_with_users(
+        &accounts_dir,
+        &[
+            ("boss", "admin", &["*"]),
+            ("one", "viewer", &["robot1"]),
+        ],
+        "",
+    );
+    let mut clinic = SecureClinic::start_with("sc", Some(&accounts));
+    assert_eq!(clinic.router.login("one", &test_password("one")), 200);
+    let robot1 = clinic.session("robot1", "pw-robot1").expect("robot1's credentials");
+    let robot2 = clinic.session("robot2", "pw-robot2").expect("robot2's credentials");
+    let put = |s: &zenoh::Session, key: String, body: String| s.put(key, body).wait().unwrap();
+    // robot2, under its own key (the ACL allows it), files a session claiming robot1 and
+    // robot1's patient; and, first, its own session under the id robot1 is about to use.
+    put(&robot2, "rehab/robot2/session/case1-77/summary".into(), summary_of("robot1", "case1-77", "P-robot1"));
+    put(&robot2, "rehab/robot2/session/case1-99/summary".into(), summary_of("robot2", "case1-99", "P-robot2"));
+    // A summary whose session id is not its key's, and one with a malformed patient id.
+    put(&robot2, "rehab/robot2/session/case1-78/summary".into(), summary_of("robot2", "case1-79", "P-robot2"));
+    put(&robot2, "rehab/robot2/session/case1-80/summary".into(), summary_of("robot2", "case1-80", "P robot2"));
+    put(&robot2, "rehab/robot2/session/case1-55/summary".into(), summary_of("robot2", "case1-55", "P-robot2"));
+    // Then robot1's real session of that id.
+    put(&robot1, "rehab/robot1/session/case1-99/summary".into(), summary_of("robot1", "case1-99", "P-robot1"));
+    let history = clinic.router.wait_for(
+        "robot1's session in its patient's history (the control)",
+        Duration::from_secs(10),
+        |c| {
+            let v = c.get("/api/patients/P-robot1/sessions");
+            (v.as_array()?.len() > 0).then_some(v)
+        },
+    );
+    // Sent before the control by the same router, in order: had they been stored, they would
+    // be here. The forged session is nowhere, robot1's is robot1's.
+    let sessions = history.as_array().unwrap();
+    assert_eq!(sessions.len(), 1, "{history}");
+    assert_eq!(
+        (sessions[0]["session_id"].as_str(), sessions[0]["robot_id"].as_str()),
+        (Some("case1-99"), Some("robot1"))
+    );
+    assert!(sessions[0]["recording"].is_null(), "a viewer sees no robot paths: {history}");
+    let (status, body) = clinic.router.get_status("/api/sessions/case1-77", &[]);
+    assert_eq!(status, 404, "{body}");
+    let (status, one) = clinic.router.get_status("/api/sessions/case1-99", &[]);
+    assert_eq!(status, 200, "{one}");
+    assert_eq!(one["session"]["robot_id"], "robot1", "{one}");
+    let text = one.to_string();
+    assert!(!text.contains("/srv/robot"), "a viewer sees no robot paths: {text}");
+    assert_eq!(one["summary"]["recording"]["complete"], true, "{one}");
+    // robot2's own session exists, and a robot1-only viewer is told it does not (a 403
+    // would confirm it).
+    let (status, body) = clinic.router.get_status("/api/sessions/case1-55", &[]);
+    assert_eq!(status, 404, "{body}");
+    // The admin sees what was refused and what was stored.
+    assert_eq!(clinic.router.login("boss", &test_password("boss")), 200);
+    let (_, both) = clinic.router.get_status("/api/sessions/case1-99", &[]);
+    assert!(both.to_string().contains("/srv/robot/out"), "admins see the paths: {both}");
+    let robot2_patients = clinic.router.get("/api/patients/P-robot2/sessions");
+    let ids: Vec<&str> = robot2_patients
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|s| s["session_id"].as_str())
+        .collect();
+    assert_eq!(ids, ["case1-55", "case1-99"], "{robot2_patients}");
+    assert_eq!(clinic.router.get_status("/api/sessions/case1-55", &[]).0, 200);
+    let view = clinic.router.get("/api/robots/robot2/view");
+    assert_eq!(view["summaries_refused"], 3, "{view}");
+    robot1.close().wait().unwrap();
+    robot2.close().wait().unwrap();
+}
+
+/// A clinic service in peer mode (no router: its HTTP side is under test) with an admin, a
+/// therapist and a viewer (`<name>-pw-for-tests`) and `extra` config lines.
+fn http_clinic(tag: &str, extra: &str) -> (OutDir, ClinicService) {
+    let dir = OutDir::new(tag);
+    let config = clinic_config_with_users(
+        &dir,
+        &[
+            ("boss", "admin", &["*"]),
+            ("thera", "therapist", &["*"]),
+            ("watcher", "viewer", &["*"]),
+        ],
+        extra,
+    );
+    let data = std::sync::Arc::new(OutDir::new(&format!("{tag}-data")));
+    let peer = config_dir().join("zenoh/clinic-peer.json5");
+    let clinic = ClinicService::spawn(
+        &config,
+        &data,
+        &["--zenoh-config", peer.to_str().unwrap(), "--listen", "tcp/127.0.0.1:0"],
+    );
+    (dir, clinic)
+}
+
+/// `POST /api/login` as `user`, through the trusted proxy for `forwarded_for` when given.
+fn login_from(http: &str, user: &str, password: &str, forwarded_for: Option<&str>) -> u16 {
+    let body = serde_json::json!({"user": user, "password": password}).to_string();
+    let mut req = ureq::post(format!("{http}/api/login"))
+        .config()
+        .http_status_as_error(false)
+        .build()
+        .header("content-type", "application/json");
+    if let Some(a) = forwarded_for {
+        req = req.header("x-forwarded-for", a);
+    }
+    req.send(&body).map(|r| r.status().as_u16()).unwrap_or(0)
+}
+
+/// `f(k)` for k in 0..n, all released at once; their results in order.
+fn burst<T: Send + 'static>(n: usize, f: impl Fn(usize) -> T + Send + Sync + 'static) -> Vec<T> {
+    let (f, gate) = (std::sync::Arc::new(f), std::sync::Arc::new(std::sync::Barrier::new(n)));
+    let threads: Vec<_> = (0..n)
+        .map(|k| {
+            let (f, gate) = (f.clone(), gate.clone());
+            std::thread::spawn(move || {
+                gate.wait();
+                f(k)
+            })
+        })
+        .collect();
+    threads.into_iter().map(|t| t.join().unwrap()).collect()
+}
+
+/// A field of `/proc/<pid>/status`, KiB.
+fn status_kib(pid: u32, field: &str) -> u64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("{field}:")))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no {field} in /proc/{pid}/status"))
+}
+
+#[test]
+fn simultaneous_logins_are_limited_before_any_password_is_checked_and_hold_bounded_memory() {
+    // 80 argon2 checks: alone, so that the real-time tests beside it keep their CPU.
+    let _one_at_a_time = realtime_lock();
+    let (_dir, mut clinic) = http_clinic("sl", "trusted_proxies = [\"127.0.0.1\"]");
+    assert_eq!(clinic.login("boss", &test_password("boss")), 200);
+    let (http, pid) = (clinic.http.clone(), clinic.child.id());
+    let before_kib = status_kib(pid, "VmRSS");
+    // The peak from here on (the kernel's high-water mark reset: clear_refs 5).
+    std::fs::write(format!("/proc/{pid}/clear_refs"), "5").unwrap();
+    // 40 at once from one client address behind the proxy, a known name, wrong passwords.
+    let h = http.clone();
+    let got = burst(40, move |_| login_from(&h, "thera", "wrong", Some("192.0.2.1")));
+    let checked = got.iter().filter(|s| **s == 401).count();
+    let limited = got.iter().filter(|s| **s == 429).count();
+    assert!(checked <= 5, "{checked} of 40 checked, the limit is 5: {got:?}");
+    assert_eq!(checked + limited, 40, "{got:?}");
+    // The right password from that address is refused until the window ends; from another
+    // address the name still logs in (one address cannot lock a name out).
+    assert_eq!(login_from(&http, "thera", &test_password("thera"), Some("192.0.2.1")), 429);
+    assert_eq!(login_from(&http, "thera", &test_password("thera"), Some("192.0.2.2")), 200);
+    // 40 at once from 40 addresses (as many clients behind the proxy): the pool of password
+    // checks bounds what they hold; those past its queue are told to come back.
+    let h = http.clone();
+    let got = burst(40, move |k| {
+        login_from(&h, &format!("u{k}"), "wrong", Some(&format!("198.51.100.{k}")))
+    });
+    assert!(got.iter().all(|s| *s == 401 || *s == 503), "{got:?}");
+    assert!(got.contains(&401), "{got:?}");
+    // argon2id works in 19 MiB: 40 at once took 645 MiB and kept it; the pool of 2 checking
+    // threads holds 2 x 19 = 38 MiB, allocated once.
+    let grew_mib = status_kib(pid, "VmHWM").saturating_sub(before_kib) / 1024;
+    eprintln!("login burst: the service's peak grew by {grew_mib} MiB over {} MiB", before_kib / 1024);
+    assert!(grew_mib < 60, "the service grew by {grew_mib} MiB");
+    // Every refusal is audited: the first at once, the rest coalesced at the next flush.
+    let refused = (limited + 1) as u64;
+    let audited = clinic.wait_for("the coalesced refusals in the audit", Duration::from_secs(15), |c| {
+        let rows = c.get("/api/audit/logins");
+        let n: u64 = rows
+            .as_array()?
+            .iter()
+            .filter(|r| r["user"] == "thera")
+            .filter_map(|r| {
+                let o = r["outcome"].as_str()?;
+                match o.strip_prefix("rate_limited") {
+                    Some("") => Some(1),
+                    Some(x) => x.trim_start_matches(" x").parse().ok(),
+                    None => None,
+                }
+            })
+            .sum();
+        (n == refused).then_some(rows)
+    });
+    let rows = audited.as_array().unwrap().iter().filter(|r| r["user"] == "thera");
+    assert!(rows.count() <= 5 + 1 + 2 + 1, "refusals written one by one: {audited}");
+}
+
+#[test]
+fn connections_that_never_finish_their_headers_are_closed_and_the_service_answers_meanwhile() {
+    use std::io::{Read, Write};
+    let (_dir, mut clinic) = http_clinic("slow", "header_read_timeout_s = 2.0");
+    assert_eq!(clinic.login("watcher", &test_password("watcher")), 200);
+    let addr = clinic.http.trim_start_matches("http://").to_string();
+    let opened = Instant::now();
+    let mut held: Vec<std::net::TcpStream> = (0..200)
+        .map(|_| {
+            let mut s = std::net::TcpStream::connect(&addr).unwrap();
+            s.write_all(b"GET /api/me HTTP/1.1\r\nHost: 127.0.0.1\r\n").unwrap();
+            s
+        })
+        .collect();
+    for _ in 0..20 {
+        let (status, me) = clinic.get_status("/api/me", &[]);
+        assert_eq!((status, me["user"].as_str()), (200, Some("watcher")));
+    }
+    // Each is closed by the service: not at once, and within the timeout's fixed ceiling.
+    let ceiling = Duration::from_secs(2 + 8);
+    for (k, s) in held.iter_mut().enumerate() {
+        s.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+        let mut buf = [0u8; 512];
+        loop {
+            match s.read(&mut buf) {
+                Ok(0) | Err(_) if opened.elapsed() > ceiling => break,
+                Ok(0) => break,
+                Ok(_) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock
+                    || e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(_) => break,
+            }
+            assert!(opened.elapsed() < ceiling, "connection {k} still open after {ceiling:?}");
+        }
+    }
+    assert!(opened.elapsed() > Duration::from_millis(1500), "closed before the timeout");
+}
+
+#[test]
+fn a_command_the_clinic_cannot_parse_is_refused_unforwarded_and_audited_as_an_excerpt() {
+    let (_dir, mut clinic) = http_clinic("cmd", "");
+    assert_eq!(clinic.login("watcher", &test_password("watcher")), 200);
+    let garbage = format!("{{\"command\": \"{}\"}}", "x".repeat(15_000));
+    let started = Instant::now();
+    let (status, reply) = clinic.command("robot1", &garbage);
+    // Forwarded, it would wait the robot's 3 s and end in a 504.
+    assert_eq!(status, 400, "{reply}");
+    assert!(started.elapsed() < Duration::from_secs(2), "{:?}", started.elapsed());
+    let (status, reply) = clinic.command("robot1", r#"{"command":"pause"}"#);
+    assert_eq!(status, 403, "a viewer's pause: {reply}");
+    // A body past the limit is not even read.
+    let big = format!("{{\"command\": \"{}\"}}", "y".repeat(20_000));
+    let r = ureq::post(format!("{}/api/robots/robot1/cmd", clinic.http))
+        .config()
+        .http_status_as_error(false)
+        .build()
+        .header("content-type", "application/json")
+        .header("cookie", clinic.cookie.as_deref().unwrap())
+        .send(&big)
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 413);
+    // Patient data and logins are never cached; the page itself is revalidated.
+    let r = ureq::get(format!("{}/api/me", clinic.http))
+        .header("cookie", clinic.cookie.as_deref().unwrap())
+        .call()
+        .unwrap();
+    assert_eq!(r.headers()["cache-control"], "no-store");
+    let r = ureq::get(format!("{}/", clinic.http)).call().unwrap();
+    assert_eq!(r.headers()["cache-control"], "no-cache");
+    assert_eq!(clinic.login("boss", &test_password("boss")), 200);
+    let audit = clinic.get("/api/audit/commands");
+    let rows = audit.as_array().unwrap();
+    let unparsed: Vec<&serde_json::Value> = rows
+        .iter()
+        .filter(|r| !r["command"]["unparsed_excerpt"].is_null())
+        .collect();
+    assert_eq!(unparsed.len(), 1, "{audit}");
+    let excerpt = unparsed[0]["command"]["unparsed_excerpt"].as_str().unwrap();
+    assert!(excerpt.chars().count() <= 257, "{} characters", excerpt.len());
+    assert_eq!(unparsed[0]["command"]["bytes"], garbage.len());
+    assert_eq!(unparsed[0]["accepted"], false);
+    assert!(audit.to_string().len() < 4_000, "the audit holds the whole body: {audit}");
+
+    // A liveliness token whose robot id is not one is ignored; a good one is followed.
+    let peer = zenoh_session(&format!(
+        r#"{{ mode: "peer", connect: {{ endpoints: ["{}"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}"#,
+        clinic.locators[0]
+    ))
+    .unwrap();
+    let bad = peer.liveliness().declare_token("rehab/not.a.robot.id/alive").wait().unwrap();
+    let good = peer.liveliness().declare_token("rehab/goodbot/alive").wait().unwrap();
+    clinic.wait_for("the good robot online (the control)", Duration::from_secs(10), |c| {
+        c.robot("goodbot").filter(|r| r["online"] == true)
+    });
+    let robots = clinic.get("/api/robots");
+    assert_eq!(robots.as_array().unwrap().len(), 1, "{robots}");
+    drop((bad, good));
+    peer.close().wait().unwrap();
 }

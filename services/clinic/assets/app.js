@@ -67,7 +67,11 @@ $("foxglove-link").onclick = async () => {
 };
 
 $("logout").onclick = async () => {
-  await fetch("/api/logout", { method: "POST" });
+  await fetch("/api/logout", {
+    method: "POST",
+    headers: { "content-type": "application/json" },
+    body: "{}",
+  });
   showLogin("logged out");
 };
 

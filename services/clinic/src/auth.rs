@@ -5,7 +5,9 @@
 //! - A login is a 256-bit random token in an `HttpOnly; SameSite=Strict` cookie, kept here
 //!   (in memory: a restarted clinic asks everyone to log in again), lapsing after an idle time
 //!   and a maximum age.
-//! - Failed logins are limited per remote address and per user name over a sliding minute.
+//! - Login attempts are limited per client address and per user name over a sliding minute,
+//!   decided before the password is checked ([`LoginLimiter`]); the checks run on a fixed pool
+//!   of threads ([`PasswordChecks`]), so a burst of logins holds bounded memory.
 //! - [`permits`] is the one table of who may send which command.
 
 use std::collections::{HashMap, VecDeque};
@@ -51,13 +53,53 @@ fn dummy_hash() -> &'static str {
 
 /// The user, if the name and password match one.
 pub fn authenticate<'a>(users: &'a [User], name: &str, password: &str) -> Option<&'a User> {
+    authenticate_in(users, name, password, &mut Vec::new())
+}
+
+/// [`authenticate`] with argon2's working memory in `memory` (grown to the hash's cost and
+/// kept): a checking thread that owns one holds the same memory however many checks it runs.
+/// (Freed and allocated again per check, glibc keeps each 19 MiB block resident once its
+/// mmap threshold has risen past it: 40 checks held 640 MiB.)
+pub fn authenticate_in<'a>(
+    users: &'a [User],
+    name: &str,
+    password: &str,
+    memory: &mut Vec<argon2::Block>,
+) -> Option<&'a User> {
     match users.iter().find(|u| u.name == name) {
-        Some(u) => verify(&u.password_argon2, password).then_some(u),
+        Some(u) => verify_in(&u.password_argon2, password, memory).then_some(u),
         None => {
-            let _ = verify(dummy_hash(), password);
+            let _ = verify_in(dummy_hash(), password, memory);
             None
         }
     }
+}
+
+/// Whether `password` is the one of the PHC `hash`, computed in `memory`; the comparison is
+/// constant-time (`password_hash::Output`).
+fn verify_in(hash: &str, password: &str, memory: &mut Vec<argon2::Block>) -> bool {
+    let mut verified = || -> Option<bool> {
+        let h = PasswordHash::new(hash).ok()?;
+        let algorithm = argon2::Algorithm::try_from(h.algorithm).ok()?;
+        let version = match h.version {
+            Some(v) => argon2::Version::try_from(v).ok()?,
+            None => argon2::Version::default(),
+        };
+        let params = argon2::Params::try_from(&h).ok()?;
+        let expected = h.hash?;
+        let mut salt = [0u8; 64];
+        let salt = h.salt?.decode_b64(&mut salt).ok()?;
+        let blocks = params.block_count();
+        if memory.len() < blocks {
+            memory.resize(blocks, argon2::Block::new());
+        }
+        let mut out = vec![0u8; expected.len()];
+        Argon2::new(algorithm, version, params)
+            .hash_password_into_with_memory(password.as_bytes(), salt, &mut out, &mut memory[..blocks])
+            .ok()?;
+        Some(argon2::password_hash::Output::new(&out).ok()? == expected)
+    };
+    verified().unwrap_or(false)
 }
 
 /// A fresh login token: 32 random bytes, hex.
@@ -141,14 +183,32 @@ impl Logins {
     }
 }
 
-/// Failed logins per remote address and per user name over the last minute.
+/// Login attempts over a sliding minute, per client address and per user name.
+///
+/// The limiter decides before any password is checked ([`LoginLimiter::begin`]), and an
+/// attempt counts as a failure from that moment until it succeeds
+/// ([`LoginLimiter::succeeded`]): a burst of simultaneous attempts cannot all be checked
+/// before the first failure is recorded. An address has `per_minute` attempts; a user name has
+/// [`NAME_WIDE_FACTOR`] times as many from all addresses together, so that one address cannot
+/// lock a name out for everyone while guessing one name from many addresses stays slow.
 #[derive(Debug)]
 pub struct LoginLimiter {
     per_minute: u32,
     failures: HashMap<String, VecDeque<Instant>>,
 }
 
+/// A user name's attempts from all addresses, in multiples of an address's.
+pub const NAME_WIDE_FACTOR: u32 = 10;
+
 const WINDOW: Duration = Duration::from_secs(60);
+
+/// An attempt the limiter let through: counted as a failure until it succeeds.
+#[must_use]
+#[derive(Debug)]
+pub struct Attempt {
+    keys: [(String, u32); 2],
+    at: Instant,
+}
 
 impl LoginLimiter {
     pub fn new(per_minute: u32) -> LoginLimiter {
@@ -158,37 +218,152 @@ impl LoginLimiter {
         }
     }
 
-    fn keys(remote: IpAddr, user: &str) -> [String; 2] {
-        [format!("ip:{remote}"), format!("user:{user}")]
+    fn keys(&self, remote: IpAddr, user: &str) -> [(String, u32); 2] {
+        [
+            (format!("ip:{remote}"), self.per_minute),
+            (format!("user:{user}"), self.per_minute * NAME_WIDE_FACTOR),
+        ]
     }
 
-    /// How long to wait before another attempt, if the address or the name used up its
-    /// failures.
-    pub fn blocked(&mut self, remote: IpAddr, user: &str, now: Instant) -> Option<Duration> {
-        let mut wait = None;
-        for k in Self::keys(remote, user) {
-            if let Some(q) = self.failures.get_mut(&k) {
+    /// An attempt from `remote` as `user`, decided before its password is checked: how long
+    /// to wait when the address or the name used up its attempts; otherwise the attempt,
+    /// counted as a failure from now on.
+    pub fn begin(&mut self, remote: IpAddr, user: &str, now: Instant) -> Result<Attempt, Duration> {
+        let keys = self.keys(remote, user);
+        let mut wait: Option<Duration> = None;
+        for (k, limit) in &keys {
+            if let Some(q) = self.failures.get_mut(k) {
                 while q.front().is_some_and(|t| now.duration_since(*t) >= WINDOW) {
                     q.pop_front();
                 }
-                if q.len() >= self.per_minute as usize {
+                if q.len() >= *limit as usize {
                     let w = WINDOW.saturating_sub(now.duration_since(q[0]));
-                    wait = Some(wait.map_or(w, |x: Duration| x.max(w)));
+                    wait = Some(wait.map_or(w, |x| x.max(w)));
                 }
             }
         }
-        wait
-    }
-
-    pub fn failed(&mut self, remote: IpAddr, user: &str, now: Instant) {
+        if let Some(w) = wait {
+            return Err(w);
+        }
         if self.failures.len() > 100_000 {
             // Bounded memory under a flood of names: forget the quiet ones.
             self.failures
                 .retain(|_, q| q.back().is_some_and(|t| now.duration_since(*t) < WINDOW));
         }
-        for k in Self::keys(remote, user) {
-            self.failures.entry(k).or_default().push_back(now);
+        for (k, _) in &keys {
+            self.failures.entry(k.clone()).or_default().push_back(now);
         }
+        Ok(Attempt { keys, at: now })
+    }
+
+    /// The attempt's password was right: it no longer counts against the address or name.
+    pub fn succeeded(&mut self, attempt: Attempt) {
+        for (k, _) in &attempt.keys {
+            if let Some(q) = self.failures.get_mut(k) {
+                if let Some(i) = q.iter().position(|t| *t == attempt.at) {
+                    q.remove(i);
+                }
+            }
+        }
+    }
+}
+
+/// The password checks: a fixed number of threads, each verifying one argon2 hash at a time
+/// (argon2id holds its 19 MiB of memory while it runs), fed by a bounded queue. However many
+/// logins arrive at once, at most `threads` checks hold memory; a login that finds the queue
+/// full is told to try again, not queued without end.
+pub struct PasswordChecks {
+    tx: std::sync::mpsc::SyncSender<PasswordJob>,
+}
+
+struct PasswordJob {
+    name: String,
+    password: String,
+    answer: tokio::sync::oneshot::Sender<bool>,
+}
+
+impl PasswordChecks {
+    /// `threads` checking threads over these accounts, `queue` checks waiting at most.
+    pub fn start(users: Vec<User>, threads: usize, queue: usize) -> std::io::Result<PasswordChecks> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<PasswordJob>(queue);
+        let rx = std::sync::Arc::new(std::sync::Mutex::new(rx));
+        let users = std::sync::Arc::new(users);
+        for k in 0..threads.max(1) {
+            let (rx, users) = (rx.clone(), users.clone());
+            std::thread::Builder::new()
+                .name(format!("clinic-password-{k}"))
+                .spawn(move || {
+                    // argon2's working memory, this thread's for good (see authenticate_in).
+                    let mut memory = Vec::new();
+                    loop {
+                        let job = match rx.lock() {
+                            Ok(rx) => rx.recv(),
+                            Err(_) => return,
+                        };
+                        let Ok(job) = job else { return };
+                        let ok = authenticate_in(&users, &job.name, &job.password, &mut memory)
+                            .is_some();
+                        let _ = job.answer.send(ok);
+                    }
+                })?;
+        }
+        Ok(PasswordChecks { tx })
+    }
+
+    /// Whether the name and password match an account; None when the queue is full (or the
+    /// checks are gone).
+    pub async fn check(&self, name: String, password: String) -> Option<bool> {
+        let (answer, reply) = tokio::sync::oneshot::channel();
+        self.tx
+            .try_send(PasswordJob {
+                name,
+                password,
+                answer,
+            })
+            .ok()?;
+        reply.await.ok()
+    }
+}
+
+/// Refused (rate-limited) logins, audited coalesced: the first refusal of a user name from an
+/// address is written at once, the next ones are counted and written as one row at the next
+/// [`RefusedLogins::take_pending`] (every few seconds), so a flood of refusals costs the
+/// database a row per name and address per flush, and no refusal goes unaudited.
+#[derive(Debug, Default)]
+pub struct RefusedLogins {
+    pending: HashMap<(String, IpAddr), u64>,
+}
+
+/// Names and addresses followed at most before a flush is due at once.
+pub const MAX_REFUSED_KEYS: usize = 10_000;
+
+impl RefusedLogins {
+    /// A refusal; true when it is to be written now (the first since the last flush).
+    pub fn refused(&mut self, user: &str, remote: IpAddr) -> bool {
+        match self.pending.get_mut(&(user.to_string(), remote)) {
+            Some(n) => {
+                *n += 1;
+                false
+            }
+            None => {
+                self.pending.insert((user.to_string(), remote), 0);
+                true
+            }
+        }
+    }
+
+    /// Whether so many names and addresses are followed that they must be flushed now.
+    pub fn full(&self) -> bool {
+        self.pending.len() >= MAX_REFUSED_KEYS
+    }
+
+    /// The refusals counted since the last flush, (user, address, count), and a fresh start.
+    pub fn take_pending(&mut self) -> Vec<(String, IpAddr, u64)> {
+        std::mem::take(&mut self.pending)
+            .into_iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|((u, ip), n)| (u, ip, n))
+            .collect()
     }
 }
 
@@ -214,6 +389,14 @@ mod tests {
         assert!(authenticate(&users, "ana", "correct horse").is_some());
         assert!(authenticate(&users, "ana", "wrong").is_none());
         assert!(authenticate(&users, "bob", "correct horse").is_none());
+        // In one kept buffer, sized once by the hash's cost (19 MiB), over and over.
+        let mut memory = Vec::new();
+        for _ in 0..3 {
+            assert!(authenticate_in(&users, "ana", "correct horse", &mut memory).is_some());
+            assert!(authenticate_in(&users, "ana", "correct horse!", &mut memory).is_none());
+        }
+        assert_eq!(memory.len() * argon2::Block::SIZE, 19 * 1024 * 1024);
+        assert!(!verify_in("$argon2id$v=19$m=8,t=1,p=1$c2FsdHNhbHQ$", "x", &mut memory));
     }
 
     #[test]
@@ -264,31 +447,95 @@ mod tests {
     }
 
     #[test]
-    fn failed_logins_are_limited_per_address_and_per_name_for_a_minute() {
+    fn attempts_are_counted_before_their_check_and_only_a_success_withdraws_one() {
         let t0 = Instant::now();
         let ip: IpAddr = "10.0.0.1".parse().unwrap();
         let other: IpAddr = "10.0.0.2".parse().unwrap();
         let mut r = LoginLimiter::new(3);
-        for k in 0..3 {
-            assert_eq!(r.blocked(ip, "ana", t0), None, "attempt {k}");
-            r.failed(ip, "ana", t0 + Duration::from_secs(k));
+        // Three attempts in flight at once: the fourth is refused before any is checked.
+        let inflight: Vec<Attempt> = (0..3)
+            .map(|k| r.begin(ip, "ana", t0 + Duration::from_secs(k)).unwrap())
+            .collect();
+        let w = r.begin(ip, "bo", t0 + Duration::from_secs(5)).unwrap_err();
+        assert_eq!(w, Duration::from_secs(55), "the address, for any name");
+        assert!(r.begin(other, "ana", t0 + Duration::from_secs(5)).is_ok(), "not the name");
+        // One of them succeeds: the address has one attempt again.
+        let mut inflight = inflight.into_iter();
+        r.succeeded(inflight.next().unwrap());
+        let again = r.begin(ip, "ana", t0 + Duration::from_secs(6)).unwrap();
+        assert!(r.begin(ip, "ana", t0 + Duration::from_secs(6)).is_err());
+        drop((again, inflight));
+        assert!(r.begin(ip, "ana", t0 + Duration::from_secs(62)).is_ok(), "a minute later");
+    }
+
+    #[test]
+    fn one_address_cannot_lock_a_name_out_but_many_addresses_are_limited_on_it() {
+        let t0 = Instant::now();
+        let mut r = LoginLimiter::new(2);
+        let attacker: IpAddr = "10.0.0.66".parse().unwrap();
+        while r.begin(attacker, "ana", t0).is_ok() {}
+        let clinic: IpAddr = "10.0.0.7".parse().unwrap();
+        assert!(r.begin(clinic, "ana", t0).is_ok(), "ana from her own address");
+        let mut n = 0;
+        for k in 0..100u8 {
+            let ip = IpAddr::from([10, 1, 0, k]);
+            while r.begin(ip, "ana", t0).is_ok() {
+                n += 1;
+            }
         }
-        let w = r.blocked(ip, "bo", t0 + Duration::from_secs(5)).unwrap();
-        assert_eq!(
-            w,
-            Duration::from_secs(55),
-            "the address is blocked for any name"
-        );
-        assert!(
-            r.blocked(other, "ana", t0 + Duration::from_secs(5))
-                .is_some(),
-            "the name from any address"
-        );
-        assert_eq!(r.blocked(other, "bo", t0 + Duration::from_secs(5)), None);
-        assert_eq!(
-            r.blocked(ip, "ana", t0 + Duration::from_secs(61)),
-            None,
-            "a minute later"
-        );
+        assert!(n < (2 * NAME_WIDE_FACTOR) as usize, "{n} attempts on one name");
+    }
+
+    #[test]
+    fn refused_logins_are_written_once_then_coalesced_and_none_is_lost() {
+        let ip: IpAddr = "10.0.0.1".parse().unwrap();
+        let mut r = RefusedLogins::default();
+        assert!(r.refused("ana", ip));
+        let written_later = (0..199).filter(|_| !r.refused("ana", ip)).count();
+        assert_eq!(written_later, 199);
+        assert!(r.refused("bo", ip));
+        assert_eq!(r.take_pending(), vec![("ana".to_string(), ip, 199)]);
+        assert!(r.refused("ana", ip), "after a flush, the next one is written at once");
+    }
+
+    #[tokio::test]
+    async fn password_checks_answer_and_refuse_past_their_queue() {
+        let users = vec![User {
+            name: "ana".into(),
+            role: Role::Viewer,
+            robots: vec!["*".into()],
+            password_argon2: hash_password("pw-ana-1").unwrap(),
+        }];
+        let checks = PasswordChecks::start(users, 1, 1).unwrap();
+        assert_eq!(checks.check("ana".into(), "pw-ana-1".into()).await, Some(true));
+        assert_eq!(checks.check("ana".into(), "wrong".into()).await, Some(false));
+        // Many at once: one runs, one waits, the rest are refused at once.
+        let all = futures_join(&checks, 8).await;
+        assert!(all.iter().filter(|a| a.is_none()).count() >= 5, "{all:?}");
+        assert!(all.iter().any(|a| *a == Some(false)), "{all:?}");
+    }
+
+    async fn futures_join(checks: &PasswordChecks, n: usize) -> Vec<Option<bool>> {
+        let mut set = Vec::new();
+        for _ in 0..n {
+            set.push(Box::pin(checks.check("ana".into(), "wrong".into())));
+        }
+        let mut out = Vec::new();
+        // Polled together: each try_send happens at the first poll, before any answer.
+        let polled = std::future::poll_fn(|cx| {
+            let mut all = true;
+            for (i, f) in set.iter_mut().enumerate() {
+                if out.iter().any(|(j, _)| *j == i) {
+                    continue;
+                }
+                match std::future::Future::poll(f.as_mut(), cx) {
+                    std::task::Poll::Ready(v) => out.push((i, v)),
+                    std::task::Poll::Pending => all = false,
+                }
+            }
+            if all { std::task::Poll::Ready(()) } else { std::task::Poll::Pending }
+        });
+        polled.await;
+        out.into_iter().map(|(_, v)| v).collect()
     }
 }

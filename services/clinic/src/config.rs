@@ -84,8 +84,27 @@ pub struct ClinicConfig {
     pub tls_cert_file: Option<PathBuf>,
     #[serde(default)]
     pub tls_key_file: Option<PathBuf>,
+    /// Reverse proxies whose `X-Forwarded-For` is believed (their own address is then not the
+    /// client's, for the login limit and the audit). Anyone else's forwarded address is ignored.
+    #[serde(default)]
+    pub trusted_proxies: Vec<std::net::IpAddr>,
+    /// Connections open at once, at most (a connection past it waits to be accepted).
+    #[serde(default = "default_max_connections")]
+    pub max_connections: usize,
+    /// A connection that has not sent a whole request head within this long (its first, or
+    /// the next on a kept-alive connection), or its TLS handshake, is closed.
+    #[serde(default = "default_header_read_timeout_s")]
+    pub header_read_timeout_s: f64,
     #[serde(skip)]
     pub users: Vec<User>,
+}
+
+fn default_max_connections() -> usize {
+    512
+}
+
+fn default_header_read_timeout_s() -> f64 {
+    10.0
 }
 
 /// Passwords committed in the repository's example accounts: the service refuses any
@@ -156,6 +175,16 @@ impl ClinicConfig {
             if !(v.is_finite() && v >= 10.0 && v <= 7.0 * 86400.0) {
                 return Err(format!("{field} must be 10 s to 7 days, got {v}"));
             }
+        }
+        if !(8..=65_536).contains(&self.max_connections) {
+            return Err(format!(
+                "max_connections must be 8 to 65536, got {}",
+                self.max_connections
+            ));
+        }
+        let t = self.header_read_timeout_s;
+        if !(t.is_finite() && (0.5..=300.0).contains(&t)) {
+            return Err(format!("header_read_timeout_s must be 0.5 to 300 s, got {t}"));
         }
         if self.tls_cert_file.is_some() != self.tls_key_file.is_some() {
             return Err("tls_cert_file and tls_key_file: give both or neither".into());
@@ -240,6 +269,9 @@ mod tests {
             secure_cookies: false,
             tls_cert_file: None,
             tls_key_file: None,
+            trusted_proxies: vec![],
+            max_connections: 512,
+            header_read_timeout_s: 10.0,
             users,
         }
     }
@@ -305,5 +337,11 @@ mod tests {
         let mut c = config(vec![user("ana", "x-secret-123")]);
         c.server_names = vec!["http://evil".into()];
         assert!(c.validate().unwrap_err().contains("server_names"));
+        let mut c = config(vec![user("ana", "x-secret-123")]);
+        c.header_read_timeout_s = f64::NAN;
+        assert!(c.validate().unwrap_err().contains("header_read_timeout_s"));
+        c.header_read_timeout_s = 10.0;
+        c.max_connections = 1;
+        assert!(c.validate().unwrap_err().contains("max_connections"));
     }
 }

@@ -82,6 +82,8 @@ pub struct RobotView {
     pub gaps: GapDetector,
     pub samples: u64,
     pub rejected_frames: u64,
+    /// Summaries on this robot's key that were refused (ids not the key's, malformed).
+    pub refused_summaries: u64,
     pub history_frames: u64,
     /// Sessions of this robot whose history was asked for.
     history_asked: Vec<String>,
@@ -242,8 +244,17 @@ impl ClinicState {
     }
 }
 
-/// `rehab/<robot>/session/<id>/<what>` → (robot, id, what).
-fn parse_session_key(key: &str) -> Option<(&str, &str, &str)> {
+/// `rehab/<robot>/session/<id>/<what>` → (robot, id, what), the robot a valid robot id and the
+/// session a valid session id (or `latest`); anything else is None. The ids from the network
+/// are checked here, where they enter.
+pub(crate) fn parse_session_key(key: &str) -> Option<(&str, &str, &str)> {
+    let (robot, id, what) = split_session_key(key)?;
+    rehab_common::config::validate_identifier_str(robot).ok()?;
+    crate::store::validate_session_id(id).ok()?;
+    Some((robot, id, what))
+}
+
+fn split_session_key(key: &str) -> Option<(&str, &str, &str)> {
     let mut parts = key.split('/');
     match (
         parts.next(),
@@ -272,6 +283,27 @@ pub struct Clinic {
 }
 
 impl Clinic {
+    /// Writes the rate-limited logins counted since the last flush, one row per user name
+    /// and address (`rate_limited xN`), in one transaction.
+    pub fn flush_refused_logins(&self) {
+        let pending = match self.accounts.refused.lock() {
+            Ok(mut r) => r.take_pending(),
+            Err(_) => return,
+        };
+        if pending.is_empty() {
+            return;
+        }
+        let rows: Vec<(String, String, String)> = pending
+            .into_iter()
+            .map(|(u, ip, n)| (u, ip.to_string(), format!("rate_limited x{n}")))
+            .collect();
+        if let Ok(mut s) = self.store.lock() {
+            if let Err(e) = s.audit_logins(&rows) {
+                warn!("{} refused login(s) not audited: {e}", rows.len());
+            }
+        }
+    }
+
     /// A login attempt in the audit trail.
     pub fn audit_login(&self, user: &str, remote: SocketAddr, outcome: &str) {
         if let Ok(s) = self.store.lock() {
@@ -352,6 +384,13 @@ fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample)
     let robot = key
         .strip_prefix("rehab/")
         .and_then(|k| k.split('/').next())?;
+    if let Err(e) = rehab_common::config::validate_identifier_str(robot) {
+        warn!(
+            "a liveliness token on {:?} ignored: its robot id {e}",
+            crate::store::excerpt(key, 80)
+        );
+        return None;
+    }
     let online = sample.kind() == SampleKind::Put;
     info!(
         "robot `{robot}` {}",
@@ -375,16 +414,27 @@ fn take_session_sample(
     let arrival_ns = rehab_telemetry::now_ns();
     let key = sample.key_expr().as_str().to_string();
     let Some((robot, sid, what)) = parse_session_key(&key) else {
+        warn!(
+            "a sample on {:?} ignored: not a robot's session key",
+            crate::store::excerpt(&key, 120)
+        );
         return;
     };
     let bytes = sample.payload().to_bytes();
     if what != "frames" {
         match serde_json::from_slice::<Value>(&bytes) {
             Ok(v) => {
-                foxglove.event(robot, what, &v);
                 if what == "summary" && sid != "latest" {
-                    crate::history::store(store, &v, crate::store::Source::Live);
+                    let refused =
+                        crate::history::store(store, robot, sid, &v, crate::store::Source::Live);
+                    if refused {
+                        if let Ok(mut st) = state.lock() {
+                            st.robot(robot).refused_summaries += 1;
+                        }
+                        return;
+                    }
                 }
+                foxglove.event(robot, what, &v);
                 if let Ok(mut st) = state.lock() {
                     st.message(robot, sid, what, v);
                 }
@@ -533,7 +583,7 @@ async fn robots(State(c): State<Arc<Clinic>>, access: Access) -> Json<Vec<RobotS
                     robot_id: id.clone(),
                     online: r.online,
                     session_id: r.session_id.clone(),
-                    info: r.info.clone(),
+                    info: r.info.as_ref().map(|v| crate::history::for_user(v, &access.0)),
                     summaries_checked: r.summaries_checked,
                 })
                 .collect()
@@ -591,6 +641,7 @@ struct ViewUpdate {
     frames_missing: u64,
     frames_from_history: u64,
     frames_rejected: u64,
+    summaries_refused: u64,
     samples_received: u64,
 }
 
@@ -613,11 +664,12 @@ async fn view(
         )
             .into_response();
     };
+    let redact = |v: &Option<Value>| v.as_ref().map(|v| crate::history::for_user(v, &access.0));
     Json(ViewUpdate {
         robot_id: robot.clone(),
         version: st.version,
         online: r.online,
-        info: r.info.clone(),
+        info: redact(&r.info),
         session_id: r.session_id.clone(),
         points: r
             .points
@@ -632,19 +684,27 @@ async fn view(
             .map(|(_, e)| e.clone())
             .collect(),
         metrics: r.metrics.clone(),
-        summary: r.summary.clone(),
+        summary: redact(&r.summary),
         frames_received: r.gaps.received,
         frames_missing: r.gaps.missing,
         frames_from_history: r.history_frames,
         frames_rejected: r.rejected_frames,
+        summaries_refused: r.refused_summaries,
         samples_received: r.samples,
     })
     .into_response()
 }
 
-/// Forwards a command as a Zenoh query and returns the robot's answer, if the user may send
-/// it to this robot; audited either way. No answer in time is a 504 naming the likely causes
-/// (a denied query vanishes silently).
+/// The largest command body read (the robot reads at most 4 KiB of a command).
+pub const COMMAND_BODY_LIMIT: usize = 16 * 1024;
+
+/// The most of a command's body the audit keeps (a refused body is kept as an excerpt).
+pub const AUDIT_EXCERPT_CHARS: usize = 256;
+
+/// Forwards a command as a Zenoh query and returns the robot's answer, if the clinic can
+/// parse it and the user's role may send it to this robot; audited either way (a body that is
+/// not a command as an excerpt of [`AUDIT_EXCERPT_CHARS`]). No answer in time is a 504 naming
+/// the likely causes (a denied query vanishes silently).
 async fn command(
     State(c): State<Arc<Clinic>>,
     access: Access,
@@ -665,7 +725,14 @@ async fn command(
         return r;
     }
     let user = &access.0;
-    let audited = serde_json::from_str::<Value>(&body).unwrap_or(Value::String(body.clone()));
+    // The clinic parses with the robot's own parser: what it cannot parse, the robot would
+    // refuse, and its role could not be checked. It is never forwarded.
+    let parsed = rehab_common::commands::ClinicianCommand::parse(body.as_bytes());
+    let audited = match &parsed {
+        Ok(_) => serde_json::from_str::<Value>(&body).unwrap_or(Value::Null),
+        Err(_) => json!({"unparsed_excerpt": crate::store::excerpt(&body, AUDIT_EXCERPT_CHARS),
+                          "bytes": body.len()}),
+    };
     let audit = |accepted: bool, answer: &Value| {
         if let Ok(s) = c.store.lock() {
             if let Err(e) = s.audit_command(
@@ -680,17 +747,23 @@ async fn command(
             }
         }
     };
-    // The robot parses and judges the command too; here only the role is checked.
-    if let Ok(cmd) = rehab_common::commands::ClinicianCommand::parse(body.as_bytes()) {
-        if !crate::auth::permits(user.role, &cmd) {
-            let why = format!(
-                "user {} ({}) may not send this command",
-                user.name,
-                user.role.name()
-            );
+    // The robot judges the command against its state too; here the role is checked.
+    let cmd = match parsed {
+        Ok(cmd) => cmd,
+        Err(e) => {
+            let why = format!("not a command: {}", crate::store::excerpt(&e.to_string(), 200));
             audit(false, &json!({"reason": why}));
-            return refuse(StatusCode::FORBIDDEN, why);
+            return refuse(StatusCode::BAD_REQUEST, why);
         }
+    };
+    if !crate::auth::permits(user.role, &cmd) {
+        let why = format!(
+            "user {} ({}) may not send this command",
+            user.name,
+            user.role.name()
+        );
+        audit(false, &json!({"reason": why}));
+        return refuse(StatusCode::FORBIDDEN, why);
     }
     let session = c.session.clone();
     let timeout = c.command_timeout;
@@ -749,7 +822,10 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         .route("/api/robots", get(robots))
         .route("/api/stats", get(stats))
         .route("/api/robots/{robot}/view", get(view))
-        .route("/api/robots/{robot}/cmd", post(command))
+        .route(
+            "/api/robots/{robot}/cmd",
+            post(command).layer(axum::extract::DefaultBodyLimit::max(COMMAND_BODY_LIMIT)),
+        )
         .route("/api/patients", get(crate::history::patients))
         .route(
             "/api/patients/{patient}/sessions",
@@ -765,6 +841,9 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         ))
         .with_state(clinic)
 }
+
+/// Rate-limited logins counted since the last flush are written this often.
+pub const REFUSED_LOGIN_FLUSH: Duration = Duration::from_secs(5);
 
 /// Serves the dashboard until Ctrl-C (or `seconds`); prints the address it listens on.
 /// How `rehab clinic serve` runs.
@@ -792,21 +871,36 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
     let store = crate::store::Store::open(&o.clinic.database_path())?;
     info!("history in {}", o.clinic.database_path().display());
     let secure = o.clinic.secure_cookies || tls.is_some();
-    let clinic = start(config, store, crate::guard::Accounts::new(o.clinic, secure))?;
+    let limits = crate::http::Limits {
+        max_connections: o.clinic.max_connections,
+        header_read_timeout: Duration::from_secs_f64(o.clinic.header_read_timeout_s),
+    };
+    let accounts = crate::guard::Accounts::new(o.clinic, secure)
+        .context("cannot start the password checks")?;
+    let clinic = start(config, store, accounts)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("cannot start the HTTP runtime")?;
     let termination = crate::Termination::install()?;
-    let app = router(clinic.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    let app = router(clinic.clone());
     let session = clinic.session.clone();
+    let flusher = clinic.clone();
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(http)
             .await
             .with_context(|| format!("cannot listen on {http}"))?;
         let addr = listener.local_addr()?;
         announce(&session, addr, tls.is_some()).await;
+        // Rate-limited logins reach the audit coalesced, every few seconds.
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(REFUSED_LOGIN_FLUSH);
+            loop {
+                every.tick().await;
+                flusher.flush_refused_logins();
+            }
+        });
         let started = Instant::now();
         let shutdown = async move {
             while !termination.requested()
@@ -815,26 +909,10 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
         };
-        match tls {
-            Some(acceptor) => {
-                let l = crate::tls::TlsListener {
-                    tcp: listener,
-                    acceptor,
-                };
-                // Tapped: axum then gives handlers the peer address of any listener.
-                use axum::serve::ListenerExt;
-                axum::serve(l.tap_io(|_| {}), app)
-                    .with_graceful_shutdown(shutdown)
-                    .await
-            }
-            None => {
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(shutdown)
-                    .await
-            }
-        }
-        .context("the HTTP server failed")
+        crate::http::serve(listener, tls, app, limits, shutdown).await;
+        anyhow::Ok(())
     })?;
+    clinic.flush_refused_logins();
     drop(runtime);
     let _ = clinic.session.close().wait();
     Ok(())

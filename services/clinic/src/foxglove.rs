@@ -9,7 +9,15 @@
 //! The clinic's Zenoh side hands each message to a broadcast queue and never waits: a client
 //! that falls more than [`BACKLOG`] messages behind loses the oldest (counted, logged), and
 //! never slows the clinic or the other clients.
+//!
+//! What a client sends is bounded too: a message of at most [`MAX_CLIENT_MESSAGE_BYTES`],
+//! at most [`MAX_SUBSCRIPTIONS`] held, each entry applied in constant time (hash maps), and
+//! the parsing and applying done on the blocking pool, never on the HTTP runtime's two
+//! worker threads; at most [`MAX_CLIENTS`] clients at once. A client sending the largest
+//! subscribe messages it may cannot delay the dashboard's requests.
 
+use std::collections::{BTreeSet, HashMap, HashSet};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
@@ -27,6 +35,10 @@ pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
 /// Messages a client may fall behind before it loses the oldest (about 3 s of one robot at
 /// 1 kHz, three channels).
 pub const BACKLOG: usize = 8192;
+/// The largest message a client may send (a subscribe of ~2,500 channels fits).
+pub const MAX_CLIENT_MESSAGE_BYTES: usize = 64 * 1024;
+/// Live-view clients at once, for the whole service.
+pub const MAX_CLIENTS: usize = 64;
 
 /// One advertised channel.
 #[derive(Debug, Clone)]
@@ -66,6 +78,16 @@ enum Live {
 pub struct Hub {
     tx: broadcast::Sender<Live>,
     channels: Mutex<Vec<Channel>>,
+    clients: Arc<AtomicUsize>,
+}
+
+/// A client's place among the [`MAX_CLIENTS`]; given back when dropped.
+pub struct ClientSlot(Arc<AtomicUsize>);
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
 }
 
 fn wall_ns() -> u64 {
@@ -79,11 +101,19 @@ impl Default for Hub {
         Hub {
             tx: broadcast::channel(BACKLOG).0,
             channels: Mutex::new(Vec::new()),
+            clients: Arc::new(AtomicUsize::new(0)),
         }
     }
 }
 
 impl Hub {
+    /// A place for one more client, unless [`MAX_CLIENTS`] are connected.
+    pub fn admit(&self) -> Option<ClientSlot> {
+        let n = self.clients.fetch_add(1, Ordering::AcqRel);
+        let slot = ClientSlot(self.clients.clone());
+        (n < MAX_CLIENTS).then_some(slot)
+    }
+
     /// The channel of `topic`, advertised to every client the first time it is used.
     fn channel(
         &self,
@@ -215,55 +245,111 @@ pub async fn upgrade(
             "log in first, or open the link the dashboard gives (its ticket is good once, for 60 s)",
         );
     };
+    let Some(slot) = clinic.foxglove.admit() else {
+        return crate::guard::refuse(
+            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+            format!("{MAX_CLIENTS} live-view clients are connected: try again later"),
+        );
+    };
     info!("foxglove client of user {}", user.name);
     let hub = clinic.foxglove.clone();
     ws.protocols([SUBPROTOCOL])
-        .on_upgrade(move |socket| serve_client(socket, hub, user))
+        .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
+        .max_frame_size(MAX_CLIENT_MESSAGE_BYTES)
+        .on_upgrade(move |socket| async move {
+            serve_client(socket, hub, user).await;
+            drop(slot);
+        })
 }
 
 /// Subscriptions one client may hold at most.
-const MAX_SUBSCRIPTIONS: usize = 4096;
+pub const MAX_SUBSCRIPTIONS: usize = 4096;
 
-/// The subscriptions of one client: subscription id → channel id.
+/// The subscriptions of one client, both ways: subscription id → channel, and channel → its
+/// subscriptions (a message goes to the lowest). Every entry of a message costs O(log n).
 #[derive(Default)]
-struct Subscriptions(Vec<(u32, u32)>);
+struct Subscriptions {
+    by_id: HashMap<u32, u32>,
+    by_channel: HashMap<u32, BTreeSet<u32>>,
+}
 
 impl Subscriptions {
+    /// The subscription a message on `channel` goes out under, if any.
+    fn of_channel(&self, channel: u32) -> Option<u32> {
+        self.by_channel.get(&channel)?.first().copied()
+    }
+
+    fn remove(&mut self, id: u32) {
+        if let Some(ch) = self.by_id.remove(&id) {
+            if let Some(set) = self.by_channel.get_mut(&ch) {
+                set.remove(&id);
+                if set.is_empty() {
+                    self.by_channel.remove(&ch);
+                }
+            }
+        }
+    }
+
+    fn add(&mut self, id: u32, channel: u32) {
+        self.remove(id);
+        if self.by_id.len() < MAX_SUBSCRIPTIONS {
+            self.by_id.insert(id, channel);
+            self.by_channel.entry(channel).or_default().insert(id);
+        }
+    }
+
     /// A client's text message: subscribe / unsubscribe; anything else is ignored (logged). A
     /// channel not advertised to this client (`visible`) cannot be subscribed to.
-    fn apply(&mut self, text: &str, visible: &[u32]) {
+    fn apply(&mut self, text: &str, visible: &HashSet<u32>) {
         let Ok(v) = serde_json::from_str::<Value>(text) else {
             warn!("foxglove client: a message that is not JSON, ignored");
             return;
         };
         match v["op"].as_str() {
             Some("subscribe") => {
+                let mut foreign = 0;
                 for s in v["subscriptions"].as_array().into_iter().flatten() {
-                    if let (Some(id), Some(ch)) = (s["id"].as_u64(), s["channelId"].as_u64()) {
-                        let (id, ch) = (id as u32, ch as u32);
-                        if !visible.contains(&ch) {
-                            warn!("foxglove client: channel {ch} is not this user's, ignored");
-                            continue;
-                        }
-                        self.0.retain(|(sid, _)| *sid != id);
-                        if self.0.len() < MAX_SUBSCRIPTIONS {
-                            self.0.push((id, ch));
-                        }
+                    let (Some(id), Some(ch)) = (s["id"].as_u64(), s["channelId"].as_u64()) else {
+                        continue;
+                    };
+                    match (u32::try_from(id), u32::try_from(ch)) {
+                        (Ok(id), Ok(ch)) if visible.contains(&ch) => self.add(id, ch),
+                        _ => foreign += 1,
                     }
+                }
+                if foreign > 0 {
+                    warn!("foxglove client: {foreign} channel(s) not this user's, ignored");
                 }
             }
             Some("unsubscribe") => {
-                let ids: Vec<u64> = v["subscriptionIds"]
-                    .as_array()
-                    .into_iter()
-                    .flatten()
-                    .filter_map(Value::as_u64)
-                    .collect();
-                self.0.retain(|(sid, _)| !ids.contains(&(*sid as u64)));
+                for id in v["subscriptionIds"].as_array().into_iter().flatten() {
+                    if let Some(id) = id.as_u64().and_then(|i| u32::try_from(i).ok()) {
+                        self.remove(id);
+                    }
+                }
             }
-            other => warn!("foxglove client: op {other:?} not supported, ignored"),
+            other => warn!(
+                "foxglove client: op {:?} not supported, ignored",
+                other.map(|o| crate::store::excerpt(o, 40))
+            ),
         }
     }
+}
+
+/// Applies a client's message on the blocking pool (off the HTTP runtime's workers); None
+/// when the pool is gone.
+async fn apply_off_runtime(
+    subs: Subscriptions,
+    visible: HashSet<u32>,
+    text: axum::extract::ws::Utf8Bytes,
+) -> Option<(Subscriptions, HashSet<u32>)> {
+    tokio::task::spawn_blocking(move || {
+        let mut subs = subs;
+        subs.apply(text.as_str(), &visible);
+        (subs, visible)
+    })
+    .await
+    .ok()
 }
 
 async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::config::User) {
@@ -272,7 +358,7 @@ async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::config:
         .into_iter()
         .filter(|c| user.may_see(&c.robot))
         .collect();
-    let mut visible: Vec<u32> = channels.iter().map(|c| c.id).collect();
+    let mut visible: HashSet<u32> = channels.iter().map(|c| c.id).collect();
     let hello = json!({
         "op": "serverInfo",
         "name": "rehab clinic",
@@ -300,21 +386,27 @@ async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::config:
     loop {
         tokio::select! {
             incoming = socket.recv() => match incoming {
-                Some(Ok(Message::Text(t))) => subs.apply(t.as_str(), &visible),
+                Some(Ok(Message::Text(t))) => {
+                    let taken = (std::mem::take(&mut subs), std::mem::take(&mut visible));
+                    match apply_off_runtime(taken.0, taken.1, t).await {
+                        Some((s, v)) => (subs, visible) = (s, v),
+                        None => break,
+                    }
+                }
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 Some(Ok(_)) => {}
             },
             live = rx.recv() => {
                 let out = match live {
                     Ok(Live::Advertise(c)) if user.may_see(&c.robot) => {
-                        visible.push(c.id);
+                        visible.insert(c.id);
                         Some(Message::Text(
                             json!({"op": "advertise", "channels": [c.advertisement()]}).to_string().into(),
                         ))
                     }
                     Ok(Live::Advertise(_)) => None,
                     Ok(Live::Message { channel, time_ns, data }) => {
-                        subs.0.iter().find(|(_, ch)| *ch == channel).map(|(sid, _)| {
+                        subs.of_channel(channel).map(|sid| {
                             let mut b = Vec::with_capacity(13 + data.len());
                             b.push(0x01);
                             b.extend_from_slice(&sid.to_le_bytes());
@@ -360,22 +452,62 @@ mod tests {
         };
         let (channels, _) = hub.snapshot();
         assert_eq!(channels.len(), 2);
-        let visible: Vec<u32> = channels
+        let visible: HashSet<u32> = channels
             .iter()
             .filter(|c| user.may_see(&c.robot))
             .map(|c| c.id)
             .collect();
         assert_eq!(visible.len(), 1);
+        let a = *visible.iter().next().unwrap();
         let b = channels.iter().find(|c| c.robot == "robotB").unwrap().id;
         let mut subs = Subscriptions::default();
         let text = json!({"op": "subscribe", "subscriptions": [
-            {"id": 1, "channelId": visible[0]}, {"id": 2, "channelId": b}]})
+            {"id": 1, "channelId": a}, {"id": 2, "channelId": b}]})
         .to_string();
         subs.apply(&text, &visible);
-        assert_eq!(
-            subs.0,
-            vec![(1, visible[0])],
-            "robot B's channel is refused"
-        );
+        assert_eq!(subs.by_id, HashMap::from([(1, a)]), "robot B's channel is refused");
+        assert_eq!((subs.of_channel(a), subs.of_channel(b)), (Some(1), None));
+    }
+
+    #[test]
+    fn subscriptions_are_bounded_and_a_large_message_applies_in_linear_time() {
+        let visible: HashSet<u32> = [7].into();
+        let mut subs = Subscriptions::default();
+        // The largest subscribe a client may send, many times over the cap in entries.
+        let mut entries = Vec::new();
+        let mut text = String::new();
+        for id in 0u32.. {
+            entries.push(json!({"id": id, "channelId": 7}));
+            text = json!({"op": "subscribe", "subscriptions": entries}).to_string();
+            if text.len() > MAX_CLIENT_MESSAGE_BYTES - 40 {
+                break;
+            }
+        }
+        let started = std::time::Instant::now();
+        for _ in 0..20 {
+            subs.apply(&text, &visible);
+        }
+        let per_message = started.elapsed() / 20;
+        assert_eq!(subs.by_id.len(), entries.len().min(MAX_SUBSCRIPTIONS));
+        assert_eq!(subs.of_channel(7), Some(0));
+        // Generous: a quadratic scan of these ~2,500 entries took seconds.
+        assert!(per_message < std::time::Duration::from_millis(50), "{per_message:?}");
+        let ids: Vec<u32> = (0..entries.len() as u32).collect();
+        subs.apply(&json!({"op": "unsubscribe", "subscriptionIds": ids}).to_string(), &visible);
+        assert!(subs.by_id.is_empty() && subs.by_channel.is_empty());
+        let many: Vec<Value> = (0..(MAX_SUBSCRIPTIONS as u32 + 100))
+            .map(|id| json!({"id": id, "channelId": 7}))
+            .collect();
+        subs.apply(&json!({"op": "subscribe", "subscriptions": many}).to_string(), &visible);
+        assert_eq!(subs.by_id.len(), MAX_SUBSCRIPTIONS);
+    }
+
+    #[test]
+    fn clients_past_the_cap_are_refused_and_a_gone_client_frees_its_place() {
+        let hub = Hub::default();
+        let slots: Vec<ClientSlot> = (0..MAX_CLIENTS).map(|_| hub.admit().unwrap()).collect();
+        assert!(hub.admit().is_none());
+        drop(slots);
+        assert!(hub.admit().is_some());
     }
 }

@@ -1,7 +1,9 @@
-//! What every request to the clinic service passes: its Host and Origin against the
-//! configured names (a page on another site, or one that rebinds its DNS name to this
-//! address, is refused), the response headers that forbid framing and foreign scripts, and
-//! the login ([`Access`]) of every API call. Logging in and out is here too.
+//! What every request to the clinic service passes: its Host against the configured names (a
+//! page that rebinds its DNS name to this address is refused), its Origin against the
+//! service's own origins — scheme, host and port, so that a page on another port or scheme of
+//! the same name (same-site, so the browser sends the SameSite cookie) is refused too — the
+//! response headers that forbid framing, foreign scripts and caching of patient data, and the
+//! login ([`Access`]) of every API call. Logging in and out is here too.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -17,7 +19,7 @@ use serde::Deserialize;
 use serde_json::json;
 use tracing::{info, warn};
 
-use crate::auth::{self, LoginLimiter, Logins, COOKIE};
+use crate::auth::{self, LoginLimiter, Logins, PasswordChecks, RefusedLogins, COOKIE};
 use crate::config::{ClinicConfig, User};
 use crate::dashboard::Clinic;
 
@@ -30,14 +32,31 @@ pub struct Accounts {
     pub secure_cookies: bool,
     /// One-time tickets for the Foxglove live view: token → (user, issued).
     pub tickets: std::sync::Mutex<std::collections::HashMap<String, (String, Instant)>>,
+    /// The argon2 checks of logins: a fixed pool, a bounded queue.
+    pub passwords: PasswordChecks,
+    /// Rate-limited logins not yet written to the audit.
+    pub refused: std::sync::Mutex<RefusedLogins>,
 }
 
 /// A Foxglove ticket is good once, for this long.
 const TICKET_LIFE: std::time::Duration = std::time::Duration::from_secs(60);
+/// Open tickets at most, for the service and for one user.
+pub const MAX_TICKETS: usize = 10_000;
+pub const MAX_TICKETS_PER_USER: usize = 8;
+/// Password checks running at once (each holds argon2id's 19 MiB while it runs), and waiting.
+pub const PASSWORD_CHECK_THREADS: usize = 2;
+pub const PASSWORD_CHECK_QUEUE: usize = 16;
 
 impl Accounts {
-    pub fn new(config: ClinicConfig, secure_cookies: bool) -> Accounts {
-        Accounts {
+    pub fn new(config: ClinicConfig, secure_cookies: bool) -> std::io::Result<Accounts> {
+        let passwords = PasswordChecks::start(
+            config.users.clone(),
+            PASSWORD_CHECK_THREADS,
+            PASSWORD_CHECK_QUEUE,
+        )?;
+        Ok(Accounts {
+            passwords,
+            refused: std::sync::Mutex::new(RefusedLogins::default()),
             logins: std::sync::Mutex::new(Logins::new(
                 std::time::Duration::from_secs_f64(config.login_idle_timeout_s),
                 std::time::Duration::from_secs_f64(config.login_max_age_s),
@@ -46,7 +65,30 @@ impl Accounts {
             config,
             secure_cookies,
             tickets: std::sync::Mutex::new(std::collections::HashMap::new()),
+        })
+    }
+
+    /// The address a request came from: the peer's, or — when the peer is one of the
+    /// configured `trusted_proxies` — the nearest address in `X-Forwarded-For` that is not a
+    /// trusted proxy. A forwarded address from anyone else is ignored.
+    pub fn client_address(&self, peer: std::net::IpAddr, headers: &HeaderMap) -> std::net::IpAddr {
+        let trusted = |ip: &std::net::IpAddr| self.config.trusted_proxies.contains(ip);
+        if !trusted(&peer) {
+            return peer;
         }
+        let forwarded: Vec<std::net::IpAddr> = headers
+            .get_all("x-forwarded-for")
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .flat_map(|v| v.split(','))
+            .map(|a| a.trim().parse::<std::net::IpAddr>())
+            .collect::<Result<_, _>>()
+            .unwrap_or_default();
+        forwarded
+            .into_iter()
+            .rev()
+            .find(|ip| !trusted(ip))
+            .unwrap_or(peer)
     }
 
     /// The user of a request's login cookie, if it is in force.
@@ -61,7 +103,8 @@ impl Accounts {
         let mut t = self.tickets.lock().ok()?;
         let now = Instant::now();
         t.retain(|_, (_, at)| now.duration_since(*at) < TICKET_LIFE);
-        if t.len() >= 10_000 {
+        let users = t.values().filter(|(u, _)| u == user).count();
+        if t.len() >= MAX_TICKETS || users >= MAX_TICKETS_PER_USER {
             return None;
         }
         let token = auth::new_token();
@@ -101,8 +144,10 @@ pub fn host_part(authority: &str) -> &str {
     }
 }
 
-/// Why a request's Host or Origin is refused, if it is.
-pub fn check_names(config: &ClinicConfig, headers: &HeaderMap) -> Option<String> {
+/// Why a request's Host or Origin is refused, if it is. The service's own origin is
+/// `<scheme>://<Host>` — `https` when it is reached over HTTPS (`secure`), `http` otherwise —
+/// once the Host is one of `server_names`; `extra_origins` are the others allowed.
+pub fn check_names(config: &ClinicConfig, headers: &HeaderMap, secure: bool) -> Option<String> {
     let known = |h: &str| {
         config
             .server_names
@@ -110,36 +155,35 @@ pub fn check_names(config: &ClinicConfig, headers: &HeaderMap) -> Option<String>
             .any(|n| n.eq_ignore_ascii_case(h))
     };
     let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
-    match host {
+    let host = match host {
         None => return Some("the request has no Host header".into()),
         Some(h) if !known(host_part(h)) => {
             return Some(format!(
                 "Host {h:?} is not a name of this clinic service (server_names)"
             ))
         }
-        Some(_) => {}
-    }
+        Some(h) => h,
+    };
     let origin = headers
         .get(header::ORIGIN)
         .map(|v| v.to_str().unwrap_or("?"));
+    let own = format!("{}://{host}", if secure { "https" } else { "http" });
     match origin {
         None => None,
+        Some(o) if o.eq_ignore_ascii_case(&own) => None,
         Some(o) if config.extra_origins.iter().any(|x| x == o) => None,
-        Some(o) => {
-            let authority = o
-                .strip_prefix("http://")
-                .or_else(|| o.strip_prefix("https://"));
-            match authority {
-                Some(a) if known(host_part(a)) => None,
-                _ => Some(format!("Origin {o:?} is not this clinic service")),
-            }
-        }
+        Some(o) => Some(format!(
+            "Origin {:?} is not this clinic service ({own})",
+            crate::store::excerpt(o, 100)
+        )),
     }
 }
 
 /// The middleware of every route: names checked, security headers added.
 pub async fn guard(State(c): State<Arc<Clinic>>, req: Request, next: Next) -> Response {
-    let mut response = match check_names(&c.accounts.config, req.headers()) {
+    let api = req.uri().path().starts_with("/api/");
+    let mut response = match check_names(&c.accounts.config, req.headers(), c.accounts.secure_cookies)
+    {
         Some(why) => {
             warn!("refused {} {}: {why}", req.method(), req.uri().path());
             refuse(StatusCode::FORBIDDEN, why)
@@ -147,6 +191,10 @@ pub async fn guard(State(c): State<Arc<Clinic>>, req: Request, next: Next) -> Re
         None => next.run(req).await,
     };
     let h = response.headers_mut();
+    if api {
+        // Patient data and logins: never kept by a browser or a proxy.
+        h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    }
     for (k, v) in [
         (
             header::CONTENT_SECURITY_POLICY,
@@ -239,10 +287,11 @@ pub struct LoginForm {
     password: String,
 }
 
-/// `POST /api/login` `{"user", "password"}`: sets the login cookie.
+/// `POST /api/login` `{"user", "password"}`: sets the login cookie. The limiter decides
+/// before the password is checked, and the check waits for a place in the bounded pool.
 pub async fn login(
     State(c): State<Arc<Clinic>>,
-    ConnectInfo(remote): ConnectInfo<SocketAddr>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
     headers: HeaderMap,
     body: String,
 ) -> Response {
@@ -255,41 +304,38 @@ pub async fn login(
             "send {\"user\": …, \"password\": …}",
         );
     };
+    let remote = SocketAddr::new(c.accounts.client_address(peer.ip(), &headers), peer.port());
     let name: String = form.user.chars().take(64).collect();
-    let blocked = c
-        .accounts
-        .limiter
-        .lock()
-        .ok()
-        .and_then(|mut l| l.blocked(remote.ip(), &name, Instant::now()));
-    if let Some(wait) = blocked {
-        c.audit_login(&name, remote, "rate_limited");
-        let mut r = refuse(
-            StatusCode::TOO_MANY_REQUESTS,
-            format!(
-                "too many failed logins: try again in {} s",
-                wait.as_secs() + 1
-            ),
-        );
-        if let Ok(v) = HeaderValue::from_str(&(wait.as_secs() + 1).to_string()) {
-            r.headers_mut().insert(header::RETRY_AFTER, v);
+    let attempt = match c.accounts.limiter.lock() {
+        Ok(mut l) => l.begin(remote.ip(), &name, Instant::now()),
+        Err(_) => return refuse(StatusCode::INTERNAL_SERVER_ERROR, "the limiter failed"),
+    };
+    let attempt = match attempt {
+        Ok(a) => a,
+        Err(wait) => return rate_limited(&c, &name, remote, wait),
+    };
+    let checked = c.accounts.passwords.check(name.clone(), form.password).await;
+    match checked {
+        Some(true) => {
+            if let Ok(mut l) = c.accounts.limiter.lock() {
+                l.succeeded(attempt);
+            }
         }
-        return r;
-    }
-    let cc = c.clone();
-    let (n, p) = (name.clone(), form.password);
-    let ok = tokio::task::spawn_blocking(move || {
-        auth::authenticate(&cc.accounts.config.users, &n, &p).is_some()
-    })
-    .await
-    .unwrap_or(false);
-    if !ok {
-        if let Ok(mut l) = c.accounts.limiter.lock() {
-            l.failed(remote.ip(), &name, Instant::now());
+        Some(false) => {
+            c.audit_login(&name, remote, "failed");
+            warn!("failed login as {name:?} from {remote}");
+            return refuse(StatusCode::UNAUTHORIZED, "wrong user name or password");
         }
-        c.audit_login(&name, remote, "failed");
-        warn!("failed login as {name:?} from {remote}");
-        return refuse(StatusCode::UNAUTHORIZED, "wrong user name or password");
+        None => {
+            warn!("login as {name:?} from {remote} refused: the password checks are all busy");
+            let mut r = refuse(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "too many logins at once: try again in a few seconds",
+            );
+            r.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            return r;
+        }
     }
     let Ok(token) = c
         .accounts
@@ -314,6 +360,31 @@ pub async fn login(
     let mut r = Json(me).into_response();
     if let Ok(v) = HeaderValue::from_str(&cookie) {
         r.headers_mut().insert(header::SET_COOKIE, v);
+    }
+    r
+}
+
+/// A 429 for a login the limiter refused; audited coalesced ([`RefusedLogins`]).
+fn rate_limited(c: &Clinic, name: &str, remote: SocketAddr, wait: std::time::Duration) -> Response {
+    let (write_now, full) = match c.accounts.refused.lock() {
+        Ok(mut r) => (r.refused(name, remote.ip()), r.full()),
+        Err(_) => (true, false),
+    };
+    if write_now {
+        c.audit_login(name, remote, "rate_limited");
+    }
+    if full {
+        c.flush_refused_logins();
+    }
+    let mut r = refuse(
+        StatusCode::TOO_MANY_REQUESTS,
+        format!(
+            "too many failed logins: try again in {} s",
+            wait.as_secs() + 1
+        ),
+    );
+    if let Ok(v) = HeaderValue::from_str(&(wait.as_secs() + 1).to_string()) {
+        r.headers_mut().insert(header::RETRY_AFTER, v);
     }
     r
 }
@@ -354,8 +425,12 @@ pub async fn me(access: Access) -> Response {
     Json(me_of(&access.0)).into_response()
 }
 
-/// `POST /api/logout`: the login ends; the cookie is cleared.
+/// `POST /api/logout` (JSON, as every state-changing call: a cross-site form cannot send it):
+/// the login ends; the cookie is cleared.
 pub async fn logout(State(c): State<Arc<Clinic>>, headers: HeaderMap) -> Response {
+    if let Err(r) = require_json(&headers) {
+        return r;
+    }
     if let (Some(t), Ok(mut l)) = (cookie_token(&headers), c.accounts.logins.lock()) {
         l.close(&t);
     }
@@ -383,6 +458,9 @@ mod tests {
             secure_cookies: false,
             tls_cert_file: None,
             tls_key_file: None,
+            trusted_proxies: vec!["10.9.9.9".parse().unwrap()],
+            max_connections: 512,
+            header_read_timeout_s: 10.0,
             users: vec![],
         }
     }
@@ -406,10 +484,27 @@ mod tests {
             headers(Some("127.0.0.1:1234"), Some("http://127.0.0.1:1234")),
             headers(Some("[::1]:80"), Some("http://[::1]:80")),
             headers(Some("LOCALHOST"), Some("https://app.foxglove.dev")),
+            headers(Some("localhost:8080"), Some("http://LOCALHOST:8080")),
         ] {
-            assert_eq!(check_names(&c, &ok), None, "{ok:?}");
+            assert_eq!(check_names(&c, &ok, false), None, "{ok:?}");
         }
-        let why = |h| check_names(&c, &h).unwrap();
+        let why = |h| check_names(&c, &h, false).unwrap();
+        // Same name, another port or scheme: same-site for the browser, not this service.
+        for (host, origin) in [
+            ("127.0.0.1:8095", "http://127.0.0.1:9999"),
+            ("127.0.0.1:8095", "http://127.0.0.1"),
+            ("127.0.0.1:8095", "https://127.0.0.1:8095"),
+            ("localhost:8095", "http://127.0.0.1:8095"),
+        ] {
+            assert!(why(headers(Some(host), Some(origin))).contains("Origin"), "{origin}");
+        }
+        assert_eq!(
+            check_names(&c, &headers(Some("localhost:443"), Some("https://localhost:443")), true),
+            None
+        );
+        assert!(check_names(&c, &headers(Some("localhost:80"), Some("http://localhost:80")), true)
+            .unwrap()
+            .contains("https://localhost:80"));
         assert!(why(headers(Some("evil.example:8080"), None)).contains("Host"));
         assert!(why(headers(None, None)).contains("no Host"));
         assert!(why(headers(Some("localhost"), Some("http://evil.example"))).contains("Origin"));
@@ -419,6 +514,35 @@ mod tests {
             Some("http://localhost.evil.example")
         ))
         .contains("Origin"));
+    }
+
+    #[test]
+    fn a_forwarded_address_is_believed_from_a_trusted_proxy_only() {
+        let a = Accounts::new(config(), false).unwrap();
+        let proxy: std::net::IpAddr = "10.9.9.9".parse().unwrap();
+        let client: std::net::IpAddr = "192.0.2.7".parse().unwrap();
+        let mut h = HeaderMap::new();
+        h.insert("x-forwarded-for", HeaderValue::from_static("203.0.113.5, 192.0.2.7"));
+        assert_eq!(a.client_address(proxy, &h), client, "the nearest untrusted hop");
+        let stranger: std::net::IpAddr = "198.51.100.1".parse().unwrap();
+        assert_eq!(a.client_address(stranger, &h), stranger, "not from a trusted proxy");
+        h.insert("x-forwarded-for", HeaderValue::from_static("not an address"));
+        assert_eq!(a.client_address(proxy, &h), proxy, "unparseable: the proxy's own");
+        assert_eq!(a.client_address(proxy, &HeaderMap::new()), proxy);
+        h.insert("x-forwarded-for", HeaderValue::from_static("192.0.2.7, 10.9.9.9"));
+        assert_eq!(a.client_address(proxy, &h), client, "trusted hops skipped");
+    }
+
+    #[test]
+    fn tickets_are_bounded_per_user() {
+        let a = Accounts::new(config(), false).unwrap();
+        let mine: Vec<String> = (0..MAX_TICKETS_PER_USER)
+            .map(|_| a.issue_ticket("ana").unwrap())
+            .collect();
+        assert!(a.issue_ticket("ana").is_none());
+        assert!(a.issue_ticket("bo").is_some(), "another user's are their own");
+        a.tickets.lock().unwrap().remove(&mine[0]);
+        assert!(a.issue_ticket("ana").is_some(), "a used ticket frees its place");
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! - [`watch`]: `rehab clinic watch`, the same sessions in a terminal;
 //! - [`config`], [`auth`], [`guard`]: the accounts, roles, logins and the checks every
 //!   request passes;
-//! - [`store`], [`history`]: the sessions and the audit trail in SQLite, and their API.
+//! - [`store`], [`history`]: the sessions and the audit trail in SQLite, and their API;
+//! - [`http`]: the listener, with its connection cap and header-read timeout.
 
 pub mod auth;
 pub mod config;
@@ -16,6 +17,7 @@ pub mod dashboard;
 pub mod foxglove;
 pub mod guard;
 pub mod history;
+pub mod http;
 pub mod store;
 pub mod tls;
 pub mod watch;

@@ -1,19 +1,15 @@
-//! HTTPS for the clinic service (`tls_cert_file` and `tls_key_file` in its config): a rustls
-//! listener for axum. Each handshake has 5 s: a client that connects and says nothing cannot
-//! hold the door, and a failed handshake is logged and the next connection taken.
+//! HTTPS for the clinic service (`tls_cert_file` and `tls_key_file` in its config): the rustls
+//! server settings. Each connection's handshake runs in its own task under the header-read
+//! timeout ([`crate::http`]): a client that connects and says nothing holds only its own
+//! connection, for that long.
 
-use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Duration;
 
 use anyhow::{anyhow, Context};
 use rustls_pki_types::pem::PemObject;
 use rustls_pki_types::{CertificateDer, PrivateKeyDer};
-use tokio::net::{TcpListener, TcpStream};
-use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
-use tracing::{debug, warn};
 
 /// The server's TLS settings from PEM files: the certificate chain and its private key.
 pub fn acceptor(cert: &Path, key: &Path) -> anyhow::Result<TlsAcceptor> {
@@ -39,35 +35,3 @@ pub fn acceptor(cert: &Path, key: &Path) -> anyhow::Result<TlsAcceptor> {
     Ok(TlsAcceptor::from(Arc::new(config)))
 }
 
-/// TCP connections, each through its TLS handshake.
-pub struct TlsListener {
-    pub tcp: TcpListener,
-    pub acceptor: TlsAcceptor,
-}
-
-impl axum::serve::Listener for TlsListener {
-    type Io = TlsStream<TcpStream>;
-    type Addr = SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        loop {
-            let (tcp, addr) = match self.tcp.accept().await {
-                Ok(c) => c,
-                Err(e) => {
-                    warn!("accept failed: {e}");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                    continue;
-                }
-            };
-            match tokio::time::timeout(Duration::from_secs(5), self.acceptor.accept(tcp)).await {
-                Ok(Ok(tls)) => return (tls, addr),
-                Ok(Err(e)) => debug!("TLS handshake from {addr} failed: {e}"),
-                Err(_) => debug!("TLS handshake from {addr} took over 5 s: dropped"),
-            }
-        }
-    }
-
-    fn local_addr(&self) -> std::io::Result<Self::Addr> {
-        self.tcp.local_addr()
-    }
-}
