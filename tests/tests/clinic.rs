@@ -1043,3 +1043,93 @@ fn two_clinic_routers_joined_carry_robots_on_each_to_one_dashboard_that_sees_and
         assert_eq!(v["frames_missing"], 0, "{r}: {}", v["frames_missing"]);
     }
 }
+
+/// A page of the attacker's own on `127.0.0.1:<another port>`: same name as the clinic, so
+/// same-site, and the browser sends the clinic's SameSite=Strict cookie with its requests. It
+/// opens the live view and posts a logout to the clinic; `window.seen` tells what happened.
+fn serve_attacker_page(clinic_port: &str) -> u16 {
+    use std::io::{Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let page = format!(
+        "<!doctype html><title>attacker</title><script>\
+         window.seen = [];\
+         const ws = new WebSocket('ws://127.0.0.1:{clinic_port}/foxglove', 'foxglove.websocket.v1');\
+         ws.onopen = () => seen.push('open'); ws.onmessage = () => seen.push('message');\
+         ws.onerror = () => seen.push('error'); ws.onclose = () => seen.push('closed');\
+         fetch('http://127.0.0.1:{clinic_port}/api/logout', {{method: 'POST', mode: 'no-cors',\
+           credentials: 'include', headers: {{'content-type': 'application/x-www-form-urlencoded'}},\
+           body: 'a=b'}}).then(() => seen.push('posted'), () => seen.push('post failed'));\
+         </script>"
+    );
+    std::thread::spawn(move || {
+        for mut s in listener.incoming().map_while(Result::ok).take(20) {
+            let mut buf = [0u8; 4096];
+            let _ = s.read(&mut buf);
+            let _ = write!(
+                s,
+                "HTTP/1.1 200 OK\r\ncontent-type: text/html\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{page}",
+                page.len()
+            );
+        }
+    });
+    port
+}
+
+#[test]
+fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the_user_out() {
+    let dir = OutDir::new("cw");
+    let config = clinic_config_with_users(&dir, &[("thera", "therapist", &["*"])], "");
+    let data = std::sync::Arc::new(OutDir::new("cw-data"));
+    let peer = config_dir().join("zenoh/clinic-peer.json5");
+    let clinic = ClinicService::spawn(
+        &config,
+        &data,
+        &["--zenoh-config", peer.to_str().unwrap(), "--listen", "tcp/127.0.0.1:0"],
+    );
+    let port = clinic.http.rsplit(':').next().unwrap().to_string();
+    let attacker = serve_attacker_page(&port);
+    let browser = Browser::start();
+    browser.goto(&format!("{}/", clinic.http));
+    browser.login("thera", &test_password("thera"));
+    // The control: the clinic's own page opens the live view with the same cookie.
+    let own = browser.rt.block_on(browser.c().execute_async(
+        &format!(
+            "const done = arguments[arguments.length - 1]; \
+             const ws = new WebSocket('ws://127.0.0.1:{port}/foxglove', 'foxglove.websocket.v1'); \
+             ws.onopen = () => {{ ws.close(); done('open'); }}; ws.onerror = () => done('error');"
+        ),
+        vec![],
+    ));
+    assert_eq!(own.unwrap(), serde_json::json!("open"), "the clinic's own page");
+    browser.goto(&format!("http://127.0.0.1:{attacker}/"));
+    let seen = browser.wait_for(
+        "the attacker page's socket refused and its post answered",
+        Duration::from_secs(15),
+        |b| {
+            let seen = b.script("return window.seen || [];");
+            let has = |w: &str| seen.as_array().is_some_and(|a| a.iter().any(|x| x == w));
+            (has("closed") && (has("posted") || has("post failed"))).then_some(seen)
+        },
+    );
+    let list = seen.as_array().unwrap();
+    assert!(!list.iter().any(|x| x == "open" || x == "message"), "the attacker page: {seen}");
+    // Back on the clinic, the user is still logged in; the dashboard's own logout works.
+    browser.goto(&format!("{}/", clinic.http));
+    browser.wait_for("still logged in", Duration::from_secs(10), |b| {
+        b.text("#who").filter(|w| w.starts_with("thera ("))
+    });
+    let me = |b: &Browser| {
+        b.rt.block_on(b.c().execute_async(
+            "const done = arguments[arguments.length - 1]; \
+             fetch('/api/me').then((r) => done(r.status), (e) => done('failed: ' + e));",
+            vec![],
+        ))
+        .unwrap()
+    };
+    assert_eq!(me(&browser), serde_json::json!(200));
+    browser.click("#logout");
+    browser.wait_for("logged out by the page's own button", Duration::from_secs(10), |b| {
+        (me(b) == serde_json::json!(401)).then_some(())
+    });
+}

@@ -692,3 +692,100 @@ fn a_command_the_clinic_cannot_parse_is_refused_unforwarded_and_audited_as_an_ex
     drop((bad, good));
     peer.close().wait().unwrap();
 }
+
+#[test]
+fn api_me_stays_fast_while_two_clients_send_the_largest_subscribe_messages_accepted() {
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use tungstenite::client::IntoClientRequest;
+    let _one_at_a_time = realtime_lock();
+    let (_dir, mut clinic) = http_clinic("fx", "");
+    assert_eq!(clinic.login("boss", &test_password("boss")), 200);
+    let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
+    let cookie = clinic.cookie.clone().unwrap();
+    let connect = || {
+        let mut req = url.as_str().into_client_request().unwrap();
+        let h = req.headers_mut();
+        h.insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().unwrap());
+        h.insert("Cookie", cookie.parse().unwrap());
+        let (mut ws, _) = tungstenite::connect(req).expect("the live view");
+        if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+            s.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+        }
+        ws
+    };
+    let mut clients = vec![connect(), connect(), connect()];
+    // A robot's frames make its channels, advertised to the connected clients.
+    let peer = zenoh_session(&format!(
+        r#"{{ mode: "peer", connect: {{ endpoints: ["{}"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}"#,
+        clinic.locators[0]
+    ))
+    .unwrap();
+    let mut channels: Vec<u64> = Vec::new();
+    for ws in clients.iter_mut() {
+        let mut mine = Vec::new();
+        poll_until("the robot's channels advertised", Duration::from_secs(10), || {
+            peer.put("rehab/rfx/session/s-1/frames", forged_frame("rfx", "s-1")).wait().ok();
+            while let Ok(tungstenite::Message::Text(t)) = ws.read() {
+                let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["op"] == "advertise" {
+                    mine.extend(v["channels"].as_array().unwrap().iter().filter_map(|c| c["id"].as_u64()));
+                }
+            }
+            (mine.len() >= 3).then_some(())
+        });
+        channels = mine;
+    }
+    // The largest subscribe the service accepts: entries until just under its 64 KiB.
+    let cap = 64 * 1024;
+    let mut entries = Vec::new();
+    let largest = loop {
+        let k = entries.len();
+        entries.push(serde_json::json!({"id": k, "channelId": channels[k % channels.len()]}));
+        let text = serde_json::json!({"op": "subscribe", "subscriptions": entries}).to_string();
+        if text.len() > cap - 64 {
+            break text;
+        }
+    };
+    // One byte past it ends that client's connection.
+    let mut over = clients.pop().unwrap();
+    let oversize = format!("{largest}{}", " ".repeat(cap + 1 - largest.len()));
+    assert!(oversize.len() > cap);
+    let _ = over.send(tungstenite::Message::text(oversize));
+    poll_until("the oversize client closed", Duration::from_secs(5), || match over.read() {
+        Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => None,
+        Err(_) | Ok(tungstenite::Message::Close(_)) => Some(()),
+        Ok(_) => None,
+    });
+    let (stop, sent) = (std::sync::Arc::new(AtomicBool::new(false)), std::sync::Arc::new(AtomicU64::new(0)));
+    let senders: Vec<_> = clients
+        .into_iter()
+        .map(|mut ws| {
+            let (stop, sent, text) = (stop.clone(), sent.clone(), largest.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    ws.send(tungstenite::Message::text(text.clone())).expect("the service took it");
+                    sent.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+        })
+        .collect();
+    let mut ms: Vec<f64> = (0..200)
+        .map(|_| {
+            let t = Instant::now();
+            let (status, _) = clinic.get_status("/api/me", &[]);
+            assert_eq!(status, 200);
+            std::thread::sleep(Duration::from_millis(10));
+            t.elapsed().as_secs_f64() * 1000.0 - 10.0
+        })
+        .collect();
+    stop.store(true, Ordering::Relaxed);
+    for s in senders {
+        s.join().unwrap();
+    }
+    ms.sort_by(f64::total_cmp);
+    let (p99, sent) = (ms[197], sent.load(Ordering::Relaxed));
+    eprintln!("/api/me under subscribe floods: p50 {:.2} ms, p99 {p99:.2} ms, max {:.2} ms; {sent} messages of {} bytes", ms[100], ms[199], largest.len());
+    assert!(sent >= 20, "the clients sent only {sent} messages");
+    assert!(p99 < 50.0, "/api/me p99 {p99:.1} ms while two clients sent {sent} subscribe messages");
+    peer.close().wait().unwrap();
+}
