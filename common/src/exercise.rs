@@ -156,8 +156,7 @@ impl ExercisePlan {
         let ticks_per_lap = 2.0 * std::f64::consts::PI / exercise.omega / dt;
         let n = ticks_per_lap.round();
         let lap: Arc<[JointReference]> = if (ticks_per_lap - n).abs() < 1e-9 * n.max(1.0)
-            && n >= 1.0
-            && n <= MAX_PLANNED_LAP_TICKS
+            && (1.0..=MAX_PLANNED_LAP_TICKS).contains(&n)
         {
             (0..n as u64)
                 .map(|k| exercise.reference(k as f64 * dt))

@@ -54,7 +54,7 @@ impl Default for SparcParams {
 
 /// SPARC of a speed profile sampled at `fs_hz` (0 for a profile with no motion).
 pub fn sparc(speed: &[f64], fs_hz: f64, p: &SparcParams) -> f64 {
-    if speed.len() < 2 || speed.iter().all(|&v| v == 0.0) || !(fs_hz > 0.0) {
+    if speed.len() < 2 || speed.iter().all(|&v| v == 0.0) || fs_hz.is_nan() || fs_hz <= 0.0 {
         return 0.0;
     }
     let bits = (speed.len() as f64).log2().ceil() as u32 + p.pad_level;
@@ -97,7 +97,7 @@ pub fn sparc(speed: &[f64], fs_hz: f64, p: &SparcParams) -> f64 {
 pub fn ldlj(speed: &[f64], dt: f64) -> f64 {
     let n = speed.len();
     let peak = speed.iter().cloned().fold(0.0, f64::max);
-    if n < 3 || peak <= 0.0 || !(dt > 0.0) {
+    if n < 3 || peak <= 0.0 || dt.is_nan() || dt <= 0.0 {
         return 0.0;
     }
     let t = (n - 1) as f64 * dt;
@@ -457,7 +457,7 @@ impl OutcomeAccumulator {
         self.last = Some(*x);
         self.tick += 1;
         // A movement is every `lap_ticks` samples: a 30 s session of 10 s laps has three.
-        if self.tick % self.lap_ticks == 0 {
+        if self.tick.is_multiple_of(self.lap_ticks) {
             if self.movements.len() < MAX_MOVEMENTS {
                 let index = self.movements.len() as u32;
                 self.movements

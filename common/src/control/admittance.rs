@@ -53,7 +53,7 @@ impl Admittance {
             AdmittanceForm::Printed => (r.theta_r, Vec2::zeros()),
             AdmittanceForm::Error => (Vec2::zeros(), -r.theta_r_dot),
         });
-        let out = match self.form {
+        match self.form {
             AdmittanceForm::Printed => {
                 let a = (input.tau_h_hat - v * self.d_a - (x - r.theta_r) * self.k_a) / self.m_a;
                 self.state = Some((x + (v + a * dt) * dt, v + a * dt));
@@ -72,8 +72,7 @@ impl Admittance {
                     theta_d_ddot: r.theta_r_ddot + a,
                 }
             }
-        };
-        out
+        }
     }
 }
 

@@ -84,7 +84,7 @@ impl SequenceFault {
     /// The fault of a sample of tick `got` after the last one handled, `last` (`None`: none
     /// yet, when any first tick is in sequence). `None`: in sequence (`got == last + 1`).
     pub fn judge(last: Option<u64>, got: u64) -> Option<SequenceFault> {
-        let Some(last) = last else { return None };
+        let last = last?;
         match got.cmp(&last.saturating_add(1)) {
             std::cmp::Ordering::Equal => None,
             std::cmp::Ordering::Greater => Some(SequenceFault::Future),
