@@ -116,8 +116,9 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
             .contains("unknown session `case9`; this robot offers: case1, case2, passive"),
         "{r}"
     );
-    let (_, r) = clinic.command(&robot, r#"{"command":"start""#);
-    assert_eq!(r["accepted"], false, "{r}");
+    // Malformed: the clinic refuses it itself and never forwards it (the robot counts none).
+    let (status, r) = clinic.command(&robot, r#"{"command":"start""#);
+    assert_eq!((status, &r["accepted"]), (400, &serde_json::json!(false)), "{r}");
     assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
 
     // A form post (what another web page could send) is refused before it reaches the robot.
@@ -178,7 +179,7 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     let o = wait_output(daemon.take(), Duration::from_secs(10));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
-        stderr(&o).contains("commands: 3 accepted, 3 rejected (1 malformed)"),
+        stderr(&o).contains("commands: 3 accepted, 2 rejected (0 malformed)"),
         "{}",
         stderr(&o)
     );
