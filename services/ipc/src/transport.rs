@@ -107,14 +107,17 @@ pub fn dead_nodes(config: &Config) -> Vec<String> {
 /// whole session.
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, Shm<T>, ()>;
 
+/// The five sample services of a group, one per sample type.
+type SampleServices = (
+    PubSub<JointState>,
+    PubSub<Estimate>,
+    PubSub<TorqueCommand>,
+    PubSub<SupervisorCommand>,
+    PubSub<StageStatus>,
+);
+
 pub struct GroupServices {
-    _pubsub: (
-        PubSub<JointState>,
-        PubSub<Estimate>,
-        PubSub<TorqueCommand>,
-        PubSub<SupervisorCommand>,
-        PubSub<StageStatus>,
-    ),
+    _pubsub: SampleServices,
     _events: Vec<iceoryx2::service::port_factory::event::PortFactory<Svc>>,
 }
 
