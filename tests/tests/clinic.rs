@@ -118,7 +118,11 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     );
     // Malformed: the clinic refuses it itself and never forwards it (the robot counts none).
     let (status, r) = clinic.command(&robot, r#"{"command":"start""#);
-    assert_eq!((status, &r["accepted"]), (400, &serde_json::json!(false)), "{r}");
+    assert_eq!(
+        (status, &r["accepted"]),
+        (400, &serde_json::json!(false)),
+        "{r}"
+    );
     assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
 
     // A form post (what another web page could send) is refused before it reaches the robot.
@@ -1086,7 +1090,12 @@ fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the
     let clinic = ClinicService::spawn(
         &config,
         &data,
-        &["--zenoh-config", peer.to_str().unwrap(), "--listen", "tcp/127.0.0.1:0"],
+        &[
+            "--zenoh-config",
+            peer.to_str().unwrap(),
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ],
     );
     let port = clinic.http.rsplit(':').next().unwrap().to_string();
     let attacker = serve_attacker_page(&port);
@@ -1102,7 +1111,11 @@ fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the
         ),
         vec![],
     ));
-    assert_eq!(own.unwrap(), serde_json::json!("open"), "the clinic's own page");
+    assert_eq!(
+        own.unwrap(),
+        serde_json::json!("open"),
+        "the clinic's own page"
+    );
     browser.goto(&format!("http://127.0.0.1:{attacker}/"));
     let seen = browser.wait_for(
         "the attacker page's socket refused and its post answered",
@@ -1114,7 +1127,10 @@ fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the
         },
     );
     let list = seen.as_array().unwrap();
-    assert!(!list.iter().any(|x| x == "open" || x == "message"), "the attacker page: {seen}");
+    assert!(
+        !list.iter().any(|x| x == "open" || x == "message"),
+        "the attacker page: {seen}"
+    );
     // Back on the clinic, the user is still logged in; the dashboard's own logout works.
     browser.goto(&format!("{}/", clinic.http));
     browser.wait_for("still logged in", Duration::from_secs(10), |b| {
@@ -1130,7 +1146,9 @@ fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the
     };
     assert_eq!(me(&browser), serde_json::json!(200));
     browser.click("#logout");
-    browser.wait_for("logged out by the page's own button", Duration::from_secs(10), |b| {
-        (me(b) == serde_json::json!(401)).then_some(())
-    });
+    browser.wait_for(
+        "logged out by the page's own button",
+        Duration::from_secs(10),
+        |b| (me(b) == serde_json::json!(401)).then_some(()),
+    );
 }

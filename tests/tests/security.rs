@@ -406,27 +406,52 @@ fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its
     let accounts_dir = OutDir::new("sc-accounts");
     let accounts = clinic_config_with_users(
         &accounts_dir,
-        &[
-            ("boss", "admin", &["*"]),
-            ("one", "viewer", &["robot1"]),
-        ],
+        &[("boss", "admin", &["*"]), ("one", "viewer", &["robot1"])],
         "",
     );
     let mut clinic = SecureClinic::start_with("sc", Some(&accounts));
     assert_eq!(clinic.router.login("one", &test_password("one")), 200);
-    let robot1 = clinic.session("robot1", "pw-robot1").expect("robot1's credentials");
-    let robot2 = clinic.session("robot2", "pw-robot2").expect("robot2's credentials");
+    let robot1 = clinic
+        .session("robot1", "pw-robot1")
+        .expect("robot1's credentials");
+    let robot2 = clinic
+        .session("robot2", "pw-robot2")
+        .expect("robot2's credentials");
     let put = |s: &zenoh::Session, key: String, body: String| s.put(key, body).wait().unwrap();
     // robot2, under its own key (the ACL allows it), files a session claiming robot1 and
     // robot1's patient; and, first, its own session under the id robot1 is about to use.
-    put(&robot2, "rehab/robot2/session/case1-77/summary".into(), summary_of("robot1", "case1-77", "P-robot1"));
-    put(&robot2, "rehab/robot2/session/case1-99/summary".into(), summary_of("robot2", "case1-99", "P-robot2"));
+    put(
+        &robot2,
+        "rehab/robot2/session/case1-77/summary".into(),
+        summary_of("robot1", "case1-77", "P-robot1"),
+    );
+    put(
+        &robot2,
+        "rehab/robot2/session/case1-99/summary".into(),
+        summary_of("robot2", "case1-99", "P-robot2"),
+    );
     // A summary whose session id is not its key's, and one with a malformed patient id.
-    put(&robot2, "rehab/robot2/session/case1-78/summary".into(), summary_of("robot2", "case1-79", "P-robot2"));
-    put(&robot2, "rehab/robot2/session/case1-80/summary".into(), summary_of("robot2", "case1-80", "P robot2"));
-    put(&robot2, "rehab/robot2/session/case1-55/summary".into(), summary_of("robot2", "case1-55", "P-robot2"));
+    put(
+        &robot2,
+        "rehab/robot2/session/case1-78/summary".into(),
+        summary_of("robot2", "case1-79", "P-robot2"),
+    );
+    put(
+        &robot2,
+        "rehab/robot2/session/case1-80/summary".into(),
+        summary_of("robot2", "case1-80", "P robot2"),
+    );
+    put(
+        &robot2,
+        "rehab/robot2/session/case1-55/summary".into(),
+        summary_of("robot2", "case1-55", "P-robot2"),
+    );
     // Then robot1's real session of that id.
-    put(&robot1, "rehab/robot1/session/case1-99/summary".into(), summary_of("robot1", "case1-99", "P-robot1"));
+    put(
+        &robot1,
+        "rehab/robot1/session/case1-99/summary".into(),
+        summary_of("robot1", "case1-99", "P-robot1"),
+    );
     let history = clinic.router.wait_for(
         "robot1's session in its patient's history (the control)",
         Duration::from_secs(10),
@@ -440,17 +465,26 @@ fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its
     let sessions = history.as_array().unwrap();
     assert_eq!(sessions.len(), 1, "{history}");
     assert_eq!(
-        (sessions[0]["session_id"].as_str(), sessions[0]["robot_id"].as_str()),
+        (
+            sessions[0]["session_id"].as_str(),
+            sessions[0]["robot_id"].as_str()
+        ),
         (Some("case1-99"), Some("robot1"))
     );
-    assert!(sessions[0]["recording"].is_null(), "a viewer sees no robot paths: {history}");
+    assert!(
+        sessions[0]["recording"].is_null(),
+        "a viewer sees no robot paths: {history}"
+    );
     let (status, body) = clinic.router.get_status("/api/sessions/case1-77", &[]);
     assert_eq!(status, 404, "{body}");
     let (status, one) = clinic.router.get_status("/api/sessions/case1-99", &[]);
     assert_eq!(status, 200, "{one}");
     assert_eq!(one["session"]["robot_id"], "robot1", "{one}");
     let text = one.to_string();
-    assert!(!text.contains("/srv/robot"), "a viewer sees no robot paths: {text}");
+    assert!(
+        !text.contains("/srv/robot"),
+        "a viewer sees no robot paths: {text}"
+    );
     assert_eq!(one["summary"]["recording"]["complete"], true, "{one}");
     // robot2's own session exists, and a robot1-only viewer is told it does not (a 403
     // would confirm it).
@@ -459,7 +493,10 @@ fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its
     // The admin sees what was refused and what was stored.
     assert_eq!(clinic.router.login("boss", &test_password("boss")), 200);
     let (_, both) = clinic.router.get_status("/api/sessions/case1-99", &[]);
-    assert!(both.to_string().contains("/srv/robot/out"), "admins see the paths: {both}");
+    assert!(
+        both.to_string().contains("/srv/robot/out"),
+        "admins see the paths: {both}"
+    );
     let robot2_patients = clinic.router.get("/api/patients/P-robot2/sessions");
     let ids: Vec<&str> = robot2_patients
         .as_array()
@@ -468,7 +505,10 @@ fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its
         .filter_map(|s| s["session_id"].as_str())
         .collect();
     assert_eq!(ids, ["case1-55", "case1-99"], "{robot2_patients}");
-    assert_eq!(clinic.router.get_status("/api/sessions/case1-55", &[]).0, 200);
+    assert_eq!(
+        clinic.router.get_status("/api/sessions/case1-55", &[]).0,
+        200
+    );
     let view = clinic.router.get("/api/robots/robot2/view");
     assert_eq!(view["summaries_refused"], 3, "{view}");
     robot1.close().wait().unwrap();
@@ -493,7 +533,12 @@ fn http_clinic(tag: &str, extra: &str) -> (OutDir, ClinicService) {
     let clinic = ClinicService::spawn(
         &config,
         &data,
-        &["--zenoh-config", peer.to_str().unwrap(), "--listen", "tcp/127.0.0.1:0"],
+        &[
+            "--zenoh-config",
+            peer.to_str().unwrap(),
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ],
     );
     (dir, clinic)
 }
@@ -514,7 +559,10 @@ fn login_from(http: &str, user: &str, password: &str, forwarded_for: Option<&str
 
 /// `f(k)` for k in 0..n, all released at once; their results in order.
 fn burst<T: Send + 'static>(n: usize, f: impl Fn(usize) -> T + Send + Sync + 'static) -> Vec<T> {
-    let (f, gate) = (std::sync::Arc::new(f), std::sync::Arc::new(std::sync::Barrier::new(n)));
+    let (f, gate) = (
+        std::sync::Arc::new(f),
+        std::sync::Arc::new(std::sync::Barrier::new(n)),
+    );
     let threads: Vec<_> = (0..n)
         .map(|k| {
             let (f, gate) = (f.clone(), gate.clone());
@@ -548,49 +596,79 @@ fn simultaneous_logins_are_limited_before_any_password_is_checked_and_hold_bound
     std::fs::write(format!("/proc/{pid}/clear_refs"), "5").unwrap();
     // 40 at once from one client address behind the proxy, a known name, wrong passwords.
     let h = http.clone();
-    let got = burst(40, move |_| login_from(&h, "thera", "wrong", Some("192.0.2.1")));
+    let got = burst(40, move |_| {
+        login_from(&h, "thera", "wrong", Some("192.0.2.1"))
+    });
     let checked = got.iter().filter(|s| **s == 401).count();
     let limited = got.iter().filter(|s| **s == 429).count();
-    assert!(checked <= 5, "{checked} of 40 checked, the limit is 5: {got:?}");
+    assert!(
+        checked <= 5,
+        "{checked} of 40 checked, the limit is 5: {got:?}"
+    );
     assert_eq!(checked + limited, 40, "{got:?}");
     // The right password from that address is refused until the window ends; from another
     // address the name still logs in (one address cannot lock a name out).
-    assert_eq!(login_from(&http, "thera", &test_password("thera"), Some("192.0.2.1")), 429);
-    assert_eq!(login_from(&http, "thera", &test_password("thera"), Some("192.0.2.2")), 200);
+    assert_eq!(
+        login_from(&http, "thera", &test_password("thera"), Some("192.0.2.1")),
+        429
+    );
+    assert_eq!(
+        login_from(&http, "thera", &test_password("thera"), Some("192.0.2.2")),
+        200
+    );
     // 40 at once from 40 addresses (as many clients behind the proxy): the pool of password
     // checks bounds what they hold; those past its queue are told to come back.
     let h = http.clone();
     let got = burst(40, move |k| {
-        login_from(&h, &format!("u{k}"), "wrong", Some(&format!("198.51.100.{k}")))
+        login_from(
+            &h,
+            &format!("u{k}"),
+            "wrong",
+            Some(&format!("198.51.100.{k}")),
+        )
     });
     assert!(got.iter().all(|s| *s == 401 || *s == 503), "{got:?}");
     assert!(got.contains(&401), "{got:?}");
     // argon2id works in 19 MiB: 40 at once took 645 MiB and kept it; the pool of 2 checking
     // threads holds 2 x 19 = 38 MiB, allocated once.
     let grew_mib = status_kib(pid, "VmHWM").saturating_sub(before_kib) / 1024;
-    eprintln!("login burst: the service's peak grew by {grew_mib} MiB over {} MiB", before_kib / 1024);
+    eprintln!(
+        "login burst: the service's peak grew by {grew_mib} MiB over {} MiB",
+        before_kib / 1024
+    );
     assert!(grew_mib < 60, "the service grew by {grew_mib} MiB");
     // Every refusal is audited: the first at once, the rest coalesced at the next flush.
     let refused = (limited + 1) as u64;
-    let audited = clinic.wait_for("the coalesced refusals in the audit", Duration::from_secs(15), |c| {
-        let rows = c.get("/api/audit/logins");
-        let n: u64 = rows
-            .as_array()?
-            .iter()
-            .filter(|r| r["user"] == "thera")
-            .filter_map(|r| {
-                let o = r["outcome"].as_str()?;
-                match o.strip_prefix("rate_limited") {
-                    Some("") => Some(1),
-                    Some(x) => x.trim_start_matches(" x").parse().ok(),
-                    None => None,
-                }
-            })
-            .sum();
-        (n == refused).then_some(rows)
-    });
-    let rows = audited.as_array().unwrap().iter().filter(|r| r["user"] == "thera");
-    assert!(rows.count() <= 5 + 1 + 2 + 1, "refusals written one by one: {audited}");
+    let audited = clinic.wait_for(
+        "the coalesced refusals in the audit",
+        Duration::from_secs(15),
+        |c| {
+            let rows = c.get("/api/audit/logins");
+            let n: u64 = rows
+                .as_array()?
+                .iter()
+                .filter(|r| r["user"] == "thera")
+                .filter_map(|r| {
+                    let o = r["outcome"].as_str()?;
+                    match o.strip_prefix("rate_limited") {
+                        Some("") => Some(1),
+                        Some(x) => x.trim_start_matches(" x").parse().ok(),
+                        None => None,
+                    }
+                })
+                .sum();
+            (n == refused).then_some(rows)
+        },
+    );
+    let rows = audited
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["user"] == "thera");
+    assert!(
+        rows.count() <= 5 + 1 + 2 + 1,
+        "refusals written one by one: {audited}"
+    );
 }
 
 #[test]
@@ -603,7 +681,8 @@ fn connections_that_never_finish_their_headers_are_closed_and_the_service_answer
     let mut held: Vec<std::net::TcpStream> = (0..200)
         .map(|_| {
             let mut s = std::net::TcpStream::connect(&addr).unwrap();
-            s.write_all(b"GET /api/me HTTP/1.1\r\nHost: 127.0.0.1\r\n").unwrap();
+            s.write_all(b"GET /api/me HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+                .unwrap();
             s
         })
         .collect();
@@ -614,21 +693,29 @@ fn connections_that_never_finish_their_headers_are_closed_and_the_service_answer
     // Each is closed by the service: not at once, and within the timeout's fixed ceiling.
     let ceiling = Duration::from_secs(2 + 8);
     for (k, s) in held.iter_mut().enumerate() {
-        s.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+        s.set_read_timeout(Some(Duration::from_millis(200)))
+            .unwrap();
         let mut buf = [0u8; 512];
         loop {
             match s.read(&mut buf) {
                 Ok(0) | Err(_) if opened.elapsed() > ceiling => break,
                 Ok(0) => break,
                 Ok(_) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock
-                    || e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(e)
+                    if e.kind() == std::io::ErrorKind::WouldBlock
+                        || e.kind() == std::io::ErrorKind::TimedOut => {}
                 Err(_) => break,
             }
-            assert!(opened.elapsed() < ceiling, "connection {k} still open after {ceiling:?}");
+            assert!(
+                opened.elapsed() < ceiling,
+                "connection {k} still open after {ceiling:?}"
+            );
         }
     }
-    assert!(opened.elapsed() > Duration::from_millis(1500), "closed before the timeout");
+    assert!(
+        opened.elapsed() > Duration::from_millis(1500),
+        "closed before the timeout"
+    );
 }
 
 #[test]
@@ -640,7 +727,11 @@ fn a_command_the_clinic_cannot_parse_is_refused_unforwarded_and_audited_as_an_ex
     let (status, reply) = clinic.command("robot1", &garbage);
     // Forwarded, it would wait the robot's 3 s and end in a 504.
     assert_eq!(status, 400, "{reply}");
-    assert!(started.elapsed() < Duration::from_secs(2), "{:?}", started.elapsed());
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "{:?}",
+        started.elapsed()
+    );
     let (status, reply) = clinic.command("robot1", r#"{"command":"pause"}"#);
     assert_eq!(status, 403, "a viewer's pause: {reply}");
     // A body past the limit is not even read.
@@ -671,10 +762,17 @@ fn a_command_the_clinic_cannot_parse_is_refused_unforwarded_and_audited_as_an_ex
         .collect();
     assert_eq!(unparsed.len(), 1, "{audit}");
     let excerpt = unparsed[0]["command"]["unparsed_excerpt"].as_str().unwrap();
-    assert!(excerpt.chars().count() <= 257, "{} characters", excerpt.len());
+    assert!(
+        excerpt.chars().count() <= 257,
+        "{} characters",
+        excerpt.len()
+    );
     assert_eq!(unparsed[0]["command"]["bytes"], garbage.len());
     assert_eq!(unparsed[0]["accepted"], false);
-    assert!(audit.to_string().len() < 4_000, "the audit holds the whole body: {audit}");
+    assert!(
+        audit.to_string().len() < 4_000,
+        "the audit holds the whole body: {audit}"
+    );
 
     // A liveliness token whose robot id is not one is ignored; a good one is followed.
     let peer = zenoh_session(&format!(
@@ -682,11 +780,21 @@ fn a_command_the_clinic_cannot_parse_is_refused_unforwarded_and_audited_as_an_ex
         clinic.locators[0]
     ))
     .unwrap();
-    let bad = peer.liveliness().declare_token("rehab/not.a.robot.id/alive").wait().unwrap();
-    let good = peer.liveliness().declare_token("rehab/goodbot/alive").wait().unwrap();
-    clinic.wait_for("the good robot online (the control)", Duration::from_secs(10), |c| {
-        c.robot("goodbot").filter(|r| r["online"] == true)
-    });
+    let bad = peer
+        .liveliness()
+        .declare_token("rehab/not.a.robot.id/alive")
+        .wait()
+        .unwrap();
+    let good = peer
+        .liveliness()
+        .declare_token("rehab/goodbot/alive")
+        .wait()
+        .unwrap();
+    clinic.wait_for(
+        "the good robot online (the control)",
+        Duration::from_secs(10),
+        |c| c.robot("goodbot").filter(|r| r["online"] == true),
+    );
     let robots = clinic.get("/api/robots");
     assert_eq!(robots.as_array().unwrap().len(), 1, "{robots}");
     drop((bad, good));
@@ -705,11 +813,15 @@ fn api_me_stays_fast_while_two_clients_send_the_largest_subscribe_messages_accep
     let connect = || {
         let mut req = url.as_str().into_client_request().unwrap();
         let h = req.headers_mut();
-        h.insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().unwrap());
+        h.insert(
+            "Sec-WebSocket-Protocol",
+            "foxglove.websocket.v1".parse().unwrap(),
+        );
         h.insert("Cookie", cookie.parse().unwrap());
         let (mut ws, _) = tungstenite::connect(req).expect("the live view");
         if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
-            s.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+            s.set_read_timeout(Some(Duration::from_millis(100)))
+                .unwrap();
         }
         ws
     };
@@ -723,16 +835,28 @@ fn api_me_stays_fast_while_two_clients_send_the_largest_subscribe_messages_accep
     let mut channels: Vec<u64> = Vec::new();
     for ws in clients.iter_mut() {
         let mut mine = Vec::new();
-        poll_until("the robot's channels advertised", Duration::from_secs(10), || {
-            peer.put("rehab/rfx/session/s-1/frames", forged_frame("rfx", "s-1")).wait().ok();
-            while let Ok(tungstenite::Message::Text(t)) = ws.read() {
-                let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
-                if v["op"] == "advertise" {
-                    mine.extend(v["channels"].as_array().unwrap().iter().filter_map(|c| c["id"].as_u64()));
+        poll_until(
+            "the robot's channels advertised",
+            Duration::from_secs(10),
+            || {
+                peer.put("rehab/rfx/session/s-1/frames", forged_frame("rfx", "s-1"))
+                    .wait()
+                    .ok();
+                while let Ok(tungstenite::Message::Text(t)) = ws.read() {
+                    let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                    if v["op"] == "advertise" {
+                        mine.extend(
+                            v["channels"]
+                                .as_array()
+                                .unwrap()
+                                .iter()
+                                .filter_map(|c| c["id"].as_u64()),
+                        );
+                    }
                 }
-            }
-            (mine.len() >= 3).then_some(())
-        });
+                (mine.len() >= 3).then_some(())
+            },
+        );
         channels = mine;
     }
     // The largest subscribe the service accepts: entries until just under its 64 KiB.
@@ -751,19 +875,27 @@ fn api_me_stays_fast_while_two_clients_send_the_largest_subscribe_messages_accep
     let oversize = format!("{largest}{}", " ".repeat(cap + 1 - largest.len()));
     assert!(oversize.len() > cap);
     let _ = over.send(tungstenite::Message::text(oversize));
-    poll_until("the oversize client closed", Duration::from_secs(5), || match over.read() {
-        Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => None,
-        Err(_) | Ok(tungstenite::Message::Close(_)) => Some(()),
-        Ok(_) => None,
-    });
-    let (stop, sent) = (std::sync::Arc::new(AtomicBool::new(false)), std::sync::Arc::new(AtomicU64::new(0)));
+    poll_until(
+        "the oversize client closed",
+        Duration::from_secs(5),
+        || match over.read() {
+            Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => None,
+            Err(_) | Ok(tungstenite::Message::Close(_)) => Some(()),
+            Ok(_) => None,
+        },
+    );
+    let (stop, sent) = (
+        std::sync::Arc::new(AtomicBool::new(false)),
+        std::sync::Arc::new(AtomicU64::new(0)),
+    );
     let senders: Vec<_> = clients
         .into_iter()
         .map(|mut ws| {
             let (stop, sent, text) = (stop.clone(), sent.clone(), largest.clone());
             std::thread::spawn(move || {
                 while !stop.load(Ordering::Relaxed) {
-                    ws.send(tungstenite::Message::text(text.clone())).expect("the service took it");
+                    ws.send(tungstenite::Message::text(text.clone()))
+                        .expect("the service took it");
                     sent.fetch_add(1, Ordering::Relaxed);
                 }
             })
@@ -786,6 +918,9 @@ fn api_me_stays_fast_while_two_clients_send_the_largest_subscribe_messages_accep
     let (p99, sent) = (ms[197], sent.load(Ordering::Relaxed));
     eprintln!("/api/me under subscribe floods: p50 {:.2} ms, p99 {p99:.2} ms, max {:.2} ms; {sent} messages of {} bytes", ms[100], ms[199], largest.len());
     assert!(sent >= 20, "the clients sent only {sent} messages");
-    assert!(p99 < 50.0, "/api/me p99 {p99:.1} ms while two clients sent {sent} subscribe messages");
+    assert!(
+        p99 < 50.0,
+        "/api/me p99 {p99:.1} ms while two clients sent {sent} subscribe messages"
+    );
     peer.close().wait().unwrap();
 }

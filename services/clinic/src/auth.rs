@@ -95,7 +95,12 @@ fn verify_in(hash: &str, password: &str, memory: &mut Vec<argon2::Block>) -> boo
         }
         let mut out = vec![0u8; expected.len()];
         Argon2::new(algorithm, version, params)
-            .hash_password_into_with_memory(password.as_bytes(), salt, &mut out, &mut memory[..blocks])
+            .hash_password_into_with_memory(
+                password.as_bytes(),
+                salt,
+                &mut out,
+                &mut memory[..blocks],
+            )
             .ok()?;
         Some(argon2::password_hash::Output::new(&out).ok()? == expected)
     };
@@ -284,7 +289,11 @@ struct PasswordJob {
 
 impl PasswordChecks {
     /// `threads` checking threads over these accounts, `queue` checks waiting at most.
-    pub fn start(users: Vec<User>, threads: usize, queue: usize) -> std::io::Result<PasswordChecks> {
+    pub fn start(
+        users: Vec<User>,
+        threads: usize,
+        queue: usize,
+    ) -> std::io::Result<PasswordChecks> {
         let (tx, rx) = std::sync::mpsc::sync_channel::<PasswordJob>(queue);
         let rx = std::sync::Arc::new(std::sync::Mutex::new(rx));
         let users = std::sync::Arc::new(users);
@@ -396,7 +405,11 @@ mod tests {
             assert!(authenticate_in(&users, "ana", "correct horse!", &mut memory).is_none());
         }
         assert_eq!(memory.len() * argon2::Block::SIZE, 19 * 1024 * 1024);
-        assert!(!verify_in("$argon2id$v=19$m=8,t=1,p=1$c2FsdHNhbHQ$", "x", &mut memory));
+        assert!(!verify_in(
+            "$argon2id$v=19$m=8,t=1,p=1$c2FsdHNhbHQ$",
+            "x",
+            &mut memory
+        ));
     }
 
     #[test]
@@ -458,14 +471,20 @@ mod tests {
             .collect();
         let w = r.begin(ip, "bo", t0 + Duration::from_secs(5)).unwrap_err();
         assert_eq!(w, Duration::from_secs(55), "the address, for any name");
-        assert!(r.begin(other, "ana", t0 + Duration::from_secs(5)).is_ok(), "not the name");
+        assert!(
+            r.begin(other, "ana", t0 + Duration::from_secs(5)).is_ok(),
+            "not the name"
+        );
         // One of them succeeds: the address has one attempt again.
         let mut inflight = inflight.into_iter();
         r.succeeded(inflight.next().unwrap());
         let again = r.begin(ip, "ana", t0 + Duration::from_secs(6)).unwrap();
         assert!(r.begin(ip, "ana", t0 + Duration::from_secs(6)).is_err());
         drop((again, inflight));
-        assert!(r.begin(ip, "ana", t0 + Duration::from_secs(62)).is_ok(), "a minute later");
+        assert!(
+            r.begin(ip, "ana", t0 + Duration::from_secs(62)).is_ok(),
+            "a minute later"
+        );
     }
 
     #[test]
@@ -475,7 +494,10 @@ mod tests {
         let attacker: IpAddr = "10.0.0.66".parse().unwrap();
         while r.begin(attacker, "ana", t0).is_ok() {}
         let clinic: IpAddr = "10.0.0.7".parse().unwrap();
-        assert!(r.begin(clinic, "ana", t0).is_ok(), "ana from her own address");
+        assert!(
+            r.begin(clinic, "ana", t0).is_ok(),
+            "ana from her own address"
+        );
         let mut n = 0;
         for k in 0..100u8 {
             let ip = IpAddr::from([10, 1, 0, k]);
@@ -483,7 +505,10 @@ mod tests {
                 n += 1;
             }
         }
-        assert!(n < (2 * NAME_WIDE_FACTOR) as usize, "{n} attempts on one name");
+        assert!(
+            n < (2 * NAME_WIDE_FACTOR) as usize,
+            "{n} attempts on one name"
+        );
     }
 
     #[test]
@@ -495,7 +520,10 @@ mod tests {
         assert_eq!(written_later, 199);
         assert!(r.refused("bo", ip));
         assert_eq!(r.take_pending(), vec![("ana".to_string(), ip, 199)]);
-        assert!(r.refused("ana", ip), "after a flush, the next one is written at once");
+        assert!(
+            r.refused("ana", ip),
+            "after a flush, the next one is written at once"
+        );
     }
 
     #[tokio::test]
@@ -507,8 +535,14 @@ mod tests {
             password_argon2: hash_password("pw-ana-1").unwrap(),
         }];
         let checks = PasswordChecks::start(users, 1, 1).unwrap();
-        assert_eq!(checks.check("ana".into(), "pw-ana-1".into()).await, Some(true));
-        assert_eq!(checks.check("ana".into(), "wrong".into()).await, Some(false));
+        assert_eq!(
+            checks.check("ana".into(), "pw-ana-1".into()).await,
+            Some(true)
+        );
+        assert_eq!(
+            checks.check("ana".into(), "wrong".into()).await,
+            Some(false)
+        );
         // Many at once: one runs, one waits, the rest are refused at once.
         let all = futures_join(&checks, 8).await;
         assert!(all.iter().filter(|a| a.is_none()).count() >= 5, "{all:?}");
@@ -533,7 +567,11 @@ mod tests {
                     std::task::Poll::Pending => all = false,
                 }
             }
-            if all { std::task::Poll::Ready(()) } else { std::task::Poll::Pending }
+            if all {
+                std::task::Poll::Ready(())
+            } else {
+                std::task::Poll::Pending
+            }
         });
         polled.await;
         out.into_iter().map(|(_, v)| v).collect()

@@ -184,7 +184,9 @@ impl ClinicConfig {
         }
         let t = self.header_read_timeout_s;
         if !(t.is_finite() && (0.5..=300.0).contains(&t)) {
-            return Err(format!("header_read_timeout_s must be 0.5 to 300 s, got {t}"));
+            return Err(format!(
+                "header_read_timeout_s must be 0.5 to 300 s, got {t}"
+            ));
         }
         if self.tls_cert_file.is_some() != self.tls_key_file.is_some() {
             return Err("tls_cert_file and tls_key_file: give both or neither".into());

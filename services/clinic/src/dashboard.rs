@@ -583,7 +583,10 @@ async fn robots(State(c): State<Arc<Clinic>>, access: Access) -> Json<Vec<RobotS
                     robot_id: id.clone(),
                     online: r.online,
                     session_id: r.session_id.clone(),
-                    info: r.info.as_ref().map(|v| crate::history::for_user(v, &access.0)),
+                    info: r
+                        .info
+                        .as_ref()
+                        .map(|v| crate::history::for_user(v, &access.0)),
                     summaries_checked: r.summaries_checked,
                 })
                 .collect()
@@ -751,7 +754,10 @@ async fn command(
     let cmd = match parsed {
         Ok(cmd) => cmd,
         Err(e) => {
-            let why = format!("not a command: {}", crate::store::excerpt(&e.to_string(), 200));
+            let why = format!(
+                "not a command: {}",
+                crate::store::excerpt(&e.to_string(), 200)
+            );
             audit(false, &json!({"reason": why}));
             return refuse(StatusCode::BAD_REQUEST, why);
         }

@@ -465,7 +465,11 @@ mod tests {
             {"id": 1, "channelId": a}, {"id": 2, "channelId": b}]})
         .to_string();
         subs.apply(&text, &visible);
-        assert_eq!(subs.by_id, HashMap::from([(1, a)]), "robot B's channel is refused");
+        assert_eq!(
+            subs.by_id,
+            HashMap::from([(1, a)]),
+            "robot B's channel is refused"
+        );
         assert_eq!((subs.of_channel(a), subs.of_channel(b)), (Some(1), None));
     }
 
@@ -491,14 +495,23 @@ mod tests {
         assert_eq!(subs.by_id.len(), entries.len().min(MAX_SUBSCRIPTIONS));
         assert_eq!(subs.of_channel(7), Some(0));
         // Generous: a quadratic scan of these ~2,500 entries took seconds.
-        assert!(per_message < std::time::Duration::from_millis(50), "{per_message:?}");
+        assert!(
+            per_message < std::time::Duration::from_millis(50),
+            "{per_message:?}"
+        );
         let ids: Vec<u32> = (0..entries.len() as u32).collect();
-        subs.apply(&json!({"op": "unsubscribe", "subscriptionIds": ids}).to_string(), &visible);
+        subs.apply(
+            &json!({"op": "unsubscribe", "subscriptionIds": ids}).to_string(),
+            &visible,
+        );
         assert!(subs.by_id.is_empty() && subs.by_channel.is_empty());
         let many: Vec<Value> = (0..(MAX_SUBSCRIPTIONS as u32 + 100))
             .map(|id| json!({"id": id, "channelId": 7}))
             .collect();
-        subs.apply(&json!({"op": "subscribe", "subscriptions": many}).to_string(), &visible);
+        subs.apply(
+            &json!({"op": "subscribe", "subscriptions": many}).to_string(),
+            &visible,
+        );
         assert_eq!(subs.by_id.len(), MAX_SUBSCRIPTIONS);
     }
 

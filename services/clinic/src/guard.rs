@@ -182,14 +182,14 @@ pub fn check_names(config: &ClinicConfig, headers: &HeaderMap, secure: bool) -> 
 /// The middleware of every route: names checked, security headers added.
 pub async fn guard(State(c): State<Arc<Clinic>>, req: Request, next: Next) -> Response {
     let api = req.uri().path().starts_with("/api/");
-    let mut response = match check_names(&c.accounts.config, req.headers(), c.accounts.secure_cookies)
-    {
-        Some(why) => {
-            warn!("refused {} {}: {why}", req.method(), req.uri().path());
-            refuse(StatusCode::FORBIDDEN, why)
-        }
-        None => next.run(req).await,
-    };
+    let mut response =
+        match check_names(&c.accounts.config, req.headers(), c.accounts.secure_cookies) {
+            Some(why) => {
+                warn!("refused {} {}: {why}", req.method(), req.uri().path());
+                refuse(StatusCode::FORBIDDEN, why)
+            }
+            None => next.run(req).await,
+        };
     let h = response.headers_mut();
     if api {
         // Patient data and logins: never kept by a browser or a proxy.
@@ -314,7 +314,11 @@ pub async fn login(
         Ok(a) => a,
         Err(wait) => return rate_limited(&c, &name, remote, wait),
     };
-    let checked = c.accounts.passwords.check(name.clone(), form.password).await;
+    let checked = c
+        .accounts
+        .passwords
+        .check(name.clone(), form.password)
+        .await;
     match checked {
         Some(true) => {
             if let Ok(mut l) = c.accounts.limiter.lock() {
@@ -496,15 +500,26 @@ mod tests {
             ("127.0.0.1:8095", "https://127.0.0.1:8095"),
             ("localhost:8095", "http://127.0.0.1:8095"),
         ] {
-            assert!(why(headers(Some(host), Some(origin))).contains("Origin"), "{origin}");
+            assert!(
+                why(headers(Some(host), Some(origin))).contains("Origin"),
+                "{origin}"
+            );
         }
         assert_eq!(
-            check_names(&c, &headers(Some("localhost:443"), Some("https://localhost:443")), true),
+            check_names(
+                &c,
+                &headers(Some("localhost:443"), Some("https://localhost:443")),
+                true
+            ),
             None
         );
-        assert!(check_names(&c, &headers(Some("localhost:80"), Some("http://localhost:80")), true)
-            .unwrap()
-            .contains("https://localhost:80"));
+        assert!(check_names(
+            &c,
+            &headers(Some("localhost:80"), Some("http://localhost:80")),
+            true
+        )
+        .unwrap()
+        .contains("https://localhost:80"));
         assert!(why(headers(Some("evil.example:8080"), None)).contains("Host"));
         assert!(why(headers(None, None)).contains("no Host"));
         assert!(why(headers(Some("localhost"), Some("http://evil.example"))).contains("Origin"));
@@ -522,14 +537,35 @@ mod tests {
         let proxy: std::net::IpAddr = "10.9.9.9".parse().unwrap();
         let client: std::net::IpAddr = "192.0.2.7".parse().unwrap();
         let mut h = HeaderMap::new();
-        h.insert("x-forwarded-for", HeaderValue::from_static("203.0.113.5, 192.0.2.7"));
-        assert_eq!(a.client_address(proxy, &h), client, "the nearest untrusted hop");
+        h.insert(
+            "x-forwarded-for",
+            HeaderValue::from_static("203.0.113.5, 192.0.2.7"),
+        );
+        assert_eq!(
+            a.client_address(proxy, &h),
+            client,
+            "the nearest untrusted hop"
+        );
         let stranger: std::net::IpAddr = "198.51.100.1".parse().unwrap();
-        assert_eq!(a.client_address(stranger, &h), stranger, "not from a trusted proxy");
-        h.insert("x-forwarded-for", HeaderValue::from_static("not an address"));
-        assert_eq!(a.client_address(proxy, &h), proxy, "unparseable: the proxy's own");
+        assert_eq!(
+            a.client_address(stranger, &h),
+            stranger,
+            "not from a trusted proxy"
+        );
+        h.insert(
+            "x-forwarded-for",
+            HeaderValue::from_static("not an address"),
+        );
+        assert_eq!(
+            a.client_address(proxy, &h),
+            proxy,
+            "unparseable: the proxy's own"
+        );
         assert_eq!(a.client_address(proxy, &HeaderMap::new()), proxy);
-        h.insert("x-forwarded-for", HeaderValue::from_static("192.0.2.7, 10.9.9.9"));
+        h.insert(
+            "x-forwarded-for",
+            HeaderValue::from_static("192.0.2.7, 10.9.9.9"),
+        );
         assert_eq!(a.client_address(proxy, &h), client, "trusted hops skipped");
     }
 
@@ -540,9 +576,15 @@ mod tests {
             .map(|_| a.issue_ticket("ana").unwrap())
             .collect();
         assert!(a.issue_ticket("ana").is_none());
-        assert!(a.issue_ticket("bo").is_some(), "another user's are their own");
+        assert!(
+            a.issue_ticket("bo").is_some(),
+            "another user's are their own"
+        );
         a.tickets.lock().unwrap().remove(&mine[0]);
-        assert!(a.issue_ticket("ana").is_some(), "a used ticket frees its place");
+        assert!(
+            a.issue_ticket("ana").is_some(),
+            "a used ticket frees its place"
+        );
     }
 
     #[test]

@@ -76,8 +76,7 @@ pub async fn serve(
             let timeout = limits.header_read_timeout;
             match tls {
                 None => connection(tcp, peer, app, timeout, watcher).await,
-                Some(acceptor) => match tokio::time::timeout(timeout, acceptor.accept(tcp)).await
-                {
+                Some(acceptor) => match tokio::time::timeout(timeout, acceptor.accept(tcp)).await {
                     Ok(Ok(stream)) => connection(stream, peer, app, timeout, watcher).await,
                     Ok(Err(e)) => debug!("TLS handshake from {peer} failed: {e}"),
                     Err(_) => debug!("TLS handshake from {peer} took over {timeout:?}: closed"),
@@ -89,7 +88,10 @@ pub async fn serve(
     let _ = stopping.send(true);
     // Every connection holds a permit until it is closed: all of them back, all closed.
     let all = u32::try_from(limits.max_connections).unwrap_or(u32::MAX);
-    if tokio::time::timeout(DRAIN, permits.acquire_many(all)).await.is_err() {
+    if tokio::time::timeout(DRAIN, permits.acquire_many(all))
+        .await
+        .is_err()
+    {
         warn!("connections still open {DRAIN:?} after the shutdown: left to the exit");
     }
 }
@@ -104,11 +106,12 @@ async fn connection<I>(
 ) where
     I: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
-    let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
-        req.extensions_mut().insert(ConnectInfo(peer));
-        let mut app = app.clone();
-        async move { tower_service::Service::call(&mut app, req).await }
-    });
+    let service =
+        hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+            req.extensions_mut().insert(ConnectInfo(peer));
+            let mut app = app.clone();
+            async move { tower_service::Service::call(&mut app, req).await }
+        });
     let mut builder = http1::Builder::new();
     builder
         .timer(TokioTimer::new())

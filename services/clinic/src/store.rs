@@ -150,7 +150,10 @@ pub fn validate_session_id(id: &str) -> Result<(), String> {
             .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
     match ok {
         true => Ok(()),
-        false => Err(format!("session_id {:?} is not a session id", excerpt(id, 80))),
+        false => Err(format!(
+            "session_id {:?} is not a session id",
+            excerpt(id, 80)
+        )),
     }
 }
 
@@ -193,7 +196,12 @@ fn session_row(robot: &str, session: &str, summary: &Value) -> Result<StoredSess
                 .map_err(|e| format!("patient_id {e}"))?;
             Some(p.clone())
         }
-        other => return Err(format!("patient_id is not a text: {}", excerpt(&other.to_string(), 40))),
+        other => {
+            return Err(format!(
+                "patient_id is not a text: {}",
+                excerpt(&other.to_string(), 40)
+            ))
+        }
     };
     let duration = summary["timing"]["ticks"].as_f64().unwrap_or(0.0)
         / summary["timing"]["rate_hz"]
@@ -497,10 +505,19 @@ mod tests {
     fn a_session_is_stored_once_whether_live_or_filled_in() {
         let s = Store::open_in_memory().unwrap();
         let a = summary("case1-1000", Some("P-1"), 1000);
-        assert_eq!(s.store_summary("robot1", "case1-1000", &a, Source::Live), Ok(true));
-        assert_eq!(s.store_summary("robot1", "case1-1000", &a, Source::FilledIn), Ok(false));
+        assert_eq!(
+            s.store_summary("robot1", "case1-1000", &a, Source::Live),
+            Ok(true)
+        );
+        assert_eq!(
+            s.store_summary("robot1", "case1-1000", &a, Source::FilledIn),
+            Ok(false)
+        );
         let b = summary("case1-900", Some("P-1"), 900);
-        assert_eq!(s.store_summary("robot1", "case1-900", &b, Source::FilledIn), Ok(true));
+        assert_eq!(
+            s.store_summary("robot1", "case1-900", &b, Source::FilledIn),
+            Ok(true)
+        );
         let got = s.patient_sessions("P-1").unwrap();
         assert_eq!(got.len(), 2);
         assert_eq!(got[0].session_id, "case1-900", "oldest first");
@@ -529,7 +546,12 @@ mod tests {
     fn a_summary_without_its_ids_is_refused_naming_the_field() {
         let s = Store::open_in_memory().unwrap();
         let e = s
-            .store_summary("r", "x", &serde_json::json!({"robot_id": "r"}), Source::Live)
+            .store_summary(
+                "r",
+                "x",
+                &serde_json::json!({"robot_id": "r"}),
+                Source::Live,
+            )
             .unwrap_err();
         assert!(e.contains("session_id"), "{e}");
         let mut bad = summary("x", None, 0);
@@ -568,9 +590,15 @@ mod tests {
         // robot2 stores its own session under robot1's coming id first: robot1's still lands.
         let mut own = summary("case1-7", Some("P-9"), 7);
         own["robot_id"] = "robot2".into();
-        assert_eq!(s.store_summary("robot2", "case1-7", &own, Source::Live), Ok(true));
+        assert_eq!(
+            s.store_summary("robot2", "case1-7", &own, Source::Live),
+            Ok(true)
+        );
         let real = summary("case1-7", Some("P-1"), 7);
-        assert_eq!(s.store_summary("robot1", "case1-7", &real, Source::Live), Ok(true));
+        assert_eq!(
+            s.store_summary("robot1", "case1-7", &real, Source::Live),
+            Ok(true)
+        );
         let got = s.patient_sessions("P-1").unwrap();
         assert_eq!((got.len(), got[0].robot_id.as_str()), (1, "robot1"));
         assert_eq!(s.sessions_with_id("case1-7").unwrap().len(), 2);

@@ -34,4 +34,3 @@ pub fn acceptor(cert: &Path, key: &Path) -> anyhow::Result<TlsAcceptor> {
         .map_err(|e| anyhow!("the certificate and key do not make a TLS server: {e}"))?;
     Ok(TlsAcceptor::from(Arc::new(config)))
 }
-
