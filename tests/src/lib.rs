@@ -476,6 +476,18 @@ impl ClinicService {
         c
     }
 
+    /// Starts it in peer mode on a random loopback port (`config/zenoh/clinic-peer.json5`),
+    /// with this config and data directory, not logged in.
+    pub fn peer(config: &Path, data: &std::sync::Arc<OutDir>) -> ClinicService {
+        let peer = config_dir().join("zenoh/clinic-peer.json5");
+        let peer = peer.to_str().expect("a UTF-8 path");
+        ClinicService::spawn(
+            config,
+            data,
+            &["--zenoh-config", peer, "--listen", "tcp/127.0.0.1:0"],
+        )
+    }
+
     /// Starts it with this config and data directory (kept across restarts), not logged in.
     pub fn spawn(config: &Path, data: &std::sync::Arc<OutDir>, args: &[&str]) -> ClinicService {
         let mut c = Command::new(release_bin("rehab"));

@@ -751,17 +751,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         "",
     );
     let data = std::sync::Arc::new(OutDir::new("ch-data"));
-    let peer = config_dir().join("zenoh/clinic-peer.json5");
-    let mut clinic = ClinicService::spawn(
-        &config,
-        &data,
-        &[
-            "--zenoh-config",
-            peer.to_str().unwrap(),
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ],
-    );
+    let mut clinic = ClinicService::peer(&config, &data);
     assert_eq!(clinic.login("boss", &test_password("boss")), 200);
     let (pa, pb) = (Prefix::new("cva"), Prefix::new("cvb"));
     let (oa, ob) = (OutDir::new("cva"), OutDir::new("cvb"));
@@ -1086,17 +1076,7 @@ fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the
     let dir = OutDir::new("cw");
     let config = clinic_config_with_users(&dir, &[("thera", "therapist", &["*"])], "");
     let data = std::sync::Arc::new(OutDir::new("cw-data"));
-    let peer = config_dir().join("zenoh/clinic-peer.json5");
-    let clinic = ClinicService::spawn(
-        &config,
-        &data,
-        &[
-            "--zenoh-config",
-            peer.to_str().unwrap(),
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ],
-    );
+    let clinic = ClinicService::peer(&config, &data);
     let port = clinic.http.rsplit(':').next().unwrap().to_string();
     let attacker = serve_attacker_page(&port);
     let browser = Browser::start();

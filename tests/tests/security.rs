@@ -417,41 +417,29 @@ fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its
     let robot2 = clinic
         .session("robot2", "pw-robot2")
         .expect("robot2's credentials");
-    let put = |s: &zenoh::Session, key: String, body: String| s.put(key, body).wait().unwrap();
-    // robot2, under its own key (the ACL allows it), files a session claiming robot1 and
-    // robot1's patient; and, first, its own session under the id robot1 is about to use.
-    put(
-        &robot2,
-        "rehab/robot2/session/case1-77/summary".into(),
-        summary_of("robot1", "case1-77", "P-robot1"),
-    );
-    put(
-        &robot2,
-        "rehab/robot2/session/case1-99/summary".into(),
-        summary_of("robot2", "case1-99", "P-robot2"),
-    );
-    // A summary whose session id is not its key's, and one with a malformed patient id.
-    put(
-        &robot2,
-        "rehab/robot2/session/case1-78/summary".into(),
-        summary_of("robot2", "case1-79", "P-robot2"),
-    );
-    put(
-        &robot2,
-        "rehab/robot2/session/case1-80/summary".into(),
-        summary_of("robot2", "case1-80", "P robot2"),
-    );
-    put(
-        &robot2,
-        "rehab/robot2/session/case1-55/summary".into(),
-        summary_of("robot2", "case1-55", "P-robot2"),
-    );
-    // Then robot1's real session of that id.
-    put(
-        &robot1,
-        "rehab/robot1/session/case1-99/summary".into(),
-        summary_of("robot1", "case1-99", "P-robot1"),
-    );
+    // In order, each published by `who` under its own key (the ACL allows that), as
+    // (who, the key's robot and session id, the summary's robot, session id and patient):
+    #[rustfmt::skip]
+    let filed = [
+        // robot2 files a session claiming robot1 and robot1's patient; and, first, its own
+        // session under the id robot1 is about to use.
+        (&robot2, "robot2", "case1-77", "robot1", "case1-77", "P-robot1"),
+        (&robot2, "robot2", "case1-99", "robot2", "case1-99", "P-robot2"),
+        // A summary whose session id is not its key's, and one with a malformed patient id.
+        (&robot2, "robot2", "case1-78", "robot2", "case1-79", "P-robot2"),
+        (&robot2, "robot2", "case1-80", "robot2", "case1-80", "P robot2"),
+        (&robot2, "robot2", "case1-55", "robot2", "case1-55", "P-robot2"),
+        // Then robot1's real session of that id.
+        (&robot1, "robot1", "case1-99", "robot1", "case1-99", "P-robot1"),
+    ];
+    for (who, own, key_id, robot, id, patient) in filed {
+        who.put(
+            format!("rehab/{own}/session/{key_id}/summary"),
+            summary_of(robot, id, patient),
+        )
+        .wait()
+        .unwrap();
+    }
     let history = clinic.router.wait_for(
         "robot1's session in its patient's history (the control)",
         Duration::from_secs(10),
@@ -529,17 +517,7 @@ fn http_clinic(tag: &str, extra: &str) -> (OutDir, ClinicService) {
         extra,
     );
     let data = std::sync::Arc::new(OutDir::new(&format!("{tag}-data")));
-    let peer = config_dir().join("zenoh/clinic-peer.json5");
-    let clinic = ClinicService::spawn(
-        &config,
-        &data,
-        &[
-            "--zenoh-config",
-            peer.to_str().unwrap(),
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ],
-    );
+    let clinic = ClinicService::peer(&config, &data);
     (dir, clinic)
 }
 

@@ -51,13 +51,9 @@ fn dummy_hash() -> &'static str {
     DUMMY.get_or_init(|| hash_password("no user has this password").unwrap_or_default())
 }
 
-/// The user, if the name and password match one.
-pub fn authenticate<'a>(users: &'a [User], name: &str, password: &str) -> Option<&'a User> {
-    authenticate_in(users, name, password, &mut Vec::new())
-}
-
-/// [`authenticate`] with argon2's working memory in `memory` (grown to the hash's cost and
-/// kept): a checking thread that owns one holds the same memory however many checks it runs.
+/// The user, if the name and password match one; an unknown name costs the same check.
+/// argon2's working memory is `memory` (grown to the hash's cost and kept): a checking thread
+/// that owns one holds the same memory however many checks it runs.
 /// (Freed and allocated again per check, glibc keeps each 19 MiB block resident once its
 /// mmap threshold has risen past it: 40 checks held 640 MiB.)
 pub fn authenticate_in<'a>(
@@ -395,11 +391,11 @@ mod tests {
             robots: vec!["*".into()],
             password_argon2: h,
         }];
-        assert!(authenticate(&users, "ana", "correct horse").is_some());
-        assert!(authenticate(&users, "ana", "wrong").is_none());
-        assert!(authenticate(&users, "bob", "correct horse").is_none());
-        // In one kept buffer, sized once by the hash's cost (19 MiB), over and over.
         let mut memory = Vec::new();
+        assert!(authenticate_in(&users, "ana", "correct horse", &mut memory).is_some());
+        assert!(authenticate_in(&users, "ana", "wrong", &mut memory).is_none());
+        assert!(authenticate_in(&users, "bob", "correct horse", &mut memory).is_none());
+        // In one kept buffer, sized once by the hash's cost (19 MiB), over and over.
         for _ in 0..3 {
             assert!(authenticate_in(&users, "ana", "correct horse", &mut memory).is_some());
             assert!(authenticate_in(&users, "ana", "correct horse!", &mut memory).is_none());
