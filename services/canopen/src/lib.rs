@@ -1,0 +1,30 @@
+//! A CANopen master for CiA 402 servo drives, and the bus it talks over.
+//!
+//! - [`frame`]: the classic CAN frame, its wire time, its candump line;
+//! - [`cob`]: CiA 301's predefined connection set and NMT;
+//! - [`sdo`]: SDO client and server, expedited and segmented, abort codes by name;
+//! - [`pdo`]: the CST process data as mapped, and its payloads;
+//! - [`cia402`]: the drive state machine (statusword, controlword, transitions);
+//! - [`emcy`]: emergency codes;
+//! - [`units`]: counts, ‰ of rated torque and the joint's radians and N·m;
+//! - [`master`]: configure → activate → exchange per period → deactivate, with the drive's
+//!   watchdog armed;
+//! - [`bus`]: the bus trait, SocketCAN and the user-space emulation's client;
+//!   [`medium`]: the emulated wire (bit times, arbitration, faults);
+//! - [`candump`]: the bus log.
+
+pub mod bus;
+pub mod candump;
+pub mod cia402;
+pub mod cob;
+pub mod emcy;
+pub mod frame;
+pub mod master;
+pub mod medium;
+pub mod pdo;
+pub mod sdo;
+pub mod units;
+
+pub use bus::{BusError, CanBus, EmulatedBus, SocketCanBus};
+pub use frame::CanFrame;
+pub use master::{CycleError, CycleFault, DriveSettings, Master, MasterSettings, SetupError};
