@@ -60,7 +60,8 @@ pub struct JointState {
     pub limit_flags: u8,
     /// 1 when the previous tick's torque was a held (late) command.
     pub held_command: u8,
-    pub _reserved: [u8; 2],
+    /// The stop's 16-bit word: a drive's error code or statusword ([`StopReason::encode`]).
+    pub stop_word: u16,
     /// Sensor-to-command latency of the previous tick: from publishing its JointState to
     /// receiving its TorqueCommand, ns (0 when the command was missed or in simulation).
     pub command_latency_ns: u64,
@@ -74,12 +75,17 @@ pub struct JointState {
     /// Periods the plant's own loop lost since the start (it woke a whole period or more
     /// late): its tick clock re-anchored instead of publishing the overdue ticks in a burst.
     pub overrun_ticks: u32,
+    /// The driver's feedback frames that did not come in their period (the last reading was
+    /// held), since the start.
+    pub lost_feedback: u32,
+    /// Frames the driver received malformed, unknown or too late (counted, never trusted).
+    pub bad_frames: u32,
 }
 
 impl JointState {
     pub fn stop_reason(&self) -> Option<StopReason> {
         if self.plant_mode == PLANT_PROTECTIVE_STOP {
-            StopReason::decode(self.stop_code, self.stop_detail)
+            StopReason::decode(self.stop_code, self.stop_detail, self.stop_word)
         } else {
             None
         }
@@ -273,6 +279,9 @@ pub struct StageStatus {
     pub state: u8,
     pub detail_code: u8,
     pub detail: u8,
+    /// A stop's 16-bit word ([`crate::safety::StopReason::encode`]).
+    pub detail_word: u16,
+    pub _reserved: [u8; 6],
 }
 
 /// One tick of the record as a flat row (`ticks.csv`): every field of the three samples,
@@ -298,6 +307,7 @@ pub struct TickRow {
     pub plant_mode: u8,
     pub stop_code: u8,
     pub stop_detail: u8,
+    pub stop_word: u16,
     pub js_limit_flags: u8,
     pub held_command: u8,
     pub command_latency_ns: u64,
@@ -305,6 +315,8 @@ pub struct TickRow {
     pub duplicate_commands: u32,
     pub future_commands: u32,
     pub overrun_ticks: u32,
+    pub lost_feedback: u32,
+    pub bad_frames: u32,
     pub est_timestamp_ns: u64,
     pub est_theta1: f64,
     pub est_theta2: f64,
@@ -361,6 +373,7 @@ impl TickRow {
             plant_mode: j.plant_mode,
             stop_code: j.stop_code,
             stop_detail: j.stop_detail,
+            stop_word: j.stop_word,
             js_limit_flags: j.limit_flags,
             held_command: j.held_command,
             command_latency_ns: j.command_latency_ns,
@@ -368,6 +381,8 @@ impl TickRow {
             duplicate_commands: j.duplicate_commands,
             future_commands: j.future_commands,
             overrun_ticks: j.overrun_ticks,
+            lost_feedback: j.lost_feedback,
+            bad_frames: j.bad_frames,
             est_timestamp_ns: e.timestamp_ns,
             est_theta1: e.theta[0],
             est_theta2: e.theta[1],

@@ -178,8 +178,8 @@ fn every_fault_code_round_trips_and_sequence_faults_are_judged_by_tick() {
             assert_eq!(ControllerFault::from_code(f.code()), Some(f));
         }
         let r = StopReason::CommandSequence { fault: s };
-        let (c, d) = r.encode();
-        assert_eq!(StopReason::decode(c, d), Some(r));
+        let (c, d, w) = r.encode();
+        assert_eq!(StopReason::decode(c, d, w), Some(r));
     }
     for code in 0..=255u8 {
         if let Some(f) = ControllerFault::from_code(code) {

@@ -15,7 +15,7 @@
 //! A protective stop is latched (the first reason stays) and overrides a controlled stop; a
 //! controlled stop never returns to running.
 
-use super::{ControlledStopCause, Driver, PlantMode, Reading};
+use super::{ControlledStopCause, Driver, DriverCounts, PlantMode, Reading, SetupError};
 use crate::config::SessionConfig;
 use crate::robot::{RobotModel, Vec2};
 use crate::safety::{CommandWatchdog, Limits, StopReason, WatchdogVerdict};
@@ -46,11 +46,17 @@ pub struct Enforced<D> {
 }
 
 impl<D: Driver> Enforced<D> {
-    /// Wraps a driver with the session's limits and hold time.
-    pub fn wrap(driver: D, cfg: &SessionConfig) -> Enforced<D> {
+    /// Wraps a driver (configured and activated) with the session's limits and hold time. A
+    /// driver that cannot give its first reading starts in protective stop, at rest at zero.
+    pub fn wrap(mut driver: D, cfg: &SessionConfig) -> Enforced<D> {
         let model = RobotModel::new(&cfg.robot);
-        let reading = driver.read();
-        Enforced {
+        let first = driver.read();
+        let reading = first.unwrap_or(Reading {
+            theta: Vec2::zeros(),
+            theta_dot: Vec2::zeros(),
+            tau_h_true: None,
+        });
+        let mut plant = Enforced {
             endpoint: model.forward(&reading.theta),
             reading,
             driver,
@@ -63,11 +69,25 @@ impl<D: Driver> Enforced<D> {
             limit_flags: 0,
             held: false,
             mode: PlantMode::Running,
+        };
+        if let Err(e) = first {
+            plant.protective_stop(e.stop_reason());
         }
+        plant
     }
 
     pub fn driver(&self) -> &D {
         &self.driver
+    }
+
+    /// What the driver counted going wrong without a stop.
+    pub fn driver_counts(&self) -> DriverCounts {
+        self.driver.counts()
+    }
+
+    /// The end of the session: the driver disables its drives.
+    pub fn deactivate(&mut self) -> Result<(), SetupError> {
+        self.driver.deactivate()
     }
 
     pub fn mode(&self) -> PlantMode {
@@ -117,28 +137,35 @@ impl<D: Driver> Enforced<D> {
         self.mode.protective_stop().is_some()
     }
 
-    /// Pause: the driver holds; the tick clock stands still.
+    /// Pause, or before the start: the driver holds; the tick clock stands still. Called once
+    /// a period (a hardware driver feeds its drives' watchdogs); a driver error is a
+    /// protective stop.
     pub fn hold(&mut self) {
-        self.driver.hold();
+        if let Err(e) = self.driver.hold() {
+            self.protective_stop(e.stop_reason());
+        }
     }
 
     /// Step 1 of the current tick.
     pub fn sample(&self) -> JointState {
-        let (plant_mode, (stop_code, stop_detail)) = match self.mode {
-            PlantMode::Running => (PLANT_RUNNING, (0, 0)),
+        let (plant_mode, (stop_code, stop_detail, stop_word)) = match self.mode {
+            PlantMode::Running => (PLANT_RUNNING, (0, 0, 0)),
             PlantMode::ControlledStop { cause, settled } => {
                 let mode = if settled {
                     PLANT_HOLDING
                 } else {
                     PLANT_CONTROLLED_STOP
                 };
-                (mode, (0, cause.code()))
+                (mode, (0, cause.code(), 0))
             }
             PlantMode::ProtectiveStop(r) => (PLANT_PROTECTIVE_STOP, r.encode()),
         };
         let r = &self.reading;
+        let counts = self.driver.counts();
         JointState {
             tick: self.tick,
+            lost_feedback: counts.lost_feedback,
+            bad_frames: counts.bad_frames,
             theta: a(&r.theta),
             theta_dot: a(&r.theta_dot),
             tau_applied_prev: a(&self.applied),
@@ -148,6 +175,7 @@ impl<D: Driver> Enforced<D> {
             plant_mode,
             stop_code,
             stop_detail,
+            stop_word,
             limit_flags: self.limit_flags,
             held_command: self.held as u8,
             ..JointState::default()
@@ -234,9 +262,18 @@ impl<D: Driver> Enforced<D> {
         };
         let tau = self.torque(wanted);
         self.applied = tau;
-        self.driver.apply(&tau);
+        if let Err(e) = self.driver.apply(&tau) {
+            self.protective_stop(e.stop_reason());
+        }
         self.tick += 1;
-        let reading = self.driver.read();
+        let reading = match self.driver.read() {
+            Ok(r) => r,
+            Err(e) => {
+                // The last reading stands.
+                self.protective_stop(e.stop_reason());
+                self.reading
+            }
+        };
         let finite = reading
             .theta
             .iter()

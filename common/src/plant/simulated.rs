@@ -47,8 +47,9 @@ impl SimulatedArm {
     }
 }
 
-impl Driver for SimulatedArm {
-    fn read(&self) -> Reading {
+impl SimulatedArm {
+    /// The sensors now (the simulation cannot fail to read).
+    pub fn reading(&self) -> Reading {
         let t = self.tick as f64 * self.dt;
         Reading {
             theta: self.state.theta,
@@ -57,7 +58,8 @@ impl Driver for SimulatedArm {
         }
     }
 
-    fn apply(&mut self, tau: &Vec2) {
+    /// Integrates one period under `tau`.
+    pub fn step(&mut self, tau: &Vec2) {
         let t0 = self.tick as f64 * self.dt;
         let h = self.dt / self.substeps as f64;
         let patient = &self.patient;
@@ -81,6 +83,18 @@ impl Driver for SimulatedArm {
         self.sc2 = self.state.theta[1].sin_cos();
         self.patient
             .begin_tick(self.tick as f64 * self.dt, &self.state);
+    }
+}
+
+/// The simulated arm is one driver among the others: it never fails and has no e-stop.
+impl Driver for SimulatedArm {
+    fn read(&mut self) -> Result<Reading, super::DriverError> {
+        Ok(self.reading())
+    }
+
+    fn apply(&mut self, tau: &Vec2) -> Result<(), super::DriverError> {
+        self.step(tau);
+        Ok(())
     }
 
     fn estop_open(&self) -> Option<bool> {

@@ -51,6 +51,20 @@ pub enum StopReason {
     /// A command out of sequence: a second one for the tick, or one for a tick not yet
     /// published.
     CommandSequence { fault: SequenceFault },
+    /// A servo drive reported a fault: its EMCY code or error code 0x603F.
+    DriveFault { joint: u8, node: u8, code: u16 },
+    /// A drive's heartbeat went silent (the master's consumer).
+    DriveLost { joint: u8, node: u8 },
+    /// A run of a drive's feedback frames (TPDO) did not come.
+    FeedbackLost { joint: u8, node: u8 },
+    /// A drive left operation enabled on its own; the statusword it showed.
+    DriveDisabled {
+        joint: u8,
+        node: u8,
+        statusword: u16,
+    },
+    /// The bus refused a frame (interface down, bus-off).
+    BusFailure,
 }
 
 /// How a stream of samples broke its sequence.
@@ -105,8 +119,27 @@ impl std::fmt::Display for SequenceFault {
 }
 
 impl StopReason {
-    /// Compact wire form for fixed-layout samples: (code, detail).
-    pub fn encode(self) -> (u8, u8) {
+    /// Compact wire form for fixed-layout samples: (code, detail, word). A drive's stop packs
+    /// its joint (bit 7) and node id (bits 6–0) in the detail, its code or statusword in the
+    /// word; every other stop has word 0.
+    pub fn encode(self) -> (u8, u8, u16) {
+        let drive = |joint: u8, node: u8| (joint & 1) << 7 | (node & 0x7F);
+        match self {
+            StopReason::DriveFault { joint, node, code } => return (15, drive(joint, node), code),
+            StopReason::DriveLost { joint, node } => return (16, drive(joint, node), 0),
+            StopReason::FeedbackLost { joint, node } => return (17, drive(joint, node), 0),
+            StopReason::DriveDisabled {
+                joint,
+                node,
+                statusword,
+            } => return (18, drive(joint, node), statusword),
+            _ => {}
+        }
+        let (c, d) = self.encode_short();
+        (c, d, 0)
+    }
+
+    fn encode_short(self) -> (u8, u8) {
         match self {
             StopReason::CommandTimeout => (1, 0),
             StopReason::NonFiniteCommand { joint } => (2, joint),
@@ -122,12 +155,31 @@ impl StopReason {
             StopReason::CommandOutOfRange { joint } => (12, joint),
             StopReason::CorruptCommand { field } => (13, field),
             StopReason::CommandSequence { fault } => (14, fault.code()),
+            StopReason::BusFailure => (19, 0),
+            StopReason::DriveFault { .. }
+            | StopReason::DriveLost { .. }
+            | StopReason::FeedbackLost { .. }
+            | StopReason::DriveDisabled { .. } => (0, 0),
         }
     }
 
     /// Inverse of [`StopReason::encode`]; `None` for code 0 (no stop) or an unknown code.
-    pub fn decode(code: u8, detail: u8) -> Option<StopReason> {
+    pub fn decode(code: u8, detail: u8, word: u16) -> Option<StopReason> {
+        let (joint, node) = (detail >> 7, detail & 0x7F);
         Some(match code {
+            15 => StopReason::DriveFault {
+                joint,
+                node,
+                code: word,
+            },
+            16 => StopReason::DriveLost { joint, node },
+            17 => StopReason::FeedbackLost { joint, node },
+            18 => StopReason::DriveDisabled {
+                joint,
+                node,
+                statusword: word,
+            },
+            19 => StopReason::BusFailure,
             1 => StopReason::CommandTimeout,
             2 => StopReason::NonFiniteCommand { joint: detail },
             3 => StopReason::ControllerFault { fault: detail },
@@ -187,6 +239,31 @@ impl std::fmt::Display for StopReason {
             StopReason::CommandSequence { fault } => {
                 write!(f, "torque command out of sequence: {fault}")
             }
+            StopReason::DriveFault { joint, node, code } => write!(
+                f,
+                "drive fault on joint {} (node {node}): error code 0x{code:04X}",
+                joint + 1
+            ),
+            StopReason::DriveLost { joint, node } => write!(
+                f,
+                "drive of joint {} (node {node}) lost: its heartbeat went silent",
+                joint + 1
+            ),
+            StopReason::FeedbackLost { joint, node } => write!(
+                f,
+                "feedback of joint {} (node {node}) lost: a run of its position frames did not come",
+                joint + 1
+            ),
+            StopReason::DriveDisabled {
+                joint,
+                node,
+                statusword,
+            } => write!(
+                f,
+                "drive of joint {} (node {node}) left operation enabled: statusword 0x{statusword:04X}",
+                joint + 1
+            ),
+            StopReason::BusFailure => write!(f, "the CAN bus refused a frame"),
         }
     }
 }
@@ -212,7 +289,12 @@ impl StopReason {
             | StopReason::StageFailure
             | StopReason::HardwareEstop
             | StopReason::SupervisorLost
-            | StopReason::Terminated => None,
+            | StopReason::Terminated
+            | StopReason::DriveFault { .. }
+            | StopReason::DriveLost { .. }
+            | StopReason::FeedbackLost { .. }
+            | StopReason::DriveDisabled { .. }
+            | StopReason::BusFailure => None,
         }
     }
 }
@@ -516,12 +598,25 @@ mod tests {
             StopReason::HardwareEstop,
             StopReason::SupervisorLost,
             StopReason::Terminated,
+            StopReason::DriveFault {
+                joint: 1,
+                node: 127,
+                code: 0x2310,
+            },
+            StopReason::DriveLost { joint: 0, node: 1 },
+            StopReason::FeedbackLost { joint: 1, node: 2 },
+            StopReason::DriveDisabled {
+                joint: 0,
+                node: 3,
+                statusword: 0x0250,
+            },
+            StopReason::BusFailure,
         ] {
-            let (c, d) = r.encode();
-            assert_eq!(StopReason::decode(c, d), Some(r));
+            let (c, d, w) = r.encode();
+            assert_eq!(StopReason::decode(c, d, w), Some(r));
         }
-        assert_eq!(StopReason::decode(0, 0), None);
-        assert_eq!(StopReason::decode(200, 0), None);
+        assert_eq!(StopReason::decode(0, 0, 0), None);
+        assert_eq!(StopReason::decode(200, 0, 0), None);
     }
 
     #[test]

@@ -195,3 +195,15 @@ impl CanBus for SocketCanBus {
         self.malformed
     }
 }
+
+impl<B: CanBus + ?Sized> CanBus for Box<B> {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        (**self).send(frame)
+    }
+    fn recv(&mut self, timeout: Duration) -> Result<Option<CanFrame>, BusError> {
+        (**self).recv(timeout)
+    }
+    fn malformed(&self) -> u64 {
+        (**self).malformed()
+    }
+}

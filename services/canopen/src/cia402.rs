@@ -212,11 +212,20 @@ mod tests {
         for s in ALL {
             assert_eq!(DriveState::from_statusword(s.statusword()), Some(s), "{s}");
             // Warning, target reached and manufacturer bits do not change the state.
-            assert_eq!(DriveState::from_statusword(s.statusword() | 0xFC80), Some(s));
+            assert_eq!(
+                DriveState::from_statusword(s.statusword() | 0xFC80),
+                Some(s)
+            );
         }
         // The profile's own examples.
-        assert_eq!(DriveState::from_statusword(0x0237), Some(S::OperationEnabled));
-        assert_eq!(DriveState::from_statusword(0x0250), Some(S::SwitchOnDisabled));
+        assert_eq!(
+            DriveState::from_statusword(0x0237),
+            Some(S::OperationEnabled)
+        );
+        assert_eq!(
+            DriveState::from_statusword(0x0250),
+            Some(S::SwitchOnDisabled)
+        );
         assert_eq!(DriveState::from_statusword(0x0218), Some(S::Fault));
         assert_eq!(DriveState::from_statusword(0x0001), None);
         assert!(describe_statusword(0x0218).contains("fault"));
@@ -227,9 +236,18 @@ mod tests {
         use controlword::*;
         assert_eq!(Command::decode(SHUTDOWN, 0), Some(Command::Shutdown));
         assert_eq!(Command::decode(SWITCH_ON, 0), Some(Command::SwitchOn));
-        assert_eq!(Command::decode(ENABLE_OPERATION, 0), Some(Command::EnableOperation));
-        assert_eq!(Command::decode(ENABLE_OPERATION | HALT, 0), Some(Command::EnableOperation));
-        assert_eq!(Command::decode(DISABLE_VOLTAGE, 0), Some(Command::DisableVoltage));
+        assert_eq!(
+            Command::decode(ENABLE_OPERATION, 0),
+            Some(Command::EnableOperation)
+        );
+        assert_eq!(
+            Command::decode(ENABLE_OPERATION | HALT, 0),
+            Some(Command::EnableOperation)
+        );
+        assert_eq!(
+            Command::decode(DISABLE_VOLTAGE, 0),
+            Some(Command::DisableVoltage)
+        );
         assert_eq!(Command::decode(QUICK_STOP, 0), Some(Command::QuickStop));
         assert_eq!(Command::decode(FAULT_RESET, 0), Some(Command::FaultReset));
         // Only the rising edge resets.
@@ -246,16 +264,36 @@ mod tests {
             (S::SwitchedOn, C::EnableOperation, 4, S::OperationEnabled),
             (S::OperationEnabled, C::SwitchOn, 5, S::SwitchedOn),
             (S::SwitchedOn, C::Shutdown, 6, S::ReadyToSwitchOn),
-            (S::ReadyToSwitchOn, C::DisableVoltage, 7, S::SwitchOnDisabled),
+            (
+                S::ReadyToSwitchOn,
+                C::DisableVoltage,
+                7,
+                S::SwitchOnDisabled,
+            ),
             (S::ReadyToSwitchOn, C::QuickStop, 7, S::SwitchOnDisabled),
             (S::OperationEnabled, C::Shutdown, 8, S::ReadyToSwitchOn),
-            (S::OperationEnabled, C::DisableVoltage, 9, S::SwitchOnDisabled),
+            (
+                S::OperationEnabled,
+                C::DisableVoltage,
+                9,
+                S::SwitchOnDisabled,
+            ),
             (S::SwitchedOn, C::DisableVoltage, 10, S::SwitchOnDisabled),
             (S::SwitchedOn, C::QuickStop, 10, S::SwitchOnDisabled),
             (S::OperationEnabled, C::QuickStop, 11, S::QuickStopActive),
-            (S::QuickStopActive, C::DisableVoltage, 12, S::SwitchOnDisabled),
+            (
+                S::QuickStopActive,
+                C::DisableVoltage,
+                12,
+                S::SwitchOnDisabled,
+            ),
             (S::Fault, C::FaultReset, 15, S::SwitchOnDisabled),
-            (S::QuickStopActive, C::EnableOperation, 16, S::OperationEnabled),
+            (
+                S::QuickStopActive,
+                C::EnableOperation,
+                16,
+                S::OperationEnabled,
+            ),
         ];
         for (from, cmd, n, to) in table {
             assert_eq!(transition(from, cmd), Some((n, to)), "{from} on {cmd:?}");

@@ -48,6 +48,9 @@ mod tests {
     fn codes_are_named() {
         assert_eq!(super::describe(0x8130), "heartbeat of the master lost");
         assert_eq!(super::describe(0x2311), "current");
-        assert_eq!(super::payload(0x8250, 0x11), [0x50, 0x82, 0x11, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            super::payload(0x8250, 0x11),
+            [0x50, 0x82, 0x11, 0, 0, 0, 0, 0]
+        );
     }
 }

@@ -136,14 +136,18 @@ impl CanFrame {
             .and_then(|t| t.strip_suffix(')'))
             .ok_or(bad("the time is not in parentheses"))?;
         let (secs, micros) = time.split_once('.').ok_or(bad("the time has no '.'"))?;
-        let secs: u64 = secs.parse().map_err(|_| bad("the seconds are not a number"))?;
+        let secs: u64 = secs
+            .parse()
+            .map_err(|_| bad("the seconds are not a number"))?;
         if micros.len() != 6 {
             return Err(bad("the time needs six digits of microseconds"));
         }
         let micros: u64 = micros
             .parse()
             .map_err(|_| bad("the microseconds are not a number"))?;
-        let (id, data) = frame.split_once('#').ok_or(bad("no '#' between id and data"))?;
+        let (id, data) = frame
+            .split_once('#')
+            .ok_or(bad("no '#' between id and data"))?;
         if id.len() != 3 {
             return Err(bad("only 11-bit identifiers (three hex digits) are read"));
         }
@@ -189,7 +193,10 @@ mod tests {
 
     #[test]
     fn bad_frames_are_refused_by_name() {
-        assert_eq!(CanFrame::new(0x800, &[]), Err(FrameError::IdTooLarge(0x800)));
+        assert_eq!(
+            CanFrame::new(0x800, &[]),
+            Err(FrameError::IdTooLarge(0x800))
+        );
         assert_eq!(CanFrame::new(1, &[0; 9]), Err(FrameError::TooLong(9)));
         assert!(CanFrame::from_datagram(&[0; 15]).is_err());
         let mut d = [0u8; 16];
@@ -205,8 +212,13 @@ mod tests {
         assert_eq!(i, "can0");
         assert_eq!(f.id(), 0x181);
         assert_eq!(f.data(), &[1, 2, 3, 4, 5, 6, 7, 8]);
-        assert_eq!(f.candump_line(t, "can0"), "(1700000000.123456) can0 181#0102030405060708");
-        let empty = CanFrame::parse_candump_line("(0.000001) can0 080#").unwrap().2;
+        assert_eq!(
+            f.candump_line(t, "can0"),
+            "(1700000000.123456) can0 181#0102030405060708"
+        );
+        let empty = CanFrame::parse_candump_line("(0.000001) can0 080#")
+            .unwrap()
+            .2;
         assert_eq!(empty.data(), &[] as &[u8]);
         for bad in [
             "",
@@ -218,7 +230,10 @@ mod tests {
             "(1.000000) can0 181#zz",
             "(1.000000) can0 181##100",
         ] {
-            assert!(CanFrame::parse_candump_line(bad).is_err(), "{bad:?} was read");
+            assert!(
+                CanFrame::parse_candump_line(bad).is_err(),
+                "{bad:?} was read"
+            );
         }
     }
 

@@ -22,7 +22,9 @@
 use std::time::{Duration, Instant};
 
 use crate::bus::{BusError, CanBus};
-use crate::cia402::{controlword, describe_statusword, object, DriveState, DEVICE_PROFILE_402, MODE_CST};
+use crate::cia402::{
+    controlword, describe_statusword, object, DriveState, DEVICE_PROFILE_402, MODE_CST,
+};
 use crate::cob::{self, Cob, NmtCommand};
 use crate::frame::CanFrame;
 use crate::pdo;
@@ -81,13 +83,33 @@ pub enum SetupError {
     #[error("node {node} did not boot within {waited_ms} ms (no boot-up message 0x{:03X}): is it powered, wired, at this node id and bitrate?", cob::heartbeat(*node))]
     NeverBooted { node: u8, waited_ms: u64 },
     #[error("node {node} is not a CiA 402 drive: device type 0x1000 = 0x{found:08X}, expected {expected}")]
-    WrongDevice { node: u8, found: u32, expected: String },
+    WrongDevice {
+        node: u8,
+        found: u32,
+        expected: String,
+    },
     #[error("node {node}: identity 0x1018:{sub:02X} = 0x{found:08X}, expected 0x{expected:08X}")]
-    WrongIdentity { node: u8, sub: u8, found: u32, expected: u32 },
+    WrongIdentity {
+        node: u8,
+        sub: u8,
+        found: u32,
+        expected: u32,
+    },
     #[error("node {node} refused its {what}: wrote {wrote}, reads back {read}")]
-    Refused { node: u8, what: &'static str, wrote: String, read: String },
+    Refused {
+        node: u8,
+        what: &'static str,
+        wrote: String,
+        read: String,
+    },
     #[error("node {node} did not reach {wanted} within {timeout_ms} ms after controlword 0x{controlword:04X}: stuck at {}", describe_statusword(*statusword))]
-    StateTimeout { node: u8, wanted: DriveState, controlword: u16, statusword: u16, timeout_ms: u64 },
+    StateTimeout {
+        node: u8,
+        wanted: DriveState,
+        controlword: u16,
+        statusword: u16,
+        timeout_ms: u64,
+    },
     #[error("node {node}: {message}")]
     Drive { node: u8, message: String },
     #[error(transparent)]
@@ -121,10 +143,20 @@ impl std::fmt::Display for CycleError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let n = self.node;
         match self.fault {
-            CycleFault::DriveFault { code } => write!(f, "node {n}: drive fault 0x{code:04X} ({})", crate::emcy::describe(code)),
+            CycleFault::DriveFault { code } => write!(
+                f,
+                "node {n}: drive fault 0x{code:04X} ({})",
+                crate::emcy::describe(code)
+            ),
             CycleFault::HeartbeatLost => write!(f, "node {n}: heartbeat lost"),
-            CycleFault::FeedbackLost { frames } => write!(f, "node {n}: {frames} TPDOs in a row lost"),
-            CycleFault::LeftOperation { statusword } => write!(f, "node {n} left operation enabled: {}", describe_statusword(statusword)),
+            CycleFault::FeedbackLost { frames } => {
+                write!(f, "node {n}: {frames} TPDOs in a row lost")
+            }
+            CycleFault::LeftOperation { statusword } => write!(
+                f,
+                "node {n} left operation enabled: {}",
+                describe_statusword(statusword)
+            ),
             CycleFault::Bus => write!(f, "node {n}: the bus refused a frame"),
         }
     }
@@ -174,7 +206,9 @@ pub struct Master<B: CanBus> {
 impl<B: CanBus> Master<B> {
     pub fn new(bus: B, settings: MasterSettings, drives: Vec<DriveSettings>) -> Master<B> {
         Master {
-            sdo: Client { timeout: settings.sdo_timeout },
+            sdo: Client {
+                timeout: settings.sdo_timeout,
+            },
             bus,
             settings,
             links: drives
@@ -213,7 +247,8 @@ impl<B: CanBus> Master<B> {
     /// Handles a frame that is not the answer being waited for.
     fn on_frame(links: &mut [Link], counts: &mut MasterCounts, f: CanFrame) {
         let d = f.data();
-        let link = |node: u8, links: &'_ mut [Link]| links.iter_mut().position(|l| l.s.node == node);
+        let link =
+            |node: u8, links: &'_ mut [Link]| links.iter_mut().position(|l| l.s.node == node);
         match Cob::of(f.id()) {
             Cob::Heartbeat(n) => match (link(n, links), d.len()) {
                 (Some(i), 1) => {
@@ -228,7 +263,10 @@ impl<B: CanBus> Master<B> {
             Cob::Emcy(n) => match (link(n, links), d.len()) {
                 (Some(i), 8) => {
                     let code = u16::from_le_bytes([d[0], d[1]]);
-                    tracing::warn!("node {n}: EMCY 0x{code:04X} ({})", crate::emcy::describe(code));
+                    tracing::warn!(
+                        "node {n}: EMCY 0x{code:04X} ({})",
+                        crate::emcy::describe(code)
+                    );
                     if code != 0 {
                         links[i].emcy.get_or_insert(code);
                     }
@@ -260,19 +298,25 @@ impl<B: CanBus> Master<B> {
     }
 
     fn nmt(&mut self, command: NmtCommand, node: u8) -> Result<(), BusError> {
-        self.bus.send(&CanFrame::new(cob::NMT, &[command as u8, node]).expect("2 bytes"))
+        self.bus
+            .send(&CanFrame::new(cob::NMT, &[command as u8, node]).expect("2 bytes"))
     }
 
     fn write(&mut self, node: u8, index: u16, sub: u8, data: &[u8]) -> Result<(), SdoError> {
         self.heartbeat_if_due()?;
         let (links, counts) = (&mut self.links, &mut self.counts);
-        self.sdo.download(&mut self.bus, node, index, sub, data, &mut |f| Self::on_frame(links, counts, f))
+        self.sdo
+            .download(&mut self.bus, node, index, sub, data, &mut |f| {
+                Self::on_frame(links, counts, f)
+            })
     }
 
     fn read(&mut self, node: u8, index: u16, sub: u8) -> Result<Vec<u8>, SdoError> {
         self.heartbeat_if_due()?;
         let (links, counts) = (&mut self.links, &mut self.counts);
-        self.sdo.upload(&mut self.bus, node, index, sub, &mut |f| Self::on_frame(links, counts, f))
+        self.sdo.upload(&mut self.bus, node, index, sub, &mut |f| {
+            Self::on_frame(links, counts, f)
+        })
     }
 
     fn read_u32(&mut self, node: u8, index: u16, sub: u8) -> Result<u32, SdoError> {
@@ -283,11 +327,23 @@ impl<B: CanBus> Master<B> {
     }
 
     /// Writes, reads back, and refuses a drive that does not keep the value.
-    fn write_checked(&mut self, node: u8, index: u16, sub: u8, data: &[u8], what: &'static str) -> Result<(), SetupError> {
+    fn write_checked(
+        &mut self,
+        node: u8,
+        index: u16,
+        sub: u8,
+        data: &[u8],
+        what: &'static str,
+    ) -> Result<(), SetupError> {
         self.write(node, index, sub, data)?;
         let back = self.read(node, index, sub)?;
         if back != data {
-            return Err(SetupError::Refused { node, what, wrote: format!("{data:02X?}"), read: format!("{back:02X?}") });
+            return Err(SetupError::Refused {
+                node,
+                what,
+                wrote: format!("{data:02X?}"),
+                read: format!("{back:02X?}"),
+            });
         }
         Ok(())
     }
@@ -299,8 +355,15 @@ impl<B: CanBus> Master<B> {
         while self.links.iter().any(|l| !l.booted) {
             let left = self.settings.boot_timeout.saturating_sub(start.elapsed());
             if left.is_zero() {
-                let node = self.links.iter().find(|l| !l.booted).map_or(0, |l| l.s.node);
-                return Err(SetupError::NeverBooted { node, waited_ms: self.settings.boot_timeout.as_millis() as u64 });
+                let node = self
+                    .links
+                    .iter()
+                    .find(|l| !l.booted)
+                    .map_or(0, |l| l.s.node);
+                return Err(SetupError::NeverBooted {
+                    node,
+                    waited_ms: self.settings.boot_timeout.as_millis() as u64,
+                });
             }
             self.pump(left.min(Duration::from_millis(10)))?;
         }
@@ -310,8 +373,17 @@ impl<B: CanBus> Master<B> {
             self.configure_drive(&s)?;
             let p = self.read_u32(s.node, object::POSITION_ACTUAL, 0)? as i32;
             let v = self.read_u32(s.node, object::VELOCITY_ACTUAL, 0)? as i32;
-            self.links[i].feedback = Feedback { position_counts: p, velocity_counts_per_s: v, fresh: true };
-            tracing::info!("node {}: configured (CST, watchdog {} ms, abort option {:?}), at {p} counts", s.node, self.settings.drive_watchdog.as_millis(), self.settings.abort_connection);
+            self.links[i].feedback = Feedback {
+                position_counts: p,
+                velocity_counts_per_s: v,
+                fresh: true,
+            };
+            tracing::info!(
+                "node {}: configured (CST, watchdog {} ms, abort option {:?}), at {p} counts",
+                s.node,
+                self.settings.drive_watchdog.as_millis(),
+                self.settings.abort_connection
+            );
         }
         Ok(())
     }
@@ -324,14 +396,27 @@ impl<B: CanBus> Master<B> {
             None => device & 0xFFFF == DEVICE_PROFILE_402,
         };
         if !ok {
-            let expected = s.device_type.map_or("profile 402 (0x....0192)".to_string(), |t| format!("0x{t:08X}"));
-            return Err(SetupError::WrongDevice { node, found: device, expected });
+            let expected = s
+                .device_type
+                .map_or("profile 402 (0x....0192)".to_string(), |t| {
+                    format!("0x{t:08X}")
+                });
+            return Err(SetupError::WrongDevice {
+                node,
+                found: device,
+                expected,
+            });
         }
         for (sub, want) in [(1u8, s.vendor_id), (2, s.product_code)] {
             if let Some(expected) = want {
                 let found = self.read_u32(node, object::IDENTITY, sub)?;
                 if found != expected {
-                    return Err(SetupError::WrongIdentity { node, sub, found, expected });
+                    return Err(SetupError::WrongIdentity {
+                        node,
+                        sub,
+                        found,
+                        expected,
+                    });
                 }
             }
         }
@@ -342,21 +427,59 @@ impl<B: CanBus> Master<B> {
         let node = s.node;
         let m = self.settings.clone();
         self.nmt(NmtCommand::EnterPreOperational, node)?;
-        for w in pdo::configuration(node, m.rpdo_timeout.as_millis().min(u16::MAX as u128) as u16) {
+        for w in pdo::configuration(
+            node,
+            m.rpdo_timeout.as_millis().min(u16::MAX as u128) as u16,
+        ) {
             self.write(node, w.index, w.sub, &w.data)?;
         }
         self.write(node, object::MODES_OF_OPERATION, 0, &[MODE_CST as u8])?;
         let shown = self.read(node, object::MODES_OF_OPERATION_DISPLAY, 0)?;
         if shown != [MODE_CST as u8] {
-            return Err(SetupError::Refused { node, what: "cyclic synchronous torque mode (0x6060 = 10, shown in 0x6061)", wrote: "[0A]".into(), read: format!("{shown:02X?}") });
+            return Err(SetupError::Refused {
+                node,
+                what: "cyclic synchronous torque mode (0x6060 = 10, shown in 0x6061)",
+                wrote: "[0A]".into(),
+                read: format!("{shown:02X?}"),
+            });
         }
         self.write(node, object::TARGET_TORQUE, 0, &0i16.to_le_bytes())?;
-        self.write_checked(node, object::MAX_TORQUE, 0, &s.max_torque_permille.to_le_bytes(), "max torque 0x6072")?;
+        self.write_checked(
+            node,
+            object::MAX_TORQUE,
+            0,
+            &s.max_torque_permille.to_le_bytes(),
+            "max torque 0x6072",
+        )?;
         let (lo, hi) = s.position_limits_counts;
-        self.write_checked(node, object::SOFTWARE_POSITION_LIMIT, 1, &lo.to_le_bytes(), "software position limit 0x607D:01")?;
-        self.write_checked(node, object::SOFTWARE_POSITION_LIMIT, 2, &hi.to_le_bytes(), "software position limit 0x607D:02")?;
-        self.write_checked(node, object::SYNC_PERIOD_US, 0, &(m.period.as_micros() as u32).to_le_bytes(), "SYNC period 0x1006")?;
-        self.write_checked(node, object::HEARTBEAT_PRODUCER_MS, 0, &(m.drive_heartbeat.as_millis() as u16).to_le_bytes(), "heartbeat producer time 0x1017")?;
+        self.write_checked(
+            node,
+            object::SOFTWARE_POSITION_LIMIT,
+            1,
+            &lo.to_le_bytes(),
+            "software position limit 0x607D:01",
+        )?;
+        self.write_checked(
+            node,
+            object::SOFTWARE_POSITION_LIMIT,
+            2,
+            &hi.to_le_bytes(),
+            "software position limit 0x607D:02",
+        )?;
+        self.write_checked(
+            node,
+            object::SYNC_PERIOD_US,
+            0,
+            &(m.period.as_micros() as u32).to_le_bytes(),
+            "SYNC period 0x1006",
+        )?;
+        self.write_checked(
+            node,
+            object::HEARTBEAT_PRODUCER_MS,
+            0,
+            &(m.drive_heartbeat.as_millis() as u16).to_le_bytes(),
+            "heartbeat producer time 0x1017",
+        )?;
         self.arm_watchdog(node)
     }
 
@@ -364,14 +487,32 @@ impl<B: CanBus> Master<B> {
     /// time), the abort-connection option (0x6007), each read back.
     fn arm_watchdog(&mut self, node: u8) -> Result<(), SetupError> {
         let m = self.settings.clone();
-        let consumer = (m.master_node as u32) << 16 | (m.drive_watchdog.as_millis() as u32 & 0xFFFF);
-        self.write_checked(node, object::HEARTBEAT_CONSUMER, 1, &consumer.to_le_bytes(), "heartbeat consumer 0x1016:01 (the drive's watchdog)")?;
-        self.write_checked(node, object::ABORT_CONNECTION_OPTION, 0, &(m.abort_connection as i16).to_le_bytes(), "abort connection option 0x6007")?;
+        let consumer =
+            (m.master_node as u32) << 16 | (m.drive_watchdog.as_millis() as u32 & 0xFFFF);
+        self.write_checked(
+            node,
+            object::HEARTBEAT_CONSUMER,
+            1,
+            &consumer.to_le_bytes(),
+            "heartbeat consumer 0x1016:01 (the drive's watchdog)",
+        )?;
+        self.write_checked(
+            node,
+            object::ABORT_CONNECTION_OPTION,
+            0,
+            &(m.abort_connection as i16).to_le_bytes(),
+            "abort connection option 0x6007",
+        )?;
         if !m.rpdo_timeout.is_zero() {
             let back = self.read(node, object::RPDO1_COMMUNICATION, 5)?;
             let want = (m.rpdo_timeout.as_millis() as u16).to_le_bytes();
             if back != want {
-                return Err(SetupError::Refused { node, what: "RPDO1 deadline 0x1400:05", wrote: format!("{want:02X?}"), read: format!("{back:02X?}") });
+                return Err(SetupError::Refused {
+                    node,
+                    what: "RPDO1 deadline 0x1400:05",
+                    wrote: format!("{want:02X?}"),
+                    read: format!("{back:02X?}"),
+                });
             }
         }
         Ok(())
@@ -385,7 +526,10 @@ impl<B: CanBus> Master<B> {
             None => Ok(()),
             Some(_) => {
                 self.heartbeat_due = Some(now + self.settings.heartbeat_producer);
-                self.bus.send(&CanFrame::new(cob::heartbeat(self.settings.master_node), &[0x05]).expect("1 byte"))
+                self.bus.send(
+                    &CanFrame::new(cob::heartbeat(self.settings.master_node), &[0x05])
+                        .expect("1 byte"),
+                )
             }
         }
     }
@@ -398,15 +542,17 @@ impl<B: CanBus> Master<B> {
         for i in 0..self.links.len() {
             let node = self.links[i].s.node;
             self.links[i].emcy = None;
-            let sw = self.statusword(node)?;
-            if let Some(DriveState::Fault) = DriveState::from_statusword(sw) {
-                // The reset is the rising edge of bit 7: from 0 first.
-                self.write(node, object::CONTROLWORD, 0, &0u16.to_le_bytes())?;
-                self.step(node, controlword::FAULT_RESET, DriveState::SwitchOnDisabled)?;
-            }
+            // A fault, or an error a watchdog latched: cleared by the rising edge of bit 7
+            // (from 0 first). A drive without one stays where it is (switch on disabled).
+            self.write(node, object::CONTROLWORD, 0, &0u16.to_le_bytes())?;
+            self.step(node, controlword::FAULT_RESET, DriveState::SwitchOnDisabled)?;
             self.step(node, controlword::SHUTDOWN, DriveState::ReadyToSwitchOn)?;
             self.step(node, controlword::SWITCH_ON, DriveState::SwitchedOn)?;
-            self.step(node, controlword::ENABLE_OPERATION, DriveState::OperationEnabled)?;
+            self.step(
+                node,
+                controlword::ENABLE_OPERATION,
+                DriveState::OperationEnabled,
+            )?;
             self.links[i].statusword = DriveState::OperationEnabled.statusword();
             self.links[i].last_heartbeat = Some(Instant::now());
             tracing::info!("node {node}: operation enabled");
@@ -417,7 +563,10 @@ impl<B: CanBus> Master<B> {
 
     fn statusword(&mut self, node: u8) -> Result<u16, SdoError> {
         let v = self.read(node, object::STATUSWORD, 0)?;
-        Ok(u16::from_le_bytes([v.first().copied().unwrap_or(0), v.get(1).copied().unwrap_or(0)]))
+        Ok(u16::from_le_bytes([
+            v.first().copied().unwrap_or(0),
+            v.get(1).copied().unwrap_or(0),
+        ]))
     }
 
     /// One controlword, then the statusword until it shows `wanted` or the timeout names the
@@ -431,7 +580,13 @@ impl<B: CanBus> Master<B> {
                 return Ok(());
             }
             if start.elapsed() >= self.settings.state_timeout {
-                return Err(SetupError::StateTimeout { node, wanted, controlword: cw, statusword: sw, timeout_ms: self.settings.state_timeout.as_millis() as u64 });
+                return Err(SetupError::StateTimeout {
+                    node,
+                    wanted,
+                    controlword: cw,
+                    statusword: sw,
+                    timeout_ms: self.settings.state_timeout.as_millis() as u64,
+                });
             }
             self.pump(Duration::from_millis(1))?;
         }
@@ -440,21 +595,30 @@ impl<B: CanBus> Master<B> {
     /// Step 3, one period: the torques (‰, one per drive, in order), then SYNC, then the
     /// feedback. `halt` sets controlword bit 8: the drives hold (pause, before the start).
     pub fn exchange(&mut self, torque_permille: &[i16], halt: bool) -> Result<(), CycleError> {
-        let bus_err = |node| CycleError { node, fault: CycleFault::Bus };
+        let bus_err = |node| CycleError {
+            node,
+            fault: CycleFault::Bus,
+        };
         let cw = controlword::ENABLE_OPERATION | if halt { controlword::HALT } else { 0 };
         for (i, l) in self.links.iter().enumerate() {
             let t = torque_permille.get(i).copied().unwrap_or(0);
             let f = CanFrame::new(cob::rpdo(1, l.s.node), &pdo::rpdo1(cw, t)).expect("4 bytes");
             self.bus.send(&f).map_err(|_| bus_err(l.s.node))?;
         }
-        self.bus.send(&CanFrame::new(cob::SYNC, &[]).expect("empty")).map_err(|_| bus_err(0))?;
-        self.heartbeat_if_due().map_err(|_| bus_err(self.settings.master_node))?;
+        self.bus
+            .send(&CanFrame::new(cob::SYNC, &[]).expect("empty"))
+            .map_err(|_| bus_err(0))?;
+        self.heartbeat_if_due()
+            .map_err(|_| bus_err(self.settings.master_node))?;
         let sent = Instant::now();
         for l in &mut self.links {
             l.feedback.fresh = false;
         }
         while self.links.iter().any(|l| !l.feedback.fresh) {
-            let left = self.settings.feedback_timeout.saturating_sub(sent.elapsed());
+            let left = self
+                .settings
+                .feedback_timeout
+                .saturating_sub(sent.elapsed());
             if left.is_zero() {
                 break;
             }
@@ -472,7 +636,11 @@ impl<B: CanBus> Master<B> {
             if let Some(l) = self.links.iter_mut().find(|l| l.s.node == n) {
                 match pdo::parse_tpdo1(f.data()) {
                     Some((p, v)) if !l.feedback.fresh => {
-                        l.feedback = Feedback { position_counts: p, velocity_counts_per_s: v, fresh: true };
+                        l.feedback = Feedback {
+                            position_counts: p,
+                            velocity_counts_per_s: v,
+                            fresh: true,
+                        };
                         l.lost_run = 0;
                     }
                     Some(_) => self.counts.late_feedback += 1,
@@ -490,26 +658,45 @@ impl<B: CanBus> Master<B> {
         for l in &mut self.links {
             let node = l.s.node;
             if let Some(code) = l.emcy {
-                return Err(CycleError { node, fault: CycleFault::DriveFault { code } });
+                return Err(CycleError {
+                    node,
+                    fault: CycleFault::DriveFault { code },
+                });
             }
             match DriveState::from_statusword(l.statusword) {
                 Some(DriveState::OperationEnabled) => {}
                 Some(DriveState::Fault | DriveState::FaultReactionActive) => {
-                    return Err(CycleError { node, fault: CycleFault::DriveFault { code: l.error_code } })
+                    return Err(CycleError {
+                        node,
+                        fault: CycleFault::DriveFault { code: l.error_code },
+                    })
                 }
                 _ if self.active => {
-                    return Err(CycleError { node, fault: CycleFault::LeftOperation { statusword: l.statusword } })
+                    return Err(CycleError {
+                        node,
+                        fault: CycleFault::LeftOperation {
+                            statusword: l.statusword,
+                        },
+                    })
                 }
                 _ => {}
             }
-            if l.last_heartbeat.is_some_and(|t| t.elapsed() > m.drive_heartbeat_timeout) {
-                return Err(CycleError { node, fault: CycleFault::HeartbeatLost });
+            if l.last_heartbeat
+                .is_some_and(|t| t.elapsed() > m.drive_heartbeat_timeout)
+            {
+                return Err(CycleError {
+                    node,
+                    fault: CycleFault::HeartbeatLost,
+                });
             }
             if !l.feedback.fresh {
                 l.lost_run += 1;
                 self.counts.lost_feedback += 1;
                 if l.lost_run >= m.max_lost_feedback {
-                    return Err(CycleError { node, fault: CycleFault::FeedbackLost { frames: l.lost_run } });
+                    return Err(CycleError {
+                        node,
+                        fault: CycleFault::FeedbackLost { frames: l.lost_run },
+                    });
                 }
             }
         }
@@ -543,9 +730,17 @@ impl<B: CanBus> Master<B> {
             Some(DriveState::Fault | DriveState::SwitchOnDisabled) => {}
             Some(DriveState::OperationEnabled | DriveState::SwitchedOn) => {
                 self.step(node, controlword::SHUTDOWN, DriveState::ReadyToSwitchOn)?;
-                self.step(node, controlword::DISABLE_VOLTAGE, DriveState::SwitchOnDisabled)?;
+                self.step(
+                    node,
+                    controlword::DISABLE_VOLTAGE,
+                    DriveState::SwitchOnDisabled,
+                )?;
             }
-            _ => self.step(node, controlword::DISABLE_VOLTAGE, DriveState::SwitchOnDisabled)?,
+            _ => self.step(
+                node,
+                controlword::DISABLE_VOLTAGE,
+                DriveState::SwitchOnDisabled,
+            )?,
         }
         self.write(node, object::HEARTBEAT_CONSUMER, 1, &0u32.to_le_bytes())?;
         Ok(())

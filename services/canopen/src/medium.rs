@@ -51,7 +51,11 @@ impl FaultRule {
                     .parse()
                     .map_err(|_| format!("bus fault {text:?}: delay=NS needs nanoseconds"))?,
             },
-            _ => return Err(format!("bus fault {text:?}: the action is drop, corrupt or delay=NS")),
+            _ => {
+                return Err(format!(
+                    "bus fault {text:?}: the action is drop, corrupt or delay=NS"
+                ))
+            }
         };
         let number = |p: Option<&str>, default: u64| match p {
             None => Ok(default),
@@ -138,7 +142,12 @@ impl Medium {
     /// The next frame off the wire, arbitrated among the stations' first frames; `None` when
     /// every queue is empty.
     pub fn next(&mut self) -> Option<Delivery> {
-        let earliest = self.queues.iter().filter_map(|q| q.front()).map(|f| f.1).min()?;
+        let earliest = self
+            .queues
+            .iter()
+            .filter_map(|q| q.front())
+            .map(|f| f.1)
+            .min()?;
         let start = self.free_at_ns.max(earliest);
         let (station, _) = self
             .queues
@@ -204,8 +213,9 @@ mod tests {
         m.enqueue(1, f(0x182, 8), 0);
         m.enqueue(2, f(0x181, 8), 0);
         m.enqueue(0, f(0x080, 0), 0);
-        let order: Vec<(u16, u64)> =
-            std::iter::from_fn(|| m.next()).map(|d| (d.frame.id(), d.at_ns)).collect();
+        let order: Vec<(u16, u64)> = std::iter::from_fn(|| m.next())
+            .map(|d| (d.frame.id(), d.at_ns))
+            .collect();
         assert_eq!(
             order,
             vec![(0x080, 55_000), (0x181, 190_000), (0x182, 325_000)]
@@ -220,7 +230,9 @@ mod tests {
         for id in [0x201, 0x202, 0x080] {
             m.enqueue(0, f(id, 4.min(id as usize)), 10);
         }
-        let ids: Vec<u16> = std::iter::from_fn(|| m.next()).map(|d| d.frame.id()).collect();
+        let ids: Vec<u16> = std::iter::from_fn(|| m.next())
+            .map(|d| d.frame.id())
+            .collect();
         assert_eq!(ids, vec![0x201, 0x202, 0x080]);
     }
 
@@ -253,7 +265,13 @@ mod tests {
         assert_eq!(d.at_ns - d.started_ns, 95_000 + 5000);
         let s = m.stats();
         assert_eq!((s.dropped, s.corrupted, s.delayed), (2, 1, 1));
-        for bad in ["", "0x800:drop", "181:explode", "181:delay=x", "181:drop:1:2:3"] {
+        for bad in [
+            "",
+            "0x800:drop",
+            "181:explode",
+            "181:delay=x",
+            "181:drop:1:2:3",
+        ] {
             assert!(FaultRule::parse(bad).is_err(), "{bad:?}");
         }
     }

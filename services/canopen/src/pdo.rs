@@ -43,7 +43,11 @@ fn pdo_writes(
     entries: &[u32],
 ) -> Vec<SdoWrite> {
     let mut v = vec![
-        w(communication, 1, &(PDO_INVALID | cob_id as u32).to_le_bytes()),
+        w(
+            communication,
+            1,
+            &(PDO_INVALID | cob_id as u32).to_le_bytes(),
+        ),
         w(communication, 2, &[transmission_type]),
         w(mapping, 0, &[0]),
     ];
@@ -67,7 +71,11 @@ pub fn configuration(node: u8, rpdo_timeout_ms: u16) -> Vec<SdoWrite> {
             mapping_entry(object::TARGET_TORQUE, 0, 16),
         ],
     );
-    v.push(w(object::RPDO1_COMMUNICATION, 5, &rpdo_timeout_ms.to_le_bytes()));
+    v.push(w(
+        object::RPDO1_COMMUNICATION,
+        5,
+        &rpdo_timeout_ms.to_le_bytes(),
+    ));
     v.extend(pdo_writes(
         object::TPDO1_COMMUNICATION,
         object::TPDO1_MAPPING,

@@ -139,7 +139,11 @@ impl Transfer<'_> {
         let deadline = Instant::now() + self.timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let Some(f) = (if left.is_zero() { None } else { bus.recv(left)? }) else {
+            let Some(f) = (if left.is_zero() {
+                None
+            } else {
+                bus.recv(left)?
+            }) else {
                 // Tell the server the transfer is over (CiA 301: abort on timeout).
                 let _ = bus.send(&abort_frame(
                     cob::sdo_rx(self.node),
@@ -517,7 +521,10 @@ pub(crate) mod tests {
 
     impl ObjectDictionary for MapOd {
         fn read(&mut self, index: u16, sub: u8) -> Result<Vec<u8>, AbortCode> {
-            self.0.get(&(index, sub)).cloned().ok_or(AbortCode::NO_OBJECT)
+            self.0
+                .get(&(index, sub))
+                .cloned()
+                .ok_or(AbortCode::NO_OBJECT)
         }
         fn write(&mut self, index: u16, sub: u8, data: &[u8]) -> Result<(), AbortCode> {
             if index == 0x1000 {
@@ -573,15 +580,26 @@ pub(crate) mod tests {
     fn expedited_reads_and_writes_use_the_standard_bytes() {
         let mut b = bus();
         let c = client();
-        assert_eq!(c.read_u32(&mut b, 5, 0x1000, 0, &mut |_| {}).unwrap(), 0x0002_0192);
+        assert_eq!(
+            c.read_u32(&mut b, 5, 0x1000, 0, &mut |_| {}).unwrap(),
+            0x0002_0192
+        );
         assert_eq!(b.sent[0].data(), &[0x40, 0x00, 0x10, 0, 0, 0, 0, 0]);
-        c.download(&mut b, 5, 0x6060, 0, &[10], &mut |_| {}).unwrap();
+        c.download(&mut b, 5, 0x6060, 0, &[10], &mut |_| {})
+            .unwrap();
         assert_eq!(b.sent[1].data(), &[0x2F, 0x60, 0x60, 0, 10, 0, 0, 0]);
         c.download(&mut b, 5, 0x6072, 0, &800u16.to_le_bytes(), &mut |_| {})
             .unwrap();
         assert_eq!(b.sent[2].data()[0], 0x2B);
-        c.download(&mut b, 5, 0x1016, 1, &0x007F_000Au32.to_le_bytes(), &mut |_| {})
-            .unwrap();
+        c.download(
+            &mut b,
+            5,
+            0x1016,
+            1,
+            &0x007F_000Au32.to_le_bytes(),
+            &mut |_| {},
+        )
+        .unwrap();
         assert_eq!(b.sent[3].data(), &[0x23, 0x16, 0x10, 1, 0x0A, 0, 0x7F, 0]);
         assert_eq!(b.od.0[&(0x6060, 0)], vec![10]);
         assert_eq!(b.od.0[&(0x1016, 1)], 0x007F_000Au32.to_le_bytes().to_vec());
@@ -596,10 +614,14 @@ pub(crate) mod tests {
         // initiate + 4 segments of 7, 7, 7, 4 bytes.
         assert_eq!(b.sent.len(), 5);
         let text: Vec<u8> = (0..40).collect();
-        c.download(&mut b, 5, 0x2000, 0, &text, &mut |_| {}).unwrap();
+        c.download(&mut b, 5, 0x2000, 0, &text, &mut |_| {})
+            .unwrap();
         assert_eq!(b.od.0[&(0x2000, 0)], text);
         let seg = b.sent[6].data();
-        assert_eq!(seg[0], 0x00, "the first segment: toggle 0, 7 bytes, more follow");
+        assert_eq!(
+            seg[0], 0x00,
+            "the first segment: toggle 0, 7 bytes, more follow"
+        );
         assert_eq!(b.sent[7].data()[0], 0x10, "the second segment toggles");
         // The sixth and last segment of 40 = 5·7 + 5 bytes: toggle 1, 2 bytes empty, c set.
         assert_eq!(b.sent.last().unwrap().data()[0], (1 << 4) | (2 << 1) | 1);
@@ -609,10 +631,21 @@ pub(crate) mod tests {
     fn aborts_are_named_with_the_object() {
         let mut b = bus();
         let c = client();
-        let e = c.download(&mut b, 5, 0x1000, 0, &[1, 2, 3, 4], &mut |_| {}).unwrap_err();
-        assert!(matches!(e, SdoError::Aborted { code: AbortCode::READ_ONLY, .. }));
+        let e = c
+            .download(&mut b, 5, 0x1000, 0, &[1, 2, 3, 4], &mut |_| {})
+            .unwrap_err();
+        assert!(matches!(
+            e,
+            SdoError::Aborted {
+                code: AbortCode::READ_ONLY,
+                ..
+            }
+        ));
         let text = e.to_string();
-        assert!(text.contains("0x1000:00") && text.contains("read-only"), "{text}");
+        assert!(
+            text.contains("0x1000:00") && text.contains("read-only"),
+            "{text}"
+        );
         let e = c.upload(&mut b, 5, 0x6041, 0, &mut |_| {}).unwrap_err();
         assert!(e.to_string().contains("does not exist"), "{e}");
     }

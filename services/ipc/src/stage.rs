@@ -54,6 +54,13 @@ pub struct StageArgs {
     /// Fault tests only: misbehave from a tick on (`rehab_common::faults`, KIND[:FIELD]@TICK).
     #[arg(long, hide = true)]
     pub inject_fault: Option<String>,
+    /// Replaces the session's robot_pc file (`rehab launch --robot-pc`).
+    #[arg(long)]
+    pub robot_pc: Option<PathBuf>,
+    /// The plant's emulated CAN bus (the drive simulator's address), for `[driver]` cia402
+    /// with `bus = "emulated"`.
+    #[arg(long)]
+    pub can_bus: Option<std::net::SocketAddr>,
 }
 
 fn parse_controller(s: &str) -> Result<ControllerKind, String> {
@@ -76,8 +83,12 @@ pub fn load_session(
     path: &std::path::Path,
     duration_s: Option<f64>,
     period_s: Option<f64>,
+    robot_pc: Option<&std::path::Path>,
 ) -> anyhow::Result<SessionConfig> {
     let mut cfg = SessionConfig::load(path)?;
+    if let Some(p) = robot_pc {
+        cfg = cfg.with_robot_pc_file(p)?;
+    }
     if let Some(d) = duration_s {
         cfg.duration_s = d;
     }
@@ -128,7 +139,12 @@ impl StageContext {
     pub fn open(stage: Stage) -> anyhow::Result<StageContext> {
         let args = StageArgs::parse();
         let termination = Termination::install()?;
-        let mut cfg = load_session(&args.session, args.duration_s, args.period_s)?;
+        let mut cfg = load_session(
+            &args.session,
+            args.duration_s,
+            args.period_s,
+            args.robot_pc.as_deref(),
+        )?;
         if let Some(k) = args.controller {
             cfg.controller = k;
         }
@@ -175,7 +191,12 @@ impl StageContext {
         Ok(())
     }
 
-    pub fn report(&self, state: StageState, tick: u64, detail: (u8, u8)) -> anyhow::Result<()> {
+    pub fn report(
+        &self,
+        state: StageState,
+        tick: u64,
+        detail: (u8, u8, u16),
+    ) -> anyhow::Result<()> {
         self.status
             .send(StageStatus {
                 timestamp_ns: ipc::now_ns(),
@@ -185,6 +206,8 @@ impl StageContext {
                 state: state as u8,
                 detail_code: detail.0,
                 detail: detail.1,
+                detail_word: detail.2,
+                _reserved: [0; 6],
             })
             .context("status report")
     }
@@ -232,7 +255,7 @@ where
     let inbox: Inbox<In> = Inbox::open(&ctx.node, input, 64)?;
     let out: Topic<Out> = Topic::open(&ctx.node, output)?;
     ctx.enter_realtime()?;
-    ctx.report(StageState::Ready, 0, (0, 0))?;
+    ctx.report(StageState::Ready, 0, (0, 0, 0))?;
     let mut last_tick: Option<u64> = None;
     let mut out_of_sequence = 0u64;
     let pc = &ctx.cfg.robot_pc;
@@ -259,7 +282,7 @@ where
                 tracing::warn!("{out_of_sequence} samples out of sequence on {input}");
             }
             placement::leave_realtime();
-            return ctx.report(StageState::Exiting, last_tick.unwrap_or(0), (0, 0));
+            return ctx.report(StageState::Exiting, last_tick.unwrap_or(0), (0, 0, 0));
         }
         let mut failed = None;
         inbox.drain(|sample| {

@@ -1,10 +1,14 @@
 //! The plant process: owns the tick and the safe state.
 //!
-//! Behind the [`Driver`] trait (I/O only) sits the simulated arm with its virtual patient (the
-//! embedded default, the same model as `rehab sim`) or real hardware; the enforcement layer
-//! ([`Enforced`]: limits, checks, watchdog, stops) wraps whichever it is. At tick k it publishes
-//! JointState k, then waits — on the command's event, with a nanosecond timeout (see
-//! `ipc::wait_readable`) — for TorqueCommand k:
+//! Behind the [`Driver`] trait (I/O only, with a lifecycle) sits the driver the `[driver]`
+//! table of `robot_pc.toml` names (`rehab_drivers`): the simulated arm with its virtual
+//! patient (the embedded default, the same model as `rehab sim`) or two CiA 402 servo drives
+//! over CANopen. The plant configures and activates it before it reports ready (a drive that
+//! does not boot, is not a servo drive or does not reach operation enabled starts nothing),
+//! and deactivates it after the session's controlled stop. The enforcement layer
+//! ([`Enforced`]: limits, checks, watchdog, stops) wraps whichever it is. At tick k it
+//! publishes JointState k, then waits — on the command's event, with a nanosecond timeout
+//! (see `ipc::wait_readable`) — for TorqueCommand k:
 //!
 //! - **real-time**: until the tick's deadline t0 + (k+1)·Δt on CLOCK_MONOTONIC; a command not
 //!   there by then is a miss, and the deadline policy holds the last one for at most the hold
@@ -31,17 +35,18 @@
 //! already past) are dropped; a duplicate or a future one is a protective stop, as is any
 //! command carrying a fault code, whatever its tick.
 
-mod drivers;
 mod plant_loop;
 
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
+use anyhow::Context;
+use rehab_common::config::DriverConfig;
 use rehab_common::plant::{Driver, Enforced, SimulatedArm};
 use rehab_common::samples::Stage;
+use rehab_drivers::{Cia402Driver, NullDriver, SimulatedRobot};
 use rehab_ipc::stage::{exit_on_error, init_logging, StageContext};
 
-use drivers::{NullDriver, SimulatedRobot};
 use plant_loop::PlantLoop;
 
 fn main() -> std::process::ExitCode {
@@ -49,15 +54,34 @@ fn main() -> std::process::ExitCode {
     exit_on_error(Stage::Plant, run())
 }
 
+/// The driver the config names, configured and activated.
+fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
+    let arm = SimulatedArm::new(&ctx.cfg)?;
+    let mut driver: Box<dyn Driver> = match (&ctx.cfg.robot_pc.driver, ctx.args.null) {
+        (_, true) => Box::new(NullDriver::new(arm.state().theta)),
+        (DriverConfig::Simulated, false) => {
+            let estop_open = Arc::new(AtomicBool::new(false));
+            signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_open.clone())?;
+            Box::new(SimulatedRobot { arm, estop_open })
+        }
+        (DriverConfig::Cia402(c), false) => Box::new(Cia402Driver::open(
+            c,
+            ctx.cfg.control_period_s,
+            ctx.args.can_bus,
+        )?),
+    };
+    let file = ctx.cfg.sources.robot_pc.display().to_string();
+    driver
+        .configure()
+        .with_context(|| format!("the driver of {file} did not configure; nothing was enabled"))?;
+    driver.activate().with_context(|| {
+        format!("the driver of {file} did not activate; the session does not start")
+    })?;
+    Ok(driver)
+}
+
 fn run() -> anyhow::Result<()> {
     let ctx = StageContext::open(Stage::Plant)?;
-    let arm = SimulatedArm::new(&ctx.cfg)?;
-    let driver: Box<dyn Driver> = if ctx.args.null {
-        Box::new(NullDriver::new(arm.state().theta))
-    } else {
-        let estop_open = Arc::new(AtomicBool::new(false));
-        signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_open.clone())?;
-        Box::new(SimulatedRobot { arm, estop_open })
-    };
+    let driver = driver(&ctx)?;
     PlantLoop::open(&ctx, Enforced::wrap(driver, &ctx.cfg))?.run()
 }

@@ -103,6 +103,7 @@ pub struct PlantLoop<'a> {
     reported_stop: bool,
     shutdown: bool,
     heard_once: bool,
+    deactivated: bool,
 }
 
 impl<'a> PlantLoop<'a> {
@@ -141,13 +142,14 @@ impl<'a> PlantLoop<'a> {
             reported_stop: false,
             shutdown: false,
             heard_once: false,
+            deactivated: false,
         })
     }
 
     /// Runs the phases to the end.
     pub fn run(mut self) -> anyhow::Result<()> {
         self.ctx.enter_realtime()?;
-        self.ctx.report(StageState::Ready, 0, (0, 0))?;
+        self.ctx.report(StageState::Ready, 0, (0, 0, 0))?;
         self.last_heard = now_ns();
         let mut phase = Phase::AwaitingStart;
         loop {
@@ -157,10 +159,14 @@ impl<'a> PlantLoop<'a> {
                 Phase::Paused => self.paused()?,
                 Phase::Finished => self.finished()?,
                 Phase::Exit => {
+                    self.deactivate();
                     leave_realtime();
-                    return self.ctx.report(StageState::Exiting, self.js.tick, (0, 0));
+                    return self
+                        .ctx
+                        .report(StageState::Exiting, self.js.tick, (0, 0, 0));
                 }
                 Phase::Orphaned => {
+                    self.deactivate();
                     tracing::error!(
                         "supervisor lost; held the protective stop for {} s, exiting",
                         self.ctx.cfg.robot_pc.orphan_hold_s
@@ -203,8 +209,34 @@ impl<'a> PlantLoop<'a> {
         Ok(stopped)
     }
 
+    /// The driver's drives disabled, once (the end of the session, or leaving).
+    fn deactivate(&mut self) {
+        if std::mem::replace(&mut self.deactivated, true) {
+            return;
+        }
+        if let Err(e) = self.plant.deactivate() {
+            tracing::error!("the driver did not deactivate cleanly: {e}");
+        }
+        let c = self.plant.driver_counts();
+        if c.lost_feedback > 0 || c.bad_frames > 0 {
+            tracing::warn!(
+                "driver: {} feedback frame(s) lost (the last reading held), {} bad frame(s) counted",
+                c.lost_feedback,
+                c.bad_frames
+            );
+        }
+    }
+
+    /// The wait of one pass while the tick clock stands still: a period (the driver holds
+    /// once a period, feeding a drive's watchdogs), at most `max`.
+    fn hold_pass(&self, max: Duration) -> Duration {
+        Duration::from_nanos(self.timing.period_ns).min(max)
+    }
+
     fn await_start(&mut self) -> anyhow::Result<Phase> {
-        ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(Duration::from_millis(10)))?;
+        let wait = self.hold_pass(Duration::from_millis(10));
+        ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(wait))?;
+        self.plant.hold();
         self.poll_estop()?;
         let o = self.orders()?;
         if o.shutdown || self.ctx.termination.requested() {
@@ -459,9 +491,10 @@ impl<'a> PlantLoop<'a> {
     fn paused(&mut self) -> anyhow::Result<Phase> {
         let k = self.js.tick;
         tracing::info!("paused at tick {k}");
-        self.plant.hold();
+        let wait = self.hold_pass(Duration::from_millis(5));
         loop {
-            ipc::wait_readable(&[], Some(Duration::from_millis(5)))?;
+            self.plant.hold();
+            ipc::wait_readable(&[], Some(wait))?;
             let o = self.orders()?;
             if o.stop {
                 self.plant.protective_stop(StopReason::Commanded);
@@ -521,16 +554,17 @@ impl<'a> PlantLoop<'a> {
             ticks += 1;
         }
         tracing::info!(
-            "end of session: the torque ramped from [{:.3}, {:.3}] N·m to zero in {ticks} ticks; the drive holds",
+            "end of session: the torque ramped from [{:.3}, {:.3}] N·m to zero in {ticks} ticks; the drives are disabled",
             from[0],
             from[1]
         );
+        self.deactivate();
     }
 
     /// The session is over; wait for the supervisor's shutdown (or its loss).
     fn finished(&mut self) -> anyhow::Result<Phase> {
         self.ctx
-            .report(StageState::Finished, self.js.tick, (0, 0))?;
+            .report(StageState::Finished, self.js.tick, (0, 0, 0))?;
         let t = &self.timing;
         let give_up_ns = t.supervisor_timeout_ns + t.orphan_hold_ns;
         let mut last = now_ns();

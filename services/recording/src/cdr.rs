@@ -58,6 +58,11 @@ impl CdrWriter {
         self.buf.push(v);
     }
 
+    pub fn u16(&mut self, v: u16) {
+        self.align(2);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+
     pub fn u32(&mut self, v: u32) {
         self.align(4);
         self.buf.extend_from_slice(&v.to_le_bytes());
@@ -145,6 +150,11 @@ impl<'a> CdrReader<'a> {
         Ok(self.take::<1>("a uint8")?[0])
     }
 
+    pub fn u16(&mut self) -> Result<u16, CdrError> {
+        self.align(2);
+        Ok(u16::from_le_bytes(self.take("a uint16")?))
+    }
+
     pub fn u32(&mut self) -> Result<u32, CdrError> {
         self.align(4);
         Ok(u32::from_le_bytes(self.take("a uint32")?))
@@ -209,6 +219,16 @@ impl CdrField for u8 {
     }
     fn read(r: &mut CdrReader) -> Result<Self, CdrError> {
         r.u8()
+    }
+}
+
+impl CdrField for u16 {
+    const ROS_TYPE: &'static str = "uint16";
+    fn write(&self, w: &mut CdrWriter) {
+        w.u16(*self)
+    }
+    fn read(r: &mut CdrReader) -> Result<Self, CdrError> {
+        r.u16()
     }
 }
 

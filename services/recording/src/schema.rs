@@ -35,6 +35,7 @@ cdr_record!(
         plant_mode,
         stop_code,
         stop_detail,
+        stop_word,
         limit_flags,
         held_command,
         command_latency_ns,
@@ -42,6 +43,8 @@ cdr_record!(
         duplicate_commands,
         future_commands,
         overrun_ticks,
+        lost_feedback,
+        bad_frames,
     ]
 );
 

@@ -281,6 +281,14 @@ pub struct LaunchArgs {
     /// recording and telemetry.
     #[arg(long)]
     pub patient_id: Option<String>,
+    /// Replaces the session's robot_pc file: the same session through another driver, e.g.
+    /// `config/robot_pc.cia402-sim.toml` (the bench-top robot: CiA 402 drives, simulated).
+    #[arg(long)]
+    pub robot_pc: Option<PathBuf>,
+    /// Fault tests only: an argument for the drive simulator (`--drive-fault=…`,
+    /// `--bus-fault=…`; repeatable).
+    #[arg(long, hide = true, allow_hyphen_values = true)]
+    pub drive_sim_arg: Vec<String>,
 }
 
 #[derive(Args)]

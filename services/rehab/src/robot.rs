@@ -22,6 +22,8 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         null: a.null_stages,
         inject_fault: a.inject_fault,
         patient_id: a.patient_id,
+        robot_pc: a.robot_pc,
+        drive_sim_args: a.drive_sim_arg,
         ..Default::default()
     };
     let report = supervisor::launch(&opts)?;

@@ -172,6 +172,10 @@ pub struct StageLaunch<'a> {
     pub controller: ControllerKind,
     /// A fault test's plan for one stage.
     pub inject_fault: Option<(Stage, &'a str)>,
+    /// Replaces the session's robot_pc file.
+    pub robot_pc: Option<&'a Path>,
+    /// The drive simulator's bus, for the plant.
+    pub can_bus: Option<std::net::SocketAddr>,
 }
 
 impl StageLaunch<'_> {
@@ -216,6 +220,12 @@ impl StageLaunch<'_> {
         cmd.arg("--controller").arg(controller_arg(self.controller));
         if let Some((_, plan)) = self.inject_fault.filter(|(s, _)| *s == stage) {
             cmd.arg("--inject-fault").arg(plan);
+        }
+        if let Some(p) = self.robot_pc {
+            cmd.arg("--robot-pc").arg(p);
+        }
+        if let (Stage::Plant, Some(addr)) = (stage, self.can_bus) {
+            cmd.arg("--can-bus").arg(addr.to_string());
         }
         cmd.stdin(Stdio::null());
         // A file-size limit set on the supervisor (RLIMIT_FSIZE: a cap on the session's
@@ -294,6 +304,8 @@ mod tests {
             deadline_spin_s: None,
             controller: ControllerKind::Hipc,
             inject_fault: Some((Stage::Controller, "spin@5")),
+            robot_pc: None,
+            can_bus: None,
         };
         let args = |stage| {
             launch

@@ -181,7 +181,7 @@ impl PlantStop {
         PlantStop {
             tick: s.tick,
             timestamp_ns: s.timestamp_ns,
-            reason: StopReason::decode(s.detail_code, s.detail)
+            reason: StopReason::decode(s.detail_code, s.detail, s.detail_word)
                 .map(|r| r.to_string())
                 .unwrap_or_default(),
         }
@@ -217,6 +217,9 @@ pub struct ProcessCpu {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct LaunchReport {
+    /// The drive simulator's account of the bus, where the session ran through it
+    /// (`drive-sim.json`: frames, bits, load, injected faults).
+    pub drive_bus: Option<serde_json::Value>,
     pub session: String,
     pub controller: String,
     pub prefix: String,

@@ -66,6 +66,10 @@ pub struct LaunchOptions {
     pub inject_fault: Option<String>,
     /// The pseudonymous patient the session is for (the clinician's start), if any.
     pub patient_id: Option<String>,
+    /// Replaces the session's robot_pc file (the same session through another driver).
+    pub robot_pc: Option<PathBuf>,
+    /// Fault tests only: arguments for the drive simulator (`--drive-fault`, `--bus-fault`).
+    pub drive_sim_args: Vec<String>,
 }
 
 /// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
@@ -117,7 +121,17 @@ pub fn run_session(
         });
     }
     let group = Group::open(&plan.prefix)?;
-    let children = plan.stage_launch(opts).spawn_all(&plan.binaries)?;
+    let bench = match crate::drive_bench::needed(&plan.cfg) {
+        true => Some(crate::drive_bench::DriveBench::start(
+            &plan.cfg,
+            opts,
+            &plan.out_dir,
+        )?),
+        false => None,
+    };
+    let mut stages = plan.stage_launch(opts);
+    stages.can_bus = bench.as_ref().map(|b| b.addr);
+    let children = stages.spawn_all(&plan.binaries)?;
     info!(
         "launched plant, estimator, controller ({}, {} mode, prefix {})",
         plan.cfg.controller.name(),
@@ -132,6 +146,7 @@ pub fn run_session(
     let session_end = ipc::now_ns();
     watch.teardown()?;
     let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
+    report.drive_bus = bench.and_then(|b| b.stop());
     report.telemetry_error = telemetry_error;
     report.recovered = recovered;
     report.ended_unix_ms = crate::report::unix_ms();
@@ -293,13 +308,20 @@ impl SessionPlan {
             deadline_spin_s: opts.deadline_spin_s,
             controller: self.cfg.controller,
             inject_fault: self.fault_stage.as_ref().map(|(s, p)| (*s, p.as_str())),
+            robot_pc: opts.robot_pc.as_deref(),
+            can_bus: None,
         }
     }
 }
 
 /// The session file with the launch's overrides, validated again.
 fn configure(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Result<SessionConfig> {
-    let mut cfg = load_session(&opts.session, opts.duration_s, opts.period_s)?;
+    let mut cfg = load_session(
+        &opts.session,
+        opts.duration_s,
+        opts.period_s,
+        opts.robot_pc.as_deref(),
+    )?;
     if let Some(s) = opts.deadline_spin_s {
         cfg.robot_pc.deadline_spin_s = s;
         cfg.validate()?;

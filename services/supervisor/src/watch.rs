@@ -744,6 +744,7 @@ impl<'a> Watch<'a> {
         let wall_s = session_end.saturating_sub(start) as f64 * 1e-9;
         let ticks_seen = r.tick();
         LaunchReport {
+            drive_bus: None,
             session: plan.cfg.name.clone(),
             controller: plan.cfg.controller.name().into(),
             prefix: plan.prefix.clone(),

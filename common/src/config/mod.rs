@@ -11,6 +11,12 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub mod driver;
+
+pub use driver::{
+    AbortConnection, BusKind, Cia402Config, DriveSimulatorConfig, DriverConfig, JointDriveConfig,
+};
+
 use crate::exercise::Exercise;
 use crate::robot::RobotModel;
 
@@ -321,6 +327,9 @@ pub struct RobotPcConfig {
     /// the timer's lateness.
     #[serde(default)]
     pub deadline_spin_s: f64,
+    /// The driver behind the plant's enforcement layer (absent: the simulated arm).
+    #[serde(default)]
+    pub driver: DriverConfig,
 }
 
 impl RobotPcConfig {
@@ -395,6 +404,10 @@ impl RobotPcConfig {
                     p.rt_priority
                 ),
             ));
+        }
+        match &self.driver {
+            DriverConfig::Simulated => {}
+            DriverConfig::Cia402(d) => d.validate(file, control_period_s, hold_time_s)?,
         }
         let cpus = std::thread::available_parallelism()
             .map(|n| n.get())
@@ -547,6 +560,15 @@ impl SessionConfig {
     pub fn with_controllers_file(mut self, path: &Path) -> Result<SessionConfig, ConfigError> {
         self.controllers = read_toml(path)?;
         self.sources.controllers = path.to_path_buf();
+        self.validate()?;
+        Ok(self)
+    }
+
+    /// Replaces the robot PC part with another file (`rehab launch --robot-pc`: the same
+    /// session through another driver) and validates again.
+    pub fn with_robot_pc_file(mut self, path: &Path) -> Result<SessionConfig, ConfigError> {
+        self.robot_pc = read_toml(path)?;
+        self.sources.robot_pc = path.to_path_buf();
         self.validate()?;
         Ok(self)
     }
