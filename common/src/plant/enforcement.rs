@@ -146,6 +146,14 @@ impl<D: Driver> Enforced<D> {
         }
     }
 
+    /// While a tick waits for its command: the driver keeps its drives' watchdogs fed; a
+    /// driver error is a protective stop.
+    pub fn keep_alive(&mut self) {
+        if let Err(e) = self.driver.keep_alive() {
+            self.protective_stop(e.stop_reason());
+        }
+    }
+
     /// Step 1 of the current tick.
     pub fn sample(&self) -> JointState {
         let (plant_mode, (stop_code, stop_detail, stop_word)) = match self.mode {

@@ -144,6 +144,12 @@ pub trait Driver {
     fn hold(&mut self) -> Result<(), DriverError> {
         Ok(())
     }
+    /// Called on every pass while a tick waits for its command (lockstep waits up to the
+    /// hold time): keeps the drives' watchdogs fed without advancing the tick — a hardware
+    /// driver sends its heartbeat and, after a few silent periods, a halted cycle.
+    fn keep_alive(&mut self) -> Result<(), DriverError> {
+        Ok(())
+    }
     /// Disables the drives (after the controlled stop, or at exit).
     fn deactivate(&mut self) -> Result<(), SetupError> {
         Ok(())
@@ -171,6 +177,9 @@ impl<D: Driver + ?Sized> Driver for Box<D> {
     }
     fn hold(&mut self) -> Result<(), DriverError> {
         (**self).hold()
+    }
+    fn keep_alive(&mut self) -> Result<(), DriverError> {
+        (**self).keep_alive()
     }
     fn deactivate(&mut self) -> Result<(), SetupError> {
         (**self).deactivate()

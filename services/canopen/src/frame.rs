@@ -24,6 +24,8 @@ pub enum FrameError {
     TooLong(usize),
     #[error("datagram of {0} bytes: a frame's datagram is 16")]
     DatagramSize(usize),
+    #[error("frame 0x{id:03X} failed its CRC: corrupted on the wire")]
+    Crc { id: u16 },
     #[error("candump line {line:?}: {rule}")]
     Candump { line: String, rule: &'static str },
 }
@@ -53,16 +55,6 @@ impl CanFrame {
         &self.data[..self.len as usize]
     }
 
-    /// The frame with one data byte flipped (a corrupted frame that passed the bus's CRC, as
-    /// a broken controller or gateway would deliver it).
-    pub fn with_byte_flipped(mut self, index: usize) -> CanFrame {
-        if self.len > 0 {
-            let i = index % self.len as usize;
-            self.data[i] ^= 0xFF;
-        }
-        self
-    }
-
     /// Bits the frame occupies on the wire, worst-case bit stuffing included, plus the
     /// 3-bit interframe space: 44 fixed bits + 8 per data byte + one stuff bit per 4 of the
     /// 34 + 8n stuffable bits. 55 bits empty, 95 with 4 bytes, 135 with 8.
@@ -77,12 +69,31 @@ impl CanFrame {
         self.bits_on_wire() as u64 * 1_000_000_000 / bitrate_bps.max(1) as u64
     }
 
-    /// The frame as one datagram of the emulated bus: id (u16 LE), length, 5 reserved zero
-    /// bytes, 8 data bytes.
+    /// CAN's CRC-15 (polynomial 0x4599) over the id, the length and the data, as the
+    /// emulated bus carries it: a frame corrupted on the wire fails it at the receiver, as a
+    /// real controller's CRC check fails and discards it.
+    pub fn crc15(&self) -> u16 {
+        let mut crc: u16 = 0;
+        let id = self.id.to_be_bytes();
+        for byte in [id[0], id[1], self.len].iter().chain(self.data()) {
+            for bit in (0..8).rev() {
+                let next = ((byte >> bit) & 1) as u16 ^ ((crc >> 14) & 1);
+                crc = (crc << 1) & 0x7FFF;
+                if next != 0 {
+                    crc ^= 0x4599;
+                }
+            }
+        }
+        crc
+    }
+
+    /// The frame as one datagram of the emulated bus: id (u16 LE), length, CRC-15 (u16 LE),
+    /// 3 reserved zero bytes, 8 data bytes.
     pub fn to_datagram(&self) -> [u8; 16] {
         let mut b = [0u8; 16];
         b[..2].copy_from_slice(&self.id.to_le_bytes());
         b[2] = self.len;
+        b[3..5].copy_from_slice(&self.crc15().to_le_bytes());
         b[8..].copy_from_slice(&self.data);
         b
     }
@@ -96,7 +107,11 @@ impl CanFrame {
         if len > 8 {
             return Err(FrameError::TooLong(len));
         }
-        CanFrame::new(id, &b[8..8 + len])
+        let f = CanFrame::new(id, &b[8..8 + len])?;
+        if f.crc15() != u16::from_le_bytes([b[3], b[4]]) {
+            return Err(FrameError::Crc { id });
+        }
+        Ok(f)
     }
 
     /// The frame's `ID#DATA` as candump writes it (three hex digits, data in upper-case hex).
@@ -202,6 +217,30 @@ mod tests {
         let mut d = [0u8; 16];
         d[2] = 9;
         assert_eq!(CanFrame::from_datagram(&d), Err(FrameError::TooLong(9)));
+    }
+
+    #[test]
+    fn a_corrupted_datagram_fails_its_crc() {
+        let f = CanFrame::new(0x181, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap();
+        let mut d = f.to_datagram();
+        assert_eq!(CanFrame::from_datagram(&d), Ok(f));
+        d[9] ^= 0x10;
+        assert_eq!(
+            CanFrame::from_datagram(&d),
+            Err(FrameError::Crc { id: 0x181 })
+        );
+        // CRC-15/CAN's check value over "123456789".
+        let mut crc: u16 = 0;
+        for byte in b"123456789" {
+            for bit in (0..8).rev() {
+                let next = ((byte >> bit) & 1) as u16 ^ ((crc >> 14) & 1);
+                crc = (crc << 1) & 0x7FFF;
+                if next != 0 {
+                    crc ^= 0x4599;
+                }
+            }
+        }
+        assert_eq!(crc, 0x059E);
     }
 
     #[test]

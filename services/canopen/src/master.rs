@@ -622,11 +622,14 @@ impl<B: CanBus> Master<B> {
             if left.is_zero() {
                 break;
             }
-            match self.bus.recv(left) {
+            // The master's heartbeat goes on while it waits.
+            match self.bus.recv(left.min(self.settings.heartbeat_producer)) {
                 Ok(Some(f)) => self.on_cycle_frame(f),
-                Ok(None) => break,
+                Ok(None) => {}
                 Err(_) => return Err(bus_err(0)),
             }
+            self.heartbeat_if_due()
+                .map_err(|_| bus_err(self.settings.master_node))?;
         }
         self.judge()
     }

@@ -20,7 +20,9 @@ pub enum FaultAction {
     Drop,
     /// Delivered this much later than it left the wire.
     Delay { ns: u64 },
-    /// Delivered with a data byte inverted.
+    /// Corrupted on the wire: every receiver's CRC check fails (the emulated bus delivers
+    /// the bytes with a data byte inverted and the CRC of the original, so that a receiver
+    /// must check, as a CAN controller does).
     Corrupt,
 }
 
@@ -89,6 +91,23 @@ pub struct Delivery {
     pub started_ns: u64,
     /// `false`: dropped by a fault (it held the wire; nobody receives it).
     pub delivered: bool,
+    /// Corrupted on the wire: its datagram carries the wrong CRC.
+    pub corrupted: bool,
+}
+
+impl Delivery {
+    /// The bytes a receiver gets: the frame's datagram, or, corrupted, with one data byte
+    /// inverted under the original CRC.
+    pub fn datagram(&self) -> [u8; 16] {
+        let mut d = self.frame.to_datagram();
+        if self.corrupted {
+            d[8] ^= 0xFF;
+            if self.frame.data().is_empty() {
+                d[3] ^= 0x01;
+            }
+        }
+        d
+    }
 }
 
 /// What the wire carried.
@@ -169,6 +188,7 @@ impl Medium {
             at_ns: end,
             started_ns: start,
             delivered: true,
+            corrupted: false,
         };
         self.apply_faults(&mut d);
         Some(d)
@@ -191,7 +211,7 @@ impl Medium {
                     self.stats.delayed += 1;
                 }
                 FaultAction::Corrupt => {
-                    d.frame = d.frame.with_byte_flipped(0);
+                    d.corrupted = true;
                     self.stats.corrupted += 1;
                 }
             }
@@ -259,7 +279,12 @@ mod tests {
         }
         assert_eq!(dropped, vec![false, true, true, false]);
         m.enqueue(0, f(0x182, 8), 0);
-        assert_eq!(m.next().unwrap().frame.data()[0], 0xFF);
+        let d = m.next().unwrap();
+        assert!(d.corrupted);
+        assert!(
+            CanFrame::from_datagram(&d.datagram()).is_err(),
+            "a corrupted frame fails its CRC"
+        );
         m.enqueue(0, f(0x283, 4), 0);
         let d = m.next().unwrap();
         assert_eq!(d.at_ns - d.started_ns, 95_000 + 5000);

@@ -43,6 +43,9 @@ pub struct Bench {
     malformed: u64,
     first_frame_ns: Option<u64>,
     last_frame_ns: u64,
+    /// A foreign station's frames, each at a SYNC count (fault tests).
+    injections: Vec<(u64, CanFrame)>,
+    syncs: u64,
 }
 
 fn scaling(j: &JointDriveConfig) -> JointScaling {
@@ -88,7 +91,8 @@ impl Bench {
         let mut bench = Bench {
             socket,
             master: None,
-            medium: Medium::new(driver.bitrate_bps, 1 + driver.joints.len(), rules),
+            // The master, the drives, and a foreign station (injected frames).
+            medium: Medium::new(driver.bitrate_bps, 2 + driver.joints.len(), rules),
             nodes,
             scalings: driver.joints.iter().map(scaling).collect(),
             arm,
@@ -104,6 +108,8 @@ impl Bench {
             malformed: 0,
             first_frame_ns: None,
             last_frame_ns: 0,
+            injections: Vec::new(),
+            syncs: 0,
         };
         bench.update_feedback();
         // The port last: whoever waits for it finds the bench ready.
@@ -116,6 +122,11 @@ impl Bench {
             driver.joints.iter().map(|j| j.node_id).collect::<Vec<_>>()
         );
         Ok(bench)
+    }
+
+    pub fn inject(mut self, injections: Vec<(u64, CanFrame)>) -> Bench {
+        self.injections = injections;
+        self
     }
 
     pub fn run(mut self) -> anyhow::Result<()> {
@@ -150,7 +161,8 @@ impl Bench {
     fn receive(&mut self, now: u64) {
         let mut buf = [0u8; 64];
         while let Ok((n, from)) = self.socket.recv_from(&mut buf) {
-            if self.master != Some(from) {
+            // The first peer is the master; frames from others go on the wire all the same.
+            if self.master.is_none() {
                 tracing::info!("drive simulator: master at {from}");
                 self.master = Some(from);
             }
@@ -170,15 +182,22 @@ impl Bench {
     /// Every queued frame through the wire; the drives answer as each leaves it.
     fn transmit(&mut self) -> anyhow::Result<()> {
         while let Some(d) = self.medium.next() {
-            let wall = (d.at_ns as i128 + self.wall_minus_mono_ns).max(0) as u64;
-            self.log.write(wall, &d.frame)?;
             self.first_frame_ns.get_or_insert(d.started_ns);
             self.last_frame_ns = d.at_ns;
+            // A dropped frame went over the wire (the analyzer saw it); a corrupted one failed
+            // every receiver's CRC (the drives discard it; the master gets the bad bytes).
+            if !d.corrupted {
+                let wall = (d.at_ns as i128 + self.wall_minus_mono_ns).max(0) as u64;
+                self.log.write(wall, &d.frame)?;
+            }
             if !d.delivered {
                 continue;
             }
             if d.from != MASTER {
                 self.outbox.push_back(d);
+            }
+            if d.corrupted {
+                continue;
             }
             for i in 0..self.nodes.len() {
                 if d.from == i + 1 {
@@ -190,6 +209,11 @@ impl Bench {
             }
             if d.frame.id() == cob::SYNC {
                 self.step_arm(d.at_ns);
+                self.syncs += 1;
+                let foreign = self.nodes.len() + 1;
+                for (_, f) in self.injections.iter().filter(|(n, _)| *n == self.syncs) {
+                    self.medium.enqueue(foreign, *f, d.at_ns);
+                }
             }
         }
         Ok(())
@@ -232,7 +256,7 @@ impl Bench {
             };
             if let Some(master) = self.master {
                 // A master that went away: its frames are lost, as on a real bus.
-                let _ = self.socket.send_to(&d.frame.to_datagram(), master);
+                let _ = self.socket.send_to(&d.datagram(), master);
             }
         }
     }
@@ -257,7 +281,16 @@ impl Bench {
                         code,
                         deadline_ns,
                     } => {
-                        tracing::warn!("node {}: torque off on its own: {cause} (EMCY 0x{code:04X}), {:.2} ms after the watchdog's deadline", n.node, now.saturating_sub(deadline_ns) as f64 / 1e6);
+                        let late = deadline_ns.map_or(String::new(), |d| {
+                            format!(
+                                ", {:.2} ms after the watchdog's deadline",
+                                now.saturating_sub(d) as f64 / 1e6
+                            )
+                        });
+                        tracing::warn!(
+                            "node {}: torque off on its own: {cause} (EMCY 0x{code:04X}){late}",
+                            n.node
+                        );
                         serde_json::json!({"t_ns": now, "node": n.node, "event": "torque_off", "cause": cause, "code": code, "deadline_ns": deadline_ns})
                     }
                 };

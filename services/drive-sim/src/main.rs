@@ -50,6 +50,10 @@ pub struct Args {
     /// Bus faults by id: ID:drop|corrupt|delay=NS[:SKIP[:COUNT]] (repeatable).
     #[arg(long)]
     pub bus_fault: Vec<String>,
+    /// Frames a foreign station puts on the bus: ID#DATA@SYNC (candump's ID#DATA; at that
+    /// SYNC, counted from the first; repeatable) — unknown or malformed frames for the master.
+    #[arg(long)]
+    pub bus_inject: Vec<String>,
     /// Drive faults: NODE:KIND[@N] with KIND silent, device-type=0xVALUE, sdo-abort=0xINDEX,
     /// never-enables, refuses-watchdog, over-current@SYNC or following-error@SYNC (repeatable).
     #[arg(long)]
@@ -88,6 +92,20 @@ pub fn parse_drive_fault(text: &str, faults: &mut [(u8, NodeFaults)]) -> Result<
         _ => return Err(bad("unknown kind")),
     }
     Ok(())
+}
+
+/// Parses one `--bus-inject ID#DATA@SYNC`.
+pub fn parse_injection(text: &str) -> Result<(u64, rehab_canopen::CanFrame), String> {
+    let (frame, at) = text
+        .rsplit_once('@')
+        .ok_or_else(|| format!("--bus-inject {text:?}: ID#DATA@SYNC"))?;
+    let at: u64 = at
+        .parse()
+        .map_err(|_| format!("--bus-inject {text:?}: @SYNC is a count"))?;
+    let line = format!("(0.000000) can0 {frame}");
+    let (_, _, f) = rehab_canopen::CanFrame::parse_candump_line(&line)
+        .map_err(|e| format!("--bus-inject {text:?}: {e}"))?;
+    Ok((at, f))
 }
 
 fn main() -> std::process::ExitCode {
@@ -136,8 +154,16 @@ fn run(args: Args) -> anyhow::Result<()> {
         .map(|r| FaultRule::parse(r))
         .collect::<Result<Vec<_>, _>>()
         .map_err(anyhow::Error::msg)?;
+    let injections = args
+        .bus_inject
+        .iter()
+        .map(|t| parse_injection(t))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(anyhow::Error::msg)?;
     rehab_ipc::placement::precise_timers();
     rehab_ipc::placement::apply_placement(sim.cpu, sim.rt_priority, false)?;
     std::fs::create_dir_all(&args.out)?;
-    bus::Bench::open(&cfg, &driver, &sim, faults, rules, &args)?.run()
+    bus::Bench::open(&cfg, &driver, &sim, faults, rules, &args)?
+        .inject(injections)
+        .run()
 }

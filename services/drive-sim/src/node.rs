@@ -35,10 +35,11 @@ pub enum NodeEvent {
         to: DriveState,
     },
     /// Torque off on the drive's own decision.
+    /// `deadline_ns`: the watchdog's deadline, where a watchdog took it off.
     TorqueOff {
         cause: &'static str,
         code: u16,
-        deadline_ns: u64,
+        deadline_ns: Option<u64>,
     },
     Fault {
         code: u16,
@@ -265,7 +266,7 @@ impl DriveNode {
         self.syncs += 1;
         if let Some((n, code)) = self.faults.fault_at_sync {
             if self.syncs == n {
-                self.fault(code, "injected drive fault", at_ns);
+                self.fault(code, "injected drive fault");
             }
         }
         let max = i16::from_le_bytes(self.od_2(object::MAX_TORQUE));
@@ -311,7 +312,7 @@ impl DriveNode {
     }
 
     /// A drive fault: EMCY, fault reaction, fault (torque off), latched until a fault reset.
-    fn fault(&mut self, code: u16, cause: &'static str, now_ns: u64) {
+    fn fault(&mut self, code: u16, cause: &'static str) {
         self.error_code = code;
         self.events.push(NodeEvent::Fault { code });
         let was_on = self.state.torque_on();
@@ -322,7 +323,7 @@ impl DriveNode {
             self.events.push(NodeEvent::TorqueOff {
                 cause,
                 code,
-                deadline_ns: now_ns,
+                deadline_ns: None,
             });
         }
         self.pending_emcy = Some(code);
@@ -383,7 +384,7 @@ impl DriveNode {
             self.events.push(NodeEvent::TorqueOff {
                 cause,
                 code,
-                deadline_ns,
+                deadline_ns: Some(deadline_ns),
             });
         } else if matches!(
             self.state,

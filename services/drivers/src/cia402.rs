@@ -18,13 +18,20 @@ use rehab_common::plant::{Driver, DriverCounts, DriverError, Reading, SetupError
 use rehab_common::robot::Vec2;
 
 pub struct Cia402Driver {
+    last_cycle: std::time::Instant,
+    /// A waiting tick sends a halted cycle after this long without one (the master's
+    /// heartbeat period: well inside every drive watchdog).
+    keep_alive_after: Duration,
+    /// The first cycle error, logged once (the plant stops on it; later periods repeat it).
+    failed: Option<CycleError>,
     master: Master<Box<dyn CanBus>>,
     scalings: [JointScaling; 2],
     nodes: [u8; 2],
     reading: Reading,
 }
 
-fn scaling(j: &JointDriveConfig) -> JointScaling {
+/// A joint's drive units, from its config.
+pub fn scaling(j: &JointDriveConfig) -> JointScaling {
     JointScaling {
         counts_per_rev: j.encoder_counts_per_rev,
         gear_ratio: j.gear_ratio,
@@ -34,7 +41,8 @@ fn scaling(j: &JointDriveConfig) -> JointScaling {
     }
 }
 
-fn drive(j: &JointDriveConfig) -> DriveSettings {
+/// What the master configures on a joint's drive.
+pub fn drive_settings(j: &JointDriveConfig) -> DriveSettings {
     let s = scaling(j);
     let limit = |rad: f64| {
         s.counts(rad)
@@ -78,11 +86,14 @@ pub fn master_settings(c: &Cia402Config, period_s: f64) -> MasterSettings {
 
 impl Cia402Driver {
     /// Opens the bus (`emulated`: the drive simulator's address) and sets up the master; no
-    /// frame is sent before [`Driver::configure`].
+    /// frame is sent before [`Driver::configure`]. `feedback_wait` replaces the feedback
+    /// timeout (lockstep's longer wait, so that a slow machine never loses a frame, nor
+    /// bit-identity with it).
     pub fn open(
         c: &Cia402Config,
         period_s: f64,
         emulated: Option<SocketAddr>,
+        feedback_wait: Option<Duration>,
     ) -> Result<Cia402Driver, SetupError> {
         let setup = |e: rehab_canopen::BusError| SetupError(e.to_string());
         let bus: Box<dyn CanBus> = match (c.bus, emulated) {
@@ -95,11 +106,18 @@ impl Cia402Driver {
                 ))
             }
         };
-        let drives: Vec<DriveSettings> = c.joints.iter().map(drive).collect();
+        let drives: Vec<DriveSettings> = c.joints.iter().map(drive_settings).collect();
         let scalings = [scaling(&c.joints[0]), scaling(&c.joints[1])];
         let nodes = [c.joints[0].node_id, c.joints[1].node_id];
+        let mut settings = master_settings(c, period_s);
+        if let Some(w) = feedback_wait {
+            settings.feedback_timeout = w;
+        }
         Ok(Cia402Driver {
-            master: Master::new(bus, master_settings(c, period_s), drives),
+            last_cycle: std::time::Instant::now(),
+            keep_alive_after: Duration::from_millis(c.heartbeat_producer_ms as u64),
+            failed: None,
+            master: Master::new(bus, settings, drives),
             scalings,
             nodes,
             reading: Reading {
@@ -139,10 +157,14 @@ impl Cia402Driver {
     }
 
     fn exchange(&mut self, torque: [i16; 2], halt: bool) -> Result<(), DriverError> {
+        self.last_cycle = std::time::Instant::now();
         let r = self.master.exchange(&torque, halt);
         self.update_reading();
         r.map_err(|e| {
-            tracing::error!("CiA 402: {e}");
+            if self.failed.is_none() {
+                tracing::error!("CiA 402: {e}");
+                self.failed = Some(e);
+            }
             self.driver_error(e)
         })
     }
@@ -182,6 +204,16 @@ impl Driver for Cia402Driver {
 
     fn hold(&mut self) -> Result<(), DriverError> {
         self.exchange([0, 0], true)
+    }
+
+    fn keep_alive(&mut self) -> Result<(), DriverError> {
+        let bus = |_| DriverError::Bus;
+        self.master.heartbeat_if_due().map_err(bus)?;
+        if self.last_cycle.elapsed() >= self.keep_alive_after {
+            // A halted cycle: SYNC and RPDO watchdogs fed, the drives hold, nothing advances.
+            self.exchange([0, 0], true)?;
+        }
+        Ok(())
     }
 
     fn deactivate(&mut self) -> Result<(), SetupError> {

@@ -41,7 +41,9 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Context;
-use rehab_common::config::DriverConfig;
+use std::time::Duration;
+
+use rehab_common::config::{DriverConfig, LoopMode};
 use rehab_common::plant::{Driver, Enforced, SimulatedArm};
 use rehab_common::samples::Stage;
 use rehab_drivers::{Cia402Driver, NullDriver, SimulatedRobot};
@@ -64,11 +66,19 @@ fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
             signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_open.clone())?;
             Box::new(SimulatedRobot { arm, estop_open })
         }
-        (DriverConfig::Cia402(c), false) => Box::new(Cia402Driver::open(
-            c,
-            ctx.cfg.control_period_s,
-            ctx.args.can_bus,
-        )?),
+        (DriverConfig::Cia402(c), false) => {
+            // Lockstep waits for the feedback as long as the master's heartbeat period, well
+            // inside every drive watchdog: a slow machine then loses no frame, and no bit.
+            let lockstep = ctx.args.mode == LoopMode::Lockstep;
+            let wait = Duration::from_millis(c.heartbeat_producer_ms as u64);
+            let period = ctx.cfg.control_period_s;
+            Box::new(Cia402Driver::open(
+                c,
+                period,
+                ctx.args.can_bus,
+                lockstep.then_some(wait),
+            )?)
+        }
     };
     let file = ctx.cfg.sources.robot_pc.display().to_string();
     driver

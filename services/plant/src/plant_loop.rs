@@ -65,6 +65,9 @@ struct Overruns {
     worst_ns: u64,
 }
 
+/// The longest a waiting tick sleeps before the driver keeps its drives alive.
+const KEEP_ALIVE_NS: u64 = 2_000_000;
+
 fn secs_ns(s: f64) -> u64 {
     (s * 1e9).round() as u64
 }
@@ -389,10 +392,12 @@ impl<'a> PlantLoop<'a> {
             TickWait::Advance => return Ok(Some(Phase::Ticking)),
             TickWait::Recheck => {}
             TickWait::Spin => std::hint::spin_loop(),
-            // A command or an order wakes the plant earlier.
+            // A command or an order wakes the plant earlier; a long wait (lockstep's, up to
+            // the hold time) wakes every KEEP_ALIVE_NS to feed the drives' watchdogs.
             TickWait::Sleep { ns } => {
                 let fds = [self.commands.fd(), self.ctx.supervisor.fd()];
-                ipc::wait_readable(&fds, Some(Duration::from_nanos(ns)))?;
+                ipc::wait_readable(&fds, Some(Duration::from_nanos(ns.min(KEEP_ALIVE_NS))))?;
+                self.plant.keep_alive();
             }
         }
         Ok(None)

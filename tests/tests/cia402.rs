@@ -1,0 +1,632 @@
+//! The hardware path on the shipped bench-top configuration (`config/robot_pc.cia402-sim.toml`):
+//! the plant's CANopen master drives two CiA 402 drives of the drive simulator over the
+//! emulated bus. A session end to end against the simulated driver; lockstep bit-identity;
+//! **the drives' own watchdog proven by killing, stopping and starving the plant**; drive
+//! faults, drives that cannot be brought up, and bus faults; the candump log replayed through
+//! the master's decoder.
+
+use std::path::PathBuf;
+use std::process::Output;
+use std::time::Duration;
+
+use rehab_canopen::candump::read_log;
+use rehab_canopen::{BusError, CanBus, CanFrame, Master};
+use rehab_common::config::{DriverConfig, SessionConfig};
+use rehab_tests::*;
+
+/// The drives' heartbeat-consumer time and the control period of the shipped config.
+const DRIVE_WATCHDOG_NS: u64 = 15_000_000;
+const PERIOD_NS: u64 = 1_000_000;
+
+fn robot_pc() -> PathBuf {
+    config_dir().join("robot_pc.cia402-sim.toml")
+}
+
+fn cia402_cmd(prefix: &Prefix, out: &OutDir, args: &[&str]) -> std::process::Command {
+    let robot_pc = robot_pc();
+    let mut all = vec!["--robot-pc", robot_pc.to_str().unwrap(), "--no-telemetry"];
+    all.extend_from_slice(args);
+    launch_cmd(&session("case1"), prefix, out, &all)
+}
+
+/// The drive simulator's events (`drive-events.jsonl`).
+fn drive_events(out: &OutDir) -> Vec<serde_json::Value> {
+    let text =
+        std::fs::read_to_string(out.0.join("drive-sim/drive-events.jsonl")).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+fn torque_offs(out: &OutDir) -> Vec<serde_json::Value> {
+    drive_events(out)
+        .into_iter()
+        .filter(|e| e["event"] == "torque_off")
+        .collect()
+}
+
+fn nothing_left(prefix: &Prefix, out: &OutDir, ctx: &str) {
+    assert_eq!(
+        pids_with(&[&prefix.0]),
+        Vec::<i32>::new(),
+        "stage processes left: {ctx}"
+    );
+    let bench = out.0.join("drive-sim");
+    assert_eq!(
+        pids_with(&["rehab-drive-sim", bench.to_str().unwrap()]),
+        Vec::<i32>::new(),
+        "drive simulator left: {ctx}"
+    );
+    assert_eq!(
+        prefix.shm_files(),
+        Vec::<String>::new(),
+        "shared memory left: {ctx}"
+    );
+}
+
+fn last(t: &Csv, col: &str) -> u64 {
+    (0..t.rows.len())
+        .rev()
+        .find(|&r| t.u64(r, "parts") & 1 != 0)
+        .map_or(0, |r| t.u64(r, col))
+}
+
+/// A real-time session through the CiA 402 path and the same on the simulated driver, in the
+/// same run: both finish within the platform's noise; the drives boot, enable and end
+/// disabled; the metrics agree within the stated tolerance (the drives' quantization and the
+/// bus's latency are what they cost, printed).
+#[test]
+fn a_session_through_cia402_runs_end_to_end_and_tracks_the_simulated_driver() {
+    let _one_at_a_time = realtime_lock();
+    let mut attempt = 0;
+    let (out, base) = loop {
+        let prefix = Prefix::new(&format!("c4e{attempt}"));
+        let out = OutDir::new(&format!("c4e{attempt}"));
+        let o = run(cia402_cmd(&prefix, &out, &["--seconds", "5"]));
+        let base_out = OutDir::new(&format!("c4b{attempt}"));
+        let b = run(launch_cmd(
+            &session("case1"),
+            &prefix,
+            &base_out,
+            &["--seconds", "5", "--no-telemetry"],
+        ));
+        println!(
+            "attempt {}: cia402\n{}\nsimulated\n{}",
+            attempt + 1,
+            stdout(&o),
+            stdout(&b)
+        );
+        let (s, bs) = (out.summary(), base_out.summary());
+        let fine = o.status.success()
+            && b.status.success()
+            && missed_within_noise(&s).is_ok()
+            && missed_within_noise(&bs).is_ok();
+        if fine || attempt == 2 || !(machine_blamed(&s) || machine_blamed(&bs)) {
+            assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+            assert!(b.status.success(), "{}", stderr(&b));
+            missed_within_noise(&s).unwrap_or_else(|e| panic!("cia402: {e}"));
+            missed_within_noise(&bs).unwrap_or_else(|e| panic!("simulated: {e}"));
+            nothing_left(&prefix, &out, "after a clean session");
+            break (out, base_out);
+        }
+        note_retry(
+            "cia402 end to end",
+            "the session's report blames the machine",
+        );
+        attempt += 1;
+    };
+    let (s, b) = (out.summary(), base.summary());
+    // The lifecycle, from the drives' side: boot-up, walked to operation enabled, disabled at
+    // the end; no torque off on their own.
+    let ev = drive_events(&out);
+    for node in [1, 2] {
+        let states: Vec<&str> = ev
+            .iter()
+            .filter(|e| e["node"] == node && e["event"] == "state")
+            .filter_map(|e| e["to"].as_str())
+            .collect();
+        assert!(
+            ev.iter().any(|e| e["node"] == node && e["event"] == "boot"),
+            "node {node} booted: {ev:?}"
+        );
+        let enabled = states
+            .iter()
+            .position(|s| *s == "operation enabled")
+            .unwrap_or_else(|| panic!("node {node} enabled: {states:?}"));
+        assert_eq!(
+            &states[enabled - 2..enabled],
+            ["ready to switch on", "switched on"],
+            "node {node}: the walk up"
+        );
+        assert_eq!(
+            states.last(),
+            Some(&"switch on disabled"),
+            "node {node} disabled at the end: {states:?}"
+        );
+    }
+    assert!(
+        torque_offs(&out).is_empty(),
+        "no watchdog fired in a clean session: {ev:?}"
+    );
+    // The bus: SYNC at 1 kHz for 5 s, its load as the wire model counts it.
+    let bus = &s["drive_bus"];
+    let load = bus["bus_load"].as_f64().unwrap();
+    assert!((0.45..0.65).contains(&load), "bus load {load}: {bus}");
+    assert!(bus["syncs"].as_u64().unwrap() >= 5000, "{bus}");
+    // The metrics: the same session within the tolerance the README states.
+    let m = |r: &serde_json::Value, k: &str| r["metrics"][k]["sae"].as_f64().unwrap_or(f64::NAN);
+    for (key, tol) in [("endpoint_error_desired", 0.25), ("control_torque", 0.25)] {
+        let (c, d) = (m(&s, key), m(&b, key));
+        let rel = (c - d).abs() / d.abs().max(1e-12);
+        println!(
+            "{key}: cia402 {c:.6}, simulated {d:.6}: {:.1} % apart (tolerance {:.0} %)",
+            100.0 * rel,
+            100.0 * tol
+        );
+        assert!(rel <= tol, "{key}: cia402 {c} vs simulated {d}");
+    }
+    // What the bus costs: the JointState goes out after the exchange (RPDOs, SYNC, TPDOs).
+    let lag = |o: &OutDir| {
+        let t = o.ticks();
+        let ts: Vec<u64> = (0..t.rows.len())
+            .filter(|&r| t.u64(r, "parts") & 1 != 0)
+            .map(|r| t.u64(r, "js_timestamp_ns"))
+            .collect();
+        let mut phase: Vec<u64> = ts.iter().map(|x| (x - ts[0]) % PERIOD_NS).collect();
+        phase.sort_unstable();
+        phase[phase.len() / 2]
+    };
+    println!("the exchange on the bus delays each JointState by {:.0} µs (median phase; simulated driver: {:.0} µs)", lag(&out) as f64 / 1e3, lag(&base) as f64 / 1e3);
+}
+
+fn ticks_without_timing(out: &OutDir) -> Vec<Vec<String>> {
+    let t = out.ticks();
+    let keep: Vec<usize> = t
+        .header
+        .iter()
+        .enumerate()
+        .filter(|(_, h)| !rehab_common::samples::TickRow::is_timing_field(h))
+        .map(|(i, _)| i)
+        .collect();
+    t.rows
+        .iter()
+        .map(|r| keep.iter().map(|&i| r[i].clone()).collect())
+        .collect()
+}
+
+/// Two lockstep runs through the drives are bit-identical (every field but the clocks'), and
+/// differ from the simulated driver only by the drives' quantization.
+#[test]
+fn two_lockstep_runs_through_cia402_are_bit_identical() {
+    let runs: Vec<OutDir> = (0..2)
+        .map(|k| {
+            let prefix = Prefix::new(&format!("c4l{k}"));
+            let out = OutDir::new(&format!("c4l{k}"));
+            let o = run(cia402_cmd(
+                &prefix,
+                &out,
+                &["--mode", "lockstep", "--seconds", "3"],
+            ));
+            assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+            out
+        })
+        .collect();
+    let (a, b) = (
+        ticks_without_timing(&runs[0]),
+        ticks_without_timing(&runs[1]),
+    );
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() >= 3000, "{} ticks", a.len());
+    for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(x, y, "tick {k} differs between two lockstep runs");
+    }
+    let prefix = Prefix::new("c4ls");
+    let sim = OutDir::new("c4ls");
+    assert!(run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &sim,
+        &["--mode", "lockstep", "--seconds", "3", "--no-telemetry"]
+    ))
+    .status
+    .success());
+    let (c, s) = (runs[0].ticks(), sim.ticks());
+    let worst = (0..3000)
+        .map(|r| {
+            (c.f64(r, "theta1") - s.f64(r, "theta1"))
+                .abs()
+                .max((c.f64(r, "theta2") - s.f64(r, "theta2")).abs())
+        })
+        .fold(0.0, f64::max);
+    let swing = (0..3000)
+        .map(|r| (s.f64(r, "theta1") - s.f64(0, "theta1")).abs())
+        .fold(0.0, f64::max);
+    println!("lockstep: the drives' quantization moves θ by at most {worst:.2e} rad over 3 s (the arm swings {swing:.3} rad)");
+    assert!(
+        swing > 0.05 && worst < 0.01 * swing && worst > 0.0,
+        "worst {worst}, swing {swing}"
+    );
+}
+
+/// The plant killed or stopped mid-session: the drives take the torque off on their own
+/// within the heartbeat-consumer time + one period of the fault, by their log; the supervisor
+/// names the plant; nothing hangs or is left.
+fn plant_gone(tag: &str, signal: i32, words: &str) {
+    let _one_at_a_time = realtime_lock();
+    let mut attempt = 0;
+    loop {
+        let prefix = Prefix::new(&format!("{tag}{attempt}"));
+        let out = OutDir::new(&format!("{tag}{attempt}"));
+        let mut cmd = cia402_cmd(&prefix, &out, &["--seconds", "4"]);
+        cmd.env("RUST_LOG", "info");
+        let mut launched = Running::start(cmd);
+        launched.wait_active();
+        std::thread::sleep(Duration::from_millis(800));
+        let plant = pids_with(&["rehab-plant", &prefix.0])[0];
+        let at = rehab_ipc::now_ns();
+        kill(plant, signal);
+        let code = launched.wait(Duration::from_secs(10));
+        let log = launched.log();
+        let s = out.summary();
+        let offs = torque_offs(&out);
+        let late: Vec<u64> = offs
+            .iter()
+            .map(|e| e["t_ns"].as_u64().unwrap().saturating_sub(at))
+            .collect();
+        let ctx = format!("{words}: torque off {late:?} ns after the fault: {offs:?}\n{s}\n{log}");
+        let in_time = offs.len() == 2 && late.iter().all(|&l| l <= DRIVE_WATCHDOG_NS + PERIOD_NS);
+        if !in_time && attempt < 2 && machine_blamed(&s) {
+            note_retry(
+                &format!("cia402 plant {words}"),
+                "the session's report blames the machine",
+            );
+            attempt += 1;
+            continue;
+        }
+        assert!(in_time, "{ctx}");
+        for e in &offs {
+            assert_eq!(e["cause"], "master heartbeat lost", "{ctx}");
+            assert_eq!(e["code"], 0x8130, "{ctx}");
+        }
+        println!("{words}: the drives took the torque off {:.2} / {:.2} ms after the fault (bound {} ms)", late[0] as f64 / 1e6, late[1] as f64 / 1e6, (DRIVE_WATCHDOG_NS + PERIOD_NS) / 1_000_000);
+        assert_eq!(code, Some(3), "{ctx}");
+        assert_eq!(s["culprit"], "plant", "{ctx}");
+        assert!(
+            s["failure"].as_str().unwrap_or_default().contains(words),
+            "{ctx}"
+        );
+        nothing_left(&prefix, &out, &ctx);
+        return;
+    }
+}
+
+#[test]
+fn sigkill_of_the_plant_and_the_drives_take_the_torque_off_on_their_own() {
+    plant_gone("c4k", libc::SIGKILL, "killed by signal 9");
+}
+
+#[test]
+fn sigstop_of_the_plant_and_the_drives_take_the_torque_off_on_their_own() {
+    plant_gone("c4s", libc::SIGSTOP, "plant` is hung");
+}
+
+/// Pins the calling thread to `cpu` at SCHED_FIFO `priority` and spins for `spin`.
+fn spin_at_fifo(cpu: usize, priority: i32, spin: Duration) -> Result<(), String> {
+    // SAFETY: a zeroed cpu_set_t is empty; CPU_SET with an index below CPU_SETSIZE; the
+    // calls act on this thread only (pid 0).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!(
+                "cannot pin to CPU {cpu}: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+        let p = libc::sched_param {
+            sched_priority: priority,
+        };
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
+            return Err(format!(
+                "SCHED_FIFO {priority}: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    let start = std::time::Instant::now();
+    while start.elapsed() < spin {
+        std::hint::spin_loop();
+    }
+    Ok(())
+}
+
+/// The plant starved on its core by a SCHED_FIFO spinner above its priority (99 over its 90,
+/// on CPU 1, for 200 ms): the drives, on their own CPU, take the torque off within the
+/// heartbeat-consumer time + one period of the spin's start; the session ends stopped.
+#[test]
+fn a_plant_starved_by_a_fifo_spinner_and_the_drives_take_the_torque_off() {
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("c4f");
+    let out = OutDir::new("c4f");
+    let mut launched = Running::start(cia402_cmd(&prefix, &out, &["--seconds", "4"]));
+    launched.wait_active();
+    std::thread::sleep(Duration::from_millis(800));
+    // The spinner's priority is checked from /proc once it runs: a refused SCHED_FIFO would
+    // starve nothing and prove nothing.
+    let spinner = std::thread::spawn(|| {
+        let tid = unsafe { libc::gettid() };
+        let at = rehab_ipc::now_ns();
+        (spin_at_fifo(1, 99, Duration::from_millis(200)), at, tid)
+    });
+    let (spun, at, _tid) = spinner.join().unwrap();
+    spun.unwrap_or_else(|e| panic!("the spinner did not run as asked: {e}"));
+    let code = launched.wait(Duration::from_secs(10));
+    let log = launched.log();
+    let offs = torque_offs(&out);
+    let late: Vec<u64> = offs
+        .iter()
+        .map(|e| e["t_ns"].as_u64().unwrap().saturating_sub(at))
+        .collect();
+    let s = out.summary();
+    let ctx = format!("torque off {late:?} ns after the spin began: {offs:?}\n{s}\n{log}");
+    assert_eq!(offs.len(), 2, "{ctx}");
+    assert!(
+        late.iter().all(|&l| l <= DRIVE_WATCHDOG_NS + PERIOD_NS),
+        "{ctx}"
+    );
+    println!(
+        "starved plant: the drives took the torque off {:.2} / {:.2} ms after the spin began",
+        late[0] as f64 / 1e6,
+        late[1] as f64 / 1e6
+    );
+    assert_ne!(
+        code,
+        Some(0),
+        "the session cannot have finished normally: {ctx}"
+    );
+    assert_ne!(s["outcome"], "finished", "{ctx}");
+    nothing_left(&prefix, &out, &ctx);
+}
+
+/// A drive fault mid-session (over-current on node 2 at its 1500th SYNC): EMCY, and a
+/// protective stop naming joint 2, node 2 and the code.
+#[test]
+fn a_drive_fault_mid_session_is_a_protective_stop_naming_joint_node_and_code() {
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("c4d");
+    let out = OutDir::new("c4d");
+    let o = run(cia402_cmd(
+        &prefix,
+        &out,
+        &[
+            "--seconds",
+            "3",
+            "--drive-sim-arg=--drive-fault=2:over-current@1500",
+        ],
+    ));
+    let s = out.summary();
+    let ctx = format!("{s}\n{}", stderr(&o));
+    assert_eq!(s["outcome"], "protective_stop", "{ctx}");
+    let reason = s["plant_stop"]["reason"].as_str().unwrap_or_default();
+    assert_eq!(
+        reason, "drive fault on joint 2 (node 2): error code 0x2310",
+        "{ctx}"
+    );
+    assert!(stderr(&o).contains("EMCY 0x2310 (over-current)"), "{ctx}");
+    let stop_tick = s["plant_stop"]["tick"].as_u64().unwrap();
+    assert!(
+        (1490..1510).contains(&stop_tick),
+        "stopped at tick {stop_tick}: {ctx}"
+    );
+    nothing_left(&prefix, &out, &ctx);
+}
+
+/// Drives that cannot be brought up start nothing, each with an error naming the node and
+/// what was found.
+#[test]
+fn drives_that_cannot_be_brought_up_start_nothing_and_are_named() {
+    for (k, (fault, words)) in [
+        ("2:never-enables", "node 2 did not reach operation enabled within 200 ms after controlword 0x000F: stuck at statusword 0x0233 (switched on)"),
+        ("1:silent", "node 1 did not boot within 2000 ms (no boot-up message 0x701)"),
+        ("1:device-type=0x00020191", "node 1 is not a CiA 402 drive: device type 0x1000 = 0x00020191"),
+        ("2:sdo-abort=0x6060", "node 2: SDO write of 0x6060:00 aborted by the drive: 0x06090030 (value range of parameter exceeded)"),
+        ("1:refuses-watchdog", "node 1 refused its heartbeat consumer 0x1016:01 (the drive's watchdog)"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let prefix = Prefix::new(&format!("c4u{k}"));
+        let out = OutDir::new(&format!("c4u{k}"));
+        let arg = format!("--drive-sim-arg=--drive-fault={fault}");
+        let o: Output = run(cia402_cmd(&prefix, &out, &["--seconds", "2", &arg]));
+        let err = stderr(&o);
+        let s = out.summary();
+        let ctx = format!("{fault}: {s}\n{err}");
+        assert!(!o.status.success(), "{ctx}");
+        assert!(err.contains(words), "the error names it ({words:?}): {ctx}");
+        assert_eq!(s["metrics"]["ticks"].as_u64().unwrap_or(0), 0, "no tick ran: {ctx}");
+        assert!(!drive_events(&out).iter().any(|e| e["to"] == "operation enabled" && fault.starts_with("1:")), "nothing enabled: {ctx}");
+        nothing_left(&prefix, &out, &ctx);
+    }
+}
+
+/// Bus faults: one position frame lost is held and counted and the session goes on; a run
+/// of them is a protective stop naming the joint; corrupted, unknown and malformed frames are
+/// counted, never trusted.
+#[test]
+fn bus_faults_are_held_counted_or_stop_and_never_trusted() {
+    let launch = |tag: &str, arg: &str| {
+        let prefix = Prefix::new(tag);
+        let out = OutDir::new(tag);
+        let o = run(cia402_cmd(
+            &prefix,
+            &out,
+            &[
+                "--seconds",
+                "2",
+                "--mode",
+                "lockstep",
+                &format!("--drive-sim-arg={arg}"),
+            ],
+        ));
+        let ctx = format!("{arg}: {}\n{}", out.summary(), stderr(&o));
+        nothing_left(&prefix, &out, &ctx);
+        (o, out, ctx)
+    };
+    // One TPDO1 of node 1 lost: the last reading held, counted; the session finishes.
+    let (o, out, ctx) = launch("c4b1", "--bus-fault=181:drop:1000:1");
+    assert!(o.status.success(), "{ctx}");
+    assert_eq!(out.summary()["drive_bus"]["dropped"], 1, "{ctx}");
+    let t = out.ticks();
+    assert!(
+        last(&t, "lost_feedback") >= 1,
+        "the lost frame counted: {ctx}"
+    );
+    // A run of 8 of node 2's: a protective stop, joint 2 named.
+    let (_, out, ctx) = launch("c4b2", "--bus-fault=182:drop:1000:8");
+    assert_eq!(
+        out.summary()["plant_stop"]["reason"],
+        "feedback of joint 2 (node 2) lost: a run of its position frames did not come",
+        "{ctx}"
+    );
+    // Corrupted: the CRC fails at the master, the frame is counted and not used.
+    let (o, out, ctx) = launch("c4b3", "--bus-fault=181:corrupt:1000:2");
+    assert!(o.status.success(), "{ctx}");
+    let t = out.ticks();
+    assert!(
+        last(&t, "bad_frames") >= 2 && last(&t, "lost_feedback") >= 2,
+        "{ctx}"
+    );
+    // A foreign station's unknown id and a TPDO1 of the wrong length: counted, never used.
+    let (o, out, ctx) = launch("c4b4", "--bus-inject=1F0#0011@1000");
+    assert!(o.status.success(), "{ctx}");
+    assert_eq!(last(&out.ticks(), "bad_frames"), 1, "{ctx}");
+    let (o, out, ctx) = launch("c4b5", "--bus-inject=181#00@1200");
+    assert!(o.status.success(), "{ctx}");
+    let t = out.ticks();
+    assert_eq!(
+        (last(&t, "bad_frames"), last(&t, "lost_feedback")),
+        (1, 0),
+        "{ctx}"
+    );
+}
+
+/// A bus that plays a candump log back to the master, frame by frame; what the master sends
+/// is dropped (its own frames are in the log too, and skipped by the decoder).
+struct Replay {
+    frames: std::vec::IntoIter<CanFrame>,
+}
+
+impl CanBus for Replay {
+    fn send(&mut self, _f: &CanFrame) -> Result<(), BusError> {
+        Ok(())
+    }
+    fn recv(&mut self, _t: Duration) -> Result<Option<CanFrame>, BusError> {
+        Ok(self.frames.next())
+    }
+}
+
+/// The bus log is candump's format, and a replay of it drives the master's decoder through
+/// the whole lifecycle: it reads back every position the plant published.
+#[test]
+fn the_candump_log_replays_through_the_masters_decoder() {
+    let prefix = Prefix::new("c4r");
+    let out = OutDir::new("c4r");
+    let o = run(cia402_cmd(
+        &prefix,
+        &out,
+        &["--seconds", "1", "--mode", "lockstep"],
+    ));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let log = out.0.join("drive-sim/can0.log");
+    let text = std::fs::read_to_string(&log).unwrap();
+    let first = text.lines().next().unwrap();
+    assert!(
+        first.starts_with('(') && first.ends_with(" can0 701#00"),
+        "{first}"
+    );
+    let frames: Vec<CanFrame> =
+        read_log(std::io::BufReader::new(std::fs::File::open(&log).unwrap()))
+            .unwrap_or_else(|(line, e)| panic!("{}: line {line}: {e}", log.display()))
+            .into_iter()
+            .map(|(_, f)| f)
+            .collect();
+    let cfg = SessionConfig::load(&session("case1"))
+        .unwrap()
+        .with_robot_pc_file(&robot_pc())
+        .unwrap();
+    let DriverConfig::Cia402(c) = &cfg.robot_pc.driver else {
+        panic!("not cia402")
+    };
+    let drives = c
+        .joints
+        .iter()
+        .map(|j| rehab_drivers::cia402::drive_settings(j))
+        .collect();
+    let settings = rehab_drivers::cia402::master_settings(c, cfg.control_period_s);
+    let mut master = Master::new(
+        Replay {
+            frames: frames.into_iter(),
+        },
+        settings,
+        drives,
+    );
+    master.configure().unwrap();
+    master.activate().unwrap();
+    let scale = rehab_drivers::cia402::scaling(&c.joints[0]);
+    let mut decoded = vec![scale.rad(master.feedback(0).position_counts)];
+    while master.exchange(&[0, 0], false).is_ok() {
+        let f = master.feedback(0);
+        if f.fresh {
+            decoded.push(scale.rad(f.position_counts));
+        }
+    }
+    let t = out.ticks();
+    let published: Vec<f64> = (0..t.rows.len())
+        .filter(|&r| t.u64(r, "parts") & 1 != 0)
+        .map(|r| t.f64(r, "theta1"))
+        .collect();
+    let distinct = |v: &[f64]| {
+        let mut d: Vec<f64> = v.to_vec();
+        d.dedup_by(|a, b| a.to_bits() == b.to_bits());
+        d
+    };
+    let (decoded, published) = (distinct(&decoded), distinct(&published));
+    assert!(published.len() > 500, "{} distinct angles", published.len());
+    // Every angle the plant published, in order, is what the replayed log decodes to.
+    let at = decoded
+        .iter()
+        .position(|x| x.to_bits() == published[0].to_bits())
+        .expect("the first angle in the replay");
+    assert_eq!(
+        &decoded[at..at + published.len()],
+        &published[..],
+        "the replay decodes the session's angles"
+    );
+    nothing_left(&prefix, &out, "replay");
+}
+
+/// The shipped bench-top config validates, and the config rejects a drive watchdog longer than
+/// the hold time, naming file, field and rule.
+#[test]
+fn the_config_rejects_a_drive_watchdog_longer_than_the_hold_time() {
+    let dir = OutDir::new("c4c");
+    std::fs::create_dir_all(&dir.0).unwrap();
+    let text = std::fs::read_to_string(robot_pc())
+        .unwrap()
+        .replace("drive_watchdog_ms = 15", "drive_watchdog_ms = 25");
+    let bad = dir.0.join("robot_pc.toml");
+    std::fs::write(&bad, text).unwrap();
+    std::fs::copy(
+        config_dir().join("zenoh/robot-peer.json5"),
+        dir.0.join("robot-peer.json5"),
+    )
+    .ok();
+    let e = SessionConfig::load(&session("case1"))
+        .unwrap()
+        .with_robot_pc_file(&bad)
+        .unwrap_err();
+    assert_eq!(e.field, "driver.drive_watchdog_ms", "{e}");
+    assert!(e.rule.contains("hold time (20 ms)"), "{e}");
+    assert!(e.to_string().starts_with(&bad.display().to_string()), "{e}");
+}
