@@ -333,6 +333,15 @@ fn spin_at_fifo(cpu: usize, priority: i32, spin: Duration) -> Result<(), String>
             ));
         }
     }
+    // What the kernel says this thread runs at: policy 1 (SCHED_FIFO) at `priority`
+    // (/proc's stat fields 40 and 41).
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").map_err(|e| e.to_string())?;
+    let after = stat.rsplit_once(')').map_or("", |(_, a)| a);
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let (rt, policy) = (fields.get(37).copied(), fields.get(38).copied());
+    if (rt, policy) != (Some(&priority.to_string()[..]), Some("1")) {
+        return Err(format!("/proc says rt_priority {rt:?}, policy {policy:?}"));
+    }
     let start = std::time::Instant::now();
     while start.elapsed() < spin {
         std::hint::spin_loop();
@@ -354,11 +363,10 @@ fn a_plant_starved_by_a_fifo_spinner_and_the_drives_take_the_torque_off() {
     // The spinner's priority is checked from /proc once it runs: a refused SCHED_FIFO would
     // starve nothing and prove nothing.
     let spinner = std::thread::spawn(|| {
-        let tid = unsafe { libc::gettid() };
         let at = rehab_ipc::now_ns();
-        (spin_at_fifo(1, 99, Duration::from_millis(200)), at, tid)
+        (spin_at_fifo(1, 99, Duration::from_millis(200)), at)
     });
-    let (spun, at, _tid) = spinner.join().unwrap();
+    let (spun, at) = spinner.join().unwrap();
     spun.unwrap_or_else(|e| panic!("the spinner did not run as asked: {e}"));
     let code = launched.wait(Duration::from_secs(10));
     let log = launched.log();
