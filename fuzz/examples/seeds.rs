@@ -59,6 +59,36 @@ fn main() {
         };
         write("frame", &format!("seed-{k}"), &f.encode());
     }
+    // CAN traffic as the drives answer the master: boot-ups, SDO answers (an expedited
+    // upload, a download ack, an abort), statuswords, positions, an EMCY, a heartbeat; then the
+    // same with one datagram corrupted, and as candump text.
+    let frames: Vec<rehab_canopen::CanFrame> = [
+        (0x701, &[0x00][..]),
+        (0x702, &[0x00]),
+        (0x581, &[0x43, 0x00, 0x10, 0x00, 0x92, 0x01, 0x02, 0x00]),
+        (0x581, &[0x60, 0x00, 0x14, 0x01, 0, 0, 0, 0]),
+        (0x582, &[0x80, 0x60, 0x60, 0x00, 0x30, 0x00, 0x09, 0x06]),
+        (0x281, &[0x37, 0x02, 0x00, 0x00]),
+        (0x181, &[0x10, 0x27, 0, 0, 0xF4, 0x01, 0, 0]),
+        (0x182, &[0x20, 0x4E, 0, 0, 0x0C, 0xFE, 0xFF, 0xFF]),
+        (0x082, &[0x10, 0x23, 0x11, 0, 0, 0, 0, 0]),
+        (0x701, &[0x05]),
+        (0x1F0, &[0x00, 0x11]),
+    ]
+    .iter()
+    .map(|(id, d)| rehab_canopen::CanFrame::new(*id, d).expect("a valid frame"))
+    .collect();
+    let datagrams: Vec<u8> = frames.iter().flat_map(|f| f.to_datagram()).collect();
+    write("can_master", "seed-0", &datagrams);
+    let mut corrupted = datagrams.clone();
+    corrupted[6 * 16 + 9] ^= 0x40;
+    write("can_master", "seed-1", &corrupted);
+    let text: String = frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| f.candump_line(1_700_000_000_000_000_000 + k as u64 * 1000, "can0") + "\n")
+        .collect();
+    write("can_master", "seed-2", text.as_bytes());
     for name in ["case1", "case2", "passive"] {
         let cfg = SessionConfig::load(Path::new(&format!("config/session/{name}.toml")))
             .expect("a committed session");

@@ -85,3 +85,88 @@ pub fn session(data: &[u8]) {
         });
     }
 }
+
+/// A bus that hands the master the fuzzer's bytes as datagrams (16 bytes each), then
+/// silence; what the master sends is dropped.
+struct FuzzBus<'a> {
+    chunks: std::slice::Chunks<'a, u8>,
+    malformed: u64,
+}
+
+impl rehab_canopen::CanBus for FuzzBus<'_> {
+    fn send(&mut self, _f: &rehab_canopen::CanFrame) -> Result<(), rehab_canopen::BusError> {
+        Ok(())
+    }
+    fn recv(
+        &mut self,
+        _t: std::time::Duration,
+    ) -> Result<Option<rehab_canopen::CanFrame>, rehab_canopen::BusError> {
+        for c in self.chunks.by_ref() {
+            match rehab_canopen::CanFrame::from_datagram(c) {
+                Ok(f) => return Ok(Some(f)),
+                Err(_) => self.malformed += 1,
+            }
+        }
+        Ok(None)
+    }
+    fn malformed(&self) -> u64 {
+        self.malformed
+    }
+}
+
+/// Frames arriving at the CiA 402 master: the bytes as candump text line by line, then as
+/// datagrams through the master's whole lifecycle (configure, activate, cycles). Nothing may
+/// panic, and the master counts no more bad frames than it was given.
+pub fn can_master(data: &[u8]) {
+    use rehab_canopen::master::{AbortConnection, DriveSettings, Master, MasterSettings};
+    use rehab_canopen::units::JointScaling;
+    use std::time::Duration;
+    if let Ok(text) = std::str::from_utf8(data) {
+        for line in text.lines() {
+            let _ = rehab_canopen::CanFrame::parse_candump_line(line);
+        }
+    }
+    let ms = Duration::from_millis;
+    let settings = MasterSettings {
+        master_node: 127,
+        period: ms(1),
+        heartbeat_producer: ms(5),
+        drive_watchdog: ms(15),
+        drive_heartbeat: ms(10),
+        drive_heartbeat_timeout: ms(50),
+        rpdo_timeout: ms(18),
+        abort_connection: AbortConnection::DisableVoltage,
+        boot_timeout: ms(1),
+        sdo_timeout: ms(1),
+        state_timeout: ms(1),
+        feedback_timeout: Duration::from_micros(100),
+        max_lost_feedback: 5,
+    };
+    let drive = |node| DriveSettings {
+        node,
+        scaling: JointScaling {
+            counts_per_rev: 16384,
+            gear_ratio: 50.0,
+            direction: 1,
+            rated_torque_nm: 0.25,
+            zero_offset_counts: 0,
+        },
+        max_torque_permille: 880,
+        position_limits_counts: (-400_000, 400_000),
+        device_type: None,
+        vendor_id: None,
+        product_code: None,
+    };
+    let bus = FuzzBus {
+        chunks: data.chunks(16),
+        malformed: 0,
+    };
+    let mut master = Master::new(bus, settings, vec![drive(1), drive(2)]);
+    let _ = master.configure();
+    let _ = master.activate();
+    for _ in 0..(data.len() / 16 + 1).min(64) {
+        let _ = master.exchange(&[100, -100], false);
+    }
+    let c = master.counts();
+    assert!(c.malformed + c.unknown + c.late_feedback <= (data.len() / 16 + 1) as u64);
+}

@@ -31,3 +31,8 @@ fn the_frame_corpus_replays() {
 fn the_session_corpus_replays() {
     replay("session", rehab_fuzz::session);
 }
+
+#[test]
+fn the_can_master_corpus_replays() {
+    replay("can_master", rehab_fuzz::can_master);
+}

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use rehab_canopen::candump::read_log;
 use rehab_canopen::{BusError, CanBus, CanFrame, Master};
-use rehab_common::config::{DriverConfig, SessionConfig};
+use rehab_common::config::SessionConfig;
 use rehab_tests::*;
 
 /// The drives' heartbeat-consumer time and the control period of the shipped config.
@@ -563,7 +563,7 @@ fn the_candump_log_replays_through_the_masters_decoder() {
         .unwrap()
         .with_robot_pc_file(&robot_pc())
         .unwrap();
-    let DriverConfig::Cia402(c) = &cfg.robot_pc.driver else {
+    let Some(c) = cfg.robot_pc.driver.cia402() else {
         panic!("not cia402")
     };
     let drives = c
@@ -634,7 +634,7 @@ fn the_config_rejects_a_drive_watchdog_longer_than_the_hold_time() {
         .unwrap()
         .with_robot_pc_file(&bad)
         .unwrap_err();
-    assert_eq!(e.field, "driver.drive_watchdog_ms", "{e}");
+    assert_eq!(e.field, "driver.cia402.drive_watchdog_ms", "{e}");
     assert!(e.rule.contains("hold time (20 ms)"), "{e}");
     assert!(e.to_string().starts_with(&bad.display().to_string()), "{e}");
 }

@@ -557,6 +557,10 @@ fn decode_by_schema(schema: &str, data: &[u8]) -> Vec<(String, Vec<f64>, String)
         let (ty, name) = line.split_once(' ').expect("`type name`");
         let (values, text) = match ty {
             "uint8" => (vec![take(&mut pos, 1)[0] as f64], String::new()),
+            "uint16" => (
+                vec![u16::from_le_bytes(take(&mut pos, 2).try_into().unwrap()) as f64],
+                String::new(),
+            ),
             "uint32" => (
                 vec![u32::from_le_bytes(take(&mut pos, 4).try_into().unwrap()) as f64],
                 String::new(),

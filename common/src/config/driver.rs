@@ -1,7 +1,8 @@
 //! The `[driver]` table of `robot_pc.toml`: which driver the plant runs behind the enforcement
 //! layer, and its typed settings — `kind = "simulated"` (the embedded default: the arm and
-//! its virtual patient in the plant process) or `kind = "cia402"` (two CiA 402 servo drives
-//! over CANopen, on a SocketCAN interface or the drive simulator's emulated bus).
+//! its virtual patient in the plant process) or `kind = "cia402"` with `[driver.cia402]` (two
+//! CiA 402 servo drives over CANopen, on a SocketCAN interface or the drive simulator's
+//! emulated bus).
 
 use std::path::Path;
 
@@ -9,14 +10,50 @@ use serde::{Deserialize, Serialize};
 
 use super::{Check, ConfigError};
 
+/// The `[driver]` table: its `kind`, and the settings of that kind in a sub-table
+/// (`[driver.cia402]`). A plain struct, so that every serde format (the recording's postcard
+/// attachment too) carries it.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum DriverConfig {
+#[serde(deny_unknown_fields)]
+pub struct DriverConfig {
+    pub kind: DriverKind,
+    #[serde(default)]
+    pub cia402: Option<Cia402Config>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriverKind {
     /// The simulated arm in the plant process.
     #[default]
     Simulated,
-    /// CiA 402 drives over CANopen.
-    Cia402(Cia402Config),
+    /// CiA 402 drives over CANopen (`[driver.cia402]`).
+    Cia402,
+}
+
+impl DriverConfig {
+    /// The CiA 402 settings, when that is the driver chosen.
+    pub fn cia402(&self) -> Option<&Cia402Config> {
+        match self.kind {
+            DriverKind::Cia402 => self.cia402.as_ref(),
+            DriverKind::Simulated => None,
+        }
+    }
+
+    pub fn validate(
+        &self,
+        file: &Path,
+        period_s: f64,
+        hold_time_s: f64,
+    ) -> Result<(), ConfigError> {
+        let c = Check { file };
+        match (self.kind, &self.cia402) {
+            (DriverKind::Simulated, None) => Ok(()),
+            (DriverKind::Simulated, Some(_)) => Err(c.err("driver.cia402", "is set but driver.kind is \"simulated\": choose kind = \"cia402\" or remove the table")),
+            (DriverKind::Cia402, None) => Err(c.err("driver.cia402", "kind = \"cia402\" needs its [driver.cia402] table")),
+            (DriverKind::Cia402, Some(d)) => d.validate(file, period_s, hold_time_s),
+        }
+    }
 }
 
 /// Where the CAN bus is.
@@ -130,7 +167,7 @@ impl Cia402Config {
         hold_time_s: f64,
     ) -> Result<(), ConfigError> {
         let c = Check { file };
-        let f = |name: &str| format!("driver.{name}");
+        let f = |name: &str| format!("driver.cia402.{name}");
         if ![125_000, 250_000, 500_000, 1_000_000].contains(&self.bitrate_bps) {
             return Err(c.err(
                 &f("bitrate_bps"),

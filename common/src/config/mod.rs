@@ -14,7 +14,8 @@ use serde::{Deserialize, Serialize};
 pub mod driver;
 
 pub use driver::{
-    AbortConnection, BusKind, Cia402Config, DriveSimulatorConfig, DriverConfig, JointDriveConfig,
+    AbortConnection, BusKind, Cia402Config, DriveSimulatorConfig, DriverConfig, DriverKind,
+    JointDriveConfig,
 };
 
 use crate::exercise::Exercise;
@@ -405,10 +406,7 @@ impl RobotPcConfig {
                 ),
             ));
         }
-        match &self.driver {
-            DriverConfig::Simulated => {}
-            DriverConfig::Cia402(d) => d.validate(file, control_period_s, hold_time_s)?,
-        }
+        self.driver.validate(file, control_period_s, hold_time_s)?;
         let cpus = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);

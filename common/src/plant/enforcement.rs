@@ -46,7 +46,7 @@ pub struct Enforced<D> {
 }
 
 impl<D: Driver> Enforced<D> {
-    /// Wraps a driver (configured and activated) with the session's limits and hold time. A
+    /// Wraps a (configured) driver with the session's limits and hold time. A
     /// driver that cannot give its first reading starts in protective stop, at rest at zero.
     pub fn wrap(mut driver: D, cfg: &SessionConfig) -> Enforced<D> {
         let model = RobotModel::new(&cfg.robot);
@@ -83,6 +83,11 @@ impl<D: Driver> Enforced<D> {
     /// What the driver counted going wrong without a stop.
     pub fn driver_counts(&self) -> DriverCounts {
         self.driver.counts()
+    }
+
+    /// Before the start: the driver arms its drives' watchdog and enables them.
+    pub fn activate(&mut self) -> Result<(), SetupError> {
+        self.driver.activate()
     }
 
     /// The end of the session: the driver disables its drives.

@@ -8,7 +8,7 @@
 //! under them, and each drive answers its position (INT32 counts) and velocity: quantized as
 //! a drive quantizes. The simulated arm's time advances with SYNC only.
 //!
-//! It runs as hardware would: on its own CPU at its own priority (`[driver.simulator]`), so a
+//! It runs as hardware would: on its own CPU at its own priority (`[driver.cia402.simulator]`), so a
 //! plant starved on the loop's core cannot starve the drives' watchdogs. It writes the bus log
 //! as an analyzer sees the wire (`can0.log`, candump format), the drives' events
 //! (`drive-events.jsonl`: boot, state changes, faults, torque off with its cause and the
@@ -128,7 +128,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         args.period_s,
         args.robot_pc.as_deref(),
     )?;
-    let rehab_common::config::DriverConfig::Cia402(driver) = cfg.robot_pc.driver.clone() else {
+    let Some(driver) = cfg.robot_pc.driver.cia402().cloned() else {
         anyhow::bail!(
             "{}: [driver] kind is not cia402: nothing to simulate",
             cfg.sources.robot_pc.display()
@@ -136,7 +136,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     };
     let Some(sim) = driver.simulator.clone() else {
         anyhow::bail!(
-            "{}: [driver.simulator] is missing (bus = \"emulated\" needs one)",
+            "{}: [driver.cia402.simulator] is missing (bus = \"emulated\" needs one)",
             cfg.sources.robot_pc.display()
         );
     };

@@ -43,7 +43,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use std::time::Duration;
 
-use rehab_common::config::{DriverConfig, LoopMode};
+use rehab_common::config::LoopMode;
 use rehab_common::plant::{Driver, Enforced, SimulatedArm};
 use rehab_common::samples::Stage;
 use rehab_drivers::{Cia402Driver, NullDriver, SimulatedRobot};
@@ -56,17 +56,18 @@ fn main() -> std::process::ExitCode {
     exit_on_error(Stage::Plant, run())
 }
 
-/// The driver the config names, configured and activated.
+/// The driver the config names, configured (the plant's loop activates it once its ports are
+/// open: from then on the drives' watchdogs must be fed every few milliseconds).
 fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
     let arm = SimulatedArm::new(&ctx.cfg)?;
-    let mut driver: Box<dyn Driver> = match (&ctx.cfg.robot_pc.driver, ctx.args.null) {
+    let mut driver: Box<dyn Driver> = match (ctx.cfg.robot_pc.driver.cia402(), ctx.args.null) {
         (_, true) => Box::new(NullDriver::new(arm.state().theta)),
-        (DriverConfig::Simulated, false) => {
+        (None, false) => {
             let estop_open = Arc::new(AtomicBool::new(false));
             signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_open.clone())?;
             Box::new(SimulatedRobot { arm, estop_open })
         }
-        (DriverConfig::Cia402(c), false) => {
+        (Some(c), false) => {
             // Lockstep waits for the feedback as long as the master's heartbeat period, well
             // inside every drive watchdog: a slow machine then loses no frame, and no bit.
             let lockstep = ctx.args.mode == LoopMode::Lockstep;

@@ -6,6 +6,8 @@
 
 use std::time::Duration;
 
+use anyhow::Context;
+
 use rehab_common::config::LoopMode;
 use rehab_common::faults::FaultPlan;
 use rehab_common::plant::{ControlledStopCause, Driver, Enforced, PlantMode};
@@ -152,6 +154,11 @@ impl<'a> PlantLoop<'a> {
     /// Runs the phases to the end.
     pub fn run(mut self) -> anyhow::Result<()> {
         self.ctx.enter_realtime()?;
+        // Last before ready: from here on the drives' watchdogs are fed every period.
+        let file = self.ctx.cfg.sources.robot_pc.display().to_string();
+        self.plant.activate().with_context(|| {
+            format!("the driver of {file} did not activate; the session does not start")
+        })?;
         self.ctx.report(StageState::Ready, 0, (0, 0, 0))?;
         self.last_heard = now_ns();
         let mut phase = Phase::AwaitingStart;

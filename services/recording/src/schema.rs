@@ -325,8 +325,12 @@ mod tests {
             s.starts_with("uint64 tick\nuint64 timestamp_ns\nfloat64[2] theta\n"),
             "{s}"
         );
-        assert!(s.ends_with("uint32 overrun_ticks\n"), "{s}");
-        assert_eq!(s.lines().count(), 18);
+        assert!(s.contains("uint8 stop_detail\nuint16 stop_word\n"), "{s}");
+        assert!(
+            s.ends_with("uint32 overrun_ticks\nuint32 lost_feedback\nuint32 bad_frames\n"),
+            "{s}"
+        );
+        assert_eq!(s.lines().count(), 21);
         assert!(TorqueCommand::schema().contains("float64[2] k_hat\n"));
         assert!(SessionEvent::schema().contains("string text\n"));
     }

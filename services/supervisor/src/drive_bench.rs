@@ -1,4 +1,4 @@
-//! The drive simulator beside the group (`[driver.simulator]` of a cia402 robot_pc with an
+//! The drive simulator beside the group (`[driver.cia402.simulator]` of a cia402 robot_pc with an
 //! emulated bus): started before the plant, since the plant's configure needs the drives on
 //! the bus, and stopped after the group (the drives then see the master go and log it). It is
 //! hardware to the group, not a stage: the supervisor does not watch it; the plant's master
@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context};
-use rehab_common::config::{BusKind, DriverConfig, SessionConfig};
+use rehab_common::config::{BusKind, SessionConfig};
 
 use crate::session::LaunchOptions;
 
@@ -22,7 +22,10 @@ pub struct DriveBench {
 
 /// Whether this session's driver needs the drive simulator.
 pub fn needed(cfg: &SessionConfig) -> bool {
-    matches!(&cfg.robot_pc.driver, DriverConfig::Cia402(d) if d.bus == BusKind::Emulated && d.simulator.is_some())
+    cfg.robot_pc
+        .driver
+        .cia402()
+        .is_some_and(|d| d.bus == BusKind::Emulated && d.simulator.is_some())
 }
 
 impl DriveBench {
