@@ -3,7 +3,9 @@
 //! emulated bus. A session end to end against the simulated driver; lockstep bit-identity;
 //! **the drives' own watchdog proven by killing, stopping and starving the plant**; drive
 //! faults, drives that cannot be brought up, and bus faults; the candump log replayed through
-//! the master's decoder.
+//! the master's decoder. Every session here takes the real-time lock: the drives' watchdog
+//! (15 ms) is a timing guarantee, and two sessions at once on two cores are not the shipped
+//! machine.
 
 use std::path::PathBuf;
 use std::process::Output;
@@ -198,6 +200,7 @@ fn ticks_without_timing(out: &OutDir) -> Vec<Vec<String>> {
 /// differ from the simulated driver only by the drives' quantization.
 #[test]
 fn two_lockstep_runs_through_cia402_are_bit_identical() {
+    let _one_at_a_time = realtime_lock();
     let runs: Vec<OutDir> = (0..2)
         .map(|k| {
             let prefix = Prefix::new(&format!("c4l{k}"));
@@ -262,7 +265,9 @@ fn plant_gone(tag: &str, signal: i32, words: &str) {
         let mut launched = Running::start(cmd);
         launched.wait_active();
         std::thread::sleep(Duration::from_millis(800));
-        let plant = pids_with(&["rehab-plant", &prefix.0])[0];
+        let Some(&plant) = pids_with(&["rehab-plant", &prefix.0]).first() else {
+            panic!("the plant is gone before the fault:\n{}", launched.log());
+        };
         let at = rehab_ipc::now_ns();
         kill(plant, signal);
         let code = launched.wait(Duration::from_secs(10));
@@ -433,6 +438,7 @@ fn a_drive_fault_mid_session_is_a_protective_stop_naming_joint_node_and_code() {
 /// what was found.
 #[test]
 fn drives_that_cannot_be_brought_up_start_nothing_and_are_named() {
+    let _one_at_a_time = realtime_lock();
     for (k, (fault, words)) in [
         ("2:never-enables", "node 2 did not reach operation enabled within 200 ms after controlword 0x000F: stuck at statusword 0x0233 (switched on)"),
         ("1:silent", "node 1 did not boot within 2000 ms (no boot-up message 0x701)"),
@@ -463,6 +469,7 @@ fn drives_that_cannot_be_brought_up_start_nothing_and_are_named() {
 /// counted, never trusted.
 #[test]
 fn bus_faults_are_held_counted_or_stop_and_never_trusted() {
+    let _one_at_a_time = realtime_lock();
     let launch = |tag: &str, arg: &str| {
         let prefix = Prefix::new(tag);
         let out = OutDir::new(tag);
@@ -538,6 +545,7 @@ impl CanBus for Replay {
 /// the whole lifecycle: it reads back every position the plant published.
 #[test]
 fn the_candump_log_replays_through_the_masters_decoder() {
+    let _one_at_a_time = realtime_lock();
     let prefix = Prefix::new("c4r");
     let out = OutDir::new("c4r");
     let o = run(cia402_cmd(

@@ -333,8 +333,10 @@ fn plant_cell(fault: &str, words: &str) {
     exited_in_time_leaving_nothing(&f, &prefix, FAULT_TICK - 1, &ctx);
 }
 
-/// The plant process gone, stopped or spinning: no software can act for it; the drive's own
-/// watchdog must (README, "The drive-watchdog contract"). The supervisor reports it.
+/// The plant process gone, stopped or spinning, on the simulated driver: the supervisor names
+/// it. No software can act for such a plant; the drives' own watchdog must, and
+/// `tests/tests/cia402.rs` proves it on the CiA 402 path (SIGKILL, SIGSTOP and a FIFO spinner:
+/// the drives' torque off within the heartbeat-consumer time + one period, by their log).
 #[test]
 fn plant_sigkill() {
     plant_cell("sigkill", "died: killed by signal 9");
