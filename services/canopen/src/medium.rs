@@ -160,7 +160,7 @@ impl Medium {
 
     /// The next frame off the wire, arbitrated among the stations' first frames; `None` when
     /// every queue is empty.
-    pub fn next(&mut self) -> Option<Delivery> {
+    pub fn transmit_next(&mut self) -> Option<Delivery> {
         let earliest = self
             .queues
             .iter()
@@ -233,7 +233,7 @@ mod tests {
         m.enqueue(1, f(0x182, 8), 0);
         m.enqueue(2, f(0x181, 8), 0);
         m.enqueue(0, f(0x080, 0), 0);
-        let order: Vec<(u16, u64)> = std::iter::from_fn(|| m.next())
+        let order: Vec<(u16, u64)> = std::iter::from_fn(|| m.transmit_next())
             .map(|d| (d.frame.id(), d.at_ns))
             .collect();
         assert_eq!(
@@ -250,7 +250,7 @@ mod tests {
         for id in [0x201, 0x202, 0x080] {
             m.enqueue(0, f(id, 4.min(id as usize)), 10);
         }
-        let ids: Vec<u16> = std::iter::from_fn(|| m.next())
+        let ids: Vec<u16> = std::iter::from_fn(|| m.transmit_next())
             .map(|d| d.frame.id())
             .collect();
         assert_eq!(ids, vec![0x201, 0x202, 0x080]);
@@ -260,7 +260,7 @@ mod tests {
     fn an_idle_bus_starts_a_frame_when_it_is_queued() {
         let mut m = Medium::new(500_000, 1, vec![]);
         m.enqueue(0, f(0x080, 0), 1_000_000);
-        let d = m.next().unwrap();
+        let d = m.transmit_next().unwrap();
         assert_eq!((d.started_ns, d.at_ns), (1_000_000, 1_110_000));
     }
 
@@ -275,18 +275,18 @@ mod tests {
         let mut dropped = vec![];
         for _ in 0..4 {
             m.enqueue(0, f(0x181, 8), 0);
-            dropped.push(!m.next().unwrap().delivered);
+            dropped.push(!m.transmit_next().unwrap().delivered);
         }
         assert_eq!(dropped, vec![false, true, true, false]);
         m.enqueue(0, f(0x182, 8), 0);
-        let d = m.next().unwrap();
+        let d = m.transmit_next().unwrap();
         assert!(d.corrupted);
         assert!(
             CanFrame::from_datagram(&d.datagram()).is_err(),
             "a corrupted frame fails its CRC"
         );
         m.enqueue(0, f(0x283, 4), 0);
-        let d = m.next().unwrap();
+        let d = m.transmit_next().unwrap();
         assert_eq!(d.at_ns - d.started_ns, 95_000 + 5000);
         let s = m.stats();
         assert_eq!((s.dropped, s.corrupted, s.delayed), (2, 1, 1));

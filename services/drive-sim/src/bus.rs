@@ -181,7 +181,7 @@ impl Bench {
 
     /// Every queued frame through the wire; the drives answer as each leaves it.
     fn transmit(&mut self) -> anyhow::Result<()> {
-        while let Some(d) = self.medium.next() {
+        while let Some(d) = self.medium.transmit_next() {
             self.first_frame_ns.get_or_insert(d.started_ns);
             self.last_frame_ns = d.at_ns;
             // A dropped frame went over the wire (the analyzer saw it); a corrupted one failed

@@ -280,6 +280,9 @@ pub fn metrics_of(
 
 /// The what-if: the recorded estimates through another controller (another kind, other
 /// gains), against the recorded commands. Open loop: the plant's answer to the new commands is
+/// Per joint: Σ|τ|, max |τ|, Σ(τ − τ_recorded)²; and the ticks summed.
+type TorqueSums = ([f64; 2], [f64; 2], [f64; 2], u64);
+
 /// not simulated; what differs is what the controller would have commanded.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct WhatIf {
@@ -306,12 +309,12 @@ pub fn what_if(
     for (label, c, kind) in alternatives {
         runs.push((label.clone(), *kind, stage(c, *kind)));
     }
-    let mut sums = vec![([0.0f64; 2], [0.0f64; 2], [0.0f64; 2], 0u64); runs.len()];
+    let mut sums: Vec<TorqueSums> = vec![([0.0f64; 2], [0.0f64; 2], [0.0f64; 2], 0u64); runs.len()];
     let mut recorded: BTreeMap<u64, [f64; 2]> = BTreeMap::new();
     let mut outputs: Vec<BTreeMap<u64, [f64; 2]>> = vec![BTreeMap::new(); runs.len()];
     let flush = |recorded: &mut BTreeMap<u64, [f64; 2]>,
                  outputs: &mut Vec<BTreeMap<u64, [f64; 2]>>,
-                 sums: &mut Vec<([f64; 2], [f64; 2], [f64; 2], u64)>| {
+                 sums: &mut Vec<TorqueSums>| {
         let ticks: Vec<u64> = recorded.keys().copied().collect();
         for t in ticks {
             if outputs.iter().all(|o| o.contains_key(&t)) {

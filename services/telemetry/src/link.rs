@@ -135,8 +135,9 @@ fn open_error(e: &zenoh::Error) -> String {
 enum Opening {
     Open(zenoh::Session),
     /// It could not open (port taken, router unreachable, credentials refused): it tries
-    /// again every [`RETRY_OPEN`], dropping what the loop hands it meanwhile.
-    Retry(zenoh::Config),
+    /// again every [`RETRY_OPEN`], dropping what the loop hands it meanwhile. (Boxed: a
+    /// config is twenty times a session's handle.)
+    Retry(Box<zenoh::Config>),
 }
 
 struct Shared {
@@ -182,7 +183,7 @@ impl TelemetryLink {
                     &notes,
                     format!("telemetry is offline: {why}; the session runs and is recorded here; trying again every {} s", RETRY_OPEN.as_secs()),
                 );
-                let link = Self::spawn(Opening::Retry(config), info, queue, notes)?;
+                let link = Self::spawn(Opening::Retry(Box::new(config)), info, queue, notes)?;
                 Ok((link, Some(why)))
             }
         }
@@ -417,7 +418,7 @@ fn publish_loop(
     }));
     let (session, running) = match opening {
         Opening::Open(session) => (session, None),
-        Opening::Retry(config) => match open_when_possible(config, &rx, &shared, notes) {
+        Opening::Retry(config) => match open_when_possible(*config, &rx, &shared, notes) {
             Some(opened) => opened,
             None => return,
         },
