@@ -1,4 +1,5 @@
 //! Closed-loop properties of the controllers on the simulated robot (issue: control core).
+#![allow(clippy::needless_range_loop)] // per-joint formulas, indexed as the paper writes them
 
 mod support;
 
@@ -27,8 +28,8 @@ fn eso_converges_to_a_constant_patient_torque_within_one_percent_in_under_200_ms
         let rel = (0..2)
             .map(|j| ((r.estimate.tau_h_hat[j] - tau_h[j]) / tau_h[j]).abs())
             .fold(0.0, f64::max);
-        // Written so that NaN counts as outside the band.
-        if !(rel <= 0.01) {
+        // NaN counts as outside the band.
+        if rel.is_nan() || rel > 0.01 {
             settled_at = None;
         } else if settled_at.is_none() {
             settled_at = Some(t);

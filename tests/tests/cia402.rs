@@ -577,7 +577,7 @@ fn the_candump_log_replays_through_the_masters_decoder() {
     let drives = c
         .joints
         .iter()
-        .map(|j| rehab_drivers::cia402::drive_settings(j))
+        .map(rehab_drivers::cia402::drive_settings)
         .collect();
     let settings = rehab_drivers::cia402::master_settings(c, cfg.control_period_s);
     let mut master = Master::new(

@@ -501,15 +501,15 @@ fn the_page_follows_the_live_session(
 /// and returns its summary from the dashboard.
 fn hipc_case2(clinic: &ClinicService, robot: &str, previous: Option<&str>) -> serde_json::Value {
     let (_, r) = clinic.command(
-        &robot,
+        robot,
         r#"{"command":"select_controller","controller":"hipc"}"#,
     );
     assert_eq!(r["accepted"], true, "{r}");
     clinic.wait_for("next_controller in the info", Duration::from_secs(3), |c| {
-        c.robot(&robot)
+        c.robot(robot)
             .filter(|r| r["info"]["next_controller"] == "hipc")
     });
-    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case2"}"#);
+    let (_, r) = clinic.command(robot, r#"{"command":"start","session":"case2"}"#);
     assert_eq!(r["accepted"], true, "{r}");
     let sid = clinic.wait_for(
         "the session on the dashboard",
@@ -523,7 +523,7 @@ fn hipc_case2(clinic: &ClinicService, robot: &str, previous: Option<&str>) -> se
     );
     assert!(sid.starts_with("case2-"), "{sid}");
     // While it runs another start is refused, naming the running session.
-    let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case1"}"#);
+    let (_, r) = clinic.command(robot, r#"{"command":"start","session":"case1"}"#);
     assert_eq!(r["accepted"], false, "{r}");
     assert!(
         r["reason"].as_str().unwrap().contains("`case2` is running"),
@@ -545,7 +545,7 @@ fn decode_by_schema(schema: &str, data: &[u8]) -> Vec<(String, Vec<f64>, String)
     assert_eq!(&data[..4], &[0, 1, 0, 0], "CDR little endian");
     let mut pos = 4usize;
     let take = |pos: &mut usize, n: usize| -> &[u8] {
-        while (*pos - 4) % n.min(8) != 0 {
+        while !(*pos - 4).is_multiple_of(n.min(8)) {
             *pos += 1;
         }
         let s = &data[*pos..*pos + n];

@@ -23,10 +23,11 @@ fn replay_json(file: &Path, extra: &[&str]) -> (bool, serde_json::Value, String)
 /// summary section with the indexes.
 fn mcap_full_read(file: &Path) -> (usize, mcap::Summary) {
     let bytes = std::fs::read(file).expect("the recording");
-    let n = mcap::MessageStream::new(&bytes)
-        .expect("a valid MCAP file")
-        .map(|m| m.expect("every message reads, CRCs valid"))
-        .count();
+    let mut n = 0;
+    for m in mcap::MessageStream::new(&bytes).expect("a valid MCAP file") {
+        m.expect("every message reads, CRCs valid");
+        n += 1;
+    }
     let summary = mcap::Summary::read(&bytes)
         .expect("the summary reads")
         .expect("a summary section");

@@ -445,7 +445,7 @@ fn a_robot_cannot_file_sessions_into_another_robots_patient_history_nor_take_its
         Duration::from_secs(10),
         |c| {
             let v = c.get("/api/patients/P-robot1/sessions");
-            (v.as_array()?.len() > 0).then_some(v)
+            (!v.as_array()?.is_empty()).then_some(v)
         },
     );
     // Sent before the control by the same router, in order: had they been stored, they would

@@ -174,7 +174,7 @@ fn read_recording(path: &Path) -> anyhow::Result<FromRecording> {
     rehab_recording::export::ticks(&file, |parts, r: &TickRecord| {
         if parts & 1 != 0 {
             acc.step_record(r);
-            if r.joint_state.tick % DECIMATE == 0 {
+            if r.joint_state.tick.is_multiple_of(DECIMATE) {
                 traces.push(r, cfg.control_period_s);
             }
         }

@@ -542,7 +542,7 @@ mod tests {
         // Many at once: one runs, one waits, the rest are refused at once.
         let all = futures_join(&checks, 8).await;
         assert!(all.iter().filter(|a| a.is_none()).count() >= 5, "{all:?}");
-        assert!(all.iter().any(|a| *a == Some(false)), "{all:?}");
+        assert!(all.contains(&Some(false)), "{all:?}");
     }
 
     async fn futures_join(checks: &PasswordChecks, n: usize) -> Vec<Option<bool>> {

@@ -172,7 +172,7 @@ impl ClinicConfig {
             ("login_idle_timeout_s", self.login_idle_timeout_s),
             ("login_max_age_s", self.login_max_age_s),
         ] {
-            if !(v.is_finite() && v >= 10.0 && v <= 7.0 * 86400.0) {
+            if !(v.is_finite() && (10.0..=7.0 * 86400.0).contains(&v)) {
                 return Err(format!("{field} must be 10 s to 7 days, got {v}"));
             }
         }

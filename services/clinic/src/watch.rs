@@ -75,44 +75,41 @@ pub fn watch(connect: &[String], robot: &str, seconds: Option<f64>) -> anyhow::R
                 SampleKind::Delete => println!("robot gone:   {}", s.key_expr()),
             }
         }
-        match data.recv_timeout(Duration::from_millis(100)) {
-            Ok(Some(s)) => {
-                let key = s.key_expr().as_str().to_string();
-                let bytes = s.payload().to_bytes();
-                if key.ends_with("/frames") {
-                    match Frame::decode(&bytes) {
-                        Ok(f) => {
-                            let g = gaps.entry(f.session_id.clone()).or_default();
-                            let missing = g.observe(f.seq);
-                            if missing > 0 {
+        if let Ok(Some(s)) = data.recv_timeout(Duration::from_millis(100)) {
+            let key = s.key_expr().as_str().to_string();
+            let bytes = s.payload().to_bytes();
+            if key.ends_with("/frames") {
+                match Frame::decode(&bytes) {
+                    Ok(f) => {
+                        let g = gaps.entry(f.session_id.clone()).or_default();
+                        let missing = g.observe(f.seq);
+                        if missing > 0 {
+                            println!(
+                                "GAP: {missing} frame(s) lost before frame {} of {}",
+                                f.seq, f.session_id
+                            );
+                        }
+                        if last_print.elapsed() > Duration::from_secs(1) {
+                            last_print = Instant::now();
+                            if let Some(last) = f.samples.last() {
                                 println!(
-                                    "GAP: {missing} frame(s) lost before frame {} of {}",
-                                    f.seq, f.session_id
+                                    "{} tick {:>6}: θ = ({:+.3}, {:+.3}) rad, τ = ({:+.3}, {:+.3}) N·m, τ̂_h = ({:+.3}, {:+.3}) N·m; frames {} missing {}",
+                                    f.session_id, last.tick, last.theta[0], last.theta[1], last.tau[0], last.tau[1],
+                                    last.tau_h_hat[0], last.tau_h_hat[1], g.received, g.missing
                                 );
                             }
-                            if last_print.elapsed() > Duration::from_secs(1) {
-                                last_print = Instant::now();
-                                if let Some(last) = f.samples.last() {
-                                    println!(
-                                        "{} tick {:>6}: θ = ({:+.3}, {:+.3}) rad, τ = ({:+.3}, {:+.3}) N·m, τ̂_h = ({:+.3}, {:+.3}) N·m; frames {} missing {}",
-                                        f.session_id, last.tick, last.theta[0], last.theta[1], last.tau[0], last.tau[1],
-                                        last.tau_h_hat[0], last.tau_h_hat[1], g.received, g.missing
-                                    );
-                                }
-                            }
                         }
-                        Err(e) => println!("rejected a frame on {key}: {e}"),
                     }
-                } else {
-                    let text = String::from_utf8_lossy(&bytes);
-                    let what = key.rsplit('/').next().unwrap_or("");
-                    match what {
-                        "metrics" => {}
-                        _ => println!("{what}: {text}"),
-                    }
+                    Err(e) => println!("rejected a frame on {key}: {e}"),
+                }
+            } else {
+                let text = String::from_utf8_lossy(&bytes);
+                let what = key.rsplit('/').next().unwrap_or("");
+                match what {
+                    "metrics" => {}
+                    _ => println!("{what}: {text}"),
                 }
             }
-            Ok(None) | Err(_) => {}
         }
     }
     for (sid, g) in &gaps {
