@@ -47,6 +47,31 @@ fn torque_offs(out: &OutDir) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// The drive simulator's own account of the machine: it woke 2 ms or more late (it stands in
+/// for drives with processors of their own), or the hypervisor took 1 % of its CPU.
+fn bench_stalled(summary: &serde_json::Value) -> bool {
+    let b = &summary["drive_bus"];
+    b["stalls_over_2ms"].as_u64().is_some_and(|n| n > 0)
+        || b["cpu_steal_fraction"].as_f64().is_some_and(|f| f >= 0.01)
+}
+
+/// A retry's only grounds: the session's report or the drive simulator blames the machine.
+fn machine_to_blame(summary: &serde_json::Value) -> bool {
+    machine_blamed(summary) || bench_stalled(summary)
+}
+
+/// What the machine was measured doing, for a retry's line.
+fn blame(s: &serde_json::Value) -> String {
+    format!(
+        "the machine: stall diagnosed {}, steal of the loop's CPU {}, the drive simulator woke >= 2 ms late {} time(s) (worst {} µs), steal of its CPU {}",
+        s["machine_stall"],
+        s["timing"]["loop_cpu_steal_fraction"],
+        s["drive_bus"]["stalls_over_2ms"],
+        s["drive_bus"]["worst_wake_late_us"],
+        s["drive_bus"]["cpu_steal_fraction"]
+    )
+}
+
 fn nothing_left(prefix: &Prefix, out: &OutDir, ctx: &str) {
     assert_eq!(
         pids_with(&[&prefix.0]),
@@ -103,7 +128,7 @@ fn a_session_through_cia402_runs_end_to_end_and_tracks_the_simulated_driver() {
             && b.status.success()
             && missed_within_noise(&s).is_ok()
             && missed_within_noise(&bs).is_ok();
-        if fine || attempt == 2 || !(machine_blamed(&s) || machine_blamed(&bs)) {
+        if fine || attempt == 2 || !(machine_to_blame(&s) || machine_blamed(&bs)) {
             assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
             assert!(b.status.success(), "{}", stderr(&b));
             missed_within_noise(&s).unwrap_or_else(|e| panic!("cia402: {e}"));
@@ -111,10 +136,7 @@ fn a_session_through_cia402_runs_end_to_end_and_tracks_the_simulated_driver() {
             nothing_left(&prefix, &out, "after a clean session");
             break (out, base_out);
         }
-        note_retry(
-            "cia402 end to end",
-            "the session's report blames the machine",
-        );
+        note_retry("cia402 end to end", &blame(&s));
         attempt += 1;
     };
     let (s, b) = (out.summary(), base.summary());
@@ -280,11 +302,8 @@ fn plant_gone(tag: &str, signal: i32, words: &str) {
             .collect();
         let ctx = format!("{words}: torque off {late:?} ns after the fault: {offs:?}\n{s}\n{log}");
         let in_time = offs.len() == 2 && late.iter().all(|&l| l <= DRIVE_WATCHDOG_NS + PERIOD_NS);
-        if !in_time && attempt < 2 && machine_blamed(&s) {
-            note_retry(
-                &format!("cia402 plant {words}"),
-                "the session's report blames the machine",
-            );
+        if !in_time && attempt < 2 && machine_to_blame(&s) {
+            note_retry(&format!("cia402 plant {words}"), &blame(&s));
             attempt += 1;
             continue;
         }
@@ -526,18 +545,40 @@ fn bus_faults_are_held_counted_or_stop_and_never_trusted() {
     );
 }
 
-/// A bus that plays a candump log back to the master, frame by frame; what the master sends
-/// is dropped (its own frames are in the log too, and skipped by the decoder).
+/// A bus that plays a candump log back to the master in step with it: each frame the master
+/// sends moves the log past its own copy there, and releases what the drives answered up to
+/// the master's next frame (heartbeats, sent by the clock, are left out both ways).
 struct Replay {
-    frames: std::vec::IntoIter<CanFrame>,
+    log: Vec<CanFrame>,
+    cursor: usize,
+    pending: std::collections::VecDeque<CanFrame>,
+}
+
+fn from_master(id: u16) -> bool {
+    id == 0x000 || id == 0x080 || (0x200..0x280).contains(&id) || (0x600..0x680).contains(&id)
 }
 
 impl CanBus for Replay {
-    fn send(&mut self, _f: &CanFrame) -> Result<(), BusError> {
+    fn send(&mut self, f: &CanFrame) -> Result<(), BusError> {
+        if f.id() == 0x77F {
+            return Ok(());
+        }
+        let Some(at) = (self.cursor..self.log.len()).find(|&i| from_master(self.log[i].id()))
+        else {
+            self.cursor = self.log.len();
+            return Ok(());
+        };
+        self.cursor = at + 1;
+        while let Some(next) = self.log.get(self.cursor).filter(|n| !from_master(n.id())) {
+            if next.id() != 0x77F {
+                self.pending.push_back(*next);
+            }
+            self.cursor += 1;
+        }
         Ok(())
     }
     fn recv(&mut self, _t: Duration) -> Result<Option<CanFrame>, BusError> {
-        Ok(self.frames.next())
+        Ok(self.pending.pop_front())
     }
 }
 
@@ -582,7 +623,9 @@ fn the_candump_log_replays_through_the_masters_decoder() {
     let settings = rehab_drivers::cia402::master_settings(c, cfg.control_period_s);
     let mut master = Master::new(
         Replay {
-            frames: frames.into_iter(),
+            log: frames,
+            cursor: 0,
+            pending: Default::default(),
         },
         settings,
         drives,

@@ -38,6 +38,27 @@ pub trait CanBus {
     }
 }
 
+/// Waits until `socket` is readable, at most `timeout` (ppoll: nanoseconds, not ticks).
+fn wait_readable(socket: &UdpSocket, timeout: Duration) -> io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs() as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    let mut fd = libc::pollfd {
+        fd: socket.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
+    match unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) } {
+        -1 if io::Error::last_os_error().kind() != io::ErrorKind::Interrupted => {
+            Err(io::Error::last_os_error())
+        }
+        _ => Ok(()),
+    }
+}
+
 /// A client of the emulated bus.
 pub struct EmulatedBus {
     socket: UdpSocket,
@@ -55,6 +76,7 @@ impl EmulatedBus {
         };
         let socket = UdpSocket::bind(("127.0.0.1", 0)).map_err(open)?;
         socket.connect(address).map_err(open)?;
+        socket.set_nonblocking(true).map_err(open)?;
         socket.send(&[]).map_err(open)?;
         Ok(EmulatedBus {
             socket,
@@ -83,36 +105,27 @@ impl CanBus for EmulatedBus {
         let deadline = std::time::Instant::now() + timeout;
         let mut buf = [0u8; 64];
         loop {
-            let left = deadline.saturating_duration_since(std::time::Instant::now());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            // A zero read timeout means "block forever" to the socket: at least 1 µs.
-            self.socket
-                .set_read_timeout(Some(left.max(Duration::from_micros(1))))
-                .map_err(BusError::Receive)?;
+            // Non-blocking reads, waits by ppoll (ns): a socket's receive timeout counts in
+            // the kernel's ticks, up to 4 ms — four periods.
             match self.socket.recv(&mut buf) {
                 Ok(n) => match CanFrame::from_datagram(&buf[..n]) {
                     Ok(f) => return Ok(Some(f)),
                     Err(e) => {
                         self.malformed += 1;
                         tracing::debug!("emulated bus: datagram dropped: {e}");
+                        continue;
                     }
                 },
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                    ) =>
-                {
-                    return Ok(None)
-                }
-                // The medium is gone (ICMP port unreachable on loopback): no frame.
-                Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => {
-                    std::thread::sleep(left.min(Duration::from_micros(200)));
-                }
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => {}
+                // The medium is gone (ICMP port unreachable on loopback): no frame yet.
+                Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => {}
                 Err(e) => return Err(BusError::Receive(e)),
             }
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            wait_readable(&self.socket, left).map_err(BusError::Receive)?;
         }
     }
 

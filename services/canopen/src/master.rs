@@ -599,6 +599,20 @@ impl<B: CanBus> Master<B> {
             node,
             fault: CycleFault::Bus,
         };
+        // Frames left from the period before (a TPDO later than its feedback timeout) belong
+        // to it: too late to use, counted — never taken for this period's.
+        while let Some(f) = self
+            .bus
+            .recv(Duration::from_micros(1))
+            .map_err(|_| bus_err(0))?
+        {
+            match Cob::of(f.id()) {
+                Cob::Tpdo(1, n) if self.links.iter().any(|l| l.s.node == n) => {
+                    self.counts.late_feedback += 1
+                }
+                _ => Self::on_frame(&mut self.links, &mut self.counts, f),
+            }
+        }
         let cw = controlword::ENABLE_OPERATION | if halt { controlword::HALT } else { 0 };
         for (i, l) in self.links.iter().enumerate() {
             let t = torque_permille.get(i).copied().unwrap_or(0);
@@ -747,5 +761,170 @@ impl<B: CanBus> Master<B> {
         }
         self.write(node, object::HEARTBEAT_CONSUMER, 1, &0u32.to_le_bytes())?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::VecDeque;
+
+    /// A bus that answers each SYNC with what the test queued for that cycle.
+    struct Scripted {
+        cycles: VecDeque<Vec<CanFrame>>,
+        pending: VecDeque<CanFrame>,
+    }
+
+    impl CanBus for Scripted {
+        fn send(&mut self, f: &CanFrame) -> Result<(), BusError> {
+            if f.id() == cob::SYNC {
+                self.pending
+                    .extend(self.cycles.pop_front().unwrap_or_default());
+            }
+            Ok(())
+        }
+        fn recv(&mut self, _t: Duration) -> Result<Option<CanFrame>, BusError> {
+            Ok(self.pending.pop_front())
+        }
+    }
+
+    fn settings() -> MasterSettings {
+        let ms = Duration::from_millis;
+        MasterSettings {
+            master_node: 127,
+            period: ms(1),
+            heartbeat_producer: ms(5),
+            drive_watchdog: ms(15),
+            drive_heartbeat: ms(10),
+            drive_heartbeat_timeout: ms(30),
+            rpdo_timeout: ms(18),
+            abort_connection: AbortConnection::DisableVoltage,
+            boot_timeout: ms(1),
+            sdo_timeout: ms(1),
+            state_timeout: ms(1),
+            feedback_timeout: Duration::from_micros(200),
+            max_lost_feedback: 3,
+        }
+    }
+
+    fn drive(node: u8) -> DriveSettings {
+        DriveSettings {
+            node,
+            scaling: JointScaling {
+                counts_per_rev: 4096,
+                gear_ratio: 1.0,
+                direction: 1,
+                rated_torque_nm: 1.0,
+                zero_offset_counts: 0,
+            },
+            max_torque_permille: 1000,
+            position_limits_counts: (-1000, 1000),
+            device_type: None,
+            vendor_id: None,
+            product_code: None,
+        }
+    }
+
+    fn tpdo1(node: u8, p: i32) -> CanFrame {
+        CanFrame::new(cob::tpdo(1, node), &pdo::tpdo1(p, 0)).unwrap()
+    }
+
+    fn master(cycles: Vec<Vec<CanFrame>>) -> Master<Scripted> {
+        let mut m = Master::new(
+            Scripted {
+                cycles: cycles.into(),
+                pending: VecDeque::new(),
+            },
+            settings(),
+            vec![drive(1)],
+        );
+        m.links[0].last_heartbeat = Some(Instant::now());
+        m.active = true;
+        m.links[0].statusword = DriveState::OperationEnabled.statusword();
+        m
+    }
+
+    #[test]
+    fn a_lost_tpdo_is_held_and_counted_and_a_run_stops() {
+        let mut m = master(vec![
+            vec![tpdo1(1, 10)],
+            vec![],
+            vec![tpdo1(1, 30)],
+            vec![],
+            vec![],
+            vec![],
+        ]);
+        m.exchange(&[0], false).unwrap();
+        assert_eq!(m.feedback(0).position_counts, 10);
+        m.exchange(&[0], false).unwrap();
+        let f = m.feedback(0);
+        assert_eq!((f.position_counts, f.fresh), (10, false), "held");
+        m.exchange(&[0], false).unwrap();
+        assert_eq!(m.feedback(0).position_counts, 30);
+        m.exchange(&[0], false).unwrap();
+        m.exchange(&[0], false).unwrap();
+        let e = m.exchange(&[0], false).unwrap_err();
+        assert_eq!(
+            e,
+            CycleError {
+                node: 1,
+                fault: CycleFault::FeedbackLost { frames: 3 }
+            }
+        );
+        assert_eq!(m.counts().lost_feedback, 4);
+    }
+
+    #[test]
+    fn a_drives_heartbeat_silent_past_its_timeout_is_lost() {
+        let mut m = master(vec![vec![tpdo1(1, 1)], vec![tpdo1(1, 2)]]);
+        m.exchange(&[0], false).unwrap();
+        m.links[0].last_heartbeat = Some(Instant::now() - Duration::from_millis(31));
+        let e = m.exchange(&[0], false).unwrap_err();
+        assert_eq!(e.fault, CycleFault::HeartbeatLost);
+    }
+
+    #[test]
+    fn emcy_and_statusword_changes_are_named() {
+        let emcy = CanFrame::new(cob::emcy(1), &crate::emcy::payload(0x2310, 0x11)).unwrap();
+        let mut m = master(vec![vec![emcy, tpdo1(1, 1)]]);
+        let e = m.exchange(&[0], false).unwrap_err();
+        assert_eq!(e.fault, CycleFault::DriveFault { code: 0x2310 });
+        assert!(e.to_string().contains("over-current"), "{e}");
+        let sod = CanFrame::new(
+            cob::tpdo(2, 1),
+            &pdo::tpdo2(DriveState::SwitchOnDisabled.statusword(), 0),
+        )
+        .unwrap();
+        let mut m = master(vec![vec![sod, tpdo1(1, 1)]]);
+        let e = m.exchange(&[0], false).unwrap_err();
+        assert_eq!(e.fault, CycleFault::LeftOperation { statusword: 0x0240 });
+    }
+
+    #[test]
+    fn malformed_unknown_and_late_frames_are_counted_never_used() {
+        let short = CanFrame::new(cob::tpdo(1, 1), &[1, 2, 3]).unwrap();
+        let unknown = CanFrame::new(0x1F0, &[0]).unwrap();
+        let other_node = tpdo1(9, 999);
+        let mut m = master(vec![
+            vec![short, unknown, other_node, tpdo1(1, 7), tpdo1(1, 8)],
+            vec![tpdo1(1, 9)],
+        ]);
+        m.exchange(&[0], false).unwrap();
+        assert_eq!(
+            m.feedback(0).position_counts,
+            7,
+            "the first valid one, not the short one"
+        );
+        let c = m.counts();
+        assert_eq!(
+            (c.malformed, c.unknown, c.late_feedback),
+            (1, 2, 0),
+            "{c:?}"
+        );
+        // The extra TPDO1 left over belongs to the period before: counted late, never taken
+        // for this period's, which comes in its own time.
+        m.exchange(&[0], false).unwrap();
+        assert_eq!(m.feedback(0).position_counts, 9);
+        assert_eq!(m.counts().late_feedback, 1);
     }
 }

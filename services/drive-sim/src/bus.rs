@@ -26,6 +26,20 @@ use crate::Args;
 /// The wire's station of the master (the UDP peer); drive `i` is station `i + 1`.
 const MASTER: usize = 0;
 
+/// A wake-up this late is the machine stalling the bench (its drives' timing is then not a
+/// drive's).
+const STALL_NS: u64 = 2_000_000;
+
+/// How late the bench itself woke, since the start.
+#[derive(Debug, Default)]
+struct Stalls {
+    worst_late_ns: u64,
+    count: u64,
+    /// The steal time of the bench's CPU at the start.
+    steal_at_start_ns: Option<u64>,
+    cpu: Option<usize>,
+}
+
 pub struct Bench {
     socket: UdpSocket,
     master: Option<SocketAddr>,
@@ -46,6 +60,8 @@ pub struct Bench {
     /// A foreign station's frames, each at a SYNC count (fault tests).
     injections: Vec<(u64, CanFrame)>,
     syncs: u64,
+    stalls: Stalls,
+    started_ns: u64,
 }
 
 fn scaling(j: &JointDriveConfig) -> JointScaling {
@@ -110,6 +126,12 @@ impl Bench {
             last_frame_ns: 0,
             injections: Vec::new(),
             syncs: 0,
+            stalls: Stalls {
+                cpu: sim.cpu,
+                steal_at_start_ns: sim.cpu.and_then(rehab_ipc::placement::cpu_steal_ns),
+                ..Stalls::default()
+            },
+            started_ns: now_ns(),
         };
         bench.update_feedback();
         // The port last: whoever waits for it finds the bench ready.
@@ -332,7 +354,16 @@ impl Bench {
             revents: 0,
         };
         // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
-        unsafe { libc::ppoll(&mut fds, 1, &ts, std::ptr::null()) };
+        let ready = unsafe { libc::ppoll(&mut fds, 1, &ts, std::ptr::null()) };
+        // Woken by the timer: how late, the bench's own account of the machine (a real drive
+        // has a processor of its own; this one shares the machine).
+        if ready == 0 {
+            let late = now_ns().saturating_sub(until);
+            self.stalls.worst_late_ns = self.stalls.worst_late_ns.max(late);
+            if late >= STALL_NS {
+                self.stalls.count += 1;
+            }
+        }
     }
 
     fn finish(mut self) -> anyhow::Result<()> {
@@ -351,8 +382,16 @@ impl Bench {
             let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
             t(u.ru_utime) + t(u.ru_stime)
         };
+        let wall_ns = now_ns().saturating_sub(self.started_ns).max(1);
+        let steal = self.stalls.cpu.and_then(rehab_ipc::placement::cpu_steal_ns);
+        let steal_fraction = steal
+            .zip(self.stalls.steal_at_start_ns)
+            .map(|(b, a)| b.saturating_sub(a) as f64 / wall_ns as f64);
         let summary = serde_json::json!({
             "cpu_s": cpu_s,
+            "worst_wake_late_us": self.stalls.worst_late_ns as f64 / 1e3,
+            "stalls_over_2ms": self.stalls.count,
+            "cpu_steal_fraction": steal_fraction,
             "bitrate_bps": self.bitrate_bps,
             "frames": s.frames,
             "bits": s.bits,

@@ -515,3 +515,178 @@ impl ObjectDictionary for DriveNode {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rehab_canopen::cia402::controlword as cw;
+
+    const MS: u64 = 1_000_000;
+
+    /// A drive booted, its watchdogs armed as the master arms them (consumer of node 127 at
+    /// 15 ms, SYNC period 1 ms × 20, RPDO deadline 18 ms), then operational and enabled.
+    fn enabled_drive() -> DriveNode {
+        let mut d = DriveNode::new(1, NodeFaults::default(), 20);
+        let mut out = Vec::new();
+        d.boot(0, &mut out);
+        assert_eq!(out[0].id(), 0x701, "the boot-up message");
+        d.write(
+            object::HEARTBEAT_CONSUMER,
+            1,
+            &(127u32 << 16 | 15).to_le_bytes(),
+        )
+        .unwrap();
+        d.write(object::SYNC_PERIOD_US, 0, &1000u32.to_le_bytes())
+            .unwrap();
+        d.write(object::RPDO1_COMMUNICATION, 5, &18u16.to_le_bytes())
+            .unwrap();
+        d.write(object::ABORT_CONNECTION_OPTION, 0, &2i16.to_le_bytes())
+            .unwrap();
+        d.on_frame(&CanFrame::new(0x000, &[0x01, 0]).unwrap(), 0, &mut out);
+        for c in [cw::SHUTDOWN, cw::SWITCH_ON, cw::ENABLE_OPERATION] {
+            d.write(object::CONTROLWORD, 0, &c.to_le_bytes()).unwrap();
+        }
+        assert_eq!(d.state, DriveState::OperationEnabled);
+        d.events.clear();
+        d
+    }
+
+    fn torque_off(d: &DriveNode) -> Option<(&'static str, u16, Option<u64>)> {
+        d.events.iter().find_map(|e| match e {
+            NodeEvent::TorqueOff {
+                cause,
+                code,
+                deadline_ns,
+            } => Some((*cause, *code, *deadline_ns)),
+            _ => None,
+        })
+    }
+
+    fn feed(d: &mut DriveNode, at: u64, out: &mut Vec<CanFrame>) {
+        for f in [
+            CanFrame::new(0x77F, &[0x05]).unwrap(),
+            CanFrame::new(0x201, &pdo::rpdo1(cw::ENABLE_OPERATION, 100)).unwrap(),
+            CanFrame::new(0x080, &[]).unwrap(),
+        ] {
+            d.on_frame(&f, at, out);
+        }
+    }
+
+    #[test]
+    fn the_masters_heartbeat_lost_takes_the_torque_off_at_the_consumer_time() {
+        let mut d = enabled_drive();
+        let mut out = Vec::new();
+        feed(&mut d, 10 * MS, &mut out);
+        assert_eq!(d.latched_torque, 100);
+        // SYNC and RPDO keep coming; only the heartbeat stops.
+        for t in 11..=25 {
+            d.on_frame(
+                &CanFrame::new(0x201, &pdo::rpdo1(cw::ENABLE_OPERATION, 100)).unwrap(),
+                t * MS,
+                &mut out,
+            );
+            d.on_frame(&CanFrame::new(0x080, &[]).unwrap(), t * MS, &mut out);
+            d.check(t * MS, &mut out);
+        }
+        assert_eq!(torque_off(&d), None, "not before 15 ms of silence");
+        out.clear();
+        d.check(25 * MS + 1, &mut out);
+        assert_eq!(
+            torque_off(&d),
+            Some(("master heartbeat lost", 0x8130, Some(25 * MS)))
+        );
+        assert_eq!(
+            d.state,
+            DriveState::SwitchOnDisabled,
+            "0x6007 = 2: disable voltage"
+        );
+        assert!(
+            out.iter()
+                .any(|f| f.id() == 0x081 && f.data()[..2] == [0x30, 0x81]),
+            "EMCY 0x8130: {out:?}"
+        );
+        // The torque is off at the next SYNC, and the drive stays disabled until a fault reset.
+        d.on_frame(&CanFrame::new(0x080, &[]).unwrap(), 26 * MS, &mut out);
+        assert_eq!(d.latched_torque, 0);
+        d.write(object::CONTROLWORD, 0, &cw::SHUTDOWN.to_le_bytes())
+            .unwrap();
+        assert_eq!(
+            d.state,
+            DriveState::SwitchOnDisabled,
+            "latched until a fault reset"
+        );
+        d.write(object::CONTROLWORD, 0, &cw::FAULT_RESET.to_le_bytes())
+            .unwrap();
+        d.write(object::CONTROLWORD, 0, &cw::SHUTDOWN.to_le_bytes())
+            .unwrap();
+        assert_eq!(d.state, DriveState::ReadyToSwitchOn);
+    }
+
+    #[test]
+    fn a_sync_timeout_and_an_rpdo_timeout_are_their_own_emcy() {
+        let mut d = enabled_drive();
+        let mut out = Vec::new();
+        feed(&mut d, 0, &mut out);
+        // Heartbeats go on, SYNC and RPDO stop: the RPDO deadline (18 ms) comes before the SYNC
+        // watchdog (20 periods).
+        for t in 1..=18 {
+            d.on_frame(&CanFrame::new(0x77F, &[0x05]).unwrap(), t * MS, &mut out);
+            d.check(t * MS, &mut out);
+        }
+        assert_eq!(torque_off(&d), None);
+        d.on_frame(
+            &CanFrame::new(0x77F, &[0x05]).unwrap(),
+            18 * MS + 1,
+            &mut out,
+        );
+        d.check(18 * MS + 1, &mut out);
+        assert_eq!(
+            torque_off(&d),
+            Some(("RPDO timeout", 0x8250, Some(18 * MS)))
+        );
+        let mut d = enabled_drive();
+        d.write(object::RPDO1_COMMUNICATION, 5, &0u16.to_le_bytes())
+            .unwrap();
+        feed(&mut d, 0, &mut out);
+        for t in 1..=21 {
+            d.on_frame(&CanFrame::new(0x77F, &[0x05]).unwrap(), t * MS, &mut out);
+            d.check(t * MS, &mut out);
+        }
+        assert_eq!(
+            torque_off(&d),
+            Some(("SYNC timeout", 0x8100, Some(20 * MS)))
+        );
+    }
+
+    #[test]
+    fn the_target_torque_is_latched_on_sync_and_halt_holds() {
+        let mut d = enabled_drive();
+        let mut out = Vec::new();
+        d.on_frame(
+            &CanFrame::new(0x201, &pdo::rpdo1(cw::ENABLE_OPERATION, 250)).unwrap(),
+            0,
+            &mut out,
+        );
+        assert_eq!(d.latched_torque, 0, "nothing before SYNC");
+        d.on_frame(&CanFrame::new(0x080, &[]).unwrap(), 0, &mut out);
+        assert_eq!(d.latched_torque, 250);
+        d.on_frame(
+            &CanFrame::new(0x201, &pdo::rpdo1(cw::ENABLE_OPERATION | cw::HALT, 250)).unwrap(),
+            1,
+            &mut out,
+        );
+        d.on_frame(&CanFrame::new(0x080, &[]).unwrap(), 1, &mut out);
+        assert!(d.halt);
+        assert_eq!(d.latched_torque, 0, "halted: no torque");
+        // Above 0x6072 the drive clips.
+        d.write(object::MAX_TORQUE, 0, &200u16.to_le_bytes())
+            .unwrap();
+        d.on_frame(
+            &CanFrame::new(0x201, &pdo::rpdo1(cw::ENABLE_OPERATION, -900)).unwrap(),
+            2,
+            &mut out,
+        );
+        d.on_frame(&CanFrame::new(0x080, &[]).unwrap(), 2, &mut out);
+        assert_eq!(d.latched_torque, -200);
+    }
+}

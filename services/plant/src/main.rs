@@ -85,9 +85,6 @@ fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
     driver
         .configure()
         .with_context(|| format!("the driver of {file} did not configure; nothing was enabled"))?;
-    driver.activate().with_context(|| {
-        format!("the driver of {file} did not activate; the session does not start")
-    })?;
     Ok(driver)
 }
 
