@@ -254,3 +254,80 @@ proptest! {
         }
     }
 }
+
+/// A driver that fails as told: its first read, or its apply from a tick on.
+struct FailingDriver {
+    arm: rehab_common::plant::SimulatedArm,
+    first_read_fails: bool,
+    apply_fails_from: Option<u64>,
+    applied: u64,
+}
+
+impl rehab_common::plant::Driver for FailingDriver {
+    fn read(&mut self) -> Result<rehab_common::plant::Reading, rehab_common::plant::DriverError> {
+        if std::mem::take(&mut self.first_read_fails) {
+            return Err(rehab_common::plant::DriverError::DriveLost { joint: 0, node: 1 });
+        }
+        Ok(self.arm.reading())
+    }
+    fn apply(
+        &mut self,
+        tau: &rehab_common::robot::Vec2,
+    ) -> Result<(), rehab_common::plant::DriverError> {
+        self.applied += 1;
+        if self.apply_fails_from.is_some_and(|k| self.applied > k) {
+            return Err(rehab_common::plant::DriverError::DriveFault {
+                joint: 1,
+                node: 2,
+                code: 0x2310,
+            });
+        }
+        self.arm.step(tau);
+        Ok(())
+    }
+    fn estop_open(&self) -> Option<bool> {
+        None
+    }
+}
+
+#[test]
+fn a_driver_error_is_a_protective_stop_naming_joint_node_and_code() {
+    use rehab_common::plant::{Enforced, SimulatedArm};
+    let cfg = support::load("case1");
+    let driver = FailingDriver {
+        arm: SimulatedArm::new(&cfg).unwrap(),
+        first_read_fails: false,
+        apply_fails_from: Some(3),
+        applied: 0,
+    };
+    let mut plant = Enforced::wrap(driver, &cfg);
+    for k in 0..3 {
+        plant.advance(Some(&command(k, [0.1, 0.0])));
+        assert!(plant.mode().is_running(), "tick {k}");
+    }
+    let js = plant.advance(Some(&command(3, [0.1, 0.0])));
+    let want = StopReason::DriveFault {
+        joint: 1,
+        node: 2,
+        code: 0x2310,
+    };
+    assert_eq!(plant.mode(), PlantMode::ProtectiveStop(want));
+    // The stop travels whole in the sample: joint, node and the 16-bit code.
+    assert_eq!(js.stop_reason(), Some(want));
+    assert_eq!(
+        want.to_string(),
+        "drive fault on joint 2 (node 2): error code 0x2310"
+    );
+    // A driver that cannot give its first reading starts stopped.
+    let driver = FailingDriver {
+        arm: SimulatedArm::new(&cfg).unwrap(),
+        first_read_fails: true,
+        apply_fails_from: None,
+        applied: 0,
+    };
+    let plant = Enforced::wrap(driver, &cfg);
+    assert_eq!(
+        plant.mode(),
+        PlantMode::ProtectiveStop(StopReason::DriveLost { joint: 0, node: 1 })
+    );
+}

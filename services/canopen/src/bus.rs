@@ -38,15 +38,15 @@ pub trait CanBus {
     }
 }
 
-/// Waits until `socket` is readable, at most `timeout` (ppoll: nanoseconds, not ticks).
-fn wait_readable(socket: &UdpSocket, timeout: Duration) -> io::Result<()> {
-    use std::os::fd::AsRawFd;
+/// Waits until `fd` is readable, at most `timeout` (ppoll: nanoseconds, not ticks — a
+/// socket's receive timeout counts in the kernel's ticks, up to 4 ms: four periods).
+fn wait_readable(fd: std::os::fd::RawFd, timeout: Duration) -> io::Result<()> {
     let ts = libc::timespec {
         tv_sec: timeout.as_secs() as libc::time_t,
         tv_nsec: timeout.subsec_nanos() as libc::c_long,
     };
     let mut fd = libc::pollfd {
-        fd: socket.as_raw_fd(),
+        fd,
         events: libc::POLLIN,
         revents: 0,
     };
@@ -105,8 +105,7 @@ impl CanBus for EmulatedBus {
         let deadline = std::time::Instant::now() + timeout;
         let mut buf = [0u8; 64];
         loop {
-            // Non-blocking reads, waits by ppoll (ns): a socket's receive timeout counts in
-            // the kernel's ticks, up to 4 ms — four periods.
+            // Non-blocking reads, waits by ppoll.
             match self.socket.recv(&mut buf) {
                 Ok(n) => match CanFrame::from_datagram(&buf[..n]) {
                     Ok(f) => return Ok(Some(f)),
@@ -125,7 +124,8 @@ impl CanBus for EmulatedBus {
             if left.is_zero() {
                 return Ok(None);
             }
-            wait_readable(&self.socket, left).map_err(BusError::Receive)?;
+            use std::os::fd::AsRawFd;
+            wait_readable(self.socket.as_raw_fd(), left).map_err(BusError::Receive)?;
         }
     }
 
@@ -144,10 +144,12 @@ pub struct SocketCanBus {
 impl SocketCanBus {
     pub fn open(interface: &str) -> Result<SocketCanBus, BusError> {
         use socketcan::Socket;
-        let socket = socketcan::CanSocket::open(interface).map_err(|source| BusError::Open {
+        let open = |source| BusError::Open {
             bus: interface.to_string(),
             source,
-        })?;
+        };
+        let socket = socketcan::CanSocket::open(interface).map_err(open)?;
+        socket.set_nonblocking(true).map_err(open)?;
         Ok(SocketCanBus {
             socket,
             interface: interface.to_string(),
@@ -176,13 +178,11 @@ impl CanBus for SocketCanBus {
 
     fn recv(&mut self, timeout: Duration) -> Result<Option<CanFrame>, BusError> {
         use socketcan::{EmbeddedFrame, Id, Socket};
+        use std::os::fd::AsRawFd;
         let deadline = std::time::Instant::now() + timeout;
         loop {
-            let left = deadline.saturating_duration_since(std::time::Instant::now());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            match self.socket.read_frame_timeout(left) {
+            // Non-blocking reads, waits by ppoll (as the emulated bus).
+            match self.socket.read_frame() {
                 Ok(socketcan::CanFrame::Data(f)) => match f.id() {
                     Id::Standard(id) => match CanFrame::new(id.as_raw(), f.data()) {
                         Ok(frame) => return Ok(Some(frame)),
@@ -191,13 +191,12 @@ impl CanBus for SocketCanBus {
                     Id::Extended(_) => self.malformed += 1,
                 },
                 Ok(_) => self.malformed += 1,
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                    ) =>
-                {
-                    return Ok(None)
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => {
+                    let left = deadline.saturating_duration_since(std::time::Instant::now());
+                    if left.is_zero() {
+                        return Ok(None);
+                    }
+                    wait_readable(self.socket.as_raw_fd(), left).map_err(BusError::Receive)?;
                 }
                 Err(e) => return Err(BusError::Receive(e)),
             }
