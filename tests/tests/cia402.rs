@@ -302,7 +302,9 @@ fn plant_gone(tag: &str, signal: i32, words: &str) {
             .collect();
         let ctx = format!("{words}: torque off {late:?} ns after the fault: {offs:?}\n{s}\n{log}");
         let in_time = offs.len() == 2 && late.iter().all(|&l| l <= DRIVE_WATCHDOG_NS + PERIOD_NS);
-        if !in_time && attempt < 2 && machine_to_blame(&s) {
+        // Only the drives' side may excuse a miss: the fault stops the plant, and the stall a
+        // stopped plant shows is the fault's, not the machine's.
+        if !in_time && attempt < 2 && bench_stalled(&s) {
             note_retry(&format!("cia402 plant {words}"), &blame(&s));
             attempt += 1;
             continue;

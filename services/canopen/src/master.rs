@@ -320,10 +320,7 @@ impl<B: CanBus> Master<B> {
     }
 
     fn read_u32(&mut self, node: u8, index: u16, sub: u8) -> Result<u32, SdoError> {
-        let v = self.read(node, index, sub)?;
-        let mut b = [0u8; 4];
-        b[..v.len().min(4)].copy_from_slice(&v[..v.len().min(4)]);
-        Ok(u32::from_le_bytes(b))
+        Ok(crate::sdo::le_u32(&self.read(node, index, sub)?))
     }
 
     /// Writes, reads back, and refuses a drive that does not keep the value.
@@ -562,11 +559,7 @@ impl<B: CanBus> Master<B> {
     }
 
     fn statusword(&mut self, node: u8) -> Result<u16, SdoError> {
-        let v = self.read(node, object::STATUSWORD, 0)?;
-        Ok(u16::from_le_bytes([
-            v.first().copied().unwrap_or(0),
-            v.get(1).copied().unwrap_or(0),
-        ]))
+        Ok(crate::sdo::le_u32(&self.read(node, object::STATUSWORD, 0)?) as u16)
     }
 
     /// One controlword, then the statusword until it shows `wanted` or the timeout names the
@@ -628,17 +621,17 @@ impl<B: CanBus> Master<B> {
         for l in &mut self.links {
             l.feedback.fresh = false;
         }
+        // A frame already there is read even when the wait is over: a master that woke late
+        // must not count lost what came in time.
         while self.links.iter().any(|l| !l.feedback.fresh) {
             let left = self
                 .settings
                 .feedback_timeout
                 .saturating_sub(sent.elapsed());
-            if left.is_zero() {
-                break;
-            }
             // The master's heartbeat goes on while it waits.
             match self.bus.recv(left.min(self.settings.heartbeat_producer)) {
                 Ok(Some(f)) => self.on_cycle_frame(f),
+                Ok(None) if left.is_zero() => break,
                 Ok(None) => {}
                 Err(_) => return Err(bus_err(0)),
             }

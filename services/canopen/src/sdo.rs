@@ -107,6 +107,15 @@ fn abort_frame(node_cob: u16, index: u16, sub: u8, code: AbortCode) -> CanFrame 
     CanFrame::new(node_cob, &d).expect("8 bytes")
 }
 
+/// An object's bytes as an unsigned little-endian value (short ones zero-extended, extra ones
+/// ignored), as CiA 301 sends them.
+pub fn le_u32(v: &[u8]) -> u32 {
+    let mut b = [0u8; 4];
+    let n = v.len().min(4);
+    b[..n].copy_from_slice(&v[..n]);
+    u32::from_le_bytes(b)
+}
+
 /// The master's SDO client. Frames that are not this transfer's answer go to `other` (the
 /// master handles heartbeats and EMCY that arrive meanwhile).
 pub struct Client {
@@ -139,11 +148,8 @@ impl Transfer<'_> {
         let deadline = Instant::now() + self.timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let Some(f) = (if left.is_zero() {
-                None
-            } else {
-                bus.recv(left)?
-            }) else {
+            // Read even at the deadline: an answer already there came in time.
+            let Some(f) = bus.recv(left)? else {
                 // Tell the server the transfer is over (CiA 301: abort on timeout).
                 let _ = bus.send(&abort_frame(
                     cob::sdo_rx(self.node),
@@ -308,11 +314,7 @@ impl Client {
         sub: u8,
         other: &mut dyn FnMut(CanFrame),
     ) -> Result<u32, SdoError> {
-        let v = self.upload(bus, node, index, sub, other)?;
-        let mut b = [0u8; 4];
-        let n = v.len().min(4);
-        b[..n].copy_from_slice(&v[..n]);
-        Ok(u32::from_le_bytes(b))
+        Ok(le_u32(&self.upload(bus, node, index, sub, other)?))
     }
 }
 

@@ -40,6 +40,17 @@ impl JointScaling {
         (c.is_finite() && c >= i32::MIN as f64 && c <= i32::MAX as f64).then_some(c as i32)
     }
 
+    /// The motor position of a joint angle, saturated to INT32 (NaN: 0), as a drive's
+    /// position register holds it.
+    pub fn counts_saturating(&self, rad: f64) -> i32 {
+        let c = (rad * self.counts_per_rad()).round() + self.zero_offset_counts as f64;
+        if c.is_nan() {
+            0
+        } else {
+            c.clamp(i32::MIN as f64, i32::MAX as f64) as i32
+        }
+    }
+
     /// Joint rad/s of a motor velocity in counts per second.
     pub fn rad_per_s(&self, counts_per_s: i32) -> f64 {
         counts_per_s as f64 / self.counts_per_rad()
@@ -127,6 +138,12 @@ mod tests {
         // Saturated (reversed: a huge positive joint torque is the most negative motor one).
         assert_eq!(s.permille(1e12), i16::MIN);
         assert_eq!(s.counts(1e12), None);
+        assert_eq!(
+            s.counts_saturating(1e12),
+            i32::MIN,
+            "reversed: the lowest count"
+        );
+        assert_eq!(s.counts_saturating(f64::NAN), 0);
         assert!((s.torque_resolution_nm() - 0.0125).abs() < 1e-15);
     }
 

@@ -9,13 +9,14 @@ use std::net::{SocketAddr, UdpSocket};
 use std::os::fd::AsRawFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context;
 use rehab_canopen::candump::CandumpWriter;
 use rehab_canopen::medium::{Delivery, FaultRule, Medium};
 use rehab_canopen::units::JointScaling;
 use rehab_canopen::{cob, CanFrame};
-use rehab_common::config::{Cia402Config, DriveSimulatorConfig, JointDriveConfig, SessionConfig};
+use rehab_common::config::{Cia402Config, DriveSimulatorConfig, SessionConfig};
 use rehab_common::plant::SimulatedArm;
 use rehab_common::robot::Vec2;
 use rehab_ipc::now_ns;
@@ -64,16 +65,6 @@ pub struct Bench {
     started_ns: u64,
 }
 
-fn scaling(j: &JointDriveConfig) -> JointScaling {
-    JointScaling {
-        counts_per_rev: j.encoder_counts_per_rev,
-        gear_ratio: j.gear_ratio,
-        direction: j.direction,
-        rated_torque_nm: j.rated_torque_nm,
-        zero_offset_counts: j.zero_offset_counts,
-    }
-}
-
 fn wall_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -110,7 +101,11 @@ impl Bench {
             // The master, the drives, and a foreign station (injected frames).
             medium: Medium::new(driver.bitrate_bps, 2 + driver.joints.len(), rules),
             nodes,
-            scalings: driver.joints.iter().map(scaling).collect(),
+            scalings: driver
+                .joints
+                .iter()
+                .map(rehab_drivers::cia402::scaling)
+                .collect(),
             arm,
             outbox: VecDeque::new(),
             log: CandumpWriter::create(&args.out.join("can0.log"), &driver.interface)?,
@@ -264,9 +259,7 @@ impl Bench {
         let s = self.arm.state();
         for (j, n) in self.nodes.iter_mut().enumerate().take(2) {
             let sc = &self.scalings[j];
-            n.position_counts =
-                sc.counts(s.theta[j])
-                    .unwrap_or(if s.theta[j] < 0.0 { i32::MIN } else { i32::MAX });
+            n.position_counts = sc.counts_saturating(s.theta[j]);
             n.velocity_counts_per_s = sc.counts_per_s(s.theta_dot[j]);
         }
     }
@@ -344,20 +337,11 @@ impl Bench {
         if wait == 0 {
             return;
         }
-        let ts = libc::timespec {
-            tv_sec: (wait / 1_000_000_000) as libc::time_t,
-            tv_nsec: (wait % 1_000_000_000) as libc::c_long,
-        };
-        let mut fds = libc::pollfd {
-            fd: self.socket.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
-        let ready = unsafe { libc::ppoll(&mut fds, 1, &ts, std::ptr::null()) };
+        let fd = self.socket.as_raw_fd();
+        let ready = rehab_ipc::wait_readable(&[fd], Some(Duration::from_nanos(wait)));
         // Woken by the timer: how late, the bench's own account of the machine (a real drive
         // has a processor of its own; this one shares the machine).
-        if ready == 0 {
+        if let Ok(false) = ready {
             let late = now_ns().saturating_sub(until);
             self.stalls.worst_late_ns = self.stalls.worst_late_ns.max(late);
             if late >= STALL_NS {

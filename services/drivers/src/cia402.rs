@@ -44,11 +44,10 @@ pub fn scaling(j: &JointDriveConfig) -> JointScaling {
 /// What the master configures on a joint's drive.
 pub fn drive_settings(j: &JointDriveConfig) -> DriveSettings {
     let s = scaling(j);
-    let limit = |rad: f64| {
-        s.counts(rad)
-            .unwrap_or(if rad < 0.0 { i32::MIN } else { i32::MAX })
-    };
-    let (a, b) = (limit(j.position_min_rad), limit(j.position_max_rad));
+    let (a, b) = (
+        s.counts_saturating(j.position_min_rad),
+        s.counts_saturating(j.position_max_rad),
+    );
     DriveSettings {
         node: j.node_id,
         scaling: s,
