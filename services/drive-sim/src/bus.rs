@@ -31,14 +31,42 @@ const MASTER: usize = 0;
 /// drive's).
 const STALL_NS: u64 = 2_000_000;
 
+/// The bench never sleeps longer than this, so that a stall of the machine longer than it plus
+/// [`LATE_NS`] shows as a late wake-up wherever it falls (a datagram that waited in the socket
+/// while the bench was not running included).
+const PROBE_NS: u64 = 500_000;
+
+/// A wake-up this late is logged with its time: the window a test may blame the machine for.
+/// The bench runs at SCHED_FIFO above every stage on a CPU of its own, so nothing of ours
+/// delays it this much.
+const LATE_NS: u64 = 300_000;
+
+/// At most this many late wake-ups are kept (the first ones).
+const MAX_LATE_WAKES: usize = 10_000;
+
 /// How late the bench itself woke, since the start.
 #[derive(Debug, Default)]
 struct Stalls {
     worst_late_ns: u64,
     count: u64,
+    /// Each wake-up at least [`LATE_NS`] late: (when it should have woken, how late), ns.
+    late: Vec<(u64, u64)>,
     /// The steal time of the bench's CPU at the start.
     steal_at_start_ns: Option<u64>,
     cpu: Option<usize>,
+}
+
+impl Stalls {
+    fn note_wake(&mut self, until: u64, now: u64) {
+        let late = now.saturating_sub(until);
+        self.worst_late_ns = self.worst_late_ns.max(late);
+        if late >= STALL_NS {
+            self.count += 1;
+        }
+        if late >= LATE_NS && self.late.len() < MAX_LATE_WAKES {
+            self.late.push((until, late));
+        }
+    }
 }
 
 pub struct Bench {
@@ -321,10 +349,10 @@ impl Bench {
     }
 
     /// Sleeps to the next thing to do: a frame due to the master, a drive's timer, or a
-    /// datagram (at most 20 ms).
+    /// datagram (at most [`PROBE_NS`]).
     fn sleep(&mut self) {
         let now = now_ns();
-        let mut until = now + 20_000_000;
+        let mut until = now + PROBE_NS;
         if let Some(d) = self.outbox.front() {
             until = until.min(d.at_ns);
         }
@@ -338,16 +366,11 @@ impl Bench {
             return;
         }
         let fd = self.socket.as_raw_fd();
-        let ready = rehab_ipc::wait_readable(&[fd], Some(Duration::from_nanos(wait)));
-        // Woken by the timer: how late, the bench's own account of the machine (a real drive
-        // has a processor of its own; this one shares the machine).
-        if let Ok(false) = ready {
-            let late = now_ns().saturating_sub(until);
-            self.stalls.worst_late_ns = self.stalls.worst_late_ns.max(late);
-            if late >= STALL_NS {
-                self.stalls.count += 1;
-            }
-        }
+        let _ = rehab_ipc::wait_readable(&[fd], Some(Duration::from_nanos(wait)));
+        // Past the time the timer was set for, whether or not a datagram came too: how late,
+        // the bench's own account of the machine (a real drive has a processor of its own;
+        // this one shares the machine).
+        self.stalls.note_wake(until, now_ns());
     }
 
     fn finish(mut self) -> anyhow::Result<()> {
@@ -375,6 +398,9 @@ impl Bench {
             "cpu_s": cpu_s,
             "worst_wake_late_us": self.stalls.worst_late_ns as f64 / 1e3,
             "stalls_over_2ms": self.stalls.count,
+            "late_wake_threshold_us": LATE_NS as f64 / 1e3,
+            // [due monotonic ns, late µs] of each wake-up at least the threshold late.
+            "late_wakes": self.stalls.late.iter().map(|(t, l)| serde_json::json!([t, *l as f64 / 1e3])).collect::<Vec<_>>(),
             "cpu_steal_fraction": steal_fraction,
             "bitrate_bps": self.bitrate_bps,
             "frames": s.frames,

@@ -20,6 +20,7 @@ pub mod record;
 pub mod recorder;
 pub mod report;
 pub mod session;
+pub mod stall_probe;
 pub mod tracker;
 pub mod watch;
 

@@ -123,6 +123,8 @@ pub struct LoopTiming {
     pub latency: Percentiles,
     pub ticks: u64,
     pub missed_ticks: u64,
+    /// Missed ticks of the periods the session spanned (its ticks and the periods the plant
+    /// lost to overruns).
     pub missed_fraction: f64,
     /// Periods the plant's own loop lost waking late (counted in `missed_ticks`): the machine
     /// stalled the plant, which re-anchored its tick clock.
@@ -220,6 +222,9 @@ pub struct LaunchReport {
     /// The drive simulator's account of the bus, where the session ran through it
     /// (`drive-sim.json`: frames, bits, load, injected faults).
     pub drive_bus: Option<serde_json::Value>,
+    /// The machine's own stalls over the session, by the probes at SCHED_FIFO 99 on every CPU
+    /// (`crate::stall_probe`): each wake-up 300 µs or more late, with its time.
+    pub machine_stalls: Option<crate::stall_probe::StallReport>,
     pub session: String,
     pub controller: String,
     pub prefix: String,
@@ -414,6 +419,24 @@ fn timing_lines(r: &LaunchReport) -> String {
             s,
             "  the hypervisor took {:.2} % of CPU {cpu} (steal time){verdict}",
             100.0 * f
+        );
+    }
+    if let Some(m) = &r.machine_stalls {
+        let per_cpu: Vec<String> = m
+            .cpus
+            .iter()
+            .zip(m.count.iter().zip(&m.worst_us))
+            .map(|(cpu, (n, w))| format!("CPU {cpu} {n} (worst {:.1} ms)", w / 1e3))
+            .collect();
+        let probe = match m.realtime {
+            true => "",
+            false => " — the probes did not get SCHED_FIFO 99: not evidence",
+        };
+        let _ = writeln!(
+            s,
+            "  the machine stalled the probes {:.0} µs or more: {}{probe}",
+            m.threshold_us,
+            per_cpu.join(", ")
         );
     }
     let p = &r.placement;

@@ -745,6 +745,7 @@ impl<'a> Watch<'a> {
         let ticks_seen = r.tick();
         LaunchReport {
             drive_bus: None,
+            machine_stalls: None,
             session: plan.cfg.name.clone(),
             controller: plan.cfg.controller.name().into(),
             prefix: plan.prefix.clone(),
@@ -771,10 +772,11 @@ impl<'a> Watch<'a> {
                 ticks: ticks_seen,
                 missed_ticks: r.missed,
                 plant_overrun_ticks: r.plant_overrun_ticks,
-                missed_fraction: if ticks_seen > 0 {
-                    r.missed as f64 / ticks_seen as f64
-                } else {
-                    0.0
+                // Of the periods the session spanned: its ticks and the periods the plant
+                // lost to overruns (those were never ticks).
+                missed_fraction: match ticks_seen + r.plant_overrun_ticks {
+                    0 => 0.0,
+                    periods => r.missed as f64 / periods as f64,
                 },
                 unrecorded_ticks: plan.cfg.ticks().saturating_sub(r.next_complete),
                 loop_cpu_steal_fraction: self.steal_fraction(plan),
