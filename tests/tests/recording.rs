@@ -364,6 +364,109 @@ fn a_full_disk_leaves_the_loop_running_and_the_record_incomplete_but_readable() 
     }
 }
 
+/// A small tmpfs mounted for one test (the tests run as root), unmounted when dropped.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: PathBuf, size: &str) -> Tmpfs {
+        std::fs::create_dir_all(&dir).expect("the mount point");
+        let o = run({
+            let mut c = std::process::Command::new("mount");
+            c.args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+                .arg(&dir);
+            c
+        });
+        assert!(
+            o.status.success(),
+            "mount a tmpfs at {}: {}",
+            dir.display(),
+            stderr(&o)
+        );
+        Tmpfs(dir)
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.0)
+            .status();
+        let _ = std::fs::remove_dir(&self.0);
+    }
+}
+
+/// A really full file system as `--out` (a 3 MiB tmpfs, not a file-size limit: nothing more
+/// fits, small files included): the loop runs to its end, the report is printed, the exit code
+/// is 5 (record incomplete), and no empty or half-written file is left — the summary and the
+/// samples are whole or absent, no temporary file remains, and the recording reads in order
+/// up to the failure.
+#[test]
+fn a_really_full_file_system_prints_the_report_exits_5_and_leaves_no_half_written_file() {
+    let disk = Tmpfs::mount(
+        std::env::temp_dir().join(format!("rehab-it-{}-tmpfs", std::process::id())),
+        "3m",
+    );
+    let out = OutDir(disk.0.join("s"));
+    let prefix = Prefix::new("rtmpfs");
+    // Lockstep: what the disk does is the point, not the machine's timing.
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &["--seconds", "30", "--no-telemetry", "--mode", "lockstep"],
+    ));
+    let (text, log) = (stdout(&o), stderr(&o));
+    let ctx = format!("{text}\n{log}");
+    assert_eq!(o.status.code(), Some(5), "{ctx}");
+    assert!(
+        text.contains("outcome: RecordIncomplete"),
+        "the report printed: {ctx}"
+    );
+    assert!(
+        text.contains("final state Finished"),
+        "the loop ran to its end: {ctx}"
+    );
+    assert!(
+        log.contains("No space left on device"),
+        "the cause named: {ctx}"
+    );
+    let mut files: Vec<(String, u64)> = std::fs::read_dir(&out.0)
+        .expect("the output directory")
+        .map(|e| {
+            let e = e.unwrap();
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                e.metadata().unwrap().len(),
+            )
+        })
+        .collect();
+    files.sort();
+    for (name, len) in &files {
+        assert!(*len > 0, "{name} left empty: {files:?}\n{ctx}");
+        assert!(!name.ends_with(".tmp"), "{name} left behind: {files:?}");
+        if name == "summary.json" {
+            let s: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.0.join(name)).unwrap())
+                    .unwrap_or_else(|e| panic!("summary.json half-written: {e}"));
+            assert_eq!(s["outcome"], "record_incomplete", "{s}");
+        }
+    }
+    let part = files
+        .iter()
+        .find(|(n, _)| n.ends_with(".mcap.part"))
+        .unwrap_or_else(|| panic!("the recording up to the failure: {files:?}"));
+    let ticks = joint_state_ticks(&std::fs::read(out.0.join(&part.0)).unwrap(), true);
+    assert!(ticks.len() >= 1000, "{} ticks readable", ticks.len());
+    for (i, (t, _)) in ticks.iter().enumerate() {
+        assert_eq!(*t, i as u64);
+    }
+    println!(
+        "full tmpfs: exit 5, files left {files:?}, {} ticks readable",
+        ticks.len()
+    );
+}
+
 #[test]
 fn the_supervisors_memory_does_not_grow_with_the_sessions_length() {
     let _one_at_a_time = realtime_lock();

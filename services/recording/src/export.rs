@@ -74,15 +74,53 @@ pub fn ticks(
 
 /// Writes `ticks.csv` from a recording: one row per tick, every field ([`TickRow`]).
 pub fn write_ticks_csv(file: &RecordingFile, csv_path: &Path) -> anyhow::Result<u64> {
-    let mut w = csv::Writer::from_path(csv_path)
-        .with_context(|| format!("cannot create {}", csv_path.display()))?;
-    let mut rows = 0;
-    ticks(file, |parts, r| {
-        w.serialize(TickRow::new(parts, r))?;
-        rows += 1;
-        Ok(())
-    })?;
-    w.flush()
-        .with_context(|| format!("cannot write {}", csv_path.display()))?;
-    Ok(rows)
+    write_whole_with(csv_path, |f| {
+        let mut w = csv::Writer::from_writer(f);
+        let mut rows = 0;
+        ticks(file, |parts, r| {
+            w.serialize(TickRow::new(parts, r))?;
+            rows += 1;
+            Ok(())
+        })?;
+        w.flush()?;
+        Ok(rows)
+    })
+}
+
+/// The temporary name a file is written under before it takes its own: beside it (the same
+/// file system, so that the rename is atomic), hidden.
+pub fn temporary_path(path: &Path) -> std::path::PathBuf {
+    let name = path
+        .file_name()
+        .map_or_else(Default::default, |n| n.to_string_lossy().into_owned());
+    path.with_file_name(format!(".{name}.tmp"))
+}
+
+/// Writes `path` whole or not at all: under a temporary name, synced, then renamed over it.
+/// On any failure (a full disk) the temporary file is removed and `path` is left as it was: a
+/// reader never finds an empty or half-written file.
+pub fn write_whole_with<T>(
+    path: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<&std::fs::File>) -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
+    let tmp = temporary_path(path);
+    let result = (|| -> anyhow::Result<T> {
+        let f = std::fs::File::create(&tmp)?;
+        let mut w = std::io::BufWriter::new(&f);
+        let value = write(&mut w)?;
+        std::io::Write::flush(&mut w)?;
+        drop(w);
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)?;
+        Ok(value)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// [`write_whole_with`] for bytes in hand.
+pub fn write_whole(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    write_whole_with(path, |w| Ok(std::io::Write::write_all(w, bytes)?))
 }

@@ -131,10 +131,15 @@ pub fn finish(recording: Recording, report: &mut LaunchReport) {
     let exported = rehab_recording::RecordingFile::open(&outcome.path)
         .and_then(|f| rehab_recording::export::write_ticks_csv(&f, &csv));
     if let Err(e) = exported {
-        warn!(
+        let why = format!(
             "ticks.csv not written from {}: {e:#}",
             outcome.path.display()
         );
+        warn!("{why}");
+        if report.outcome == Outcome::Finished {
+            report.outcome = Outcome::RecordIncomplete;
+            report.failure = Some(why);
+        }
     }
     report.recording = Some(outcome);
 }

@@ -33,7 +33,7 @@ use rehab_telemetry::TelemetryLink;
 use tracing::{info, warn};
 
 use crate::child::{stage_binaries, StageLaunch};
-use crate::report::LaunchReport;
+use crate::report::{LaunchReport, Outcome};
 use crate::watch::Watch;
 
 #[derive(Debug, Clone, Default)]
@@ -120,6 +120,9 @@ pub fn run_session(
             i.patient_id = plan.patient_id.clone();
         });
     }
+    // The machine's stalls, measured over the whole session on every CPU: the evidence a
+    // stall diagnosis (and a test's retry) may cite for a window.
+    let probes = crate::stall_probe::StallProbes::start_on_every_cpu();
     let group = Group::open(&plan.prefix)?;
     let bench = match crate::drive_bench::needed(&plan.cfg) {
         true => Some(crate::drive_bench::DriveBench::start(
@@ -147,6 +150,7 @@ pub fn run_session(
     watch.teardown()?;
     let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
     report.drive_bus = bench.and_then(|b| b.stop());
+    report.machine_stalls = Some(probes.stop());
     report.telemetry_error = telemetry_error;
     report.recovered = recovered;
     report.ended_unix_ms = crate::report::unix_ms();
@@ -164,11 +168,23 @@ pub fn run_session(
     if let Some(l) = own_link {
         l.close(Duration::from_millis(300));
     }
-    std::fs::write(
-        plan.out_dir.join("summary.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
+    write_summary(&mut report, &plan.out_dir.join("summary.json"));
     Ok(report)
+}
+
+/// `summary.json`, whole or not at all. A disk that cannot take it (full) does not lose the
+/// report: it is printed and was published; a session that finished is then "record
+/// incomplete" (exit code 5), and the reason is in the report.
+fn write_summary(report: &mut LaunchReport, path: &std::path::Path) {
+    let text = serde_json::to_string_pretty(&*report).unwrap_or_default();
+    if let Err(e) = rehab_recording::export::write_whole(path, text.as_bytes()) {
+        let why = format!("the session's summary was not stored: {e:#}");
+        warn!("{why}");
+        if report.outcome == Outcome::Finished {
+            report.outcome = Outcome::RecordIncomplete;
+            report.failure = Some(why);
+        }
+    }
 }
 
 /// Everything decided before the first process or service exists.
