@@ -36,6 +36,36 @@ pub fn machine_blamed(summary: &serde_json::Value) -> bool {
     machine_stall(summary) || noisy_platform(summary)
 }
 
+/// The machine's stalls the session's probes saw (SCHED_FIFO 99 on every CPU, each wake-up
+/// 300 µs or more late) that overlap `[from_ns, to_ns]` (monotonic ns, the samples' clock):
+/// `(cpu, when, how late in µs)`. Empty when the probes did not get their priority: then
+/// nothing they saw is evidence.
+pub fn machine_stalls_within(
+    summary: &serde_json::Value,
+    from_ns: u64,
+    to_ns: u64,
+) -> Vec<(u64, u64, f64)> {
+    let m = &summary["machine_stalls"];
+    if m["realtime"] != true {
+        return Vec::new();
+    }
+    m["stalls"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|s| {
+                    Some((
+                        s["cpu"].as_u64()?,
+                        s["at_ns"].as_u64()?,
+                        s["late_us"].as_f64()?,
+                    ))
+                })
+                .filter(|(_, at, late)| *at <= to_ns && at + (late * 1e3) as u64 >= from_ns)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
 /// A real-time session's missed ticks within the platform's noise: at most 2 %, or, where the
 /// hypervisor took more of the loop's CPU than that (the steal time the product reports), at
 /// most that share: a stolen slice of the CPU misses the ticks in it, whatever we do.
