@@ -21,6 +21,53 @@ pub struct Child {
     /// Its main thread's run-queue wait (ns) at recent watch passes, oldest first: (wall,
     /// waited).
     wait_samples: [(u64, u64); CPU_SAMPLES],
+    /// What the kernel ran it at once every stage was ready (`/proc`), for the report.
+    pub scheduling: Option<Scheduling>,
+}
+
+/// A process's scheduling as the kernel has it, not as the config asked: its main thread's
+/// policy and real-time priority (`/proc/PID/stat` fields 41 and 40) and the CPUs it may run
+/// on (`Cpus_allowed_list` of `/proc/PID/status`).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct Scheduling {
+    pub policy: String,
+    pub rt_priority: u32,
+    pub cpus_allowed: String,
+}
+
+impl Scheduling {
+    /// Reads it from `/proc`; `None` when the process is gone.
+    pub fn of(pid: libc::pid_t) -> Option<Scheduling> {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        Scheduling::parse(&stat, &status)
+    }
+
+    /// From the texts of `/proc/PID/stat` and `/proc/PID/status`.
+    pub fn parse(stat: &str, status: &str) -> Option<Scheduling> {
+        // The fields after the command's closing parenthesis (the name may hold anything),
+        // the first of which is field 3.
+        let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        let rt_priority = fields.get(37)?.parse().ok()?;
+        let policy = match fields.get(38)?.parse::<i32>().ok()? {
+            libc::SCHED_OTHER => "other",
+            libc::SCHED_FIFO => "fifo",
+            libc::SCHED_RR => "rr",
+            libc::SCHED_BATCH => "batch",
+            libc::SCHED_IDLE => "idle",
+            _ => "unknown",
+        };
+        let cpus_allowed = status
+            .lines()
+            .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))?
+            .trim()
+            .to_string();
+        Some(Scheduling {
+            policy: policy.into(),
+            rt_priority,
+            cpus_allowed,
+        })
+    }
 }
 
 const CPU_SAMPLES: usize = 4;
@@ -69,6 +116,7 @@ impl Child {
             pid,
             exited: None,
             wait_samples: [(0, 0); CPU_SAMPLES],
+            scheduling: None,
         }
     }
 
@@ -271,6 +319,32 @@ impl StageLaunch<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scheduling_is_read_from_proc_past_a_name_with_spaces_and_parentheses() {
+        // A real /proc/PID/stat of a SCHED_FIFO 90 process, its name made awkward.
+        let stat = "4242 (rehab (pl) ant) S 1 4242 4242 0 -1 4194560 200 0 0 0 5 3 0 0 -91 0 3 0 \
+                    1000 100000000 500 18446744073709551615 1 1 0 0 0 0 0 4096 0 0 0 0 17 1 90 1 0 0 0";
+        let status = "Name:\tplant\nCpus_allowed:\t2\nCpus_allowed_list:\t1\n";
+        assert_eq!(
+            Scheduling::parse(stat, status),
+            Some(Scheduling {
+                policy: "fifo".into(),
+                rt_priority: 90,
+                cpus_allowed: "1".into()
+            })
+        );
+        let other = stat.replace(" 90 1 0 0 0", " 0 0 0 0 0");
+        assert_eq!(Scheduling::parse(&other, status).unwrap().policy, "other");
+        assert_eq!(Scheduling::parse("4242 (x) S 1", status), None);
+    }
+
+    #[test]
+    fn this_process_scheduling_is_what_the_kernel_says() {
+        let me = Scheduling::of(std::process::id() as libc::pid_t).unwrap();
+        assert_eq!((me.policy.as_str(), me.rt_priority), ("other", 0));
+        assert!(!me.cpus_allowed.is_empty());
+    }
 
     #[test]
     fn exit_statuses_are_named_in_words() {

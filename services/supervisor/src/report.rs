@@ -203,6 +203,7 @@ impl ProcessCpu {
                 0.0
             },
             exit,
+            scheduling: c.scheduling.clone(),
         }
     }
 }
@@ -215,6 +216,8 @@ pub struct ProcessCpu {
     /// CPU time over the wall time of the session, % of one core.
     pub cpu_percent_of_one_core: f64,
     pub exit: String,
+    /// What the kernel ran it at once the session started (`/proc`), not what was asked.
+    pub scheduling: Option<crate::child::Scheduling>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -428,13 +431,14 @@ fn timing_lines(r: &LaunchReport) -> String {
             .zip(m.count.iter().zip(&m.worst_us))
             .map(|(cpu, (n, w))| format!("CPU {cpu} {n} (worst {:.1} ms)", w / 1e3))
             .collect();
+        let cost_ms: f64 = m.cpu_s.iter().sum::<f64>() * 1e3;
         let probe = match m.realtime {
             true => "",
             false => " — the probes did not get SCHED_FIFO 99: not evidence",
         };
         let _ = writeln!(
             s,
-            "  the machine stalled the probes {:.0} µs or more: {}{probe}",
+            "  the machine stalled the probes {:.0} µs or more: {}{probe} (the probes' CPU: {cost_ms:.1} ms in all)",
             m.threshold_us,
             per_cpu.join(", ")
         );

@@ -42,6 +42,8 @@ pub struct StallReport {
     /// Stalls in all, and the worst, per the order of `cpus`.
     pub count: Vec<u64>,
     pub worst_us: Vec<f64>,
+    /// What each probe cost: its thread's CPU time over the session, s.
+    pub cpu_s: Vec<f64>,
     pub stalls: Vec<Stall>,
 }
 
@@ -77,9 +79,18 @@ impl ProbeClock {
     }
 }
 
+/// What one probe's thread hands back.
+struct ProbeResult {
+    realtime: bool,
+    count: u64,
+    worst_ns: u64,
+    cpu_s: f64,
+    kept: Vec<Stall>,
+}
+
 struct Probe {
     cpu: usize,
-    handle: JoinHandle<(bool, u64, u64, Vec<Stall>)>,
+    handle: JoinHandle<ProbeResult>,
 }
 
 /// The running probes; [`StallProbes::stop`] ends them and gives the report.
@@ -122,15 +133,16 @@ impl StallProbes {
             ..StallReport::default()
         };
         for p in self.probes {
-            let Ok((rt, count, worst, stalls)) = p.handle.join() else {
+            let Ok(p_r) = p.handle.join() else {
                 r.realtime = false;
                 continue;
             };
             r.cpus.push(p.cpu);
-            r.realtime &= rt;
-            r.count.push(count);
-            r.worst_us.push(worst as f64 / 1e3);
-            r.stalls.extend(stalls);
+            r.realtime &= p_r.realtime;
+            r.count.push(p_r.count);
+            r.worst_us.push(p_r.worst_ns as f64 / 1e3);
+            r.cpu_s.push(p_r.cpu_s);
+            r.stalls.extend(p_r.kept);
         }
         r.stalls.sort_by_key(|s| s.at_ns);
         r
@@ -138,7 +150,7 @@ impl StallProbes {
 }
 
 /// One probe's thread: pinned to `cpu` at SCHED_FIFO 99 (or not: reported), until `stop`.
-fn probe(cpu: usize, stop: &AtomicBool) -> (bool, u64, u64, Vec<Stall>) {
+fn probe(cpu: usize, stop: &AtomicBool) -> ProbeResult {
     let placed = rehab_ipc::placement::apply_placement(Some(cpu), PROBE_PRIORITY, false);
     let realtime = placed.is_ok_and(|p| p.cpu == Some(cpu) && p.rt_priority == PROBE_PRIORITY);
     let mut clock = ProbeClock {
@@ -160,7 +172,25 @@ fn probe(cpu: usize, stop: &AtomicBool) -> (bool, u64, u64, Vec<Stall>) {
             }
         }
     }
-    (realtime, count, worst, kept)
+    ProbeResult {
+        realtime,
+        count,
+        worst_ns: worst,
+        cpu_s: thread_cpu_s(),
+        kept,
+    }
+}
+
+/// The calling thread's CPU time so far, s.
+fn thread_cpu_s() -> f64 {
+    // SAFETY: getrusage fills the struct it is given.
+    let u = unsafe {
+        let mut u: libc::rusage = std::mem::zeroed();
+        libc::getrusage(libc::RUSAGE_THREAD, &mut u);
+        u
+    };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
 }
 
 /// Sleeps to the absolute monotonic time `at_ns` (the clock of `rehab_ipc::now_ns`).

@@ -498,6 +498,11 @@ impl<'a> Watch<'a> {
     fn start_when_ready(&mut self, now: u64) {
         let startup_timeout_s = self.plan.cfg.robot_pc.startup_timeout_s;
         if self.ready.iter().all(|&r| r) {
+            // Every stage has placed itself by now: what the kernel runs each at, for the
+            // record (a refused SCHED_FIFO shows here, not only as a warning in its log).
+            for c in &mut self.children {
+                c.scheduling = crate::child::Scheduling::of(c.pid);
+            }
             self.session
                 .go(SessionState::Ready, TransitionReason::StagesReady, 0);
             self.send(SupervisorOrder::Start);
