@@ -34,14 +34,20 @@ struct Faulted {
     stderr: String,
 }
 
-/// A session with a fault from [`FAULT_TICK`]; run once more (noted) if the supervisor
-/// diagnosed a machine stall that stopped it before the fault.
+/// A session with a fault from [`FAULT_TICK`]; run once more (noted) if it stopped before the
+/// fault and the supervisor diagnosed a machine stall, or the probes saw one just before.
 fn launch_with(tag: &str, fault: &str) -> (Faulted, Prefix) {
     let (f, prefix) = launch_once(tag, fault);
     let early = f.summary["plant_stop"]["tick"]
         .as_u64()
         .is_some_and(|t| t < FAULT_TICK);
-    if early && machine_stall(&f.summary) {
+    // The 25 ms before the stop: the hold time and the supervisor's drain.
+    let stalled_before = f.summary["plant_stop"]["timestamp_ns"]
+        .as_u64()
+        .is_some_and(|t| {
+            !machine_stalls_within(&f.summary, t.saturating_sub(25_000_000), t).is_empty()
+        });
+    if early && (machine_stall(&f.summary) || stalled_before) {
         note_retry(
             &format!("faults {fault}"),
             &f.summary["failure"].to_string(),
@@ -116,61 +122,84 @@ fn row_of(ticks: &Csv, tick: u64) -> Option<usize> {
 }
 
 /// Whether the plant stopped within its bound: 2 periods of the bad sample, or the hold time
-/// + 2 periods of the last good command.
+/// + 2 periods of the last good command. A stop before its reference is not in time either.
 fn stopped_in_time(f: &Faulted, expect: Expect) -> Result<(), String> {
     let stop = &f.summary["plant_stop"];
     let stop_tick = stop["tick"].as_u64().ok_or("the plant reported no stop")?;
     let stop_ns = stop["timestamp_ns"].as_u64().ok_or("no stop time")?;
-    let t = &f.ticks;
-    match expect {
-        Expect::BadSample(_) => {
-            // Within 2 periods of the bad sample reaching the plant: the first command sent
-            // from the fault's tick on is the bad one (or the controller's fault command).
-            if stop_tick < FAULT_TICK {
-                return Err(format!("stopped at tick {stop_tick}, before the fault"));
-            }
-            let sent =
-                first_command_sent_from(t, FAULT_TICK).ok_or("no command after the fault")?;
-            let after = stop_ns.saturating_sub(sent);
-            match after <= 2 * PERIOD_NS {
-                true => Ok(()),
-                false => Err(format!(
-                    "stopped {} ms after the bad sample was sent (tick {stop_tick})",
-                    after as f64 / 1e6
-                )),
-            }
-        }
-        Expect::Silent(_) => {
-            let last_good = (0..t.rows.len())
-                .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") < FAULT_TICK)
-                .map(|r| t.u64(r, "cmd_timestamp_ns"))
-                .max()
-                .ok_or("no good command before the fault")?;
-            let after = stop_ns.saturating_sub(last_good);
-            match after <= HOLD_NS + 2 * PERIOD_NS {
-                true => Ok(()),
-                false => Err(format!(
-                    "stopped {} ms after the last good command",
-                    after as f64 / 1e6
-                )),
-            }
-        }
+    if stop_tick < FAULT_TICK {
+        return Err(format!("stopped at tick {stop_tick}, before the fault"));
+    }
+    let (bound, what) = match expect {
+        Expect::BadSample(_) => (2 * PERIOD_NS, "the bad sample was sent"),
+        Expect::Silent(_) => (HOLD_NS + 2 * PERIOD_NS, "the last good command"),
+    };
+    let from = reference_ns(&f.ticks, expect).ok_or(format!("no time for {what}"))?;
+    match stop_ns.checked_sub(from) {
+        Some(after) if after <= bound => Ok(()),
+        Some(after) => Err(format!(
+            "stopped {} ms after {what} (tick {stop_tick}; bound {} ms)",
+            after as f64 / 1e6,
+            bound as f64 / 1e6
+        )),
+        None => Err(format!(
+            "stopped {} ms before {what} (tick {stop_tick})",
+            (from - stop_ns) as f64 / 1e6
+        )),
     }
 }
 
-/// The product's own account of the machine around the fault: the plant counted overruns
-/// (its own tick woke a period or more late) from the fault on, or the report says the
-/// hypervisor took the loop's CPU.
-fn plant_itself_late(f: &Faulted) -> bool {
-    let t = &f.ticks;
-    let overruns_at = |r: usize| t.u64(r, "overrun_ticks");
-    let from = row_of(t, FAULT_TICK.saturating_sub(1)).map(overruns_at);
-    let last = (0..t.rows.len())
-        .rev()
-        .find(|&r| t.u64(r, "parts") & 1 != 0)
-        .map(overruns_at);
-    let overran = from.zip(last).is_some_and(|(a, b)| b > a);
-    overran || machine_blamed(&f.summary)
+/// The machine caught stalling in the window that failed: between the reference the bound is
+/// counted from (the bad sample sent, or the last good command) and the plant's stop, by the
+/// session's probes (SCHED_FIFO 99 on every CPU, above every stage: a spinning or stopped
+/// stage cannot delay them, so what they saw is never the fault's). No stop at all is never
+/// excused.
+fn machine_caught(f: &Faulted, expect: Expect) -> Option<String> {
+    let stop_ns = f.summary["plant_stop"]["timestamp_ns"].as_u64()?;
+    let from = reference_ns(&f.ticks, expect)?;
+    let stalls = machine_stalls_within(&f.summary, from, stop_ns);
+    (!stalls.is_empty()).then(|| {
+        format!(
+            "the probes saw the machine stall over the {:.1} ms that failed: {stalls:?} (cpu, at, µs)",
+            stop_ns.saturating_sub(from) as f64 / 1e6
+        )
+    })
+}
+
+/// What a stop's bound is counted from: the first command sent from the fault's tick on (the
+/// bad one), or the last good command before the fault.
+fn reference_ns(t: &Csv, expect: Expect) -> Option<u64> {
+    match expect {
+        Expect::BadSample(_) => first_command_sent_from(t, FAULT_TICK),
+        Expect::Silent(_) => (0..t.rows.len())
+            .filter(|&r| t.u64(r, "parts") & 4 != 0 && t.u64(r, "tick") < FAULT_TICK)
+            .map(|r| t.u64(r, "cmd_timestamp_ns"))
+            .max(),
+    }
+}
+
+/// The cell ran what it names: by `/proc`, as the supervisor read it once every stage was
+/// ready, the plant at SCHED_FIFO 90 and the estimator and controller (a spinning one
+/// included) at SCHED_FIFO 80, all three on CPU 1 (`config/robot_pc.toml`). A machine that
+/// cannot grant SCHED_FIFO fails here, loudly, instead of passing a spin cell that starved
+/// nothing.
+fn ran_as_shipped(s: &serde_json::Value, ctx: &str) {
+    for (process, priority) in [("plant", 90), ("estimator", 80), ("controller", 80)] {
+        let p = s["processes"]
+            .as_array()
+            .and_then(|a| a.iter().find(|p| p["process"] == process))
+            .unwrap_or_else(|| panic!("no {process} in the report: {ctx}"));
+        let sched = &p["scheduling"];
+        assert_eq!(
+            (
+                sched["policy"].as_str(),
+                sched["rt_priority"].as_u64(),
+                sched["cpus_allowed"].as_str()
+            ),
+            (Some("fifo"), Some(priority), Some("1")),
+            "the {process} by /proc: {sched}: {ctx}"
+        );
+    }
 }
 
 /// One estimator or controller cell: the checks of the fault matrix.
@@ -179,16 +208,14 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
     let tag = format!("f{}{}", &stage[..1], fault.len());
     let plan = format!("{stage}={fault}@{FAULT_TICK}");
     let (f, prefix) = match launch_with(&tag, &plan) {
-        (f, prefix) if stopped_in_time(&f, expect).is_ok() || !plant_itself_late(&f) => (f, prefix),
+        (f, prefix) if stopped_in_time(&f, expect).is_ok() => (f, prefix),
+        (f, prefix) if machine_caught(&f, expect).is_none() => (f, prefix),
         (f, prefix) => {
-            // The plant's own ticks came late around the fault (it counted overruns), or the
-            // report says the hypervisor took the loop's CPU: the machine, not the product,
-            // missed the deadline. Once more, visibly.
+            // The probes saw the machine stall in the window that failed: the machine, not
+            // the product, missed the deadline. Once more, visibly.
             let why = stopped_in_time(&f, expect).err().unwrap_or_default();
-            note_retry(
-                &format!("faults {plan}"),
-                &format!("{why}; the plant itself was late"),
-            );
+            let caught = machine_caught(&f, expect).unwrap_or_default();
+            note_retry(&format!("faults {plan}"), &format!("{why}; {caught}"));
             drop(prefix);
             launch_with(&format!("{tag}r"), &plan)
         }
@@ -210,6 +237,7 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
         "the fault named ({words:?}): {ctx}"
     );
     assert_eq!(s["injected_fault"], plan.as_str());
+    ran_as_shipped(s, &ctx);
 
     // The plant stopped in time.
     let stop_tick = s["plant_stop"]["tick"]
@@ -329,6 +357,7 @@ fn plant_cell(fault: &str, words: &str) {
     assert_eq!(f.code, Some(3), "{ctx}");
     assert_eq!(s["culprit"], "plant", "{ctx}");
     assert!(s["failure"].as_str().unwrap().contains(words), "{ctx}");
+    ran_as_shipped(s, &ctx);
     // The plant's own last tick before the fault: it publishes none from the fault on.
     exited_in_time_leaving_nothing(&f, &prefix, FAULT_TICK - 1, &ctx);
 }
