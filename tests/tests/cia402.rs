@@ -22,7 +22,9 @@ const PERIOD_NS: u64 = 1_000_000;
 /// The drive simulator's CPU in the shipped config (`[driver.cia402.simulator] cpu`).
 const BENCH_CPU: u64 = 0;
 /// Attempts of a cell that may retry, each for the machine caught in the window that failed.
-const MAX_ATTEMPTS: usize = 3;
+/// Five: on 2026-12-17 this VM stalled both CPUs for 1–16 ms several times a second for
+/// an hour, and three attempts of one cell were all caught.
+const MAX_ATTEMPTS: usize = 5;
 /// Missed ticks of a clean real-time session through the bus: at most a quarter, whatever
 /// the steal (twice the worst measured on this VM).
 const MISSED_CEILING: f64 = 0.25;
@@ -91,6 +93,23 @@ fn machine_within(s: &serde_json::Value, from: u64, to: u64) -> Option<String> {
         format!(
             "over the {:.1} ms that failed, the drive simulator woke >= 300 µs late {} time(s) (worst {worst:.0} µs), the probes saw the machine stall {probes:?} (cpu, at, µs)",
             (to - from) as f64 / 1e6,
+            bench.len()
+        )
+    })
+}
+
+/// The drives' side caught late over `[from, to]`: the drive simulator's own late wake-ups,
+/// or the probe on its CPU. (The probe on the plant's CPU is not asked: where the plant was
+/// stopped, killed or starved, that is the fault.)
+fn bench_side_late(s: &serde_json::Value, from: u64, to: u64) -> Option<String> {
+    let bench = bench_late_within(s, from, to);
+    let cpu: Vec<_> = machine_stalls_within(s, from, to)
+        .into_iter()
+        .filter(|st| st.0 == BENCH_CPU)
+        .collect();
+    (!(bench.is_empty() && cpu.is_empty())).then(|| {
+        format!(
+            "between the fault and the bound the drive simulator woke >= 300 µs late {} time(s): {bench:?}; its CPU stalled: {cpu:?}",
             bench.len()
         )
     })
@@ -372,17 +391,11 @@ fn plant_gone(tag: &str, signal: i32, words: &str) {
         // fault and the bound: the fault stops the plant, and the stall a stopped plant shows
         // is the fault's, not the machine's.
         let window = (at, at + DRIVE_WATCHDOG_NS + PERIOD_NS);
-        // (The probe on the plant's CPU is not asked: a stopped plant is the fault.)
-        let bench_late = bench_late_within(&s, window.0, window.1);
-        let bench_cpu = machine_stalls_within(&s, window.0, window.1)
-            .into_iter()
-            .filter(|st| st.0 == BENCH_CPU)
-            .collect::<Vec<_>>();
-        if !in_time
-            && attempt < MAX_ATTEMPTS - 1
-            && !(bench_late.is_empty() && bench_cpu.is_empty())
-        {
-            let why = format!("between the fault and the bound the drive simulator woke >= 300 µs late {} time(s): {bench_late:?}; its CPU stalled: {bench_cpu:?}", bench_late.len());
+        if let (false, true, Some(why)) = (
+            in_time,
+            attempt + 1 < MAX_ATTEMPTS,
+            bench_side_late(&s, window.0, window.1),
+        ) {
             note_retry(&format!("cia402 plant {words}"), &why);
             attempt += 1;
             continue;
@@ -459,28 +472,48 @@ fn spin_at_fifo(cpu: usize, priority: i32, spin: Duration) -> Result<(), String>
 #[test]
 fn a_plant_starved_by_a_fifo_spinner_and_the_drives_take_the_torque_off() {
     let _one_at_a_time = realtime_lock();
-    let prefix = Prefix::new("c4f");
-    let out = OutDir::new("c4f");
-    let mut launched = Running::start(cia402_cmd(&prefix, &out, &["--seconds", "4"]));
-    launched.wait_active();
-    std::thread::sleep(Duration::from_millis(800));
-    // The spinner's priority is checked from /proc once it runs: a refused SCHED_FIFO would
-    // starve nothing and prove nothing.
-    let spinner = std::thread::spawn(|| {
-        let at = rehab_ipc::now_ns();
-        (spin_at_fifo(1, 99, Duration::from_millis(200)), at)
-    });
-    let (spun, at) = spinner.join().unwrap();
-    spun.unwrap_or_else(|e| panic!("the spinner did not run as asked: {e}"));
-    let code = launched.wait(Duration::from_secs(10));
-    let log = launched.log();
-    let offs = torque_offs(&out);
-    let late: Vec<u64> = offs
-        .iter()
-        .map(|e| e["t_ns"].as_u64().unwrap().saturating_sub(at))
-        .collect();
-    let s = out.summary();
-    let ctx = format!("torque off {late:?} ns after the spin began: {offs:?}\n{s}\n{log}");
+    let mut attempt = 0;
+    let (prefix, out, code, offs, late, s, ctx) = loop {
+        let prefix = Prefix::new(&format!("c4f{attempt}"));
+        let out = OutDir::new(&format!("c4f{attempt}"));
+        let mut launched = Running::start(cia402_cmd(&prefix, &out, &["--seconds", "4"]));
+        launched.wait_active();
+        std::thread::sleep(Duration::from_millis(800));
+        // The spinner's priority is checked from /proc once it runs: a refused SCHED_FIFO
+        // would starve nothing and prove nothing.
+        let spinner = std::thread::spawn(|| {
+            let at = rehab_ipc::now_ns();
+            (spin_at_fifo(1, 99, Duration::from_millis(200)), at)
+        });
+        let (spun, at) = spinner.join().unwrap();
+        spun.unwrap_or_else(|e| panic!("the spinner did not run as asked: {e}"));
+        let code = launched.wait(Duration::from_secs(10));
+        let log = launched.log();
+        let offs = torque_offs(&out);
+        let late: Vec<u64> = offs
+            .iter()
+            .map(|e| e["t_ns"].as_u64().unwrap().saturating_sub(at))
+            .collect();
+        let s = out.summary();
+        let ctx = format!("torque off {late:?} ns after the spin began: {offs:?}\n{s}\n{log}");
+        let in_time = offs.len() == 2 && late.iter().all(|&l| l <= DRIVE_WATCHDOG_NS + PERIOD_NS);
+        // A miss is excused only by the drives' side caught late between the spin's start
+        // and the bound, or by the machine stopping the session before the spin: the spinner
+        // on CPU 1 is the fault, and what it starves there is its doing.
+        let before_spin = stop_time(&out).filter(|&t| t < at);
+        let why = match (in_time, before_spin) {
+            (true, _) => None,
+            (false, Some(t)) => machine_within(&s, t.saturating_sub(STOP_WINDOW_NS), t),
+            (false, None) => bench_side_late(&s, at, at + DRIVE_WATCHDOG_NS + PERIOD_NS),
+        };
+        match why {
+            Some(why) if attempt + 1 < MAX_ATTEMPTS => {
+                note_retry("cia402 plant starved by a spinner", &why);
+                attempt += 1;
+            }
+            _ => break (prefix, out, code, offs, late, s, ctx),
+        }
+    };
     assert_eq!(offs.len(), 2, "{ctx}");
     assert!(
         late.iter().all(|&l| l <= DRIVE_WATCHDOG_NS + PERIOD_NS),
@@ -690,13 +723,11 @@ impl CanBus for Replay {
 #[test]
 fn the_candump_log_replays_through_the_masters_decoder() {
     let _one_at_a_time = realtime_lock();
-    let prefix = Prefix::new("c4r");
-    let out = OutDir::new("c4r");
-    let o = run(cia402_cmd(
-        &prefix,
-        &out,
+    let (o, out, prefix) = run_judged(
+        "c4r",
         &["--seconds", "1", "--mode", "lockstep"],
-    ));
+        |o, _, _| !o.status.success(),
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let log = out.0.join("drive-sim/can0.log");
     let text = std::fs::read_to_string(&log).unwrap();
