@@ -4,7 +4,8 @@
 //! hypervisor took the CPU, or the kernel did): each is kept with its time and CPU. This is the
 //! evidence a test may cite to retry, for the window that failed and no other, in counts that
 //! are not noise (the steal time of `/proc/stat` comes in 10 ms ticks over the whole session).
-//! It costs each CPU a few microseconds a millisecond.
+//! It costs each CPU about 1.5 % (some 15 µs a wake-up on a virtual machine; `cpu_s` in the
+//! report is each probe's own account).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
