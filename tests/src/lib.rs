@@ -66,21 +66,80 @@ pub fn machine_stalls_within(
         .unwrap_or_default()
 }
 
-/// A real-time session's missed ticks within the platform's noise: at most 2 %, or, where the
-/// hypervisor took more of the loop's CPU than that (the steal time the product reports), at
-/// most that share: a stolen slice of the CPU misses the ticks in it, whatever we do.
-pub fn missed_within_noise(summary: &serde_json::Value) -> Result<(), String> {
-    let t = &summary["timing"];
-    let missed = t["missed_fraction"].as_f64().ok_or("no missed fraction")?;
-    let steal = t["loop_cpu_steal_fraction"].as_f64().unwrap_or(0.0);
-    let bound = steal.max(0.02);
-    match missed <= bound {
-        true => Ok(()),
-        false => Err(format!(
-            "missed {:.2} % of ticks, bound {:.2} % (the hypervisor took {:.2} % of the loop's CPU)",
-            100.0 * missed,
-            100.0 * bound,
-            100.0 * steal
+/// A real-time session's missed ticks, told apart: those the machine is caught causing and the
+/// product's own. A missed tick (its command held, or periods the plant lost to an overrun) is
+/// the machine's when the session's probes saw the loop's CPU stall (each 300 µs or more, at
+/// SCHED_FIFO 99 above every stage) in the periods before its sample went out; every other one
+/// is the product's.
+#[derive(Debug, Clone, Copy)]
+pub struct MissedTicks {
+    pub periods: u64,
+    pub missed: u64,
+    pub by_the_machine: u64,
+}
+
+impl MissedTicks {
+    pub fn of(out: &OutDir, summary: &serde_json::Value) -> MissedTicks {
+        const PERIOD_NS: u64 = 1_000_000;
+        let cpu = summary["placement"]["plant_cpu"].as_u64();
+        let stalls: Vec<(u64, u64)> = machine_stalls_within(summary, 0, u64::MAX)
+            .into_iter()
+            .filter(|(c, _, _)| cpu.is_none_or(|cpu| *c == cpu))
+            .map(|(_, at, late_us)| (at, at + (late_us * 1e3) as u64))
+            .collect();
+        let caught = |from: u64, to: u64| stalls.iter().any(|&(a, b)| a <= to && b >= from);
+        let t = out.ticks();
+        let (mut m, mut overruns) = (
+            MissedTicks {
+                periods: 0,
+                missed: 0,
+                by_the_machine: 0,
+            },
+            0,
+        );
+        for r in (0..t.rows.len()).filter(|&r| t.u64(r, "parts") & 1 != 0) {
+            let ts = t.u64(r, "js_timestamp_ns");
+            let lost = t.u64(r, "overrun_ticks").saturating_sub(overruns);
+            overruns = overruns.max(t.u64(r, "overrun_ticks"));
+            let held = u64::from(t.u64(r, "tick") > 0 && t.u64(r, "held_command") == 1);
+            m.periods += 1 + lost;
+            if lost + held > 0 {
+                m.missed += lost + held;
+                if caught(ts.saturating_sub((lost + 2) * PERIOD_NS), ts) {
+                    m.by_the_machine += lost + held;
+                }
+            }
+        }
+        m
+    }
+
+    pub fn fraction(&self) -> f64 {
+        self.missed as f64 / self.periods.max(1) as f64
+    }
+
+    /// The product's own missed ticks, as a fraction of the periods.
+    pub fn own_fraction(&self) -> f64 {
+        (self.missed - self.by_the_machine) as f64 / self.periods.max(1) as f64
+    }
+}
+
+/// The product's own missed ticks (those no stall of the machine explains) at most 2 % of the
+/// periods, and all of them at most 25 %, whatever the machine did: fixed ceilings, nothing
+/// the same run measured can raise them.
+pub fn missed_within_noise(
+    out: &OutDir,
+    summary: &serde_json::Value,
+) -> Result<MissedTicks, String> {
+    let m = MissedTicks::of(out, summary);
+    match (m.own_fraction() <= 0.02, m.fraction() <= 0.25) {
+        (true, true) => Ok(m),
+        _ => Err(format!(
+            "missed {} of {} periods ({:.2} %, ceiling 25 %), {} of them not explained by a stall of the machine ({:.2} %, ceiling 2 %)",
+            m.missed,
+            m.periods,
+            100.0 * m.fraction(),
+            m.missed - m.by_the_machine,
+            100.0 * m.own_fraction()
         )),
     }
 }

@@ -6,35 +6,44 @@ use rehab_common::config::{ControllerKind, SessionConfig};
 use rehab_common::sim::Simulation;
 use rehab_tests::*;
 
+/// Waits (at most 10 s) until the kernel has less than 16 MiB of dirty or in-flight pages
+/// (`Dirty` + `Writeback` of `/proc/meminfo`): the state the writeback's stalls come from.
+fn wait_for_writeback() {
+    let pending_kib = || {
+        let text = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+        text.lines()
+            .filter(|l| l.starts_with("Dirty:") || l.starts_with("Writeback:"))
+            .filter_map(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+            .sum::<u64>()
+    };
+    let start = std::time::Instant::now();
+    while pending_kib() >= 16 * 1024 && start.elapsed() < std::time::Duration::from_secs(10) {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
 #[test]
 fn ten_seconds_at_1khz_with_default_placement() {
     let _one_at_a_time = realtime_lock();
     // Let the machine settle: pending disk writeback (after a cold build) stalls a VM's vCPUs.
     // SAFETY: sync(2) takes no arguments.
     unsafe { libc::sync() };
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    wait_for_writeback();
     let prefix = Prefix::new("rt");
-    // This VM's timer alone misses 1 kHz deadlines at a rate that changes by the hour
-    // (BENCHMARKS.md: a bare null-stage chain missed 0.2–1.8 % one day and 1.6–41 % on
-    // another morning), and it stalls a vCPU for over 20 ms now and then. So each attempt
-    // first measures the floor: the same 10 s with stages that do no work, in the same
-    // placement. The product passes at ≤ 2 % missed, or, on a noisier platform, at no more
-    // than twice the floor it just measured. An attempt that fails is retried (up to three,
-    // each printed with both) only when the product itself diagnosed the machine: a stall,
-    // or the hypervisor taking at least 1 % of the loop's CPU (the report's steal time).
+    // This VM misses 1 kHz deadlines at a rate that changes by the hour, and it stalls a vCPU
+    // for milliseconds now and then (over 20 ms at worst). So the missed ticks are told apart
+    // (`MissedTicks`): those the session's probes (SCHED_FIFO 99 on every CPU) caught the
+    // machine stalling the loop's CPU for, and the product's own. The product's own must stay
+    // at or below 2 % of the periods and all of them at or below 25 %, whatever the steal. An
+    // attempt is retried (at most five, each printed) only where the machine explains what
+    // failed: a stop with a stall caught in the 25 ms before it, or misses above the 25 %
+    // ceiling with the product's own within theirs.
+    const ATTEMPTS: usize = 5;
+    // All missed ticks, the machine's included: at most 5 %, for the comparison with the
+    // simulation below (a miss repeats a torque for one more millisecond).
+    const MISSED_CEILING: f64 = 0.05;
     let mut attempts = Vec::new();
-    let (_out, report, s) = loop {
-        let floor_out = OutDir::new(&format!("rtf{}", attempts.len()));
-        let floor = run(launch_cmd(
-            &session("case1"),
-            &prefix,
-            &floor_out,
-            &["--mode", "realtime", "--seconds", "10", "--null-stages"],
-        ));
-        let floor_missed = (floor.status.success())
-            .then(|| floor_out.summary()["timing"]["missed_fraction"].as_f64())
-            .flatten();
-        let bound = floor_missed.map_or(0.02, |f| (2.0 * f).max(0.02));
+    let (out, report, s) = loop {
         let out = OutDir::new(&format!("rt{}", attempts.len()));
         let o = run(launch_cmd(
             &session("case1"),
@@ -43,59 +52,50 @@ fn ten_seconds_at_1khz_with_default_placement() {
             &["--mode", "realtime", "--seconds", "10"],
         ));
         let report = stdout(&o);
-        println!(
-            "attempt {}: floor (null stages) missed {floor_missed:?}, bound {bound}\n{report}",
-            attempts.len() + 1
-        );
+        println!("attempt {}:\n{report}", attempts.len() + 1);
         // The summary is written whatever the outcome (a protective stop too).
-        let s = std::fs::read_to_string(out.0.join("summary.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-        let missed = s
-            .as_ref()
-            .and_then(|s| s["timing"]["missed_fraction"].as_f64());
-        let good = s.as_ref().is_some_and(|s| {
-            s["outcome"] == "finished" && s["metrics"]["protective_stop"].is_null()
-        }) && missed.is_some_and(|m| m <= bound);
-        // A retry only where the product itself names the machine: the supervisor diagnosed
-        // a stall, or the report says the hypervisor took the loop's CPU (steal time).
-        let diagnosed = s.as_ref().is_some_and(machine_blamed);
-        let steal = s
-            .as_ref()
-            .and_then(|s| s["timing"]["loop_cpu_steal_fraction"].as_f64());
-        attempts.push(format!(
-            "{}: missed {missed:?} against bound {bound} (floor {floor_missed:?}); the hypervisor took {steal:?} of the loop's CPU",
-            o.status
-        ));
-        if good || !diagnosed || attempts.len() == 3 {
-            assert!(
-                o.status.success(),
-                "attempts {attempts:?}\n{report}\n{}",
-                stderr(&o)
-            );
-            break (out, report, (s.unwrap(), bound));
+        let s = out.summary();
+        let clean = s["outcome"] == "finished" && s["metrics"]["protective_stop"].is_null();
+        let stop_excused = s["plant_stop"]["timestamp_ns"].as_u64().is_some_and(|t| {
+            !machine_stalls_within(&s, t.saturating_sub(25_000_000), t).is_empty()
+        });
+        let m = MissedTicks::of(&out, &s);
+        let own_ok = m.own_fraction() <= 0.02;
+        let excused = match (clean, own_ok, m.fraction() <= MISSED_CEILING) {
+            (true, true, true) => None,
+            (false, _, _) if stop_excused => {
+                Some("stopped, a stall of the machine caught in the 25 ms before")
+            }
+            (true, true, false) => Some("the misses above the ceiling are the machine's"),
+            _ => None,
+        };
+        attempts.push(format!("{}: {m:?}", o.status));
+        match excused {
+            Some(why) if attempts.len() < ATTEMPTS => note_retry(
+                "ten_seconds_at_1khz_with_default_placement",
+                &format!("{why}: {}", attempts.last().map_or("", |a| a.as_str())),
+            ),
+            _ => break (out, report, s),
         }
-        note_retry(
-            "ten_seconds_at_1khz_with_default_placement",
-            attempts.last().map_or("", |a| a.as_str()),
-        );
     };
-    let (s, bound) = s;
     assert_eq!(s["outcome"], "finished", "attempts {attempts:?}");
     assert!(
         s["metrics"]["protective_stop"].is_null(),
         "{}",
         s["metrics"]["protective_stop"]
     );
-    let missed = s["timing"]["missed_fraction"].as_f64().unwrap();
     let ticks = s["timing"]["ticks"].as_u64().unwrap();
     assert_eq!(ticks, 10_000);
-    // ≤ 2 %, or twice the floor of the same attempt (above).
+    let m = missed_within_noise(&out, &s).unwrap_or_else(|e| panic!("{e} (attempts {attempts:?})"));
     assert!(
-        missed <= bound,
-        "missed {:.2} % of ticks, bound {:.2} % (attempts {attempts:?})",
-        100.0 * missed,
-        100.0 * bound
+        m.fraction() <= MISSED_CEILING,
+        "missed {:.2} % (ceiling {:.0} %: the comparison below needs it): attempts {attempts:?}",
+        100.0 * m.fraction(),
+        100.0 * MISSED_CEILING
+    );
+    println!(
+        "missed {} of {} periods, {} of them in a stall of the machine the probes caught",
+        m.missed, m.periods, m.by_the_machine
     );
     assert!(report.contains("missed ticks"), "the count must be printed");
     assert_eq!(s["timing"]["unrecorded_ticks"], 0);

@@ -580,7 +580,9 @@ fn port_frees_up(attempt: &str) -> Result<(), String> {
         "{summary}"
     );
     assert!(summary["metrics"]["protective_stop"].is_null(), "{summary}");
-    missed_within_noise(&summary).map_err(|e| panic!("{e}"))
+    missed_within_noise(&out, &summary)
+        .map(|_| ())
+        .map_err(|e| panic!("{e}"))
 }
 
 #[test]
@@ -646,5 +648,7 @@ fn router_comes_back(attempt: &str) -> Result<(), String> {
         page.contains("telemetry lost its connection") && page.contains("telemetry reconnected"),
         "the recording's events"
     );
-    missed_within_noise(&summary).map_err(|e| panic!("{e}"))
+    missed_within_noise(&out, &summary)
+        .map(|_| ())
+        .map_err(|e| panic!("{e}"))
 }
