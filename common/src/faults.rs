@@ -21,6 +21,8 @@ pub enum FaultKind {
     Hang,
     /// `exit(1)`.
     Exit,
+    /// `exit(0)`: a clean exit mid-session is a stage gone all the same.
+    ExitClean,
     /// Publish this value in a field (both joints).
     Value { value: f64, field: usize },
     /// Publish an old tick (two before) instead of this one.
@@ -48,6 +50,7 @@ pub enum ProcessFault {
     Spin,
     Hang,
     Exit,
+    ExitClean,
 }
 
 /// How a fault plan's text is wrong.
@@ -55,7 +58,7 @@ pub enum ProcessFault {
 pub enum FaultPlanError {
     #[error("a fault is KIND[:FIELD]@TICK (e.g. nan:tau@500), got {0:?}")]
     Syntax(String),
-    #[error("unknown fault kind {0:?}: sigkill, sigstop, spin, hang, exit, nan, inf, neg_inf, huge, stale, duplicate, future, fault_code")]
+    #[error("unknown fault kind {0:?}: sigkill, sigstop, spin, hang, exit, exit0, nan, inf, neg_inf, huge, stale, duplicate, future, fault_code")]
     Kind(String),
     #[error("the {kind} fault needs a field: one of {fields}")]
     NeedsField { kind: String, fields: String },
@@ -100,6 +103,7 @@ impl FaultPlan {
             ("spin", _) => FaultKind::Spin,
             ("hang", _) => FaultKind::Hang,
             ("exit", _) => FaultKind::Exit,
+            ("exit0", _) => FaultKind::ExitClean,
             ("stale", _) => FaultKind::StaleTick,
             ("duplicate", _) => FaultKind::DuplicateTick,
             ("future", _) => FaultKind::FutureTick,
@@ -125,6 +129,7 @@ impl FaultPlan {
             FaultKind::Spin => ProcessFault::Spin,
             FaultKind::Hang => ProcessFault::Hang,
             FaultKind::Exit => ProcessFault::Exit,
+            FaultKind::ExitClean => ProcessFault::ExitClean,
             _ => return None,
         })
     }
@@ -149,7 +154,8 @@ impl FaultPlan {
             | FaultKind::Sigstop
             | FaultKind::Spin
             | FaultKind::Hang
-            | FaultKind::Exit => {}
+            | FaultKind::Exit
+            | FaultKind::ExitClean => {}
         }
         1
     }

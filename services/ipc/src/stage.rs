@@ -339,6 +339,7 @@ pub fn carry_out(fault: ProcessFault) {
             std::thread::sleep(Duration::from_secs(3600));
         },
         ProcessFault::Exit => std::process::exit(1),
+        ProcessFault::ExitClean => std::process::exit(0),
     }
 }
 
