@@ -297,6 +297,7 @@ cells! {
     estimator_sigstop: "estimator", "sigstop", Silent("hung");
     estimator_spin: "estimator", "spin", Silent("spinning");
     estimator_exit: "estimator", "exit", Silent("died: exit code 1");
+    estimator_exit0: "estimator", "exit0", Silent("died: exit code 0");
     estimator_nan: "estimator", "nan:tau_h_hat", BadSample("corrupt estimate");
     estimator_inf: "estimator", "inf:theta_hat", BadSample("corrupt estimate");
     estimator_huge: "estimator", "huge:disturbance_accel", BadSample("corrupt estimate");
@@ -308,6 +309,7 @@ cells! {
     controller_sigstop: "controller", "sigstop", Silent("hung");
     controller_spin: "controller", "spin", Silent("spinning");
     controller_exit: "controller", "exit", Silent("died: exit code 1");
+    controller_exit0: "controller", "exit0", Silent("died: exit code 0");
     controller_nan: "controller", "nan:tau", BadSample("non-finite torque command");
     controller_inf: "controller", "inf:k_hat", BadSample("corrupt `k_hat`");
     controller_huge: "controller", "huge:tau", BadSample("beyond the torque limit");
@@ -381,12 +383,21 @@ fn plant_spin() {
     plant_cell("spin", "plant` is spinning");
 }
 
+#[test]
+fn plant_exit0() {
+    plant_cell("exit0", "died: exit code 0");
+}
+
 /// A session launched for 3 s, once the supervisor logged it active.
 fn running_session(tag: &str) -> (Running, Prefix, OutDir) {
+    running_session_of(&session("case1"), tag)
+}
+
+fn running_session_of(session_file: &std::path::Path, tag: &str) -> (Running, Prefix, OutDir) {
     let prefix = Prefix::new(tag);
     let out = OutDir::new(tag);
     let running = Running::start(launch_cmd(
-        &session("case1"),
+        session_file,
         &prefix,
         &out,
         &["--seconds", "3", "--no-telemetry"],
@@ -397,11 +408,42 @@ fn running_session(tag: &str) -> (Running, Prefix, OutDir) {
     (running, prefix, out)
 }
 
+/// The torque rate limit of the ramp cells: 2 N·m/s, 2 mN·m a tick. The shipped 1 N·m a tick
+/// would ramp this session's torques (a few hundredths of a N·m) to zero in one tick, so that
+/// a ramp and a cut could not be told apart.
+const RAMP_RATE_NM_PER_TICK: f64 = 0.002;
+
+/// The shipped configuration copied, its torque rate limit set to [`RAMP_RATE_NM_PER_TICK`].
+fn slow_ramp_config(tag: &str) -> (OutDir, std::path::PathBuf) {
+    let dir = OutDir::new(&format!("{tag}cfg"));
+    let o = run({
+        let mut c = std::process::Command::new("cp");
+        c.arg("-r").arg(config_dir()).arg(&dir.0);
+        c
+    });
+    assert!(o.status.success(), "{}", stderr(&o));
+    let limits = dir.0.join("limits.toml");
+    let text = std::fs::read_to_string(&limits).unwrap();
+    let changed = text.replace(
+        "torque_rate_limit_nm_per_s = 1000.0",
+        &format!(
+            "torque_rate_limit_nm_per_s = {}",
+            RAMP_RATE_NM_PER_TICK * 1e3
+        ),
+    );
+    assert_ne!(text, changed, "the rate limit in {}", limits.display());
+    std::fs::write(&limits, changed).unwrap();
+    let session = dir.0.join("session/case1.toml");
+    (dir, session)
+}
+
 /// SIGTERM and SIGHUP end the session as Ctrl-C does: a controlled stop (the torque ramps to
-/// zero within the rate limit, checked tick by tick), the record written, exit code 130.
+/// zero within the rate limit, checked tick by tick, over as many ticks as the torque at the
+/// stop needs: a cut fails), the record written, exit code 130.
 fn supervisor_signalled(sig: i32, tag: &str) {
     let _one_at_a_time = realtime_lock();
-    let (mut launched, prefix, out) = running_session(tag);
+    let (_cfg, slow) = slow_ramp_config(tag);
+    let (mut launched, prefix, out) = running_session_of(&slow, tag);
     kill(launched.child.id() as i32, sig);
     let code = launched.wait(Duration::from_secs(10));
     let s = out.summary();
@@ -412,7 +454,7 @@ fn supervisor_signalled(sig: i32, tag: &str) {
     assert!(states.contains(&"stopping"), "{states:?}");
     // The ramp, tick by tick: within the rate limit, to zero, then held (plant modes 2 → 3).
     let t = out.ticks();
-    let rate = 1000.0 * 1e-3;
+    let rate = RAMP_RATE_NM_PER_TICK;
     let first = (1..t.rows.len())
         .find(|&r| matches!(t.u64(r, "plant_mode"), 2 | 3))
         .expect("ticks of the controlled stop in the record");
@@ -435,9 +477,23 @@ fn supervisor_signalled(sig: i32, tag: &str) {
     for j in 1..=2 {
         assert_eq!(t.f64(settled, &format!("tau_applied_prev{j}")), 0.0);
     }
+    // The torque at the stop was more than a tick's rate, so the ramp took ticks: as many as
+    // it needs at the limit (a cut would settle at once).
+    let at_stop = (1..=2)
+        .map(|j| t.f64(first - 1, &format!("tau_applied_prev{j}")).abs())
+        .fold(0.0, f64::max);
+    let needed = (at_stop / rate).ceil() as usize;
+    println!(
+        "controlled stop: {at_stop:.4} N·m at the stop, settled in {} ticks (at least {needed})",
+        settled - first
+    );
     assert!(
-        settled - first <= 10,
-        "settled in {} ticks",
+        at_stop > 2.0 * rate,
+        "{at_stop} N·m at the stop: the check is empty"
+    );
+    assert!(
+        (needed.saturating_sub(1)..=needed + 3).contains(&(settled - first)),
+        "settled in {} ticks from {at_stop} N·m at {rate} N·m a tick",
         settled - first
     );
     assert!(pids_with(&[&prefix.0]).is_empty());
@@ -454,13 +510,60 @@ fn supervisor_sighup() {
     supervisor_signalled(libc::SIGHUP, "fsh");
 }
 
-/// After SIGKILL (or during SIGSTOP) of the supervisor the plant stops on its own, the stages
-/// exit, and the next launch with the same prefix starts clean.
+/// The Unix time (ns) a log line was written, from its tracing timestamp
+/// (`2026-12-17T08:33:05.527153Z`, colour codes around it or not).
+fn log_time_ns(line: &str) -> Option<u64> {
+    // The colour codes out (ESC [ … m), then the first thing that reads as a date.
+    let mut plain = String::new();
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        match c {
+            '\u{1b}' => {
+                chars.by_ref().find(|&c| c == 'm');
+            }
+            c => plain.push(c),
+        }
+    }
+    let start = plain.find(|c: char| c.is_ascii_digit())?;
+    let t = plain.get(start..start + 27)?;
+    let num = |a: usize, b: usize| t.get(a..b)?.parse::<i64>().ok();
+    let (y, mo, d) = (num(0, 4)?, num(5, 7)?, num(8, 10)?);
+    let (h, mi, sec, us) = (num(11, 13)?, num(14, 16)?, num(17, 19)?, num(20, 26)?);
+    // Days from the civil date (Howard Hinnant's algorithm).
+    let (y, m) = if mo <= 2 {
+        (y - 1, mo + 9)
+    } else {
+        (y, mo - 3)
+    };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let doy = (153 * m + 2) / 5 + d - 1;
+    let days = era * 146_097 + yoe * 365 + yoe / 4 - yoe / 100 + doy - 719_468;
+    let s = days * 86_400 + h * 3600 + mi * 60 + sec;
+    u64::try_from(s * 1_000_000_000 + us * 1000).ok()
+}
+
+fn unix_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// After SIGKILL (or during SIGSTOP) of the supervisor the plant stops on its own within the
+/// supervisor's timeout (100 ms) and the hold time (20 ms) and a margin (the stages' own log
+/// says when), the stages exit after the orphan hold, no shared memory is left, and the next
+/// launch into the same directory starts clean and recovers the killed session's recording.
+/// After SIGCONT a stopped supervisor finds its stages gone, ends the session as a fault
+/// naming them, writes its report and exits: it neither hangs nor reports a finished session.
 fn supervisor_lost(sig: i32, tag: &str) {
+    const PLANT_STOP_BOUND_NS: u64 = 200_000_000;
     let _one_at_a_time = realtime_lock();
     let (mut launched, prefix, out) = running_session(tag);
+    // A second more (not a synchronisation): the recording has closed chunks to recover.
+    std::thread::sleep(Duration::from_millis(1000));
     let supervisor = launched.child.id() as i32;
     let killed = Instant::now();
+    let killed_unix_ns = unix_now_ns();
     kill(supervisor, sig);
     // supervisor_timeout_s 0.1 + orphan_hold_s 1.0: then every stage is gone.
     poll_until("the stages gone", Duration::from_secs(5), || {
@@ -474,29 +577,68 @@ fn supervisor_lost(sig: i32, tag: &str) {
         gone_after <= Duration::from_millis(2500),
         "stages gone after {gone_after:?}"
     );
-    if sig == libc::SIGSTOP {
-        kill(supervisor, libc::SIGCONT);
-    }
-    let _ = launched.child.kill();
-    let _ = launched.child.wait();
     let log = launched.log();
     // The plant stopped on its own (on the missing commands when the estimator and controller
     // died with the supervisor, else on the silent heartbeat), held it, and left.
     assert!(
-        log.contains("protective stop at tick")
-            && log.contains("supervisor lost; held the protective stop"),
+        log.contains("supervisor lost; held the protective stop"),
         "the plant stopped on its own:\n{log}"
     );
-    // The next launch starts clean.
-    let out2 = OutDir::new(&format!("{tag}2"));
+    let stop_line = log
+        .lines()
+        .find(|l| l.contains("protective stop at tick"))
+        .unwrap_or_else(|| panic!("the plant's stop in its log:\n{log}"));
+    let stopped_after = log_time_ns(stop_line)
+        .unwrap_or_else(|| panic!("no time on {stop_line:?}"))
+        .checked_sub(killed_unix_ns)
+        .unwrap_or_else(|| panic!("the plant stopped before the supervisor was lost: {log}"));
+    println!(
+        "supervisor {}: the plant stopped {:.1} ms after, the stages were gone {gone_after:?} after",
+        if sig == libc::SIGKILL { "killed" } else { "stopped" },
+        stopped_after as f64 / 1e6
+    );
+    assert!(
+        stopped_after <= PLANT_STOP_BOUND_NS,
+        "the plant stopped {stopped_after} ns after the supervisor was lost:\n{log}"
+    );
+    if sig == libc::SIGSTOP {
+        kill(supervisor, libc::SIGCONT);
+        let code = launched.wait(Duration::from_secs(10));
+        let s = out.summary();
+        let ctx = format!("after SIGCONT: {s}\n{}", launched.log());
+        assert!(matches!(code, Some(3 | 4)), "exit code {code:?}: {ctx}");
+        assert_ne!(s["outcome"], "finished", "{ctx}");
+        assert!(
+            s["failure"].as_str().is_some_and(|f| !f.is_empty()),
+            "{ctx}"
+        );
+        // A supervisor that came back cleans up after itself.
+        assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+    } else {
+        let _ = launched.child.wait();
+    }
+    // The next launch into the same directory starts clean (a killed supervisor's node left
+    // in shared memory is cleaned as stale), and recovers what it left of its recording.
     let o2 = run(launch_cmd(
         &session("case1"),
         &prefix,
-        &out2,
+        &out,
         &["--seconds", "0.3", "--no-telemetry"],
     ));
     assert!(o2.status.success(), "{}", stderr(&o2));
-    drop(out);
+    if sig == libc::SIGKILL {
+        let s2 = out.summary();
+        let recovered = s2["recovered"].as_array().cloned().unwrap_or_default();
+        assert_eq!(
+            recovered.len(),
+            1,
+            "the killed session's recording recovered: {s2}"
+        );
+        // Chunks close every 0.5 s: what a kill 1.3 s in leaves reads up to the last one.
+        let last_tick = recovered[0]["last_tick"].as_u64().unwrap_or(0);
+        assert!(last_tick >= 500, "recovered up to tick {last_tick}: {s2}");
+    }
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
 }
 
 #[test]
