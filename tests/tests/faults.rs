@@ -202,6 +202,21 @@ fn ran_as_shipped(s: &serde_json::Value, ctx: &str) {
     }
 }
 
+/// A stall the supervisor diagnosed is one the probes saw: the supervisor's diagnosis (which
+/// names the machine instead of a stage, and which the tests of other binaries may retry for)
+/// is checked against the probes, over the 30 ms before the plant's stop.
+fn stall_diagnosis_backed(s: &serde_json::Value, ctx: &str) {
+    if s["machine_stall"] != true {
+        return;
+    }
+    let stop = s["plant_stop"]["timestamp_ns"].as_u64().unwrap_or(u64::MAX);
+    let seen = machine_stalls_within(s, stop.saturating_sub(30_000_000), stop);
+    assert!(
+        !seen.is_empty(),
+        "the supervisor diagnosed a machine stall the probes did not see: {ctx}"
+    );
+}
+
 /// One estimator or controller cell: the checks of the fault matrix.
 fn cell(stage: &str, fault: &str, expect: Expect) {
     let _one_at_a_time = realtime_lock();
@@ -238,6 +253,7 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
     );
     assert_eq!(s["injected_fault"], plan.as_str());
     ran_as_shipped(s, &ctx);
+    stall_diagnosis_backed(s, &ctx);
 
     // The plant stopped in time.
     let stop_tick = s["plant_stop"]["tick"]
@@ -360,6 +376,7 @@ fn plant_cell(fault: &str, words: &str) {
     assert_eq!(s["culprit"], "plant", "{ctx}");
     assert!(s["failure"].as_str().unwrap().contains(words), "{ctx}");
     ran_as_shipped(s, &ctx);
+    stall_diagnosis_backed(s, &ctx);
     // The plant's own last tick before the fault: it publishes none from the fault on.
     exited_in_time_leaving_nothing(&f, &prefix, FAULT_TICK - 1, &ctx);
 }
