@@ -157,10 +157,22 @@ fn stopped_in_time(f: &Faulted, expect: Expect) -> Result<(), String> {
 fn machine_caught(f: &Faulted, expect: Expect) -> Option<String> {
     let stop_ns = f.summary["plant_stop"]["timestamp_ns"].as_u64()?;
     let from = reference_ns(&f.ticks, expect)?;
-    let stalls = machine_stalls_within(&f.summary, from, stop_ns);
-    (!stalls.is_empty()).then(|| {
+    // The loop's CPU only, and stalls enough to explain the overshoot: a machine that took
+    // 1 ms cannot excuse a stop 70 ms late.
+    let bound = match expect {
+        Expect::BadSample(_) => 2 * PERIOD_NS,
+        Expect::Silent(_) => HOLD_NS + 2 * PERIOD_NS,
+    };
+    let overshoot_us = stop_ns.saturating_sub(from).saturating_sub(bound) as f64 / 1e3;
+    let cpu = f.summary["placement"]["plant_cpu"].as_u64();
+    let stalls: Vec<_> = machine_stalls_within(&f.summary, from, stop_ns)
+        .into_iter()
+        .filter(|st| cpu.is_none_or(|c| st.0 == c))
+        .collect();
+    let stalled_us: f64 = stalls.iter().map(|st| st.2).sum();
+    (!stalls.is_empty() && stalled_us >= overshoot_us).then(|| {
         format!(
-            "the probes saw the machine stall over the {:.1} ms that failed: {stalls:?} (cpu, at, µs)",
+            "the probes saw the loop's CPU stall {stalled_us:.0} µs over the {:.1} ms that failed ({overshoot_us:.0} µs past the bound): {stalls:?} (cpu, at, µs)",
             stop_ns.saturating_sub(from) as f64 / 1e6
         )
     })

@@ -269,6 +269,10 @@ pub struct LaunchArgs {
     /// recorder's cost only.
     #[arg(long)]
     pub no_record: bool,
+    /// Run without the machine's stall probes (SCHED_FIFO 99 on every CPU): for benchmarks
+    /// against their cost only; the report then has no `machine_stalls`.
+    #[arg(long)]
+    pub no_stall_probes: bool,
     /// Stages that do no work: the transport's and the platform's floor, to read a session's
     /// timing against (as `rehab bench loop` does).
     #[arg(long)]

@@ -19,6 +19,7 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         zenoh_listen: a.zenoh.zenoh_listen,
         no_telemetry: a.no_telemetry,
         no_record: a.no_record,
+        no_stall_probes: a.no_stall_probes,
         null: a.null_stages,
         inject_fault: a.inject_fault,
         patient_id: a.patient_id,

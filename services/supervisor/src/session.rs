@@ -62,6 +62,8 @@ pub struct LaunchOptions {
     pub no_telemetry: bool,
     /// No recording (benchmarks of the recorder's cost only): no MCAP file, no ticks.csv.
     pub no_record: bool,
+    /// No stall probes (benchmarks against their cost only).
+    pub no_stall_probes: bool,
     /// Fault tests only: `STAGE=KIND[:FIELD]@TICK` (`rehab_common::faults`).
     pub inject_fault: Option<String>,
     /// The pseudonymous patient the session is for (the clinician's start), if any.
@@ -122,7 +124,7 @@ pub fn run_session(
     }
     // The machine's stalls, measured over the whole session on every CPU: the evidence a
     // stall diagnosis (and a test's retry) may cite for a window.
-    let probes = crate::stall_probe::StallProbes::start_on_every_cpu();
+    let probes = (!opts.no_stall_probes).then(crate::stall_probe::StallProbes::start_on_every_cpu);
     let group = Group::open(&plan.prefix)?;
     let bench = match crate::drive_bench::needed(&plan.cfg) {
         true => Some(crate::drive_bench::DriveBench::start(
@@ -150,7 +152,7 @@ pub fn run_session(
     watch.teardown()?;
     let mut report = watch.report(&plan, opts.null, group.stale_cleaned, session_end);
     report.drive_bus = bench.and_then(|b| b.stop());
-    report.machine_stalls = Some(probes.stop());
+    report.machine_stalls = probes.map(|p| p.stop());
     report.telemetry_error = telemetry_error;
     report.recovered = recovered;
     report.ended_unix_ms = crate::report::unix_ms();
