@@ -23,6 +23,9 @@ pub enum FaultKind {
     Exit,
     /// `exit(0)`: a clean exit mid-session is a stage gone all the same.
     ExitClean,
+    /// The plant only: it reports a controlled stop that never settles (its ramp done, it
+    /// still says "stopping"), so that the supervisor's fallback must act.
+    NeverSettles,
     /// Publish this value in a field (both joints).
     Value { value: f64, field: usize },
     /// Publish an old tick (two before) instead of this one.
@@ -58,7 +61,7 @@ pub enum ProcessFault {
 pub enum FaultPlanError {
     #[error("a fault is KIND[:FIELD]@TICK (e.g. nan:tau@500), got {0:?}")]
     Syntax(String),
-    #[error("unknown fault kind {0:?}: sigkill, sigstop, spin, hang, exit, exit0, nan, inf, neg_inf, huge, stale, duplicate, future, fault_code")]
+    #[error("unknown fault kind {0:?}: sigkill, sigstop, spin, hang, exit, exit0, never_settles, nan, inf, neg_inf, huge, stale, duplicate, future, fault_code")]
     Kind(String),
     #[error("the {kind} fault needs a field: one of {fields}")]
     NeedsField { kind: String, fields: String },
@@ -104,6 +107,7 @@ impl FaultPlan {
             ("hang", _) => FaultKind::Hang,
             ("exit", _) => FaultKind::Exit,
             ("exit0", _) => FaultKind::ExitClean,
+            ("never_settles", _) => FaultKind::NeverSettles,
             ("stale", _) => FaultKind::StaleTick,
             ("duplicate", _) => FaultKind::DuplicateTick,
             ("future", _) => FaultKind::FutureTick,
@@ -116,6 +120,12 @@ impl FaultPlan {
     /// Whether the fault acts on the sample of `tick`.
     pub fn active(&self, tick: u64) -> bool {
         tick >= self.from_tick
+    }
+
+    /// Whether the sample of `tick` is to hide a settled controlled stop
+    /// ([`FaultKind::NeverSettles`]).
+    pub fn hides_settling(&self, tick: u64) -> bool {
+        self.kind == FaultKind::NeverSettles && self.active(tick)
     }
 
     /// The process-level fault due at `tick`, if any.
@@ -155,7 +165,8 @@ impl FaultPlan {
             | FaultKind::Spin
             | FaultKind::Hang
             | FaultKind::Exit
-            | FaultKind::ExitClean => {}
+            | FaultKind::ExitClean
+            | FaultKind::NeverSettles => {}
         }
         1
     }
@@ -217,5 +228,11 @@ mod tests {
         let k = FaultPlan::parse::<TorqueCommand>("sigstop@3").unwrap();
         assert_eq!(k.process_fault(2), None);
         assert_eq!(k.process_fault(3), Some(ProcessFault::Sigstop));
+        let z = FaultPlan::parse::<TorqueCommand>("exit0@3").unwrap();
+        assert_eq!(z.process_fault(3), Some(ProcessFault::ExitClean));
+        let n = FaultPlan::parse::<TorqueCommand>("never_settles@7").unwrap();
+        assert_eq!((n.hides_settling(6), n.hides_settling(7)), (false, true));
+        assert_eq!(n.process_fault(7), None);
+        assert!(!k.hides_settling(7));
     }
 }

@@ -284,6 +284,14 @@ impl<'a> PlantLoop<'a> {
     fn publish(&mut self, at: u64) -> anyhow::Result<()> {
         self.published_at = at;
         self.js.timestamp_ns = at;
+        // A fault test's plant that never reports its controlled stop settled.
+        if self
+            .fault_plan
+            .is_some_and(|p| p.hides_settling(self.js.tick))
+            && self.js.plant_mode == rehab_common::samples::PLANT_HOLDING
+        {
+            self.js.plant_mode = rehab_common::samples::PLANT_CONTROLLED_STOP;
+        }
         self.js_out.send(self.js)
     }
 
