@@ -529,6 +529,62 @@ fn supervisor_signalled(sig: i32, tag: &str) {
     assert!(prefix.shm_files().is_empty());
 }
 
+/// The controlled stop's fallback: a plant whose controlled stop never reports settled (the
+/// fault `never_settles`: its ramp done, it still says "stopping") is put in protective stop
+/// by the supervisor once the ramp's time and 100 ms are over (10 ms + 100 ms on the shipped
+/// limits), by the supervisor's own log: exit code 4, the reason named, nothing left.
+#[test]
+fn a_controlled_stop_that_never_settles_ends_in_a_protective_stop_after_the_ramp_and_100_ms() {
+    const FALLBACK_NS: u64 = 110_000_000;
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("fns");
+    let out = OutDir::new("fns");
+    let mut launched = Running::start(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &[
+            "--seconds",
+            "3",
+            "--no-telemetry",
+            "--inject-fault",
+            "plant=never_settles@0",
+        ],
+    ));
+    launched.wait_active();
+    // Mid-session (not a synchronisation: any time would do).
+    std::thread::sleep(Duration::from_millis(300));
+    let at = unix_now_ns();
+    kill(launched.child.id() as i32, libc::SIGTERM);
+    let code = launched.wait(Duration::from_secs(10));
+    let (s, log) = (out.summary(), launched.log());
+    let ctx = format!("{s}\n{log}");
+    assert_eq!(code, Some(4), "{ctx}");
+    assert_eq!(s["outcome"], "protective_stop", "{ctx}");
+    assert!(
+        s["failure"]
+            .as_str()
+            .is_some_and(|f| f.contains("the controlled stop did not settle within 110 ms")),
+        "{ctx}"
+    );
+    let line = log
+        .lines()
+        .find(|l| l.contains("→ ProtectiveStop"))
+        .unwrap_or_else(|| panic!("the transition in the log: {ctx}"));
+    let after = log_time_ns(line).unwrap().saturating_sub(at);
+    println!(
+        "a controlled stop that never settled: protective stop {:.1} ms after SIGTERM (fallback {} ms)",
+        after as f64 / 1e6,
+        FALLBACK_NS / 1_000_000
+    );
+    assert!(
+        (FALLBACK_NS..=FALLBACK_NS + 50_000_000).contains(&after),
+        "{after} ns after SIGTERM: {ctx}"
+    );
+    assert!(pids_with(&[&prefix.0]).is_empty());
+    assert!(prefix.shm_files().is_empty());
+}
+
 #[test]
 fn supervisor_sigterm() {
     supervisor_signalled(libc::SIGTERM, "fst");
