@@ -99,9 +99,71 @@ pub fn clock_stop(
     }
 }
 
+/// An overrun of the plant's loop (real time): the tick just published at `published_at` is
+/// already past its `deadline`, by `late_ns`, and that cost `lost` whole periods (the one it
+/// missed and every one it slept through). `None`: in time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Overrun {
+    pub late_ns: u64,
+    pub lost: u64,
+}
+
+/// Whether publishing at `published_at` overran the tick's `deadline`, and by how much.
+pub fn overrun(published_at: u64, deadline: u64, period_ns: u64) -> Option<Overrun> {
+    let late_ns = published_at.checked_sub(deadline)?;
+    Some(Overrun {
+        late_ns,
+        lost: late_ns / period_ns.max(1) + 1,
+    })
+}
+
+/// The tick clock re-anchored at `now` for tick `k`: the `t0` that puts tick `k`'s deadline
+/// (t0 + (k+1)·Δt) one full period after `now`.
+pub fn anchored_t0(now: u64, k: u64, period_ns: u64) -> u64 {
+    (now + period_ns).saturating_sub((k + 1).saturating_mul(period_ns))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_overrun_counts_the_periods_it_lost_and_one_in_time_is_none() {
+        const P: u64 = 1_000_000;
+        assert_eq!(overrun(999_999, 1_000_000, P), None);
+        assert_eq!(
+            overrun(1_000_000, 1_000_000, P),
+            Some(Overrun {
+                late_ns: 0,
+                lost: 1
+            })
+        );
+        assert_eq!(
+            overrun(1_500_000, 1_000_000, P),
+            Some(Overrun {
+                late_ns: 500_000,
+                lost: 1
+            })
+        );
+        assert_eq!(
+            overrun(3_500_000, 1_000_000, P),
+            Some(Overrun {
+                late_ns: 2_500_000,
+                lost: 3
+            })
+        );
+    }
+
+    #[test]
+    fn the_re_anchored_clock_gives_the_tick_a_full_period_from_now() {
+        const P: u64 = 1_000_000;
+        for (now, k) in [(5_300_000, 4), (123_456_789, 100), (2_000_000, 0)] {
+            let t0 = anchored_t0(now, k, P);
+            assert_eq!(t0 + (k + 1) * P, now + P, "now {now}, tick {k}");
+        }
+        // A tick number beyond the clock's origin saturates rather than wrapping.
+        assert_eq!(anchored_t0(1_000, 10, P), 0);
+    }
 
     const MS: u64 = 1_000_000;
 

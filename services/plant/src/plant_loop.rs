@@ -11,7 +11,9 @@ use anyhow::Context;
 use rehab_common::config::LoopMode;
 use rehab_common::faults::FaultPlan;
 use rehab_common::plant::{ControlledStopCause, Driver, Enforced, PlantMode};
-use rehab_common::safety::deadline::{clock_stop, next_wait, TickTimes, TickWait};
+use rehab_common::safety::deadline::{
+    anchored_t0, clock_stop, next_wait, overrun, Overrun, TickTimes, TickWait,
+};
 use rehab_common::safety::{SequenceFault, StopReason};
 use rehab_common::samples::{JointState, StageState, SupervisorOrder, TorqueCommand};
 use rehab_ipc::placement::leave_realtime;
@@ -429,12 +431,14 @@ impl<'a> PlantLoop<'a> {
     /// Real time only: in lockstep the commands pace the ticks.
     fn re_anchor_after_overrun(&mut self, had_command: bool) {
         let k = self.js.tick;
-        let deadline = self.deadline(k);
-        if self.timing.mode != LoopMode::Realtime || self.published_at < deadline {
+        if self.timing.mode != LoopMode::Realtime {
             return;
         }
-        let late_ns = self.published_at - deadline;
-        let lost = late_ns / self.timing.period_ns + 1;
+        let Some(Overrun { late_ns, lost }) =
+            overrun(self.published_at, self.deadline(k), self.timing.period_ns)
+        else {
+            return;
+        };
         let o = &mut self.overruns;
         o.count = o.count.saturating_add(1);
         o.periods = o.periods.saturating_add(lost.min(u32::MAX as u64) as u32);
@@ -456,9 +460,7 @@ impl<'a> PlantLoop<'a> {
 
     /// Re-anchors the tick clock: the current tick's window starts at `now`.
     fn anchor_tick_at(&mut self, now: u64) {
-        let p = self.timing.period_ns;
-        let k = self.js.tick;
-        self.t0 = (now + p).saturating_sub((k + 1).saturating_mul(p));
+        self.t0 = anchored_t0(now, self.js.tick, self.timing.period_ns);
     }
 
     fn deadline(&self, k: u64) -> u64 {
