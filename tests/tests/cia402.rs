@@ -127,6 +127,16 @@ fn run_judged(
     args: &[&str],
     unexpected: impl Fn(&Output, &serde_json::Value, &OutDir) -> bool,
 ) -> (Output, OutDir, Prefix) {
+    run_judged_or(tag, args, unexpected, |_, _| None)
+}
+
+/// [`run_judged`], with one more excuse the caller measures (`also`: `Some(why)` to retry).
+fn run_judged_or(
+    tag: &str,
+    args: &[&str],
+    unexpected: impl Fn(&Output, &serde_json::Value, &OutDir) -> bool,
+    also: impl Fn(&serde_json::Value, &OutDir) -> Option<String>,
+) -> (Output, OutDir, Prefix) {
     let mut attempt = 0;
     loop {
         let prefix = Prefix::new(&format!("{tag}{attempt}"));
@@ -135,7 +145,8 @@ fn run_judged(
         let s = out.summary();
         let excuse = match (unexpected(&o, &s, &out), stop_time(&out)) {
             (true, Some(t)) => machine_within(&s, t.saturating_sub(STOP_WINDOW_NS), t),
-            _ => None,
+            (true, None) => None,
+            (false, _) => also(&s, &out),
         };
         match excuse {
             Some(why) if attempt + 1 < MAX_ATTEMPTS => {
@@ -180,7 +191,19 @@ fn last(t: &Csv, col: &str) -> u64 {
 #[test]
 fn a_session_through_cia402_runs_end_to_end_and_tracks_the_simulated_driver() {
     let _one_at_a_time = realtime_lock();
-    let (o, out, prefix) = run_judged("c4e", &["--seconds", "5"], |o, _, _| !o.status.success());
+    // Finished, but past the ceiling on missed ticks: retried only when the machine's stalls,
+    // as the probes caught them on the loop's CPU, explain all but 2 % of the periods.
+    let machine_missed = |s: &serde_json::Value, out: &OutDir| {
+        let m = MissedTicks::of(out, s);
+        (m.fraction() > MISSED_CEILING && m.own_fraction() <= 0.02)
+            .then(|| format!("the misses above the ceiling are the machine's: {m:?}"))
+    };
+    let (o, out, prefix) = run_judged_or(
+        "c4e",
+        &["--seconds", "5"],
+        |o, _, _| !o.status.success(),
+        machine_missed,
+    );
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
     nothing_left(&prefix, &out, "after a clean session");
     let base = OutDir::new("c4b");
