@@ -126,14 +126,15 @@ impl StallProbes {
         StallProbes::start(&(0..n).collect::<Vec<_>>())
     }
 
-    pub fn stop(self) -> StallReport {
+    pub fn stop(mut self) -> StallReport {
         self.stop.store(true, Ordering::Relaxed);
+        let probes = std::mem::take(&mut self.probes);
         let mut r = StallReport {
             realtime: true,
             threshold_us: LATE_NS as f64 / 1e3,
             ..StallReport::default()
         };
-        for p in self.probes {
+        for p in probes {
             let Ok(p_r) = p.handle.join() else {
                 r.realtime = false;
                 continue;
@@ -147,6 +148,14 @@ impl StallProbes {
         }
         r.stalls.sort_by_key(|s| s.at_ns);
         r
+    }
+}
+
+impl Drop for StallProbes {
+    /// Probes never outlive their session, even one that failed to start (a daemon runs
+    /// many): dropped, they stop within a millisecond.
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
     }
 }
 
@@ -259,6 +268,14 @@ mod tests {
         assert_eq!(got(12_000_000, 20_000_000), vec![10_000_000]);
         assert_eq!(got(2_000_000, 9_000_000), Vec::<u64>::new());
         assert_eq!(got(0, 40_000_000), vec![1_000_000, 10_000_000, 30_000_000]);
+    }
+
+    #[test]
+    fn dropped_probes_stop() {
+        let p = StallProbes::start(&[0]);
+        let stop = p.stop.clone();
+        drop(p);
+        assert!(stop.load(Ordering::Relaxed));
     }
 
     #[test]
