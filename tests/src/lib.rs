@@ -284,10 +284,13 @@ impl Csv {
         let text =
             std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let mut lines = text.lines();
+        // A session without a tick leaves no header (the csv writer writes it with the first
+        // row): no columns, no rows.
         let header = lines
             .next()
-            .expect("header")
+            .unwrap_or_default()
             .split(',')
+            .filter(|h| !h.is_empty())
             .map(String::from)
             .collect();
         let rows = lines

@@ -413,9 +413,12 @@ fn plant_gone(tag: &str, signal: i32, words: &str) {
         // Only the drives' side may excuse a miss, and only by a late wake-up between the
         // fault and the bound: the fault stops the plant, and the stall a stopped plant shows
         // is the fault's, not the machine's.
+        // (A drive simulator that woke late may find both watchdogs expired and fire the
+        // RPDO's first: the heartbeat's cause is checked with the time.)
         let window = (at, at + DRIVE_WATCHDOG_NS + PERIOD_NS);
+        let by_heartbeat = offs.iter().all(|e| e["cause"] == "master heartbeat lost");
         if let (false, true, Some(why)) = (
-            in_time,
+            in_time && by_heartbeat,
             attempt + 1 < MAX_ATTEMPTS,
             bench_side_late(&s, window.0, window.1),
         ) {
