@@ -82,9 +82,23 @@ pub fn write_ticks_csv(file: &RecordingFile, csv_path: &Path) -> anyhow::Result<
             rows += 1;
             Ok(())
         })?;
+        if rows == 0 {
+            // The header comes with the first row: a session without a tick still gets it,
+            // so that the file is never empty.
+            w.write_record(tick_csv_header()?.split(','))?;
+        }
         w.flush()?;
         Ok(rows)
     })
+}
+
+/// The header line of `ticks.csv` (the names of [`TickRow`]'s fields, in order).
+pub fn tick_csv_header() -> anyhow::Result<String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.serialize(TickRow::new(0, &Default::default()))?;
+    let bytes = w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let text = String::from_utf8(bytes)?;
+    Ok(text.lines().next().unwrap_or_default().to_string())
 }
 
 /// The temporary name a file is written under before it takes its own: beside it (the same
@@ -123,4 +137,38 @@ pub fn write_whole_with<T>(
 /// [`write_whole_with`] for bytes in hand.
 pub fn write_whole(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     write_whole_with(path, |w| Ok(std::io::Write::write_all(w, bytes)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tick_header_names_every_column_in_order() {
+        let h = tick_csv_header().unwrap();
+        assert!(
+            h.starts_with("parts,tick,js_timestamp_ns,theta1,theta2"),
+            "{h}"
+        );
+        assert!(h.ends_with(",cmd_limit_flags,fault"), "{h}");
+    }
+
+    #[test]
+    fn a_whole_write_replaces_the_file_or_leaves_it_and_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("rehab-whole-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("summary.json");
+        write_whole(&path, b"first").unwrap();
+        write_whole(&path, b"second").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"second");
+        // A write that fails halfway leaves the old file as it was and no temporary one.
+        let failed = write_whole_with::<()>(&path, |w| {
+            std::io::Write::write_all(w, b"half")?;
+            anyhow::bail!("the disk is full")
+        });
+        assert!(failed.is_err());
+        assert_eq!(std::fs::read(&path).unwrap(), b"second");
+        assert!(!temporary_path(&path).exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
