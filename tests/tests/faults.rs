@@ -234,17 +234,20 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
     let _one_at_a_time = realtime_lock();
     let tag = format!("f{}{}", &stage[..1], fault.len());
     let plan = format!("{stage}={fault}@{FAULT_TICK}");
-    let (f, prefix) = match launch_with(&tag, &plan) {
-        (f, prefix) if stopped_in_time(&f, expect).is_ok() => (f, prefix),
-        (f, prefix) if machine_caught(&f, expect).is_none() => (f, prefix),
-        (f, prefix) => {
-            // The probes saw the machine stall in the window that failed: the machine, not
-            // the product, missed the deadline. Once more, visibly.
-            let why = stopped_in_time(&f, expect).err().unwrap_or_default();
-            let caught = machine_caught(&f, expect).unwrap_or_default();
-            note_retry(&format!("faults {plan}"), &format!("{why}; {caught}"));
-            drop(prefix);
-            launch_with(&format!("{tag}r"), &plan)
+    // At most five attempts, as in the CiA 402 cells: one more, visibly, each time the probes
+    // saw the machine stall the loop's CPU in the window that failed, for at least the
+    // overshoot (the machine, not the product, missed the deadline).
+    let mut attempt = 0;
+    let (f, prefix) = loop {
+        let (f, prefix) = launch_with(&format!("{tag}{attempt}"), &plan);
+        let why = stopped_in_time(&f, expect).err();
+        let caught = why.as_ref().and_then(|_| machine_caught(&f, expect));
+        match (why, caught) {
+            (Some(why), Some(caught)) if attempt + 1 < 5 => {
+                note_retry(&format!("faults {plan}"), &format!("{why}; {caught}"));
+                attempt += 1;
+            }
+            _ => break (f, prefix),
         }
     };
     let s = &f.summary;
