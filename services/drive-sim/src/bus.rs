@@ -382,13 +382,7 @@ impl Bench {
             .saturating_sub(self.first_frame_ns.unwrap_or(0))
             .max(1);
         let load = s.bits as f64 * 1e9 / (self.bitrate_bps as f64 * span_ns as f64);
-        // SAFETY: getrusage fills the struct it is given.
-        let cpu_s = unsafe {
-            let mut u: libc::rusage = std::mem::zeroed();
-            libc::getrusage(libc::RUSAGE_SELF, &mut u);
-            let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
-            t(u.ru_utime) + t(u.ru_stime)
-        };
+        let cpu_s = rehab_ipc::cpu_time_s(libc::RUSAGE_SELF);
         let wall_ns = now_ns().saturating_sub(self.started_ns).max(1);
         let steal = self.stalls.cpu.and_then(rehab_ipc::placement::cpu_steal_ns);
         let steal_fraction = steal

@@ -350,6 +350,37 @@ pub fn wait_readable(fds: &[RawFd], timeout: Option<Duration>) -> std::io::Resul
 }
 
 /// CLOCK_MONOTONIC in ns: one clock for every process of the host.
+/// Sleeps to the absolute monotonic time `at_ns` (the clock of [`now_ns`]): a deadline, not a
+/// duration, so that late wake-ups do not accumulate.
+pub fn sleep_until(at_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (at_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (at_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: ts is a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+    unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        );
+    }
+}
+
+/// CPU time (user + system) of this process (`libc::RUSAGE_SELF`) or of the calling thread
+/// (`libc::RUSAGE_THREAD`) so far, s.
+pub fn cpu_time_s(who: libc::c_int) -> f64 {
+    // SAFETY: getrusage fills the struct it is given.
+    let u = unsafe {
+        let mut u: libc::rusage = std::mem::zeroed();
+        libc::getrusage(who, &mut u);
+        u
+    };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
+}
+
 pub fn now_ns() -> u64 {
     nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC).map_or(0, |t| {
         t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64

@@ -262,19 +262,7 @@ fn bare_timer(
         let t0 = rehab_ipc::now_ns();
         for k in 0..ticks {
             let deadline = t0 + (k + 1) * period_ns;
-            let ts = libc::timespec {
-                tv_sec: (deadline / 1_000_000_000) as libc::time_t,
-                tv_nsec: (deadline % 1_000_000_000) as libc::c_long,
-            };
-            // SAFETY: a valid timespec; no remainder is needed for an absolute sleep.
-            unsafe {
-                libc::clock_nanosleep(
-                    libc::CLOCK_MONOTONIC,
-                    libc::TIMER_ABSTIME,
-                    &ts,
-                    std::ptr::null_mut(),
-                )
-            };
+            rehab_ipc::sleep_until(deadline);
             lateness_ns.push(rehab_ipc::now_ns().saturating_sub(deadline));
         }
         let wall = rehab_ipc::now_ns().saturating_sub(t0).max(1);

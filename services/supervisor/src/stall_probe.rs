@@ -169,7 +169,7 @@ fn probe(cpu: usize, stop: &AtomicBool) -> ProbeResult {
     };
     let (mut count, mut worst, mut kept) = (0u64, 0u64, Vec::new());
     while !stop.load(Ordering::Relaxed) {
-        sleep_until(clock.next_ns);
+        rehab_ipc::sleep_until(clock.next_ns);
         if let Some((at_ns, late)) = clock.on_wake(rehab_ipc::now_ns()) {
             count += 1;
             worst = worst.max(late);
@@ -186,37 +186,8 @@ fn probe(cpu: usize, stop: &AtomicBool) -> ProbeResult {
         realtime,
         count,
         worst_ns: worst,
-        cpu_s: thread_cpu_s(),
+        cpu_s: rehab_ipc::cpu_time_s(libc::RUSAGE_THREAD),
         kept,
-    }
-}
-
-/// The calling thread's CPU time so far, s.
-fn thread_cpu_s() -> f64 {
-    // SAFETY: getrusage fills the struct it is given.
-    let u = unsafe {
-        let mut u: libc::rusage = std::mem::zeroed();
-        libc::getrusage(libc::RUSAGE_THREAD, &mut u);
-        u
-    };
-    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
-    t(u.ru_utime) + t(u.ru_stime)
-}
-
-/// Sleeps to the absolute monotonic time `at_ns` (the clock of `rehab_ipc::now_ns`).
-fn sleep_until(at_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (at_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (at_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: ts is a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
-    unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        );
     }
 }
 
