@@ -175,6 +175,30 @@ pub fn states_entered(summary: &serde_json::Value) -> Vec<&str> {
         .unwrap_or_default()
 }
 
+/// The shipped hold time: a plant whose commands stop coming stops protectively after it.
+pub const HOLD_NS: u64 = 20_000_000;
+
+/// A session that should have finished but the plant stopped, explained by the machine: the
+/// probes caught one CPU stalled for at least half the hold time within the hold time (and two
+/// periods) before the stop. A stage that stalls the loop by itself on a calm machine is a
+/// regression and gets no excuse. `Some(why)` to retry.
+pub fn unexpected_stop_explained(summary: &serde_json::Value) -> Option<String> {
+    let stop_ns = summary["plant_stop"]["timestamp_ns"].as_u64()?;
+    let from = stop_ns.saturating_sub(HOLD_NS + 2_000_000);
+    let stalls = machine_stalls_within(summary, from, stop_ns);
+    let cpus = summary["machine_stalls"]["cpus"].as_u64().unwrap_or(0);
+    let worst_cpu_us = (0..cpus)
+        .map(|c| stalls.iter().filter(|s| s.0 == c).map(|s| s.2).sum::<f64>())
+        .fold(0.0, f64::max);
+    (worst_cpu_us >= HOLD_NS as f64 / 2e3).then(|| {
+        format!(
+            "the plant stopped ({}) while the probes caught a CPU stalled {worst_cpu_us:.0} µs in the {:.0} ms before: {stalls:?} (cpu, at, µs)",
+            summary["plant_stop"]["reason"],
+            (stop_ns - from) as f64 / 1e6
+        )
+    })
+}
+
 /// Says that a test runs again and why, where the test command's output shows it (straight
 /// to fd 2: the harness captures `println!` of passing tests), and appends it to
 /// `$REHAB_RETRY_LOG`, which `scripts/test` counts at the end.

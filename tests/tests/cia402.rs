@@ -119,6 +119,50 @@ fn bench_side_late(s: &serde_json::Value, from: u64, to: u64) -> Option<String> 
 /// and two periods; a run of lost feedback (5 periods) is within it.
 const STOP_WINDOW_NS: u64 = DRIVE_WATCHDOG_NS + 2 * PERIOD_NS;
 
+/// How long a lockstep master waits for a drive's feedback (the shipped master heartbeat).
+const LOCKSTEP_FEEDBACK_WAIT_NS: u64 = 5_000_000;
+
+/// The exchange in which a lockstep run first lost a drive's feedback: from the JointState
+/// before it to the one it fed (their timestamps).
+fn first_lost_feedback(out: &OutDir) -> Option<(u64, u64)> {
+    let t = out.ticks();
+    let rows: Vec<usize> = (0..t.rows.len())
+        .filter(|&r| t.u64(r, "parts") & 1 != 0)
+        .collect();
+    rows.windows(2)
+        .find(|w| t.u64(w[1], "lost_feedback") > t.u64(w[0], "lost_feedback"))
+        .map(|w| {
+            (
+                t.u64(w[0], "js_timestamp_ns"),
+                t.u64(w[1], "js_timestamp_ns"),
+            )
+        })
+}
+
+/// A lockstep run that lost a drive's feedback, excused only when the drives' side (the drive
+/// simulator, or the probe on its CPU) was caught stalling in that exchange for most of the
+/// wait: a drive that answers late on a calm machine is a regression, not noise.
+fn lockstep_feedback_lost_to_the_machine(s: &serde_json::Value, out: &OutDir) -> Option<String> {
+    let (from, to) = first_lost_feedback(out)?;
+    let enough_us = (LOCKSTEP_FEEDBACK_WAIT_NS - PERIOD_NS) as f64 / 1e3;
+    let reach = LOCKSTEP_FEEDBACK_WAIT_NS * 4;
+    let overlaps =
+        |at: u64, late_us: f64| late_us >= enough_us && at + (late_us * 1e3) as u64 >= from;
+    let bench: Vec<_> = bench_late_within(s, from.saturating_sub(reach), to)
+        .into_iter()
+        .filter(|&(at, l)| overlaps(at, l))
+        .collect();
+    let cpu: Vec<_> = machine_stalls_within(s, from, to)
+        .into_iter()
+        .filter(|&(c, at, l)| c == BENCH_CPU && overlaps(at, l))
+        .collect();
+    (!(bench.is_empty() && cpu.is_empty())).then(|| {
+        format!(
+            "a drive's feedback was lost in the exchange over [{from}, {to}] ns, while the drive simulator woke late by >= {enough_us:.0} µs {bench:?} or its CPU stalled {cpu:?}"
+        )
+    })
+}
+
 /// Runs a session through the drives until it does not end `unexpected`ly, retrying only
 /// where the machine was caught stalling in the window before the plant's stop (at most
 /// [`MAX_ATTEMPTS`], each printed). The last attempt's result is returned as it is.
@@ -317,12 +361,21 @@ fn two_lockstep_runs_through_cia402_are_bit_identical() {
     let _one_at_a_time = realtime_lock();
     let runs: Vec<OutDir> = (0..2)
         .map(|k| {
-            let (o, out, _) = run_judged(
+            // Bit-identity holds while no frame is lost: a drive's feedback later than the
+            // lockstep wait is held, as in real time, and the run is retried only for the
+            // drives' side caught stalling in that exchange.
+            let (o, out, _) = run_judged_or(
                 &format!("c4l{k}"),
                 &["--mode", "lockstep", "--seconds", "3"],
                 |o, _, _| !o.status.success(),
+                lockstep_feedback_lost_to_the_machine,
             );
             assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+            assert_eq!(
+                last(&out.ticks(), "lost_feedback"),
+                0,
+                "a lockstep run through the drives lost feedback on a machine not caught stalling"
+            );
             out
         })
         .collect();

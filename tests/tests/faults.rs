@@ -12,7 +12,6 @@ use rehab_tests::*;
 /// The tick the stage starts misbehaving at (0.5 s into the session).
 const FAULT_TICK: u64 = 500;
 const PERIOD_NS: u64 = 1_000_000;
-const HOLD_NS: u64 = 20_000_000;
 const DAMPING: f64 = 0.5;
 const TORQUE_LIMIT: [f64; 2] = [10.0, 5.0];
 

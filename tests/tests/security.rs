@@ -351,19 +351,35 @@ fn clinicians_command_only_their_robots_and_robots_publish_only_under_their_own_
         .with(zenoh::handlers::FifoChannel::new(10_000))
         .wait()
         .unwrap();
-    let r = command(&alice, "robot1", r#"{"command":"start","session":"case1"}"#)
-        .expect("robot1 answers");
-    assert_eq!(r["accepted"], true, "{r}");
-    let summary = router.wait_for(
-        "robot1's summary at the router",
-        Duration::from_secs(20),
-        |c| {
-            let v = c.get("/api/robots/robot1/view");
-            (!v["summary"].is_null()).then(|| v["summary"].clone())
-        },
-    );
-    assert_eq!(summary["controller"], "HIPC", "{summary}");
-    assert_eq!(summary["final_state"], "finished", "{summary}");
+    // A real-time session: on a stalling machine the plant may stop it protectively, and then
+    // (only for the machine's stall the robot's own probes measured before the stop) Alice
+    // starts it again, at most three times, each printed.
+    let mut previous = serde_json::Value::Null;
+    for attempt in 1.. {
+        let r = command(&alice, "robot1", r#"{"command":"start","session":"case1"}"#)
+            .expect("robot1 answers");
+        assert_eq!(r["accepted"], true, "{r}");
+        let summary = router.wait_for(
+            "robot1's summary at the router",
+            Duration::from_secs(20),
+            |c| {
+                let v = c.get("/api/robots/robot1/view");
+                let s = &v["summary"];
+                (!s.is_null() && s["session_id"] != previous["session_id"]).then(|| s.clone())
+            },
+        );
+        assert_eq!(summary["controller"], "HIPC", "{summary}");
+        match unexpected_stop_explained(&summary) {
+            Some(why) if summary["final_state"] != "finished" && attempt < 3 => {
+                note_retry("security robot1's session", &why)
+            }
+            _ => {
+                assert_eq!(summary["final_state"], "finished", "{summary}");
+                break;
+            }
+        }
+        previous = summary;
+    }
     let mut got = 0;
     while let Ok(Some(_)) = frames.recv_timeout(Duration::from_millis(300)) {
         got += 1;

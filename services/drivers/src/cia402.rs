@@ -86,8 +86,8 @@ pub fn master_settings(c: &Cia402Config, period_s: f64) -> MasterSettings {
 impl Cia402Driver {
     /// Opens the bus (`emulated`: the drive simulator's address) and sets up the master; no
     /// frame is sent before [`Driver::configure`]. `feedback_wait` replaces the feedback
-    /// timeout (lockstep's longer wait, so that a slow machine never loses a frame, nor
-    /// bit-identity with it).
+    /// timeout (lockstep's longer wait, so that drives stalled for less than it lose no frame,
+    /// nor bit-identity with it).
     pub fn open(
         c: &Cia402Config,
         period_s: f64,

@@ -69,7 +69,9 @@ fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
         }
         (Some(c), false) => {
             // Lockstep waits for the feedback as long as the master's heartbeat period, well
-            // inside every drive watchdog: a slow machine then loses no frame, and no bit.
+            // inside every drive watchdog: a drive side stalled for less than that loses no
+            // frame, and no bit. A feedback later still is held and counted as in real time
+            // (`lost_feedback`), and the run is no longer bit-identical to `rehab sim`.
             let lockstep = ctx.args.mode == LoopMode::Lockstep;
             let wait = Duration::from_millis(c.heartbeat_producer_ms as u64);
             let period = ctx.cfg.control_period_s;
