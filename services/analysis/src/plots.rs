@@ -59,6 +59,20 @@ fn bounds(panel: &Panel) -> (f64, f64, f64, f64) {
     (x0, x1, y0, y1)
 }
 
+/// The plots' one typeface, embedded (DejaVu Sans, `fonts/DejaVuSans-LICENSE.txt`): drawn by
+/// plotters' pure-Rust rasteriser, so no system font library is built or looked up.
+static DEJAVU_SANS: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
+
+/// Registers the embedded typeface as plotters' "sans-serif", once per process.
+fn fonts() -> anyhow::Result<()> {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, DEJAVU_SANS).is_ok()
+    });
+    ok.then_some(())
+        .ok_or_else(|| anyhow!("the embedded plot font (DejaVu Sans) could not be read"))
+}
+
 /// Draws panels stacked vertically into one PNG.
 pub fn draw(path: &Path, panels: &[Panel]) -> anyhow::Result<()> {
     let height = 360 * panels.len() as u32;
@@ -88,6 +102,7 @@ fn draw_on<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
+    fonts()?;
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let areas = root.split_evenly((panels.len(), 1));
     for (area, panel) in areas.iter().zip(panels) {
@@ -368,6 +383,7 @@ fn diverging(v: f64, m: f64) -> RGBColor {
 
 /// Draws a heat map, with each cell's value written in it.
 pub fn draw_heat_map(path: &Path, h: &HeatMap) -> anyhow::Result<()> {
+    fonts()?;
     let (nx, ny) = (h.x_ticks.len(), h.y_ticks.len());
     let root = BitMapBackend::new(path, (1100, 800)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
