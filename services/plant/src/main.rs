@@ -36,6 +36,7 @@
 //! command carrying a fault code, whatever its tick.
 
 mod plant_loop;
+mod ports;
 
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -45,11 +46,12 @@ use std::time::Duration;
 
 use rehab_common::config::LoopMode;
 use rehab_common::plant::{Driver, Enforced, SimulatedArm};
-use rehab_common::samples::Stage;
+use rehab_common::samples::{JointState, Stage};
 use rehab_drivers::{Cia402Driver, NullDriver, SimulatedRobot};
 use rehab_ipc::stage::{exit_on_error, init_logging, StageContext};
 
-use plant_loop::PlantLoop;
+use plant_loop::{PlantLoop, Timing};
+use ports::ShmPorts;
 
 fn main() -> std::process::ExitCode {
     init_logging();
@@ -93,5 +95,10 @@ fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
 fn run() -> anyhow::Result<()> {
     let ctx = StageContext::open(Stage::Plant)?;
     let driver = driver(&ctx)?;
-    PlantLoop::open(&ctx, Enforced::wrap(driver, &ctx.cfg))?.run()
+    let ports = ShmPorts::open(&ctx)?;
+    let timing = Timing::of(&ctx.cfg, ctx.args.mode);
+    let fault_plan = ctx.fault_plan::<JointState>()?;
+    let source = ctx.cfg.sources.robot_pc.display().to_string();
+    let plant = Enforced::wrap(driver, &ctx.cfg);
+    PlantLoop::new(ports, plant, timing, fault_plan, source).run()
 }

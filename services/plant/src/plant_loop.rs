@@ -2,13 +2,14 @@
 //! exit (or, with the supervisor lost, leaving after holding the stop). Each phase is one
 //! method that returns the next phase. The deadline decision inside a tick is the control
 //! core's (`rehab_common::safety::deadline`); this module reads the clock, the ports and the
-//! signals, and hands the times in.
+//! signals through [`LoopPorts`] and hands the times in, so that its tests
+//! (`plant_loop::tests`) script commands, orders and the clock in microseconds.
 
 use std::time::Duration;
 
 use anyhow::Context;
 
-use rehab_common::config::LoopMode;
+use rehab_common::config::{LoopMode, SessionConfig};
 use rehab_common::faults::FaultPlan;
 use rehab_common::plant::{ControlledStopCause, Driver, Enforced, PlantMode};
 use rehab_common::safety::deadline::{
@@ -16,9 +17,11 @@ use rehab_common::safety::deadline::{
 };
 use rehab_common::safety::{SequenceFault, StopReason};
 use rehab_common::samples::{JointState, StageState, SupervisorOrder, TorqueCommand};
-use rehab_ipc::placement::leave_realtime;
-use rehab_ipc::stage::{carry_out, StageContext};
-use rehab_ipc::{self as ipc, now_ns, Inbox, Topic};
+
+use crate::ports::{LoopPorts, WakeOn};
+
+#[cfg(test)]
+mod tests;
 
 /// Where the plant is in its session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -77,25 +80,42 @@ fn secs_ns(s: f64) -> u64 {
 }
 
 /// The loop's times, from the session config, in ns.
-struct Timing {
-    mode: LoopMode,
-    period_ns: u64,
-    hold_ns: u64,
-    spin_ns: u64,
-    supervisor_timeout_ns: u64,
-    orphan_hold_ns: u64,
-    startup_timeout_ns: u64,
-    ticks: u64,
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    pub mode: LoopMode,
+    pub period_ns: u64,
+    pub hold_ns: u64,
+    pub spin_ns: u64,
+    pub supervisor_timeout_ns: u64,
+    pub orphan_hold_ns: u64,
+    pub startup_timeout_ns: u64,
+    pub ticks: u64,
 }
 
-pub struct PlantLoop<'a> {
-    ctx: &'a StageContext,
+impl Timing {
+    pub fn of(cfg: &SessionConfig, mode: LoopMode) -> Timing {
+        let pc = &cfg.robot_pc;
+        Timing {
+            mode,
+            period_ns: secs_ns(cfg.control_period_s),
+            hold_ns: secs_ns(cfg.limits.command_hold_time_s),
+            spin_ns: secs_ns(pc.deadline_spin_s),
+            supervisor_timeout_ns: secs_ns(pc.supervisor_timeout_s),
+            orphan_hold_ns: secs_ns(pc.orphan_hold_s),
+            startup_timeout_ns: secs_ns(pc.startup_timeout_s),
+            ticks: cfg.ticks(),
+        }
+    }
+}
+
+pub struct PlantLoop<P: LoopPorts> {
+    ports: P,
     plant: Enforced<Box<dyn Driver>>,
     fault_plan: Option<FaultPlan>,
+    /// The driver's config file, named when the driver does not activate.
+    driver_source: String,
     counts: SequenceCounts,
     overruns: Overruns,
-    js_out: Topic<JointState>,
-    commands: Inbox<TorqueCommand>,
     timing: Timing,
     /// The tick clock's origin: tick k's deadline is t0 + (k+1)·Δt.
     t0: u64,
@@ -113,30 +133,20 @@ pub struct PlantLoop<'a> {
     deactivated: bool,
 }
 
-impl<'a> PlantLoop<'a> {
-    pub fn open(
-        ctx: &'a StageContext,
+impl<P: LoopPorts> PlantLoop<P> {
+    pub fn new(
+        ports: P,
         plant: Enforced<Box<dyn Driver>>,
-    ) -> anyhow::Result<PlantLoop<'a>> {
-        let cfg = &ctx.cfg;
-        let pc = &cfg.robot_pc;
-        let timing = Timing {
-            mode: ctx.args.mode,
-            period_ns: secs_ns(cfg.control_period_s),
-            hold_ns: secs_ns(cfg.limits.command_hold_time_s),
-            spin_ns: secs_ns(pc.deadline_spin_s),
-            supervisor_timeout_ns: secs_ns(pc.supervisor_timeout_s),
-            orphan_hold_ns: secs_ns(pc.orphan_hold_s),
-            startup_timeout_ns: secs_ns(pc.startup_timeout_s),
-            ticks: cfg.ticks(),
-        };
-        Ok(PlantLoop {
-            ctx,
-            js_out: Topic::open(&ctx.node, ipc::JOINT_STATE)?,
-            commands: Inbox::open(&ctx.node, ipc::TORQUE_COMMAND, 64)?,
+        timing: Timing,
+        fault_plan: Option<FaultPlan>,
+        driver_source: String,
+    ) -> PlantLoop<P> {
+        PlantLoop {
+            ports,
             js: plant.sample(),
             plant,
-            fault_plan: ctx.fault_plan::<JointState>()?,
+            fault_plan,
+            driver_source,
             counts: SequenceCounts::default(),
             overruns: Overruns::default(),
             timing,
@@ -150,19 +160,19 @@ impl<'a> PlantLoop<'a> {
             shutdown: false,
             heard_once: false,
             deactivated: false,
-        })
+        }
     }
 
     /// Runs the phases to the end.
     pub fn run(mut self) -> anyhow::Result<()> {
-        self.ctx.enter_realtime()?;
+        self.ports.enter_realtime()?;
         // Last before ready: from here on the drives' watchdogs are fed every period.
-        let file = self.ctx.cfg.sources.robot_pc.display().to_string();
+        let file = &self.driver_source;
         self.plant.activate().with_context(|| {
             format!("the driver of {file} did not activate; the session does not start")
         })?;
-        self.ctx.report(StageState::Ready, 0, (0, 0, 0))?;
-        self.last_heard = now_ns();
+        self.ports.report(StageState::Ready, 0, (0, 0, 0))?;
+        self.last_heard = self.ports.now_ns();
         let mut phase = Phase::AwaitingStart;
         loop {
             phase = match phase {
@@ -172,18 +182,18 @@ impl<'a> PlantLoop<'a> {
                 Phase::Finished => self.finished()?,
                 Phase::Exit => {
                     self.deactivate();
-                    leave_realtime();
+                    self.ports.leave_realtime();
                     return self
-                        .ctx
+                        .ports
                         .report(StageState::Exiting, self.js.tick, (0, 0, 0));
                 }
                 Phase::Orphaned => {
                     self.deactivate();
                     tracing::error!(
                         "supervisor lost; held the protective stop for {} s, exiting",
-                        self.ctx.cfg.robot_pc.orphan_hold_s
+                        self.timing.orphan_hold_ns as f64 / 1e9
                     );
-                    leave_realtime();
+                    self.ports.leave_realtime();
                     return Ok(());
                 }
             };
@@ -192,7 +202,7 @@ impl<'a> PlantLoop<'a> {
 
     fn orders(&mut self) -> anyhow::Result<Orders> {
         let mut o = Orders::default();
-        o.heard = self.ctx.supervisor_orders(|order| match order {
+        o.heard = self.ports.drain_orders(&mut |order| match order {
             SupervisorOrder::Start => o.start = true,
             SupervisorOrder::ProtectiveStop => o.stop = true,
             SupervisorOrder::Pause => o.pause = true,
@@ -207,7 +217,7 @@ impl<'a> PlantLoop<'a> {
             SupervisorOrder::Heartbeat => {}
         })?;
         if o.heard {
-            self.last_heard = now_ns();
+            self.last_heard = self.ports.now_ns();
             self.heard_once = true;
         }
         Ok(o)
@@ -247,11 +257,11 @@ impl<'a> PlantLoop<'a> {
 
     fn await_start(&mut self) -> anyhow::Result<Phase> {
         let wait = self.hold_pass(Duration::from_millis(10));
-        ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(wait))?;
+        self.ports.wait(WakeOn::Order, wait)?;
         self.plant.hold();
         self.poll_estop()?;
         let o = self.orders()?;
-        if o.shutdown || self.ctx.termination.requested() {
+        if o.shutdown || self.ports.termination_requested() {
             return Ok(Phase::Exit);
         }
         if o.start {
@@ -262,7 +272,7 @@ impl<'a> PlantLoop<'a> {
             if let Some(cause) = o.controlled_stop {
                 self.plant.controlled_stop(cause);
             }
-            self.t0 = now_ns();
+            self.t0 = self.ports.now_ns();
             self.js = self.plant.sample();
             self.publish(self.t0)?;
             self.last_heard = self.t0;
@@ -271,13 +281,14 @@ impl<'a> PlantLoop<'a> {
         }
         // Once heard, a supervisor silent for its timeout plus the orphan hold is gone.
         let gone_ns = self.timing.supervisor_timeout_ns + self.timing.orphan_hold_ns;
-        if self.heard_once && now_ns().saturating_sub(self.last_heard) > gone_ns {
+        let silent_ns = self.ports.now_ns().saturating_sub(self.last_heard);
+        if self.heard_once && silent_ns > gone_ns {
             anyhow::bail!("the supervisor went silent before the start; exiting");
         }
-        if now_ns().saturating_sub(self.last_heard) > self.timing.startup_timeout_ns {
+        if silent_ns > self.timing.startup_timeout_ns {
             anyhow::bail!(
                 "no word from the supervisor for {} s before the start; exiting",
-                self.ctx.cfg.robot_pc.startup_timeout_s
+                self.timing.startup_timeout_ns as f64 / 1e9
             );
         }
         Ok(Phase::AwaitingStart)
@@ -294,7 +305,7 @@ impl<'a> PlantLoop<'a> {
         {
             self.js.plant_mode = rehab_common::samples::PLANT_CONTROLLED_STOP;
         }
-        self.js_out.send(self.js)
+        self.ports.publish(&self.js)
     }
 
     /// Reports a protective stop the moment it is first seen.
@@ -303,7 +314,7 @@ impl<'a> PlantLoop<'a> {
         {
             self.reported_stop = true;
             tracing::warn!("protective stop at tick {tick}: {reason}");
-            self.ctx
+            self.ports
                 .report(StageState::ProtectiveStop, tick, reason.encode())?;
         }
         Ok(())
@@ -317,7 +328,7 @@ impl<'a> PlantLoop<'a> {
             return Ok(Phase::Finished);
         }
         if let Some(f) = self.fault_plan.and_then(|p| p.process_fault(self.js.tick)) {
-            carry_out(f);
+            self.ports.carry_out(f);
         }
         loop {
             match self.wait_step()? {
@@ -334,7 +345,8 @@ impl<'a> PlantLoop<'a> {
         self.js.duplicate_commands = self.counts.duplicate;
         self.js.future_commands = self.counts.future;
         self.js.overrun_ticks = self.overruns.periods;
-        self.publish(now_ns())?;
+        let now = self.ports.now_ns();
+        self.publish(now)?;
         self.re_anchor_after_overrun(command.is_some());
         self.report_stop(self.js.tick)?;
         if let Some(since) = self.lost_since {
@@ -355,7 +367,9 @@ impl<'a> PlantLoop<'a> {
         let plant = &self.plant;
         let running = plant.mode().is_running();
         let mut stop = None;
-        self.commands.drain(|c| {
+        // A command's arrival is when this pass drains it.
+        let now = self.ports.now_ns();
+        self.ports.drain_commands(&mut |c| {
             // A fault code or a corrupt command: stop, whatever tick it came for (a stopping
             // plant applies no command, and its ramp goes on).
             if let (true, Err(reason)) = (running, plant.check(&c)) {
@@ -363,7 +377,6 @@ impl<'a> PlantLoop<'a> {
             }
             let fault = match (c.tick.cmp(&k), pending.is_some()) {
                 (std::cmp::Ordering::Equal, false) => {
-                    let now = now_ns();
                     *pending = Some((c, now));
                     *last_command_at = now;
                     return;
@@ -408,12 +421,12 @@ impl<'a> PlantLoop<'a> {
         match next_wait(t.mode, &times, self.pending.is_some(), stopped, t.spin_ns) {
             TickWait::Advance => return Ok(Some(Phase::Ticking)),
             TickWait::Recheck => {}
-            TickWait::Spin => std::hint::spin_loop(),
+            TickWait::Spin => self.ports.spin(),
             // A command or an order wakes the plant earlier; a long wait (lockstep's, up to
             // the hold time) wakes every KEEP_ALIVE_NS to feed the drives' watchdogs.
             TickWait::Sleep { ns } => {
-                let fds = [self.commands.fd(), self.ctx.supervisor.fd()];
-                ipc::wait_readable(&fds, Some(Duration::from_nanos(ns.min(KEEP_ALIVE_NS))))?;
+                let wait = Duration::from_nanos(ns.min(KEEP_ALIVE_NS));
+                self.ports.wait(WakeOn::CommandOrOrder, wait)?;
                 self.plant.keep_alive();
             }
         }
@@ -482,8 +495,8 @@ impl<'a> PlantLoop<'a> {
             self.shutdown = true;
         }
         self.poll_estop()?;
-        let now = now_ns();
-        if self.ctx.termination.requested() {
+        let now = self.ports.now_ns();
+        if self.ports.termination_requested() {
             self.plant.protective_stop(StopReason::Terminated);
             self.shutdown = true;
         }
@@ -516,7 +529,7 @@ impl<'a> PlantLoop<'a> {
         let wait = self.hold_pass(Duration::from_millis(5));
         loop {
             self.plant.hold();
-            ipc::wait_readable(&[], Some(wait))?;
+            self.ports.wait(WakeOn::Timeout, wait)?;
             let o = self.orders()?;
             if o.stop {
                 self.plant.protective_stop(StopReason::Commanded);
@@ -526,7 +539,8 @@ impl<'a> PlantLoop<'a> {
                 self.plant.controlled_stop(cause);
             }
             self.shutdown |= o.shutdown;
-            let lost = now_ns().saturating_sub(self.last_heard) > self.timing.supervisor_timeout_ns;
+            let silent_ns = self.ports.now_ns().saturating_sub(self.last_heard);
+            let lost = silent_ns > self.timing.supervisor_timeout_ns;
             // An e-stop while paused ends the pause: the plant ticks on, stopped, so that the
             // supervisor sees it.
             let estop = self.poll_estop()?;
@@ -537,12 +551,12 @@ impl<'a> PlantLoop<'a> {
                 || o.shutdown
                 || lost
                 || estop
-                || self.ctx.termination.requested()
+                || self.ports.termination_requested()
             {
                 break;
             }
         }
-        let now = now_ns();
+        let now = self.ports.now_ns();
         self.anchor_tick_at(now);
         self.last_command_at = now;
         self.published_at = now;
@@ -571,7 +585,7 @@ impl<'a> PlantLoop<'a> {
             PlantMode::ControlledStop { settled: false, .. }
         ) && ticks < 1000
         {
-            std::thread::sleep(period);
+            self.ports.sleep(period);
             self.plant.advance(None);
             ticks += 1;
         }
@@ -585,20 +599,21 @@ impl<'a> PlantLoop<'a> {
 
     /// The session is over; wait for the supervisor's shutdown (or its loss).
     fn finished(&mut self) -> anyhow::Result<Phase> {
-        self.ctx
+        self.ports
             .report(StageState::Finished, self.js.tick, (0, 0, 0))?;
         let t = &self.timing;
         let give_up_ns = t.supervisor_timeout_ns + t.orphan_hold_ns;
-        let mut last = now_ns();
-        while !self.shutdown && !self.ctx.termination.requested() {
-            ipc::wait_readable(&[self.ctx.supervisor.fd()], Some(Duration::from_millis(10)))?;
+        let mut last = self.ports.now_ns();
+        while !self.shutdown && !self.ports.termination_requested() {
+            self.ports.wait(WakeOn::Order, Duration::from_millis(10))?;
             self.poll_estop()?;
             let o = self.orders()?;
             self.shutdown |= o.shutdown;
+            let now = self.ports.now_ns();
             if o.heard {
-                last = now_ns();
+                last = now;
             }
-            if now_ns().saturating_sub(last) > give_up_ns {
+            if now.saturating_sub(last) > give_up_ns {
                 break;
             }
         }
