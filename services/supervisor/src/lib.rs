@@ -14,6 +14,7 @@
 pub mod child;
 pub mod commands;
 pub mod daemon;
+pub mod diagnosis;
 pub mod drive_bench;
 pub mod publish;
 pub mod record;

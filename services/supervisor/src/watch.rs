@@ -18,6 +18,7 @@ use tracing::{info, warn};
 
 use crate::child::{cpu_share, Child};
 use crate::commands::judge;
+use crate::diagnosis::{self, TimeoutFacts, TimeoutVerdict};
 use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
 use crate::report::{
@@ -31,13 +32,9 @@ const STOP_CONFIRM_NS: u64 = 100_000_000;
 /// How long a controlled stop may take to settle beyond its ramp (max torque / rate limit)
 /// before the supervisor makes it a protective stop.
 const CONTROLLED_STOP_MARGIN_NS: u64 = 100_000_000;
-/// A stage using this share of a core over [`SPIN_WINDOW_NS`] is spinning (the loop's stages
-/// use a few per cent at 1 kHz).
-const SPIN_SHARE: f64 = 0.7;
+/// The window a hung stage's neighbours' CPU shares are measured over
+/// ([`diagnosis::spinning`]).
 const SPIN_WINDOW_NS: u64 = 40_000_000;
-/// A stage runnable but not run this long within ~80 ms was starved by the machine (at 1 kHz
-/// a stage runs well under a millisecond per tick).
-const STARVED_NS: u64 = 5_000_000;
 /// How long teardown waits for the stages to exit after the shutdown order, and again after a
 /// SIGKILL: teardown never waits longer for any child, whatever state it is in.
 const SHUTDOWN_WAIT_NS: u64 = 1_000_000_000;
@@ -559,23 +556,25 @@ impl<'a> Watch<'a> {
             .map(|c| (now_ns(), c.cpu_ns()))
             .collect();
         std::thread::sleep(Duration::from_nanos(SPIN_WINDOW_NS));
-        self.children
-            .iter()
-            .zip(before)
-            .find_map(|(c, (t0, cpu0))| {
-                let share = cpu_share((t0, cpu0?), (now_ns(), c.cpu_ns()?), 1)?;
-                (share >= SPIN_SHARE).then_some((c.stage, (share * 100.0).round() as u32))
-            })
+        diagnosis::spinning(
+            self.children
+                .iter()
+                .zip(before)
+                .filter_map(|(c, (t0, cpu0))| {
+                    Some((c.stage, cpu_share((t0, cpu0?), (now_ns(), c.cpu_ns()?), 1)?))
+                }),
+        )
     }
 
-    /// A stage of the loop that was runnable but waited at least [`STARVED_NS`] for a CPU in
-    /// the last ~80 ms: the machine (hypervisor, kernel) starved it, at its real-time priority.
+    /// A stage of the loop that was runnable but waited at least
+    /// [`diagnosis::STARVED_NS`] for a CPU in the last ~80 ms: the machine (hypervisor,
+    /// kernel) starved it, at its real-time priority.
     fn starved(&self, now: u64) -> Option<(Stage, u64)> {
-        self.children
-            .iter()
-            .filter_map(|c| Some((c.stage, c.recent_run_wait_ns(now)?)))
-            .filter(|&(_, w)| w >= STARVED_NS)
-            .max_by_key(|&(_, w)| w)
+        diagnosis::starved(
+            self.children
+                .iter()
+                .filter_map(|c| Some((c.stage, c.recent_run_wait_ns(now)?))),
+        )
     }
 
     /// Adds the starvation diagnosis to the failure, if the machine starved a stage.
@@ -624,41 +623,47 @@ impl<'a> Watch<'a> {
     /// the plant's.
     fn plant_stopped(&mut self, reason: StopReason, now: u64) {
         let tick = self.recorder.tick();
+        if reason != StopReason::CommandTimeout {
+            return self.session.plant_stopped(reason, tick);
+        }
         let hold_ns = 1e9 * self.plan.cfg.limits.command_hold_time_s;
-        match (reason, self.recorder.lagging(now)) {
-            (StopReason::CommandTimeout, Some((stage, late_ms)))
-                if late_ms as f64 * 1e6 + 2.0 * RECORDER_PERIOD_NS as f64 >= hold_ns =>
-            {
+        let facts = TimeoutFacts {
+            lagging: self.recorder.lagging(now),
+            plant_gap_ms: self.recorder.recent_plant_gap_ms(),
+            stale_commands: self.recorder.recent_stale_commands(),
+            hold_ns,
+            hold_ticks: hold_ns * 1e-9 / self.plan.cfg.control_period_s,
+            recorder_period_ns: RECORDER_PERIOD_NS,
+        };
+        let verdict = diagnosis::command_timeout(&facts);
+        if !matches!(verdict, TimeoutVerdict::StageHung { .. }) {
+            self.session.plant_stopped(reason, tick);
+        }
+        match verdict {
+            TimeoutVerdict::StageHung { stage, late_ms } => {
                 let words = format!(
                     "stage `{}` is hung: its output stopped {late_ms} ms ago, and the plant stopped on the missing commands",
                     stage.name()
                 );
                 self.hung(stage, late_ms, words, now);
             }
-            (StopReason::CommandTimeout, _) => {
-                let gap = self.recorder.recent_plant_gap_ms();
-                self.session.plant_stopped(reason, tick);
-                // Half the hold time of the plant's own silence, with no stage behind: the
-                // misses around it make up the rest.
-                let stale = self.recorder.recent_stale_commands();
-                let hold_ticks = hold_ns * 1e-9 / self.plan.cfg.control_period_s;
-                if gap as f64 * 1e6 >= 0.5 * hold_ns {
-                    self.session.machine_stall = true;
-                    self.session.failure = Some(format!(
-                        "plant in protective stop: {reason}; no stage was behind, and the plant's own tick came {gap} ms late: the whole machine stalled"
-                    ));
-                } else if stale as f64 >= 0.5 * hold_ticks {
-                    let words = format!(
-                        "stage `controller` sends stale commands: {stale} of the last 64 were for ticks already past, and the plant stopped on the missing ones"
-                    );
-                    let failure = StageFailure::Hung { late_ms: gap };
-                    self.session
-                        .stage_failed(Stage::Controller, failure, tick, words);
-                } else {
-                    self.diagnose_starvation(now);
-                }
+            TimeoutVerdict::MachineStalled { gap_ms } => {
+                self.session.machine_stall = true;
+                self.session.failure = Some(format!(
+                    "plant in protective stop: {reason}; no stage was behind, and the plant's own tick came {gap_ms} ms late: the whole machine stalled"
+                ));
             }
-            _ => self.session.plant_stopped(reason, tick),
+            TimeoutVerdict::StaleController { stale } => {
+                let words = format!(
+                    "stage `controller` sends stale commands: {stale} of the last 64 were for ticks already past, and the plant stopped on the missing ones"
+                );
+                let failure = StageFailure::Hung {
+                    late_ms: facts.plant_gap_ms,
+                };
+                self.session
+                    .stage_failed(Stage::Controller, failure, tick, words);
+            }
+            TimeoutVerdict::PlantStop => self.diagnose_starvation(now),
         }
     }
 

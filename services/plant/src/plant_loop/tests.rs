@@ -48,6 +48,9 @@ impl Driver for LoggedArm {
     }
 }
 
+/// A status report as the supervisor got it: (when, what, at which tick, its detail).
+type Report = (u64, StageState, u64, (u8, u8, u16));
+
 /// The plant's world, scripted.
 struct Script {
     now: u64,
@@ -67,7 +70,7 @@ struct Script {
     /// after `from` returns that much later.
     stalls: VecDeque<(u64, u64)>,
     published: Vec<JointState>,
-    reports: Vec<(u64, StageState, u64, (u8, u8, u16))>,
+    reports: Vec<Report>,
     sleeps: Vec<(u64, u64)>,
 }
 
@@ -145,7 +148,10 @@ impl LoopPorts for Script {
     }
 
     fn publish(&mut self, js: &JointState) -> anyhow::Result<()> {
-        assert_eq!(js.timestamp_ns, self.now, "a JointState stamped when it is sent");
+        assert_eq!(
+            js.timestamp_ns, self.now,
+            "a JointState stamped when it is sent"
+        );
         self.published.push(*js);
         if self.silent_from_tick.is_none_or(|s| js.tick < s) {
             let c = TorqueCommand {
@@ -243,7 +249,11 @@ fn real_time_ticks_on_their_deadlines_and_the_session_ends_cleanly() {
     assert_eq!(s.published.len(), 201, "ticks 0 to 200, each once");
     for (k, js) in s.published.iter().enumerate() {
         assert_eq!(js.tick, k as u64);
-        assert_eq!(js.timestamp_ns, t0(&s) + k as u64 * MS, "tick {k} on its deadline");
+        assert_eq!(
+            js.timestamp_ns,
+            t0(&s) + k as u64 * MS,
+            "tick {k} on its deadline"
+        );
         assert_eq!((js.held_command, js.overrun_ticks), (0, 0), "tick {k}");
     }
     assert!(s.stops().is_empty(), "{:?}", s.stops());
@@ -280,7 +290,11 @@ fn a_silent_controller_is_held_for_the_hold_time_then_stopped_at_its_expiry() {
         .map(|j| j.tick)
         .collect();
     assert_eq!(held.first(), Some(&101), "{held:?}");
-    assert!(held.len() >= 18 && held.len() <= 20, "{} held ticks", held.len());
+    assert!(
+        held.len() >= 18 && held.len() <= 20,
+        "{} held ticks",
+        held.len()
+    );
     assert!(s
         .published
         .iter()
@@ -293,7 +307,8 @@ fn a_silent_controller_is_held_for_the_hold_time_then_stopped_at_its_expiry() {
 fn an_overrun_re_anchors_the_tick_clock_counts_the_periods_and_publishes_no_burst() {
     let mut s = Script::new();
     // The machine takes 3.5 ms from the plant 50.3 ms into the session.
-    s.stalls.push_back((1_001 * MS + 50 * MS + 300 * US, 3_500 * US));
+    s.stalls
+        .push_back((1_001 * MS + 50 * MS + 300 * US, 3_500 * US));
     let (r, _) = run(&mut s, 200, LoopMode::Realtime);
     r.unwrap();
     assert!(s.stops().is_empty(), "{:?}", s.stops());
@@ -306,7 +321,11 @@ fn an_overrun_re_anchors_the_tick_clock_counts_the_periods_and_publishes_no_burs
     // sent first; the count is in every one after it.
     assert_eq!(p[late].timestamp_ns - t0(&s), 54_500 * US);
     assert_eq!(p[late].overrun_ticks, 0);
-    assert_eq!(p[late + 1].overrun_ticks, 3, "2.5 ms late: three periods lost");
+    assert_eq!(
+        p[late + 1].overrun_ticks,
+        3,
+        "2.5 ms late: three periods lost"
+    );
     for k in late + 1..p.len() {
         assert_eq!(
             p[k].timestamp_ns - p[k - 1].timestamp_ns,
@@ -326,7 +345,11 @@ fn the_session_end_ramps_the_torque_to_zero_within_the_rate_limit_one_period_apa
     r.unwrap();
     assert!(s.stops().is_empty(), "{:?}", s.stops());
     let at_end = applied[9];
-    assert_eq!((at_end[0], at_end[1]), (2.5, -1.5), "rate-limited up to the command");
+    assert_eq!(
+        (at_end[0], at_end[1]),
+        (2.5, -1.5),
+        "rate-limited up to the command"
+    );
     let ramp = &applied[10..];
     // 1 N·m per tick (torque_rate_limit_nm_per_s = 1000 at 1 kHz): three ticks to zero.
     let mut prev = at_end;
@@ -341,7 +364,10 @@ fn the_session_end_ramps_the_torque_to_zero_within_the_rate_limit_one_period_apa
     }
     let zero = ramp.iter().position(|t| t[0] == 0.0 && t[1] == 0.0);
     assert_eq!(zero, Some(2), "zero on the third ramp tick: {ramp:?}");
-    assert!(s.sleeps.iter().all(|&(_, d)| d == MS), "paced at the period");
+    assert!(
+        s.sleeps.iter().all(|&(_, d)| d == MS),
+        "paced at the period"
+    );
     assert_eq!(s.published.len(), 11, "the ramp's ticks are not published");
 }
 
@@ -353,7 +379,11 @@ fn pause_stands_the_tick_clock_still_and_resumes_without_a_timeout() {
         .at(start + 1_030 * MS, SupervisorOrder::Resume);
     let (r, _) = run(&mut s, 100, LoopMode::Realtime);
     r.unwrap();
-    assert!(s.stops().is_empty(), "a second paused is no timeout: {:?}", s.stops());
+    assert!(
+        s.stops().is_empty(),
+        "a second paused is no timeout: {:?}",
+        s.stops()
+    );
     assert_eq!(s.published.len(), 101);
     let p = &s.published;
     let gap = (1..p.len())
@@ -364,8 +394,12 @@ fn pause_stands_the_tick_clock_still_and_resumes_without_a_timeout() {
         (start + 1_030 * MS..start + 1_031 * MS).contains(&resumed),
         "the paused tick's window starts at the resume"
     );
-    assert!(p[gap..].windows(2).all(|w| w[1].timestamp_ns - w[0].timestamp_ns == MS));
-    assert!(p.iter().all(|j| j.held_command == 0 && j.overrun_ticks == 0));
+    assert!(p[gap..]
+        .windows(2)
+        .all(|w| w[1].timestamp_ns - w[0].timestamp_ns == MS));
+    assert!(p
+        .iter()
+        .all(|j| j.held_command == 0 && j.overrun_ticks == 0));
 }
 
 #[test]
@@ -392,7 +426,11 @@ fn a_lost_supervisor_stops_the_plant_then_it_leaves_after_the_orphan_hold() {
     // Held stopped for the orphan hold (1 s), then gone: no Exiting report, nobody to tell.
     let last = s.published.last().unwrap().timestamp_ns;
     let held = last - stops[0].0;
-    assert!((1_000 * MS..=1_002 * MS).contains(&held), "{} ms", held / MS);
+    assert!(
+        (1_000 * MS..=1_002 * MS).contains(&held),
+        "{} ms",
+        held / MS
+    );
     assert!(!s.reports.iter().any(|r| r.1 == StageState::Exiting));
 }
 
@@ -417,6 +455,9 @@ fn lockstep_waits_for_each_command_however_slow_within_the_hold_and_no_longer() 
     r.unwrap();
     let stops = too_slow.stops();
     assert_eq!(stops.len(), 1);
-    assert_eq!((stops[0].1, stops[0].2), (0, StopReason::CommandTimeout.encode()));
+    assert_eq!(
+        (stops[0].1, stops[0].2),
+        (0, StopReason::CommandTimeout.encode())
+    );
     assert_eq!(stops[0].0 - too_slow.published[0].timestamp_ns, 20 * MS);
 }
