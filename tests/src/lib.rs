@@ -22,20 +22,6 @@ pub fn machine_stall(summary: &serde_json::Value) -> bool {
     summary["machine_stall"] == true
 }
 
-/// Whether the product diagnosed the platform as unable to hold real-time deadlines: the
-/// hypervisor took at least 1 % of the loop's CPU during the session (its steal time).
-pub fn noisy_platform(summary: &serde_json::Value) -> bool {
-    summary["timing"]["loop_cpu_steal_fraction"]
-        .as_f64()
-        .is_some_and(|f| f >= 0.01)
-}
-
-/// Whether a session's own report blames the machine: a stall the supervisor diagnosed, or
-/// the hypervisor's steal of the loop's CPU. The one cause a test may retry for.
-pub fn machine_blamed(summary: &serde_json::Value) -> bool {
-    machine_stall(summary) || noisy_platform(summary)
-}
-
 /// The machine's stalls the session's probes saw (SCHED_FIFO 99 on every CPU, each wake-up
 /// 300 µs or more late) that overlap `[from_ns, to_ns]` (monotonic ns, the samples' clock):
 /// `(cpu, when, how late in µs)`. Empty when the probes did not get their priority: then

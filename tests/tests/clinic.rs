@@ -851,10 +851,12 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         if newest["outcome"] != "finished" && retries == 0 {
             let id = newest["session_id"].as_str().unwrap_or_default();
             let summary = &clinic.get(&format!("/api/sessions/{id}"))["summary"];
-            if machine_blamed(summary) {
+            // Only for the robot's probes catching the machine in the window before the stop
+            // (not for steal over the whole session).
+            if let Some(why) = unexpected_stop_explained(summary) {
                 note_retry(
                     "the_patient_page_in_headless_chromium",
-                    &format!("{}: {}", newest["outcome"], summary["failure"]),
+                    &format!("{}: {why}", newest["outcome"]),
                 );
                 retries += 1;
                 continue;

@@ -4,6 +4,7 @@
 //! every one that launches a group takes [`rehab_tests::realtime_lock`].
 
 mod cia402;
+mod cli;
 mod clinic;
 mod faults;
 mod history;

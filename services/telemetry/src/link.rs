@@ -530,19 +530,37 @@ impl<'n> ConnectionWatch<'n> {
         let info = session.info();
         let routers = info.routers_zid().wait().count();
         let peers = info.peers_zid().wait().count();
-        let now_connected = routers + peers > 0;
-        match (self.connected, now_connected) {
-            (true, false) => {
-                self.lost = true;
-                note(self.notes, "telemetry lost its connection: no router or peer is connected; the session goes on and is recorded here; Zenoh reconnects when it can".to_string());
-            }
-            (false, true) if self.lost => note(
-                self.notes,
-                format!("telemetry reconnected: {routers} router(s), {peers} peer(s)"),
-            ),
-            _ => {}
+        let (text, lost) = connection_change(self.connected, self.lost, routers, peers);
+        if let Some(text) = text {
+            note(self.notes, text);
         }
-        self.connected = now_connected;
+        self.lost = lost;
+        self.connected = routers + peers > 0;
+    }
+}
+
+/// What a look at the connection says, given the last look (`was_connected`, and whether it
+/// was ever lost): losing the last router or peer is noted, and so is getting one back after
+/// a loss (not the first connection: that is the normal start). Returns the note, if any, and
+/// whether the connection has been lost.
+fn connection_change(
+    was_connected: bool,
+    was_lost: bool,
+    routers: usize,
+    peers: usize,
+) -> (Option<String>, bool) {
+    match (was_connected, routers + peers > 0) {
+        (true, false) => (
+            Some("telemetry lost its connection: no router or peer is connected; the session goes on and is recorded here; Zenoh reconnects when it can".to_string()),
+            true,
+        ),
+        (false, true) if was_lost => (
+            Some(format!(
+                "telemetry reconnected: {routers} router(s), {peers} peer(s)"
+            )),
+            was_lost,
+        ),
+        _ => (None, was_lost),
     }
 }
 
@@ -861,5 +879,49 @@ fn put_json(
     match publisher.put(body).wait() {
         Ok(()) => *counter(stats) += 1,
         Err(_) => stats.publish_errors += 1,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_notes_keep_the_newest_32_and_count_the_ones_dropped() {
+        let notes = Mutex::new(Notes::default());
+        for i in 0..40 {
+            note(&notes, format!("note {i}"));
+        }
+        let n = notes.lock().unwrap();
+        assert_eq!(n.pending.len(), MAX_NOTES);
+        assert_eq!(n.dropped, 8);
+        assert_eq!(n.pending.front().map(String::as_str), Some("note 8"));
+        assert_eq!(n.pending.back().map(String::as_str), Some("note 39"));
+    }
+
+    #[test]
+    fn a_lost_connection_is_noted_and_so_is_its_return_but_not_the_first_connection() {
+        // The start: connected for the first time, nothing to say.
+        assert_eq!(connection_change(false, false, 1, 0), (None, false));
+        // Connected and still: nothing.
+        assert_eq!(connection_change(true, false, 1, 0), (None, false));
+        // The last router gone.
+        let (text, lost) = connection_change(true, false, 0, 0);
+        assert!(text.unwrap().contains("lost its connection"));
+        assert!(lost);
+        // Still gone: said once, not every look.
+        assert_eq!(connection_change(false, true, 0, 0), (None, true));
+        // Back, through a peer.
+        let (text, lost) = connection_change(false, true, 0, 2);
+        assert_eq!(
+            text.as_deref(),
+            Some("telemetry reconnected: 0 router(s), 2 peer(s)")
+        );
+        assert!(
+            lost,
+            "the session's connection was lost once: a later loss is noted again"
+        );
+        // Never connected, never lost: the offline start is noted elsewhere (start_or_retry).
+        assert_eq!(connection_change(false, false, 0, 0), (None, false));
     }
 }
