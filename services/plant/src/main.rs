@@ -95,10 +95,10 @@ fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
 fn run() -> anyhow::Result<()> {
     let ctx = StageContext::open(Stage::Plant)?;
     let driver = driver(&ctx)?;
-    let ports = ShmPorts::open(&ctx)?;
+    let mut ports = ShmPorts::open(&ctx)?;
     let timing = Timing::of(&ctx.cfg, ctx.args.mode);
     let fault_plan = ctx.fault_plan::<JointState>()?;
     let source = ctx.cfg.sources.robot_pc.display().to_string();
     let plant = Enforced::wrap(driver, &ctx.cfg);
-    PlantLoop::new(ports, plant, timing, fault_plan, source).run()
+    PlantLoop::new(&mut ports, plant, timing, fault_plan, source).run()
 }

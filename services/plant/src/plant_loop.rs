@@ -108,8 +108,9 @@ impl Timing {
     }
 }
 
-pub struct PlantLoop<P: LoopPorts> {
-    ports: P,
+/// The loop borrows its ports: the process keeps them, and a test reads its script after.
+pub struct PlantLoop<'p, P: LoopPorts> {
+    ports: &'p mut P,
     plant: Enforced<Box<dyn Driver>>,
     fault_plan: Option<FaultPlan>,
     /// The driver's config file, named when the driver does not activate.
@@ -133,14 +134,14 @@ pub struct PlantLoop<P: LoopPorts> {
     deactivated: bool,
 }
 
-impl<P: LoopPorts> PlantLoop<P> {
+impl<'p, P: LoopPorts> PlantLoop<'p, P> {
     pub fn new(
-        ports: P,
+        ports: &'p mut P,
         plant: Enforced<Box<dyn Driver>>,
         timing: Timing,
         fault_plan: Option<FaultPlan>,
         driver_source: String,
-    ) -> PlantLoop<P> {
+    ) -> PlantLoop<'p, P> {
         PlantLoop {
             ports,
             js: plant.sample(),
