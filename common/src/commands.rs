@@ -16,21 +16,29 @@ pub enum ClinicianCommand {
     /// Start a session from one of the robot's session configs (the exercise), for a patient
     /// and with the plan's controller and duration where given.
     Start {
+        /// The session config's name among those the robot offers.
         session: String,
+        /// The patient's pseudonym.
         #[serde(default)]
         patient_id: Option<String>,
+        /// The controller, else the robot's selected one.
         #[serde(default)]
         controller: Option<ControllerKind>,
+        /// The session's length, else the config's.
         #[serde(default)]
         duration_s: Option<f64>,
     },
+    /// Stop the session's clock; the arm holds its posture.
     Pause,
+    /// Continue a paused session.
     Resume,
     /// End the session now (the arm is brought to rest).
     Stop,
+    /// Take the torque off now (latched until a new session).
     ProtectiveStop,
     /// Choose the controller of the next session.
     SelectController {
+        /// The controller.
         controller: ControllerKind,
     },
 }
@@ -43,6 +51,7 @@ pub struct TherapyPlan {
     /// A pseudonym (1–32 of `A-Za-z0-9_-`), never a name: the clinic keeps who it is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub patient_id: Option<String>,
+    /// The controller, else the robot's selected one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub controller: Option<ControllerKind>,
     /// The session's length; at most [`MAX_PLAN_DURATION_S`].
@@ -108,7 +117,9 @@ impl ClinicianCommand {
 /// The answer to a command.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CommandReply {
+    /// Whether the robot took the command.
     pub accepted: bool,
+    /// Why, in words (a rejection names what is wrong).
     pub reason: String,
     /// The session state after the command.
     pub state: SessionState,
@@ -132,18 +143,24 @@ pub enum Effect {
     /// Nothing runs that the command could change (a protective stop between sessions: the
     /// motors are already unpowered).
     Nothing,
+    /// Pause the running session.
     Pause,
+    /// Resume it.
     Resume,
     /// A controlled end of the running session.
     Stop,
+    /// Command the plant's protective stop.
     ProtectiveStop,
     /// Start the named session (its config is offered) with the plan (checked).
     Start {
+        /// The session config's name.
         session: String,
+        /// Its plan.
         plan: TherapyPlan,
     },
     /// The next session runs this controller.
     SelectController {
+        /// The controller.
         controller: ControllerKind,
     },
 }
@@ -153,6 +170,7 @@ pub enum Effect {
 pub struct Decision {
     /// `None`: rejected.
     pub effect: Option<Effect>,
+    /// Why accepted or rejected, in words.
     pub reason: String,
     /// The state the command moves the session to, if it moves it.
     pub next_state: Option<SessionState>,
@@ -174,6 +192,7 @@ impl Decision {
             next_state: None,
         }
     }
+    /// Whether the command was accepted.
     pub fn accepted(&self) -> bool {
         self.effect.is_some()
     }

@@ -28,7 +28,9 @@ use crate::samples::{a, v, Estimate, JointState, Sample};
 /// Continuous observer gains per joint, [b1, b2, b3].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EsoGains {
+    /// [b1, b2, b3] of joint 1, then joint 2.
     pub joint: [[f64; 3]; 2],
+    /// The observer bandwidth ω_obs per joint, rad/s.
     pub omega_obs: Vec2,
 }
 
@@ -86,7 +88,9 @@ pub struct EsoInput {
 /// What it publishes at tick k.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EsoOutput {
+    /// θ̂, rad.
     pub theta_hat: Vec2,
+    /// θ̂̇, rad/s.
     pub theta_hat_dot: Vec2,
     /// ϑ̂3, rad/s².
     pub disturbance_accel: Vec2,
@@ -94,6 +98,8 @@ pub struct EsoOutput {
     pub tau_h_hat: Vec2,
 }
 
+/// The extended state observer of the patient's torque (eqs. 25–28), model-assisted or
+/// lumped (ERRATA), discretised per tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Eso {
     model: RobotModel,
@@ -112,6 +118,8 @@ pub struct Eso {
 }
 
 impl Eso {
+    /// An observer on the nominal model with these gains (`nominal_posture`: the lumped form's
+    /// inertias).
     pub fn new(model: RobotModel, form: EsoForm, gains: EsoGains, nominal_posture: Vec2) -> Eso {
         let m0 = model.mass_matrix(&nominal_posture);
         Eso {
@@ -128,6 +136,7 @@ impl Eso {
         }
     }
 
+    /// The observer's gains.
     pub fn gains(&self) -> &EsoGains {
         &self.gains
     }

@@ -15,30 +15,46 @@ use crate::robot::{inverse2, RobotModel, Trig, Vec2};
 pub struct JointReference {
     /// The exercise's end point p(t) (= p(θ_r)).
     pub endpoint: Vec2,
+    /// The reference joint angles θ_r = IK(p(t)), rad.
     pub theta_r: Vec2,
+    /// Their velocity θ̇_r, rad/s.
     pub theta_r_dot: Vec2,
+    /// Their acceleration θ̈_r, rad/s².
     pub theta_r_ddot: Vec2,
 }
 
+/// A path the arm cannot follow, found before the session starts.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ExerciseError {
+    /// A point out of the arm's reach.
     #[error("at t = {t:.3} s the path point ({x:.4}, {y:.4}) m is unreachable: {reason}")]
     Unreachable {
+        /// When on the path, s.
         t: f64,
+        /// The point's x, m.
         x: f64,
+        /// The point's y, m.
         y: f64,
+        /// Why inverse kinematics failed.
         reason: String,
     },
+    /// A point the arm reaches only too near its singularity (θ2 = ±90°).
     #[error("at t = {t:.3} s the path point ({x:.4}, {y:.4}) m needs θ2 = {theta2_deg:.1}°, within {margin_deg}° of the singularity at ±90°")]
     NearSingularity {
+        /// When on the path, s.
         t: f64,
+        /// The point's x, m.
         x: f64,
+        /// The point's y, m.
         y: f64,
+        /// The elbow angle it needs, degrees.
         theta2_deg: f64,
+        /// The margin the config asks for, degrees.
         margin_deg: f64,
     },
 }
 
+/// The exercise path (an ellipse) and its joint reference, from the config and the arm.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Exercise {
     model: RobotModel,
@@ -51,6 +67,7 @@ pub struct Exercise {
 }
 
 impl Exercise {
+    /// The exercise of a config, on this arm.
     pub fn new(c: &ExerciseConfig, model: &RobotModel) -> Exercise {
         Exercise {
             model: *model,
@@ -152,6 +169,8 @@ pub struct ExercisePlan {
 pub const MAX_PLANNED_LAP_TICKS: f64 = 600_000.0;
 
 impl ExercisePlan {
+    /// The plan of an exercise at the period `dt` (a lap's table when a lap is a whole number of
+    /// ticks, at most [`MAX_PLANNED_LAP_TICKS`]).
     pub fn new(exercise: Exercise, dt: f64) -> ExercisePlan {
         let ticks_per_lap = 2.0 * std::f64::consts::PI / exercise.omega / dt;
         let n = ticks_per_lap.round();
@@ -167,6 +186,7 @@ impl ExercisePlan {
         ExercisePlan { exercise, dt, lap }
     }
 
+    /// The exercise planned.
     pub fn exercise(&self) -> &Exercise {
         &self.exercise
     }

@@ -27,7 +27,12 @@ pub enum FaultKind {
     /// still says "stopping"), so that the supervisor's fallback must act.
     NeverSettles,
     /// Publish this value in a field (both joints).
-    Value { value: f64, field: usize },
+    Value {
+        /// The value (NaN, ±∞, huge).
+        value: f64,
+        /// The field's index in the sample's [`Sample::FIELDS`].
+        field: usize,
+    },
     /// Publish an old tick (two before) instead of this one.
     StaleTick,
     /// Publish every sample twice.
@@ -41,32 +46,54 @@ pub enum FaultKind {
 /// A fault from a tick on.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FaultPlan {
+    /// What goes wrong.
     pub kind: FaultKind,
+    /// The first tick it goes wrong at.
     pub from_tick: u64,
 }
 
 /// What the stage loop must do to its own process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ProcessFault {
+    /// SIGKILL to itself.
     Sigkill,
+    /// SIGSTOP to itself.
     Sigstop,
+    /// Busy-loop for ever.
     Spin,
+    /// Block for ever.
     Hang,
+    /// `exit(1)`.
     Exit,
+    /// `exit(0)`.
     ExitClean,
 }
 
 /// How a fault plan's text is wrong.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum FaultPlanError {
+    /// Not `KIND[:FIELD]@TICK`.
     #[error("a fault is KIND[:FIELD]@TICK (e.g. nan:tau@500), got {0:?}")]
     Syntax(String),
+    /// No such fault kind.
     #[error("unknown fault kind {0:?}: sigkill, sigstop, spin, hang, exit, exit0, never_settles, nan, inf, neg_inf, huge, stale, duplicate, future, fault_code")]
     Kind(String),
+    /// A value fault without its field.
     #[error("the {kind} fault needs a field: one of {fields}")]
-    NeedsField { kind: String, fields: String },
+    NeedsField {
+        /// The kind.
+        kind: String,
+        /// The sample's fields, comma-separated.
+        fields: String,
+    },
+    /// A field the stage's sample does not have.
     #[error("unknown field {field:?}: one of {fields}")]
-    Field { field: String, fields: String },
+    Field {
+        /// The field named.
+        field: String,
+        /// The sample's fields, comma-separated.
+        fields: String,
+    },
 }
 
 impl FaultPlan {

@@ -22,6 +22,9 @@
 //! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
 //! allocation, no I/O. The services only wire stages to transports.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod commands;
 pub mod config;
 pub mod control;

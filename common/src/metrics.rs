@@ -18,18 +18,23 @@ use crate::samples::{v, TickRecord};
 /// Σ|x|, its count and Δt: SAE, raw sum and mean from one accumulator.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct AbsIntegral {
+    /// Σ|x_k|.
     pub sum: f64,
+    /// N, the samples added.
     pub n: u64,
 }
 
 impl AbsIntegral {
+    /// Adds one sample's absolute value.
     pub fn add(&mut self, abs_value: f64) {
         self.sum += abs_value;
         self.n += 1;
     }
+    /// SAE ∫|x|dt = Σ|x_k|·Δt.
     pub fn sae(&self, dt: f64) -> f64 {
         self.sum * dt
     }
+    /// Σ|x_k| / N (0 with no samples).
     pub fn mean(&self) -> f64 {
         if self.n == 0 {
             0.0
@@ -46,6 +51,7 @@ impl AbsIntegral {
     }
 }
 
+/// One quantity's SAE, raw sum and mean.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct AbsReport {
     /// ∫|x|dt.
@@ -56,6 +62,7 @@ pub struct AbsReport {
     pub mean_abs: f64,
 }
 
+/// The metrics' pure stage: one [`TickRecord`] a tick in, [`SessionMetrics`] out.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MetricsAccumulator {
     model: RobotModel,
@@ -83,11 +90,17 @@ pub struct MetricsAccumulator {
 /// The metrics of one session, as printed and published.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SessionMetrics {
+    /// Ticks the metrics cover.
     pub ticks: u64,
+    /// Δt, s.
     pub control_period_s: f64,
+    /// |τ|, both joints summed, N·m.
     pub control_torque: AbsReport,
+    /// |τ| per joint, N·m.
     pub control_torque_joint: [AbsReport; 2],
+    /// |τ_h − τ̂_h|, both joints summed, N·m (where the true τ_h is known).
     pub contact_torque_error: AbsReport,
+    /// |τ_h − τ̂_h| per joint, N·m.
     pub contact_torque_error_joint: [AbsReport; 2],
     /// ‖p(θ_d) − p(θ)‖ (the paper's end-point tracking error).
     pub endpoint_error_desired: AbsReport,
@@ -97,7 +110,9 @@ pub struct SessionMetrics {
     pub mechanical_work_j: f64,
     /// ∫‖τ‖²dt, N²·m²·s.
     pub torque_squared_integral: f64,
+    /// The largest |τ| per joint, N·m.
     pub peak_torque_nm: [f64; 2],
+    /// The largest |τ_i| per joint (the impedance term), N·m.
     pub peak_impedance_torque_nm: [f64; 2],
     /// Ticks whose command the controller's limits shaped.
     pub controller_limited_ticks: u64,
@@ -105,8 +120,11 @@ pub struct SessionMetrics {
     pub plant_limited_ticks: u64,
     /// Ticks on which the plant applied a held (late) command.
     pub held_command_ticks: u64,
+    /// The impedance's damping (D̂, or HIPC's D_i) per joint: [min, max] over the session.
     pub d_hat_range: [[f64; 2]; 2],
+    /// The impedance's stiffness (K̂, or HIPC's K_i) per joint: [min, max] over the session.
     pub k_hat_range: [[f64; 2]; 2],
+    /// Ticks with a non-finite value in any sample (left out of the sums).
     pub non_finite_ticks: u64,
     /// First protective stop: tick and reason.
     pub protective_stop: Option<(u64, StopReason)>,
@@ -129,6 +147,7 @@ impl SessionMetrics {
         )
     }
 
+    /// Whether either side's limits shaped a command or the plant stopped.
     pub fn any_limit_reached(&self) -> bool {
         self.controller_limited_ticks > 0
             || self.plant_limited_ticks > 0
@@ -140,8 +159,11 @@ impl SessionMetrics {
 /// its robot's parameters are unpublished and its contact-torque error is in the wrong units.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct PaperRow {
+    /// The patient's torque amplitude of the case, N·m.
     pub amplitude_nm: f64,
+    /// HAIPC's [control torque, contact-torque error, end-point error] SAE.
     pub haipc: [f64; 3],
+    /// HIPC's, in the same order.
     pub hipc: [f64; 3],
 }
 
@@ -177,6 +199,7 @@ fn finite(x: &[f64; 2]) -> bool {
 }
 
 impl MetricsAccumulator {
+    /// A fresh accumulator for the model (p(θ) of the errors) at the period `dt`.
     pub fn new(model: RobotModel, dt: f64) -> MetricsAccumulator {
         MetricsAccumulator {
             model,
@@ -202,6 +225,7 @@ impl MetricsAccumulator {
         }
     }
 
+    /// Adds one tick.
     pub fn step(&mut self, r: &TickRecord) {
         let (js, est, cmd) = (&r.joint_state, &r.estimate, &r.command);
         self.ticks += 1;
@@ -253,6 +277,7 @@ impl MetricsAccumulator {
         }
     }
 
+    /// The metrics so far.
     pub fn summary(&self) -> SessionMetrics {
         let dt = self.dt;
         let range =

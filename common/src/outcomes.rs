@@ -37,8 +37,11 @@ use crate::samples::TickRecord;
 /// SPARC's parameters, recorded with every result.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SparcParams {
+    /// Zero padding: the spectrum has 2^(⌈log₂ n⌉ + this) points.
     pub pad_level: u32,
+    /// The first cut-off of the spectrum, Hz.
     pub cutoff_hz: f64,
+    /// The second: the last frequency whose normalised magnitude is at least this.
     pub amplitude_threshold: f64,
 }
 
@@ -221,9 +224,13 @@ pub fn convex_hull_area(points: &[[f64; 2]]) -> f64 {
 /// One tick's inputs to the measures.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct OutcomeInput {
+    /// Joint angles θ, rad.
     pub theta: [f64; 2],
+    /// Joint velocities θ̇, rad/s.
     pub theta_dot: [f64; 2],
+    /// The end point p, m.
     pub endpoint: [f64; 2],
+    /// The exercise's end point p_r, m.
     pub endpoint_r: [f64; 2],
     /// The robot's torque applied over the last period.
     pub tau: [f64; 2],
@@ -234,35 +241,56 @@ pub struct OutcomeInput {
 /// The measures of one movement (or of a whole session where no lap completed).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MovementMeasures {
+    /// The movement's number, from 0.
     pub index: u32,
+    /// The tick the movement began.
     pub start_tick: u64,
+    /// Its duration, s.
     pub movement_time_s: f64,
+    /// Mean end-point speed, m/s.
     pub mean_speed_m_per_s: f64,
+    /// Peak end-point speed, m/s.
     pub peak_speed_m_per_s: f64,
+    /// Speed peaks ([module doc](self)): 1 for a smooth movement.
     pub speed_peaks: u32,
+    /// SPARC: closer to 0 is smoother.
     pub sparc: f64,
+    /// LDLJ: larger is smoother.
     pub ldlj: f64,
+    /// The length of the end point's path, m.
     pub path_length_m: f64,
+    /// The length of the exercise's path over the same time, m.
     pub reference_path_length_m: f64,
+    /// Path length over the reference's (1: as long as the exercise).
     pub path_length_ratio: f64,
+    /// Mean distance |p − p_r|, m.
     pub tracking_error_mean_m: f64,
+    /// RMS distance |p − p_r|, m.
     pub tracking_error_rms_m: f64,
+    /// max − min θ per joint, rad.
     pub range_of_motion_rad: [f64; 2],
+    /// Area of the convex hull of the end point's path, m².
     pub workspace_area_m2: f64,
+    /// The robot's positive work Σ max(τ·θ̇, 0)·Δt, J.
     pub robot_positive_work_j: f64,
+    /// The patient's positive work Σ max(τ_h·θ̇, 0)·Δt, J.
     pub patient_positive_work_j: f64,
+    /// The robot's share of the two, in [0, 1] (0 when neither did work).
     pub robot_work_share: f64,
 }
 
 /// The session's outcome: every movement, and the session as a whole.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct OutcomeSummary {
+    /// SPARC's parameters the results used.
     pub sparc_params: SparcParams,
     /// Speed profiles are resampled to this rate (block means) for SPARC, LDLJ and peaks.
     pub profile_rate_hz: f64,
+    /// Movements completed (laps of the exercise path).
     pub repetitions: u32,
     /// Time the end point moved faster than 1 cm/s.
     pub active_time_s: f64,
+    /// Every completed movement, in order.
     pub movements: Vec<MovementMeasures>,
     /// The whole session as one movement.
     pub session: Option<MovementMeasures>,
@@ -434,6 +462,7 @@ impl OutcomeAccumulator {
         });
     }
 
+    /// Adds one tick (a tick with a non-finite value is skipped).
     pub fn step(&mut self, x: &OutcomeInput) {
         let finite = x
             .theta
@@ -477,6 +506,7 @@ impl OutcomeAccumulator {
         &self.movements
     }
 
+    /// The outcome so far: every completed movement and the session as a whole.
     pub fn summary(&self) -> OutcomeSummary {
         OutcomeSummary {
             sparc_params: self.params,

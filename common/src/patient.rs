@@ -25,6 +25,8 @@ struct Window {
     amplitude_nm: Vec2,
 }
 
+/// The virtual patient of the simulation: a stiff contact (eq. 32) or a torque source, active
+/// in its windows.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VirtualPatient {
     kind: PatientModelKind,
@@ -38,11 +40,13 @@ pub struct VirtualPatient {
     engaged: Option<(usize, Vec2)>,
 }
 
+/// More active windows than the patient holds ([`MAX_WINDOWS`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("patient.window: at most {MAX_WINDOWS} active windows are supported, got {0}")]
 pub struct TooManyWindows(pub usize);
 
 impl VirtualPatient {
+    /// The patient of the config (at most [`MAX_WINDOWS`] windows).
     pub fn new(c: &PatientConfig) -> Result<VirtualPatient, TooManyWindows> {
         if c.window.len() > MAX_WINDOWS {
             return Err(TooManyWindows(c.window.len()));
@@ -77,6 +81,7 @@ impl VirtualPatient {
         })
     }
 
+    /// Which model it is.
     pub fn kind(&self) -> PatientModelKind {
         self.kind
     }

@@ -13,47 +13,74 @@ use nalgebra::{Matrix2, Vector2};
 
 use crate::config::RobotConfig;
 
+/// A two-joint (or planar) vector: angles, speeds, torques, a point.
 pub type Vec2 = Vector2<f64>;
+/// A 2×2 matrix: the mass and Coriolis matrices, the Jacobian.
 pub type Mat2 = Matrix2<f64>;
 
 /// An end point that cannot be reached, with the point named.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum KinematicsError {
+    /// Farther from the shoulder than the arm reaches, or nearer than it folds.
     #[error("point ({x:.4}, {y:.4}) m is unreachable: its distance {r:.4} m from the shoulder lies outside [{r_min:.4}, {r_max:.4}] m")]
     Unreachable {
+        /// The point's x, m.
         x: f64,
+        /// The point's y, m.
         y: f64,
+        /// Its distance from the shoulder, m.
         r: f64,
+        /// The nearest reachable distance |l1 − l2|, m.
         r_min: f64,
+        /// The farthest reachable distance l1 + l2, m.
         r_max: f64,
     },
+    /// A coordinate is NaN or infinite.
     #[error("point ({x:.4}, {y:.4}) m is not a finite number")]
-    NotFinite { x: f64, y: f64 },
+    NotFinite {
+        /// The point's x, m.
+        x: f64,
+        /// The point's y, m.
+        y: f64,
+    },
 }
 
 /// Kinematic and inertial model of the arm (also the controller's nominal model M̂, Ĉ).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RobotModel {
+    /// Link 1's length l1, m.
     pub l1: f64,
+    /// Link 2's length l2, m.
     pub l2: f64,
+    /// I1: link 1 with motor 1's rotor about joint 1, kg·m².
     pub i1: f64,
+    /// m2: motor 2 at the elbow, kg.
     pub m2: f64,
+    /// I2: link 2 with motor 2's rotor about joint 2, kg·m².
     pub i2: f64,
+    /// me: the handle at the end point, kg.
     pub me: f64,
 }
 
 /// sin/cos of the angles one evaluation needs, computed once.
 #[derive(Debug, Clone, Copy)]
 pub struct Trig {
+    /// sin θ1.
     pub s1: f64,
+    /// cos θ1.
     pub c1: f64,
+    /// sin θ2.
     pub s2: f64,
+    /// cos θ2.
     pub c2: f64,
+    /// sin(θ1 + θ2).
     pub s12: f64,
+    /// cos(θ1 + θ2).
     pub c12: f64,
 }
 
 impl Trig {
+    /// The sines and cosines of the angles θ.
     pub fn new(theta: &Vec2) -> Trig {
         let (s1, c1) = theta[0].sin_cos();
         let (s2, c2) = theta[1].sin_cos();
@@ -70,6 +97,7 @@ impl Trig {
 }
 
 impl RobotModel {
+    /// The model of a robot file.
     pub fn new(c: &RobotConfig) -> RobotModel {
         RobotModel {
             l1: c.link1_length_m,
@@ -86,6 +114,7 @@ impl RobotModel {
         self.forward_trig(&Trig::new(theta))
     }
 
+    /// As [`RobotModel::forward`], with the angles' sines and cosines given.
     pub fn forward_trig(&self, t: &Trig) -> Vec2 {
         Vec2::new(
             self.l1 * t.s1 + self.l2 * t.c12,
@@ -98,6 +127,7 @@ impl RobotModel {
         self.jacobian_trig(&Trig::new(theta))
     }
 
+    /// As [`RobotModel::jacobian`], with the angles' sines and cosines given.
     pub fn jacobian_trig(&self, t: &Trig) -> Mat2 {
         Mat2::new(
             self.l1 * t.c1 - self.l2 * t.s12,
@@ -170,6 +200,7 @@ impl RobotModel {
         self.mass_matrix_s2(theta[1].sin())
     }
 
+    /// As [`RobotModel::mass_matrix`], with sin θ2 given.
     pub fn mass_matrix_s2(&self, s2: f64) -> Mat2 {
         let (l1, l2, me) = (self.l1, self.l2, self.me);
         let m11 = self.i1 + self.m2 * l1 * l1 + me * (l1 * l1 + l2 * l2) - 2.0 * me * l1 * l2 * s2;
@@ -183,6 +214,7 @@ impl RobotModel {
         self.coriolis_matrix_c2(theta[1].cos(), theta_dot)
     }
 
+    /// As [`RobotModel::coriolis_matrix`], with cos θ2 given.
     pub fn coriolis_matrix_c2(&self, c2: f64, theta_dot: &Vec2) -> Mat2 {
         let c = self.me * self.l1 * self.l2 * c2;
         Mat2::new(
@@ -219,6 +251,7 @@ impl RobotModel {
         solve2(&m, &rhs)
     }
 
+    /// The arm's kinetic energy ½ θ̇ᵀ M(θ) θ̇, J.
     pub fn kinetic_energy(&self, theta: &Vec2, theta_dot: &Vec2) -> f64 {
         0.5 * theta_dot.dot(&(self.mass_matrix(theta) * theta_dot))
     }
@@ -244,7 +277,9 @@ pub fn inverse2(a: &Mat2) -> Mat2 {
 /// Joint position and velocity.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmState {
+    /// Joint angles θ, rad.
     pub theta: Vec2,
+    /// Joint velocities θ̇, rad/s.
     pub theta_dot: Vec2,
 }
 

@@ -8,16 +8,19 @@ use crate::plant::{ControlledStopCause, PlantMode};
 use crate::robot::Vec2;
 use crate::safety::{LimitFlags, StopReason};
 
+/// A sample's two-joint array as a vector.
 pub fn v(a: [f64; 2]) -> Vec2 {
     Vec2::new(a[0], a[1])
 }
 
+/// A vector as a sample's two-joint array.
 pub fn a(v: &Vec2) -> [f64; 2] {
     [v[0], v[1]]
 }
 
 /// Plant mode as carried on the wire.
 pub const PLANT_RUNNING: u8 = 0;
+/// A protective stop: the torque is off (stop code, detail and word: the [`StopReason`]).
 pub const PLANT_PROTECTIVE_STOP: u8 = 1;
 /// A controlled stop ramping the torque down (detail: the cause code).
 pub const PLANT_CONTROLLED_STOP: u8 = 2;
@@ -28,6 +31,7 @@ pub const PLANT_HOLDING: u8 = 3;
 /// torques, accelerations, gains): a sample field past it is corrupt, like a NaN.
 pub const PLAUSIBLE_MAGNITUDE: f64 = 1e9;
 
+/// Whether a sample value is finite and within [`PLAUSIBLE_MAGNITUDE`].
 pub fn is_plausible(x: f64) -> bool {
     x.is_finite() && x.abs() <= PLAUSIBLE_MAGNITUDE
 }
@@ -36,7 +40,9 @@ pub fn is_plausible(x: f64) -> bool {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct JointState {
+    /// The control tick k (t_k = k·Δt), counted from 0 at the session's start.
     pub tick: u64,
+    /// When the plant read the sensors, CLOCK_MONOTONIC ns (0 in the in-process simulation).
     pub timestamp_ns: u64,
     /// Measured joint angles θ_k (encoders).
     pub theta: [f64; 2],
@@ -54,7 +60,10 @@ pub struct JointState {
     /// [`PLANT_RUNNING`], [`PLANT_PROTECTIVE_STOP`], [`PLANT_CONTROLLED_STOP`] or
     /// [`PLANT_HOLDING`].
     pub plant_mode: u8,
+    /// In protective stop: the [`StopReason`]'s code, else 0.
     pub stop_code: u8,
+    /// In protective stop: the reason's detail byte; in a controlled stop: the
+    /// [`ControlledStopCause`] code.
     pub stop_detail: u8,
     /// Limits the plant applied to the previous command.
     pub limit_flags: u8,
@@ -83,6 +92,7 @@ pub struct JointState {
 }
 
 impl JointState {
+    /// The protective stop this sample reports, if the plant is in one.
     pub fn stop_reason(&self) -> Option<StopReason> {
         if self.plant_mode == PLANT_PROTECTIVE_STOP {
             StopReason::decode(self.stop_code, self.stop_detail, self.stop_word)
@@ -114,15 +124,23 @@ impl JointState {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Estimate {
+    /// The tick k of the joint state this estimate answers.
     pub tick: u64,
+    /// When the estimator published it, CLOCK_MONOTONIC ns (0 in simulation).
     pub timestamp_ns: u64,
+    /// The measured joint angles θ_k the estimate used, rad.
     pub theta: [f64; 2],
+    /// The ESO's joint-angle estimate θ̂ (eq. 25), rad.
     pub theta_hat: [f64; 2],
+    /// The ESO's joint-velocity estimate θ̂̇ (eq. 26), rad/s.
     pub theta_hat_dot: [f64; 2],
+    /// The ESO's lumped-disturbance estimate (eq. 27, its extended state), rad/s².
     pub disturbance_accel: [f64; 2],
+    /// The patient's torque estimated from the disturbance (eq. 28), N·m.
     pub tau_h_hat: [f64; 2],
     /// 0, or an [`crate::safety::EstimatorFault`] code: the controller faults, the plant stops.
     pub fault: u8,
+    /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 7],
 }
 
@@ -130,27 +148,38 @@ pub struct Estimate {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TorqueCommand {
+    /// The tick k the command is for.
     pub tick: u64,
+    /// When the controller published it, CLOCK_MONOTONIC ns (0 in simulation).
     pub timestamp_ns: u64,
     /// Motor torque to apply over [t_k, t_{k+1}], already shaped by the limits.
     pub tau: [f64; 2],
+    /// The exercise's joint reference θ_r at t_k, rad.
     pub theta_r: [f64; 2],
     /// The exercise's end point p(θ_r), m.
     pub endpoint_r: [f64; 2],
+    /// The admittance's desired trajectory θ_d (eq. 19), rad.
     pub theta_d: [f64; 2],
+    /// Its velocity θ̇_d, rad/s.
     pub theta_d_dot: [f64; 2],
+    /// The PD term τ_PD (eq. 17), N·m.
     pub tau_pd: [f64; 2],
+    /// The impedance term τ_i (eq. 30 for HIPC, eq. 33 for HAIPC), N·m.
     pub tau_i: [f64; 2],
+    /// The impedance's damping: HAIPC's adapted D̂ (eqs. 34–36), HIPC's fixed D_i, N·m·s/rad.
     pub d_hat: [f64; 2],
+    /// The impedance's stiffness: HAIPC's adapted K̂ (eqs. 34–36), HIPC's fixed K_i, N·m/rad.
     pub k_hat: [f64; 2],
     /// [`LimitFlags`] bits the controller's shaping applied.
     pub limit_flags: u8,
     /// 0, or a [`crate::safety::ControllerFault`] code: the plant must stop.
     pub fault: u8,
+    /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 6],
 }
 
 impl TorqueCommand {
+    /// The limit flags the controller's shaping applied.
     pub fn limits(&self) -> LimitFlags {
         LimitFlags(self.limit_flags)
     }
@@ -159,18 +188,26 @@ impl TorqueCommand {
 /// iceoryx2 service names of the process group (below each group's prefix). Every
 /// publish–subscribe service has an event service of the same name.
 pub mod services {
+    /// The plant's [`JointState`] each tick.
     pub const JOINT_STATE: &str = "rehab/joint_state";
+    /// The estimator's [`Estimate`] each tick.
     pub const ESTIMATE: &str = "rehab/estimate";
+    /// The controller's [`TorqueCommand`] each tick.
     pub const TORQUE_COMMAND: &str = "rehab/torque_command";
+    /// The supervisor's [`SupervisorCommand`]s (orders and heartbeat).
     pub const SUPERVISOR: &str = "rehab/supervisor";
+    /// Every stage's [`StageStatus`] reports.
     pub const STATUS: &str = "rehab/status";
 }
 
 /// Everything one tick produced, as the supervisor and the in-process simulation record it.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TickRecord {
+    /// The plant's reading of the tick.
     pub joint_state: JointState,
+    /// The estimator's answer to it.
     pub estimate: Estimate,
+    /// The controller's command for it.
     pub command: TorqueCommand,
 }
 
@@ -179,13 +216,18 @@ pub struct TickRecord {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
+    /// The plant process (or the hardware driver).
     Plant = 1,
+    /// The estimator process (the ESO).
     Estimator = 2,
+    /// The controller process.
     Controller = 3,
 }
 
 impl Stage {
+    /// The three stages, in the loop's order.
     pub const ALL: [Stage; 3] = [Stage::Plant, Stage::Estimator, Stage::Controller];
+    /// The stage's name in logs, reports and the record.
     pub fn name(self) -> &'static str {
         match self {
             Stage::Plant => "plant",
@@ -193,6 +235,7 @@ impl Stage {
             Stage::Controller => "controller",
         }
     }
+    /// The stage with this wire code, if any.
     pub fn from_code(c: u8) -> Option<Stage> {
         Stage::ALL.into_iter().find(|s| *s as u8 == c)
     }
@@ -203,10 +246,16 @@ impl Stage {
 #[repr(u8)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SupervisorOrder {
+    /// The supervisor is alive; nothing changes.
     Heartbeat = 0,
+    /// Begin the session: the stages leave Ready and the plant starts ticking.
     Start = 1,
+    /// Take the torque off now (a protective stop).
     ProtectiveStop = 2,
+    /// Stop the session's clock: no ticks, no command deadline (a driver holds the posture);
+    /// the supervisor's heartbeat is still watched.
     Pause = 3,
+    /// Continue after a pause.
     Resume = 4,
     /// End of session: every stage exits cleanly.
     Shutdown = 5,
@@ -217,6 +266,7 @@ pub enum SupervisorOrder {
 }
 
 impl SupervisorOrder {
+    /// The order with this wire code, if any.
     pub fn from_code(c: u8) -> Option<SupervisorOrder> {
         use SupervisorOrder::*;
         [
@@ -234,13 +284,17 @@ impl SupervisorOrder {
     }
 }
 
+/// The supervisor's order to the plant, and its heartbeat ([`services::SUPERVISOR`]).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct SupervisorCommand {
+    /// Increases by one with every command the supervisor sends.
     pub seq: u64,
+    /// When the supervisor sent it, CLOCK_MONOTONIC ns.
     pub timestamp_ns: u64,
     /// A [`SupervisorOrder`] code.
     pub order: u8,
+    /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 7],
 }
 
@@ -259,6 +313,7 @@ pub enum StageState {
 }
 
 impl StageState {
+    /// The state with this wire code, if any.
     pub fn from_code(c: u8) -> Option<StageState> {
         use StageState::*;
         [Ready, Finished, Exiting, ProtectiveStop]
@@ -267,20 +322,27 @@ impl StageState {
     }
 }
 
+/// A stage's report of its lifecycle ([`services::STATUS`]).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageStatus {
+    /// When the stage sent it, CLOCK_MONOTONIC ns.
     pub timestamp_ns: u64,
+    /// The stage's last tick when it sent it.
     pub tick: u64,
+    /// The stage's process id.
     pub pid: u32,
     /// A [`Stage`] code.
     pub stage: u8,
     /// A [`StageState`] code.
     pub state: u8,
+    /// A code qualifying the state (a protective stop's [`crate::safety::StopReason`] code).
     pub detail_code: u8,
+    /// The detail byte that goes with it.
     pub detail: u8,
     /// A stop's 16-bit word ([`crate::safety::StopReason::encode`]).
     pub detail_word: u16,
+    /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 6],
 }
 
@@ -290,69 +352,130 @@ pub struct StageStatus {
 /// round-trip form), so a record file can prove bit-identity.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct TickRow {
+    /// Which samples of the tick arrived: 1 joint state, 2 estimate, 4 command (or-ed).
     pub parts: u8,
+    /// The tick k.
     pub tick: u64,
+    /// [`JointState::timestamp_ns`].
     pub js_timestamp_ns: u64,
+    /// [`JointState::theta`] of joint 1, rad.
     pub theta1: f64,
+    /// [`JointState::theta`] of joint 2, rad.
     pub theta2: f64,
+    /// [`JointState::theta_dot`] of joint 1, rad/s.
     pub theta_dot1: f64,
+    /// [`JointState::theta_dot`] of joint 2, rad/s.
     pub theta_dot2: f64,
+    /// [`JointState::endpoint`], x, m.
     pub endpoint_x: f64,
+    /// [`JointState::endpoint`], y, m.
     pub endpoint_y: f64,
+    /// [`JointState::tau_applied_prev`] of joint 1, N·m.
     pub tau_applied_prev1: f64,
+    /// [`JointState::tau_applied_prev`] of joint 2, N·m.
     pub tau_applied_prev2: f64,
+    /// [`JointState::tau_h_true`] of joint 1, N·m.
     pub tau_h_true1: f64,
+    /// [`JointState::tau_h_true`] of joint 2, N·m.
     pub tau_h_true2: f64,
+    /// [`JointState::truth_valid`].
     pub truth_valid: u8,
+    /// [`JointState::plant_mode`].
     pub plant_mode: u8,
+    /// [`JointState::stop_code`].
     pub stop_code: u8,
+    /// [`JointState::stop_detail`].
     pub stop_detail: u8,
+    /// [`JointState::stop_word`].
     pub stop_word: u16,
+    /// [`JointState::limit_flags`].
     pub js_limit_flags: u8,
+    /// [`JointState::held_command`].
     pub held_command: u8,
+    /// [`JointState::command_latency_ns`].
     pub command_latency_ns: u64,
+    /// [`JointState::stale_commands`].
     pub stale_commands: u32,
+    /// [`JointState::duplicate_commands`].
     pub duplicate_commands: u32,
+    /// [`JointState::future_commands`].
     pub future_commands: u32,
+    /// [`JointState::overrun_ticks`].
     pub overrun_ticks: u32,
+    /// [`JointState::lost_feedback`].
     pub lost_feedback: u32,
+    /// [`JointState::bad_frames`].
     pub bad_frames: u32,
+    /// [`Estimate::timestamp_ns`].
     pub est_timestamp_ns: u64,
+    /// [`Estimate::theta`] of joint 1, rad.
     pub est_theta1: f64,
+    /// [`Estimate::theta`] of joint 2, rad.
     pub est_theta2: f64,
+    /// [`Estimate::theta_hat`] of joint 1, rad.
     pub theta_hat1: f64,
+    /// [`Estimate::theta_hat`] of joint 2, rad.
     pub theta_hat2: f64,
+    /// [`Estimate::theta_hat_dot`] of joint 1, rad/s.
     pub theta_hat_dot1: f64,
+    /// [`Estimate::theta_hat_dot`] of joint 2, rad/s.
     pub theta_hat_dot2: f64,
+    /// [`Estimate::disturbance_accel`] of joint 1, rad/s².
     pub disturbance1: f64,
+    /// [`Estimate::disturbance_accel`] of joint 2, rad/s².
     pub disturbance2: f64,
+    /// [`Estimate::tau_h_hat`] of joint 1, N·m.
     pub tau_h_hat1: f64,
+    /// [`Estimate::tau_h_hat`] of joint 2, N·m.
     pub tau_h_hat2: f64,
+    /// [`Estimate::fault`].
     pub est_fault: u8,
+    /// [`TorqueCommand::timestamp_ns`].
     pub cmd_timestamp_ns: u64,
+    /// [`TorqueCommand::tau`] of joint 1, N·m.
     pub tau1: f64,
+    /// [`TorqueCommand::tau`] of joint 2, N·m.
     pub tau2: f64,
+    /// [`TorqueCommand::theta_r`] of joint 1, rad.
     pub theta_r1: f64,
+    /// [`TorqueCommand::theta_r`] of joint 2, rad.
     pub theta_r2: f64,
+    /// [`TorqueCommand::endpoint_r`], x, m.
     pub endpoint_r_x: f64,
+    /// [`TorqueCommand::endpoint_r`], y, m.
     pub endpoint_r_y: f64,
+    /// [`TorqueCommand::theta_d`] of joint 1, rad.
     pub theta_d1: f64,
+    /// [`TorqueCommand::theta_d`] of joint 2, rad.
     pub theta_d2: f64,
+    /// [`TorqueCommand::theta_d_dot`] of joint 1, rad/s.
     pub theta_d_dot1: f64,
+    /// [`TorqueCommand::theta_d_dot`] of joint 2, rad/s.
     pub theta_d_dot2: f64,
+    /// [`TorqueCommand::tau_pd`] of joint 1, N·m.
     pub tau_pd1: f64,
+    /// [`TorqueCommand::tau_pd`] of joint 2, N·m.
     pub tau_pd2: f64,
+    /// [`TorqueCommand::tau_i`] of joint 1, N·m.
     pub tau_i1: f64,
+    /// [`TorqueCommand::tau_i`] of joint 2, N·m.
     pub tau_i2: f64,
+    /// [`TorqueCommand::d_hat`] of joint 1, N·m·s/rad.
     pub d_hat1: f64,
+    /// [`TorqueCommand::d_hat`] of joint 2, N·m·s/rad.
     pub d_hat2: f64,
+    /// [`TorqueCommand::k_hat`] of joint 1, N·m/rad.
     pub k_hat1: f64,
+    /// [`TorqueCommand::k_hat`] of joint 2, N·m/rad.
     pub k_hat2: f64,
+    /// [`TorqueCommand::limit_flags`].
     pub cmd_limit_flags: u8,
+    /// [`TorqueCommand::fault`].
     pub fault: u8,
 }
 
 impl TickRow {
+    /// The row for one tick's record; `parts` says which of its samples arrived.
     pub fn new(parts: u8, r: &TickRecord) -> TickRow {
         let (j, e, c) = (&r.joint_state, &r.estimate, &r.command);
         TickRow {
@@ -430,10 +553,15 @@ impl TickRow {
 pub trait Sample: Copy {
     /// The names of the value fields, in layout order.
     const FIELDS: &'static [&'static str];
+    /// The tick of the sample.
     fn tick(&self) -> u64;
+    /// Sets the tick of the sample.
     fn set_tick(&mut self, tick: u64);
+    /// Sets the sample's monotonic timestamp, ns.
     fn set_timestamp_ns(&mut self, ns: u64);
+    /// The value field `i` (in [`Sample::FIELDS`] order), if there is one.
     fn field(&self, i: usize) -> Option<[f64; 2]>;
+    /// The value field `i`, to change it (fault injection).
     fn field_mut(&mut self, i: usize) -> Option<&mut [f64; 2]>;
 
     /// The first value field with a component non-finite or beyond [`PLAUSIBLE_MAGNITUDE`].
@@ -501,7 +629,9 @@ impl_sample!(
 /// stage that finds its input bad publishes a fault sample for the tick it expected, so the
 /// plant stops at that tick.
 pub trait StageOutput: Sample + Default {
+    /// The stage's fault code (0: none).
     fn fault(&self) -> u8;
+    /// Sets the stage's fault code.
     fn set_fault(&mut self, code: u8);
     /// The stage's code for "fault code (injected)", for the fault tests.
     fn injected_fault_code() -> u8;

@@ -10,6 +10,7 @@ use rand_distr::StandardNormal;
 
 use crate::samples::JointState;
 
+/// Gaussian encoder noise on the measured angles, seeded (reproducible).
 #[derive(Debug, Clone)]
 pub struct AngleNoise {
     rng: ChaCha8Rng,

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::safety::StopReason;
 use crate::samples::Stage;
 
+/// Where a session is (the module doc has the machine).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SessionState {
@@ -15,7 +16,9 @@ pub enum SessionState {
     Idle,
     /// Every stage reported ready; no torque is commanded yet.
     Ready,
+    /// The plant ticks and the controller's torque is applied.
     Active,
+    /// The session's clock stands still: no ticks, the posture held.
     Paused,
     /// A controlled stop (IEC 60204-1 category 2) is ramping the torque to zero; then the
     /// session is finished.
@@ -29,6 +32,8 @@ pub enum SessionState {
 }
 
 impl SessionState {
+    /// Whether the session has ended (finished, stopped or faulted): no edge leaves it but
+    /// a protective stop's to Fault.
     pub fn is_terminal(self) -> bool {
         matches!(
             self,
@@ -42,11 +47,17 @@ impl SessionState {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum StageFailure {
     /// The process exited (status or signal in words).
-    Exited { status: String },
+    Exited {
+        /// The exit status or the signal, in words.
+        status: String,
+    },
     /// iceoryx2 reports the stage's node dead.
     NodeDead,
     /// Its output is overdue.
-    Hung { late_ms: u64 },
+    Hung {
+        /// How late its output is, ms.
+        late_ms: u64,
+    },
     /// It did not report ready in time.
     NotReady,
 }
@@ -64,13 +75,19 @@ impl std::fmt::Display for StageFailure {
     }
 }
 
+/// Why a transition happened (each has its words in `Display`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum TransitionReason {
+    /// Every stage reported ready.
     StagesReady,
+    /// The session was started (by the launch or a clinician).
     StartCommanded,
+    /// A clinician paused it.
     PauseCommanded,
+    /// A clinician resumed it.
     ResumeCommanded,
+    /// The plant finished the session's last tick.
     SessionComplete,
     /// A clinician ended the session.
     StopCommanded,
@@ -78,10 +95,14 @@ pub enum TransitionReason {
     ProtectiveStopCommanded,
     /// The plant entered protective stop on its own or on command.
     PlantStopped {
+        /// The plant's reason.
         stop: StopReason,
     },
+    /// The supervisor saw a stage fail.
     StageFailed {
+        /// The stage.
         stage: Stage,
+        /// How it failed.
         failure: StageFailure,
     },
     /// Ctrl-C or SIGTERM to the supervisor.
@@ -109,23 +130,32 @@ impl std::fmt::Display for TransitionReason {
     }
 }
 
+/// One edge the session took, for the record and the clinic.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct Transition {
+    /// The state it left.
     pub from: SessionState,
+    /// The state it entered.
     pub to: SessionState,
+    /// Why.
     pub reason: TransitionReason,
     /// Plant tick when it happened (the last seen).
     pub tick: u64,
 }
 
+/// A transition the machine has no edge for: refused, the state unchanged.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("session cannot go from {from:?} to {to:?} ({reason})")]
 pub struct InvalidTransition {
+    /// The state the session is in.
     pub from: SessionState,
+    /// The state asked for.
     pub to: SessionState,
+    /// The reason given.
     pub reason: TransitionReason,
 }
 
+/// The machine: its state, changed only through [`SessionMachine::transition`].
 #[derive(Debug, Clone)]
 pub struct SessionMachine {
     state: SessionState,
@@ -140,6 +170,7 @@ impl Default for SessionMachine {
 }
 
 impl SessionMachine {
+    /// The current state.
     pub fn state(&self) -> SessionState {
         self.state
     }
@@ -165,6 +196,7 @@ impl SessionMachine {
         }
     }
 
+    /// Takes the edge to `to`, or refuses it (the state unchanged) when there is none.
     pub fn transition(
         &mut self,
         to: SessionState,

@@ -33,10 +33,15 @@ pub struct Perturbation {
     pub seed: u64,
 }
 
+/// The in-process simulation: plant, ESO and controller stepped in one loop, the metrics
+/// beside them (the reference the process group is bit-identical to in lockstep).
 #[derive(Debug, Clone)]
 pub struct Simulation {
+    /// The simulated arm with its virtual patient.
     pub plant: SimulatedPlant,
+    /// The ESO.
     pub estimator: Eso,
+    /// The controller.
     pub controller: Controller,
     /// The encoders' noise, if any (between the plant and the estimator).
     pub noise: Option<AngleNoise>,
@@ -48,10 +53,12 @@ pub struct Simulation {
 }
 
 impl Simulation {
+    /// A simulation of the session with this controller.
     pub fn new(cfg: &SessionConfig, kind: ControllerKind) -> Result<Simulation, TooManyWindows> {
         Simulation::with_feedback(cfg, kind, AccelerationFeedback::NominalModel)
     }
 
+    /// As [`Simulation::new`], choosing HIPC's acceleration feedback (tests only need this).
     pub fn with_feedback(
         cfg: &SessionConfig,
         kind: ControllerKind,
@@ -99,6 +106,7 @@ impl Simulation {
         Ok(sim)
     }
 
+    /// Ticks run so far.
     pub fn ticks(&self) -> u64 {
         self.ticks
     }

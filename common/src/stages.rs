@@ -17,6 +17,7 @@ pub struct EstimatorStage {
 }
 
 impl EstimatorStage {
+    /// The ESO of the session (`null`: a stage that does no work).
     pub fn new(cfg: &SessionConfig, null: bool) -> EstimatorStage {
         EstimatorStage {
             eso: Eso::from_session(cfg),
@@ -25,6 +26,7 @@ impl EstimatorStage {
         }
     }
 
+    /// Estimate k for JointState k.
     pub fn step(&mut self, js: &JointState) -> Estimate {
         if self.null {
             return Estimate {
@@ -54,6 +56,7 @@ pub struct ControllerStage {
 }
 
 impl ControllerStage {
+    /// The session's controller of this kind (`null`: a stage that does no work).
     pub fn new(cfg: &SessionConfig, kind: ControllerKind, null: bool) -> ControllerStage {
         ControllerStage {
             controller: Controller::new(cfg, kind),
@@ -62,6 +65,7 @@ impl ControllerStage {
         }
     }
 
+    /// TorqueCommand k for Estimate k.
     pub fn step(&mut self, est: &Estimate) -> TorqueCommand {
         if self.null {
             return TorqueCommand {

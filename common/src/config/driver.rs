@@ -16,11 +16,14 @@ use super::{Check, ConfigError};
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriverConfig {
+    /// Which driver.
     pub kind: DriverKind,
+    /// The CiA 402 drives' settings (`kind = "cia402"` only).
     #[serde(default)]
     pub cia402: Option<Cia402Config>,
 }
 
+/// The driver behind the plant's enforcement layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DriverKind {
@@ -40,6 +43,8 @@ impl DriverConfig {
         }
     }
 
+    /// Checks the table against the session's period and hold time (the drives' watchdog must
+    /// fire within the hold time).
     pub fn validate(
         &self,
         file: &Path,
@@ -77,9 +82,11 @@ pub enum AbortConnection {
     QuickStop,
 }
 
+/// `[driver.cia402]`: the CANopen bus, the master, the drives' watchdogs and each joint's drive.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Cia402Config {
+    /// SocketCAN (the real robot) or the drive simulator's emulated bus.
     pub bus: BusKind,
     /// The SocketCAN interface (and the name in the bus log).
     #[serde(default = "default_interface")]
@@ -99,8 +106,11 @@ pub struct Cia402Config {
     pub drive_heartbeat_timeout_ms: u16,
     /// RPDO1's deadline on each drive (0x1400 sub 5); 0: none.
     pub rpdo_timeout_ms: u16,
+    /// What each drive does when the master goes silent (0x6007).
     pub abort_connection: AbortConnection,
+    /// Each drive must send its boot-up within this, ms.
     pub boot_timeout_ms: u32,
+    /// An SDO transfer must be answered within this, ms.
     pub sdo_timeout_ms: u32,
     /// Each step of the CiA 402 state machine must be reached within this.
     pub state_timeout_ms: u32,
@@ -119,9 +129,11 @@ fn default_interface() -> String {
     "can0".into()
 }
 
+/// One joint's drive: its node, the conversions between joint and drive units, its own limits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JointDriveConfig {
+    /// The drive's CANopen node id (1–127).
     pub node_id: u8,
     /// Motor encoder counts per revolution.
     pub encoder_counts_per_rev: u32,
@@ -135,18 +147,22 @@ pub struct JointDriveConfig {
     pub zero_offset_counts: i32,
     /// Software position limits written to the drive (0x607D), joint rad.
     pub position_min_rad: f64,
+    /// Software position limit, upper (0x607D sub 2), joint rad.
     pub position_max_rad: f64,
     /// The drive's own torque ceiling (0x6072), joint N·m.
     pub max_torque_nm: f64,
     /// Where set: the whole device type 0x1000, and the identity 0x1018 sub 1 and 2.
     #[serde(default)]
     pub device_type: Option<u32>,
+    /// The expected vendor id (0x1018 sub 1), where set.
     #[serde(default)]
     pub vendor_id: Option<u32>,
+    /// The expected product code (0x1018 sub 2), where set.
     #[serde(default)]
     pub product_code: Option<u32>,
 }
 
+/// `[driver.cia402.simulator]`: the drive simulator's process.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriveSimulatorConfig {
@@ -160,6 +176,8 @@ pub struct DriveSimulatorConfig {
 }
 
 impl Cia402Config {
+    /// Checks the drives' settings: ids, timings against the period and the hold time, the
+    /// conversions.
     pub fn validate(
         &self,
         file: &Path,

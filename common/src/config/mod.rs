@@ -24,8 +24,11 @@ use crate::robot::RobotModel;
 /// A configuration error: which file, which field, which rule.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConfigError {
+    /// The file that holds the mistake.
     pub file: PathBuf,
+    /// The field, as written in the file (`(file)`, `(syntax)` when none applies).
     pub field: String,
+    /// The rule it breaks, in words.
     pub rule: String,
 }
 
@@ -47,7 +50,9 @@ impl std::error::Error for ConfigError {}
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
+    /// Link 1, shoulder to elbow, m.
     pub link1_length_m: f64,
+    /// Link 2, elbow to the handle, m.
     pub link2_length_m: f64,
     /// I1: link 1 plus motor-1 rotor about joint 1.
     pub link1_inertia_kgm2: f64,
@@ -106,41 +111,59 @@ pub enum RlsProjection {
     NonNegative,
 }
 
+/// The PD stage's gains (eq. 17), per joint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PdConfig {
+    /// Proportional gains K_p, N·m/rad.
     pub kp_nm_per_rad: [f64; 2],
+    /// Derivative gains K_d, N·m·s/rad.
     pub kd_nms_per_rad: [f64; 2],
 }
 
+/// The admittance model (eq. 19): the compliant trajectory θ_d the patient's torque produces.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AdmittanceConfig {
+    /// Eq. 19 as printed or in ERRATA's error form.
     pub form: AdmittanceForm,
+    /// Virtual inertia M_a, kg·m².
     pub inertia_kgm2: f64,
+    /// Virtual damping D_a, N·m·s/rad.
     pub damping_nms_per_rad: f64,
+    /// Virtual stiffness K_a, N·m/rad.
     pub stiffness_nm_per_rad: f64,
 }
 
+/// HIPC's fixed impedance (eq. 30).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImpedanceConfig {
+    /// Desired inertia M_d, kg·m².
     pub inertia_kgm2: f64,
+    /// Desired damping D_d, N·m·s/rad.
     pub damping_nms_per_rad: f64,
+    /// Desired stiffness K_d, N·m/rad.
     pub stiffness_nm_per_rad: f64,
 }
 
+/// HAIPC's recursive least squares (eqs. 34–36).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RlsConfig {
+    /// The covariance P_0 = this · I at the start.
     pub initial_covariance: f64,
+    /// λ in (0, 1]: how fast old samples are forgotten (1: never).
     pub forgetting_factor: f64,
+    /// An optional constraint on D̂ and K̂.
     pub projection: RlsProjection,
 }
 
+/// The extended state observer of the patient's torque (eqs. 25–28).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EsoConfig {
+    /// Model-assisted (ERRATA's default) or lumped.
     pub form: EsoForm,
     /// ω_obs = multiplier · ω_c (paper: 6).
     pub bandwidth_multiplier: f64,
@@ -151,15 +174,21 @@ pub struct EsoConfig {
     pub crossover_rad_s: Option<[f64; 2]>,
 }
 
+/// The controllers' file: the stages both controllers share and HIPC's and HAIPC's own.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControllersConfig {
     /// Posture at which ω_c and the lumped ESO's inertias are evaluated.
     pub nominal_posture_rad: [f64; 2],
+    /// The PD stage.
     pub pd: PdConfig,
+    /// The admittance stage.
     pub admittance: AdmittanceConfig,
+    /// HIPC's fixed impedance.
     pub hipc_impedance: ImpedanceConfig,
+    /// HAIPC's RLS.
     pub rls: RlsConfig,
+    /// The ESO (the estimator process).
     pub eso: EsoConfig,
 }
 
@@ -167,11 +196,15 @@ pub struct ControllersConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LimitsConfig {
+    /// The largest motor torque per joint, N·m.
     pub torque_limit_nm: [f64; 2],
+    /// The largest change of the motor torque, N·m/s (shaped per tick).
     pub torque_rate_limit_nm_per_s: f64,
+    /// The joint speed beyond which the plant stops, rad/s.
     pub joint_speed_limit_rad_s: f64,
     /// End point must stay inside this box (and the reachable annulus).
     pub workspace_x_m: [f64; 2],
+    /// The end point's allowed y range, m.
     pub workspace_y_m: [f64; 2],
     /// Joint damping applied in protective stop (τ = −D θ̇).
     pub protective_stop_damping_nms_per_rad: f64,
@@ -179,6 +212,7 @@ pub struct LimitsConfig {
     pub command_hold_time_s: f64,
 }
 
+/// The control law a session runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ControllerKind {
@@ -189,6 +223,7 @@ pub enum ControllerKind {
 }
 
 impl ControllerKind {
+    /// The controller's name in tables, reports and figures.
     pub fn name(self) -> &'static str {
         match self {
             ControllerKind::Hipc => "HIPC",
@@ -197,18 +232,23 @@ impl ControllerKind {
     }
 }
 
+/// The exercise path: an ellipse the hand follows (a posture when both semi-axes are zero).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExerciseConfig {
+    /// The ellipse's centre in the robot's base frame, m.
     pub centre_m: [f64; 2],
     /// Semi-axes a (along x) and b (along y); zero holds a posture.
     pub semi_axes_m: [f64; 2],
+    /// One lap, s.
     pub period_s: f64,
+    /// Where on the ellipse the session starts, rad (0: +x of the centre).
     pub start_phase_rad: f64,
     /// The path must keep |θ2| ≤ 90° − margin (θ2 = ±90° is singular).
     pub singularity_margin_deg: f64,
 }
 
+/// How the virtual patient produces its torque.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PatientModelKind {
@@ -219,6 +259,7 @@ pub enum PatientModelKind {
 }
 
 impl PatientModelKind {
+    /// The model's name in reports.
     pub fn name(self) -> &'static str {
         match self {
             PatientModelKind::StiffContact => "stiff contact (eq. 32)",
@@ -227,10 +268,13 @@ impl PatientModelKind {
     }
 }
 
+/// How a torque-source window switches on and off.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EdgeShape {
+    /// Full amplitude at once.
     Rectangular,
+    /// A raised-cosine ramp of `edge_duration_s` at each end.
     RaisedCosine,
 }
 
@@ -238,22 +282,29 @@ pub enum EdgeShape {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActiveWindow {
+    /// Start of the window, s from the session's start.
     pub start_s: f64,
+    /// End of the window, s.
     pub end_s: f64,
     /// Per joint; 0 keeps that joint passive in this window.
     pub amplitude_nm: [f64; 2],
 }
 
+/// The virtual patient.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PatientConfig {
+    /// Stiff contact (eq. 32) or a torque source.
     pub model: PatientModelKind,
+    /// Stiff contact: the stiffness toward the intended posture, N·m/rad.
     pub contact_stiffness_nm_per_rad: f64,
+    /// Stiff contact: the damping, N·m·s/rad.
     pub contact_damping_nms_per_rad: f64,
     /// Torque source only.
     pub edge: EdgeShape,
     /// Torque source with raised-cosine edges only.
     pub edge_duration_s: f64,
+    /// The windows in which the patient is active (none: passive all session).
     #[serde(default)]
     pub window: Vec<ActiveWindow>,
 }
@@ -273,10 +324,13 @@ pub enum LoopMode {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlacementConfig {
+    /// CPU of the plant (absent: any).
     #[serde(default)]
     pub plant_cpu: Option<usize>,
+    /// CPU of the estimator (absent: any).
     #[serde(default)]
     pub estimator_cpu: Option<usize>,
+    /// CPU of the controller (absent: any).
     #[serde(default)]
     pub controller_cpu: Option<usize>,
     /// CPU for the supervisor and its telemetry threads: away from the loop's core. The kernel
@@ -304,6 +358,7 @@ pub struct RobotPcConfig {
     pub robot_id: String,
     /// iceoryx2 prefix of this group's services; a launch may override it.
     pub service_prefix: String,
+    /// Real time, or lockstep (bit-identical to the in-process simulation).
     pub mode: LoopMode,
     /// The supervisor flags a stage whose output is this late (and commands a protective stop).
     pub stage_timeout_s: f64,
@@ -315,6 +370,7 @@ pub struct RobotPcConfig {
     pub startup_timeout_s: f64,
     /// After losing its supervisor the plant holds the protective stop this long, then exits.
     pub orphan_hold_s: f64,
+    /// CPUs and priorities of the processes.
     pub placement: PlacementConfig,
     /// Zenoh configuration (JSON5) of the supervisor's telemetry, relative to this file;
     /// absent: no telemetry.
@@ -334,6 +390,7 @@ pub struct RobotPcConfig {
 }
 
 impl RobotPcConfig {
+    /// Checks this file's rules against the session's period and hold time.
     pub fn validate(
         &self,
         file: &Path,
@@ -465,26 +522,42 @@ struct SessionFile {
 /// Everything one session needs, loaded and validated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionConfig {
+    /// The session's name (1–64 characters), in reports and the record.
     pub name: String,
+    /// The control law.
     pub controller: ControllerKind,
+    /// The session's length, s.
     pub duration_s: f64,
+    /// The control period Δt, s (at most 0.1).
     pub control_period_s: f64,
+    /// The arm (`robot_file`).
     pub robot: RobotConfig,
+    /// The controllers' parameters (`controllers_file`).
     pub controllers: ControllersConfig,
+    /// The safety limits (`limits_file`).
     pub limits: LimitsConfig,
+    /// The exercise path.
     pub exercise: ExerciseConfig,
+    /// The virtual patient.
     pub patient: PatientConfig,
+    /// The robot PC's process group (`robot_pc_file`).
     pub robot_pc: RobotPcConfig,
     /// Where each part came from, for error messages.
     pub sources: ConfigSources,
 }
 
+/// The files a session was loaded from.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct ConfigSources {
+    /// The session file.
     pub session: PathBuf,
+    /// The robot file it names.
     pub robot: PathBuf,
+    /// The controllers file.
     pub controllers: PathBuf,
+    /// The limits file.
     pub limits: PathBuf,
+    /// The robot PC file.
     pub robot_pc: PathBuf,
 }
 

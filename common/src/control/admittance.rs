@@ -13,19 +13,27 @@ use crate::config::{AdmittanceConfig, AdmittanceForm};
 use crate::exercise::JointReference;
 use crate::robot::Vec2;
 
+/// What the admittance reads at one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdmittanceInput {
+    /// The exercise's reference θ_r (with its derivatives) at t_k.
     pub reference: JointReference,
+    /// The ESO's patient torque τ̂_h, N·m.
     pub tau_h_hat: Vec2,
 }
 
+/// The admittance's output at t_k: the compliant trajectory the PD and impedance track.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DesiredMotion {
+    /// θ_d, rad.
     pub theta_d: Vec2,
+    /// θ̇_d, rad/s.
     pub theta_d_dot: Vec2,
+    /// θ̈_d, rad/s².
     pub theta_d_ddot: Vec2,
 }
 
+/// The admittance stage (eq. 19, printed or error form).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Admittance {
     form: AdmittanceForm,
@@ -37,6 +45,7 @@ pub struct Admittance {
 }
 
 impl Admittance {
+    /// The admittance of the config, starting at θ_r(0) on its first step.
     pub fn new(c: &AdmittanceConfig) -> Admittance {
         Admittance {
             form: c.form,
@@ -47,6 +56,7 @@ impl Admittance {
         }
     }
 
+    /// Outputs (θ_d, θ̇_d, θ̈_d) at t_k and advances to t_{k+1}.
     pub fn step(&mut self, input: &AdmittanceInput, dt: f64) -> DesiredMotion {
         let r = &input.reference;
         let (x, v) = *self.state.get_or_insert_with(|| match self.form {

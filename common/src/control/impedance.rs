@@ -31,23 +31,32 @@ pub struct ImpedanceInput {
     pub e: Vec2,
     /// ė = θ̇_d − θ̂̇ (ESO velocity).
     pub e_dot: Vec2,
+    /// θ̈_d, the admittance's desired acceleration, rad/s².
     pub theta_d_ddot: Vec2,
+    /// The measured joint angles θ, rad.
     pub theta: Vec2,
+    /// The ESO's joint velocities θ̂̇, rad/s (for the nominal model's Ĉθ̇).
     pub theta_dot: Vec2,
+    /// The ESO's patient torque τ̂_h, N·m.
     pub tau_h_hat: Vec2,
+    /// The PD term τ_PD this tick, N·m.
     pub tau_pd: Vec2,
 }
 
+/// What an impedance law computes at one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImpedanceOutput {
     /// τ = τ_PD + τ_i, before the safety shaping.
     pub tau: Vec2,
+    /// The impedance term τ_i, N·m.
     pub tau_i: Vec2,
     /// The impedance's current damping and stiffness (fixed: D_i, K_i; adaptive: D̂, K̂).
     pub d_hat: Vec2,
+    /// The impedance's current stiffness (fixed: K_i; adaptive: K̂).
     pub k_hat: Vec2,
 }
 
+/// HIPC's fixed impedance (eq. 30), its algebraic loop resolved through the nominal model.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FixedImpedance {
     model: RobotModel,
@@ -59,6 +68,7 @@ pub struct FixedImpedance {
 }
 
 impl FixedImpedance {
+    /// The fixed impedance of the config, on the nominal model, with θ̈ taken as `feedback` says.
     pub fn new(
         c: &ImpedanceConfig,
         model: RobotModel,
@@ -74,6 +84,7 @@ impl FixedImpedance {
         }
     }
 
+    /// τ and τ_i for one tick (eq. 30).
     pub fn step(&mut self, x: &ImpedanceInput, _dt: f64) -> ImpedanceOutput {
         let (s2, c2) = x.theta[1].sin_cos();
         let m = self.model.mass_matrix_s2(s2);
@@ -102,18 +113,21 @@ impl FixedImpedance {
     }
 }
 
+/// HAIPC's adaptive impedance (eq. 33): one RLS per joint fits [D̂, K̂] to τ̂_h.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdaptiveImpedance {
     rls: [Rls2; 2],
 }
 
 impl AdaptiveImpedance {
+    /// Both joints' RLS at their initial estimates.
     pub fn new(c: &RlsConfig) -> AdaptiveImpedance {
         AdaptiveImpedance {
             rls: [Rls2::new(c), Rls2::new(c)],
         }
     }
 
+    /// Updates each joint's [D̂, K̂] by one RLS step, then τ_i = D̂ ė + K̂ e.
     pub fn step(&mut self, x: &ImpedanceInput, _dt: f64) -> ImpedanceOutput {
         let mut d_hat = Vec2::zeros();
         let mut k_hat = Vec2::zeros();

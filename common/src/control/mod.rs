@@ -29,9 +29,12 @@ use impedance::{
 };
 use pd::Pd;
 
+/// The impedance stage of the block diagram: HIPC's fixed or HAIPC's adaptive.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ImpedanceLaw {
+    /// HIPC (eq. 30).
     Fixed(FixedImpedance),
+    /// HAIPC (eqs. 33–36).
     Adaptive(AdaptiveImpedance),
 }
 
@@ -40,23 +43,34 @@ pub enum ImpedanceLaw {
 pub struct ControllerInput {
     /// The tick k (t_k = k·Δt).
     pub tick: u64,
+    /// The measured joint angles θ, rad.
     pub theta: Vec2,
+    /// The ESO's joint velocities θ̂̇, rad/s.
     pub theta_hat_dot: Vec2,
+    /// The ESO's patient torque τ̂_h, N·m.
     pub tau_h_hat: Vec2,
 }
 
+/// What the controller computes at tick k, for the command and the record.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControllerOutput {
+    /// The exercise's reference θ_r at t_k.
     pub reference: JointReference,
+    /// The admittance's desired motion θ_d.
     pub desired: DesiredMotion,
     /// The command after the safety shaping.
     pub tau: Vec2,
+    /// The PD term τ_PD, N·m.
     pub tau_pd: Vec2,
+    /// The impedance term and its current parameters.
     pub impedance: ImpedanceOutput,
+    /// Which limits shaped `tau`.
     pub limits: LimitFlags,
+    /// What was wrong with the input or the output (the plant then stops).
     pub fault: Option<ControllerFault>,
 }
 
+/// A controller (HIPC or HAIPC): admittance → PD + impedance → the safety shaping.
 #[derive(Debug, Clone)]
 pub struct Controller {
     kind: ControllerKind,
@@ -69,6 +83,7 @@ pub struct Controller {
 }
 
 impl Controller {
+    /// The session's controller of this kind.
     pub fn new(cfg: &SessionConfig, kind: ControllerKind) -> Controller {
         Controller::with_feedback(cfg, kind, AccelerationFeedback::NominalModel)
     }
@@ -110,10 +125,12 @@ impl Controller {
         }
     }
 
+    /// Which controller it is.
     pub fn kind(&self) -> ControllerKind {
         self.kind
     }
 
+    /// τ for tick k (non-finite inputs give a zero torque and a fault).
     pub fn step(&mut self, x: &ControllerInput, dt: f64) -> ControllerOutput {
         let fault = if !x.theta.iter().all(|v| v.is_finite()) {
             Some(ControllerFault::NonFiniteJointAngle)

@@ -5,13 +5,17 @@
 use crate::config::PdConfig;
 use crate::robot::Vec2;
 
+/// The PD stage (eq. 17).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pd {
+    /// K_p per joint, N·m/rad.
     pub kp: Vec2,
+    /// K_d per joint, N·m·s/rad.
     pub kd: Vec2,
 }
 
 impl Pd {
+    /// The PD of the config's gains.
     pub fn new(c: &PdConfig) -> Pd {
         Pd {
             kp: Vec2::new(c.kp_nm_per_rad[0], c.kp_nm_per_rad[1]),

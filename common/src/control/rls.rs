@@ -8,16 +8,19 @@
 use crate::config::{RlsConfig, RlsProjection};
 use crate::robot::{Mat2, Vec2};
 
+/// One joint's RLS (eqs. 34–36) over the regressor φ = [ė, e]ᵀ.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rls2 {
     /// σ̂ = [D̂, K̂].
     pub sigma: Vec2,
+    /// The covariance β.
     pub beta: Mat2,
     lambda: f64,
     projection: RlsProjection,
 }
 
 impl Rls2 {
+    /// The RLS at σ̂ = 0 and β = β0·I.
     pub fn new(c: &RlsConfig) -> Rls2 {
         Rls2 {
             sigma: Vec2::zeros(),

@@ -28,6 +28,8 @@ use crate::samples::{
 /// plant's compare the same f64 limit, so only rounding can differ.
 const TORQUE_LIMIT_SLACK: f64 = 1e-9;
 
+/// A driver behind the enforcement layer: the plant every driver is (the module doc has the
+/// checks, in order).
 #[derive(Debug, Clone)]
 pub struct Enforced<D> {
     driver: D,
@@ -76,6 +78,7 @@ impl<D: Driver> Enforced<D> {
         plant
     }
 
+    /// The driver inside.
     pub fn driver(&self) -> &D {
         &self.driver
     }
@@ -95,14 +98,17 @@ impl<D: Driver> Enforced<D> {
         self.driver.deactivate()
     }
 
+    /// What the plant is doing with the commands.
     pub fn mode(&self) -> PlantMode {
         self.mode
     }
 
+    /// The current tick k.
     pub fn tick(&self) -> u64 {
         self.tick
     }
 
+    /// The reading published for the current tick (always finite).
     pub fn reading(&self) -> Reading {
         self.reading
     }
@@ -112,6 +118,7 @@ impl<D: Driver> Enforced<D> {
         self.applied
     }
 
+    /// The command watchdog (the deadline policy's hold).
     pub fn watchdog(&self) -> &CommandWatchdog {
         &self.watchdog
     }

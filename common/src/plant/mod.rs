@@ -62,15 +62,35 @@ impl std::error::Error for SetupError {}
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DriverError {
     /// The drive reported a fault: its EMCY code, or 0x603F.
-    DriveFault { joint: u8, node: u8, code: u16 },
+    DriveFault {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+        /// The drive's CANopen node id.
+        node: u8,
+        /// The EMCY error code, or 0x603F's.
+        code: u16,
+    },
     /// The drive's heartbeat went silent.
-    DriveLost { joint: u8, node: u8 },
+    DriveLost {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+        /// The drive's CANopen node id.
+        node: u8,
+    },
     /// A run of feedback frames did not come (one alone is held and counted).
-    FeedbackLost { joint: u8, node: u8 },
+    FeedbackLost {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+        /// The drive's CANopen node id.
+        node: u8,
+    },
     /// The drive left operation enabled on its own.
     DriveDisabled {
+        /// The joint, 0 (shoulder) or 1 (elbow).
         joint: u8,
+        /// The drive's CANopen node id.
         node: u8,
+        /// Its statusword 0x6041 at the time.
         statusword: u16,
     },
     /// The bus refused a frame.
@@ -78,6 +98,7 @@ pub enum DriverError {
 }
 
 impl DriverError {
+    /// The protective stop this failure causes.
     pub fn stop_reason(self) -> StopReason {
         match self {
             DriverError::DriveFault { joint, node, code } => {
@@ -154,6 +175,7 @@ pub trait Driver {
     fn deactivate(&mut self) -> Result<(), SetupError> {
         Ok(())
     }
+    /// What the driver saw go wrong without stopping, since the start.
     fn counts(&self) -> DriverCounts {
         DriverCounts::default()
     }
@@ -201,6 +223,7 @@ pub enum ControlledStopCause {
 }
 
 impl ControlledStopCause {
+    /// The cause's wire code (1–3).
     pub fn code(self) -> u8 {
         match self {
             ControlledStopCause::Commanded => 1,
@@ -208,6 +231,7 @@ impl ControlledStopCause {
             ControlledStopCause::Interrupted => 3,
         }
     }
+    /// The cause with this wire code, if any.
     pub fn from_code(c: u8) -> Option<ControlledStopCause> {
         Some(match c {
             1 => ControlledStopCause::Commanded,
@@ -228,13 +252,17 @@ impl std::fmt::Display for ControlledStopCause {
     }
 }
 
+/// What the plant is doing with the commands.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PlantMode {
+    /// Applying them (checked and limited).
     Running,
     /// Controlled stop (IEC 60204-1 category 2); `settled` once the torque reached zero and
     /// the drive holds.
     ControlledStop {
+        /// Why.
         cause: ControlledStopCause,
+        /// The torque is zero and the drive holds.
         settled: bool,
     },
     /// Protective stop, latched: the first reason stays.
@@ -246,6 +274,7 @@ impl PlantMode {
     pub fn is_running(self) -> bool {
         matches!(self, PlantMode::Running)
     }
+    /// The protective stop's reason, if the plant is in one.
     pub fn protective_stop(self) -> Option<StopReason> {
         match self {
             PlantMode::ProtectiveStop(r) => Some(r),

@@ -7,6 +7,8 @@ use crate::config::SessionConfig;
 use crate::patient::{TooManyWindows, VirtualPatient};
 use crate::robot::{rk4_step, ArmState, RobotModel, Vec2};
 
+/// The simulated arm and its virtual patient (RK4 over each period, the torque held): the
+/// embedded default driver.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimulatedArm {
     model: RobotModel,
@@ -42,6 +44,7 @@ impl SimulatedArm {
         })
     }
 
+    /// The arm's state now.
     pub fn state(&self) -> ArmState {
         self.state
     }

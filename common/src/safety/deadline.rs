@@ -27,12 +27,16 @@ pub enum TickWait {
     /// Nothing to sleep for: spin once and look again.
     Spin,
     /// Sleep at most this long (a command or an order wakes the plant earlier).
-    Sleep { ns: u64 },
+    Sleep {
+        /// How long, ns.
+        ns: u64,
+    },
 }
 
 /// The times of one pass through a tick's wait, CLOCK_MONOTONIC ns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TickTimes {
+    /// Now.
     pub now: u64,
     /// The tick's end in real time: t0 + (k+1)·Δt.
     pub deadline: u64,
@@ -40,6 +44,7 @@ pub struct TickTimes {
     pub expiry: u64,
     /// When this tick's JointState went out.
     pub published_at: u64,
+    /// The control period Δt, ns.
     pub period_ns: u64,
 }
 
@@ -104,7 +109,9 @@ pub fn clock_stop(
 /// missed and every one it slept through). `None`: in time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Overrun {
+    /// How far past its deadline the tick was published, ns.
     pub late_ns: u64,
+    /// Whole periods lost (at least 1).
     pub lost: u64,
 }
 

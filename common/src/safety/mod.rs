@@ -23,13 +23,22 @@ pub enum StopReason {
     /// No command for longer than the hold time (deadline policy).
     CommandTimeout,
     /// A command carried a non-finite torque for this joint.
-    NonFiniteCommand { joint: u8 },
+    NonFiniteCommand {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+    },
     /// The controller flagged a non-finite input or output.
-    ControllerFault { fault: u8 },
+    ControllerFault {
+        /// The [`ControllerFault`] code.
+        fault: u8,
+    },
     /// The arm's own state became non-finite.
     NonFiniteState,
     /// A joint moved faster than the joint speed limit.
-    JointSpeedLimit { joint: u8 },
+    JointSpeedLimit {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+    },
     /// The end point left the workspace.
     WorkspaceLimit,
     /// Commanded by the supervisor or a clinician.
@@ -44,23 +53,52 @@ pub enum StopReason {
     Terminated,
     /// A command's torque beyond the torque limit: the controller shapes within it, so this
     /// is a broken controller, not saturation.
-    CommandOutOfRange { joint: u8 },
+    CommandOutOfRange {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+    },
     /// A command's record field (a [`crate::samples::Sample::FIELDS`] index) non-finite or
     /// implausible.
-    CorruptCommand { field: u8 },
+    CorruptCommand {
+        /// The field's index in [`crate::samples::Sample::FIELDS`].
+        field: u8,
+    },
     /// A command out of sequence: a second one for the tick, or one for a tick not yet
     /// published.
-    CommandSequence { fault: SequenceFault },
+    CommandSequence {
+        /// How the sequence broke.
+        fault: SequenceFault,
+    },
     /// A servo drive reported a fault: its EMCY code or error code 0x603F.
-    DriveFault { joint: u8, node: u8, code: u16 },
+    DriveFault {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+        /// The drive's CANopen node id.
+        node: u8,
+        /// The EMCY error code (CiA 301/402), or 0x603F's.
+        code: u16,
+    },
     /// A drive's heartbeat went silent (the master's consumer).
-    DriveLost { joint: u8, node: u8 },
+    DriveLost {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+        /// The drive's CANopen node id.
+        node: u8,
+    },
     /// A run of a drive's feedback frames (TPDO) did not come.
-    FeedbackLost { joint: u8, node: u8 },
+    FeedbackLost {
+        /// The joint, 0 (shoulder) or 1 (elbow).
+        joint: u8,
+        /// The drive's CANopen node id.
+        node: u8,
+    },
     /// A drive left operation enabled on its own; the statusword it showed.
     DriveDisabled {
+        /// The joint, 0 (shoulder) or 1 (elbow).
         joint: u8,
+        /// The drive's CANopen node id.
         node: u8,
+        /// Its statusword 0x6041 at the time.
         statusword: u16,
     },
     /// The bus refused a frame (interface down, bus-off).
@@ -80,6 +118,7 @@ pub enum SequenceFault {
 }
 
 impl SequenceFault {
+    /// The fault's wire code (1–3).
     pub fn code(self) -> u8 {
         match self {
             SequenceFault::Stale => 1,
@@ -87,6 +126,7 @@ impl SequenceFault {
             SequenceFault::Future => 3,
         }
     }
+    /// The fault with this wire code, if any.
     pub fn from_code(c: u8) -> Option<SequenceFault> {
         Some(match c {
             1 => SequenceFault::Stale,
@@ -312,6 +352,7 @@ pub enum EstimatorFault {
 }
 
 impl EstimatorFault {
+    /// The fault's wire code in [`crate::samples::Estimate::fault`] (never 0).
     pub fn code(self) -> u8 {
         match self {
             EstimatorFault::CorruptJointState => 1,
@@ -319,6 +360,7 @@ impl EstimatorFault {
             EstimatorFault::Injected => 9,
         }
     }
+    /// The fault with this wire code, if any.
     pub fn from_code(c: u8) -> Option<EstimatorFault> {
         Some(match c {
             1 => EstimatorFault::CorruptJointState,
@@ -346,9 +388,13 @@ impl std::fmt::Display for EstimatorFault {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ControllerFault {
+    /// The estimate's measured angle θ was non-finite.
     NonFiniteJointAngle,
+    /// The ESO's velocity θ̂̇ was non-finite.
     NonFiniteVelocityEstimate,
+    /// The ESO's patient torque τ̂_h was non-finite.
     NonFiniteTorqueEstimate,
+    /// The controller's own torque came out non-finite.
     NonFiniteTorque,
     /// An Estimate field (a [`crate::samples::Sample::FIELDS`] index) non-finite or implausible.
     CorruptEstimate,
@@ -361,6 +407,7 @@ pub enum ControllerFault {
 }
 
 impl ControllerFault {
+    /// The fault's wire code in [`TorqueCommand::fault`] (never 0).
     pub fn code(self) -> u8 {
         match self {
             ControllerFault::NonFiniteJointAngle => 1,
@@ -373,6 +420,7 @@ impl ControllerFault {
             ControllerFault::Estimator(e) => 100 + e.code(),
         }
     }
+    /// The fault with this wire code, if any.
     pub fn from_code(c: u8) -> Option<ControllerFault> {
         Some(match c {
             1 => ControllerFault::NonFiniteJointAngle,
@@ -430,28 +478,42 @@ impl std::fmt::Display for ControllerFault {
 pub struct LimitFlags(pub u8);
 
 impl LimitFlags {
+    /// The torque limit clipped the command.
     pub const TORQUE: u8 = 1;
+    /// The torque-rate limit slowed the command.
     pub const TORQUE_RATE: u8 = 2;
+    /// Whether any limit shaped the command.
     pub fn any(self) -> bool {
         self.0 != 0
     }
+    /// Whether the limit `bit` shaped the command.
     pub fn has(self, bit: u8) -> bool {
         self.0 & bit != 0
     }
 }
 
+/// The safety limits as the controller's shaping and the plant's enforcement use them
+/// ([`LimitsConfig`], one field each).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
+    /// The largest motor torque per joint, N·m.
     pub torque_nm: Vec2,
+    /// The largest change of the motor torque, N·m/s.
     pub torque_rate_nm_per_s: f64,
+    /// Beyond this joint speed the plant stops, rad/s.
     pub joint_speed_rad_s: f64,
+    /// The end point's allowed x range, m.
     pub workspace_x_m: [f64; 2],
+    /// The end point's allowed y range, m.
     pub workspace_y_m: [f64; 2],
+    /// The joint damping of a protective stop, N·m·s/rad.
     pub protective_stop_damping: f64,
+    /// How long a missing command may be replaced by the last one, s.
     pub command_hold_time_s: f64,
 }
 
 impl Limits {
+    /// The limits of a limits file.
     pub fn new(c: &LimitsConfig) -> Limits {
         Limits {
             torque_nm: Vec2::new(c.torque_limit_nm[0], c.torque_limit_nm[1]),
@@ -536,17 +598,23 @@ pub struct CommandWatchdog {
     hold_ticks: u64,
     missed_in_row: u64,
     last: Vec2,
+    /// Ticks without their command since the start (held or expired).
     pub missed_total: u64,
 }
 
+/// What the watchdog says about one tick's command.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum WatchdogVerdict {
+    /// The command came: apply this torque.
     Fresh(Vec2),
+    /// It did not, and the hold time is not over: apply the last torque again.
     Held(Vec2),
+    /// It did not, past the hold time: stop.
     Expired,
 }
 
 impl CommandWatchdog {
+    /// A watchdog that holds for `hold_time_s` at the control period `dt`.
     pub fn new(hold_time_s: f64, dt: f64) -> CommandWatchdog {
         CommandWatchdog {
             hold_ticks: (hold_time_s / dt).round() as u64,
@@ -556,10 +624,12 @@ impl CommandWatchdog {
         }
     }
 
+    /// How many ticks in a row a command may be held.
     pub fn hold_ticks(&self) -> u64 {
         self.hold_ticks
     }
 
+    /// The verdict for one tick, given its command if it came.
     pub fn on_tick(&mut self, command: Option<Vec2>) -> WatchdogVerdict {
         match command {
             Some(tau) => {

@@ -10,6 +10,9 @@
 //! - [`stage`]: what every stage process shares: its arguments, config, ports, status reports,
 //!   and the relay loop of the estimator and the controller.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod placement;
 pub mod shm;
 pub mod stage;

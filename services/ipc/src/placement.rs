@@ -35,8 +35,11 @@ pub fn leave_realtime() {
 /// What placement was achieved, for the record.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct PlacementReport {
+    /// The CPU the process is pinned to, if any.
     pub cpu: Option<usize>,
+    /// Its SCHED_FIFO priority (0: the default scheduler).
     pub rt_priority: u8,
+    /// What could not be set, in words.
     pub warnings: Vec<String>,
 }
 

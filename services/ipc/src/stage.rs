@@ -18,6 +18,7 @@ use crate::placement;
 use crate::shm::Shm;
 use crate::transport::{self as ipc, Inbox, Svc, Termination, Topic};
 
+/// The command line every stage process takes (the supervisor writes it).
 #[derive(Parser, Debug, Clone)]
 pub struct StageArgs {
     /// Session file (the same the supervisor loaded).
@@ -26,6 +27,7 @@ pub struct StageArgs {
     /// iceoryx2 service prefix of this group.
     #[arg(long)]
     pub prefix: String,
+    /// Real time or lockstep.
     #[arg(long, value_parser = parse_mode)]
     pub mode: LoopMode,
     /// Pin to this CPU.
@@ -34,6 +36,7 @@ pub struct StageArgs {
     /// SCHED_FIFO priority (0: default scheduler).
     #[arg(long, default_value_t = 0)]
     pub rt_priority: u8,
+    /// Fail when the CPU or the priority cannot be set (else warn and go on).
     #[arg(long)]
     pub require_rt: bool,
     /// Do no work (the transport's floor, for `rehab bench loop`).
@@ -71,6 +74,7 @@ fn parse_controller(s: &str) -> Result<ControllerKind, String> {
     }
 }
 
+/// The controller as `--controller` spells it.
 pub fn controller_arg(k: ControllerKind) -> &'static str {
     match k {
         ControllerKind::Hipc => "hipc",
@@ -107,6 +111,7 @@ fn parse_mode(s: &str) -> Result<LoopMode, String> {
     }
 }
 
+/// The loop mode as `--mode` spells it.
 pub fn mode_arg(m: LoopMode) -> &'static str {
     match m {
         LoopMode::Realtime => "realtime",
@@ -114,13 +119,22 @@ pub fn mode_arg(m: LoopMode) -> &'static str {
     }
 }
 
+/// What every stage process opens first: its arguments, the session, its iceoryx2 node, the
+/// termination flag, and the status and supervisor ports.
 pub struct StageContext {
+    /// Which stage this process is.
     pub stage: Stage,
+    /// Its command line.
     pub args: StageArgs,
+    /// The session, loaded and validated, with the command line's overrides.
     pub cfg: SessionConfig,
+    /// Its node in the group's iceoryx2 domain.
     pub node: iceoryx2::node::Node<Svc>,
+    /// Set on SIGINT, SIGTERM or SIGHUP.
     pub termination: Termination,
+    /// Where it reports its lifecycle.
     pub status: Topic<StageStatus>,
+    /// The supervisor's orders (read on the stage's own schedule).
     pub supervisor: Inbox<SupervisorCommand>,
 }
 
@@ -136,6 +150,8 @@ pub fn init_logging() {
 }
 
 impl StageContext {
+    /// Parses the command line, loads the session and opens the ports (no real-time
+    /// placement yet: [`StageContext::enter_realtime`]).
     pub fn open(stage: Stage) -> anyhow::Result<StageContext> {
         let args = StageArgs::parse();
         let termination = Termination::install()?;
@@ -172,8 +188,6 @@ impl StageContext {
         })
     }
 
-    /// Applies the placement (CPU, SCHED_FIFO) and precise timers: call once every port is
-    /// open, right before reporting ready.
     /// The fault test's plan for this stage's output `S`, if one was given.
     pub fn fault_plan<S: Sample>(&self) -> anyhow::Result<Option<FaultPlan>> {
         let Some(text) = &self.args.inject_fault else {
@@ -185,12 +199,15 @@ impl StageContext {
         Ok(Some(plan))
     }
 
+    /// Applies the placement (CPU, SCHED_FIFO) and precise timers: call once every port is
+    /// open, right before reporting ready.
     pub fn enter_realtime(&self) -> anyhow::Result<()> {
         placement::apply_placement(self.args.cpu, self.args.rt_priority, self.args.require_rt)?;
         placement::precise_timers();
         Ok(())
     }
 
+    /// Reports the stage's state to the supervisor.
     pub fn report(
         &self,
         state: StageState,

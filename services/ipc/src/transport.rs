@@ -28,6 +28,7 @@ use rehab_common::samples::{Estimate, JointState, StageStatus, SupervisorCommand
 
 use crate::shm::Shm;
 
+/// The iceoryx2 service variant every port uses (inter-process, shared memory).
 pub type Svc = ipc::Service;
 /// The iceoryx2 configuration of one group (its prefix).
 pub type GroupConfig = Config;
@@ -116,6 +117,7 @@ type SampleServices = (
     PubSub<StageStatus>,
 );
 
+/// Every service of a group, created by the supervisor and kept open for the session.
 pub struct GroupServices {
     _pubsub: SampleServices,
     _events: Vec<iceoryx2::service::port_factory::event::PortFactory<Svc>>,
@@ -161,6 +163,7 @@ fn create_event(
 }
 
 impl GroupServices {
+    /// Creates the group's publish–subscribe and event services on the supervisor's node.
     pub fn create(node: &Node<Svc>) -> anyhow::Result<GroupServices> {
         let pubsub = (
             create_topic::<JointState>(node, JOINT_STATE, 1)?,
@@ -196,6 +199,7 @@ impl<T: std::fmt::Debug + Copy + 'static> Topic<T>
 where
     Shm<T>: ZeroCopySend,
 {
+    /// Opens the publisher and notifier of the service `name` (created by the supervisor).
     pub fn open(node: &Node<Svc>, name: &str) -> anyhow::Result<Topic<T>> {
         let svc = node
             .service_builder(&service_name(name)?)
@@ -221,6 +225,7 @@ where
         })
     }
 
+    /// Publishes `value`, then wakes the subscribers.
     pub fn send(&self, value: T) -> anyhow::Result<()> {
         self.publisher
             .send_copy(Shm(value))
@@ -381,6 +386,7 @@ pub fn cpu_time_s(who: libc::c_int) -> f64 {
     t(u.ru_utime) + t(u.ru_stime)
 }
 
+/// CLOCK_MONOTONIC, ns (the clock every sample's timestamp is on).
 pub fn now_ns() -> u64 {
     nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC).map_or(0, |t| {
         t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64
@@ -392,6 +398,7 @@ pub fn now_ns() -> u64 {
 pub struct Termination(Arc<AtomicBool>);
 
 impl Termination {
+    /// Installs the handlers of the three signals.
     pub fn install() -> anyhow::Result<Termination> {
         let flag = Arc::new(AtomicBool::new(false));
         for sig in [
@@ -404,6 +411,7 @@ impl Termination {
         }
         Ok(Termination(flag))
     }
+    /// Whether a signal asked the process to end.
     pub fn requested(&self) -> bool {
         self.0.load(Ordering::Relaxed)
     }
@@ -425,3 +433,4 @@ pub fn remove_prefix_files(prefix: &str) {
         }
     }
 }
+

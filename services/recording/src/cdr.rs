@@ -14,7 +14,9 @@ const HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 /// A message that does not decode: what was expected and where.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct CdrError {
+    /// What was expected.
     pub what: String,
+    /// The byte it was expected at (from the message's start, header included).
     pub offset: usize,
 }
 
@@ -33,6 +35,7 @@ pub struct CdrWriter {
 }
 
 impl CdrWriter {
+    /// A writer with the header written.
     pub fn new() -> CdrWriter {
         CdrWriter::with_buffer(Vec::with_capacity(512))
     }
@@ -50,34 +53,41 @@ impl CdrWriter {
         }
     }
 
+    /// Writes a field of any [`CdrField`] type.
     pub fn put<T: CdrField>(&mut self, v: &T) {
         v.write(self);
     }
 
+    /// Writes a `uint8`.
     pub fn u8(&mut self, v: u8) {
         self.buf.push(v);
     }
 
+    /// Writes a `uint16`, aligned to 2.
     pub fn u16(&mut self, v: u16) {
         self.align(2);
         self.buf.extend_from_slice(&v.to_le_bytes());
     }
 
+    /// Writes a `uint32`, aligned to 4.
     pub fn u32(&mut self, v: u32) {
         self.align(4);
         self.buf.extend_from_slice(&v.to_le_bytes());
     }
 
+    /// Writes an `int32`, aligned to 4.
     pub fn i32(&mut self, v: i32) {
         self.align(4);
         self.buf.extend_from_slice(&v.to_le_bytes());
     }
 
+    /// Writes a `uint64`, aligned to 8.
     pub fn u64(&mut self, v: u64) {
         self.align(8);
         self.buf.extend_from_slice(&v.to_le_bytes());
     }
 
+    /// Writes a `float64`, aligned to 8 (its bits as they are).
     pub fn f64(&mut self, v: f64) {
         self.align(8);
         self.buf.extend_from_slice(&v.to_bits().to_le_bytes());
@@ -90,10 +100,12 @@ impl CdrWriter {
         self.buf.push(0);
     }
 
+    /// The message's bytes.
     pub fn into_bytes(self) -> Vec<u8> {
         self.buf
     }
 
+    /// The message's bytes so far.
     pub fn bytes(&self) -> &[u8] {
         &self.buf
     }
@@ -106,6 +118,7 @@ pub struct CdrReader<'a> {
 }
 
 impl<'a> CdrReader<'a> {
+    /// A reader after the header (another header is an error).
     pub fn new(buf: &'a [u8]) -> Result<CdrReader<'a>, CdrError> {
         match buf.get(..HEADER.len()) {
             Some(h) if h == HEADER => Ok(CdrReader {
@@ -142,39 +155,47 @@ impl<'a> CdrReader<'a> {
         Ok(out)
     }
 
+    /// Reads a field of any [`CdrField`] type.
     pub fn get<T: CdrField>(&mut self) -> Result<T, CdrError> {
         T::read(self)
     }
 
+    /// Reads a `uint8`.
     pub fn u8(&mut self) -> Result<u8, CdrError> {
         Ok(self.take::<1>("a uint8")?[0])
     }
 
+    /// Reads a `uint16`, aligned to 2.
     pub fn u16(&mut self) -> Result<u16, CdrError> {
         self.align(2);
         Ok(u16::from_le_bytes(self.take("a uint16")?))
     }
 
+    /// Reads a `uint32`, aligned to 4.
     pub fn u32(&mut self) -> Result<u32, CdrError> {
         self.align(4);
         Ok(u32::from_le_bytes(self.take("a uint32")?))
     }
 
+    /// Reads an `int32`, aligned to 4.
     pub fn i32(&mut self) -> Result<i32, CdrError> {
         self.align(4);
         Ok(i32::from_le_bytes(self.take("an int32")?))
     }
 
+    /// Reads a `uint64`, aligned to 8.
     pub fn u64(&mut self) -> Result<u64, CdrError> {
         self.align(8);
         Ok(u64::from_le_bytes(self.take("a uint64")?))
     }
 
+    /// Reads a `float64`, aligned to 8.
     pub fn f64(&mut self) -> Result<f64, CdrError> {
         self.align(8);
         Ok(f64::from_bits(u64::from_le_bytes(self.take("a float64")?)))
     }
 
+    /// Reads a `string` (its length, UTF-8, a terminating NUL).
     pub fn string(&mut self) -> Result<String, CdrError> {
         let at = self.pos;
         let len = self.u32()? as usize;
@@ -207,8 +228,11 @@ impl<'a> CdrReader<'a> {
 
 /// A field type the records use, with its ros2msg name.
 pub trait CdrField: Sized {
+    /// The ros2msg type name (`float64[2]`, `uint8`…).
     const ROS_TYPE: &'static str;
+    /// Writes the value.
     fn write(&self, w: &mut CdrWriter);
+    /// Reads the value.
     fn read(r: &mut CdrReader) -> Result<Self, CdrError>;
 }
 
@@ -294,18 +318,22 @@ pub trait CdrRecord: Sized + Default {
     const SCHEMA_NAME: &'static str;
     /// The ros2msg schema text: one `type name` line per field.
     fn schema() -> String;
+    /// Writes the message's fields after the header.
     fn encode_into(&self, w: &mut CdrWriter);
+    /// Reads the message's fields after the header.
     fn decode_from(r: &mut CdrReader) -> Result<Self, CdrError>;
     /// Each recorded field's name and its value's bytes (for naming the field two records
     /// differ in).
     fn field_bytes(&self) -> Vec<(&'static str, Vec<u8>)>;
 
+    /// The whole message: header and fields.
     fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::new();
         self.encode_into(&mut w);
         w.into_bytes()
     }
 
+    /// Decodes a whole message; bytes left over are an error.
     fn decode(bytes: &[u8]) -> Result<Self, CdrError> {
         let mut r = CdrReader::new(bytes)?;
         let v = Self::decode_from(&mut r)?;

@@ -14,6 +14,9 @@
 //! - **Recovery** (`recover`), **reading** (`read`), **ticks and `ticks.csv`** (`export`) and
 //!   **replay** (`replay`).
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod cdr;
 pub mod export;
 pub mod read;

@@ -19,10 +19,15 @@ use crate::schema::{self, LoopTimingSample, SessionEvent};
 /// A recording's message, decoded.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Recorded {
+    /// On `/joint_state`.
     JointState(JointState),
+    /// On `/estimate`.
     Estimate(Estimate),
+    /// On `/torque_command`.
     Command(TorqueCommand),
+    /// On `/session/event`.
     Event(SessionEvent),
+    /// On `/loop_timing`.
     Timing(LoopTimingSample),
     /// The arm's frames (not decoded further here).
     Frames,
@@ -30,6 +35,7 @@ pub enum Recorded {
 
 /// A recording opened for reading.
 pub struct RecordingFile {
+    /// The file.
     pub path: PathBuf,
     finished: bool,
 }
@@ -37,7 +43,9 @@ pub struct RecordingFile {
 /// Whether a walk goes on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Flow {
+    /// Read the next record.
     Continue,
+    /// End the walk here.
     Stop,
 }
 
@@ -81,9 +89,11 @@ pub fn for_each_record(
 /// What the walk found besides the messages.
 #[derive(Debug, Default)]
 pub struct Contents {
+    /// Every attachment: its name and bytes.
     pub attachments: Vec<(String, Vec<u8>)>,
     /// Metadata records by name (`session` at the start, `summary` at the end).
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Messages in the file.
     pub messages: u64,
     /// Whether the file ends with its footer and magic (a finished recording).
     pub finished: bool,
@@ -92,6 +102,7 @@ pub struct Contents {
 }
 
 impl RecordingFile {
+    /// Opens an MCAP file (refused when it does not start with MCAP's magic).
     pub fn open(path: &Path) -> anyhow::Result<RecordingFile> {
         let mut file =
             std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
@@ -211,18 +222,27 @@ const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// A channel as announced in the file.
 #[derive(Debug, Clone)]
 pub struct ChannelInfo {
+    /// Its topic.
     pub topic: String,
+    /// Its message encoding (`cdr`).
     pub message_encoding: String,
+    /// Its schema's name (`package/msg/Type`).
     pub schema_name: String,
+    /// Its schema's encoding (`ros2msg`).
     pub schema_encoding: String,
+    /// Its schema's text.
     pub schema: Vec<u8>,
 }
 
 /// A message's record as stored.
 pub struct MessageRaw<'a> {
+    /// The channel it was published on.
     pub channel: &'a ChannelInfo,
+    /// Its sequence number in the channel.
     pub sequence: u32,
+    /// Its publish time, ns.
     pub publish_time: u64,
+    /// Its encoded bytes (CDR).
     pub data: &'a [u8],
 }
 

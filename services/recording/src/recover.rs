@@ -15,8 +15,11 @@ use crate::read::{for_each_record, Flow, RecordingFile};
 /// What a recovery kept.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Recovered {
+    /// The damaged file.
     pub from: PathBuf,
+    /// The readable copy written.
     pub to: PathBuf,
+    /// Messages copied.
     pub messages: u64,
     /// The last plant tick in the copy (of `/joint_state`), if any.
     pub last_tick: Option<u64>,

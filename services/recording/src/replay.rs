@@ -21,6 +21,7 @@ use crate::read::{Recorded, RecordingFile};
 /// The session config a recording carries (`session_config.postcard`: every float exact).
 pub const CONFIG_ATTACHMENT: &str = "session_config.postcard";
 
+/// The session config a recording carries, every float exact.
 pub fn session_config(file: &RecordingFile) -> anyhow::Result<SessionConfig> {
     let bytes = file.attachment(CONFIG_ATTACHMENT)?;
     postcard::from_bytes(&bytes).with_context(|| {
@@ -36,36 +37,50 @@ pub fn session_config(file: &RecordingFile) -> anyhow::Result<SessionConfig> {
 pub struct Difference {
     /// The output's index in the stage's stream (0 = its first output).
     pub index: u64,
+    /// The tick of that output.
     pub tick: u64,
+    /// The field that differs.
     pub field: String,
+    /// The recorded value (bits and number).
     pub recorded: String,
+    /// The replayed value (bits and number).
     pub replayed: String,
 }
 
 /// One stage's replay.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct StageReplay {
+    /// Inputs the stage was fed from the recording.
     pub inputs: u64,
+    /// Outputs compared with the recorded ones.
     pub compared: u64,
     /// Outputs the recording has and the replay does not, or the other way round.
     pub unmatched: u64,
+    /// The first output that differs, if any.
     pub first_difference: Option<Difference>,
 }
 
 impl StageReplay {
+    /// Whether the replay reproduced every output bit for bit.
     pub fn identical(&self) -> bool {
         self.first_difference.is_none() && self.unmatched == 0
     }
 }
 
+/// What `rehab replay` found: each stage fed the recorded inputs, its outputs compared.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ReplayReport {
+    /// The controller the recording ran.
     pub controller: ControllerKind,
+    /// The estimator's replay.
     pub estimator_stage: StageReplay,
+    /// The controller's replay.
     pub controller_stage: StageReplay,
     /// The session's metrics, recomputed from the recorded ticks.
     pub metrics: SessionMetrics,
+    /// Ticks in the recording.
     pub ticks: u64,
+    /// Replay speed, ticks per second.
     pub ticks_per_s: f64,
 }
 
@@ -286,15 +301,21 @@ type TorqueSums = ([f64; 2], [f64; 2], [f64; 2], u64);
 /// not simulated; what differs is what the controller would have commanded.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct WhatIf {
+    /// The alternative's name.
     pub label: String,
+    /// Its controller.
     pub controller: ControllerKind,
+    /// Ticks replayed.
     pub ticks: u64,
+    /// Mean |τ| per joint, N·m.
     pub mean_abs_torque_nm: [f64; 2],
+    /// Peak |τ| per joint, N·m.
     pub peak_abs_torque_nm: [f64; 2],
     /// RMS of (this − recorded) torque per joint.
     pub rms_difference_nm: [f64; 2],
 }
 
+/// What each alternative controller would have commanded given the recording's estimates.
 pub fn what_if(
     file: &RecordingFile,
     alternatives: &[(String, SessionConfig, ControllerKind)],

@@ -8,11 +8,17 @@ use rehab_common::samples::{Estimate, JointState, TorqueCommand};
 use crate::cdr::{CdrError, CdrReader, CdrRecord, CdrWriter};
 use crate::cdr_record;
 
+/// The plant's [`JointState`] every tick.
 pub const JOINT_STATE_TOPIC: &str = "/joint_state";
+/// The estimator's [`Estimate`] every tick.
 pub const ESTIMATE_TOPIC: &str = "/estimate";
+/// The controller's [`TorqueCommand`] every tick.
 pub const TORQUE_COMMAND_TOPIC: &str = "/torque_command";
+/// The session's events ([`SessionEvent`]).
 pub const EVENT_TOPIC: &str = "/session/event";
+/// The loop's timing once a second ([`LoopTimingSample`]).
 pub const TIMING_TOPIC: &str = "/loop_timing";
+/// The arm's frames ([`FRAME_TRANSFORMS_NAME`]) for a 3D view.
 pub const TF_TOPIC: &str = "/tf";
 
 /// The message encoding of every channel.
@@ -92,6 +98,7 @@ pub struct SessionEvent {
     pub timestamp_ns: u64,
     /// `transition`, `stop`, `command`, `fault`, …
     pub kind: String,
+    /// The event in words.
     pub text: String,
 }
 
@@ -104,12 +111,19 @@ cdr_record!(
 /// The loop's timing so far, once a second.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct LoopTimingSample {
+    /// The plant's tick when it was taken.
     pub tick: u64,
+    /// CLOCK_MONOTONIC, ns.
     pub timestamp_ns: u64,
+    /// Sensor-to-command latency, median so far, µs.
     pub latency_p50_us: f64,
+    /// Its 99th percentile, µs.
     pub latency_p99_us: f64,
+    /// Its maximum, µs.
     pub latency_max_us: f64,
+    /// Ticks whose command missed its deadline, so far.
     pub missed_ticks: u64,
+    /// Periods the plant's own loop lost (overruns), so far.
     pub plant_overrun_ticks: u64,
 }
 
@@ -129,6 +143,7 @@ cdr_record!(
 
 /// `foxglove_msgs/msg/FrameTransforms` in ros2msg, with the types it uses.
 pub const FRAME_TRANSFORMS_NAME: &str = "foxglove_msgs/msg/FrameTransforms";
+/// Its ros2msg text, with the types it uses.
 pub const FRAME_TRANSFORMS_SCHEMA: &str = "\
 foxglove_msgs/FrameTransform[] transforms
 ================================================================================
@@ -158,8 +173,11 @@ float64 w
 /// One frame of the arm's pose.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameTransform {
+    /// The parent frame's id.
     pub parent: &'static str,
+    /// This frame's id.
     pub child: &'static str,
+    /// The offset from the parent, m.
     pub translation: [f64; 3],
     /// A rotation about z, rad.
     pub yaw: f64,

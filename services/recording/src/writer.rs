@@ -49,12 +49,15 @@ pub struct RecordingStart {
 pub struct RecordOutcome {
     /// The file as finished (or, when it could not be finished, the `.part` left).
     pub path: PathBuf,
+    /// Whether it ended with its summary, footer and magic, renamed to its final name.
     pub complete: bool,
+    /// Messages written.
     pub messages_written: u64,
     /// Samples the queue had no room for (the writer fell behind).
     pub messages_dropped: u64,
     /// The first write error (disk full, file too large…), if any.
     pub error: Option<String>,
+    /// The file's size, bytes.
     pub bytes: u64,
     /// CPU time of the recorder's thread, s.
     pub cpu_s: f64,
@@ -212,22 +215,27 @@ impl Recording {
         }
     }
 
+    /// Queues a joint state (never blocks; a full queue drops and counts it).
     pub fn joint_state(&self, js: &JointState) {
         self.send(Entry::JointState(*js));
     }
 
+    /// Queues an estimate (as [`Recording::joint_state`]).
     pub fn estimate(&self, e: &Estimate) {
         self.send(Entry::Estimate(*e));
     }
 
+    /// Queues a command (as [`Recording::joint_state`]).
     pub fn command(&self, c: &TorqueCommand) {
         self.send(Entry::Command(*c));
     }
 
+    /// Queues an event (as [`Recording::joint_state`]).
     pub fn event(&self, e: SessionEvent) {
         self.send(Entry::Event(e));
     }
 
+    /// Queues a timing sample (as [`Recording::joint_state`]).
     pub fn timing(&self, t: LoopTimingSample) {
         self.send(Entry::Timing(t));
     }
