@@ -434,3 +434,84 @@ pub fn remove_prefix_files(prefix: &str) {
     }
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::process::ExitStatusExt;
+
+    /// Set in the child this test starts: the prefix to leave a node and services behind in.
+    const CHILD_PREFIX: &str = "REHAB_IPC_TEST_ORPHAN_PREFIX";
+
+    fn shm_files(prefix: &str) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with(prefix))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// The child runs this same test binary again (exec'd, not forked: a forked child would
+    /// carry the parent's iceoryx2 process identity, and its node would look alive to the
+    /// parent), creates a node with the group's services, and dies by SIGKILL without any
+    /// cleanup. The parent then finds it dead, cleans it once, and nothing of it is left.
+    /// The child runs this same test binary again (exec'd, not forked: a forked child would
+    /// carry the parent's iceoryx2 process identity, and its node would look alive to the
+    /// parent), creates a node with the group's services, and dies by SIGKILL without any
+    /// cleanup. The parent then finds it dead and cleans it once: its services' shared memory
+    /// goes. What stays is the one management segment of the group (`…global_mgmt`), which
+    /// iceoryx2 0.10 does not count as the dead node's: the group's next nodes reuse it, and
+    /// it does not grow (it is removed here at the end, not by the product).
+    #[test]
+    fn a_node_whose_process_died_is_named_dead_cleaned_once_and_gone() {
+        if let Ok(prefix) = std::env::var(CHILD_PREFIX) {
+            let config = group_config(&prefix).expect("config");
+            let node = node(&config, "orphan").expect("node");
+            let _services = GroupServices::create(&node).expect("services");
+            // SAFETY: signals this process; nothing after it runs.
+            unsafe { libc::kill(libc::getpid(), libc::SIGKILL) };
+        }
+        let prefix = format!("rehab_ipc_orphan_{}_", std::process::id());
+        let status = std::process::Command::new(std::env::current_exe().expect("test binary"))
+            .args([
+                "--exact",
+                "transport::tests::a_node_whose_process_died_is_named_dead_cleaned_once_and_gone",
+                "--test-threads=1",
+            ])
+            .env(CHILD_PREFIX, &prefix)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .expect("the child runs");
+        assert_eq!(
+            status.signal(),
+            Some(libc::SIGKILL),
+            "the child: {status:?}"
+        );
+        let services = |p: &str| -> Vec<String> {
+            shm_files(p)
+                .into_iter()
+                .filter(|f| f.ends_with(".dynamic"))
+                .collect()
+        };
+        let config = group_config(&prefix).expect("config");
+        assert_eq!(dead_nodes(&config), vec!["orphan".to_string()]);
+        assert_eq!(services(&prefix).len(), 10, "{:?}", shm_files(&prefix));
+        assert_eq!(clean_stale(&config).expect("cleanup"), (1, 1));
+        assert!(dead_nodes(&config).is_empty(), "{:?}", dead_nodes(&config));
+        assert_eq!(services(&prefix), Vec::<String>::new());
+        assert_eq!(clean_stale(&config).expect("cleanup again"), (0, 0));
+        let management = shm_files(&prefix);
+        assert!(
+            management.len() == 1 && management[0].ends_with(".global_mgmt"),
+            "{management:?}"
+        );
+        drop(node(&config, "next").expect("the group's next node"));
+        assert_eq!(shm_files(&prefix), management, "reused, not added to");
+        for f in management {
+            let _ = std::fs::remove_file(std::path::Path::new("/dev/shm").join(f));
+        }
+    }
+}
