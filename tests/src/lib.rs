@@ -16,12 +16,6 @@ pub fn realtime_lock() -> std::sync::MutexGuard<'static, ()> {
     REALTIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Whether the supervisor diagnosed a machine stall in a session's summary: the one cause a
-/// test may retry for (a stage starved of CPU at real-time priority, the plant's tick late).
-pub fn machine_stall(summary: &serde_json::Value) -> bool {
-    summary["machine_stall"] == true
-}
-
 /// The machine's stalls the session's probes saw (SCHED_FIFO 99 on every CPU, each wake-up
 /// 300 µs or more late) that overlap `[from_ns, to_ns]` (monotonic ns, the samples' clock):
 /// `(cpu, when, how late in µs)`. Empty when the probes did not get their priority: then
@@ -266,6 +260,28 @@ impl OutDir {
         let _ = std::fs::remove_dir_all(&d);
         OutDir(d)
     }
+    /// The last plant tick a crash now would leave readable: the highest `/joint_state` tick
+    /// in the session's `.mcap.part` up to its last whole chunk (`None`: no such file yet, or
+    /// nothing readable in it).
+    pub fn readable_tick_in_part(&self) -> Option<u64> {
+        use rehab_recording::read::{Recorded, RecordingFile};
+        let part = std::fs::read_dir(&self.0)
+            .ok()?
+            .filter_map(Result::ok)
+            .map(|e| e.path())
+            .find(|p| p.to_string_lossy().ends_with(".mcap.part"))?;
+        let mut last = None;
+        RecordingFile::open(&part)
+            .ok()?
+            .walk(|m, _, _| {
+                if let Recorded::JointState(js) = m {
+                    last = last.max(Some(js.tick));
+                }
+                Ok(())
+            })
+            .ok()?;
+        last
+    }
     pub fn summary(&self) -> serde_json::Value {
         let text = std::fs::read_to_string(self.0.join("summary.json")).expect("summary.json");
         serde_json::from_str(&text).expect("summary.json parses")
@@ -401,11 +417,6 @@ impl Running {
     /// Waits until the supervisor logged the session active.
     pub fn wait_active(&self) {
         self.wait_for_log("the session active", "→ Active", Duration::from_secs(15));
-    }
-
-    /// Whether the child has exited.
-    pub fn exited(&mut self) -> bool {
-        self.child.try_wait().expect("try_wait").is_some()
     }
 
     /// Waits for the exit, at most `timeout`; the exit code.

@@ -429,6 +429,7 @@ fn plant_gone(tag: &str, signal: i32, words: &str) {
         cmd.env("RUST_LOG", "info");
         let mut launched = Running::start(cmd);
         launched.wait_active();
+        // The fault 0.8 s into the session (its time, not a synchronisation).
         std::thread::sleep(Duration::from_millis(800));
         let Some(&plant) = pids_with(&["rehab-plant", &prefix.0]).first() else {
             // Stopped before the fault: only the machine, caught before the stop, excuses it.
@@ -557,6 +558,7 @@ fn a_plant_starved_by_a_fifo_spinner_and_the_drives_take_the_torque_off() {
         let out = OutDir::new(&format!("c4f{attempt}"));
         let mut launched = Running::start(cia402_cmd(&prefix, &out, &["--seconds", "4"]));
         launched.wait_active();
+        // The fault 0.8 s into the session (its time, not a synchronisation).
         std::thread::sleep(Duration::from_millis(800));
         // The spinner's priority is checked from /proc once it runs: a refused SCHED_FIFO
         // would starve nothing and prove nothing.

@@ -136,20 +136,19 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         .expect("POST");
     assert_eq!(refused.status().as_u16(), 415);
 
-    // Choose HIPC, then start case2: it runs with HIPC. A session the supervisor diagnosed as
-    // stopped by a machine stall is noted and run once more.
+    // Choose HIPC, then start case2: it runs with HIPC. A session whose plant stop the robot's
+    // probes blame on the machine is noted and run once more.
     let mut attempt = 1;
     let mut previous: Option<String> = None;
     let summary = loop {
         let summary = hipc_case2(&clinic, &robot, previous.as_deref());
         previous = summary["session_id"].as_str().map(String::from);
-        if summary["final_state"] == "finished" || attempt == 2 || !machine_stall(&summary) {
+        let stall = unexpected_stop_explained(&summary);
+        let Some(why) = stall.filter(|_| summary["final_state"] != "finished" && attempt < 2)
+        else {
             break summary;
-        }
-        note_retry(
-            "the_daemon_starts_sessions",
-            &summary["failure"].to_string(),
-        );
+        };
+        note_retry("the_daemon_starts_sessions", &why);
         attempt += 1;
         clinic.wait_for("idle again", Duration::from_secs(5), |c| {
             c.robot(&robot).filter(|r| r["info"]["state"] == "idle")
@@ -357,8 +356,9 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
     let prefix = Prefix::new("cc");
     let browser = Browser::start();
     // The session must be live while the page is checked. On this VM a freeze longer than the
-    // 20 ms hold time now and then ends a session protectively (as it must); an attempt the
-    // supervisor diagnosed as a machine stall is noted and run again with a new robot, once.
+    // 20 ms hold time now and then ends a session protectively (as it must); an attempt whose
+    // stop the robot's probes blame on the machine is noted and run again with a new robot,
+    // once.
     let mut attempt = 1;
     let (_robot, child, out) = loop {
         let robot = robot_id(&format!("c{attempt}"));
@@ -374,12 +374,12 @@ fn the_dashboard_in_headless_chromium_shows_the_robot_plots_live_and_its_stop_bu
             Err(why) if attempt == 1 => {
                 let o = child.wait_with_output().expect("output");
                 let summary = out.summary();
-                if !machine_stall(&summary) {
+                let Some(stall) = unexpected_stop_explained(&summary) else {
                     panic!("{why}: {summary}\n{}", stderr(&o));
-                }
+                };
                 note_retry(
                     "the_dashboard_in_headless_chromium",
-                    &format!("{why}: {}", summary["failure"]),
+                    &format!("{why}: {stall}"),
                 );
                 attempt += 1;
             }

@@ -34,23 +34,15 @@ struct Faulted {
 }
 
 /// A session with a fault from [`FAULT_TICK`]; run once more (noted) if it stopped before the
-/// fault and the supervisor diagnosed a machine stall, or the probes saw one just before.
+/// fault and the probes caught the machine stalling for it (the fault cannot buy this retry:
+/// it had not happened).
 fn launch_with(tag: &str, fault: &str) -> (Faulted, Prefix) {
     let (f, prefix) = launch_once(tag, fault);
     let early = f.summary["plant_stop"]["tick"]
         .as_u64()
         .is_some_and(|t| t < FAULT_TICK);
-    // The 25 ms before the stop: the hold time and the supervisor's drain.
-    let stalled_before = f.summary["plant_stop"]["timestamp_ns"]
-        .as_u64()
-        .is_some_and(|t| {
-            !machine_stalls_within(&f.summary, t.saturating_sub(25_000_000), t).is_empty()
-        });
-    if early && (machine_stall(&f.summary) || stalled_before) {
-        note_retry(
-            &format!("faults {fault}"),
-            &f.summary["failure"].to_string(),
-        );
+    if let (true, Some(why)) = (early, unexpected_stop_explained(&f.summary)) {
+        note_retry(&format!("faults {fault}"), &why);
         drop(prefix);
         return launch_once(&format!("{tag}r"), fault);
     }
@@ -646,8 +638,14 @@ fn supervisor_lost(sig: i32, tag: &str) {
     const PLANT_STOP_BOUND_NS: u64 = 200_000_000;
     let _one_at_a_time = realtime_lock();
     let (mut launched, prefix, out) = running_session(tag);
-    // A second more (not a synchronisation): the recording has closed chunks to recover.
-    std::thread::sleep(Duration::from_millis(1000));
+    // The recording must hold something to recover: wait until its `.part` has the ticks the
+    // recovery is checked for below.
+    poll_every(
+        Duration::from_millis(50),
+        "tick 500 readable in the recording",
+        Duration::from_secs(10),
+        || (out.readable_tick_in_part()? >= 500).then_some(()),
+    );
     let supervisor = launched.child.id() as i32;
     let killed = Instant::now();
     let killed_unix_ns = unix_now_ns();

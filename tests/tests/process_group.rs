@@ -93,10 +93,11 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
     let out = OutDir::new("kc");
     // The session must still be running at the kill. On this VM a freeze of the whole machine
     // longer than the 20 ms hold time now and then stops a session protectively before that
-    // (as it must); an attempt the supervisor diagnosed so is noted and run again, once.
+    // (as it must); an attempt whose stop the probes blame on the machine is noted and run
+    // again, once.
     let mut attempt = 1;
     let running = loop {
-        let mut running = Running::start(launch_cmd(
+        let running = Running::start(launch_cmd(
             &session("case1"),
             &prefix,
             &out,
@@ -104,21 +105,22 @@ fn sigkill_of_the_controller_stops_the_plant_within_the_hold_time_and_is_named()
         ));
         let pid = wait_for_process(&["rehab-controller", &prefix.0], Duration::from_secs(10));
         running.wait_active();
-        // The kill half a second into the session (its time, not a synchronisation).
+        // The kill half a second into the session (its time, not a synchronisation), if the
+        // session is still active by the supervisor's log (not by the process's exit, which
+        // comes only after the record is written).
         std::thread::sleep(Duration::from_millis(500));
-        if !running.exited() || attempt == 2 {
+        if !running.log().contains("session Active →") || attempt == 2 {
             kill(pid, libc::SIGKILL);
             break running;
         }
         let (_, log) = running.finish(Duration::from_secs(5));
         let summary = out.summary();
-        assert!(
-            machine_stall(&summary),
-            "the session ended before the kill, and not for a machine stall: {summary}\n{log}"
-        );
+        let why = unexpected_stop_explained(&summary).unwrap_or_else(|| {
+            panic!("the session ended before the kill, unexplained by the probes: {summary}\n{log}")
+        });
         note_retry(
             "sigkill_of_the_controller",
-            &format!("the session ended before the kill: {}", summary["failure"]),
+            &format!("the session ended before the kill: {why}"),
         );
         attempt += 1;
     };

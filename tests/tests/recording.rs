@@ -55,11 +55,12 @@ fn joint_state_ticks(bytes: &[u8], lenient: bool) -> Vec<(u64, u64)> {
     out
 }
 
-/// Attempts at a session the supervisor says a machine stall stopped (each retry noted).
+/// Attempts at a session whose stop the probes blame on the machine (each retry noted).
 const ATTEMPTS: usize = 3;
 
-/// A session for replay; one the supervisor says a machine stall stopped (the hold time runs
-/// on the wall clock in lockstep too) runs again, noted, up to [`ATTEMPTS`] times.
+/// A session for replay; one whose plant stop the probes explain by a stall of the machine
+/// (the hold time runs on the wall clock in lockstep too) runs again, noted, up to
+/// [`ATTEMPTS`] times.
 fn recorded_session(tag: &str, args: &[&str]) -> (OutDir, serde_json::Value) {
     let _one_at_a_time = realtime_lock();
     for attempt in 0..ATTEMPTS {
@@ -72,9 +73,11 @@ fn recorded_session(tag: &str, args: &[&str]) -> (OutDir, serde_json::Value) {
             Duration::from_secs(120),
         );
         let s = out.summary();
-        if attempt + 1 < ATTEMPTS && !o.status.success() && machine_stall(&s) {
-            note_retry(&format!("recording {tag}"), &s["failure"].to_string());
-            continue;
+        if attempt + 1 < ATTEMPTS && !o.status.success() {
+            if let Some(why) = unexpected_stop_explained(&s) {
+                note_retry(&format!("recording {tag}"), &why);
+                continue;
+            }
         }
         assert!(o.status.success(), "{s}\n{}", stderr(&o));
         return (out, s);
@@ -335,9 +338,10 @@ fn a_full_disk_leaves_the_loop_running_and_the_record_incomplete_but_readable() 
         let o = wait_output(spawn(cmd), Duration::from_secs(60));
         let s = out.summary();
         attempt += 1;
-        if o.status.code() != Some(5) && machine_stall(&s) && attempt < ATTEMPTS {
+        let stall = unexpected_stop_explained(&s).filter(|_| attempt < ATTEMPTS);
+        if let (false, Some(why)) = (o.status.code() == Some(5), stall) {
             // A stall stopped the loop before the disk filled: not what this test is about.
-            note_retry("recording full disk", &s["failure"].to_string());
+            note_retry("recording full disk", &why);
             continue;
         }
         break (o, s, prefix, out);
@@ -481,12 +485,11 @@ fn the_supervisors_memory_does_not_grow_with_the_sessions_length() {
                 &["--seconds", seconds, "--no-telemetry", "--mode", "lockstep"],
             ));
             let s = out.summary();
-            if attempt + 1 < ATTEMPTS && !o.status.success() && machine_stall(&s) {
-                note_retry(
-                    &format!("recording memory {tag}"),
-                    &s["failure"].to_string(),
-                );
-                continue;
+            if attempt + 1 < ATTEMPTS && !o.status.success() {
+                if let Some(why) = unexpected_stop_explained(&s) {
+                    note_retry(&format!("recording memory {tag}"), &why);
+                    continue;
+                }
             }
             assert!(o.status.success(), "{s}");
             return s["supervisor_peak_rss_kib"].as_u64().expect("peak RSS");

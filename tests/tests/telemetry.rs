@@ -40,9 +40,9 @@ fn frames_of(samples: &[Vec<u8>]) -> BTreeMap<u64, Frame> {
         .collect()
 }
 
-/// A real-time session that the supervisor diagnosed as stopped by a machine stall (the
-/// machine starved the loop: it stopped protectively, as it must) is not what these tests
-/// check: such an attempt is noted where the test command's output shows it, and run once more.
+/// A real-time session whose plant stop the probes explain by a stall of the machine (it
+/// starved the loop: the plant stopped protectively, as it must) is not what these tests check:
+/// such an attempt is noted where the test command's output shows it, and run once more.
 fn with_one_retry(name: &str, f: fn(&str) -> Result<(), String>) {
     let _one_at_a_time = realtime_lock();
     if let Err(why) = f("1") {
@@ -52,10 +52,9 @@ fn with_one_retry(name: &str, f: fn(&str) -> Result<(), String>) {
 }
 
 fn stopped_by_a_freeze(out: &OutDir) -> Result<(), String> {
-    let s = out.summary();
-    match machine_stall(&s) {
-        true => Err(format!("machine stall diagnosed: {}", s["failure"])),
-        false => Ok(()),
+    match unexpected_stop_explained(&out.summary()) {
+        Some(why) => Err(why),
+        None => Ok(()),
     }
 }
 
@@ -332,7 +331,8 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
         (Some(true), Some("paused")),
         "{r}"
     );
-    // While paused, time stands still: no new frames beyond what was in flight.
+    // While paused, time stands still: no new frames beyond what was in flight. An absence
+    // is seen only over a window: drain what was in flight for 300 ms, then watch 500 ms.
     std::thread::sleep(Duration::from_millis(300));
     while frames.try_recv().ok().flatten().is_some() {}
     std::thread::sleep(Duration::from_millis(500));
@@ -543,22 +543,26 @@ fn port_frees_up(attempt: &str) -> Result<(), String> {
     let (prefix, out) = (Prefix::new("pf"), OutDir::new(&format!("pf{attempt}")));
     let mut args = telemetry_args("10", &robot, &loc);
     args.extend(["--mode", "realtime", "--zenoh-listen", &endpoint].map(String::from));
-    let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &args));
-    // The fault: the port the robot listens on is held for the first 2 s of the run.
-    std::thread::sleep(Duration::from_secs(2));
+    let running = Running::start(launch_cmd(&session("case1"), &prefix, &out, &args));
+    running.wait_active();
+    // The fault: the port the robot listens on is still held for the session's first second
+    // (a duration the fault lasts: no state to wait on).
+    std::thread::sleep(Duration::from_secs(1));
     drop(taken);
     let first = frames
         .recv_timeout(Duration::from_secs(8))
         .ok()
         .flatten()
         .map(|s| Frame::decode(&s.payload().to_bytes()).expect("a frame"));
-    let o = wait_output(child, Duration::from_secs(30));
-    assert!(o.status.success(), "{}", stderr(&o));
+    let (code, log) = running.finish(Duration::from_secs(30));
+    assert_eq!(code, Some(0), "{log}");
     stopped_by_a_freeze(&out)?;
     let summary = out.summary();
     assert_eq!(summary["outcome"], "finished", "{summary}");
     let first = first.expect("no frame reached the clinic after the port was let go");
-    // It went online mid-session: its first frame is from well into the run.
+    // It went online mid-session: its first frame is from after the held second (1000 ticks
+    // at 1 kHz; half of that allows for periods lost to overruns, which the bound on missed
+    // ticks below limits).
     let first_tick = first.samples[0].tick;
     assert!(first_tick > 500, "first frame at tick {first_tick}");
     let notes = telemetry_notes(&summary);
