@@ -565,12 +565,27 @@ pub trait Sample: Copy {
     fn field_mut(&mut self, i: usize) -> Option<&mut [f64; 2]>;
 
     /// The first value field with a component non-finite or beyond [`PLAUSIBLE_MAGNITUDE`].
-    fn first_corrupt_field(&self) -> Option<usize> {
-        (0..Self::FIELDS.len()).find(|&i| {
-            self.field(i)
-                .is_some_and(|f| !f.iter().all(|&x| is_plausible(x)))
-        })
+    /// One pass over the fields in place, without a branch per value (every command and
+    /// sample of every tick goes through it).
+    fn first_corrupt_field(&self) -> Option<usize>;
+}
+
+/// Whether both components are plausible, without a branch: `|x| ≤ M` is false for NaN and
+/// for ±∞, so it is [`is_plausible`] in one comparison.
+#[inline(always)]
+fn pair_plausible(f: &[f64; 2]) -> bool {
+    (f[0].abs() <= PLAUSIBLE_MAGNITUDE) & (f[1].abs() <= PLAUSIBLE_MAGNITUDE)
+}
+
+/// The index of the first field that is not [`pair_plausible`]: a bit per field, then the
+/// lowest set bit.
+#[inline(always)]
+fn first_implausible(fields: &[&[f64; 2]]) -> Option<usize> {
+    let mut bad = 0u32;
+    for (i, f) in fields.iter().enumerate() {
+        bad |= (!pair_plausible(f) as u32) << i;
     }
+    (bad != 0).then(|| bad.trailing_zeros() as usize)
 }
 
 macro_rules! impl_sample {
@@ -591,6 +606,9 @@ macro_rules! impl_sample {
             }
             fn field_mut(&mut self, i: usize) -> Option<&mut [f64; 2]> {
                 [$(&mut self.$f),*].into_iter().nth(i)
+            }
+            fn first_corrupt_field(&self) -> Option<usize> {
+                first_implausible(&[$(&self.$f),*])
             }
         }
     };
@@ -658,5 +676,69 @@ impl StageOutput for TorqueCommand {
     }
     fn set_fault(&mut self, code: u8) {
         self.fault = code;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition the one-pass check must equal: the first field with a component that is
+    /// not [`is_plausible`].
+    fn naive<S: Sample>(s: &S) -> Option<usize> {
+        (0..S::FIELDS.len()).find(|&i| {
+            s.field(i)
+                .is_some_and(|f| !f.iter().all(|&x| is_plausible(x)))
+        })
+    }
+
+    fn agrees_on_every_corruption<S: Sample + Default>() {
+        let values = [
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            PLAUSIBLE_MAGNITUDE * (1.0 + f64::EPSILON),
+            -PLAUSIBLE_MAGNITUDE * 2.0,
+            PLAUSIBLE_MAGNITUDE,
+            -PLAUSIBLE_MAGNITUDE,
+            0.0,
+            1.5,
+        ];
+        let n = S::FIELDS.len();
+        let mut corrupt_seen = 0;
+        for first in 0..n {
+            for second in first..n {
+                for (&x, &y) in values.iter().zip(values.iter().rev()) {
+                    for component in 0..2 {
+                        let mut s = S::default();
+                        s.field_mut(first).unwrap()[component] = x;
+                        s.field_mut(second).unwrap()[1 - component] = y;
+                        assert_eq!(
+                            s.first_corrupt_field(),
+                            naive(&s),
+                            "fields {first},{second}: {x}, {y}"
+                        );
+                        corrupt_seen += s.first_corrupt_field().is_some() as u32;
+                    }
+                }
+            }
+        }
+        // Both answers occur: the sweep is not all-clean or all-corrupt.
+        assert!(corrupt_seen > 0 && S::default().first_corrupt_field().is_none());
+    }
+
+    #[test]
+    fn the_one_pass_check_equals_the_definition_for_every_sample() {
+        agrees_on_every_corruption::<JointState>();
+        agrees_on_every_corruption::<Estimate>();
+        agrees_on_every_corruption::<TorqueCommand>();
+        let mut c = TorqueCommand::default();
+        c.k_hat[1] = f64::NAN;
+        c.theta_r[0] = f64::INFINITY;
+        assert_eq!(c.first_corrupt_field(), Some(1), "the lowest index wins");
+        assert_eq!(
+            PLAUSIBLE_MAGNITUDE.abs() <= PLAUSIBLE_MAGNITUDE,
+            is_plausible(PLAUSIBLE_MAGNITUDE)
+        );
     }
 }
