@@ -21,7 +21,7 @@
 use nalgebra::Matrix3;
 
 use crate::config::{EsoConfig, EsoForm};
-use crate::robot::{solve2, RobotModel, Vec2};
+use crate::robot::{sin_cos, solve2, RobotModel, Vec2};
 use crate::safety::EstimatorFault;
 use crate::samples::{a, v, Estimate, JointState, Sample};
 
@@ -172,7 +172,7 @@ impl Eso {
                 self.disturbance[j] = dist + lc[2] * innovation;
             }
         }
-        let (s2, c2) = input.theta[1].sin_cos();
+        let (s2, c2) = sin_cos(input.theta[1]);
         self.prev_s2c2 = (s2, c2);
         let tau_h_hat = match self.form {
             EsoForm::ModelAssisted => self.model.mass_matrix_s2(s2) * self.disturbance,

@@ -8,7 +8,7 @@
 use crate::config::ExerciseConfig;
 use std::sync::Arc;
 
-use crate::robot::{inverse2, RobotModel, Trig, Vec2};
+use crate::robot::{inverse2, sin_cos, RobotModel, Trig, Vec2};
 
 /// Joint reference at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -82,7 +82,7 @@ impl Exercise {
 
     /// End point on the ellipse at time t.
     pub fn point(&self, t: f64) -> Vec2 {
-        let (s, c) = (self.omega * t + self.phase0).sin_cos();
+        let (s, c) = sin_cos(self.omega * t + self.phase0);
         self.centre + Vec2::new(self.a * c, self.b * s)
     }
 
@@ -90,7 +90,7 @@ impl Exercise {
     /// A point that still fails inverse kinematics (it cannot after the check) holds the
     /// centre's posture rather than producing NaN.
     pub fn reference(&self, t: f64) -> JointReference {
-        let (s, c) = (self.omega * t + self.phase0).sin_cos();
+        let (s, c) = sin_cos(self.omega * t + self.phase0);
         let p = self.centre + Vec2::new(self.a * c, self.b * s);
         let p_dot = Vec2::new(-self.a * s, self.b * c) * self.omega;
         let p_ddot = Vec2::new(-self.a * c, -self.b * s) * (self.omega * self.omega);

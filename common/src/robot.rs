@@ -82,8 +82,8 @@ pub struct Trig {
 impl Trig {
     /// The sines and cosines of the angles θ.
     pub fn new(theta: &Vec2) -> Trig {
-        let (s1, c1) = theta[0].sin_cos();
-        let (s2, c2) = theta[1].sin_cos();
+        let (s1, c1) = sin_cos(theta[0]);
+        let (s2, c2) = sin_cos(theta[1]);
         // sin/cos of θ1+θ2 from the two pairs: one fewer transcendental call.
         Trig {
             s1,
@@ -197,7 +197,7 @@ impl RobotModel {
 
     /// Mass matrix (ERRATA, matches eqs. 13/15).
     pub fn mass_matrix(&self, theta: &Vec2) -> Mat2 {
-        self.mass_matrix_s2(theta[1].sin())
+        self.mass_matrix_s2(sin_cos(theta[1]).0)
     }
 
     /// As [`RobotModel::mass_matrix`], with sin θ2 given.
@@ -211,7 +211,7 @@ impl RobotModel {
 
     /// Christoffel-form Coriolis/centrifugal matrix, C = c·[[−θ̇2, −(θ̇1+θ̇2)], [θ̇1, 0]].
     pub fn coriolis_matrix(&self, theta: &Vec2, theta_dot: &Vec2) -> Mat2 {
-        self.coriolis_matrix_c2(theta[1].cos(), theta_dot)
+        self.coriolis_matrix_c2(sin_cos(theta[1]).1, theta_dot)
     }
 
     /// As [`RobotModel::coriolis_matrix`], with cos θ2 given.
@@ -227,14 +227,14 @@ impl RobotModel {
 
     /// dM/dt along a motion (only θ2 enters M).
     pub fn mass_matrix_dot(&self, theta: &Vec2, theta_dot: &Vec2) -> Mat2 {
-        let c = self.me * self.l1 * self.l2 * theta[1].cos();
+        let c = self.me * self.l1 * self.l2 * sin_cos(theta[1]).1;
         let w2 = theta_dot[1];
         Mat2::new(-2.0 * c * w2, -c * w2, -c * w2, 0.0)
     }
 
     /// θ̈ = M⁻¹(τ_total − Cθ̇).
     pub fn forward_dynamics(&self, theta: &Vec2, theta_dot: &Vec2, tau_total: &Vec2) -> Vec2 {
-        let (s2, c2) = theta[1].sin_cos();
+        let (s2, c2) = sin_cos(theta[1]);
         self.forward_dynamics_sc(s2, c2, theta_dot, tau_total)
     }
 
@@ -274,6 +274,16 @@ pub fn inverse2(a: &Mat2) -> Mat2 {
     Mat2::new(a[(1, 1)], -a[(0, 1)], -a[(1, 0)], a[(0, 0)]) * inv_det
 }
 
+/// sin x and cos x, to within one unit in the last place: the pure-Rust port of musl's
+/// kernels (the `libm` crate). Every stage's per-tick trigonometry goes through it: it is a
+/// third faster here than the system's libm (BENCHMARKS.md, "The simulation's speed"), inlined
+/// where it is used, and the same bits in every process of the group and on every machine
+/// with IEEE-754 doubles (no FMA contraction, no library version to differ).
+#[inline]
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    libm::sincos(x)
+}
+
 /// Joint position and velocity.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmState {
@@ -290,7 +300,7 @@ pub struct ArmState {
 #[inline]
 pub fn sin_cos_offset(s: f64, c: f64, theta: f64, delta: f64) -> (f64, f64) {
     if delta.abs() > 1e-2 {
-        return (theta + delta).sin_cos();
+        return sin_cos(theta + delta);
     }
     // Horner form with reciprocal constants (a division would cost more than libm).
     const S3: f64 = 1.0 / 6.0;

@@ -12,7 +12,7 @@
 
 use crate::config::{ImpedanceConfig, RlsConfig};
 use crate::control::rls::Rls2;
-use crate::robot::{solve2, Mat2, RobotModel, Vec2};
+use crate::robot::{sin_cos, solve2, Mat2, RobotModel, Vec2};
 
 /// Where the fixed impedance takes θ̈ from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -86,7 +86,7 @@ impl FixedImpedance {
 
     /// τ and τ_i for one tick (eq. 30).
     pub fn step(&mut self, x: &ImpedanceInput, _dt: f64) -> ImpedanceOutput {
-        let (s2, c2) = x.theta[1].sin_cos();
+        let (s2, c2) = sin_cos(x.theta[1]);
         let m = self.model.mass_matrix_s2(s2);
         let bias = self.model.coriolis_matrix_c2(c2, &x.theta_dot) * x.theta_dot;
         let spring_damper = x.e_dot * self.d_i + x.e * self.k_i;

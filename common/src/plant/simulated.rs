@@ -5,7 +5,7 @@
 use super::{Driver, Reading};
 use crate::config::SessionConfig;
 use crate::patient::{TooManyWindows, VirtualPatient};
-use crate::robot::{rk4_step, ArmState, RobotModel, Vec2};
+use crate::robot::{rk4_step, sin_cos, ArmState, RobotModel, Vec2};
 
 /// The simulated arm and its virtual patient (RK4 over each period, the torque held): the
 /// embedded default driver.
@@ -37,7 +37,7 @@ impl SimulatedArm {
             model,
             patient,
             state,
-            sc2: theta0[1].sin_cos(),
+            sc2: sin_cos(theta0[1]),
             tick: 0,
             dt: cfg.control_period_s,
             substeps: cfg.robot.integrator_substeps,
@@ -70,7 +70,7 @@ impl SimulatedArm {
             let sc2 = if i == 0 {
                 self.sc2
             } else {
-                self.state.theta[1].sin_cos()
+                sin_cos(self.state.theta[1])
             };
             self.state = rk4_step(
                 &self.model,
@@ -83,7 +83,7 @@ impl SimulatedArm {
             );
         }
         self.tick += 1;
-        self.sc2 = self.state.theta[1].sin_cos();
+        self.sc2 = sin_cos(self.state.theta[1]);
         self.patient
             .begin_tick(self.tick as f64 * self.dt, &self.state);
     }
