@@ -85,6 +85,8 @@ pub struct MetricsAccumulator {
     k_hat_range: [[f64; 2]; 2],
     non_finite_ticks: u64,
     protective_stop: Option<(u64, StopReason)>,
+    /// p(θ_d) of the last tick added (NaN after a non-finite tick).
+    endpoint_desired_last: Vec2,
 }
 
 /// The metrics of one session, as printed and published.
@@ -195,7 +197,7 @@ pub fn reduction(baseline: f64, proposed: f64) -> f64 {
 }
 
 fn finite(x: &[f64; 2]) -> bool {
-    x[0].is_finite() && x[1].is_finite()
+    x[0].is_finite() & x[1].is_finite()
 }
 
 impl MetricsAccumulator {
@@ -222,29 +224,39 @@ impl MetricsAccumulator {
             k_hat_range: [[f64::INFINITY, f64::NEG_INFINITY]; 2],
             non_finite_ticks: 0,
             protective_stop: None,
+            endpoint_desired_last: Vec2::repeat(f64::NAN),
         }
+    }
+
+    /// p(θ_d), the admittance's desired end point, of the last tick added (NaN if that tick
+    /// was not finite): computed once for the metrics, read by whoever else needs it (the
+    /// tuning's fitness) instead of a second forward kinematics.
+    pub fn endpoint_desired(&self) -> Vec2 {
+        self.endpoint_desired_last
     }
 
     /// Adds one tick.
     pub fn step(&mut self, r: &TickRecord) {
         let (js, est, cmd) = (&r.joint_state, &r.estimate, &r.command);
         self.ticks += 1;
+        // By reference and without a branch per value: every tick of every study passes here.
         let all_finite = [
-            js.theta,
-            js.theta_dot,
-            js.endpoint,
-            cmd.endpoint_r,
-            est.tau_h_hat,
-            est.theta_hat_dot,
-            cmd.tau,
-            cmd.theta_d,
-            cmd.d_hat,
-            cmd.k_hat,
+            &js.theta,
+            &js.theta_dot,
+            &js.endpoint,
+            &cmd.endpoint_r,
+            &est.tau_h_hat,
+            &est.theta_hat_dot,
+            &cmd.tau,
+            &cmd.theta_d,
+            &cmd.d_hat,
+            &cmd.k_hat,
         ]
         .iter()
-        .all(finite);
+        .fold(true, |all, x| all & finite(x));
         if !all_finite {
             self.non_finite_ticks += 1;
+            self.endpoint_desired_last = Vec2::repeat(f64::NAN);
             return;
         }
         let tau = v(cmd.tau);
@@ -262,8 +274,9 @@ impl MetricsAccumulator {
             *k = [k[0].min(cmd.k_hat[j]), k[1].max(cmd.k_hat[j])];
         }
         let p = v(js.endpoint);
+        self.endpoint_desired_last = self.model.forward(&v(cmd.theta_d));
         self.endpoint_desired
-            .add((self.model.forward(&v(cmd.theta_d)) - p).norm());
+            .add((self.endpoint_desired_last - p).norm());
         self.endpoint_reference.add((v(cmd.endpoint_r) - p).norm());
         self.work += tau.dot(&v(js.theta_dot)).abs() * self.dt;
         self.torque_squared += tau.norm_squared() * self.dt;

@@ -97,9 +97,25 @@ impl Simulation {
         kind: ControllerKind,
         p: &Perturbation,
     ) -> Result<Simulation, TooManyWindows> {
+        let model = RobotModel::new(&cfg.robot);
+        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        Simulation::perturbed_with_plan(cfg, kind, p, plan)
+    }
+
+    /// As [`Simulation::perturbed`] with the exercise plan already built (a study shares one
+    /// across its points). The plan must be of `cfg`'s exercise, link lengths and period: the
+    /// references depend on nothing else (not on the masses a model error changes), so the
+    /// result is [`Simulation::perturbed`]'s, bit for bit.
+    pub fn perturbed_with_plan(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        p: &Perturbation,
+        plan: ExercisePlan,
+    ) -> Result<Simulation, TooManyWindows> {
         let mut model_cfg = cfg.clone();
         model_cfg.robot = cfg.robot.with_mass_error(p.model_error);
-        let mut sim = Simulation::new(&model_cfg, kind)?;
+        let mut sim =
+            Simulation::with_plan(&model_cfg, kind, AccelerationFeedback::NominalModel, plan)?;
         sim.plant = SimulatedPlant::new(cfg)?;
         sim.metrics = MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s);
         sim.noise = AngleNoise::new(p.angle_noise_rad, p.seed);
@@ -114,6 +130,16 @@ impl Simulation {
     /// Runs the whole session, calling `on_tick` with every tick's samples. No allocation,
     /// no clock and no I/O happen in here beyond what `on_tick` does.
     pub fn run(&mut self, mut on_tick: impl FnMut(&TickRecord)) -> SessionMetrics {
+        self.run_observed(|record, _| on_tick(record))
+    }
+
+    /// As [`Simulation::run`], `on_tick` also seeing the metrics with the tick added (what
+    /// they computed for it, e.g. [`MetricsAccumulator::endpoint_desired`], need not be
+    /// computed again).
+    pub fn run_observed(
+        &mut self,
+        mut on_tick: impl FnMut(&TickRecord, &MetricsAccumulator),
+    ) -> SessionMetrics {
         let dt = self.dt;
         // One record, its samples written in place tick after tick.
         let mut record = TickRecord {
@@ -129,7 +155,7 @@ impl Simulation {
             };
             record.command = self.controller.step_sample(&record.estimate, dt);
             self.metrics.step(&record);
-            on_tick(&record);
+            on_tick(&record, &self.metrics);
             record.joint_state = self.plant.advance(Some(&record.command));
             if self.stop_at_protective_stop
                 && matches!(self.plant.mode(), PlantMode::ProtectiveStop(_))

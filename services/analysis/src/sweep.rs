@@ -30,9 +30,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 use rehab_common::config::{
-    ConfigError, ControllerKind, EdgeShape, PatientModelKind, RlsProjection, SessionConfig,
+    ConfigError, ControllerKind, EdgeShape, ExerciseConfig, PatientModelKind, RlsProjection,
+    SessionConfig,
 };
+use rehab_common::exercise::{Exercise, ExercisePlan};
 use rehab_common::metrics::{reduction, SessionMetrics};
+use rehab_common::robot::RobotModel;
 use rehab_common::sim::{Perturbation, Simulation};
 use serde::{Deserialize, Serialize};
 
@@ -566,15 +569,67 @@ pub fn session_values(cfg: &SessionConfig) -> Vec<(Axis, Value)> {
         .collect()
 }
 
+/// The exercise plan a point can share with the study's session: built once per study, used by
+/// every point whose exercise, link lengths and period are the session's (what the references
+/// depend on; most axes change the patient or the controllers).
+pub struct SharedPlan {
+    key: PlanKey,
+    plan: ExercisePlan,
+}
+
+type PlanKey = (ExerciseConfig, [f64; 2], f64);
+
+fn plan_key(cfg: &SessionConfig) -> PlanKey {
+    (
+        cfg.exercise.clone(),
+        [cfg.robot.link1_length_m, cfg.robot.link2_length_m],
+        cfg.control_period_s,
+    )
+}
+
+impl SharedPlan {
+    /// The plan of the study's own session.
+    pub fn of(study: &Study) -> SharedPlan {
+        let cfg = &study.session;
+        let model = RobotModel::new(&cfg.robot);
+        SharedPlan {
+            key: plan_key(cfg),
+            plan: ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s),
+        }
+    }
+
+    /// The plan for a point's session: the shared one if it fits, else its own.
+    pub fn for_session(&self, cfg: &SessionConfig) -> ExercisePlan {
+        if plan_key(cfg) == self.key {
+            self.plan.clone()
+        } else {
+            let model = RobotModel::new(&cfg.robot);
+            ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s)
+        }
+    }
+}
+
 /// Runs one point: both controllers on the same session (and the same noise).
 pub fn run_point(study: &Study, index: usize, grid: usize, point: &[(Axis, Value)]) -> Row {
+    run_point_with(study, &SharedPlan::of(study), index, grid, point)
+}
+
+/// As [`run_point`], with the study's shared plan.
+pub fn run_point_with(
+    study: &Study,
+    shared: &SharedPlan,
+    index: usize,
+    grid: usize,
+    point: &[(Axis, Value)],
+) -> Row {
     let (mut cfg, mut p) = study.point_config(point);
     p.seed = study
         .seed
         .wrapping_mul(1_000_003)
         .wrapping_add(index as u64);
     let note = raise_limits_for_torque_source(&mut cfg).join("; ");
-    let run = |kind| match Simulation::perturbed(&cfg, kind, &p) {
+    let plan = shared.for_session(&cfg);
+    let run = |kind| match Simulation::perturbed_with_plan(&cfg, kind, &p, plan.clone()) {
         Ok(mut sim) => Some(sim.run(|_| {})),
         Err(_) => None,
     };
@@ -617,11 +672,12 @@ fn empty(cfg: &SessionConfig) -> SessionMetrics {
 pub fn run(study: &Study, progress: &(dyn Fn(usize) + Sync)) -> Vec<Row> {
     let points = study.points();
     let done = AtomicUsize::new(0);
+    let shared = SharedPlan::of(study);
     points
         .par_iter()
         .enumerate()
         .map(|(i, (g, point))| {
-            let row = run_point(study, i, *g, point);
+            let row = run_point_with(study, &shared, i, *g, point);
             progress(done.fetch_add(1, Ordering::Relaxed) + 1);
             row
         })

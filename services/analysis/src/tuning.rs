@@ -312,7 +312,6 @@ pub struct PdFitness {
     kind: ControllerKind,
     reference: FitnessReference,
     plan: ExercisePlan,
-    model: RobotModel,
     /// Fitness of an unstable candidate.
     pub penalty: f64,
 }
@@ -339,7 +338,6 @@ impl PdFitness {
             kind,
             reference,
             plan,
-            model,
             penalty,
         }
     }
@@ -358,11 +356,13 @@ impl PdFitness {
         .map_err(|_| Instability::NonFinite)?;
         sim.stop_at_protective_stop = true;
         let dt = cfg.control_period_s;
-        let (model, reference) = (self.model, self.reference);
+        let reference = self.reference;
         let mut iae = 0.0;
-        let m = sim.run(|r| {
+        let m = sim.run_observed(|r, metrics| {
             let target = match reference {
-                FitnessReference::Desired => model.forward(&v(r.command.theta_d)),
+                // p(θ_d) as the metrics computed it for this tick (the same function of the
+                // same model: the same bits as computing it here).
+                FitnessReference::Desired => metrics.endpoint_desired(),
                 FitnessReference::Exercise => v(r.command.endpoint_r),
             };
             let e = target - v(r.joint_state.endpoint);

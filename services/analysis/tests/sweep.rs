@@ -278,3 +278,45 @@ axes = [
     assert_ne!(other[2].haipc, rows[2].haipc, "noise: it does");
     assert_eq!(rows[2].point[0], (Axis::AngleNoiseRad, Value::Number(1e-3)));
 }
+
+#[test]
+fn a_point_with_a_model_error_shares_the_studys_plan_and_equals_its_own_session_bit_for_bit() {
+    // The study's plan is built on the true robot; this point's controller models the masses
+    // 20 % off. The references depend only on the exercise, the lengths and the period, so
+    // the shared plan must give exactly what the point's own session gives.
+    let f = StudyFile::new(
+        "model-error",
+        r#"
+seed = 5
+[[grid]]
+name = "model_error"
+axes = [{ axis = "model_error", values = [0.2] }]
+"#,
+    );
+    let study = f.load();
+    let rows = run_on(1, &study);
+    assert_eq!(rows.len(), 1);
+    let (_, point) = &study.points()[0];
+    let (cfg, mut p) = study.point_config(point);
+    assert_eq!(p.model_error, 0.2, "the point carries its model error");
+    p.seed = study.seed.wrapping_mul(1_000_003);
+    for (kind, got) in [
+        (ControllerKind::Hipc, &rows[0].hipc),
+        (ControllerKind::Haipc, &rows[0].haipc),
+    ] {
+        let m = Simulation::perturbed(&cfg, kind, &p).unwrap().run(|_| {});
+        assert_eq!(
+            got.control_tau_sae.to_bits(),
+            m.control_torque.sae.to_bits(),
+            "{kind:?}"
+        );
+        assert_eq!(
+            got.contact_tau_error_sae.to_bits(),
+            m.contact_torque_error.sae.to_bits(),
+            "{kind:?}"
+        );
+        // The model error changed the session (the comparison is not vacuous).
+        let exact = Simulation::new(&cfg, kind).unwrap().run(|_| {});
+        assert_ne!(exact.control_torque.sae, m.control_torque.sae, "{kind:?}");
+    }
+}
