@@ -202,11 +202,7 @@ impl RobotModel {
 
     /// As [`RobotModel::mass_matrix`], with sin θ2 given.
     pub fn mass_matrix_s2(&self, s2: f64) -> Mat2 {
-        let (l1, l2, me) = (self.l1, self.l2, self.me);
-        let m11 = self.i1 + self.m2 * l1 * l1 + me * (l1 * l1 + l2 * l2) - 2.0 * me * l1 * l2 * s2;
-        let m12 = me * l2 * l2 - me * l1 * l2 * s2;
-        let m22 = self.i2 + me * l2 * l2;
-        Mat2::new(m11, m12, m12, m22)
+        MassCoefficients::of(self).mass_matrix_s2(s2)
     }
 
     /// Christoffel-form Coriolis/centrifugal matrix, C = c·[[−θ̇2, −(θ̇1+θ̇2)], [θ̇1, 0]].
@@ -216,13 +212,7 @@ impl RobotModel {
 
     /// As [`RobotModel::coriolis_matrix`], with cos θ2 given.
     pub fn coriolis_matrix_c2(&self, c2: f64, theta_dot: &Vec2) -> Mat2 {
-        let c = self.me * self.l1 * self.l2 * c2;
-        Mat2::new(
-            -c * theta_dot[1],
-            -c * (theta_dot[0] + theta_dot[1]),
-            c * theta_dot[0],
-            0.0,
-        )
+        MassCoefficients::of(self).coriolis_matrix_c2(c2, theta_dot)
     }
 
     /// dM/dt along a motion (only θ2 enters M).
@@ -246,14 +236,79 @@ impl RobotModel {
         theta_dot: &Vec2,
         tau_total: &Vec2,
     ) -> Vec2 {
-        let m = self.mass_matrix_s2(s2);
-        let rhs = tau_total - self.coriolis_matrix_c2(c2, theta_dot) * theta_dot;
-        solve2(&m, &rhs)
+        MassCoefficients::of(self).forward_dynamics_sc(s2, c2, theta_dot, tau_total)
     }
 
     /// The arm's kinetic energy ½ θ̇ᵀ M(θ) θ̇, J.
     pub fn kinetic_energy(&self, theta: &Vec2, theta_dot: &Vec2) -> f64 {
         0.5 * theta_dot.dot(&(self.mass_matrix(theta) * theta_dot))
+    }
+}
+
+/// The parts of M(θ) and C(θ, θ̇) that do not depend on the state, computed once per model
+/// use (RK4 evaluates the dynamics four times a step): M = [[a − 2b s2, g − b s2], [g − b s2,
+/// m22]] and C's c = b c2, with a = I1 + m2 l1² + me(l1² + l2²), b = me l1 l2, g = me l2²,
+/// m22 = I2 + me l2². Each product is formed in the order the expanded formula forms it, so
+/// the matrices are the same bits as computing them whole.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MassCoefficients {
+    /// I1 + m2 l1² + me(l1² + l2²), kg·m².
+    pub a: f64,
+    /// 2 me l1 l2, kg·m².
+    pub two_b: f64,
+    /// me l1 l2, kg·m².
+    pub b: f64,
+    /// me l2², kg·m².
+    pub g: f64,
+    /// I2 + me l2², kg·m².
+    pub m22: f64,
+}
+
+impl MassCoefficients {
+    /// The coefficients of a model.
+    #[inline]
+    pub fn of(m: &RobotModel) -> MassCoefficients {
+        let (l1, l2, me) = (m.l1, m.l2, m.me);
+        MassCoefficients {
+            a: m.i1 + m.m2 * l1 * l1 + me * (l1 * l1 + l2 * l2),
+            two_b: 2.0 * me * l1 * l2,
+            b: me * l1 * l2,
+            g: me * l2 * l2,
+            m22: m.i2 + me * l2 * l2,
+        }
+    }
+
+    /// M(θ) from sin θ2 (ERRATA, eqs. 13/15).
+    #[inline]
+    pub fn mass_matrix_s2(&self, s2: f64) -> Mat2 {
+        let m12 = self.g - self.b * s2;
+        Mat2::new(self.a - self.two_b * s2, m12, m12, self.m22)
+    }
+
+    /// C(θ, θ̇) from cos θ2, C = c·[[−θ̇2, −(θ̇1+θ̇2)], [θ̇1, 0]], c = me l1 l2 cos θ2.
+    #[inline]
+    pub fn coriolis_matrix_c2(&self, c2: f64, theta_dot: &Vec2) -> Mat2 {
+        let c = self.b * c2;
+        Mat2::new(
+            -c * theta_dot[1],
+            -c * (theta_dot[0] + theta_dot[1]),
+            c * theta_dot[0],
+            0.0,
+        )
+    }
+
+    /// θ̈ = M⁻¹(τ_total − Cθ̇) from sin θ2 and cos θ2.
+    #[inline]
+    pub fn forward_dynamics_sc(
+        &self,
+        s2: f64,
+        c2: f64,
+        theta_dot: &Vec2,
+        tau_total: &Vec2,
+    ) -> Vec2 {
+        let m = self.mass_matrix_s2(s2);
+        let rhs = tau_total - self.coriolis_matrix_c2(c2, theta_dot) * theta_dot;
+        solve2(&m, &rhs)
     }
 }
 
@@ -332,12 +387,13 @@ where
     F: Fn(f64, &ArmState) -> Vec2,
 {
     let (s2, c2) = sc2;
+    let coefficients = MassCoefficients::of(model);
     let deriv = |t: f64, s: &ArmState| -> (Vec2, Vec2) {
         let total = tau + external(t, s);
         let (s2s, c2s) = sin_cos_offset(s2, c2, state.theta[1], s.theta[1] - state.theta[1]);
         (
             s.theta_dot,
-            model.forward_dynamics_sc(s2s, c2s, &s.theta_dot, &total),
+            coefficients.forward_dynamics_sc(s2s, c2s, &s.theta_dot, &total),
         )
     };
     let add = |s: &ArmState, d: &(Vec2, Vec2), k: f64| ArmState {
@@ -367,6 +423,30 @@ mod tests {
             m2: 0.8,
             i2: 0.02,
             me: 0.3,
+        }
+    }
+
+    #[test]
+    fn the_coefficients_give_the_expanded_formulas_bit_for_bit() {
+        let model = default_model();
+        let k = MassCoefficients::of(&model);
+        let (l1, l2, me) = (model.l1, model.l2, model.me);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..10_000 {
+            let (s2, c2) = sin_cos(rng.gen_range(-1.5..1.5));
+            let w = Vec2::new(rng.gen_range(-5.0..5.0), rng.gen_range(-5.0..5.0));
+            let m11 =
+                model.i1 + model.m2 * l1 * l1 + me * (l1 * l1 + l2 * l2) - 2.0 * me * l1 * l2 * s2;
+            let m12 = me * l2 * l2 - me * l1 * l2 * s2;
+            let m22 = model.i2 + me * l2 * l2;
+            assert_eq!(
+                k.mass_matrix_s2(s2),
+                Mat2::new(m11, m12, m12, m22),
+                "s2 = {s2}"
+            );
+            let c = me * l1 * l2 * c2;
+            let cm = Mat2::new(-c * w[1], -c * (w[0] + w[1]), c * w[0], 0.0);
+            assert_eq!(k.coriolis_matrix_c2(c2, &w), cm);
         }
     }
 
