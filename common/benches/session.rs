@@ -1,5 +1,8 @@
-//! One 30 s session at 1 kHz per controller (issue: ≥ 5,000× real time, i.e. < 6 ms).
-//! Baseline in the same run: the plant alone (RK4 + patient) for the same 30,000 ticks.
+//! One 30 s session at 1 kHz per controller, built from scratch (the exercise planned) and
+//! run with its metrics. Goal: ≥ 10,000× real time, a session in ≤ 3 ms (BENCHMARKS.md, "The
+//! simulation's speed"). Baseline in the same run: the plant alone (RK4 + patient, behind the
+//! enforcement layer) for the same 30,000 ticks. `scripts/bench-against REV` runs it beside an
+//! earlier commit's build.
 
 use std::path::Path;
 
