@@ -63,7 +63,7 @@ pub struct RobotModel {
 }
 
 /// sin/cos of the angles one evaluation needs, computed once.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Trig {
     /// sin θ1.
     pub s1: f64,

@@ -331,3 +331,32 @@ fn a_driver_error_is_a_protective_stop_naming_joint_node_and_code() {
         PlantMode::ProtectiveStop(StopReason::DriveLost { joint: 0, node: 1 })
     );
 }
+
+#[test]
+fn the_end_point_from_the_arms_own_sines_is_the_forward_kinematics_bit_for_bit() {
+    // The simulated arm hands its sines and cosines of θ to the enforcement layer with the
+    // reading; the end point must be what computing them again gives, on every tick.
+    use rehab_common::robot::{RobotModel, Trig};
+    use rehab_common::samples::v;
+    use rehab_common::sim::Simulation;
+    let cfg = support::load("case1");
+    let model = RobotModel::new(&cfg.robot);
+    let mut sim = Simulation::new(&cfg, ControllerKind::Haipc).unwrap();
+    let mut ticks = 0;
+    sim.run(|r| {
+        let js = &r.joint_state;
+        assert_eq!(
+            js.endpoint,
+            {
+                let p = model.forward(&v(js.theta));
+                [p[0], p[1]]
+            },
+            "tick {}",
+            js.tick
+        );
+        ticks += 1;
+    });
+    let reading = sim.plant.reading();
+    assert_eq!(reading.trig, Some(Trig::new(&reading.theta)));
+    assert_eq!(ticks, cfg.ticks());
+}

@@ -28,6 +28,14 @@ use crate::samples::{
 /// plant's compare the same f64 limit, so only rounding can differ.
 const TORQUE_LIMIT_SLACK: f64 = 1e-9;
 
+/// p(θ) of a reading: from the driver's sines and cosines of θ where it gave them.
+fn endpoint(model: &RobotModel, r: &Reading) -> Vec2 {
+    match &r.trig {
+        Some(t) => model.forward_trig(t),
+        None => model.forward(&r.theta),
+    }
+}
+
 /// A driver behind the enforcement layer: the plant every driver is (the module doc has the
 /// checks, in order).
 #[derive(Debug, Clone)]
@@ -57,9 +65,10 @@ impl<D: Driver> Enforced<D> {
             theta: Vec2::zeros(),
             theta_dot: Vec2::zeros(),
             tau_h_true: None,
+            trig: None,
         });
         let mut plant = Enforced {
-            endpoint: model.forward(&reading.theta),
+            endpoint: endpoint(&model, &reading),
             reading,
             driver,
             model,
@@ -302,7 +311,7 @@ impl<D: Driver> Enforced<D> {
             .all(|x| x.is_finite());
         if finite {
             self.reading = reading;
-            self.endpoint = self.model.forward(&reading.theta);
+            self.endpoint = endpoint(&self.model, &reading);
             if let Some(reason) =
                 self.limits
                     .check_state(&self.endpoint, &reading.theta, &reading.theta_dot)

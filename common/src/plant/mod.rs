@@ -24,7 +24,7 @@
 pub mod enforcement;
 pub mod simulated;
 
-use crate::robot::Vec2;
+use crate::robot::{Trig, Vec2};
 use crate::safety::StopReason;
 
 pub use enforcement::Enforced;
@@ -42,6 +42,10 @@ pub struct Reading {
     pub theta_dot: Vec2,
     /// The patient's true torque where the driver knows it (the simulation), N·m.
     pub tau_h_true: Option<Vec2>,
+    /// The sines and cosines of `theta`, where the driver computed them anyway (the simulated
+    /// arm, for its integrator's next step); the enforcement layer then takes the end point
+    /// from them instead of computing them again. `None` from hardware.
+    pub trig: Option<Trig>,
 }
 
 /// Why a driver could not bring its hardware up or down (configure, activate, deactivate):

@@ -5,7 +5,7 @@
 use super::{Driver, Reading};
 use crate::config::SessionConfig;
 use crate::patient::{TooManyWindows, VirtualPatient};
-use crate::robot::{rk4_step, sin_cos, ArmState, RobotModel, Vec2};
+use crate::robot::{rk4_step, sin_cos, ArmState, RobotModel, Trig, Vec2};
 
 /// The simulated arm and its virtual patient (RK4 over each period, the torque held): the
 /// embedded default driver.
@@ -14,8 +14,9 @@ pub struct SimulatedArm {
     model: RobotModel,
     patient: VirtualPatient,
     state: ArmState,
-    /// sin/cos of θ2 of `state`, for the next step.
-    sc2: (f64, f64),
+    /// sin/cos of the angles of `state`: θ2's for the next step, both for the reading's end
+    /// point.
+    trig: Trig,
     tick: u64,
     dt: f64,
     substeps: u32,
@@ -37,7 +38,7 @@ impl SimulatedArm {
             model,
             patient,
             state,
-            sc2: sin_cos(theta0[1]),
+            trig: Trig::new(&theta0),
             tick: 0,
             dt: cfg.control_period_s,
             substeps: cfg.robot.integrator_substeps,
@@ -58,6 +59,7 @@ impl SimulatedArm {
             theta: self.state.theta,
             theta_dot: self.state.theta_dot,
             tau_h_true: Some(self.patient.torque(t, &self.state)),
+            trig: Some(self.trig),
         }
     }
 
@@ -68,7 +70,7 @@ impl SimulatedArm {
         let patient = &self.patient;
         for i in 0..self.substeps {
             let sc2 = if i == 0 {
-                self.sc2
+                (self.trig.s2, self.trig.c2)
             } else {
                 sin_cos(self.state.theta[1])
             };
@@ -83,7 +85,7 @@ impl SimulatedArm {
             );
         }
         self.tick += 1;
-        self.sc2 = sin_cos(self.state.theta[1]);
+        self.trig = Trig::new(&self.state.theta);
         self.patient
             .begin_tick(self.tick as f64 * self.dt, &self.state);
     }

@@ -123,6 +123,7 @@ impl Cia402Driver {
                 theta: Vec2::zeros(),
                 theta_dot: Vec2::zeros(),
                 tau_h_true: None,
+                trig: None,
             },
         })
     }

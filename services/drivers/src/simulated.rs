@@ -24,6 +24,7 @@ impl Driver for NullDriver {
             theta: self.theta,
             theta_dot: Vec2::zeros(),
             tau_h_true: None,
+            trig: None,
         })
     }
     fn apply(&mut self, _tau: &Vec2) -> Result<(), DriverError> {
