@@ -1,18 +1,30 @@
 //! The virtual patient: the torque τ_h the patient's arm applies to the robot.
 //!
-//! Two models (PARAMETERS.md):
+//! Three models (PARAMETERS.md):
 //! - **Stiff contact**, paper eq. 32 (τ_ext = K_e(θ_d − θ_e)) read as a patient who pushes
 //!   toward an intended posture through a stiff spring-damper: in an active window
 //!   `τ_h = K_e(θ_e − θ) − D_e θ̇` with `θ_e = θ(t_on) + A/K_e` fixed for the window, so the
 //!   torque at onset is exactly A and falls as the robot yields. The default.
 //! - **Torque source**: τ_h(t) = A·w(t) prescribed, rectangular or with raised-cosine edges.
 //!   Against it every controller must, at equilibrium, push back with the full torque.
+//! - **Learning**, for assist-as-needed control to respond to: the patient tracks the exercise
+//!   path with its own effort against its arm's tone, τ_h = a_m·clamp(K(θ_r − θ) + D(θ̇_r − θ̇),
+//!   ±τ_max) − Bθ̇ + tremor, its
+//!   ability a_m in movement m (one lap) growing toward 1 (learning) or fading (fatigue) by a
+//!   fixed fraction per movement, a sinusoidal tremor of seeded phase on top. θ_r is the
+//!   exercise's reference, sampled at each tick boundary (the patient's intent is refreshed at
+//!   the control rate, far above a person's own).
 //!
 //! Windows switch on at tick boundaries for the stiff contact (θ(t_on) is the sampled state of
 //! the first tick at or after the window's start); the torque itself is evaluated inside the
 //! integrator, since it is a physical spring acting on the arm.
 
-use crate::config::{ActiveWindow, EdgeShape, PatientConfig, PatientModelKind};
+use rand::{Rng, SeedableRng};
+
+use crate::config::{
+    ActiveWindow, EdgeShape, LearningPatientConfig, PatientConfig, PatientModelKind,
+};
+use crate::exercise::Exercise;
 use crate::robot::{ArmState, Vec2};
 
 /// At most this many active windows per session (fixed storage: no allocation at run time).
@@ -38,6 +50,97 @@ pub struct VirtualPatient {
     n_windows: usize,
     /// Stiff contact: the engaged window and the intended posture θ_e.
     engaged: Option<(usize, Vec2)>,
+    /// The learning patient's effort (model = learning only).
+    learning: Option<LearningEffort>,
+}
+
+/// The learning patient's effort (module doc): its gains, its ability per movement, and the
+/// exercise's reference for the current tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearningEffort {
+    k: Vec2,
+    d: Vec2,
+    max_nm: Vec2,
+    tone: Vec2,
+    ability_start: f64,
+    change: f64,
+    tremor_nm: Vec2,
+    tremor_rad_s: f64,
+    tremor_phase: Vec2,
+    exercise: Exercise,
+    lap_s: f64,
+    /// θ_r and θ̇_r at the current tick.
+    target: (Vec2, Vec2),
+    /// a_m of the current tick's movement.
+    ability: f64,
+}
+
+impl LearningEffort {
+    /// The effort of a config on an exercise whose lap (one movement) lasts `lap_s`.
+    pub fn new(c: &LearningPatientConfig, exercise: Exercise, lap_s: f64) -> LearningEffort {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(c.seed);
+        let tau = std::f64::consts::TAU;
+        let phase = Vec2::new(rng.gen_range(0.0..tau), rng.gen_range(0.0..tau));
+        let pair = |p: [f64; 2]| Vec2::new(p[0], p[1]);
+        let reference = exercise.reference(0.0);
+        LearningEffort {
+            k: pair(c.effort_stiffness_nm_per_rad),
+            d: pair(c.effort_damping_nms_per_rad),
+            max_nm: pair(c.max_effort_nm),
+            tone: pair(c.passive_damping_nms_per_rad),
+            ability_start: c.ability_start,
+            change: c.ability_change_per_movement,
+            tremor_nm: pair(c.tremor_amplitude_nm),
+            tremor_rad_s: tau * c.tremor_frequency_hz,
+            tremor_phase: phase,
+            exercise,
+            lap_s,
+            target: (reference.theta_r, reference.theta_r_dot),
+            ability: c.ability_start,
+        }
+    }
+
+    /// a_m, the ability in movement m (0-based): a_0 moved by r per movement, in closed form.
+    pub fn ability_of_movement(&self, m: u32) -> f64 {
+        let (a0, r) = (self.ability_start, self.change);
+        let m = m.min(i32::MAX as u32) as i32;
+        if m == 0 || r == 0.0 {
+            // Exactly a_0 (the closed form below would round it).
+            a0
+        } else if r > 0.0 {
+            1.0 - (1.0 - a0) * (1.0 - r).powi(m)
+        } else {
+            a0 * (1.0 + r).powi(m)
+        }
+    }
+
+    /// The ability now.
+    pub fn ability(&self) -> f64 {
+        self.ability
+    }
+
+    fn begin_tick(&mut self, t: f64) {
+        let r = self.exercise.reference(t);
+        self.target = (r.theta_r, r.theta_r_dot);
+        let movement = if self.lap_s > 0.0 {
+            (t / self.lap_s).floor()
+        } else {
+            0.0
+        };
+        self.ability = self.ability_of_movement(movement.clamp(0.0, u32::MAX as f64) as u32);
+    }
+
+    fn torque(&self, t: f64, s: &ArmState) -> Vec2 {
+        let (theta_r, theta_r_dot) = self.target;
+        let effort = (theta_r - s.theta).component_mul(&self.k)
+            + (theta_r_dot - s.theta_dot).component_mul(&self.d);
+        let clamped = effort.zip_map(&self.max_nm, |e, m| e.clamp(-m, m));
+        let tremor = self
+            .tremor_phase
+            .map(|phase| (self.tremor_rad_s * t + phase).sin())
+            .component_mul(&self.tremor_nm);
+        clamped * self.ability - s.theta_dot.component_mul(&self.tone) + tremor
+    }
 }
 
 /// More active windows than the patient holds ([`MAX_WINDOWS`]).
@@ -46,8 +149,13 @@ pub struct VirtualPatient {
 pub struct TooManyWindows(pub usize);
 
 impl VirtualPatient {
-    /// The patient of the config (at most [`MAX_WINDOWS`] windows).
-    pub fn new(c: &PatientConfig) -> Result<VirtualPatient, TooManyWindows> {
+    /// The patient of the config (at most [`MAX_WINDOWS`] windows), on the session's exercise
+    /// (the learning patient tracks it; one lap of `lap_s` is one movement).
+    pub fn new(
+        c: &PatientConfig,
+        exercise: &Exercise,
+        lap_s: f64,
+    ) -> Result<VirtualPatient, TooManyWindows> {
         if c.window.len() > MAX_WINDOWS {
             return Err(TooManyWindows(c.window.len()));
         }
@@ -78,12 +186,23 @@ impl VirtualPatient {
             windows,
             n_windows: c.window.len(),
             engaged: None,
+            learning: match (c.model, &c.learning) {
+                (PatientModelKind::Learning, Some(l)) => {
+                    Some(LearningEffort::new(l, *exercise, lap_s))
+                }
+                _ => None,
+            },
         })
     }
 
     /// Which model it is.
     pub fn kind(&self) -> PatientModelKind {
         self.kind
+    }
+
+    /// The learning patient's effort (`None` for the other models).
+    pub fn learning(&self) -> Option<&LearningEffort> {
+        self.learning.as_ref()
     }
 
     fn window_at(&self, t: f64) -> Option<usize> {
@@ -95,6 +214,9 @@ impl VirtualPatient {
     /// Called by the plant at each tick boundary with the sampled state: engages or releases
     /// the stiff contact.
     pub fn begin_tick(&mut self, t: f64, state: &ArmState) {
+        if let Some(l) = self.learning.as_mut() {
+            l.begin_tick(t);
+        }
         if self.kind != PatientModelKind::StiffContact {
             return;
         }
@@ -128,6 +250,11 @@ impl VirtualPatient {
                 }
                 None => Vec2::zeros(),
             },
+            PatientModelKind::Learning => match &self.learning {
+                Some(l) => l.torque(t, state),
+                // Validation requires the table: without it, a passive patient.
+                None => Vec2::zeros(),
+            },
         }
     }
 
@@ -151,8 +278,19 @@ impl VirtualPatient {
 mod tests {
     use super::*;
 
+    fn session() -> crate::config::SessionConfig {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/session/case1.toml");
+        crate::config::SessionConfig::load(std::path::Path::new(path)).unwrap()
+    }
+
+    fn exercise() -> Exercise {
+        let cfg = session();
+        Exercise::new(&cfg.exercise, &crate::robot::RobotModel::new(&cfg.robot))
+    }
+
     fn config(model: PatientModelKind, edge: EdgeShape) -> PatientConfig {
         PatientConfig {
+            learning: None,
             model,
             contact_stiffness_nm_per_rad: 100.0,
             contact_damping_nms_per_rad: 2.0,
@@ -168,10 +306,11 @@ mod tests {
 
     #[test]
     fn stiff_contact_starts_at_amplitude_and_falls_as_the_robot_yields() {
-        let mut p = VirtualPatient::new(&config(
-            PatientModelKind::StiffContact,
-            EdgeShape::Rectangular,
-        ))
+        let mut p = VirtualPatient::new(
+            &config(PatientModelKind::StiffContact, EdgeShape::Rectangular),
+            &exercise(),
+            10.0,
+        )
         .unwrap();
         let s0 = ArmState {
             theta: Vec2::new(0.1, -0.2),
@@ -193,10 +332,11 @@ mod tests {
 
     #[test]
     fn torque_source_edges() {
-        let p = VirtualPatient::new(&config(
-            PatientModelKind::TorqueSource,
-            EdgeShape::RaisedCosine,
-        ))
+        let p = VirtualPatient::new(
+            &config(PatientModelKind::TorqueSource, EdgeShape::RaisedCosine),
+            &exercise(),
+            10.0,
+        )
         .unwrap();
         let s = ArmState {
             theta: Vec2::zeros(),
@@ -205,12 +345,91 @@ mod tests {
         assert!(p.torque(6.0, &s).norm() < 1e-12);
         assert!((p.torque(6.025, &s) - Vec2::new(2.5, 1.5)).norm() < 1e-9);
         assert!((p.torque(6.5, &s) - Vec2::new(5.0, 3.0)).norm() < 1e-12);
-        let r = VirtualPatient::new(&config(
-            PatientModelKind::TorqueSource,
-            EdgeShape::Rectangular,
-        ))
+        let r = VirtualPatient::new(
+            &config(PatientModelKind::TorqueSource, EdgeShape::Rectangular),
+            &exercise(),
+            10.0,
+        )
         .unwrap();
         assert_eq!(r.torque(6.0, &s), Vec2::new(5.0, 3.0));
         assert_eq!(r.torque(7.0, &s), Vec2::zeros());
+    }
+
+    fn learning_config(change: f64, tremor: f64) -> PatientConfig {
+        PatientConfig {
+            model: PatientModelKind::Learning,
+            window: vec![],
+            learning: Some(LearningPatientConfig {
+                effort_stiffness_nm_per_rad: [30.0, 20.0],
+                effort_damping_nms_per_rad: [1.0, 0.5],
+                max_effort_nm: [0.6, 0.4],
+                passive_damping_nms_per_rad: [1.5, 1.0],
+                ability_start: 0.2,
+                ability_change_per_movement: change,
+                tremor_amplitude_nm: [tremor, tremor],
+                tremor_frequency_hz: 6.0,
+                seed: 3,
+            }),
+            ..config(PatientModelKind::StiffContact, EdgeShape::Rectangular)
+        }
+    }
+
+    #[test]
+    fn the_learning_patients_ability_grows_or_fades_by_its_fraction_per_movement() {
+        let learn = VirtualPatient::new(&learning_config(0.5, 0.0), &exercise(), 10.0).unwrap();
+        let l = learn.learning().unwrap();
+        // a_{m+1} = a_m + r(1 − a_m): 0.2, 0.6, 0.8, 0.9.
+        for (m, a) in [(0, 0.2), (1, 0.6), (2, 0.8), (3, 0.9)] {
+            assert!((l.ability_of_movement(m) - a).abs() < 1e-12, "m = {m}");
+        }
+        let fade = VirtualPatient::new(&learning_config(-0.5, 0.0), &exercise(), 10.0).unwrap();
+        // a_{m+1} = (1 + r)a_m: 0.2, 0.1, 0.05.
+        for (m, a) in [(0, 0.2), (1, 0.1), (2, 0.05)] {
+            assert!((fade.learning().unwrap().ability_of_movement(m) - a).abs() < 1e-12);
+        }
+        let same = VirtualPatient::new(&learning_config(0.0, 0.0), &exercise(), 10.0).unwrap();
+        assert_eq!(same.learning().unwrap().ability_of_movement(1000), 0.2);
+        // The movement is the lap the tick falls in.
+        let mut p = learn;
+        let s = ArmState {
+            theta: Vec2::zeros(),
+            theta_dot: Vec2::zeros(),
+        };
+        p.begin_tick(25.0, &s);
+        assert!((p.learning().unwrap().ability() - 0.8).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_learning_patients_torque_is_its_clamped_effort_scaled_by_ability_against_its_tone() {
+        let ex = exercise();
+        let mut p = VirtualPatient::new(&learning_config(0.5, 0.0), &ex, 10.0).unwrap();
+        let r = ex.reference(3.0);
+        let on_path = ArmState {
+            theta: r.theta_r,
+            theta_dot: r.theta_r_dot,
+        };
+        p.begin_tick(3.0, &on_path);
+        // On the path at its speed: no effort, only the tone against the motion.
+        let tone = -r.theta_r_dot.component_mul(&Vec2::new(1.5, 1.0));
+        assert!((p.torque(3.0, &on_path) - tone).norm() < 1e-12);
+        // Behind the path at rest: K·e, clamped to τ_max, times a = 0.2.
+        let behind = ArmState {
+            theta: r.theta_r - Vec2::new(0.01, 0.05),
+            theta_dot: r.theta_r_dot,
+        };
+        let want = Vec2::new(0.2 * 30.0 * 0.01, 0.2 * 0.4) + tone;
+        assert!(
+            (p.torque(3.0, &behind) - want).norm() < 1e-12,
+            "{}",
+            p.torque(3.0, &behind)
+        );
+        // A tremor of 0.05 N·m stays within its amplitude and is not zero.
+        let mut t = VirtualPatient::new(&learning_config(0.5, 0.05), &ex, 10.0).unwrap();
+        t.begin_tick(3.0, &on_path);
+        let tremor: Vec<f64> = (0..200)
+            .map(|i| (t.torque(3.0 + i as f64 * 1e-3, &on_path) - tone)[0])
+            .collect();
+        assert!(tremor.iter().all(|x| x.abs() <= 0.05 + 1e-12));
+        assert!(tremor.iter().any(|x| x.abs() > 0.04));
     }
 }

@@ -243,3 +243,44 @@ fn against_a_torque_source_both_controllers_settle_to_equal_and_opposite_torque(
         assert!(m.protective_stop.is_none());
     }
 }
+
+/// The robot's share of the positive work in each movement of a session.
+fn robot_share_per_movement(cfg: &rehab_common::config::SessionConfig) -> Vec<f64> {
+    let mut outcomes = rehab_common::outcomes::OutcomeAccumulator::from_session(cfg);
+    Simulation::new(cfg, ControllerKind::Hipc)
+        .unwrap()
+        .run(|r| outcomes.step_record(r));
+    outcomes
+        .summary()
+        .movements
+        .iter()
+        .map(|m| m.robot_work_share)
+        .collect()
+}
+
+/// The learning patient (config/session/learning.toml): as its ability grows from movement to
+/// movement, the robot's share of the positive work falls; with the ability held at its start,
+/// it does not.
+#[test]
+fn as_the_learning_patients_ability_grows_the_robots_share_of_the_work_falls() {
+    let cfg = load("learning");
+    let share = robot_share_per_movement(&cfg);
+    assert_eq!(share.len(), 6, "six laps: {share:?}");
+    assert!(share[0] > 0.9 && share[5] < 0.1, "{share:?}");
+    assert!(
+        share.windows(2).all(|w| w[1] <= w[0] + 0.02),
+        "the share must not rise as the ability grows: {share:?}"
+    );
+    let mut fixed = cfg.clone();
+    fixed
+        .patient
+        .learning
+        .as_mut()
+        .unwrap()
+        .ability_change_per_movement = 0.0;
+    let held = robot_share_per_movement(&fixed);
+    assert!(
+        held.iter().all(|&s| s > 0.9),
+        "ability held at 5 %: {held:?}"
+    );
+}

@@ -13,7 +13,7 @@ fn error_of(s: &ScratchConfig) -> String {
 
 #[test]
 fn the_shipped_configs_load() {
-    for case in ["case1", "case2"] {
+    for case in ["case1", "case2", "learning", "passive"] {
         support::load(case);
     }
 }
@@ -228,6 +228,75 @@ fn hold_times_timeouts_torque_limits_and_window_counts_are_bounded() {
     let e = error_of(&s);
     assert!(
         e.contains("patient.window") && e.contains("at most 16"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_learning_patient_with_bad_or_missing_values_is_rejected_naming_the_field_and_rule() {
+    let learning = |tag: &str, key: &str, line: &str| {
+        let s = ScratchConfig::new(tag);
+        s.set("session/learning.toml", key, line);
+        SessionConfig::load(&s.dir.join("session/learning.toml"))
+            .expect_err("must be rejected")
+            .to_string()
+    };
+    for (tag, key, line, field, rule) in [
+        (
+            "ability",
+            "ability_start",
+            "ability_start = 1.5",
+            "patient.learning.ability_start",
+            "[0, 1]",
+        ),
+        (
+            "ability-nan",
+            "ability_start",
+            "ability_start = nan",
+            "patient.learning.ability_start",
+            "[0, 1]",
+        ),
+        (
+            "change",
+            "ability_change_per_movement",
+            "ability_change_per_movement = -2.0",
+            "patient.learning.ability_change_per_movement",
+            "[−1, 1]",
+        ),
+        (
+            "tone",
+            "passive_damping_nms_per_rad",
+            "passive_damping_nms_per_rad = [1.5, -1.0]",
+            "patient.learning.passive_damping_nms_per_rad",
+            "",
+        ),
+        (
+            "tremor",
+            "tremor_frequency_hz",
+            "tremor_frequency_hz = 600.0",
+            "patient.learning.tremor_frequency_hz",
+            "half the control rate",
+        ),
+        (
+            "table",
+            "model = \"learning\"",
+            "model = \"stiff_contact\"",
+            "patient.learning",
+            "model = \"learning\" only",
+        ),
+    ] {
+        let e = learning(tag, key, line);
+        assert!(
+            e.contains("learning.toml") && e.contains(field) && e.contains(rule),
+            "{tag}: {e}"
+        );
+    }
+    // The learning model without its table, and with windows.
+    let s = ScratchConfig::new("no-table");
+    s.set("session/case1.toml", "model = ", "model = \"learning\"");
+    let e = error_of(&s);
+    assert!(
+        e.contains("patient.learning") && e.contains("needs its [patient.learning] table"),
         "{e}"
     );
 }

@@ -98,7 +98,7 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         .iter()
         .filter_map(|s| s.as_str())
         .collect();
-    assert_eq!(offered, ["case1", "case2", "passive"], "{info}");
+    assert_eq!(offered, ["case1", "case2", "learning", "passive"], "{info}");
 
     // Idle: nothing to pause or stop; an unknown session is named; malformed is rejected.
     let (_, r) = clinic.command(&robot, r#"{"command":"pause"}"#);

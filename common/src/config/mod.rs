@@ -256,6 +256,9 @@ pub enum PatientModelKind {
     StiffContact,
     /// τ_h(t) prescribed.
     TorqueSource,
+    /// A patient who tracks the exercise path with its own effort, its ability changing from
+    /// movement to movement (`[patient.learning]`; `patient::LearningEffort`).
+    Learning,
 }
 
 impl PatientModelKind {
@@ -264,6 +267,7 @@ impl PatientModelKind {
         match self {
             PatientModelKind::StiffContact => "stiff contact (eq. 32)",
             PatientModelKind::TorqueSource => "torque source",
+            PatientModelKind::Learning => "learning patient (tracks the path)",
         }
     }
 }
@@ -304,9 +308,52 @@ pub struct PatientConfig {
     pub edge: EdgeShape,
     /// Torque source with raised-cosine edges only.
     pub edge_duration_s: f64,
-    /// The windows in which the patient is active (none: passive all session).
+    /// The windows in which the patient is active (none: passive all session). Not for the
+    /// learning patient, who is active all session.
     #[serde(default)]
     pub window: Vec<ActiveWindow>,
+    /// The learning patient's effort and ability (model = "learning" only).
+    #[serde(default)]
+    pub learning: Option<LearningPatientConfig>,
+}
+
+/// The learning patient (`model = "learning"`): its own effort toward the exercise path against
+/// its arm's own tone, τ_h = a_m·clamp(K(θ_r − θ) + D(θ̇_r − θ̇), ±τ_max) − B θ̇ + tremor, with
+/// the ability a_m of movement m (one lap of the exercise) changing by a fixed fraction per
+/// movement.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LearningPatientConfig {
+    /// K: the effort's stiffness toward θ_r at full ability, N·m/rad per joint.
+    pub effort_stiffness_nm_per_rad: [f64; 2],
+    /// D: the effort's damping toward θ̇_r at full ability, N·m·s/rad per joint.
+    pub effort_damping_nms_per_rad: [f64; 2],
+    /// τ_max: the most torque the arm gives at full ability, N·m per joint.
+    pub max_effort_nm: [f64; 2],
+    /// B: the arm's passive tone, a viscous resistance to any motion, N·m·s/rad per joint
+    /// (what the robot or the patient's effort must overcome; the arm on the handle is not a
+    /// free mass).
+    pub passive_damping_nms_per_rad: [f64; 2],
+    /// a_0, the ability in the first movement: 0 (none) to 1 (full).
+    pub ability_start: f64,
+    /// r in [−1, 1]: r > 0 closes that fraction of the gap to full ability each movement
+    /// (learning, a_{m+1} = a_m + r(1 − a_m)); r < 0 loses that fraction (fatigue, a_{m+1} =
+    /// (1 + r)a_m); 0 keeps it.
+    pub ability_change_per_movement: f64,
+    /// A tremor's amplitude per joint, N·m (0: none), independent of the ability.
+    #[serde(default)]
+    pub tremor_amplitude_nm: [f64; 2],
+    /// The tremor's frequency, Hz (physiological and pathological tremor: 4–12 Hz).
+    #[serde(default = "default_tremor_frequency_hz")]
+    pub tremor_frequency_hz: f64,
+    /// Seed of the tremor's phase per joint (the session replays to the bit).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// 6 Hz: mid-band of the tremors of stroke and Parkinson's disease (4–12 Hz).
+fn default_tremor_frequency_hz() -> f64 {
+    6.0
 }
 
 /// How the plant paces the loop.
@@ -833,6 +880,7 @@ impl SessionConfig {
             p.contact_damping_nms_per_rad,
         )?;
         session.non_negative("patient.edge_duration_s", p.edge_duration_s)?;
+        self.validate_learning(&session)?;
         if p.window.len() > crate::patient::MAX_WINDOWS {
             return Err(session.err(
                 "patient.window",
@@ -866,6 +914,58 @@ impl SessionConfig {
                     "two edges must fit inside every active window",
                 ));
             }
+        }
+        Ok(())
+    }
+
+    fn validate_learning(&self, session: &Check) -> Result<(), ConfigError> {
+        let p = &self.patient;
+        let l = match (p.model, &p.learning) {
+            (PatientModelKind::Learning, Some(l)) => l,
+            (PatientModelKind::Learning, None) => {
+                return Err(session.err(
+                    "patient.learning",
+                    "the learning patient needs its [patient.learning] table",
+                ))
+            }
+            (_, Some(_)) => {
+                return Err(session.err("patient.learning", "is for model = \"learning\" only"))
+            }
+            (_, None) => return Ok(()),
+        };
+        if !p.window.is_empty() {
+            return Err(session.err(
+                "patient.window",
+                "the learning patient is active all session: it takes no windows",
+            ));
+        }
+        let field = |name: &str| format!("patient.learning.{name}");
+        session.non_negative_pair(
+            &field("effort_stiffness_nm_per_rad"),
+            l.effort_stiffness_nm_per_rad,
+        )?;
+        session.non_negative_pair(
+            &field("effort_damping_nms_per_rad"),
+            l.effort_damping_nms_per_rad,
+        )?;
+        session.non_negative_pair(&field("max_effort_nm"), l.max_effort_nm)?;
+        session.non_negative_pair(
+            &field("passive_damping_nms_per_rad"),
+            l.passive_damping_nms_per_rad,
+        )?;
+        session.non_negative_pair(&field("tremor_amplitude_nm"), l.tremor_amplitude_nm)?;
+        if !(0.0..=1.0).contains(&l.ability_start) {
+            return Err(session.err(&field("ability_start"), "must be in [0, 1]"));
+        }
+        if !(-1.0..=1.0).contains(&l.ability_change_per_movement) {
+            return Err(session.err(&field("ability_change_per_movement"), "must be in [−1, 1]"));
+        }
+        let nyquist = 0.5 / self.control_period_s;
+        if !(l.tremor_frequency_hz > 0.0 && l.tremor_frequency_hz < nyquist) {
+            return Err(session.err(
+                &field("tremor_frequency_hz"),
+                &format!("must be in (0, {nyquist}) Hz: above half the control rate the loop cannot see it"),
+            ));
         }
         Ok(())
     }

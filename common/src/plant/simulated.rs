@@ -32,7 +32,7 @@ impl SimulatedArm {
             theta: theta0,
             theta_dot: Vec2::zeros(),
         };
-        let mut patient = VirtualPatient::new(&cfg.patient)?;
+        let mut patient = VirtualPatient::new(&cfg.patient, &exercise, cfg.exercise.period_s)?;
         patient.begin_tick(0.0, &state);
         Ok(SimulatedArm {
             model,

@@ -50,6 +50,7 @@ impl ScratchConfig {
             "limits.toml",
             "robot_pc.toml",
             "session/case1.toml",
+            "session/learning.toml",
         ] {
             std::fs::copy(config_dir().join(f), dir.join(f)).unwrap();
         }

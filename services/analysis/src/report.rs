@@ -60,13 +60,20 @@ pub fn comparison_table(
     haipc: &SessionMetrics,
 ) -> String {
     let amp = case_amplitude(cfg);
+    let strength = match &cfg.patient.learning {
+        Some(l) if cfg.patient.model == PatientModelKind::Learning => format!(
+            "effort up to {:?} N·m, ability {} changing by {} a movement",
+            l.max_effort_nm, l.ability_start, l.ability_change_per_movement
+        ),
+        _ => format!("{amp} N·m"),
+    };
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "Session `{}` — patient model: {}, {} N·m; {} s at {:.0} Hz",
+        "Session `{}` — patient model: {}, {}; {} s at {:.0} Hz",
         cfg.name,
         cfg.patient.model.name(),
-        amp,
+        strength,
         cfg.duration_s,
         1.0 / cfg.control_period_s
     );
@@ -122,7 +129,7 @@ pub fn comparison_table(
         )),
         pct(reduction(hipc.mechanical_work_j, haipc.mechanical_work_j)),
     );
-    paper_rows(&mut s, amp);
+    paper_rows(&mut s, cfg, amp);
     for (name, m) in [("HAIPC", haipc), ("HIPC", hipc)] {
         let _ = writeln!(s, "  {name}: {}", m.limits_line());
     }
@@ -130,7 +137,7 @@ pub fn comparison_table(
 }
 
 /// The paper's Table 2 row for a case of this amplitude, if it reports one.
-fn paper_rows(s: &mut String, amp: f64) {
+fn paper_rows(s: &mut String, cfg: &SessionConfig, amp: f64) {
     match paper_row(amp) {
         Some(p) => {
             for (name, r) in [("paper HAIPC", p.haipc), ("paper HIPC", p.hipc)] {
@@ -153,6 +160,9 @@ fn paper_rows(s: &mut String, amp: f64) {
                 "  (the paper's robot is unpublished: compare the pattern, not the values; its contact-torque\n   \
                  error compares rad/s² with N·m, ERRATA.md; its \"63.79 %\" is 38.9 % against the right base)"
             );
+        }
+        None if cfg.patient.model == PatientModelKind::Learning => {
+            let _ = writeln!(*s, "  (the paper has no learning patient)");
         }
         None => {
             let _ = writeln!(*s, "  (the paper reports no case with a {amp} N·m patient)");

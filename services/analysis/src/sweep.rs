@@ -555,6 +555,7 @@ pub fn session_values(cfg: &SessionConfig) -> Vec<(Axis, Value)> {
                 Axis::PatientModel => name(match p.model {
                     PatientModelKind::StiffContact => "stiff_contact",
                     PatientModelKind::TorqueSource => "torque_source",
+                    PatientModelKind::Learning => "learning",
                 }),
                 Axis::EsoBandwidthFactor => Value::Number(cfg.controllers.eso.bandwidth_multiplier),
                 Axis::RlsForgettingFactor => Value::Number(cfg.controllers.rls.forgetting_factor),

@@ -38,6 +38,37 @@ fn out_dir(cfg: &SessionConfig, out: Option<PathBuf>) -> anyhow::Result<PathBuf>
     Ok(dir)
 }
 
+/// The same session with the other of the stiff contact and the torque source: what the patient
+/// model does to the result (printed, and returned for the summary).
+fn other_patient_model(
+    cfg: &SessionConfig,
+    p: &Perturbation,
+) -> anyhow::Result<(SessionConfig, SessionMetrics, SessionMetrics)> {
+    let mut source = cfg.clone();
+    if source.patient.model == PatientModelKind::TorqueSource {
+        source.patient.model = PatientModelKind::StiffContact;
+    } else {
+        source.patient.model = PatientModelKind::TorqueSource;
+    }
+    let raised = report::raise_limits_for_torque_source(&mut source);
+    let (hipc_s, _) = run(&source, ControllerKind::Hipc, p)?;
+    let (haipc_s, _) = run(&source, ControllerKind::Haipc, p)?;
+    println!("Second comparison, same session with the other patient model:");
+    if !raised.is_empty() {
+        println!(
+            "  ({} for this comparison only: the source would otherwise saturate the motor)",
+            raised.join("; ")
+        );
+    }
+    println!("{}", report::comparison_table(&source, &hipc_s, &haipc_s));
+    println!(
+        "Against a pure torque source no compliance law can save torque: at equilibrium the motors must\n\
+         push back with the full patient torque, so the control-torque totals come out close. The saving\n\
+         above comes from the stiff contact, where a more compliant robot meets a smaller patient torque.\n"
+    );
+    Ok((source, hipc_s, haipc_s))
+}
+
 pub fn compare(
     session: &Path,
     controllers: Option<&Path>,
@@ -63,29 +94,18 @@ pub fn compare(
     }
     println!();
 
-    // The same session against a pure torque source: what the patient model does to the result.
-    let mut source = cfg.clone();
-    if source.patient.model == PatientModelKind::TorqueSource {
-        source.patient.model = PatientModelKind::StiffContact;
-    } else {
-        source.patient.model = PatientModelKind::TorqueSource;
-    }
-    let raised = report::raise_limits_for_torque_source(&mut source);
-    let (hipc_s, _) = run(&source, ControllerKind::Hipc, p)?;
-    let (haipc_s, _) = run(&source, ControllerKind::Haipc, p)?;
-    println!("Second comparison, same session with the other patient model:");
-    if !raised.is_empty() {
-        println!(
-            "  ({} for this comparison only: the source would otherwise saturate the motor)",
-            raised.join("; ")
-        );
-    }
-    println!("{}", report::comparison_table(&source, &hipc_s, &haipc_s));
-    println!(
-        "Against a pure torque source no compliance law can save torque: at equilibrium the motors must\n\
-         push back with the full patient torque, so the control-torque totals come out close. The saving\n\
-         above comes from the stiff contact, where a more compliant robot meets a smaller patient torque.\n"
-    );
+    let second = match cfg.patient.model {
+        PatientModelKind::StiffContact | PatientModelKind::TorqueSource => {
+            Some(other_patient_model(&cfg, p)?)
+        }
+        PatientModelKind::Learning => {
+            println!(
+                "No second comparison: it swaps the stiff contact and the torque source, and the learning\n\
+                 patient has neither counterpart.\n"
+            );
+            None
+        }
+    };
 
     for (name, rec) in [("hipc", &hipc_rec), ("haipc", &haipc_rec)] {
         let path = dir.join(format!("{name}.csv"));
@@ -97,7 +117,8 @@ pub fn compare(
         "patient_model": cfg.patient.model,
         "hipc": hipc, "haipc": haipc,
         "outcomes": { "hipc": hipc_out, "haipc": haipc_out },
-        "torque_source": { "patient_model": source.patient.model, "hipc": hipc_s, "haipc": haipc_s },
+        "torque_source": second.map(|(source, hipc_s, haipc_s)| serde_json::json!(
+            { "patient_model": source.patient.model, "hipc": hipc_s, "haipc": haipc_s })),
     });
     std::fs::write(
         dir.join("summary.json"),
