@@ -113,7 +113,7 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         r["reason"]
             .as_str()
             .unwrap()
-            .contains("unknown session `case9`; this robot offers: case1, case2, passive"),
+            .contains("unknown session `case9`; this robot offers: case1, case2, learning, passive"),
         "{r}"
     );
     // Malformed: the clinic refuses it itself and never forwards it (the robot counts none).
