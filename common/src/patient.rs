@@ -8,12 +8,12 @@
 //! - **Torque source**: τ_h(t) = A·w(t) prescribed, rectangular or with raised-cosine edges.
 //!   Against it every controller must, at equilibrium, push back with the full torque.
 //! - **Learning**, for assist-as-needed control to respond to: the patient tracks the exercise
-//!   path with its own effort against its arm's tone, τ_h = a_m·clamp(K(θ_r − θ) + D(θ̇_r − θ̇),
-//!   ±τ_max) − Bθ̇ + tremor, its
-//!   ability a_m in movement m (one lap) growing toward 1 (learning) or fading (fatigue) by a
-//!   fixed fraction per movement, a sinusoidal tremor of seeded phase on top. θ_r is the
-//!   exercise's reference, sampled at each tick boundary (the patient's intent is refreshed at
-//!   the control rate, far above a person's own).
+//!   path with its own effort against its arm's tone,
+//!   `τ_h = a_m·clamp(K(θ_r − θ) + D(θ̇_r − θ̇), ±τ_max) − Bθ̇ + tremor`, its ability a_m in
+//!   movement m (one lap) growing toward 1 (learning) or fading (fatigue) by a fixed fraction
+//!   per movement, a sinusoidal tremor of seeded phase on top. θ_r is the exercise's
+//!   reference, sampled at each tick boundary (the patient's intent is refreshed at the
+//!   control rate, far above a person's own). Its values: `config/session/learning.toml`.
 //!
 //! Windows switch on at tick boundaries for the stiff contact (θ(t_on) is the sampled state of
 //! the first tick at or after the window's start); the torque itself is evaluated inside the

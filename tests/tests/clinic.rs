@@ -110,10 +110,9 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     let (_, r) = clinic.command(&robot, r#"{"command":"start","session":"case9"}"#);
     assert_eq!(r["accepted"], false, "{r}");
     assert!(
-        r["reason"]
-            .as_str()
-            .unwrap()
-            .contains("unknown session `case9`; this robot offers: case1, case2, learning, passive"),
+        r["reason"].as_str().unwrap().contains(
+            "unknown session `case9`; this robot offers: case1, case2, learning, passive"
+        ),
         "{r}"
     );
     // Malformed: the clinic refuses it itself and never forwards it (the robot counts none).
