@@ -5,7 +5,7 @@
 //! θ̈_r = J⁻¹(p̈ − J̇θ̇_r), exact. A path that leaves the reachable annulus or comes within the
 //! configured margin of the singularity θ2 = ±90° is rejected when the config is loaded.
 
-use crate::config::ExerciseConfig;
+use crate::config::{ExerciseConfig, SessionConfig};
 use std::sync::Arc;
 
 use crate::robot::{inverse2, sin_cos, RobotModel, Trig, Vec2};
@@ -169,6 +169,12 @@ pub struct ExercisePlan {
 pub const MAX_PLANNED_LAP_TICKS: f64 = 600_000.0;
 
 impl ExercisePlan {
+    /// The plan of a session: its exercise on its arm at its control period.
+    pub fn of_session(cfg: &SessionConfig) -> ExercisePlan {
+        let model = RobotModel::new(&cfg.robot);
+        ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s)
+    }
+
     /// The plan of an exercise at the period `dt` (a lap's table when a lap is a whole number of
     /// ticks, at most [`MAX_PLANNED_LAP_TICKS`]).
     pub fn new(exercise: Exercise, dt: f64) -> ExercisePlan {

@@ -13,7 +13,7 @@ use crate::config::{ControllerKind, SessionConfig};
 use crate::control::impedance::AccelerationFeedback;
 use crate::control::Controller;
 use crate::estimator::Eso;
-use crate::exercise::{Exercise, ExercisePlan};
+use crate::exercise::ExercisePlan;
 use crate::metrics::{MetricsAccumulator, SessionMetrics};
 use crate::patient::TooManyWindows;
 use crate::plant::{PlantMode, SimulatedPlant};
@@ -64,8 +64,7 @@ impl Simulation {
         kind: ControllerKind,
         feedback: AccelerationFeedback,
     ) -> Result<Simulation, TooManyWindows> {
-        let model = RobotModel::new(&cfg.robot);
-        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        let plan = ExercisePlan::of_session(cfg);
         Simulation::with_plan(cfg, kind, feedback, plan)
     }
 
@@ -97,8 +96,7 @@ impl Simulation {
         kind: ControllerKind,
         p: &Perturbation,
     ) -> Result<Simulation, TooManyWindows> {
-        let model = RobotModel::new(&cfg.robot);
-        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        let plan = ExercisePlan::of_session(cfg);
         Simulation::perturbed_with_plan(cfg, kind, p, plan)
     }
 

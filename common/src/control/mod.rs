@@ -19,7 +19,7 @@ pub mod pd;
 pub mod rls;
 
 use crate::config::{ControllerKind, SessionConfig};
-use crate::exercise::{Exercise, ExercisePlan, JointReference};
+use crate::exercise::{ExercisePlan, JointReference};
 use crate::robot::{RobotModel, Vec2};
 use crate::safety::{ControllerFault, EstimatorFault, LimitFlags, Limits};
 use crate::samples::{a, v, Estimate, Sample, TorqueCommand};
@@ -94,8 +94,7 @@ impl Controller {
         kind: ControllerKind,
         feedback: AccelerationFeedback,
     ) -> Controller {
-        let model = RobotModel::new(&cfg.robot);
-        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        let plan = ExercisePlan::of_session(cfg);
         Controller::with_plan(cfg, kind, feedback, plan)
     }
 

@@ -33,9 +33,8 @@ use rehab_common::config::{
     ConfigError, ControllerKind, EdgeShape, ExerciseConfig, PatientModelKind, RlsProjection,
     SessionConfig,
 };
-use rehab_common::exercise::{Exercise, ExercisePlan};
+use rehab_common::exercise::ExercisePlan;
 use rehab_common::metrics::{reduction, SessionMetrics};
-use rehab_common::robot::RobotModel;
 use rehab_common::sim::{Perturbation, Simulation};
 use serde::{Deserialize, Serialize};
 
@@ -591,11 +590,9 @@ fn plan_key(cfg: &SessionConfig) -> PlanKey {
 impl SharedPlan {
     /// The plan of the study's own session.
     pub fn of(study: &Study) -> SharedPlan {
-        let cfg = &study.session;
-        let model = RobotModel::new(&cfg.robot);
         SharedPlan {
-            key: plan_key(cfg),
-            plan: ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s),
+            key: plan_key(&study.session),
+            plan: ExercisePlan::of_session(&study.session),
         }
     }
 
@@ -604,8 +601,7 @@ impl SharedPlan {
         if plan_key(cfg) == self.key {
             self.plan.clone()
         } else {
-            let model = RobotModel::new(&cfg.robot);
-            ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s)
+            ExercisePlan::of_session(cfg)
         }
     }
 }

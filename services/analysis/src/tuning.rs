@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use rehab_common::config::{ControllerKind, SessionConfig};
 use rehab_common::control::impedance::AccelerationFeedback;
-use rehab_common::exercise::{Exercise, ExercisePlan};
+use rehab_common::exercise::ExercisePlan;
 use rehab_common::plant::PlantMode;
 use rehab_common::robot::RobotModel;
 use rehab_common::samples::v;
@@ -331,8 +331,7 @@ impl PdFitness {
         reference: FitnessReference,
         penalty: f64,
     ) -> PdFitness {
-        let model = RobotModel::new(&cfg.robot);
-        let plan = ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s);
+        let plan = ExercisePlan::of_session(cfg);
         PdFitness {
             cfg: cfg.clone(),
             kind,
