@@ -23,7 +23,7 @@ pub enum ClinicianCommand {
         patient_id: Option<String>,
         /// The controller, else the robot's selected one.
         #[serde(default)]
-        controller: Option<ControllerKind>,
+        controller: Option<ControllerId>,
         /// The session's length, else the config's.
         #[serde(default)]
         duration_s: Option<f64>,
@@ -39,8 +39,33 @@ pub enum ClinicianCommand {
     /// Choose the controller of the next session.
     SelectController {
         /// The controller.
-        controller: ControllerKind,
+        controller: ControllerId,
     },
+}
+
+/// A controller named on the wire by its id, as the sender knows it; the robot resolves it
+/// against its own registry ([`ControllerId::resolve`]). A clinic need not be the robot's
+/// build: a robot may run controllers the clinic has never heard of, and offers them by id.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct ControllerId(pub String);
+
+impl ControllerId {
+    /// The id's text.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// This robot's controller of the id; the error names the id and lists the robot's.
+    pub fn resolve(&self) -> Result<ControllerKind, String> {
+        self.0.parse()
+    }
+}
+
+impl From<ControllerKind> for ControllerId {
+    fn from(k: ControllerKind) -> ControllerId {
+        ControllerId(k.id().to_string())
+    }
 }
 
 /// What a session is for and how it runs, beyond its exercise (the session config): the
@@ -53,7 +78,7 @@ pub struct TherapyPlan {
     pub patient_id: Option<String>,
     /// The controller, else the robot's selected one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub controller: Option<ControllerKind>,
+    pub controller: Option<ControllerId>,
     /// The session's length; at most [`MAX_PLAN_DURATION_S`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
@@ -68,6 +93,9 @@ impl TherapyPlan {
         if let Some(p) = &self.patient_id {
             crate::config::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
         }
+        if let Some(c) = &self.controller {
+            c.resolve()?;
+        }
         if let Some(d) = self.duration_s {
             if !(d.is_finite() && d > 0.0 && d <= MAX_PLAN_DURATION_S) {
                 return Err(format!(
@@ -76,6 +104,12 @@ impl TherapyPlan {
             }
         }
         Ok(())
+    }
+
+    /// The plan's controller on this robot, if it names one this robot runs ([`Self::check`]
+    /// refuses a plan naming another).
+    pub fn controller_kind(&self) -> Option<ControllerKind> {
+        self.controller.as_ref().and_then(|c| c.resolve().ok())
     }
 }
 
@@ -93,7 +127,7 @@ impl ClinicianCommand {
                 ..
             } => TherapyPlan {
                 patient_id: patient_id.clone(),
-                controller: *controller,
+                controller: controller.clone(),
                 duration_s: *duration_s,
             },
             _ => TherapyPlan::default(),
@@ -214,13 +248,14 @@ pub fn decide(cmd: &ClinicianCommand, ctx: &CommandContext) -> Decision {
         (_, Some((_, s))) if s.is_terminal() => {
             Decision::reject(format!("the session is over ({s:?})"))
         }
-        (C::SelectController { controller }, _) if ctx.daemon => Decision::accept(
-            Effect::SelectController {
-                controller: *controller,
-            },
-            format!("{} will run the next session", controller.name()),
-            None,
-        ),
+        (C::SelectController { controller }, _) if ctx.daemon => match controller.resolve() {
+            Ok(controller) => Decision::accept(
+                Effect::SelectController { controller },
+                format!("{} will run the next session", controller.name()),
+                None,
+            ),
+            Err(why) => Decision::reject(why),
+        },
         (C::SelectController { .. }, _) => Decision::reject(
             "this robot runs the one session it was launched with (`rehab launch`); \
              choosing the next controller needs its session daemon (`rehab serve`)",
@@ -299,7 +334,7 @@ mod tests {
         assert_eq!(
             ClinicianCommand::parse(br#"{"command":"select_controller","controller":"hipc"}"#),
             Ok(ClinicianCommand::SelectController {
-                controller: ControllerKind::HIPC
+                controller: ControllerKind::HIPC.into()
             })
         );
         assert!(ClinicianCommand::parse(b"{nope")
@@ -370,7 +405,7 @@ mod tests {
         assert!(!d.accepted() && d.reason.contains("case1, case2"));
         assert!(!decide(&start("case1"), &running(SessionState::Active)).accepted());
         let select = ClinicianCommand::SelectController {
-            controller: ControllerKind::HIPC,
+            controller: ControllerKind::HIPC.into(),
         };
         assert!(decide(&select, &idle).accepted());
         assert!(!decide(&select, &running(SessionState::Active)).accepted());
@@ -401,7 +436,7 @@ mod tests {
             panic!("{d:?}")
         };
         assert_eq!(plan.patient_id.as_deref(), Some("P-007"));
-        assert_eq!(plan.controller, Some(ControllerKind::HIPC));
+        assert_eq!(plan.controller_kind(), Some(ControllerKind::HIPC));
         assert_eq!(plan.duration_s, Some(20.0));
         assert!(d.reason.contains("P-007"));
         for (body, field) in [
@@ -413,9 +448,17 @@ mod tests {
             let d = decide(&ClinicianCommand::parse(text.as_bytes()).unwrap(), &idle);
             assert!(!d.accepted() && d.reason.contains(field), "{text}: {d:?}");
         }
-        assert!(ClinicianCommand::parse(
-            br#"{"command":"start","session":"case1","controller":"pid"}"#
-        )
-        .is_err());
+        // A controller this robot does not run is a well-formed command the robot refuses,
+        // naming the id and the ones it runs (another robot may run it).
+        for text in [
+            &br#"{"command":"start","session":"case1","controller":"pid"}"#[..],
+            br#"{"command":"select_controller","controller":"pid"}"#,
+        ] {
+            let d = decide(&ClinicianCommand::parse(text).unwrap(), &idle);
+            assert!(
+                !d.accepted() && d.reason.contains(r#"got "pid""#) && d.reason.contains("hipc"),
+                "{d:?}"
+            );
+        }
     }
 }

@@ -34,7 +34,7 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn a_whole_session_allocates_nothing_inside_the_tick_loop() {
     let cfg = support::load("case1");
-    for kind in ControllerKind::ALL {
+    for kind in ControllerKind::all() {
         let mut sim = Simulation::new(&cfg, kind).unwrap();
         let mut ticks = 0u64;
         let before = ALLOCATIONS.load(Ordering::SeqCst);

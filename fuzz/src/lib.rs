@@ -72,7 +72,7 @@ pub fn session(data: &[u8]) {
         return;
     }
     cfg.duration_s = cfg.duration_s.min(1000.0 * cfg.control_period_s);
-    for kind in ControllerKind::ALL {
+    for kind in ControllerKind::all() {
         let Ok(mut sim) = rehab_common::sim::Simulation::new(&cfg, kind) else {
             continue;
         };

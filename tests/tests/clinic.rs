@@ -176,7 +176,9 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
         .collect();
     assert_eq!(
         offered,
-        rehab_common::config::ControllerKind::ALL.map(|k| k.id()),
+        rehab_common::config::ControllerKind::all()
+            .map(|k| k.id())
+            .collect::<Vec<_>>(),
         "{info}"
     );
 
@@ -831,8 +833,9 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
     browser.click(&item);
     clinic.cookie = boss;
     // The controller choices are the robot's (its info), not the page's.
-    let ids = rehab_common::config::ControllerKind::ALL
+    let ids = rehab_common::config::ControllerKind::all()
         .map(|k| k.id())
+        .collect::<Vec<_>>()
         .join(",");
     browser.wait_for("the robot's controllers in the page", Duration::from_secs(10), |b| {
         let got = b.script(

@@ -154,7 +154,7 @@ pub struct LimitsConfig {
 
 /// The control law a session runs: an entry of the controllers' registry
 /// ([`crate::control::registry`]), the one list the config, the CLI, the daemon's offer and the
-/// reports read ([`ControllerKind::ALL`]). Written and read as its id (`"haipc"`).
+/// reports read ([`ControllerKind::all`]). Written and read as its id (`"haipc"`).
 #[derive(Clone, Copy, PartialEq, Eq, Hash)]
 pub struct ControllerKind(u8);
 
@@ -170,20 +170,17 @@ impl ControllerKind {
     /// Model-based assist-as-needed with force decay (Wolbrecht et al. 2008).
     pub const AAN_WOLBRECHT: ControllerKind = ControllerKind(registry::index_of("aan-wolbrecht"));
 
-    /// Every registered controller, in the registry's order (tables and figures list them so).
-    pub const ALL: [ControllerKind; registry::REGISTRY.len()] = {
-        let mut all = [ControllerKind(0); registry::REGISTRY.len()];
-        let mut i = 0;
-        while i < all.len() {
-            all[i] = ControllerKind(i as u8);
-            i += 1;
-        }
-        all
-    };
+    /// Every registered controller, in the registry's order (tables and figures list them so):
+    /// the shipped ones, then the build's own ([`registry::register_plugins`]).
+    pub fn all() -> impl Iterator<Item = ControllerKind> + Clone {
+        (0..registry::entries().count()).map(|i| ControllerKind(i as u8))
+    }
 
     /// Its registry entry.
     pub fn entry(self) -> &'static registry::Entry {
-        &registry::REGISTRY[self.0 as usize]
+        // An index is made only from an entry's position (the constants, `all`, `from_id`),
+        // and the registry only grows, once, before anything reads it.
+        registry::entry_at(self.0 as usize).expect("a ControllerKind is a registered position")
     }
 
     /// The controller's name in tables, reports and figures.
@@ -203,12 +200,13 @@ impl ControllerKind {
 
     /// The controller of an id, if there is one.
     pub fn from_id(id: &str) -> Option<ControllerKind> {
-        ControllerKind::ALL.into_iter().find(|k| k.id() == id)
+        ControllerKind::all().find(|k| k.id() == id)
     }
 
     /// The ids, for messages: `haipc, hipc, …`.
     pub fn ids() -> String {
-        ControllerKind::ALL.map(ControllerKind::id).join(", ")
+        let ids: Vec<&str> = ControllerKind::all().map(ControllerKind::id).collect();
+        ids.join(", ")
     }
 
     /// A list of controllers to compare (`--controllers`, a study's `controllers`): at least

@@ -97,20 +97,52 @@ pub const BUILT_IN: [Entry; 5] = [
     super::model_based_assist::ENTRY,
 ];
 
-/// Every registered controller: the shipped ones (and, in this crate's own tests, one more).
-#[cfg(not(test))]
-pub const REGISTRY: &[Entry] = &BUILT_IN;
+/// Controllers registered by a build of the product beyond [`BUILT_IN`] (a lab's own crate,
+/// or the test build `rehab-plugged`): set once, at the start of `main`, by
+/// [`register_plugins`].
+static PLUGINS: std::sync::OnceLock<&'static [Entry]> = std::sync::OnceLock::new();
 
-/// Every registered controller: the shipped ones and the test-only one of this crate's tests.
-#[cfg(test)]
-pub const REGISTRY: &[Entry] = &[
-    BUILT_IN[0],
-    BUILT_IN[1],
-    BUILT_IN[2],
-    BUILT_IN[3],
-    BUILT_IN[4],
-    tests::TEST_ONLY,
-];
+/// The most controllers one build can hold (an index is a `u8`).
+pub const MAX_CONTROLLERS: usize = u8::MAX as usize;
+
+/// Registers a build's own controllers after the shipped ones: once, before anything reads the
+/// registry (at the start of `main`, in every binary of that build, the stages included). The
+/// error names the rule broken: an id taken, twice in the list or malformed, a second call, too
+/// many controllers.
+pub fn register_plugins(entries: &'static [Entry]) -> Result<(), String> {
+    if BUILT_IN.len() + entries.len() > MAX_CONTROLLERS {
+        return Err(format!(
+            "at most {MAX_CONTROLLERS} controllers in one build"
+        ));
+    }
+    for (i, e) in entries.iter().enumerate() {
+        crate::config::validate_identifier_str(e.id)
+            .map_err(|why| format!("controller id `{}` {why}", e.id))?;
+        let taken = BUILT_IN.iter().chain(&entries[..i]).any(|b| b.id == e.id);
+        if taken {
+            return Err(format!("controller id `{}` is registered twice", e.id));
+        }
+    }
+    PLUGINS
+        .set(entries)
+        .map_err(|_| "the build's controllers are registered once, at the start".to_string())
+}
+
+/// Every registered controller: the shipped ones, then the build's own.
+pub fn entries() -> impl Iterator<Item = &'static Entry> + Clone {
+    BUILT_IN.iter().chain(plugins().iter())
+}
+
+/// The entry at an index of [`entries`] (the registry's order).
+pub(crate) fn entry_at(index: usize) -> Option<&'static Entry> {
+    BUILT_IN
+        .get(index)
+        .or_else(|| plugins().get(index.checked_sub(BUILT_IN.len())?))
+}
+
+fn plugins() -> &'static [Entry] {
+    PLUGINS.get().copied().unwrap_or(&[])
+}
 
 /// Whether two ids are the same (a `const fn`, for the checks below).
 const fn same(a: &str, b: &str) -> bool {
@@ -128,11 +160,11 @@ const fn same(a: &str, b: &str) -> bool {
     true
 }
 
-/// The index of an id in the registry (at compile time; a missing id does not compile).
+/// The index of a shipped controller's id (at compile time; a missing id does not compile).
 pub(crate) const fn index_of(id: &str) -> u8 {
     let mut i = 0;
-    while i < REGISTRY.len() {
-        if same(REGISTRY[i].id, id) {
+    while i < BUILT_IN.len() {
+        if same(BUILT_IN[i].id, id) {
             return i as u8;
         }
         i += 1;
@@ -143,11 +175,11 @@ pub(crate) const fn index_of(id: &str) -> u8 {
 // No id twice: a second entry under an id would never be found.
 const _: () = {
     let mut i = 0;
-    while i < REGISTRY.len() {
+    while i < BUILT_IN.len() {
         let mut j = i + 1;
-        while j < REGISTRY.len() {
+        while j < BUILT_IN.len() {
             assert!(
-                !same(REGISTRY[i].id, REGISTRY[j].id),
+                !same(BUILT_IN[i].id, BUILT_IN[j].id),
                 "an id is registered twice"
             );
             j += 1;
@@ -160,64 +192,34 @@ const _: () = {
 mod tests {
     use super::*;
     use crate::config::ControllerKind;
-    use crate::robot::Vec2;
 
-    /// A controller registered only in this crate's tests: the PD alone on θ_r.
-    pub(super) const TEST_ONLY: Entry = Entry {
-        id: "test-only-pd",
-        name: "TEST",
-        summary: "a test-only controller: the compliant PD, registered in one line",
-        color_rgb: [0, 0, 0],
-        desired: DesiredMotionSource::Reference,
-        pd: PdSection::Assist,
-        state_names: ["K_d", "K_p"],
-        build: |_| Box::new(PdAlone),
-    };
-
-    #[derive(Debug, Clone)]
-    struct PdAlone;
-
-    impl ControlLaw for PdAlone {
-        fn step(&mut self, x: &ImpedanceInput, pd: &Pd, _dt: f64) -> ImpedanceOutput {
-            ImpedanceOutput::assisted(x, pd, Vec2::zeros())
-        }
-        fn clone_box(&self) -> Box<dyn ControlLaw> {
-            Box::new(self.clone())
+    const fn like(id: &'static str) -> Entry {
+        Entry {
+            id,
+            ..super::super::compliant_pd::ENTRY
         }
     }
 
-    /// One registry line, and the controller is in the one list, its id is a config's
-    /// accepted value, and a session runs it; the error for an unknown id lists it.
+    /// A build's controllers are refused, naming the rule, before any is registered: an id
+    /// the shipped ones have, one twice, a malformed one. (The test build `rehab-plugged`
+    /// registers one and runs it: `tests/plugged`.)
     #[test]
-    fn a_controller_registered_in_one_line_is_in_every_list_and_runs() {
-        let kind = ControllerKind::from_id("test-only-pd").expect("registered");
-        assert!(ControllerKind::ALL.contains(&kind));
-        assert_eq!(kind.name(), "TEST");
-        assert!(ControllerKind::ids().contains("test-only-pd"));
-        let err = "pid".parse::<ControllerKind>().unwrap_err();
-        assert!(err.contains("test-only-pd"), "{err}");
-        // A config's `controller = "…"` accepts it.
-        #[derive(serde::Deserialize)]
-        struct Line {
-            controller: ControllerKind,
+    fn plugins_that_would_shadow_or_repeat_an_id_are_refused() {
+        static TAKEN: [Entry; 1] = [like("hipc")];
+        static TWICE: [Entry; 2] = [like("mine"), like("mine")];
+        static MALFORMED: [Entry; 1] = [like("no spaces")];
+        for (entries, why) in [
+            (&TAKEN[..], "controller id `hipc` is registered twice"),
+            (&TWICE[..], "controller id `mine` is registered twice"),
+            (&MALFORMED[..], "controller id `no spaces`"),
+        ] {
+            let err = register_plugins(entries).unwrap_err();
+            assert!(err.starts_with(why), "{err}");
         }
-        let line: Line = toml::from_str("controller = \"test-only-pd\"").expect("accepted");
-        assert_eq!(line.controller, kind);
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/session/case1.toml");
-        let mut cfg = SessionConfig::load(std::path::Path::new(path)).unwrap();
-        cfg.controller = line.controller;
-        cfg.validate().expect("a session of it is valid");
-        // It runs, and is the compliant PD it was written to be, bit for bit.
-        let mut short = cfg.clone();
-        short.duration_s = 2.0;
-        let run = |k| {
-            let mut out = Vec::new();
-            crate::sim::Simulation::new(&short, k)
-                .unwrap()
-                .run(|r| out.push(format!("{r:?}")));
-            out
-        };
-        assert_eq!(run(kind), run(ControllerKind::COMPLIANT_PD));
+        // Nothing was registered by the refusals.
+        assert_eq!(entries().count(), BUILT_IN.len());
+        assert!(ControllerKind::from_id("mine").is_none());
+        assert!(entry_at(BUILT_IN.len()).is_none());
     }
 
     #[test]

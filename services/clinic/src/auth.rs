@@ -412,7 +412,7 @@ mod tests {
     fn viewers_may_only_press_the_protective_stop() {
         let start = ClinicianCommand::parse(br#"{"command":"start","session":"case1"}"#).unwrap();
         let select = ClinicianCommand::SelectController {
-            controller: ControllerKind::HIPC,
+            controller: ControllerKind::HIPC.into(),
         };
         for c in [
             &start,

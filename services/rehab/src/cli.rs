@@ -6,11 +6,11 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand, ValueEnum};
 use rehab_common::config::{ControllerKind, LoopMode};
 
-/// `--controller`: any id of [`ControllerKind::ALL`], the list shown in `--help`.
+/// `--controller`: any id of [`ControllerKind::all`], the list shown in `--help`.
 fn controller_parser() -> impl clap::builder::TypedValueParser<Value = ControllerKind> {
     use clap::builder::TypedValueParser as _;
     clap::builder::PossibleValuesParser::new(
-        ControllerKind::ALL.map(|k| clap::builder::PossibleValue::new(k.id()).help(k.summary())),
+        ControllerKind::all().map(|k| clap::builder::PossibleValue::new(k.id()).help(k.summary())),
     )
     .try_map(|id| id.parse::<ControllerKind>())
 }

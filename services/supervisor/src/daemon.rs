@@ -94,7 +94,7 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
                 .map(|(_, p)| (p, plan)),
             Some(Effect::SelectController { controller }) => {
                 daemon.next_controller = Some(controller);
-                link.update_info(|i| i.next_controller = Some(controller));
+                link.update_info(|i| i.next_controller = Some(controller.into()));
                 None
             }
             // Nothing runs between sessions: the motors are unpowered, and pause, resume and
@@ -110,7 +110,7 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
         o.robot_id = Some(robot_id.clone());
         // The plan's controller, else the one the clinician selected, else the session's.
         let selected = daemon.next_controller.take();
-        if let Some(c) = plan.controller.or(selected) {
+        if let Some(c) = plan.controller_kind().or(selected) {
             o.controller = Some(c);
         }
         if plan.duration_s.is_some() {

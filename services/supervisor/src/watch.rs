@@ -358,7 +358,7 @@ impl<'a> Watch<'a> {
                     d.next_controller = Some(*controller);
                 }
                 if let Some(t) = self.telemetry {
-                    t.update_info(|i| i.next_controller = Some(*controller));
+                    t.update_info(|i| i.next_controller = Some((*controller).into()));
                 }
             }
             // The table never starts a session, or does nothing, while one runs.

@@ -53,7 +53,7 @@ pub struct RobotInfo {
     /// Session configs the robot can start, by name.
     pub sessions: Vec<String>,
     /// The controller of the next session (None: each session file's own).
-    pub next_controller: Option<rehab_common::config::ControllerKind>,
+    pub next_controller: Option<rehab_common::commands::ControllerId>,
     /// How the last session ended, in words.
     pub last_outcome: Option<String>,
     /// The pseudonymous patient of the running session, if it was started for one.
@@ -77,10 +77,9 @@ pub struct ControllerChoice {
     pub state_names: [String; 2],
 }
 
-/// Every controller of `ControllerKind::ALL`, as the robot offers them.
+/// Every controller of the registry (`ControllerKind::all`), as the robot offers them.
 pub fn controller_choices() -> Vec<ControllerChoice> {
-    rehab_common::config::ControllerKind::ALL
-        .iter()
+    rehab_common::config::ControllerKind::all()
         .map(|k| ControllerChoice {
             id: k.id().into(),
             name: k.name().into(),
