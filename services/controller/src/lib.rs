@@ -6,7 +6,8 @@ use rehab_common::stages::ControllerStage;
 use rehab_ipc as ipc;
 use rehab_ipc::stage::{exit_on_error, init_logging, relay, StageContext};
 
-fn main() -> std::process::ExitCode {
+/// The process: its logging, then its loop until the session ends (the exit code says how).
+pub fn main() -> std::process::ExitCode {
     init_logging();
     exit_on_error(Stage::Controller, run())
 }

@@ -53,7 +53,8 @@ use rehab_ipc::stage::{exit_on_error, init_logging, StageContext};
 use plant_loop::{PlantLoop, Timing};
 use ports::ShmPorts;
 
-fn main() -> std::process::ExitCode {
+/// The process: its logging, then its loop until the session ends (the exit code says how).
+pub fn main() -> std::process::ExitCode {
     init_logging();
     exit_on_error(Stage::Plant, run())
 }

@@ -80,7 +80,8 @@ enum Command {
     Sweep(cli::SweepArgs),
 }
 
-fn main() {
+/// The command line: parses the arguments, runs the subcommand, exits 2 on its error.
+pub fn main() {
     rehab_ipc::stage::init_logging();
     let result = match Cli::parse().command {
         Command::Compare(a) => a.perturb.perturbation().and_then(|p| {

@@ -183,7 +183,10 @@ impl Child {
     }
 }
 
-/// The three stage binaries, checked before anything starts.
+/// The three stage binaries, checked before anything starts: beside this executable, named
+/// after it (`rehab` starts `rehab-plant`, `rehab-estimator`, `rehab-controller`; a build with
+/// controllers of its own, such as the test build `rehab-plugged`, starts its own stages, which
+/// know them).
 pub fn stage_binaries() -> anyhow::Result<Vec<(Stage, PathBuf)>> {
     Stage::ALL
         .iter()
@@ -193,10 +196,11 @@ pub fn stage_binaries() -> anyhow::Result<Vec<(Stage, PathBuf)>> {
 
 fn stage_binary(stage: Stage) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("cannot find the running executable")?;
-    let dir = exe
-        .parent()
-        .ok_or_else(|| anyhow!("executable without a directory"))?;
-    let path = dir.join(format!("rehab-{}", stage.name()));
+    let name = exe
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| anyhow!("{}: not a name to start stages by", exe.display()))?;
+    let path = exe.with_file_name(format!("{name}-{}", stage.name()));
     if !path.exists() {
         anyhow::bail!(
             "stage binary {} not found (build the workspace: cargo build --release)",
