@@ -8,6 +8,7 @@ mod cli;
 mod clinic;
 mod faults;
 mod history;
+mod plugins;
 mod process_group;
 mod realtime;
 mod recording;

@@ -1,0 +1,181 @@
+//! Adding a controller (README, "Adding a controller"): the test build `rehab-plugged`
+//! (`tests/plugged`) registers one controller, `test-only-pd`, in one place. Its command line,
+//! its config, its session daemon's offer and its recordings know it, with no other edit;
+//! the shipped `rehab` does not, and a shipped clinic commands it by the id the robot offers.
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use rehab_recording::read::{Recorded, RecordingFile};
+use rehab_tests::*;
+
+const ID: &str = "test-only-pd";
+
+/// case1 as a file of its own, naming the test build's controller (the other files absolute).
+fn session_naming_the_test_controller(out: &OutDir) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(session("case1")).expect("case1.toml");
+    let config = config_dir();
+    let text = text
+        .replace("\"../", &format!("\"{}/", config.display()))
+        .replace("controller = \"haipc\"", &format!("controller = \"{ID}\""));
+    assert!(
+        text.contains(ID),
+        "case1.toml names no controller to replace"
+    );
+    std::fs::create_dir_all(&out.0).unwrap();
+    let path = out.0.join("plugged.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn the_test_build_accepts_its_controller_everywhere_and_the_shipped_build_names_the_ids() {
+    let help = |bin: &str| {
+        let o = run({
+            let mut c = Command::new(release_bin(bin));
+            c.args(["sim", "--help"]);
+            c
+        });
+        assert!(o.status.success(), "{}", stderr(&o));
+        stdout(&o)
+    };
+    let plugged = help("rehab-plugged");
+    assert!(
+        plugged.contains(ID) && plugged.contains("half the compliant PD"),
+        "{plugged}"
+    );
+    assert!(!help("rehab").contains(ID));
+
+    // The config's accepted names: a session file naming it runs in the test build.
+    let out = OutDir::new("plugin-sim");
+    let file = session_naming_the_test_controller(&out);
+    let mut c = Command::new(release_bin("rehab-plugged"));
+    c.arg("sim").arg(&file).arg("--out").arg(&out.0);
+    let o = run(c);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(stdout(&o).contains("TEST on `case1`"), "{}", stdout(&o));
+    assert!(out.0.join(format!("{ID}.csv")).exists());
+    // The shipped build refuses the file, naming it, the field and the ids it runs.
+    let mut c = Command::new(release_bin("rehab"));
+    c.arg("sim").arg(&file).arg("--out").arg(&out.0);
+    let o = run(c);
+    let err = stderr(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("plugged.toml") && err.contains("controller") && err.contains("aan-wolbrecht"),
+        "{err}"
+    );
+    assert!(err.contains(&format!("got \"{ID}\"")), "{err}");
+}
+
+#[test]
+fn the_test_builds_daemon_offers_its_controller_runs_it_and_records_its_states() {
+    let _one_at_a_time = realtime_lock();
+    let cfg = config_dir().join("zenoh/clinic-peer.json5");
+    // The shipped clinic: it knows nothing of the test build's controller.
+    let clinic = ClinicService::start(&[
+        "--zenoh-config",
+        cfg.to_str().expect("path"),
+        "--listen",
+        "tcp/127.0.0.1:0",
+    ]);
+    let robot = format!("cplug{}", std::process::id());
+    let prefix = Prefix::new("plug");
+    let out = OutDir::new("plug");
+    let mut daemon = Command::new(release_bin("rehab-plugged"));
+    daemon
+        .arg("serve")
+        .arg(config_dir().join("session"))
+        .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
+        .args(telemetry_args("3", &robot, &clinic.locators[0]))
+        .arg("--out")
+        .arg(&out.0)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null());
+    let daemon = KillOnDrop(Some(spawn(daemon)));
+    let info = clinic.wait_for("the daemon online", Duration::from_secs(15), |c| {
+        c.robot(&robot)
+            .and_then(|r| (r["info"]["daemon"] == true).then(|| r["info"].clone()))
+    });
+    // The offer: the shipped controllers, then the build's own, with its named states.
+    let offered: Vec<&str> = info["controllers"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no controllers in {info}"))
+        .iter()
+        .filter_map(|c| c["id"].as_str())
+        .collect();
+    let mut expected: Vec<&str> = rehab_common::config::ControllerKind::all()
+        .map(|k| k.id())
+        .collect();
+    expected.push(ID);
+    assert_eq!(offered, expected, "{info}");
+    let choice = &info["controllers"][expected.len() - 1];
+    assert_eq!(choice["name"], "TEST", "{info}");
+    assert_eq!(
+        choice["state_names"],
+        serde_json::json!(["e_rad", "e_dot_rad_per_s"])
+    );
+
+    // Chosen through the shipped clinic, by its id, it runs the next session.
+    let body = format!(r#"{{"command":"select_controller","controller":"{ID}"}}"#);
+    let (_, r) = clinic.command(&robot, &body);
+    assert_eq!(r["accepted"], true, "{r}");
+    assert_eq!(r["reason"], "TEST will run the next session", "{r}");
+    clinic.wait_for("next_controller in the info", Duration::from_secs(3), |c| {
+        c.robot(&robot)
+            .filter(|r| r["info"]["next_controller"] == ID)
+    });
+    let start = r#"{"command":"start","session":"case1","duration_s":3}"#;
+    let (_, r) = clinic.command(&robot, start);
+    assert_eq!(r["accepted"], true, "{r}");
+    let summary = clinic.wait_for("the session's summary", Duration::from_secs(30), |c| {
+        let v = c.get(&format!("/api/robots/{robot}/view"));
+        (v["summary"]["session"] == "case1").then(|| v["summary"].clone())
+    });
+    assert_eq!(summary["controller"], "TEST", "{summary}");
+    kill(daemon.id() as i32, libc::SIGINT);
+    let o = wait_output(daemon.take(), Duration::from_secs(10));
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // The recording names the controller and its states, and they are what the law computed.
+    let text = std::fs::read_to_string(out.0.join("run1/summary.json")).expect("summary.json");
+    let local: serde_json::Value = serde_json::from_str(&text).expect("summary.json parses");
+    let file = RecordingFile::open(&recording_of(&local)).unwrap();
+    let mut theta = std::collections::HashMap::new();
+    let mut commands = Vec::new();
+    let contents = file
+        .walk(|m, _, _| {
+            match m {
+                Recorded::JointState(js) => {
+                    theta.insert(js.tick, js.theta);
+                }
+                Recorded::Command(c) => commands.push(*c),
+                _ => {}
+            }
+            Ok(())
+        })
+        .unwrap();
+    let meta = &contents.metadata["session"];
+    assert_eq!(meta["controller_id"], ID);
+    assert_eq!(meta["torque_command.d_hat"], "e_rad");
+    assert_eq!(meta["torque_command.k_hat"], "e_dot_rad_per_s");
+    // However the session ended (a stall of the machine may stop it early), what was
+    // commanded was this law's.
+    assert!(commands.len() >= 500, "{} commands", commands.len());
+    let moving = commands.iter().filter(|c| c.d_hat != [0.0; 2]).count();
+    assert!(
+        moving * 2 > commands.len(),
+        "{moving} of {}",
+        commands.len()
+    );
+    for c in &commands {
+        let th = theta[&c.tick];
+        assert_eq!(
+            c.d_hat,
+            [c.theta_d[0] - th[0], c.theta_d[1] - th[1]],
+            "tick {}",
+            c.tick
+        );
+        assert_eq!(c.tau_i, c.tau_pd.map(|t| -0.5 * t), "tick {}", c.tick);
+    }
+}
