@@ -11,21 +11,40 @@ use rehab_tests::*;
 
 const ID: &str = "test-only-pd";
 
-/// case1 as a file of its own, naming the test build's controller (the other files absolute).
-fn session_naming_the_test_controller(out: &OutDir) -> std::path::PathBuf {
-    let text = std::fs::read_to_string(session("case1")).expect("case1.toml");
+/// The test build's controllers file: the shipped one and the controller's section.
+const SECTION: &str =
+    "\n[plugins.test-only-pd]\n# Half the compliant PD's torque.\ntorque_share = 0.5\n";
+
+/// case1 as `dir/case1.toml`, naming the test build's controller and a controllers file with
+/// its section, beside `dir` (the other files the shipped ones).
+fn case1_naming_the_test_controller(dir: &std::path::Path) -> std::path::PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
     let config = config_dir();
+    let controllers = std::fs::read_to_string(config.join("controllers.toml")).unwrap();
+    // Beside the sessions' directory: a daemon takes every *.toml in it for a session.
+    let controllers_file = dir.with_file_name("controllers-plugged.toml");
+    std::fs::write(&controllers_file, controllers + SECTION).unwrap();
+    let text = std::fs::read_to_string(session("case1")).expect("case1.toml");
     let text = text
+        .replace(
+            "\"../controllers.toml\"",
+            &format!("{:?}", controllers_file),
+        )
         .replace("\"../", &format!("\"{}/", config.display()))
         .replace("controller = \"haipc\"", &format!("controller = \"{ID}\""));
     assert!(
-        text.contains(ID),
-        "case1.toml names no controller to replace"
+        text.contains(ID) && text.contains("controllers-plugged.toml"),
+        "case1.toml no longer names what the test replaces"
     );
-    std::fs::create_dir_all(&out.0).unwrap();
-    let path = out.0.join("plugged.toml");
+    let path = dir.join("case1.toml");
     std::fs::write(&path, text).unwrap();
     path
+}
+
+fn sim(bin: &str, file: &std::path::Path, out: &OutDir) -> std::process::Output {
+    let mut c = Command::new(release_bin(bin));
+    c.arg("sim").arg(file).arg("--out").arg(&out.0);
+    run(c)
 }
 
 #[test]
@@ -41,31 +60,40 @@ fn the_test_build_accepts_its_controller_everywhere_and_the_shipped_build_names_
     };
     let plugged = help("rehab-plugged");
     assert!(
-        plugged.contains(ID) && plugged.contains("half the compliant PD"),
+        plugged.contains(ID) && plugged.contains("a share of the compliant PD"),
         "{plugged}"
     );
     assert!(!help("rehab").contains(ID));
 
-    // The config's accepted names: a session file naming it runs in the test build.
+    // The config's accepted names and its section: a session naming it runs in the test build.
     let out = OutDir::new("plugin-sim");
-    let file = session_naming_the_test_controller(&out);
-    let mut c = Command::new(release_bin("rehab-plugged"));
-    c.arg("sim").arg(&file).arg("--out").arg(&out.0);
-    let o = run(c);
+    let file = case1_naming_the_test_controller(&out.0.join("sessions"));
+    let o = sim("rehab-plugged", &file, &out);
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
     assert!(stdout(&o).contains("TEST on `case1`"), "{}", stdout(&o));
     assert!(out.0.join(format!("{ID}.csv")).exists());
-    // The shipped build refuses the file, naming it, the field and the ids it runs.
-    let mut c = Command::new(release_bin("rehab"));
-    c.arg("sim").arg(&file).arg("--out").arg(&out.0);
-    let o = run(c);
+    // The shipped build refuses the session, naming the file, the field and the ids it runs…
+    let o = sim("rehab", &file, &out);
     let err = stderr(&o);
     assert!(!o.status.success());
     assert!(
-        err.contains("plugged.toml") && err.contains("controller") && err.contains("aan-wolbrecht"),
+        err.contains("case1.toml") && err.contains("controller") && err.contains("aan-wolbrecht"),
         "{err}"
     );
     assert!(err.contains(&format!("got \"{ID}\"")), "{err}");
+    // …and, for a shipped controller, the section of one it does not run.
+    let text = std::fs::read_to_string(&file).unwrap();
+    let haipc = out.0.join("haipc.toml");
+    std::fs::write(&haipc, text.replace(&format!("\"{ID}\""), "\"haipc\"")).unwrap();
+    let o = sim("rehab", &haipc, &out);
+    let err = stderr(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("controllers-plugged.toml")
+            && err.contains("plugins.test-only-pd")
+            && err.contains("no controller of this build has this id"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -85,7 +113,11 @@ fn the_test_builds_daemon_offers_its_controller_runs_it_and_records_its_states()
     let mut daemon = Command::new(release_bin("rehab-plugged"));
     daemon
         .arg("serve")
-        .arg(config_dir().join("session"))
+        .arg(
+            case1_naming_the_test_controller(&out.0.join("sessions"))
+                .parent()
+                .unwrap(),
+        )
         .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
         .args(telemetry_args("3", &robot, &clinic.locators[0]))
         .arg("--out")

@@ -12,6 +12,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub mod driver;
+pub mod plugin_sections;
+
+pub use plugin_sections::PluginSections;
 
 pub use driver::{
     AbortConnection, BusKind, Cia402Config, DriveSimulatorConfig, DriverConfig, DriverKind,
@@ -111,6 +114,9 @@ pub struct ControllersConfig {
     pub model_based_assist: crate::control::model_based_assist::ModelBasedAssistConfig,
     /// The ESO (the estimator process).
     pub eso: EsoConfig,
+    /// A build's own controllers' sections, `[plugins.<id>]` (README, "Adding a controller").
+    #[serde(default)]
+    pub plugins: PluginSections,
 }
 
 impl ControllersConfig {
@@ -835,6 +841,7 @@ impl SessionConfig {
         c.assist_pd.validate(&ctl, "assist_pd")?;
         c.model_based_assist.validate(&ctl)?;
         c.eso.validate(&ctl)?;
+        validate_plugin_sections(c, &ctl)?;
         if let Some(wc) = c.eso.crossover_rad_s {
             ctl.positive("eso.crossover_rad_s[0]", wc[0])?;
             ctl.positive("eso.crossover_rad_s[1]", wc[1])?;
@@ -1068,6 +1075,42 @@ fn validate_learned_command(l: &LearningPatientConfig, session: &Check) -> Resul
             &field("command_bins_per_movement"),
             &format!("must be between 1 and {max}, got {bins}"),
         ));
+    }
+    Ok(())
+}
+
+/// `[plugins.<id>]`: a section for each of the build's controllers that takes one (checked by
+/// its entry), and none for a controller this build does not run or that takes none.
+fn validate_plugin_sections(c: &ControllersConfig, ctl: &Check) -> Result<(), ConfigError> {
+    for id in c.plugins.ids() {
+        let field = format!("plugins.{id}");
+        match ControllerKind::from_id(id).map(|k| k.entry().check_section) {
+            Some(Some(_)) => {}
+            Some(None) => {
+                return Err(ctl.err(&field, "this controller takes no section of its own"));
+            }
+            None => {
+                let rule = format!(
+                    "no controller of this build has this id (it runs {})",
+                    ControllerKind::ids()
+                );
+                return Err(ctl.err(&field, &rule));
+            }
+        }
+    }
+    for kind in ControllerKind::all() {
+        let Some(check) = kind.entry().check_section else {
+            continue;
+        };
+        let field = format!("plugins.{}", kind.id());
+        let section = c
+            .plugins
+            .get(kind.id())
+            .ok_or_else(|| ctl.err(&field, "missing: the controller's parameters"))?;
+        check(section).map_err(|e| match e.field.as_str() {
+            "" => ctl.err(&field, &e.rule),
+            f => ctl.err(&format!("{field}.{f}"), &e.rule),
+        })?;
     }
     Ok(())
 }

@@ -17,6 +17,7 @@ pub const ENTRY: Entry = Entry {
     pd: PdSection::Assist,
     state_names: ["K_d", "K_p"],
     build: |_| Box::new(NoAssistance),
+    check_section: None,
 };
 
 /// The law: nothing beyond the PD.

@@ -47,6 +47,7 @@ pub const ENTRY: Entry = Entry {
             c.cfg.control_period_s,
         ))
     },
+    check_section: None,
 };
 
 /// `[error_based_assist]`: the law's parameters.

@@ -117,6 +117,7 @@ pub const HIPC: Entry = Entry {
             c.feedback,
         ))
     },
+    check_section: None,
 };
 
 /// The registry's entry of HAIPC.
@@ -129,6 +130,7 @@ pub const HAIPC: Entry = Entry {
     pd: PdSection::Paper,
     state_names: ["D̂", "K̂"],
     build: |c| Box::new(AdaptiveImpedance::new(&c.cfg.controllers.rls)),
+    check_section: None,
 };
 
 impl ControlLaw for FixedImpedance {

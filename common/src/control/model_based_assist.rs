@@ -49,6 +49,7 @@ pub const ENTRY: Entry = Entry {
             c.plan.exercise(),
         ))
     },
+    check_section: None,
 };
 
 /// The most basis functions per joint axis (n² in all, held in the controller).

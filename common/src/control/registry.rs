@@ -58,6 +58,14 @@ pub struct LawContext<'a> {
     pub feedback: AccelerationFeedback,
 }
 
+impl LawContext<'_> {
+    /// A build's own controller's section, `[plugins.<id>]`, checked at load by its entry's
+    /// `check_section` (so a controller with one finds it).
+    pub fn section(&self, id: &str) -> Option<&toml::Table> {
+        self.cfg.controllers.plugins.get(id)
+    }
+}
+
 /// One controller of the registry.
 #[derive(Clone, Copy)]
 pub struct Entry {
@@ -78,6 +86,35 @@ pub struct Entry {
     pub state_names: [&'static str; 2],
     /// Builds its law for a session.
     pub build: fn(&LawContext) -> Box<dyn ControlLaw>,
+    /// A build's own controller with parameters: checks its section `[plugins.<id>]` of the
+    /// controllers file at load (units, ranges), which its `build` then reads
+    /// ([`LawContext::section`]). `None`: no section (the shipped controllers' parameters are
+    /// typed fields of the controllers file).
+    pub check_section: Option<SectionCheck>,
+}
+
+/// Checks a controller's section at load: its fields parsed, its rules held.
+pub type SectionCheck = fn(&toml::Table) -> Result<(), SectionError>;
+
+/// What is wrong with a controller's section: the field (empty: the section itself) and the
+/// rule, in words. The config's error adds the file and `plugins.<id>.`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SectionError {
+    /// The field within the section, as written.
+    pub field: String,
+    /// The rule it breaks.
+    pub rule: String,
+}
+
+impl SectionError {
+    /// The section read as its typed parameters; the error is the parser's, which names the
+    /// field (missing, unknown, of the wrong type).
+    pub fn parse<T: serde::de::DeserializeOwned>(section: &toml::Table) -> Result<T, SectionError> {
+        T::deserialize(toml::Value::Table(section.clone())).map_err(|e| SectionError {
+            field: String::new(),
+            rule: e.message().trim().to_string(),
+        })
+    }
 }
 
 impl fmt::Debug for Entry {

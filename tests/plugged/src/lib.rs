@@ -10,29 +10,66 @@
 use rehab_common::control::impedance::{ImpedanceInput, ImpedanceOutput};
 use rehab_common::control::pd::Pd;
 use rehab_common::control::registry::{
-    register_plugins, ControlLaw, DesiredMotionSource, Entry, PdSection,
+    register_plugins, ControlLaw, DesiredMotionSource, Entry, PdSection, SectionError,
 };
 
-/// The test-only controller: half the compliant PD on the path (τ_i = −½·τ_PD), whose two
-/// named states are the tick's errors, so a recording shows that this law ran, where.
+/// The controller's id.
+pub const ID: &str = "test-only-pd";
+
+/// The test-only controller: a share of the compliant PD on the path (τ_i = −(1 − s)·τ_PD),
+/// whose two named states are the tick's errors, so a recording shows that this law ran.
+/// Its one parameter is its section of the controllers file, `[plugins.test-only-pd]`.
 pub const TEST_ONLY: Entry = Entry {
-    id: "test-only-pd",
+    id: ID,
     name: "TEST",
-    summary: "a test-only controller: half the compliant PD, its errors as its states",
+    summary: "a test-only controller: a share of the compliant PD, its errors as its states",
     color_rgb: [23, 190, 207],
     desired: DesiredMotionSource::Reference,
     pd: PdSection::Assist,
     state_names: ["e_rad", "e_dot_rad_per_s"],
-    build: |_| Box::new(HalfPd),
+    build: |c| {
+        let section = c
+            .section(ID)
+            .expect("[plugins.test-only-pd] is checked at load");
+        let p = SectionError::parse::<SharedPdConfig>(section).expect("checked at load");
+        Box::new(SharedPd {
+            share: p.torque_share,
+        })
+    },
+    check_section: Some(|section| SectionError::parse::<SharedPdConfig>(section)?.check()),
 };
 
-/// The law: half the PD's torque; the errors e and ė as its states.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct HalfPd;
+/// `[plugins.test-only-pd]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SharedPdConfig {
+    /// The share s of the PD's torque the controller commands: 0 < s ≤ 1 (1: the compliant PD).
+    pub torque_share: f64,
+}
 
-impl ControlLaw for HalfPd {
+impl SharedPdConfig {
+    fn check(&self) -> Result<(), SectionError> {
+        let s = self.torque_share;
+        if s.is_finite() && s > 0.0 && s <= 1.0 {
+            return Ok(());
+        }
+        Err(SectionError {
+            field: "torque_share".into(),
+            rule: format!("must be above 0 and at most 1, got {s}"),
+        })
+    }
+}
+
+/// The law: a share of the PD's torque; the errors e and ė as its states.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SharedPd {
+    /// s, checked at load.
+    pub share: f64,
+}
+
+impl ControlLaw for SharedPd {
     fn step(&mut self, x: &ImpedanceInput, _pd: &Pd, _dt: f64) -> ImpedanceOutput {
-        let tau_i = -0.5 * x.tau_pd;
+        let tau_i = -(1.0 - self.share) * x.tau_pd;
         ImpedanceOutput {
             tau: x.tau_pd + tau_i,
             tau_i,
@@ -66,14 +103,86 @@ mod tests {
     use super::*;
     use rehab_common::config::{ControllerKind, SessionConfig};
 
+    /// case1 with the controllers file and this controller's section (`torque_share = 0.5`),
+    /// from a directory of its own.
     fn case1() -> SessionConfig {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../config/session/case1.toml"
-        );
-        let mut cfg = SessionConfig::load(std::path::Path::new(path)).unwrap();
+        static CALL: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = CALL.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let config = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config"));
+        let dir = std::env::temp_dir().join(format!("rehab-plugged-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let controllers = std::fs::read_to_string(config.join("controllers.toml")).unwrap();
+        let section = "\n[plugins.test-only-pd]\ntorque_share = 0.5\n";
+        std::fs::write(dir.join("controllers.toml"), controllers + section).unwrap();
+        let session = std::fs::read_to_string(config.join("session/case1.toml")).unwrap();
+        let session = session
+            .replace("\"../controllers.toml\"", "\"controllers.toml\"")
+            .replace("\"../", &format!("\"{}/", config.display()));
+        std::fs::write(dir.join("case1.toml"), session).unwrap();
+        let mut cfg = SessionConfig::load(&dir.join("case1.toml")).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
         cfg.duration_s = 2.0;
         cfg
+    }
+
+    fn section(text: &str) -> toml::Table {
+        text.parse().unwrap()
+    }
+
+    /// The section is checked at load like a shipped controller's: missing, out of range,
+    /// unknown, or one for a controller this build does not run, each named with its file.
+    #[test]
+    fn its_section_is_checked_at_load_naming_file_field_and_rule() {
+        register();
+        let mut cfg = case1();
+        cfg.validate().expect("the section of case1()");
+        let err = |cfg: &SessionConfig| cfg.validate().unwrap_err().to_string();
+        cfg.controllers.plugins = Default::default();
+        let e = err(&cfg);
+        assert!(
+            e.contains("controllers.toml")
+                && e.contains("plugins.test-only-pd")
+                && e.contains("missing"),
+            "{e}"
+        );
+        for (text, field, rule) in [
+            (
+                "torque_share = 1.5",
+                "plugins.test-only-pd.torque_share",
+                "at most 1, got 1.5",
+            ),
+            (
+                "torque_share = 0.0",
+                "plugins.test-only-pd.torque_share",
+                "above 0",
+            ),
+            (
+                "torque_share = 0.5\nextra = 1",
+                "plugins.test-only-pd",
+                "unknown field `extra`",
+            ),
+            ("share = 0.5", "plugins.test-only-pd", "torque_share"),
+        ] {
+            cfg.controllers.plugins.insert(ID, section(text));
+            let e = err(&cfg);
+            assert!(e.contains(field) && e.contains(rule), "{text}: {e}");
+        }
+        cfg.controllers
+            .plugins
+            .insert(ID, section("torque_share = 0.5"));
+        cfg.validate().expect("a good section");
+        cfg.controllers.plugins.insert("nope", section("x = 1"));
+        let e = err(&cfg);
+        assert!(
+            e.contains("plugins.nope") && e.contains("no controller of this build"),
+            "{e}"
+        );
+        let mut cfg = case1();
+        cfg.controllers.plugins.insert("hipc", section("x = 1"));
+        cfg.controllers
+            .plugins
+            .insert(ID, section("torque_share = 0.5"));
+        assert!(err(&cfg).contains("takes no section"), "{}", err(&cfg));
     }
 
     /// Registered once, the controller is in the one list after the shipped ones, its id is
@@ -100,6 +209,9 @@ mod tests {
         assert_eq!(line.controller, kind);
         let mut cfg = case1();
         cfg.controller = kind;
+        cfg.controllers
+            .plugins
+            .insert(ID, section("torque_share = 0.5"));
         cfg.validate().expect("a session of it is valid");
         // It runs: its command is half the compliant PD's, its states the errors.
         let mut records = Vec::new();
