@@ -144,8 +144,9 @@ pub const MAX_CONTROLLERS: usize = u8::MAX as usize;
 
 /// Registers a build's own controllers after the shipped ones: once, before anything reads the
 /// registry (at the start of `main`, in every binary of that build, the stages included). The
-/// error names the rule broken: an id taken, twice in the list or malformed, a second call, too
-/// many controllers.
+/// first read seals it, so no part of a process can have seen a shorter list. The error names
+/// the rule broken: an id taken, twice in the list or malformed, a second call or one after a
+/// read, too many controllers.
 pub fn register_plugins(entries: &'static [Entry]) -> Result<(), String> {
     if BUILT_IN.len() + entries.len() > MAX_CONTROLLERS {
         return Err(format!(
@@ -160,9 +161,11 @@ pub fn register_plugins(entries: &'static [Entry]) -> Result<(), String> {
             return Err(format!("controller id `{}` is registered twice", e.id));
         }
     }
-    PLUGINS
-        .set(entries)
-        .map_err(|_| "the build's controllers are registered once, at the start".to_string())
+    PLUGINS.set(entries).map_err(|_| {
+        "the build's controllers are registered once, before the registry is read \
+             (first thing in main)"
+            .to_string()
+    })
 }
 
 /// Every registered controller: the shipped ones, then the build's own.
@@ -177,8 +180,9 @@ pub(crate) fn entry_at(index: usize) -> Option<&'static Entry> {
         .or_else(|| plugins().get(index.checked_sub(BUILT_IN.len())?))
 }
 
+/// The build's own controllers; the first read seals the registry (none, if none came first).
 fn plugins() -> &'static [Entry] {
-    PLUGINS.get().copied().unwrap_or(&[])
+    PLUGINS.get_or_init(|| &[])
 }
 
 /// Whether two ids are the same (a `const fn`, for the checks below).
@@ -253,10 +257,14 @@ mod tests {
             let err = register_plugins(entries).unwrap_err();
             assert!(err.starts_with(why), "{err}");
         }
-        // Nothing was registered by the refusals.
+        // Nothing was registered by the refusals; the first read sealed the registry.
         assert_eq!(entries().count(), BUILT_IN.len());
         assert!(ControllerKind::from_id("mine").is_none());
         assert!(entry_at(BUILT_IN.len()).is_none());
+        static LATE: [Entry; 1] = [like("late")];
+        let err = register_plugins(&LATE).unwrap_err();
+        assert!(err.contains("before the registry is read"), "{err}");
+        assert_eq!(entries().count(), BUILT_IN.len());
     }
 
     #[test]
