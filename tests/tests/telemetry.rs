@@ -100,10 +100,10 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
                 assert_eq!(
                     s.encoding().to_string(),
                     format!(
-                        "application/postcard;{}",
-                        rehab_telemetry::wire::FRAME_SCHEMA_VERSION
+                        "application/cdr;{}",
+                        rehab_telemetry::wire::frame_encoding_schema()
                     ),
-                    "schema version in the encoding"
+                    "the schema and its version in the encoding"
                 );
                 raw.push(s.payload().to_bytes().to_vec());
             }
@@ -655,4 +655,126 @@ fn router_comes_back(attempt: &str) -> Result<(), String> {
     missed_within_noise(&out, &summary)
         .map(|_| ())
         .map_err(|e| panic!("{e}"))
+}
+
+/// A client with no code of ours (`tests/python/live_frames.py`: the `eclipse-zenoh` package
+/// and `mcap-ros2-support`'s decoder), given only the robot id, finds the live session,
+/// fetches the frames' schema from the robot and decodes every frame; its values are the
+/// recording's, tick for tick, to the bit.
+#[test]
+fn a_python_client_with_no_code_of_ours_decodes_every_live_frame_to_the_recordings_values() {
+    with_one_retry("python_client_decodes_live_frames", python_client_decodes);
+}
+
+fn python_client_decodes(attempt: &str) -> Result<(), String> {
+    use std::io::BufRead;
+    let robot = robot_id(&format!("py{attempt}"));
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python/live_frames.py");
+    let mut client = std::process::Command::new("python3");
+    client
+        .arg(&script)
+        .args([&robot, &listen, "30"])
+        .env_remove("RUST_LOG")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let mut client = KillOnDrop(Some(spawn(client)));
+    let mut out = std::io::BufReader::new(client.0.as_mut().unwrap().stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).expect("the client's first line");
+    assert_eq!(line.trim(), "ready", "the client did not start");
+
+    let prefix = Prefix::new(&format!("zpy{attempt}"));
+    let dir = OutDir::new(&format!("zpy{attempt}"));
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &dir,
+        &telemetry_args("3", &robot, &listen),
+    ));
+    stopped_by_a_freeze(&dir)?;
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut out, &mut rest).unwrap();
+    let o = wait_output(client.take(), Duration::from_secs(30));
+    assert!(o.status.success(), "python client: {}", stderr(&o));
+    let got: serde_json::Value = serde_json::from_str(rest.trim()).expect("the client's JSON");
+
+    let own = dir.summary();
+    assert_eq!(got["session_id"], own["session_id"], "the session it found");
+    assert_eq!(got["media"], "application/cdr");
+    assert_eq!(got["schema"], rehab_telemetry::wire::FRAME_SCHEMA_NAME);
+    assert_eq!(got["version"], rehab_telemetry::wire::FRAME_SCHEMA_VERSION);
+    let frames = own["telemetry"]["frames_published"].as_u64().unwrap();
+    assert_eq!(
+        got["seqs"].as_array().unwrap().len() as u64,
+        frames,
+        "every frame"
+    );
+    // The frames carry the session's ticks; the recording has one reading more, the plant's
+    // after the last command.
+    let ticks = own["metrics"]["ticks"].as_u64().unwrap() as usize;
+    let recorded = recorded_samples(&recording_of(&own));
+    assert_eq!(recorded.len(), ticks + 1);
+    let samples = got["samples"].as_array().unwrap();
+    assert_eq!(samples.len(), ticks, "every tick");
+    for (py, rec) in samples.iter().zip(&recorded) {
+        same_sample(py, rec);
+    }
+    Ok(())
+}
+
+/// The recording's ticks as the live frames carry them.
+fn recorded_samples(file: &std::path::Path) -> Vec<rehab_telemetry::wire::TelemetrySample> {
+    use rehab_common::samples::TickRecord;
+    use rehab_recording::read::{Recorded, RecordingFile};
+    let mut ticks: BTreeMap<u64, TickRecord> = BTreeMap::new();
+    RecordingFile::open(file)
+        .unwrap()
+        .walk(|m, _, _| {
+            match m {
+                Recorded::JointState(j) => ticks.entry(j.tick).or_default().joint_state = *j,
+                Recorded::Estimate(e) => ticks.entry(e.tick).or_default().estimate = *e,
+                Recorded::Command(c) => ticks.entry(c.tick).or_default().command = *c,
+                _ => {}
+            }
+            Ok(())
+        })
+        .unwrap();
+    ticks
+        .values()
+        .map(rehab_telemetry::wire::TelemetrySample::from)
+        .collect()
+}
+
+/// Every field the Python client decoded equals the recorded one, bit for bit (the
+/// supervisor's hand-over time is the live stream's own).
+fn same_sample(py: &serde_json::Value, rec: &rehab_telemetry::wire::TelemetrySample) {
+    // The client sends a float as its 64 bits; ours are numbers, floats or integers.
+    fn bits(v: &serde_json::Value, ours: bool) -> Vec<u64> {
+        let one = |x: &serde_json::Value| match (x.as_u64(), ours) {
+            (Some(n), _) => n,
+            (None, true) => x.as_f64().map_or(u64::MAX, f64::to_bits),
+            (None, false) => u64::MAX,
+        };
+        match v {
+            serde_json::Value::Array(a) => a.iter().map(one).collect(),
+            x => vec![one(x)],
+        }
+    }
+    let ours = serde_json::to_value(rec).unwrap();
+    let fields = ours.as_object().unwrap();
+    assert_eq!(py.as_object().unwrap().len(), fields.len(), "{py}");
+    for (name, want) in fields {
+        if name == "supervisor_ns" {
+            continue;
+        }
+        let got = &py[name];
+        assert_eq!(
+            bits(got, false),
+            bits(want, true),
+            "tick {}: {name}: {got} ≠ {want}",
+            rec.tick
+        );
+    }
 }

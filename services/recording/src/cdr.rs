@@ -214,6 +214,11 @@ impl<'a> CdrReader<'a> {
         })
     }
 
+    /// Where the next field starts (from the message's start, header included).
+    pub fn position(&self) -> usize {
+        self.pos
+    }
+
     /// Whether every byte was read (trailing alignment padding allowed).
     pub fn finish(&self) -> Result<(), CdrError> {
         match self.buf.len() - self.pos {

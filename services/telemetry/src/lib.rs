@@ -1,6 +1,6 @@
 //! The robot's Zenoh side (ARCHITECTURE.md, "Zenoh: the session seen from the clinic"):
 //!
-//! - [`wire`]: the key space, the frames of tick samples (postcard, schema-versioned), the
+//! - [`wire`]: the key space, the frames of tick samples (CDR with a ros2msg schema), the
 //!   robot's description, gap detection — what robot and clinic agree on;
 //! - [`events`]: the session's events and running metrics, typed;
 //! - [`link`]: the publisher that never blocks the control loop, and the clinician-command

@@ -10,7 +10,7 @@
 //!   (at most 4 KiB read) and queues them for the supervisor, which owns the session state and
 //!   only decides; answers go out on a thread of their own;
 //! - per session ([`TelemetryLink::begin`]) it batches tick samples into frames, sequence-
-//!   numbered from 0, encoded with postcard and the schema version in the Zenoh encoding, and
+//!   numbered from 0, encoded in CDR with their schema and its version in the Zenoh encoding, and
 //!   published reliably with congestion control "block" (it may wait, the loop never does). A
 //!   frame goes out once the thread has caught up with the supervisor's latest burst (no new
 //!   item for 0.3 ms), or at [`TICKS_PER_FRAME`] ticks: no tick waits for a batch to fill;
@@ -32,8 +32,8 @@ use rehab_common::commands::{ClinicianCommand, CommandReply, MAX_COMMAND_BYTES};
 
 use crate::events::{RunningMetrics, SessionEvent};
 use crate::wire::{
-    alive_key, command_key, info_key, session_key, Frame, RobotInfo, TelemetrySample,
-    FRAME_ENCODING, FRAME_SCHEMA_VERSION, TICKS_PER_FRAME,
+    alive_key, command_key, frame_encoding_schema, info_key, schema_key, schemas, session_key,
+    Frame, RobotInfo, TelemetrySample, FRAME_ENCODING, FRAME_SCHEMA_VERSION, TICKS_PER_FRAME,
 };
 use serde::Serialize;
 use zenoh::bytes::Encoding;
@@ -429,8 +429,7 @@ fn publish_loop(
                 session: &session,
                 robot,
                 shared: &shared,
-                encoding: Encoding::from(FRAME_ENCODING)
-                    .with_schema(FRAME_SCHEMA_VERSION.to_string()),
+                encoding: Encoding::from(FRAME_ENCODING).with_schema(frame_encoding_schema()),
                 streams: None,
                 connection: ConnectionWatch::new(notes),
             };
@@ -568,7 +567,7 @@ fn connection_change(
 /// `cmd`, `info`, `…/history` and `…/summary`. Each callback only copies out or queues.
 struct RobotPresence {
     _token: zenoh::liveliness::LivelinessToken,
-    _queryables: [zenoh::query::Queryable<()>; 4],
+    _queryables: [zenoh::query::Queryable<()>; 5],
 }
 
 impl RobotPresence {
@@ -590,6 +589,7 @@ impl RobotPresence {
                 info_queryable(session, robot, info)?,
                 history_queryable(session, robot, shared.clone())?,
                 summary_queryable(session, robot, shared.clone())?,
+                schema_queryable(session, robot)?,
             ],
         })
     }
@@ -632,6 +632,34 @@ fn info_queryable(
                 .reply(q.key_expr().clone(), body)
                 .encoding(Encoding::APPLICATION_JSON)
                 .wait();
+        })
+        .wait()
+}
+
+/// Each schema's text on its own key (`rehab/<robot>/schema/<name>`), for any query that
+/// meets it (`rehab/<robot>/schema/**` gets them all).
+fn schema_queryable(
+    session: &zenoh::Session,
+    robot: &str,
+) -> zenoh::Result<zenoh::query::Queryable<()>> {
+    let answers: Vec<(KeyExpr<'static>, String, Encoding)> = schemas()
+        .into_iter()
+        .filter_map(|(name, text, encoding)| {
+            let key = KeyExpr::try_from(schema_key(robot, name)).ok()?;
+            Some((key, text, Encoding::from(encoding)))
+        })
+        .collect();
+    session
+        .declare_queryable(schema_key(robot, "**"))
+        .callback(move |q| {
+            for (key, text, encoding) in &answers {
+                if q.key_expr().intersects(key) {
+                    let _ = q
+                        .reply(key.clone(), text.clone())
+                        .encoding(encoding.clone())
+                        .wait();
+                }
+            }
         })
         .wait()
 }

@@ -1,6 +1,12 @@
 //! What a session publishes to the clinic (ARCHITECTURE.md, "Zenoh: the session seen from the
-//! clinic"): batched frames of tick samples (sequence-numbered, postcard, the schema version
-//! in the Zenoh encoding), events, running metrics and the final summary (JSON).
+//! clinic"): batched frames of tick samples, events, running metrics and the final summary
+//! (JSON).
+//!
+//! A frame is CDR with a ros2msg schema, the recording's encoding (`rehab_recording::cdr`, one
+//! definition: [`TelemetrySample`]'s `cdr_record!` list), so any ros2msg/CDR decoder reads the
+//! live stream as it reads a recording. Its Zenoh encoding is `application/cdr` with the schema
+//! `rehab_msgs/msg/TelemetryFrame@<version>`; the robot answers `rehab/<robot>/schema/<name>`
+//! with each schema's text ([`schema_key`], [`schemas`]).
 //!
 //! Key space, robot id second so that access rules can match `rehab/*/…`:
 //! `rehab/<robot>/alive`, `rehab/<robot>/session/<id>/{frames,events,metrics,summary}`,
@@ -12,11 +18,41 @@
 use serde::{Deserialize, Serialize};
 
 use rehab_common::samples::TickRecord;
+use rehab_recording::cdr::{CdrError, CdrReader, CdrRecord, CdrWriter};
+use rehab_recording::cdr_record;
 
-/// Version of the frame layout; carried in the Zenoh encoding as its schema.
-pub const FRAME_SCHEMA_VERSION: u32 = 2;
-/// The Zenoh encoding of frames (with `;<version>` as the schema).
-pub const FRAME_ENCODING: &str = "application/postcard";
+/// Version of the frame layout: the frame's first field, and in the Zenoh encoding's schema.
+pub const FRAME_SCHEMA_VERSION: u32 = 3;
+/// The frames' ros2msg type.
+pub const FRAME_SCHEMA_NAME: &str = "rehab_msgs/msg/TelemetryFrame";
+/// The Zenoh encoding of frames (its schema: [`frame_encoding_schema`]).
+pub const FRAME_ENCODING: &str = "application/cdr";
+
+/// The schema the frames' Zenoh encoding carries: `rehab_msgs/msg/TelemetryFrame@3`.
+pub fn frame_encoding_schema() -> String {
+    format!("{FRAME_SCHEMA_NAME}@{FRAME_SCHEMA_VERSION}")
+}
+
+/// The key a schema's text is answered on: `rehab/<robot>/schema/rehab_msgs/msg/TelemetryFrame`.
+pub fn schema_key(robot: &str, name: &str) -> String {
+    format!("rehab/{robot}/schema/{name}")
+}
+
+/// Every schema the robot answers: (name, text, its Zenoh encoding).
+pub fn schemas() -> Vec<(&'static str, String, &'static str)> {
+    vec![(FRAME_SCHEMA_NAME, frame_schema(), "text/x-ros2msg")]
+}
+
+/// The frame's ros2msg text, with the sample type it uses (the MCAP `ros2msg` form).
+pub fn frame_schema() -> String {
+    format!(
+        "uint32 schema_version\nstring robot_id\nstring session_id\nuint64 seq\nfloat64 period_s\n\
+         rehab_msgs/TelemetrySample[] samples\n\
+         ================================================================================\n\
+         MSG: rehab_msgs/TelemetrySample\n{}",
+        TelemetrySample::schema()
+    )
+}
 /// At most this many ticks per frame. A frame goes out as soon as the publisher has caught up
 /// with what the supervisor handed over (the supervisor drains its recorder every 5 ms, so at
 /// 1 kHz a frame holds about 5 ticks and no tick waits for a batch to fill).
@@ -90,7 +126,7 @@ pub fn controller_choices() -> Vec<ControllerChoice> {
 }
 
 /// One tick as the clinic sees it: what the dashboard plots.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct TelemetrySample {
     pub tick: u64,
     pub theta_r: [f64; 2],
@@ -111,6 +147,28 @@ pub struct TelemetrySample {
     /// end-to-end latency a clinic service on the same host can measure.
     pub supervisor_ns: u64,
 }
+
+cdr_record!(
+    TelemetrySample,
+    "rehab_msgs/msg/TelemetrySample",
+    [
+        tick,
+        theta_r,
+        theta_d,
+        theta,
+        endpoint,
+        endpoint_r,
+        tau,
+        tau_h,
+        tau_h_hat,
+        d_hat,
+        k_hat,
+        tau_i,
+        plant_mode,
+        held_command,
+        supervisor_ns,
+    ]
+);
 
 impl From<&TickRecord> for TelemetrySample {
     fn from(r: &TickRecord) -> Self {
@@ -148,21 +206,63 @@ pub struct Frame {
     pub samples: Vec<TelemetrySample>,
 }
 
+/// The most samples a frame may say it holds (a longer one is refused before anything is
+/// allocated for it).
+pub const MAX_SAMPLES_PER_FRAME: u32 = 10_000;
+
 impl Frame {
+    /// The frame in CDR ([`frame_schema`]).
     pub fn encode(&self) -> Vec<u8> {
-        postcard::to_allocvec(self).unwrap_or_default()
+        let mut w = CdrWriter::with_buffer(Vec::with_capacity(64 + 256 * self.samples.len()));
+        w.u32(self.schema_version);
+        w.string(&self.robot_id);
+        w.string(&self.session_id);
+        w.u64(self.seq);
+        w.f64(self.period_s);
+        w.u32(self.samples.len() as u32);
+        for s in &self.samples {
+            s.encode_into(&mut w);
+        }
+        w.into_bytes()
     }
 
     /// Decodes a frame, rejecting another schema version with a reason.
     pub fn decode(bytes: &[u8]) -> Result<Frame, String> {
-        let f: Frame = postcard::from_bytes(bytes).map_err(|e| format!("not a frame: {e}"))?;
-        if f.schema_version != FRAME_SCHEMA_VERSION {
+        let mut r = CdrReader::new(bytes).map_err(|e| format!("not a frame: {e}"))?;
+        let schema_version = r.u32().map_err(|e| format!("not a frame: {e}"))?;
+        if schema_version != FRAME_SCHEMA_VERSION {
             return Err(format!(
-                "frame schema {} is not the supported {}",
-                f.schema_version, FRAME_SCHEMA_VERSION
+                "frame schema {schema_version} is not the supported {FRAME_SCHEMA_VERSION}"
             ));
         }
-        Ok(f)
+        Frame::decode_rest(&mut r, schema_version).map_err(|e| format!("not a frame: {e}"))
+    }
+
+    fn decode_rest(r: &mut CdrReader, schema_version: u32) -> Result<Frame, CdrError> {
+        let robot_id = r.string()?;
+        let session_id = r.string()?;
+        let seq = r.u64()?;
+        let period_s = r.f64()?;
+        let at = r.position();
+        let n = r.u32()?;
+        if n > MAX_SAMPLES_PER_FRAME {
+            return Err(CdrError {
+                what: format!("at most {MAX_SAMPLES_PER_FRAME} samples, not {n}"),
+                offset: at,
+            });
+        }
+        let samples = (0..n)
+            .map(|_| TelemetrySample::decode_from(r))
+            .collect::<Result<Vec<_>, _>>()?;
+        r.finish()?;
+        Ok(Frame {
+            schema_version,
+            robot_id,
+            session_id,
+            seq,
+            period_s,
+            samples,
+        })
     }
 }
 
@@ -219,6 +319,32 @@ mod tests {
             .unwrap_err()
             .contains("schema 99"));
         assert!(Frame::decode(b"garbage").is_err());
+    }
+
+    #[test]
+    fn the_frame_schema_lists_the_encoded_fields_and_a_frame_claiming_too_many_is_refused() {
+        let text = frame_schema();
+        assert!(
+            text.starts_with("uint32 schema_version\nstring robot_id\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("rehab_msgs/TelemetrySample[] samples\n=")
+                && text
+                    .contains("MSG: rehab_msgs/TelemetrySample\nuint64 tick\nfloat64[2] theta_r\n")
+                && text.ends_with("uint64 supervisor_ns\n"),
+            "{text}"
+        );
+        assert_eq!(frame_encoding_schema(), "rehab_msgs/msg/TelemetryFrame@3");
+        let mut w = CdrWriter::new();
+        w.u32(FRAME_SCHEMA_VERSION);
+        w.string("robot1");
+        w.string("s1");
+        w.u64(0);
+        w.f64(0.001);
+        w.u32(u32::MAX);
+        let e = Frame::decode(&w.into_bytes()).unwrap_err();
+        assert!(e.contains("at most 10000 samples, not 4294967295"), "{e}");
     }
 
     #[test]
