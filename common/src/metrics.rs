@@ -52,7 +52,7 @@ impl AbsIntegral {
 }
 
 /// One quantity's SAE, raw sum and mean.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct AbsReport {
     /// ∫|x|dt.
     pub sae: f64,
@@ -90,7 +90,7 @@ pub struct MetricsAccumulator {
 }
 
 /// The metrics of one session, as printed and published.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct SessionMetrics {
     /// Ticks the metrics cover.
     pub ticks: u64,

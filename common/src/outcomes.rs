@@ -242,7 +242,7 @@ pub struct OutcomeInput {
 }
 
 /// The measures of one movement (or of a whole session where no lap completed).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct MovementMeasures {
     /// The movement's number, from 0.
     pub index: u32,

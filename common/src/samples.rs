@@ -216,7 +216,7 @@ pub struct TickRecord {
 
 /// The loop's stages, as the supervisor names them.
 #[repr(u8)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     /// The plant process (or the hardware driver).

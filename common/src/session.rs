@@ -9,7 +9,7 @@ use crate::safety::StopReason;
 use crate::samples::Stage;
 
 /// Where a session is (the module doc has the machine).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SessionState {
     /// Launched; the stages are starting.
@@ -43,7 +43,7 @@ impl SessionState {
 }
 
 /// How a stage failed.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum StageFailure {
     /// The process exited (status or signal in words).
@@ -76,7 +76,7 @@ impl std::fmt::Display for StageFailure {
 }
 
 /// Why a transition happened (each has its words in `Display`).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum TransitionReason {
     /// Every stage reported ready.

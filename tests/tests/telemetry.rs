@@ -657,10 +657,11 @@ fn router_comes_back(attempt: &str) -> Result<(), String> {
         .map_err(|e| panic!("{e}"))
 }
 
-/// A client with no code of ours (`tests/python/live_frames.py`: the `eclipse-zenoh` package
-/// and `mcap-ros2-support`'s decoder), given only the robot id, finds the live session,
-/// fetches the frames' schema from the robot and decodes every frame; its values are the
-/// recording's, tick for tick, to the bit.
+/// A client with no code of ours (`tests/python/live_frames.py`: the `eclipse-zenoh` package,
+/// `mcap-ros2-support`'s decoder and `jsonschema`), given only the robot id, finds the live
+/// session, fetches the schemas from the robot and decodes every frame; its values are the
+/// recording's, tick for tick, to the bit, and every event and running metrics is valid
+/// against its JSON Schema.
 #[test]
 fn a_python_client_with_no_code_of_ours_decodes_every_live_frame_to_the_recordings_values() {
     with_one_retry("python_client_decodes_live_frames", python_client_decodes);
@@ -694,9 +695,17 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
     ));
     stopped_by_a_freeze(&dir)?;
     assert!(o.status.success(), "{}", stderr(&o));
-    let mut rest = String::new();
-    std::io::Read::read_to_string(&mut out, &mut rest).unwrap();
-    let o = wait_output(client.take(), Duration::from_secs(30));
+    // The client's answer, within a fixed ceiling (it gives up on its own after 30 s).
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut rest = String::new();
+        let _ = std::io::Read::read_to_string(&mut out, &mut rest);
+        let _ = tx.send(rest);
+    });
+    let rest = rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the Python client answered within 60 s");
+    let o = wait_output(client.take(), Duration::from_secs(10));
     assert!(o.status.success(), "python client: {}", stderr(&o));
     let got: serde_json::Value = serde_json::from_str(rest.trim()).expect("the client's JSON");
 
@@ -705,6 +714,25 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
     assert_eq!(got["media"], "application/cdr");
     assert_eq!(got["schema"], rehab_telemetry::wire::FRAME_SCHEMA_NAME);
     assert_eq!(got["version"], rehab_telemetry::wire::FRAME_SCHEMA_VERSION);
+    // Every schema fetched, and every event and running metrics valid against its own.
+    assert_eq!(
+        got["schema_keys"],
+        serde_json::json!(rehab_telemetry::wire::schemas()
+            .iter()
+            .map(|(n, _, _)| format!("rehab/{robot}/schema/{n}"))
+            .collect::<std::collections::BTreeSet<_>>()),
+    );
+    assert_eq!(got["invalid"], serde_json::json!([]), "{}", got["invalid"]);
+    assert!(
+        got["validated"]["events"].as_u64().unwrap_or(0) >= 3,
+        "{}",
+        got["validated"]
+    );
+    assert!(
+        got["validated"]["metrics"].as_u64().unwrap_or(0) >= 2,
+        "{}",
+        got["validated"]
+    );
     let frames = own["telemetry"]["frames_published"].as_u64().unwrap();
     assert_eq!(
         got["seqs"].as_array().unwrap().len() as u64,

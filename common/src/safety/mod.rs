@@ -17,7 +17,7 @@ use crate::robot::Vec2;
 
 /// Why the plant is in protective stop. A protective stop is latched: only a new session,
 /// started by an explicit command, leaves it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum StopReason {
     /// No command for longer than the hold time (deadline policy).
@@ -106,7 +106,7 @@ pub enum StopReason {
 }
 
 /// How a stream of samples broke its sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SequenceFault {
     /// A sample for a tick already handled.

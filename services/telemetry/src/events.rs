@@ -7,7 +7,7 @@ use rehab_common::session::{SessionState, Transition, TransitionReason};
 use serde::Serialize;
 
 /// One event of a session, as the clinic receives it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum SessionEvent {
     /// A transition of the session state machine.
@@ -45,7 +45,7 @@ impl From<&Transition> for SessionEvent {
 }
 
 /// The running metrics, about once a second.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct RunningMetrics {
     pub state: SessionState,
     /// The plant's last tick seen.

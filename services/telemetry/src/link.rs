@@ -32,8 +32,9 @@ use rehab_common::commands::{ClinicianCommand, CommandReply, MAX_COMMAND_BYTES};
 
 use crate::events::{RunningMetrics, SessionEvent};
 use crate::wire::{
-    alive_key, command_key, frame_encoding_schema, info_key, schema_key, schemas, session_key,
-    Frame, RobotInfo, TelemetrySample, FRAME_ENCODING, FRAME_SCHEMA_VERSION, TICKS_PER_FRAME,
+    alive_key, command_key, frame_encoding_schema, info_key, json_encoding_schema, schema_key,
+    schemas, session_key, Frame, RobotInfo, TelemetrySample, EVENT_SCHEMA_NAME, FRAME_ENCODING,
+    FRAME_SCHEMA_VERSION, METRICS_SCHEMA_NAME, TICKS_PER_FRAME,
 };
 use serde::Serialize;
 use zenoh::bytes::Encoding;
@@ -814,13 +815,16 @@ impl<'a> Publisher<'a> {
             events: self
                 .session
                 .declare_publisher(key("events"))
-                .encoding(json.clone())
+                .encoding(
+                    json.clone()
+                        .with_schema(json_encoding_schema(EVENT_SCHEMA_NAME)),
+                )
                 .congestion_control(CongestionControl::Block)
                 .wait()?,
             metrics: self
                 .session
                 .declare_publisher(key("metrics"))
-                .encoding(json)
+                .encoding(json.with_schema(json_encoding_schema(METRICS_SCHEMA_NAME)))
                 .wait()?,
             session_id: session_id.clone(),
             period_s,

@@ -38,9 +38,35 @@ pub fn schema_key(robot: &str, name: &str) -> String {
     format!("rehab/{robot}/schema/{name}")
 }
 
-/// Every schema the robot answers: (name, text, its Zenoh encoding).
+/// The events' JSON Schema's name ([`crate::events::SessionEvent`]).
+pub const EVENT_SCHEMA_NAME: &str = "rehab_msgs/json/SessionEvent";
+/// The running metrics' JSON Schema's name ([`crate::events::RunningMetrics`]).
+pub const METRICS_SCHEMA_NAME: &str = "rehab_msgs/json/RunningMetrics";
+/// The version of the JSON payloads' layout, in their encoding's schema.
+pub const JSON_SCHEMA_VERSION: u32 = 1;
+
+/// The schema a JSON payload's Zenoh encoding carries: `rehab_msgs/json/SessionEvent@1`.
+pub fn json_encoding_schema(name: &str) -> String {
+    format!("{name}@{JSON_SCHEMA_VERSION}")
+}
+
+/// Every schema the robot answers: (name, text, its Zenoh encoding). The frames' ros2msg;
+/// the events' and running metrics' JSON Schemas, generated from their types.
 pub fn schemas() -> Vec<(&'static str, String, &'static str)> {
-    vec![(FRAME_SCHEMA_NAME, frame_schema(), "text/x-ros2msg")]
+    let json = |s: schemars::Schema| serde_json::to_string_pretty(&s).unwrap_or_default();
+    vec![
+        (FRAME_SCHEMA_NAME, frame_schema(), "text/x-ros2msg"),
+        (
+            EVENT_SCHEMA_NAME,
+            json(schemars::schema_for!(crate::events::SessionEvent)),
+            "application/schema+json",
+        ),
+        (
+            METRICS_SCHEMA_NAME,
+            json(schemars::schema_for!(crate::events::RunningMetrics)),
+            "application/schema+json",
+        ),
+    ]
 }
 
 /// The frame's ros2msg text, with the sample type it uses (the MCAP `ros2msg` form).
@@ -345,6 +371,36 @@ mod tests {
         w.u32(u32::MAX);
         let e = Frame::decode(&w.into_bytes()).unwrap_err();
         assert!(e.contains("at most 10000 samples, not 4294967295"), "{e}");
+    }
+
+    #[test]
+    fn the_json_schemas_come_from_the_types_with_their_tags_and_required_fields() {
+        let all = schemas();
+        let names: Vec<&str> = all.iter().map(|(n, _, _)| *n).collect();
+        assert_eq!(
+            names,
+            [FRAME_SCHEMA_NAME, EVENT_SCHEMA_NAME, METRICS_SCHEMA_NAME]
+        );
+        let json = |name| -> serde_json::Value {
+            let text = &all.iter().find(|(n, _, _)| *n == name).unwrap().1;
+            serde_json::from_str(text).unwrap()
+        };
+        let events = json(EVENT_SCHEMA_NAME).to_string();
+        for tag in ["transition", "protective_stop", "limit", "movement", "gap"] {
+            assert!(
+                events.contains(&format!("\"const\":\"{tag}\"")),
+                "{tag}: {events}"
+            );
+        }
+        let metrics = json(METRICS_SCHEMA_NAME);
+        let required = metrics["required"].as_array().unwrap();
+        for field in ["state", "tick", "missed_ticks", "metrics"] {
+            assert!(required.contains(&serde_json::json!(field)), "{metrics}");
+        }
+        assert_eq!(
+            json_encoding_schema(EVENT_SCHEMA_NAME),
+            "rehab_msgs/json/SessionEvent@1"
+        );
     }
 
     #[test]
