@@ -662,6 +662,69 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
         resp.headers()["sec-websocket-protocol"],
         "foxglove.websocket.v1"
     );
+    let ticks = follow_joint_state(&mut ws, &robot, 200);
+    // A live session's ticks, in order (the frames carry consecutive ticks).
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
+    assert!(ticks[0] > 0);
+}
+
+/// Both names of the Foxglove protocol: a client offering only `foxglove.sdk.v1` (Foxglove's
+/// SDK and bridge 3.x), and one offering only the deprecated `foxglove.websocket.v1`
+/// (PlotJuggler), each get their name back and decode the live channels; one offering both
+/// gets `foxglove.sdk.v1`; one offering neither is refused, naming both, before its login.
+#[test]
+fn foxglove_clients_of_either_protocol_name_decode_the_live_view_and_others_are_refused() {
+    use tungstenite::client::IntoClientRequest;
+    let _one_at_a_time = realtime_lock();
+    let clinic = clinic_peer();
+    let robot = robot_id("fx");
+    let (prefix, out) = (Prefix::new("cfx"), OutDir::new("cfx"));
+    let _launched = KillOnDrop(Some(spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &telemetry_args("20", &robot, &clinic.locators[0]),
+    ))));
+    wait_until_live(&clinic, &robot);
+    let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
+    let request = |offer: &str| {
+        let mut req = url.as_str().into_client_request().unwrap();
+        req.headers_mut()
+            .insert("Sec-WebSocket-Protocol", offer.parse().unwrap());
+        let cookie = clinic.cookie.as_deref().expect("logged in");
+        req.headers_mut().insert("Cookie", cookie.parse().unwrap());
+        req
+    };
+    for (offer, chosen) in [
+        ("foxglove.sdk.v1", "foxglove.sdk.v1"),
+        ("foxglove.websocket.v1", "foxglove.websocket.v1"),
+        ("foxglove.websocket.v1, foxglove.sdk.v1", "foxglove.sdk.v1"),
+    ] {
+        let (mut ws, resp) = tungstenite::connect(request(offer)).expect(offer);
+        assert_eq!(resp.headers()["sec-websocket-protocol"], chosen, "{offer}");
+        let ticks = follow_joint_state(&mut ws, &robot, 50);
+        assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{offer}: {ticks:?}");
+    }
+    match tungstenite::connect(request("foxglove.sdk.v2")) {
+        Err(tungstenite::Error::Http(r)) => {
+            assert_eq!(r.status().as_u16(), 400);
+            let body = String::from_utf8_lossy(r.body().as_deref().unwrap_or_default()).to_string();
+            assert!(
+                body.contains("foxglove.sdk.v1") && body.contains("foxglove.websocket.v1"),
+                "{body}"
+            );
+        }
+        other => panic!("a client of neither name got {other:?}"),
+    }
+}
+
+type FoxgloveSocket =
+    tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<std::net::TcpStream>>;
+
+/// A Foxglove client's view of a live robot: serverInfo, the robot's `joint_state` channel
+/// advertised with its ros2msg schema, subscribed, and `n` messages decoded by that schema;
+/// their ticks.
+fn follow_joint_state(ws: &mut FoxgloveSocket, robot: &str, n: usize) -> Vec<u64> {
     if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     }
@@ -704,7 +767,7 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
     ws.send(tungstenite::Message::Text(subscribe.to_string().into()))
         .unwrap();
     let mut ticks = Vec::new();
-    while ticks.len() < 200 {
+    while ticks.len() < n {
         match ws.read().expect("a message within 5 s") {
             tungstenite::Message::Binary(b) => {
                 assert_eq!(b[0], 0x01, "message data");
@@ -722,9 +785,7 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
             m => panic!("unexpected {m:?}"),
         }
     }
-    // A live session's ticks, in order (the frames carry consecutive ticks).
-    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
-    assert!(ticks[0] > 0);
+    ticks
 }
 
 /// A session daemon for `robot` in lockstep (a session is over in about a second), connected

@@ -1,5 +1,8 @@
 //! The live view in Foxglove (or Lichtblick, or PlotJuggler's Foxglove-WebSocket client): the
-//! Foxglove WebSocket protocol (`foxglove.websocket.v1`) at `ws://<dashboard>/foxglove`, fed
+//! Foxglove WebSocket protocol at `ws://<dashboard>/foxglove`, under either of its names
+//! ([`SUBPROTOCOLS`]: `foxglove.sdk.v1`, what Foxglove's SDK and bridge 3.x speak, preferred;
+//! the deprecated `foxglove.websocket.v1`, what PlotJuggler offers). The messages are the
+//! same under both; `foxglove.sdk.v1.1`'s schema table is not offered. It is fed
 //! from the Zenoh frames of every robot the clinic follows. Each robot's samples appear on the
 //! recording's channels and schemas (`rehab_recording::schema`: ros2msg + CDR), under the
 //! robot's name — `/<robot>/joint_state`, `/<robot>/estimate`, `/<robot>/torque_command`,
@@ -31,7 +34,9 @@ use serde_json::{json, Value};
 use tokio::sync::broadcast;
 use tracing::{info, warn};
 
-pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
+/// The subprotocols the live view speaks, in the order it prefers them when a client offers
+/// both.
+pub const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
 /// Messages a client may fall behind before it loses the oldest (about 3 s of one robot at
 /// 1 kHz, three channels).
 pub const BACKLOG: usize = 8192;
@@ -235,6 +240,17 @@ pub async fn upgrade(
     Query(q): Query<TicketQuery>,
     ws: WebSocketUpgrade,
 ) -> Response {
+    // Before the login: a client that speaks neither name must not use up its ticket.
+    let ws = ws.protocols(SUBPROTOCOLS);
+    if ws.selected_protocol().is_none() {
+        return crate::guard::refuse(
+            axum::http::StatusCode::BAD_REQUEST,
+            format!(
+                "offer the WebSocket subprotocol {} or {}",
+                SUBPROTOCOLS[0], SUBPROTOCOLS[1]
+            ),
+        );
+    }
     let user = match &q.ticket {
         Some(t) => clinic.accounts.redeem_ticket(t),
         None => clinic.accounts.logged_in(&headers),
@@ -253,8 +269,7 @@ pub async fn upgrade(
     };
     info!("foxglove client of user {}", user.name);
     let hub = clinic.foxglove.clone();
-    ws.protocols([SUBPROTOCOL])
-        .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
+    ws.max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES)
         .on_upgrade(move |socket| async move {
             serve_client(socket, hub, user).await;
