@@ -211,3 +211,56 @@ fn the_test_builds_daemon_offers_its_controller_runs_it_and_records_its_states()
         assert_eq!(c.tau_i, c.tau_pd.map(|t| -0.5 * t), "tick {}", c.tick);
     }
 }
+
+/// The test build's controller drives the bench-top robot's CiA 402 path too: the plant
+/// commands the simulated drives over the emulated bus, and the drive simulator the build
+/// starts (`rehab-plugged-drive-sim`, named after it) loads the session that names the
+/// controller. A session the machine stopped (its probes say so) is noted and run once more.
+#[test]
+fn the_test_builds_controller_runs_through_the_cia402_drives() {
+    let _one_at_a_time = realtime_lock();
+    let robot_pc = config_dir().join("robot_pc.cia402-sim.toml");
+    for attempt in 1..=2 {
+        let out = OutDir::new(&format!("plug-c4-{attempt}"));
+        let file = case1_naming_the_test_controller(&out.0.join("sessions"));
+        let prefix = Prefix::new(&format!("plc4{attempt}"));
+        let mut c = Command::new(release_bin("rehab-plugged"));
+        c.arg("launch")
+            .arg(&file)
+            .args(["--prefix", &prefix.0, "--robot-pc"])
+            .arg(&robot_pc)
+            .args([
+                "--no-telemetry",
+                "--mode",
+                "lockstep",
+                "--seconds",
+                "2",
+                "--out",
+            ])
+            .arg(&out.0)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null());
+        let o = run(c);
+        let s = out.summary();
+        if !o.status.success() && attempt == 1 {
+            if let Some(why) = unexpected_stop_explained(&s) {
+                note_retry(
+                    "the_test_builds_controller_runs_through_the_cia402_drives",
+                    &why,
+                );
+                continue;
+            }
+        }
+        assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+        assert_eq!(s["controller"], "TEST", "{s}");
+        assert_eq!(s["final_state"], "finished", "{s}");
+        assert!(
+            s["drive_bus"].is_object(),
+            "no drive simulator's account: {s}"
+        );
+        let file = RecordingFile::open(&recording_of(&s)).unwrap();
+        let contents = file.walk(|_, _, _| Ok(())).unwrap();
+        assert_eq!(contents.metadata["session"]["controller_id"], ID);
+        return;
+    }
+}

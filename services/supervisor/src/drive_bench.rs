@@ -29,14 +29,20 @@ pub fn needed(cfg: &SessionConfig) -> bool {
 }
 
 impl DriveBench {
-    /// Starts `rehab-drive-sim` (beside this executable) and waits for its bus port.
+    /// Starts the drive simulator beside this executable, named after it (`rehab` starts
+    /// `rehab-drive-sim`; a build with controllers of its own starts its own, which knows them),
+    /// and waits for its bus port.
     pub fn start(
         cfg: &SessionConfig,
         opts: &LaunchOptions,
         out_dir: &Path,
     ) -> anyhow::Result<DriveBench> {
         let exe = std::env::current_exe().context("cannot find the running executable")?;
-        let binary = exe.with_file_name("rehab-drive-sim");
+        let name = exe
+            .file_name()
+            .and_then(|n| n.to_str())
+            .ok_or_else(|| anyhow::anyhow!("{}: not a name to start by", exe.display()))?;
+        let binary = exe.with_file_name(format!("{name}-drive-sim"));
         let dir = out_dir.join("drive-sim");
         std::fs::create_dir_all(&dir)?;
         let port_file = dir.join("can-bus.port");
