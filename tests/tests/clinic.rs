@@ -606,14 +606,25 @@ fn decode_by_schema(schema: &str, data: &[u8]) -> Vec<(String, Vec<f64>, String)
     out
 }
 
-#[test]
-fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_schema() {
-    use tungstenite::client::IntoClientRequest;
-    let _one_at_a_time = realtime_lock();
+/// A clinic peer following a robot's live 20 s session, and the clinic's Foxglove URL (the
+/// session is killed, and its files removed, when it is dropped).
+struct LiveView {
+    clinic: ClinicService,
+    robot: String,
+    url: String,
+    _launched: KillOnDrop,
+    _prefix: Prefix,
+    _out: OutDir,
+}
+
+fn live_view(tag: &str) -> LiveView {
     let clinic = clinic_peer();
-    let robot = robot_id("f");
-    let (prefix, out) = (Prefix::new("cf"), OutDir::new("cf"));
-    let _launched = KillOnDrop(Some(spawn(launch_cmd(
+    let robot = robot_id(tag);
+    let (prefix, out) = (
+        Prefix::new(&format!("c{tag}")),
+        OutDir::new(&format!("c{tag}")),
+    );
+    let launched = KillOnDrop(Some(spawn(launch_cmd(
         &session("case1"),
         &prefix,
         &out,
@@ -621,6 +632,22 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
     ))));
     wait_until_live(&clinic, &robot);
     let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
+    LiveView {
+        clinic,
+        robot,
+        url,
+        _launched: launched,
+        _prefix: prefix,
+        _out: out,
+    }
+}
+
+#[test]
+fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_schema() {
+    use tungstenite::client::IntoClientRequest;
+    let _one_at_a_time = realtime_lock();
+    let view = live_view("f");
+    let (clinic, robot, url) = (&view.clinic, &view.robot, &view.url);
     let mut req = url.as_str().into_client_request().unwrap();
     req.headers_mut().insert(
         "Sec-WebSocket-Protocol",
@@ -662,7 +689,7 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
         resp.headers()["sec-websocket-protocol"],
         "foxglove.websocket.v1"
     );
-    let ticks = follow_joint_state(&mut ws, &robot, 200);
+    let ticks = follow_joint_state(&mut ws, robot, 200);
     // A live session's ticks, in order (the frames carry consecutive ticks).
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
     assert!(ticks[0] > 0);
@@ -676,17 +703,8 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
 fn foxglove_clients_of_either_protocol_name_decode_the_live_view_and_others_are_refused() {
     use tungstenite::client::IntoClientRequest;
     let _one_at_a_time = realtime_lock();
-    let clinic = clinic_peer();
-    let robot = robot_id("fx");
-    let (prefix, out) = (Prefix::new("cfx"), OutDir::new("cfx"));
-    let _launched = KillOnDrop(Some(spawn(launch_cmd(
-        &session("case1"),
-        &prefix,
-        &out,
-        &telemetry_args("20", &robot, &clinic.locators[0]),
-    ))));
-    wait_until_live(&clinic, &robot);
-    let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
+    let view = live_view("fx");
+    let (clinic, robot, url) = (&view.clinic, &view.robot, &view.url);
     let request = |offer: &str| {
         let mut req = url.as_str().into_client_request().unwrap();
         req.headers_mut()
@@ -702,7 +720,7 @@ fn foxglove_clients_of_either_protocol_name_decode_the_live_view_and_others_are_
     ] {
         let (mut ws, resp) = tungstenite::connect(request(offer)).expect(offer);
         assert_eq!(resp.headers()["sec-websocket-protocol"], chosen, "{offer}");
-        let ticks = follow_joint_state(&mut ws, &robot, 50);
+        let ticks = follow_joint_state(&mut ws, robot, 50);
         assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{offer}: {ticks:?}");
     }
     match tungstenite::connect(request("foxglove.sdk.v2")) {
