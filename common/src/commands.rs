@@ -51,11 +51,6 @@ pub enum ClinicianCommand {
 pub struct ControllerId(pub String);
 
 impl ControllerId {
-    /// The id's text.
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
-
     /// This robot's controller of the id; the error names the id and lists the robot's.
     pub fn resolve(&self) -> Result<ControllerKind, String> {
         self.0.parse()

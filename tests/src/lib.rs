@@ -482,6 +482,28 @@ pub fn launch_cmd<S: AsRef<std::ffi::OsStr>>(
     c
 }
 
+/// `BIN serve SESSIONS --prefix P --out OUT ARGS…` (a session daemon) as a command, logging at
+/// info, with no standard input.
+pub fn serve_cmd<S: AsRef<std::ffi::OsStr>>(
+    bin: &str,
+    sessions: &Path,
+    prefix: &Prefix,
+    out: &Path,
+    args: &[S],
+) -> Command {
+    let mut c = Command::new(release_bin(bin));
+    c.arg("serve")
+        .arg(sessions)
+        .arg("--prefix")
+        .arg(&prefix.0)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null());
+    c
+}
+
 pub fn run(mut cmd: Command) -> Output {
     cmd.output().expect("run")
 }

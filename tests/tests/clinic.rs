@@ -71,16 +71,10 @@ fn the_daemon_starts_sessions_and_takes_the_next_controller_from_the_clinic() {
     let robot = robot_id("b");
     let prefix = Prefix::new("cb");
     let out = OutDir::new("cb");
-    let mut daemon = Command::new(release_bin("rehab"));
-    daemon
-        .arg("serve")
-        .arg(config_dir().join("session"))
-        .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
-        .args(telemetry_args("3", &robot, &clinic.locators[0]))
-        .arg("--out")
-        .arg(&out.0)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null());
+    let mut args = vec!["--zenoh-listen".to_string(), "tcp/127.0.0.1:0".into()];
+    args.extend(telemetry_args("3", &robot, &clinic.locators[0]));
+    let sessions = config_dir().join("session");
+    let daemon = serve_cmd("rehab", &sessions, &prefix, &out.0, &args);
     let daemon = KillOnDrop(Some(spawn(daemon)));
     let info = clinic.wait_for(
         "the daemon online with its info",
@@ -809,18 +803,14 @@ fn follow_joint_state(ws: &mut FoxgloveSocket, robot: &str, n: usize) -> Vec<u64
 /// A session daemon for `robot` in lockstep (a session is over in about a second), connected
 /// to the clinic.
 fn lockstep_daemon(robot: &str, prefix: &Prefix, out: &OutDir, connect: &str) -> KillOnDrop {
-    let mut daemon = Command::new(release_bin("rehab"));
-    daemon
-        .arg("serve")
-        .arg(config_dir().join("session"))
-        .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
-        .args(["--mode", "lockstep"])
-        .args(telemetry_args("3", robot, connect))
-        .arg("--out")
-        .arg(&out.0)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null());
-    KillOnDrop(Some(spawn(daemon)))
+    let mut args: Vec<String> = ["--zenoh-listen", "tcp/127.0.0.1:0", "--mode", "lockstep"]
+        .map(String::from)
+        .to_vec();
+    args.extend(telemetry_args("3", robot, connect));
+    let sessions = config_dir().join("session");
+    KillOnDrop(Some(spawn(serve_cmd(
+        "rehab", &sessions, prefix, &out.0, &args,
+    ))))
 }
 
 /// The browser's answer line to its last command, once it has one for `command`.

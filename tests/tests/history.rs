@@ -42,16 +42,16 @@ fn a_session_the_clinic_missed_while_killed_is_in_the_history_once_with_the_robo
     let patient = format!("P-k{}", std::process::id());
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let (prefix, out) = (Prefix::new("hk"), OutDir::new("hk"));
-    let mut daemon = Command::new(release_bin("rehab"));
-    daemon
-        .arg("serve")
-        .arg(config_dir().join("session"))
-        .args(["--prefix", &prefix.0, "--zenoh-listen", &endpoint])
-        .args(["--robot-id", &robot, "--seconds", "3"])
-        .arg("--out")
-        .arg(&out.0)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null());
+    let args = [
+        "--zenoh-listen",
+        &endpoint,
+        "--robot-id",
+        &robot,
+        "--seconds",
+        "3",
+    ];
+    let sessions = config_dir().join("session");
+    let daemon = serve_cmd("rehab", &sessions, &prefix, &out.0, &args);
     let _daemon = KillOnDrop(Some(spawn(daemon)));
     let data = Arc::new(OutDir::new("hk-data"));
     let clinic = clinic_of(&endpoint, &data);

@@ -6,7 +6,7 @@
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use rehab_recording::read::{Recorded, RecordingFile};
+use rehab_recording::read::RecordingFile;
 use rehab_tests::*;
 
 const ID: &str = "test-only-pd";
@@ -110,20 +110,11 @@ fn the_test_builds_daemon_offers_its_controller_runs_it_and_records_its_states()
     let robot = format!("cplug{}", std::process::id());
     let prefix = Prefix::new("plug");
     let out = OutDir::new("plug");
-    let mut daemon = Command::new(release_bin("rehab-plugged"));
-    daemon
-        .arg("serve")
-        .arg(
-            case1_naming_the_test_controller(&out.0.join("sessions"))
-                .parent()
-                .unwrap(),
-        )
-        .args(["--prefix", &prefix.0, "--zenoh-listen", "tcp/127.0.0.1:0"])
-        .args(telemetry_args("3", &robot, &clinic.locators[0]))
-        .arg("--out")
-        .arg(&out.0)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null());
+    let sessions = out.0.join("sessions");
+    case1_naming_the_test_controller(&sessions);
+    let mut args = vec!["--zenoh-listen".to_string(), "tcp/127.0.0.1:0".into()];
+    args.extend(telemetry_args("3", &robot, &clinic.locators[0]));
+    let daemon = serve_cmd("rehab-plugged", &sessions, &prefix, &out.0, &args);
     let daemon = KillOnDrop(Some(spawn(daemon)));
     let info = clinic.wait_for("the daemon online", Duration::from_secs(15), |c| {
         c.robot(&robot)
@@ -173,20 +164,20 @@ fn the_test_builds_daemon_offers_its_controller_runs_it_and_records_its_states()
     let text = std::fs::read_to_string(out.0.join("run1/summary.json")).expect("summary.json");
     let local: serde_json::Value = serde_json::from_str(&text).expect("summary.json parses");
     let file = RecordingFile::open(&recording_of(&local)).unwrap();
-    let mut theta = std::collections::HashMap::new();
+    // Each tick's command with the joint state it answered (parts: 1 joint state, 4 command).
     let mut commands = Vec::new();
-    let contents = file
-        .walk(|m, _, _| {
-            match m {
-                Recorded::JointState(js) => {
-                    theta.insert(js.tick, js.theta);
-                }
-                Recorded::Command(c) => commands.push(*c),
-                _ => {}
-            }
-            Ok(())
-        })
-        .unwrap();
+    let contents = rehab_recording::export::ticks(&file, |parts, r| {
+        if parts & 4 != 0 {
+            assert!(
+                parts & 1 != 0,
+                "tick {}: a command without its joint state",
+                r.command.tick
+            );
+            commands.push((r.command, r.joint_state.theta));
+        }
+        Ok(())
+    })
+    .unwrap();
     let meta = &contents.metadata["session"];
     assert_eq!(meta["controller_id"], ID);
     assert_eq!(meta["torque_command.d_hat"], "e_rad");
@@ -194,14 +185,13 @@ fn the_test_builds_daemon_offers_its_controller_runs_it_and_records_its_states()
     // However the session ended (a stall of the machine may stop it early), what was
     // commanded was this law's.
     assert!(commands.len() >= 500, "{} commands", commands.len());
-    let moving = commands.iter().filter(|c| c.d_hat != [0.0; 2]).count();
+    let moving = commands.iter().filter(|(c, _)| c.d_hat != [0.0; 2]).count();
     assert!(
         moving * 2 > commands.len(),
         "{moving} of {}",
         commands.len()
     );
-    for c in &commands {
-        let th = theta[&c.tick];
+    for (c, th) in &commands {
         assert_eq!(
             c.d_hat,
             [c.theta_d[0] - th[0], c.theta_d[1] - th[1]],

@@ -4,7 +4,7 @@
 //! certificates (made here with rcgen), the passwords, paths and ports are the test's own.
 
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use rehab_telemetry::wire::{Frame, TelemetrySample, FRAME_SCHEMA_VERSION};
@@ -113,17 +113,19 @@ impl SecureClinic {
     /// A robot daemon connected to the router as `robot`.
     fn robot(&self, robot: &str, prefix: &Prefix) -> KillOnDrop {
         let cfg = self.client_config(robot, &format!("pw-{robot}"));
-        let mut c = Command::new(release_bin("rehab"));
-        c.arg("serve")
-            .arg(config_dir().join("session"))
-            .args(["--prefix", &prefix.0, "--seconds", "2", "--robot-id", robot])
-            .arg("--zenoh-config")
-            .arg(&cfg)
-            .arg("--out")
-            .arg(self.dir.0.join(robot))
-            .env("RUST_LOG", "info")
-            .stdin(Stdio::null());
-        KillOnDrop(Some(spawn(c)))
+        let args = [
+            "--seconds".as_ref(),
+            "2".as_ref(),
+            "--robot-id".as_ref(),
+            robot.as_ref(),
+            "--zenoh-config".as_ref(),
+            cfg.as_os_str(),
+        ];
+        let sessions = config_dir().join("session");
+        let out = self.dir.0.join(robot);
+        KillOnDrop(Some(spawn(serve_cmd(
+            "rehab", &sessions, prefix, &out, &args,
+        ))))
     }
 }
 

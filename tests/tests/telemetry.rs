@@ -754,25 +754,14 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
 
 /// The recording's ticks as the live frames carry them.
 fn recorded_samples(file: &std::path::Path) -> Vec<rehab_telemetry::wire::TelemetrySample> {
-    use rehab_common::samples::TickRecord;
-    use rehab_recording::read::{Recorded, RecordingFile};
-    let mut ticks: BTreeMap<u64, TickRecord> = BTreeMap::new();
-    RecordingFile::open(file)
-        .unwrap()
-        .walk(|m, _, _| {
-            match m {
-                Recorded::JointState(j) => ticks.entry(j.tick).or_default().joint_state = *j,
-                Recorded::Estimate(e) => ticks.entry(e.tick).or_default().estimate = *e,
-                Recorded::Command(c) => ticks.entry(c.tick).or_default().command = *c,
-                _ => {}
-            }
-            Ok(())
-        })
-        .unwrap();
-    ticks
-        .values()
-        .map(rehab_telemetry::wire::TelemetrySample::from)
-        .collect()
+    let file = rehab_recording::read::RecordingFile::open(file).unwrap();
+    let mut samples = Vec::new();
+    rehab_recording::export::ticks(&file, |_, r| {
+        samples.push(rehab_telemetry::wire::TelemetrySample::from(r));
+        Ok(())
+    })
+    .unwrap();
+    samples
 }
 
 /// Every field the Python client decoded equals the recorded one, bit for bit (the

@@ -194,13 +194,19 @@ pub fn stage_binaries() -> anyhow::Result<Vec<(Stage, PathBuf)>> {
         .collect()
 }
 
-fn stage_binary(stage: Stage) -> anyhow::Result<PathBuf> {
+/// A process this executable starts, beside it and named after it: `rehab` + `plant` is
+/// `rehab-plant`, `rehab-plugged` + `drive-sim` is `rehab-plugged-drive-sim`.
+pub fn companion_binary(role: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("cannot find the running executable")?;
     let name = exe
         .file_name()
         .and_then(|n| n.to_str())
-        .ok_or_else(|| anyhow!("{}: not a name to start stages by", exe.display()))?;
-    let path = exe.with_file_name(format!("{name}-{}", stage.name()));
+        .ok_or_else(|| anyhow!("{}: not a name to start processes by", exe.display()))?;
+    Ok(exe.with_file_name(format!("{name}-{role}")))
+}
+
+fn stage_binary(stage: Stage) -> anyhow::Result<PathBuf> {
+    let path = companion_binary(stage.name())?;
     if !path.exists() {
         anyhow::bail!(
             "stage binary {} not found (build the workspace: cargo build --release)",

@@ -37,12 +37,7 @@ impl DriveBench {
         opts: &LaunchOptions,
         out_dir: &Path,
     ) -> anyhow::Result<DriveBench> {
-        let exe = std::env::current_exe().context("cannot find the running executable")?;
-        let name = exe
-            .file_name()
-            .and_then(|n| n.to_str())
-            .ok_or_else(|| anyhow::anyhow!("{}: not a name to start by", exe.display()))?;
-        let binary = exe.with_file_name(format!("{name}-drive-sim"));
+        let binary = crate::child::companion_binary("drive-sim")?;
         let dir = out_dir.join("drive-sim");
         std::fs::create_dir_all(&dir)?;
         let port_file = dir.join("can-bus.port");
