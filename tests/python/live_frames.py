@@ -61,7 +61,7 @@ def bits(v):
 
 
 def schema_of(encoding):
-    """`application/cdr;rehab_msgs/msg/TelemetryFrame@3` → (media, name, version)."""
+    """`application/cdr;rehab_msgs/msg/TelemetryFrame@4` → (media, name, version)."""
     media, schema = encoding.split(";", 1)
     name, version = schema.split("@")
     return media, name, int(version)

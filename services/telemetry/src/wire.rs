@@ -22,13 +22,13 @@ use rehab_recording::cdr::{CdrError, CdrReader, CdrRecord, CdrWriter};
 use rehab_recording::cdr_record;
 
 /// Version of the frame layout: the frame's first field, and in the Zenoh encoding's schema.
-pub const FRAME_SCHEMA_VERSION: u32 = 3;
+pub const FRAME_SCHEMA_VERSION: u32 = 4;
 /// The frames' ros2msg type.
 pub const FRAME_SCHEMA_NAME: &str = "rehab_msgs/msg/TelemetryFrame";
 /// The Zenoh encoding of frames (its schema: [`frame_encoding_schema`]).
 pub const FRAME_ENCODING: &str = "application/cdr";
 
-/// The schema the frames' Zenoh encoding carries: `rehab_msgs/msg/TelemetryFrame@3`.
+/// The schema the frames' Zenoh encoding carries: `rehab_msgs/msg/TelemetryFrame@4`.
 pub fn frame_encoding_schema() -> String {
     format!("{FRAME_SCHEMA_NAME}@{FRAME_SCHEMA_VERSION}")
 }
@@ -158,9 +158,14 @@ pub struct TelemetrySample {
     pub theta_r: [f64; 2],
     pub theta_d: [f64; 2],
     pub theta: [f64; 2],
+    /// The joints' velocities as the driver knows them (ROS 2's `JointState.velocity`).
+    pub theta_dot: [f64; 2],
     pub endpoint: [f64; 2],
     pub endpoint_r: [f64; 2],
     pub tau: [f64; 2],
+    /// The torque the drives applied over the last period, after the plant's limits (ROS 2's
+    /// `JointState.effort`).
+    pub tau_applied: [f64; 2],
     pub tau_h: [f64; 2],
     pub tau_h_hat: [f64; 2],
     pub d_hat: [f64; 2],
@@ -182,9 +187,11 @@ cdr_record!(
         theta_r,
         theta_d,
         theta,
+        theta_dot,
         endpoint,
         endpoint_r,
         tau,
+        tau_applied,
         tau_h,
         tau_h_hat,
         d_hat,
@@ -204,9 +211,11 @@ impl From<&TickRecord> for TelemetrySample {
             theta_r: c.theta_r,
             theta_d: c.theta_d,
             theta: j.theta,
+            theta_dot: j.theta_dot,
             endpoint: j.endpoint,
             endpoint_r: c.endpoint_r,
             tau: c.tau,
+            tau_applied: j.tau_applied_prev,
             tau_h: j.tau_h_true,
             tau_h_hat: e.tau_h_hat,
             d_hat: c.d_hat,
@@ -361,7 +370,7 @@ mod tests {
                 && text.ends_with("uint64 supervisor_ns\n"),
             "{text}"
         );
-        assert_eq!(frame_encoding_schema(), "rehab_msgs/msg/TelemetryFrame@3");
+        assert_eq!(frame_encoding_schema(), "rehab_msgs/msg/TelemetryFrame@4");
         let mut w = CdrWriter::new();
         w.u32(FRAME_SCHEMA_VERSION);
         w.string("robot1");
