@@ -13,8 +13,10 @@ use serde::{Deserialize, Serialize};
 
 pub mod driver;
 pub mod plugin_sections;
+pub mod ros2;
 
 pub use plugin_sections::PluginSections;
+pub use ros2::Ros2Config;
 
 pub use driver::{
     AbortConnection, BusKind, Cia402Config, DriveSimulatorConfig, DriverConfig, DriverKind,
@@ -490,6 +492,9 @@ pub struct RobotPcConfig {
     /// The driver behind the plant's enforcement layer (absent: the simulated arm).
     #[serde(default)]
     pub driver: DriverConfig,
+    /// ROS 2 over rmw_zenoh, published beside the clinic's telemetry (absent: off).
+    #[serde(default)]
+    pub ros2: Option<Ros2Config>,
 }
 
 impl RobotPcConfig {
@@ -567,6 +572,9 @@ impl RobotPcConfig {
             ));
         }
         self.driver.validate(file, control_period_s, hold_time_s)?;
+        if let Some(ros2) = &self.ros2 {
+            ros2.validate(file, control_period_s)?;
+        }
         let cpus = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);

@@ -3,7 +3,7 @@
 //! stages that do no work (the transport's floor), and a bare timer loop (no IPC, the plant's
 //! CPU and priority: the platform's floor) — so the cost the product adds is a ratio.
 
-use rehab_common::config::{LoopMode, PlacementConfig};
+use rehab_common::config::{LoopMode, PlacementConfig, Ros2Config};
 
 use crate::cli::{LoopBenchArgs, TelemetryBenchArgs};
 use rehab_supervisor::report::NOISY_PLATFORM_STEAL;
@@ -476,6 +476,7 @@ pub fn run_telemetry(a: &TelemetryBenchArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| format!("rehab_tbench_{}_", std::process::id()));
     let robot = format!("bench{}", std::process::id());
     let run = |tag: &str, connect: Vec<String>| -> anyhow::Result<LaunchReport> {
+        let loaded = !connect.is_empty();
         supervisor::launch(&LaunchOptions {
             session: a.session.clone(),
             prefix: Some(format!("{prefix}{tag}_")),
@@ -488,11 +489,13 @@ pub fn run_telemetry(a: &TelemetryBenchArgs) -> anyhow::Result<()> {
             robot_id: Some(robot.clone()),
             zenoh_connect: connect,
             zenoh_listen: vec!["tcp/127.0.0.1:0".into()],
+            ros2: (loaded && a.ros2).then(Ros2Config::default),
             ..Default::default()
         })
     };
     println!(
-        "rehab bench telemetry: {rate} Hz for {seconds} s, the robot's default placement; {subscribers} clinic subscribers against none"
+        "rehab bench telemetry: {rate} Hz for {seconds} s, the robot's default placement; {subscribers} clinic subscribers{} against none",
+        if a.ros2 { " and ROS 2 (rmw_zenoh, 100 Hz)" } else { "" }
     );
     let unloaded = with_attempts("unloaded", || Ok((run("none", Vec::new())?, ())))?.0;
     settle();
@@ -606,6 +609,12 @@ impl ProbeTotals {
             self.rejected,
             published.dropped_items
         );
+        if published.ros2_messages_published > 0 {
+            println!(
+                "ROS 2: {} messages published (joint states, patient torque, frames), {} publish errors in all",
+                published.ros2_messages_published, published.publish_errors
+            );
+        }
     }
 }
 

@@ -156,6 +156,10 @@ pub struct TelemetryBenchArgs {
     pub subscribers: usize,
     #[arg(long)]
     pub prefix: Option<String>,
+    /// The loaded run also publishes to ROS 2 over rmw_zenoh (robot_pc's `[ros2]` at its
+    /// defaults): everything on against everything off.
+    #[arg(long)]
+    pub ros2: bool,
 }
 
 #[derive(Args)]

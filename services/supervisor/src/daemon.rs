@@ -193,6 +193,11 @@ fn open_link(
         controllers: rehab_telemetry::wire::controller_choices(),
         controller: None,
     };
-    let link = TelemetryLink::start(zc, info, first.robot_pc.telemetry_queue)?;
+    let link = TelemetryLink::start(
+        zc,
+        info,
+        first.robot_pc.telemetry_queue,
+        rehab_telemetry::ros2::Ros2Options::of(&first),
+    )?;
     Ok((link, robot_id))
 }

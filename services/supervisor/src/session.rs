@@ -72,6 +72,8 @@ pub struct LaunchOptions {
     pub robot_pc: Option<PathBuf>,
     /// Fault tests only: arguments for the drive simulator (`--drive-fault`, `--bus-fault`).
     pub drive_sim_args: Vec<String>,
+    /// Adds (or replaces) robot_pc's `[ros2]` table: the session also published to ROS 2.
+    pub ros2: Option<rehab_common::config::Ros2Config>,
 }
 
 /// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
@@ -312,8 +314,12 @@ impl SessionPlan {
             controllers: rehab_telemetry::wire::controller_choices(),
             controller: Some(self.cfg.controller.id().to_string()),
         };
-        let (link, why) =
-            TelemetryLink::start_or_retry(zc, info, self.cfg.robot_pc.telemetry_queue)?;
+        let (link, why) = TelemetryLink::start_or_retry(
+            zc,
+            info,
+            self.cfg.robot_pc.telemetry_queue,
+            rehab_telemetry::ros2::Ros2Options::of(&self.cfg),
+        )?;
         Ok((Some(link), why))
     }
 
@@ -349,6 +355,10 @@ fn configure(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Resu
     }
     if let Some(p) = &opts.placement {
         cfg.robot_pc.placement = p.clone();
+        cfg.validate()?;
+    }
+    if let Some(r) = &opts.ros2 {
+        cfg.robot_pc.ros2 = Some(r.clone());
         cfg.validate()?;
     }
     if let Some(m) = opts.mode {

@@ -11,6 +11,7 @@
 
 pub mod events;
 pub mod link;
+pub mod ros2;
 pub mod wire;
 
 use anyhow::anyhow;

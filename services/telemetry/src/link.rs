@@ -31,6 +31,7 @@ use anyhow::anyhow;
 use rehab_common::commands::{ClinicianCommand, CommandReply, MAX_COMMAND_BYTES};
 
 use crate::events::{RunningMetrics, SessionEvent};
+use crate::ros2::{Ros2Bridge, Ros2Options};
 use crate::wire::{
     alive_key, command_key, frame_encoding_schema, info_key, json_encoding_schema, schema_key,
     schemas, session_key, Frame, RobotInfo, TelemetrySample, EVENT_SCHEMA_NAME, FRAME_ENCODING,
@@ -107,6 +108,8 @@ pub struct TelemetryStats {
     /// Items the loop could not hand over because the queue was full.
     pub dropped_items: u64,
     pub publish_errors: u64,
+    /// ROS 2 messages published (`[ros2]`; each of its publish ticks sends three).
+    pub ros2_messages_published: u64,
 }
 
 pub struct TelemetryLink {
@@ -157,11 +160,12 @@ impl TelemetryLink {
         config: zenoh::Config,
         info: RobotInfo,
         queue: usize,
+        ros2: Option<Ros2Options>,
     ) -> anyhow::Result<TelemetryLink> {
         let session = zenoh::open(config)
             .wait()
             .map_err(|e| anyhow!(open_error(&e)))?;
-        Self::spawn(Opening::Open(session), info, queue, Arc::default())
+        Self::spawn(Opening::Open(session), info, queue, ros2, Arc::default())
     }
 
     /// As [`start`](Self::start), but a Zenoh that cannot open is no error: the link comes
@@ -171,10 +175,11 @@ impl TelemetryLink {
         config: zenoh::Config,
         info: RobotInfo,
         queue: usize,
+        ros2: Option<Ros2Options>,
     ) -> anyhow::Result<(TelemetryLink, Option<String>)> {
         match zenoh::open(config.clone()).wait() {
             Ok(session) => Ok((
-                Self::spawn(Opening::Open(session), info, queue, Arc::default())?,
+                Self::spawn(Opening::Open(session), info, queue, ros2, Arc::default())?,
                 None,
             )),
             Err(e) => {
@@ -184,7 +189,7 @@ impl TelemetryLink {
                     &notes,
                     format!("telemetry is offline: {why}; the session runs and is recorded here; trying again every {} s", RETRY_OPEN.as_secs()),
                 );
-                let link = Self::spawn(Opening::Retry(Box::new(config)), info, queue, notes)?;
+                let link = Self::spawn(Opening::Retry(Box::new(config)), info, queue, ros2, notes)?;
                 Ok((link, Some(why)))
             }
         }
@@ -194,6 +199,7 @@ impl TelemetryLink {
         opening: Opening,
         info: RobotInfo,
         queue: usize,
+        ros2: Option<Ros2Options>,
         notes: Arc<Mutex<Notes>>,
     ) -> anyhow::Result<TelemetryLink> {
         let (tx, rx) = sync_channel(queue);
@@ -204,7 +210,7 @@ impl TelemetryLink {
         let (r, i, n) = (robot.clone(), info.clone(), notes.clone());
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
-            .spawn(move || publish_loop(opening, &r, rx, cmd_tx, i, &n))
+            .spawn(move || publish_loop(opening, &r, rx, cmd_tx, i, ros2, &n))
             .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
         let (replies, pending) = sync_channel::<(zenoh::query::Query, String)>(64);
         std::thread::Builder::new()
@@ -409,6 +415,7 @@ fn publish_loop(
     rx: Receiver<Outgoing>,
     commands: SyncSender<ReceivedCommand>,
     info: Arc<Mutex<RobotInfo>>,
+    ros2: Option<Ros2Options>,
     notes: &Mutex<Notes>,
 ) {
     let shared = Arc::new(Mutex::new(Shared {
@@ -426,7 +433,12 @@ fn publish_loop(
     };
     let result =
         RobotPresence::declare(&session, robot, commands, info, &shared).and_then(|_presence| {
+            let ros2 = match &ros2 {
+                Some(o) => Some(Ros2Bridge::declare(&session, robot, o)?),
+                None => None,
+            };
             let mut publisher = Publisher {
+                ros2,
                 session: &session,
                 robot,
                 shared: &shared,
@@ -744,6 +756,8 @@ struct Publisher<'a> {
     encoding: Encoding,
     streams: Option<Streams<'a>>,
     connection: ConnectionWatch<'a>,
+    /// The ROS 2 node (`[ros2]`), if on.
+    ros2: Option<Ros2Bridge<'a>>,
 }
 
 impl<'a> Publisher<'a> {
@@ -773,6 +787,9 @@ impl<'a> Publisher<'a> {
                 period_s,
             } => self.begin(session_id, period_s)?,
             Outgoing::Sample(sample) => {
+                if let Some(r) = self.ros2.as_mut() {
+                    r.on_sample(&sample);
+                }
                 if let Some(st) = self.streams.as_mut() {
                     st.batch.push(sample);
                     if st.batch.len() == TICKS_PER_FRAME {
@@ -804,6 +821,9 @@ impl<'a> Publisher<'a> {
     /// Opens a session's streams: publishers on `…/session/<id>/…`, sequence from 0.
     fn begin(&mut self, session_id: String, period_s: f64) -> zenoh::Result<()> {
         let key = |what| session_key(self.robot, &session_id, what);
+        if let Some(r) = self.ros2.as_mut() {
+            r.begin(period_s);
+        }
         let json = Encoding::APPLICATION_JSON;
         self.streams = Some(Streams {
             frames: self
@@ -888,6 +908,10 @@ impl<'a> Publisher<'a> {
             return;
         };
         st.stats.dropped_items = dropped;
+        if let Some(r) = &self.ros2 {
+            st.stats.ros2_messages_published = r.published;
+            st.stats.publish_errors += r.errors;
+        }
         body["telemetry"] = serde_json::to_value(&st.stats).unwrap_or_default();
         let bytes = body.to_string().into_bytes();
         keep_summary(self.shared, &st.session_id, bytes.clone());

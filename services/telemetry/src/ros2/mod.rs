@@ -1,0 +1,175 @@
+//! ROS 2 over rmw_zenoh (`[ros2]` in `robot_pc.toml`, opt-in): the supervisor's telemetry
+//! thread also publishes the arm as a ROS 2 node, on the same Zenoh session as the clinic's
+//! streams, so that a ROS 2 system running rmw_zenoh sees it with no bridge and no package of
+//! ours — `ros2 topic list`, `ros2 topic echo`, rviz2's TF display.
+//!
+//! Why here and not a process of its own: this thread already holds every tick the clinic
+//! gets, in order, and a Zenoh session; another process would need a second iceoryx2
+//! subscriber and a second session for the same data. It never touches the control loop:
+//! like the clinic's frames, it runs on the telemetry thread, after the loop's non-blocking
+//! hand-over, and its publishers drop rather than wait under congestion.
+//!
+//! - [`types`]: the messages' Jazzy definitions and RIHS01 type hashes;
+//! - [`names`]: rmw_zenoh's data keys, liveliness tokens, GIDs and attachments;
+//! - [`messages`]: a tick as `JointState` and `TFMessage`, in CDR.
+
+pub mod messages;
+pub mod names;
+pub mod types;
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+use rehab_common::config::Ros2Config;
+
+use crate::wire::TelemetrySample;
+use messages::Stamp;
+use names::{NodeName, PublisherName};
+
+/// What the robot tells the bridge: its `[ros2]` table and the arm's link lengths (for the
+/// frames).
+#[derive(Debug, Clone)]
+pub struct Ros2Options {
+    pub config: Ros2Config,
+    pub link_lengths_m: [f64; 2],
+}
+
+impl Ros2Options {
+    /// A session's `[ros2]` table with its arm, if it has one.
+    pub fn of(session: &rehab_common::config::SessionConfig) -> Option<Ros2Options> {
+        session.robot_pc.ros2.clone().map(|config| Ros2Options {
+            config,
+            link_lengths_m: [session.robot.link1_length_m, session.robot.link2_length_m],
+        })
+    }
+}
+
+/// The topics, relative to the node's namespace unless absolute: (name, type, history depth).
+/// The depths are rclcpp's customary ones (10 for states, 100 for `/tf`, as tf2's
+/// broadcaster).
+const TOPICS: [(&str, &types::MessageType, u32); 3] = [
+    ("joint_states", &types::JOINT_STATE, 10),
+    ("patient_torque", &types::JOINT_STATE, 10),
+    ("/tf", &types::TF_MESSAGE, 100),
+];
+
+/// One publisher: its Zenoh publisher, its token (held: dropping it undeclares the topic),
+/// its GID and its sequence number.
+struct Topic<'a> {
+    publisher: zenoh::pubsub::Publisher<'a>,
+    _token: zenoh::liveliness::LivelinessToken,
+    gid: [u8; 16],
+    sequence: i64,
+}
+
+/// The node and its three publishers, for as long as the telemetry session lives.
+pub struct Ros2Bridge<'a> {
+    _node_token: zenoh::liveliness::LivelinessToken,
+    /// In [`TOPICS`]' order.
+    topics: Vec<Topic<'a>>,
+    frame_prefix: String,
+    link_lengths_m: [f64; 2],
+    config: Ros2Config,
+    /// Publish the ticks that are multiples of this.
+    decimation: u64,
+    /// Messages published and messages that failed, this session.
+    pub published: u64,
+    pub errors: u64,
+}
+
+impl<'a> Ros2Bridge<'a> {
+    /// Declares the node's token, then each publisher and its token.
+    pub fn declare(
+        session: &'a zenoh::Session,
+        robot_id: &str,
+        options: &Ros2Options,
+    ) -> zenoh::Result<Ros2Bridge<'a>> {
+        let c = &options.config;
+        let node = NodeName {
+            domain_id: c.domain_id,
+            zid: session.zid().to_string(),
+            nid: 0,
+            namespace: c.namespace_for(robot_id),
+            name: c.node_name.clone(),
+        };
+        let node_token = session
+            .liveliness()
+            .declare_token(node.node_token())
+            .wait()?;
+        let mut topics = Vec::with_capacity(TOPICS.len());
+        for (id, (topic, ty, depth)) in (1..).zip(TOPICS) {
+            let name = PublisherName {
+                node: &node,
+                id,
+                topic: node.resolve(topic),
+                ty,
+                depth,
+            };
+            let publisher = session
+                .declare_publisher(name.data_key())
+                .congestion_control(CongestionControl::Drop)
+                .wait()?;
+            let token = session.liveliness().declare_token(name.token()).wait()?;
+            topics.push(Topic {
+                publisher,
+                _token: token,
+                gid: name.gid(),
+                sequence: 0,
+            });
+        }
+        tracing::info!(
+            "ROS 2: node {}/{} on domain {}, topics {}",
+            node.namespace.trim_end_matches('/'),
+            node.name,
+            node.domain_id,
+            TOPICS.map(|(t, _, _)| node.resolve(t)).join(", ")
+        );
+        Ok(Ros2Bridge {
+            _node_token: node_token,
+            topics,
+            frame_prefix: format!("{robot_id}/"),
+            link_lengths_m: options.link_lengths_m,
+            decimation: 1,
+            config: c.clone(),
+            published: 0,
+            errors: 0,
+        })
+    }
+
+    /// A session begins: its control period sets how many ticks to skip; the counts start
+    /// again.
+    pub fn begin(&mut self, period_s: f64) {
+        self.decimation = self.config.decimation(period_s);
+        self.published = 0;
+        self.errors = 0;
+    }
+
+    /// Publishes the tick's messages when its turn has come.
+    pub fn on_sample(&mut self, s: &TelemetrySample) {
+        if !s.tick.is_multiple_of(self.decimation) {
+            return;
+        }
+        let now_ns = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as i64);
+        let stamp = Stamp::from_ns(now_ns);
+        for k in 0..self.topics.len() {
+            // Zenoh takes the buffer: one per message, as for the clinic's frames.
+            let buf = Vec::with_capacity(256);
+            let bytes = match k {
+                0 => messages::joints(buf, stamp, s),
+                1 => messages::patient_torque(buf, stamp, s),
+                _ => messages::frames(buf, stamp, s, &self.frame_prefix, self.link_lengths_m),
+            };
+            let t = &mut self.topics[k];
+            t.sequence += 1;
+            let attachment = names::attachment(t.sequence, now_ns, &t.gid);
+            match t.publisher.put(bytes).attachment(&attachment[..]).wait() {
+                Ok(()) => self.published += 1,
+                Err(_) => self.errors += 1,
+            }
+        }
+    }
+}
