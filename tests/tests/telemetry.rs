@@ -668,23 +668,9 @@ fn a_python_client_with_no_code_of_ours_decodes_every_live_frame_to_the_recordin
 }
 
 fn python_client_decodes(attempt: &str) -> Result<(), String> {
-    use std::io::BufRead;
     let robot = robot_id(&format!("py{attempt}"));
     let listen = format!("tcp/127.0.0.1:{}", free_port());
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python/live_frames.py");
-    let mut client = std::process::Command::new("python3");
-    client
-        .arg(&script)
-        .args([&robot, &listen, "30"])
-        .env_remove("RUST_LOG")
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped());
-    let mut client = KillOnDrop(Some(spawn(client)));
-    let mut out = std::io::BufReader::new(client.0.as_mut().unwrap().stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).expect("the client's first line");
-    assert_eq!(line.trim(), "ready", "the client did not start");
-
+    let client = PythonClient::start("live_frames.py", &[&robot, &listen, "30"]);
     let prefix = Prefix::new(&format!("zpy{attempt}"));
     let dir = OutDir::new(&format!("zpy{attempt}"));
     let o = run(launch_cmd(
@@ -695,19 +681,7 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
     ));
     stopped_by_a_freeze(&dir)?;
     assert!(o.status.success(), "{}", stderr(&o));
-    // The client's answer, within a fixed ceiling (it gives up on its own after 30 s).
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut rest = String::new();
-        let _ = std::io::Read::read_to_string(&mut out, &mut rest);
-        let _ = tx.send(rest);
-    });
-    let rest = rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("the Python client answered within 60 s");
-    let o = wait_output(client.take(), Duration::from_secs(10));
-    assert!(o.status.success(), "python client: {}", stderr(&o));
-    let got: serde_json::Value = serde_json::from_str(rest.trim()).expect("the client's JSON");
+    let got = client.answer();
 
     let own = dir.summary();
     assert_eq!(got["session_id"], own["session_id"], "the session it found");
@@ -752,6 +726,52 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// A Python client of `tests/python` that prints `ready` once subscribed, then one JSON
+/// answer (it gives up on its own after the timeout it is given).
+struct PythonClient {
+    child: KillOnDrop,
+    out: std::io::BufReader<std::process::ChildStdout>,
+}
+
+impl PythonClient {
+    fn start(script: &str, args: &[&str]) -> PythonClient {
+        use std::io::BufRead;
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("python")
+            .join(script);
+        let mut client = std::process::Command::new("python3");
+        client
+            .arg(&script)
+            .args(args)
+            .env_remove("RUST_LOG")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped());
+        let mut child = KillOnDrop(Some(spawn(client)));
+        let mut out = std::io::BufReader::new(child.0.as_mut().unwrap().stdout.take().unwrap());
+        let mut line = String::new();
+        out.read_line(&mut line).expect("the client's first line");
+        assert_eq!(line.trim(), "ready", "{script:?} did not start");
+        PythonClient { child, out }
+    }
+
+    /// Its answer, within a fixed ceiling of 60 s; it must exit with success.
+    fn answer(self) -> serde_json::Value {
+        let PythonClient { child, mut out } = self;
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut rest = String::new();
+            let _ = std::io::Read::read_to_string(&mut out, &mut rest);
+            let _ = tx.send(rest);
+        });
+        let rest = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the Python client answered within 60 s");
+        let o = wait_output(child.take(), Duration::from_secs(10));
+        assert!(o.status.success(), "python client: {}", stderr(&o));
+        serde_json::from_str(rest.trim()).expect("the client's JSON")
+    }
+}
+
 /// The recording's ticks as the live frames carry them.
 fn recorded_samples(file: &std::path::Path) -> Vec<rehab_telemetry::wire::TelemetrySample> {
     let file = rehab_recording::read::RecordingFile::open(file).unwrap();
@@ -794,4 +814,188 @@ fn same_sample(py: &serde_json::Value, rec: &rehab_telemetry::wire::TelemetrySam
             rec.tick
         );
     }
+}
+
+/// A ROS 2 subscriber that is not ours (`tests/python/ros2_peer.py`: rmw_zenoh's formats
+/// implemented from its source, rosidl's type hash, mcap-ros2-support's CDR decoder) finds the
+/// robot's node and topics by their liveliness tokens alone, subscribes under the keys its own
+/// type hashes give, and decodes `JointState` and `TFMessage` from a live session of the
+/// shipped configuration with `[ros2]` added: every message carries rmw_zenoh's attachment,
+/// and its values are the recording's at that tick, to the bit; the frames' chain ends at the
+/// recorded handle position.
+#[test]
+fn a_ros2_subscriber_not_ours_discovers_the_arm_by_its_tokens_and_decodes_its_messages() {
+    with_one_retry("ros2_subscriber_decodes_the_arm", ros2_subscriber_decodes);
+}
+
+/// The ROS 2 domain of the test (not the default 0: the token and key must carry it).
+const ROS2_DOMAIN: u32 = 17;
+
+/// The shipped robot_pc.toml with a `[ros2]` table, in `dir` (its Zenoh file made absolute).
+fn robot_pc_with_ros2(dir: &OutDir) -> std::path::PathBuf {
+    let shipped = config_dir().join("robot_pc.toml");
+    let text = std::fs::read_to_string(&shipped).unwrap();
+    let zenoh_line = "zenoh_config_file = \"zenoh/robot-peer.json5\"";
+    assert!(text.contains(zenoh_line), "{}", shipped.display());
+    let zenoh_file = config_dir().join("zenoh/robot-peer.json5");
+    let text = text.replace(
+        zenoh_line,
+        &format!("zenoh_config_file = {:?}", zenoh_file.display().to_string()),
+    ) + &format!("\n[ros2]\ndomain_id = {ROS2_DOMAIN}\npublish_rate_hz = 100.0\n");
+    let path = dir.0.join("robot_pc.ros2.toml");
+    std::fs::create_dir_all(&dir.0).unwrap();
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn ros2_subscriber_decodes(attempt: &str) -> Result<(), String> {
+    let robot = robot_id(&format!("ros{attempt}"));
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let domain = ROS2_DOMAIN.to_string();
+    let client = PythonClient::start("ros2_peer.py", &[&listen, &domain, "30"]);
+    let prefix = Prefix::new(&format!("zros{attempt}"));
+    let dir = OutDir::new(&format!("zros{attempt}"));
+    let robot_pc = robot_pc_with_ros2(&dir);
+    let mut args = telemetry_args("3", &robot, &listen);
+    args.extend(["--robot-pc".into(), robot_pc.display().to_string()]);
+    let started_ns = wall_ns();
+    let o = run(launch_cmd(&session("case1"), &prefix, &dir, &args));
+    stopped_by_a_freeze(&dir)?;
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = client.answer();
+    let own = dir.summary();
+
+    let ns = format!("/{robot}");
+    assert_eq!(
+        got["discovered"]["nodes"],
+        serde_json::json!([format!("{ns}/rehab_arm")])
+    );
+    assert_eq!(
+        got["discovered"]["topics"],
+        serde_json::json!([
+            [format!("{ns}/joint_states"), "sensor_msgs/msg/JointState"],
+            [format!("{ns}/patient_torque"), "sensor_msgs/msg/JointState"],
+            ["/tf", "tf2_msgs/msg/TFMessage"],
+        ])
+    );
+    assert_eq!(got["token_errors"], serde_json::json!([]));
+    let recorded = recorded_samples(&recording_of(&own));
+    let published = own["telemetry"]["ros2_messages_published"]
+        .as_u64()
+        .unwrap();
+    let per_topic = published / 3;
+    assert_eq!(
+        per_topic,
+        (recorded.len() as u64 - 1).div_ceil(10),
+        "one per 10 ticks"
+    );
+    for (topic, check) in [
+        (
+            format!("{ns}/joint_states"),
+            joint_state_is_the_tick as MessageCheck,
+        ),
+        (format!("{ns}/patient_torque"), patient_torque_is_the_tick),
+        ("/tf".to_string(), frames_are_the_tick),
+    ] {
+        let t = &got["topics"][&topic];
+        assert_eq!(t["problems"], serde_json::json!([]), "{topic}");
+        let messages = t["messages"].as_array().unwrap();
+        let seqs: Vec<u64> = messages
+            .iter()
+            .map(|m| m["seq"].as_u64().unwrap())
+            .collect();
+        assert_eq!(
+            seqs.last().copied(),
+            Some(per_topic),
+            "{topic}: up to the last"
+        );
+        assert!(
+            seqs.windows(2).all(|w| w[1] == w[0] + 1) && seqs.len() as u64 * 10 >= per_topic * 9,
+            "{topic}: consecutive, at least 90 % of {per_topic}: {seqs:?}"
+        );
+        for m in messages {
+            let tick = (m["seq"].as_u64().unwrap() - 1) * 10;
+            let source_ns = m["source_ns"].as_u64().unwrap();
+            assert!(
+                source_ns > started_ns && source_ns < wall_ns(),
+                "{topic}: source time"
+            );
+            check(m, &recorded[tick as usize], &robot, source_ns);
+        }
+    }
+    Ok(())
+}
+
+type MessageCheck = fn(&serde_json::Value, &rehab_telemetry::wire::TelemetrySample, &str, u64);
+
+fn wall_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64
+}
+
+/// The header's stamp is the publisher's source time.
+fn stamp_is(header: &serde_json::Value, source_ns: u64) {
+    let ns = header["stamp"]["sec"].as_u64().unwrap() * 1_000_000_000
+        + header["stamp"]["nanosec"].as_u64().unwrap();
+    assert_eq!(ns, source_ns, "the stamp");
+}
+
+fn f64_bits(v: &[f64]) -> serde_json::Value {
+    serde_json::json!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+}
+
+fn joint_state_is_the_tick(
+    m: &serde_json::Value,
+    s: &rehab_telemetry::wire::TelemetrySample,
+    _: &str,
+    source_ns: u64,
+) {
+    stamp_is(&m["header"], source_ns);
+    assert_eq!(m["name"], serde_json::json!(["shoulder", "elbow"]));
+    assert_eq!(m["position"], f64_bits(&s.theta), "tick {}", s.tick);
+    assert_eq!(m["velocity"], f64_bits(&s.theta_dot), "tick {}", s.tick);
+    assert_eq!(m["effort"], f64_bits(&s.tau_applied), "tick {}", s.tick);
+}
+
+fn patient_torque_is_the_tick(
+    m: &serde_json::Value,
+    s: &rehab_telemetry::wire::TelemetrySample,
+    _: &str,
+    source_ns: u64,
+) {
+    stamp_is(&m["header"], source_ns);
+    assert_eq!(m["position"], serde_json::json!([]));
+    assert_eq!(m["effort"], f64_bits(&s.tau_h_hat), "tick {}", s.tick);
+}
+
+/// base_link → upper_arm → forearm → handle, composed in the plane, ends at the handle.
+fn frames_are_the_tick(
+    m: &serde_json::Value,
+    s: &rehab_telemetry::wire::TelemetrySample,
+    robot: &str,
+    source_ns: u64,
+) {
+    let transforms = m["transforms"].as_array().unwrap();
+    let names = ["base_link", "upper_arm", "forearm", "handle"];
+    let (mut x, mut y, mut heading) = (0.0f64, 0.0f64, 0.0f64);
+    assert_eq!(transforms.len(), 3);
+    for (k, t) in transforms.iter().enumerate() {
+        stamp_is(&t["header"], source_ns);
+        assert_eq!(t["header"]["frame_id"], format!("{robot}/{}", names[k]));
+        assert_eq!(t["child_frame_id"], format!("{robot}/{}", names[k + 1]));
+        let f = |v: &serde_json::Value| f64::from_bits(v.as_u64().unwrap());
+        let (tr, q) = (&t["transform"]["translation"], &t["transform"]["rotation"]);
+        let (tx, ty) = (f(&tr["x"]), f(&tr["y"]));
+        x += heading.cos() * tx - heading.sin() * ty;
+        y += heading.sin() * tx + heading.cos() * ty;
+        heading += 2.0 * f(&q["z"]).atan2(f(&q["w"]));
+    }
+    let e = s.endpoint;
+    assert!(
+        (x - e[0]).abs() < 1e-9 && (y - e[1]).abs() < 1e-9,
+        "tick {}: the chain ends at ({x}, {y}), the handle is at {e:?}",
+        s.tick
+    );
 }
