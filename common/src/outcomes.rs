@@ -38,7 +38,7 @@ use crate::config::SessionConfig;
 use crate::samples::TickRecord;
 
 /// SPARC's parameters, recorded with every result.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct SparcParams {
     /// Zero padding: the spectrum has 2^(⌈log₂ n⌉ + this) points.
     pub pad_level: u32,
@@ -285,7 +285,7 @@ pub struct MovementMeasures {
 }
 
 /// The session's outcome: every movement, and the session as a whole.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct OutcomeSummary {
     /// SPARC's parameters the results used.
     pub sparc_params: SparcParams,

@@ -131,7 +131,7 @@ impl std::fmt::Display for TransitionReason {
 }
 
 /// One edge the session took, for the record and the clinic.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 pub struct Transition {
     /// The state it left.
     pub from: SessionState,

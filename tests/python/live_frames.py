@@ -2,7 +2,7 @@
 mcap-ros2-support's ros2msg/CDR decoder and jsonschema. Given only a robot id, it finds the
 robot's session by its frames' key, fetches the schemas from the robot, decodes every frame by
 the ros2msg schema its encoding names until the session's summary comes, and checks every
-event and running metrics against the JSON Schema theirs name.
+event, running metrics and the summary against the JSON Schema theirs name.
 
 Usage: live_frames.py ROBOT LISTEN_ENDPOINT TIMEOUT_S
 Prints `ready` once subscribed, then one JSON object: the session, the schemas, the JSON
@@ -83,7 +83,7 @@ def decode_frames(received, text, name, robot, session_id):
 
 def validate_json(received, texts, robot):
     validated, invalid = {}, []
-    for kind in ("events", "metrics"):
+    for kind in ("events", "metrics", "summary"):
         for key, encoding, payload in received.all(kind):
             _, name, _ = schema_of(encoding)
             schema = json.loads(texts[f"rehab/{robot}/schema/{name}"])

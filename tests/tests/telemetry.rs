@@ -660,8 +660,8 @@ fn router_comes_back(attempt: &str) -> Result<(), String> {
 /// A client with no code of ours (`tests/python/live_frames.py`: the `eclipse-zenoh` package,
 /// `mcap-ros2-support`'s decoder and `jsonschema`), given only the robot id, finds the live
 /// session, fetches the schemas from the robot and decodes every frame; its values are the
-/// recording's, tick for tick, to the bit, and every event and running metrics is valid
-/// against its JSON Schema.
+/// recording's, tick for tick, to the bit, and every event, running metrics and the summary is
+/// valid against its JSON Schema.
 #[test]
 fn a_python_client_with_no_code_of_ours_decodes_every_live_frame_to_the_recordings_values() {
     with_one_retry("python_client_decodes_live_frames", python_client_decodes);
@@ -688,12 +688,14 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
     assert_eq!(got["media"], "application/cdr");
     assert_eq!(got["schema"], rehab_telemetry::wire::FRAME_SCHEMA_NAME);
     assert_eq!(got["version"], rehab_telemetry::wire::FRAME_SCHEMA_VERSION);
-    // Every schema fetched, and every event and running metrics valid against its own.
+    // Every schema fetched; every event, running metrics and the summary valid against its own.
     assert_eq!(
         got["schema_keys"],
         serde_json::json!(rehab_telemetry::wire::schemas()
             .iter()
-            .map(|(n, _, _)| format!("rehab/{robot}/schema/{n}"))
+            .map(|(n, _, _)| *n)
+            .chain([rehab_telemetry::wire::SUMMARY_SCHEMA_NAME])
+            .map(|n| format!("rehab/{robot}/schema/{n}"))
             .collect::<std::collections::BTreeSet<_>>()),
     );
     assert_eq!(got["invalid"], serde_json::json!([]), "{}", got["invalid"]);
@@ -706,6 +708,10 @@ fn python_client_decodes(attempt: &str) -> Result<(), String> {
         got["validated"]["metrics"].as_u64().unwrap_or(0) >= 2,
         "{}",
         got["validated"]
+    );
+    assert_eq!(
+        got["validated"]["summary"], 1,
+        "the summary, against its schema"
     );
     let frames = own["telemetry"]["frames_published"].as_u64().unwrap();
     assert_eq!(

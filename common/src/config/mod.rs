@@ -415,7 +415,7 @@ fn default_tremor_frequency_hz() -> f64 {
 }
 
 /// How the plant paces the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum LoopMode {
     /// A monotonic timer at the control rate; a late command is handled by the deadline policy.
@@ -426,7 +426,7 @@ pub enum LoopMode {
 }
 
 /// Where the loop's processes run: CPU per stage and a real-time priority.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlacementConfig {
     /// CPU of the plant (absent: any).

@@ -13,7 +13,7 @@ use mcap::records::{MessageHeader, Record};
 use crate::read::{for_each_record, Flow, RecordingFile};
 
 /// What a recovery kept.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, schemars::JsonSchema)]
 pub struct Recovered {
     /// The damaged file.
     pub from: PathBuf,

@@ -45,7 +45,7 @@ pub struct RecordingStart {
 }
 
 /// How the recording ended.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, schemars::JsonSchema)]
 pub struct RecordOutcome {
     /// The file as finished (or, when it could not be finished, the `.part` left).
     pub path: PathBuf,

@@ -28,7 +28,7 @@ pub struct Child {
 /// A process's scheduling as the kernel has it, not as the config asked: its main thread's
 /// policy and real-time priority (`/proc/PID/stat` fields 41 and 40) and the CPUs it may run
 /// on (`Cpus_allowed_list` of `/proc/PID/status`).
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, schemars::JsonSchema)]
 pub struct Scheduling {
     pub policy: String,
     pub rt_priority: u32,

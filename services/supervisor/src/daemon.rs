@@ -193,11 +193,6 @@ fn open_link(
         controllers: rehab_telemetry::wire::controller_choices(),
         controller: None,
     };
-    let link = TelemetryLink::start(
-        zc,
-        info,
-        first.robot_pc.telemetry_queue,
-        rehab_telemetry::ros2::Ros2Options::of(&first),
-    )?;
+    let link = TelemetryLink::start(zc, info, crate::publish::link_options(&first))?;
     Ok((link, robot_id))
 }

@@ -5,7 +5,7 @@
 use rehab_common::session::{SessionState, Transition};
 use rehab_telemetry::events::{RunningMetrics, SessionEvent};
 use rehab_telemetry::wire::TelemetrySample;
-use rehab_telemetry::{now_ns, Outgoing, TelemetryLink, TelemetryStats};
+use rehab_telemetry::{now_ns, LinkOptions, Outgoing, TelemetryLink, TelemetryStats};
 
 use crate::recorder::Recorder;
 use crate::report::{LaunchReport, PlantStop};
@@ -83,6 +83,16 @@ impl Published {
                 metrics: m,
             }));
         }
+    }
+}
+
+/// A session's link: its queue, its ROS 2 node if `[ros2]` is on, and the summaries' JSON
+/// Schema (the launch report's).
+pub fn link_options(cfg: &rehab_common::config::SessionConfig) -> LinkOptions {
+    LinkOptions {
+        queue: cfg.robot_pc.telemetry_queue,
+        ros2: rehab_telemetry::ros2::Ros2Options::of(cfg),
+        summary_schema: Some(crate::report::summary_schema()),
     }
 }
 

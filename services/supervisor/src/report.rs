@@ -19,7 +19,7 @@ use crate::child::Child;
 
 /// How the launch ended, as an exit code: 0 finished; 3 a stage failed; 4 protective stop;
 /// 130 interrupted.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
     Finished,
@@ -44,7 +44,7 @@ impl Outcome {
 }
 
 /// Latency percentiles, µs (from an HDR histogram: 3 significant digits).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Percentiles {
     pub count: usize,
     pub p50_us: f64,
@@ -115,7 +115,7 @@ impl Percentiles {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct LoopTiming {
     pub mode: LoopMode,
     pub rate_hz: f64,
@@ -151,7 +151,7 @@ impl LoopTiming {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct PlantStop {
     pub tick: u64,
     /// CLOCK_MONOTONIC, ns.
@@ -159,7 +159,7 @@ pub struct PlantStop {
     pub reason: String,
 }
 
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
 pub struct CommandCounts {
     pub accepted: u64,
     pub rejected: u64,
@@ -208,7 +208,7 @@ impl ProcessCpu {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct ProcessCpu {
     pub process: String,
     pub pid: u32,
@@ -220,7 +220,7 @@ pub struct ProcessCpu {
     pub scheduling: Option<crate::child::Scheduling>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct LaunchReport {
     /// The drive simulator's account of the bus, where the session ran through it
     /// (`drive-sim.json`: frames, bits, load, injected faults).
@@ -389,7 +389,7 @@ pub fn peak_rss_kib() -> u64 {
 }
 
 /// Commands out of sequence, as the plant counted them.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Copy, Default, Serialize, schemars::JsonSchema)]
 pub struct SequenceCounts {
     /// Late (for a tick already past): dropped.
     pub stale: u32,
@@ -457,6 +457,12 @@ fn timing_lines(r: &LaunchReport) -> String {
 
 /// The supervisor's closing report: the session's metrics (as `rehab sim` computes them),
 /// the loop's timing and each process's CPU time.
+/// The JSON Schema of a session's summary (the report as published, with the link's
+/// statistics), generated from its types.
+pub fn summary_schema() -> String {
+    serde_json::to_string_pretty(&schemars::schema_for!(LaunchReport)).unwrap_or_default()
+}
+
 pub fn launch_summary(r: &LaunchReport) -> String {
     let m = &r.metrics;
     let t = &r.timing;
@@ -549,5 +555,44 @@ mod tests {
         // One outlier shows in the maximum, not in the median.
         let p = Percentiles::of((0..999).map(|_| 40_000).chain([5_000_000]));
         assert!((p.p50_us - 40.0).abs() < 0.1 && (p.max_us - 5000.0).abs() < 5.0);
+    }
+
+    /// The summary's schema is the report's: every field it serializes is a property, the
+    /// ones always present are required, and the nested types are defined, not left open.
+    #[test]
+    fn the_summary_schema_describes_the_report_field_by_field() {
+        let schema: serde_json::Value = serde_json::from_str(&summary_schema()).unwrap();
+        let props = schema["properties"].as_object().unwrap();
+        for field in [
+            "session_id",
+            "outcome",
+            "timing",
+            "metrics",
+            "telemetry",
+            "outcomes",
+        ] {
+            assert!(props.contains_key(field), "{field} in {props:?}");
+        }
+        let required: Vec<&str> = schema["required"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|v| v.as_str())
+            .collect();
+        assert!(required.contains(&"session_id") && !required.contains(&"telemetry"));
+        let defs = schema["$defs"].as_object().unwrap();
+        for ty in [
+            "LoopTiming",
+            "Percentiles",
+            "TelemetryStats",
+            "Outcome",
+            "SessionState",
+        ] {
+            assert!(defs.contains_key(ty), "{ty} defined");
+        }
+        assert!(defs["TelemetryStats"]["properties"]
+            .as_object()
+            .unwrap()
+            .contains_key("ros2_messages_published"));
     }
 }

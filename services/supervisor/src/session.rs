@@ -314,12 +314,8 @@ impl SessionPlan {
             controllers: rehab_telemetry::wire::controller_choices(),
             controller: Some(self.cfg.controller.id().to_string()),
         };
-        let (link, why) = TelemetryLink::start_or_retry(
-            zc,
-            info,
-            self.cfg.robot_pc.telemetry_queue,
-            rehab_telemetry::ros2::Ros2Options::of(&self.cfg),
-        )?;
+        let (link, why) =
+            TelemetryLink::start_or_retry(zc, info, crate::publish::link_options(&self.cfg))?;
         Ok((Some(link), why))
     }
 

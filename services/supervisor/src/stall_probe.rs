@@ -25,7 +25,7 @@ const PROBE_PRIORITY: u8 = 99;
 
 /// One stall: when the probe should have woken (monotonic ns, the clock of every sample), on
 /// which CPU, and how late it woke.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct Stall {
     pub cpu: usize,
     pub at_ns: u64,
@@ -33,7 +33,7 @@ pub struct Stall {
 }
 
 /// What the probes saw, for the report.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
 pub struct StallReport {
     pub cpus: Vec<usize>,
     /// Whether every probe got SCHED_FIFO 99 on its CPU; without it the figures are not

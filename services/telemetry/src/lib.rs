@@ -16,7 +16,7 @@ pub mod wire;
 
 use anyhow::anyhow;
 
-pub use link::{Outgoing, PendingCommand, TelemetryLink, TelemetryStats};
+pub use link::{LinkOptions, Outgoing, PendingCommand, TelemetryLink, TelemetryStats};
 
 /// CLOCK_MONOTONIC in ns: the clock the supervisor's handover stamps and the clinic's arrival
 /// times share on one host.

@@ -35,7 +35,7 @@ use crate::ros2::{Ros2Bridge, Ros2Options};
 use crate::wire::{
     alive_key, command_key, frame_encoding_schema, info_key, json_encoding_schema, schema_key,
     schemas, session_key, Frame, RobotInfo, TelemetrySample, EVENT_SCHEMA_NAME, FRAME_ENCODING,
-    FRAME_SCHEMA_VERSION, METRICS_SCHEMA_NAME, TICKS_PER_FRAME,
+    FRAME_SCHEMA_VERSION, METRICS_SCHEMA_NAME, SUMMARY_SCHEMA_NAME, TICKS_PER_FRAME,
 };
 use serde::Serialize;
 use zenoh::bytes::Encoding;
@@ -99,7 +99,7 @@ pub enum Outgoing {
 }
 
 /// What the telemetry side did for one session, for its summary.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
 pub struct TelemetryStats {
     pub frames_published: u64,
     pub samples_published: u64,
@@ -110,6 +110,30 @@ pub struct TelemetryStats {
     pub publish_errors: u64,
     /// ROS 2 messages published (`[ros2]`; each of its publish ticks sends three).
     pub ros2_messages_published: u64,
+}
+
+/// How a link queues, and what it publishes beyond the clinic's streams.
+#[derive(Debug, Clone, Default)]
+pub struct LinkOptions {
+    /// Items the queue holds before the loop drops (and counts) them.
+    pub queue: usize,
+    /// The ROS 2 node (`[ros2]`), if on.
+    pub ros2: Option<Ros2Options>,
+    /// The JSON Schema of the session summaries, answered on
+    /// `rehab/<robot>/schema/rehab_msgs/json/SessionSummary` and named in their encoding.
+    pub summary_schema: Option<String>,
+}
+
+impl LinkOptions {
+    /// The summaries' encoding: JSON, with their schema's name when there is one.
+    fn summary_encoding(&self) -> Encoding {
+        match self.summary_schema {
+            Some(_) => {
+                Encoding::APPLICATION_JSON.with_schema(json_encoding_schema(SUMMARY_SCHEMA_NAME))
+            }
+            None => Encoding::APPLICATION_JSON,
+        }
+    }
 }
 
 pub struct TelemetryLink {
@@ -159,13 +183,12 @@ impl TelemetryLink {
     pub fn start(
         config: zenoh::Config,
         info: RobotInfo,
-        queue: usize,
-        ros2: Option<Ros2Options>,
+        options: LinkOptions,
     ) -> anyhow::Result<TelemetryLink> {
         let session = zenoh::open(config)
             .wait()
             .map_err(|e| anyhow!(open_error(&e)))?;
-        Self::spawn(Opening::Open(session), info, queue, ros2, Arc::default())
+        Self::spawn(Opening::Open(session), info, options, Arc::default())
     }
 
     /// As [`start`](Self::start), but a Zenoh that cannot open is no error: the link comes
@@ -174,12 +197,11 @@ impl TelemetryLink {
     pub fn start_or_retry(
         config: zenoh::Config,
         info: RobotInfo,
-        queue: usize,
-        ros2: Option<Ros2Options>,
+        options: LinkOptions,
     ) -> anyhow::Result<(TelemetryLink, Option<String>)> {
         match zenoh::open(config.clone()).wait() {
             Ok(session) => Ok((
-                Self::spawn(Opening::Open(session), info, queue, ros2, Arc::default())?,
+                Self::spawn(Opening::Open(session), info, options, Arc::default())?,
                 None,
             )),
             Err(e) => {
@@ -189,7 +211,7 @@ impl TelemetryLink {
                     &notes,
                     format!("telemetry is offline: {why}; the session runs and is recorded here; trying again every {} s", RETRY_OPEN.as_secs()),
                 );
-                let link = Self::spawn(Opening::Retry(Box::new(config)), info, queue, ros2, notes)?;
+                let link = Self::spawn(Opening::Retry(Box::new(config)), info, options, notes)?;
                 Ok((link, Some(why)))
             }
         }
@@ -198,11 +220,10 @@ impl TelemetryLink {
     fn spawn(
         opening: Opening,
         info: RobotInfo,
-        queue: usize,
-        ros2: Option<Ros2Options>,
+        options: LinkOptions,
         notes: Arc<Mutex<Notes>>,
     ) -> anyhow::Result<TelemetryLink> {
-        let (tx, rx) = sync_channel(queue);
+        let (tx, rx) = sync_channel(options.queue);
         let (cmd_tx, commands) = sync_channel(64);
         let dropped = Arc::new(AtomicU64::new(0));
         let robot = info.robot_id.clone();
@@ -210,7 +231,7 @@ impl TelemetryLink {
         let (r, i, n) = (robot.clone(), info.clone(), notes.clone());
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
-            .spawn(move || publish_loop(opening, &r, rx, cmd_tx, i, ros2, &n))
+            .spawn(move || publish_loop(opening, &r, rx, cmd_tx, i, options, &n))
             .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
         let (replies, pending) = sync_channel::<(zenoh::query::Query, String)>(64);
         std::thread::Builder::new()
@@ -415,7 +436,7 @@ fn publish_loop(
     rx: Receiver<Outgoing>,
     commands: SyncSender<ReceivedCommand>,
     info: Arc<Mutex<RobotInfo>>,
-    ros2: Option<Ros2Options>,
+    options: LinkOptions,
     notes: &Mutex<Notes>,
 ) {
     let shared = Arc::new(Mutex::new(Shared {
@@ -431,26 +452,35 @@ fn publish_loop(
             None => return,
         },
     };
-    let result =
-        RobotPresence::declare(&session, robot, commands, info, &shared).and_then(|_presence| {
-            let ros2 = match &ros2 {
-                Some(o) => Some(Ros2Bridge::declare(&session, robot, o)?),
-                None => None,
-            };
-            let mut publisher = Publisher {
-                ros2,
-                session: &session,
-                robot,
-                shared: &shared,
-                encoding: Encoding::from(FRAME_ENCODING).with_schema(frame_encoding_schema()),
-                streams: None,
-                connection: ConnectionWatch::new(notes),
-            };
-            if let Some((session_id, period_s)) = running {
-                publisher.begin(session_id, period_s)?;
-            }
-            publisher.run(&rx)
-        });
+    let summary_encoding = options.summary_encoding();
+    let presence = Presence {
+        robot,
+        commands,
+        info,
+        shared: &shared,
+        summary_schema: options.summary_schema.as_deref(),
+        summary_encoding: summary_encoding.clone(),
+    };
+    let result = RobotPresence::declare(&session, presence).and_then(|_presence| {
+        let ros2 = match &options.ros2 {
+            Some(o) => Some(Ros2Bridge::declare(&session, robot, o)?),
+            None => None,
+        };
+        let mut publisher = Publisher {
+            ros2,
+            summary_encoding,
+            session: &session,
+            robot,
+            shared: &shared,
+            encoding: Encoding::from(FRAME_ENCODING).with_schema(frame_encoding_schema()),
+            streams: None,
+            connection: ConnectionWatch::new(notes),
+        };
+        if let Some((session_id, period_s)) = running {
+            publisher.begin(session_id, period_s)?;
+        }
+        publisher.run(&rx)
+    });
     if let Err(e) = result {
         tracing::error!("telemetry stopped: {e}");
     }
@@ -583,14 +613,19 @@ struct RobotPresence {
     _queryables: [zenoh::query::Queryable<()>; 5],
 }
 
+/// What the robot's presence answers with.
+struct Presence<'s> {
+    robot: &'s str,
+    commands: SyncSender<ReceivedCommand>,
+    info: Arc<Mutex<RobotInfo>>,
+    shared: &'s Arc<Mutex<Shared>>,
+    summary_schema: Option<&'s str>,
+    summary_encoding: Encoding,
+}
+
 impl RobotPresence {
-    fn declare(
-        session: &zenoh::Session,
-        robot: &str,
-        commands: SyncSender<ReceivedCommand>,
-        info: Arc<Mutex<RobotInfo>>,
-        shared: &Arc<Mutex<Shared>>,
-    ) -> zenoh::Result<RobotPresence> {
+    fn declare(session: &zenoh::Session, p: Presence<'_>) -> zenoh::Result<RobotPresence> {
+        let robot = p.robot;
         let token = session
             .liveliness()
             .declare_token(alive_key(robot))
@@ -598,11 +633,11 @@ impl RobotPresence {
         Ok(RobotPresence {
             _token: token,
             _queryables: [
-                command_queryable(session, robot, commands)?,
-                info_queryable(session, robot, info)?,
-                history_queryable(session, robot, shared.clone())?,
-                summary_queryable(session, robot, shared.clone())?,
-                schema_queryable(session, robot)?,
+                command_queryable(session, robot, p.commands)?,
+                info_queryable(session, robot, p.info)?,
+                history_queryable(session, robot, p.shared.clone())?,
+                summary_queryable(session, robot, p.shared.clone(), p.summary_encoding)?,
+                schema_queryable(session, robot, p.summary_schema)?,
             ],
         })
     }
@@ -654,9 +689,18 @@ fn info_queryable(
 fn schema_queryable(
     session: &zenoh::Session,
     robot: &str,
+    summary_schema: Option<&str>,
 ) -> zenoh::Result<zenoh::query::Queryable<()>> {
+    let summary = summary_schema.map(|text| {
+        (
+            SUMMARY_SCHEMA_NAME,
+            text.to_string(),
+            "application/schema+json",
+        )
+    });
     let answers: Vec<(KeyExpr<'static>, String, Encoding)> = schemas()
         .into_iter()
+        .chain(summary)
         .filter_map(|(name, text, encoding)| {
             let key = KeyExpr::try_from(schema_key(robot, name)).ok()?;
             Some((key, text, Encoding::from(encoding)))
@@ -714,6 +758,7 @@ fn summary_queryable(
     session: &zenoh::Session,
     robot: &str,
     shared: Arc<Mutex<Shared>>,
+    encoding: Encoding,
 ) -> zenoh::Result<zenoh::query::Queryable<()>> {
     let robot = robot.to_string();
     session
@@ -733,10 +778,7 @@ fn summary_queryable(
                 };
                 if q.key_expr().intersects(&key) {
                     answered = true;
-                    let _ = q
-                        .reply(key, body.clone())
-                        .encoding(Encoding::APPLICATION_JSON)
-                        .wait();
+                    let _ = q.reply(key, body.clone()).encoding(encoding.clone()).wait();
                 }
             }
             if !answered {
@@ -758,6 +800,7 @@ struct Publisher<'a> {
     connection: ConnectionWatch<'a>,
     /// The ROS 2 node (`[ros2]`), if on.
     ros2: Option<Ros2Bridge<'a>>,
+    summary_encoding: Encoding,
 }
 
 impl<'a> Publisher<'a> {
@@ -918,7 +961,7 @@ impl<'a> Publisher<'a> {
         let _ = self
             .session
             .put(session_key(self.robot, &st.session_id, "summary"), bytes)
-            .encoding(Encoding::APPLICATION_JSON)
+            .encoding(self.summary_encoding.clone())
             .wait();
         let _ = stats.send(st.stats.clone());
     }

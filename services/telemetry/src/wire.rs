@@ -42,6 +42,9 @@ pub fn schema_key(robot: &str, name: &str) -> String {
 pub const EVENT_SCHEMA_NAME: &str = "rehab_msgs/json/SessionEvent";
 /// The running metrics' JSON Schema's name ([`crate::events::RunningMetrics`]).
 pub const METRICS_SCHEMA_NAME: &str = "rehab_msgs/json/RunningMetrics";
+/// The session summaries' JSON Schema's name (the supervisor's launch report; the link
+/// serves the schema it is given).
+pub const SUMMARY_SCHEMA_NAME: &str = "rehab_msgs/json/SessionSummary";
 /// The version of the JSON payloads' layout, in their encoding's schema.
 pub const JSON_SCHEMA_VERSION: u32 = 1;
 
