@@ -2,6 +2,8 @@
 //! binaries are, isolated service prefixes (tests run in parallel), launching the group,
 //! reading what it wrote, and finding a stage's process.
 
+pub mod postgres;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};

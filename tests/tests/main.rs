@@ -9,6 +9,7 @@ mod clinic;
 mod faults;
 mod history;
 mod plugins;
+mod postgres;
 mod process_group;
 mod realtime;
 mod recording;

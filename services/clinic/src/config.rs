@@ -62,6 +62,15 @@ pub struct ClinicConfig {
     pub users_file: PathBuf,
     /// Where the database lives (relative to this file): `<data_dir>/clinic.sqlite3`.
     pub data_dir: PathBuf,
+    /// The history in PostgreSQL instead, shared by every clinic service of the network:
+    /// `postgres://user:password@host:port/database` (the file then holds a secret: keep it
+    /// readable by the service only). Absent: the SQLite file in `data_dir`.
+    #[serde(default)]
+    pub database_url: Option<String>,
+    /// With `database_url`: TLS to the server, its certificate verified against this CA (PEM,
+    /// relative to this file) and its name against the URL's host. Absent: no TLS.
+    #[serde(default)]
+    pub database_ca_file: Option<PathBuf>,
     /// The names this service answers to: a request whose Host (or Origin) names another is
     /// refused (DNS rebinding). Host names or IP addresses, without port.
     pub server_names: Vec<String>,
@@ -124,6 +133,7 @@ impl ClinicConfig {
         c.data_dir = base.join(&c.data_dir);
         c.tls_cert_file = c.tls_cert_file.map(|p| base.join(p));
         c.tls_key_file = c.tls_key_file.map(|p| base.join(p));
+        c.database_ca_file = c.database_ca_file.map(|p| base.join(p));
         let text = std::fs::read_to_string(&c.users_file).map_err(|e| {
             anyhow::anyhow!(
                 "{}: users_file {}: {e}",
@@ -141,6 +151,7 @@ impl ClinicConfig {
 
     /// Each rule, naming the field.
     pub fn validate(&self) -> Result<(), String> {
+        self.validate_database()?;
         if self.server_names.is_empty() {
             return Err("server_names: name at least one (e.g. \"localhost\")".into());
         }
@@ -227,6 +238,33 @@ impl ClinicConfig {
         self.data_dir.join("clinic.sqlite3")
     }
 
+    /// Where the history is: PostgreSQL when `database_url` is set, else the SQLite file.
+    pub fn database(&self) -> crate::store::Location {
+        match &self.database_url {
+            Some(url) => crate::store::Location::Postgres {
+                url: url.clone(),
+                ca_file: self.database_ca_file.clone(),
+            },
+            None => crate::store::Location::Sqlite(self.database_path()),
+        }
+    }
+
+    fn validate_database(&self) -> Result<(), String> {
+        match (&self.database_url, &self.database_ca_file) {
+            (None, Some(_)) => Err("database_ca_file: only with database_url".into()),
+            (None, None) => Ok(()),
+            (Some(url), _) => {
+                let shown = crate::store::postgres::without_password(url);
+                if !(url.starts_with("postgres://") || url.starts_with("postgresql://")) {
+                    return Err(format!("database_url: {shown:?} is not a postgres:// URL"));
+                }
+                url.parse::<tokio_postgres::Config>()
+                    .map(|_| ())
+                    .map_err(|e| format!("database_url: {shown:?}: {e}"))
+            }
+        }
+    }
+
     /// Whether `addr` may serve these accounts: an account with a committed example password
     /// only in development mode and on loopback. The error names the account.
     pub fn check_exposure(&self, addr: SocketAddr, development: bool) -> Result<(), String> {
@@ -263,6 +301,8 @@ mod tests {
         ClinicConfig {
             users_file: "users.toml".into(),
             data_dir: ".".into(),
+            database_url: None,
+            database_ca_file: None,
             server_names: vec!["localhost".into()],
             extra_origins: vec![],
             login_failures_per_minute: 5,

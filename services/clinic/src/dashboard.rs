@@ -306,7 +306,7 @@ impl Clinic {
 
     /// A login attempt in the audit trail.
     pub fn audit_login(&self, user: &str, remote: SocketAddr, outcome: &str) {
-        if let Ok(s) = self.store.lock() {
+        if let Ok(mut s) = self.store.lock() {
             if let Err(e) = s.audit_login(user, &remote.ip().to_string(), outcome) {
                 warn!("a login not audited: {e}");
             }
@@ -737,7 +737,7 @@ async fn command(
                           "bytes": body.len()}),
     };
     let audit = |accepted: bool, answer: &Value| {
-        if let Ok(s) = c.store.lock() {
+        if let Ok(mut s) = c.store.lock() {
             if let Err(e) = s.audit_command(
                 &user.name,
                 user.role.name(),
@@ -874,8 +874,16 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
         (Some(c), Some(k)) => Some(crate::tls::acceptor(c, k)?),
         _ => None,
     };
-    let store = crate::store::Store::open(&o.clinic.database_path())?;
-    info!("history in {}", o.clinic.database_path().display());
+    let at = o.clinic.database();
+    let store = crate::store::Store::open_at(&at)?;
+    match &at {
+        crate::store::Location::Sqlite(path) => info!("history in {}", path.display()),
+        crate::store::Location::Postgres { url, ca_file } => info!(
+            "history in PostgreSQL, {}{}",
+            crate::store::postgres::without_password(url),
+            if ca_file.is_some() { " over TLS" } else { "" }
+        ),
+    }
     let secure = o.clinic.secure_cookies || tls.is_some();
     let limits = crate::http::Limits {
         max_connections: o.clinic.max_connections,

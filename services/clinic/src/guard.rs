@@ -454,6 +454,8 @@ mod tests {
         ClinicConfig {
             users_file: "u".into(),
             data_dir: ".".into(),
+            database_url: None,
+            database_ca_file: None,
             server_names: vec!["localhost".into(), "127.0.0.1".into(), "::1".into()],
             extra_origins: vec!["https://app.foxglove.dev".into()],
             login_failures_per_minute: 5,

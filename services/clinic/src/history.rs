@@ -35,7 +35,7 @@ pub fn store(
     summary: &Value,
     source: Source,
 ) -> bool {
-    let Ok(s) = store.lock() else { return true };
+    let Ok(mut s) = store.lock() else { return true };
     match s.store_summary(robot, session, summary, source) {
         Ok(true) => {
             info!("stored session {session} of robot `{robot}` ({source:?})");
@@ -129,7 +129,7 @@ fn visible(access: &Access) -> Option<Vec<String>> {
 }
 
 pub async fn patients(State(c): State<Arc<Clinic>>, access: Access) -> Response {
-    let Ok(s) = c.store.lock() else {
+    let Ok(mut s) = c.store.lock() else {
         return db_error("poisoned");
     };
     match s.patients(visible(&access).as_deref()) {
@@ -156,7 +156,7 @@ pub async fn patient_sessions(
             format!("{patient:?} is not a patient id"),
         );
     }
-    let Ok(s) = c.store.lock() else {
+    let Ok(mut s) = c.store.lock() else {
         return db_error("poisoned");
     };
     match s.patient_sessions(&patient) {
@@ -187,7 +187,7 @@ pub async fn session(
     if crate::store::validate_session_id(&id).is_err() {
         return refuse(StatusCode::BAD_REQUEST, "that is not a session id");
     }
-    let Ok(s) = c.store.lock() else {
+    let Ok(mut s) = c.store.lock() else {
         return db_error("poisoned");
     };
     // Another robot's session is answered as none: a 403 would confirm that it exists.
@@ -214,7 +214,7 @@ pub async fn audit_logins(State(c): State<Arc<Clinic>>, access: Access) -> Respo
     if let Err(r) = access.admin("the audit trail is for admins") {
         return r;
     }
-    let Ok(s) = c.store.lock() else {
+    let Ok(mut s) = c.store.lock() else {
         return db_error("poisoned");
     };
     match s.logins() {
@@ -232,7 +232,7 @@ pub async fn audit_commands(State(c): State<Arc<Clinic>>, access: Access) -> Res
     if let Err(r) = access.admin("the audit trail is for admins") {
         return r;
     }
-    let Ok(s) = c.store.lock() else {
+    let Ok(mut s) = c.store.lock() else {
         return db_error("poisoned");
     };
     match s.commands(1000) {

@@ -1,20 +1,29 @@
 //! The clinic's database (SQLite, `<data_dir>/clinic.sqlite3`): every session the clinic saw
 //! with its patient, plan, outcome and measures, and the audit trail of logins and commands.
 //!
-//! - The schema is versioned by `PRAGMA user_version`; [`MIGRATIONS`] brings any older file up
-//!   to date at open, each step in its own transaction.
+//! - The schema is versioned (SQLite: `PRAGMA user_version`); [`MIGRATIONS`] brings any older
+//!   database up to date at open, in one transaction; a newer one is refused, naming both
+//!   versions.
 //! - A session is keyed by its robot and its id: stored from the robot's live summary or filled
 //!   in from its `…/session/*/summary` queryable after the clinic was down, it appears once.
 //!   The robot is the one the Zenoh key names (what the router's access control authorised),
 //!   never the one a payload claims: a summary whose own ids disagree with its key is refused,
 //!   and one robot cannot take another's session id, since ids are per robot.
 //! - WAL journal with `synchronous = FULL`: a stored session survives a power cut.
+//! - Or PostgreSQL (`database_url` in `clinic.toml`, [`postgres`]): one history for every
+//!   clinic service of a network. The queries and the migrations are the same ([`sql::Db`]);
+//!   the version is kept in a table, and the migration runs under an advisory lock.
 
 use std::path::Path;
 
-use rusqlite::{params, Connection, OptionalExtension};
+pub mod postgres;
+pub mod sql;
+
+use rusqlite::Connection;
 use serde::Serialize;
 use serde_json::Value;
+
+use sql::{Cell, Db, DbError, Param, Sqlite};
 
 /// Schema steps; `MIGRATIONS[k]` takes the file from version k to k + 1.
 pub const MIGRATIONS: &[&str] = &[
@@ -131,7 +140,7 @@ pub struct AuditedCommand {
 }
 
 pub struct Store {
-    db: Connection,
+    db: Box<dyn Db>,
 }
 
 fn now_ms() -> i64 {
@@ -232,8 +241,54 @@ fn session_row(robot: &str, session: &str, summary: &Value) -> Result<StoredSess
     })
 }
 
+/// The SELECT list of a stored session, in [`session_of`]'s order.
+const SESSION_COLUMNS: &str = "session_id, robot_id, patient_id, exercise, controller, plan, \
+     started_ms, ended_ms, outcome, measures, recording, source";
+
+fn session_of(r: &[Cell]) -> StoredSession {
+    let json = |c: &Cell| serde_json::from_str(&c.text()).unwrap_or(Value::Null);
+    StoredSession {
+        session_id: r[0].text(),
+        robot_id: r[1].text(),
+        patient_id: r[2].nullable_text(),
+        exercise: r[3].text(),
+        controller: r[4].text(),
+        plan: json(&r[5]),
+        started_ms: r[6].int(),
+        ended_ms: r[7].int(),
+        outcome: r[8].text(),
+        measures: json(&r[9]),
+        recording: r[10].nullable_text(),
+        source: r[11].text(),
+    }
+}
+
+/// Where the history is: a SQLite file, or a PostgreSQL database.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Location {
+    Sqlite(std::path::PathBuf),
+    Postgres {
+        url: String,
+        /// Verify the server's TLS certificate against this CA (absent: no TLS).
+        ca_file: Option<std::path::PathBuf>,
+    },
+}
+
 impl Store {
-    /// Opens (creating) the database and migrates it to the current schema.
+    /// Opens (creating) the history where it is and migrates it to the current schema.
+    pub fn open_at(at: &Location) -> anyhow::Result<Store> {
+        match at {
+            Location::Sqlite(path) => Store::open(path),
+            Location::Postgres { url, ca_file } => {
+                let pg = postgres::Postgres::connect(url, ca_file.as_deref())
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                let shown = pg.shown.clone();
+                Store::migrated(Box::new(pg)).map_err(|e| anyhow::anyhow!("{shown}: {e}"))
+            }
+        }
+    }
+
+    /// Opens (creating) a SQLite file and migrates it to the current schema.
     pub fn open(path: &Path) -> anyhow::Result<Store> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)
@@ -241,159 +296,137 @@ impl Store {
         }
         let db = Connection::open(path)
             .map_err(|e| anyhow::anyhow!("cannot open the database {}: {e}", path.display()))?;
-        let mut s = Store { db };
-        s.migrate()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        Ok(s)
+        Store::sqlite(db).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 
     pub fn open_in_memory() -> anyhow::Result<Store> {
-        let mut s = Store {
-            db: Connection::open_in_memory()?,
-        };
-        s.migrate()?;
-        Ok(s)
+        Store::sqlite(Connection::open_in_memory()?)
     }
 
-    pub fn schema_version(&self) -> rusqlite::Result<usize> {
-        self.db
-            .pragma_query_value(None, "user_version", |r| r.get::<_, i64>(0))
-            .map(|v| v as usize)
+    fn sqlite(db: Connection) -> anyhow::Result<Store> {
+        db.pragma_update(None, "journal_mode", "WAL")?;
+        db.pragma_update(None, "synchronous", "FULL")?;
+        db.busy_timeout(std::time::Duration::from_secs(5))?;
+        Store::migrated(Box::new(Sqlite(db)))
     }
 
-    fn migrate(&mut self) -> anyhow::Result<()> {
-        self.db.pragma_update(None, "journal_mode", "WAL")?;
-        self.db.pragma_update(None, "synchronous", "FULL")?;
-        self.db.busy_timeout(std::time::Duration::from_secs(5))?;
-        let at = self.schema_version()?;
-        if at > MIGRATIONS.len() {
-            anyhow::bail!(
-                "the database is at schema version {at}, newer than this clinic service knows ({}): run a newer one",
-                MIGRATIONS.len()
-            );
-        }
-        for (k, sql) in MIGRATIONS.iter().enumerate().skip(at) {
-            let tx = self.db.transaction()?;
-            tx.execute_batch(sql)
-                .map_err(|e| anyhow::anyhow!("migration to version {}: {e}", k + 1))?;
-            tx.pragma_update(None, "user_version", (k + 1) as i64)?;
-            tx.commit()?;
-        }
-        Ok(())
+    /// Brings the database to the current schema: every missing step in one transaction,
+    /// after the migration lock (two services opening one new database migrate it once).
+    fn migrated(mut db: Box<dyn Db>) -> anyhow::Result<Store> {
+        sql::transaction(db.as_mut(), |db| {
+            db.lock_for_migration()?;
+            let at = db.schema_version()?;
+            if at > MIGRATIONS.len() {
+                return Err(DbError(format!(
+                    "the database is at schema version {at}, newer than this clinic service knows ({}): run a newer one",
+                    MIGRATIONS.len()
+                )));
+            }
+            for (k, step) in MIGRATIONS.iter().enumerate().skip(at) {
+                db.batch(&db.dialect(step))
+                    .map_err(|e| DbError(format!("migration to version {}: {e}", k + 1)))?;
+            }
+            db.set_schema_version(MIGRATIONS.len())
+        })?;
+        Ok(Store { db })
+    }
+
+    pub fn schema_version(&mut self) -> Result<usize, DbError> {
+        self.db.schema_version()
     }
 
     /// Stores a session of `robot` (the robot the Zenoh key named) from its summary unless it
     /// is stored already; returns whether it was new. A summary whose ids are not the key's,
-    /// or whose ids are malformed, is refused, naming why.
+    /// or whose ids are malformed, is refused, naming why. Two services storing the same
+    /// session at once leave one row: the insert is keyed by (robot, id) and skips a conflict.
     pub fn store_summary(
-        &self,
+        &mut self,
         robot: &str,
         session: &str,
         summary: &Value,
         source: Source,
     ) -> Result<bool, String> {
         let s = session_row(robot, session, summary)?;
+        let (plan, measures, body) = (
+            s.plan.to_string(),
+            s.measures.to_string(),
+            summary.to_string(),
+        );
         let n = self
             .db
             .execute(
                 "INSERT INTO sessions (session_id, robot_id, patient_id, exercise, controller, plan,
                      started_ms, ended_ms, outcome, measures, recording, summary, source, stored_ms)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)
                  ON CONFLICT (robot_id, session_id) DO NOTHING",
-                params![
-                    s.session_id,
-                    s.robot_id,
-                    s.patient_id,
-                    s.exercise,
-                    s.controller,
-                    s.plan.to_string(),
-                    s.started_ms,
-                    s.ended_ms,
-                    s.outcome,
-                    s.measures.to_string(),
-                    s.recording,
-                    summary.to_string(),
-                    source.name(),
-                    now_ms(),
+                &[
+                    Param::Text(&s.session_id),
+                    Param::Text(&s.robot_id),
+                    Param::NullableText(s.patient_id.as_deref()),
+                    Param::Text(&s.exercise),
+                    Param::Text(&s.controller),
+                    Param::Text(&plan),
+                    Param::Int(s.started_ms),
+                    Param::Int(s.ended_ms),
+                    Param::Text(&s.outcome),
+                    Param::Text(&measures),
+                    Param::NullableText(s.recording.as_deref()),
+                    Param::Text(&body),
+                    Param::Text(source.name()),
+                    Param::Int(now_ms()),
                 ],
             )
             .map_err(|e| format!("cannot store session {}: {e}", s.session_id))?;
         Ok(n == 1)
     }
 
-    fn sessions_where(&self, clause: &str, arg: &str) -> rusqlite::Result<Vec<StoredSession>> {
+    fn sessions_where(&mut self, clause: &str, arg: &str) -> Result<Vec<StoredSession>, DbError> {
         let sql = format!(
-            "SELECT session_id, robot_id, patient_id, exercise, controller, plan, started_ms,
-                    ended_ms, outcome, measures, recording, source
-             FROM sessions WHERE {clause} ORDER BY started_ms, session_id"
+            "SELECT {SESSION_COLUMNS} FROM sessions WHERE {clause} ORDER BY started_ms, session_id"
         );
-        let mut q = self.db.prepare(&sql)?;
-        let rows = q.query_map([arg], |r| {
-            let json = |i: usize| -> rusqlite::Result<Value> {
-                let t: String = r.get(i)?;
-                Ok(serde_json::from_str(&t).unwrap_or(Value::Null))
-            };
-            Ok(StoredSession {
-                session_id: r.get(0)?,
-                robot_id: r.get(1)?,
-                patient_id: r.get(2)?,
-                exercise: r.get(3)?,
-                controller: r.get(4)?,
-                plan: json(5)?,
-                started_ms: r.get(6)?,
-                ended_ms: r.get(7)?,
-                outcome: r.get(8)?,
-                measures: json(9)?,
-                recording: r.get(10)?,
-                source: r.get(11)?,
-            })
-        })?;
-        rows.collect()
+        let rows = self.db.query(&sql, &[Param::Text(arg)])?;
+        Ok(rows.iter().map(|r| session_of(r)).collect())
     }
 
     /// A patient's sessions, oldest first.
-    pub fn patient_sessions(&self, patient: &str) -> rusqlite::Result<Vec<StoredSession>> {
-        self.sessions_where("patient_id = ?1", patient)
+    pub fn patient_sessions(&mut self, patient: &str) -> Result<Vec<StoredSession>, DbError> {
+        self.sessions_where("patient_id = $1", patient)
     }
 
-    pub fn robot_sessions(&self, robot: &str) -> rusqlite::Result<Vec<StoredSession>> {
-        self.sessions_where("robot_id = ?1", robot)
+    pub fn robot_sessions(&mut self, robot: &str) -> Result<Vec<StoredSession>, DbError> {
+        self.sessions_where("robot_id = $1", robot)
     }
 
     /// The sessions stored under this id (one per robot that ran a session of that id).
-    pub fn sessions_with_id(&self, id: &str) -> rusqlite::Result<Vec<StoredSession>> {
-        self.sessions_where("session_id = ?1", id)
+    pub fn sessions_with_id(&mut self, id: &str) -> Result<Vec<StoredSession>, DbError> {
+        self.sessions_where("session_id = $1", id)
     }
 
     /// The robot's whole summary of one of its stored sessions.
-    pub fn summary(&self, robot: &str, id: &str) -> rusqlite::Result<Option<Value>> {
-        self.db
-            .query_row(
-                "SELECT summary FROM sessions WHERE robot_id = ?1 AND session_id = ?2",
-                [robot, id],
-                |r| r.get::<_, String>(0),
-            )
-            .optional()
-            .map(|t| t.and_then(|t| serde_json::from_str(&t).ok()))
+    pub fn summary(&mut self, robot: &str, id: &str) -> Result<Option<Value>, DbError> {
+        let rows = self.db.query(
+            "SELECT summary FROM sessions WHERE robot_id = $1 AND session_id = $2",
+            &[Param::Text(robot), Param::Text(id)],
+        )?;
+        Ok(rows
+            .first()
+            .and_then(|r| serde_json::from_str(&r[0].text()).ok()))
     }
 
     /// Patients with sessions on the given robots (`None`: every robot), with their session
     /// counts and last session time.
-    pub fn patients(&self, robots: Option<&[String]>) -> rusqlite::Result<Vec<(String, i64, i64)>> {
-        let mut q = self.db.prepare(
+    pub fn patients(
+        &mut self,
+        robots: Option<&[String]>,
+    ) -> Result<Vec<(String, i64, i64)>, DbError> {
+        let rows = self.db.query(
             "SELECT patient_id, robot_id, started_ms FROM sessions WHERE patient_id IS NOT NULL
              ORDER BY patient_id",
+            &[],
         )?;
-        let rows = q.query_map([], |r| {
-            Ok((
-                r.get::<_, String>(0)?,
-                r.get::<_, String>(1)?,
-                r.get::<_, i64>(2)?,
-            ))
-        })?;
         let mut out: Vec<(String, i64, i64)> = Vec::new();
         for row in rows {
-            let (p, robot, at) = row?;
+            let (p, robot, at) = (row[0].text(), row[1].text(), row[2].int());
             if robots.is_some_and(|rs| !rs.contains(&robot)) {
                 continue;
             }
@@ -409,81 +442,79 @@ impl Store {
     }
 
     pub fn audit_command(
-        &self,
+        &mut self,
         user: &str,
         role: &str,
         robot: &str,
         command: &Value,
         accepted: bool,
         answer: &Value,
-    ) -> rusqlite::Result<()> {
+    ) -> Result<(), DbError> {
         self.db.execute(
             "INSERT INTO command_audit (at_ms, user_name, role, robot_id, command, accepted, answer)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
-            params![
-                now_ms(),
-                user,
-                role,
-                robot,
-                command.to_string(),
-                accepted,
-                answer.to_string()
+             VALUES ($1, $2, $3, $4, $5, $6, $7)",
+            &[
+                Param::Int(now_ms()),
+                Param::Text(user),
+                Param::Text(role),
+                Param::Text(robot),
+                Param::Text(&command.to_string()),
+                Param::Int(accepted.into()),
+                Param::Text(&answer.to_string()),
             ],
         )?;
         Ok(())
     }
 
-    pub fn audit_login(&self, user: &str, remote: &str, outcome: &str) -> rusqlite::Result<()> {
-        self.db.execute(
-            "INSERT INTO login_audit (at_ms, user_name, remote, outcome) VALUES (?1, ?2, ?3, ?4)",
-            params![now_ms(), user, remote, outcome],
-        )?;
-        Ok(())
+    pub fn audit_login(&mut self, user: &str, remote: &str, outcome: &str) -> Result<(), DbError> {
+        self.audit_logins(&[(user.into(), remote.into(), outcome.into())])
     }
 
     /// Several login rows (user, remote, outcome) in one transaction.
-    pub fn audit_logins(&mut self, rows: &[(String, String, String)]) -> rusqlite::Result<()> {
-        let tx = self.db.transaction()?;
-        for (user, remote, outcome) in rows {
-            tx.execute(
-                "INSERT INTO login_audit (at_ms, user_name, remote, outcome) VALUES (?1, ?2, ?3, ?4)",
-                params![now_ms(), user, remote, outcome],
-            )?;
-        }
-        tx.commit()
+    pub fn audit_logins(&mut self, rows: &[(String, String, String)]) -> Result<(), DbError> {
+        sql::transaction(self.db.as_mut(), |db| {
+            for (user, remote, outcome) in rows {
+                db.execute(
+                    "INSERT INTO login_audit (at_ms, user_name, remote, outcome) VALUES ($1, $2, $3, $4)",
+                    &[Param::Int(now_ms()), Param::Text(user), Param::Text(remote), Param::Text(outcome)],
+                )?;
+            }
+            Ok(())
+        })
     }
 
     /// The last `limit` audited commands, newest first.
-    pub fn commands(&self, limit: u32) -> rusqlite::Result<Vec<AuditedCommand>> {
-        let mut q = self.db.prepare(
+    pub fn commands(&mut self, limit: u32) -> Result<Vec<AuditedCommand>, DbError> {
+        let rows = self.db.query(
             "SELECT at_ms, user_name, role, robot_id, command, accepted, answer FROM command_audit
-             ORDER BY id DESC LIMIT ?1",
+             ORDER BY id DESC LIMIT $1",
+            &[Param::Int(limit.into())],
         )?;
-        let rows = q.query_map([limit], |r| {
-            let json = |i: usize| -> rusqlite::Result<Value> {
-                let t: String = r.get(i)?;
-                Ok(serde_json::from_str(&t).unwrap_or(Value::String(t)))
-            };
-            Ok(AuditedCommand {
-                at_ms: r.get(0)?,
-                user: r.get(1)?,
-                role: r.get(2)?,
-                robot_id: r.get(3)?,
-                command: json(4)?,
-                accepted: r.get(5)?,
-                answer: json(6)?,
+        let json = |c: &Cell| {
+            let t = c.text();
+            serde_json::from_str(&t).unwrap_or(Value::String(t))
+        };
+        Ok(rows
+            .iter()
+            .map(|r| AuditedCommand {
+                at_ms: r[0].int(),
+                user: r[1].text(),
+                role: r[2].text(),
+                robot_id: r[3].text(),
+                command: json(&r[4]),
+                accepted: r[5].int() != 0,
+                answer: json(&r[6]),
             })
-        })?;
-        rows.collect()
+            .collect())
     }
 
     /// Logins audited (user, outcome), oldest first.
-    pub fn logins(&self) -> rusqlite::Result<Vec<(String, String)>> {
-        let mut q = self
-            .db
-            .prepare("SELECT user_name, outcome FROM login_audit ORDER BY id")?;
-        let rows = q.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
-        rows.collect()
+    pub fn logins(&mut self) -> Result<Vec<(String, String)>, DbError> {
+        let rows = self.db.query(
+            "SELECT user_name, outcome FROM login_audit ORDER BY id",
+            &[],
+        )?;
+        Ok(rows.iter().map(|r| (r[0].text(), r[1].text())).collect())
     }
 }
 
@@ -503,7 +534,7 @@ mod tests {
 
     #[test]
     fn a_session_is_stored_once_whether_live_or_filled_in() {
-        let s = Store::open_in_memory().unwrap();
+        let mut s = Store::open_in_memory().unwrap();
         let a = summary("case1-1000", Some("P-1"), 1000);
         assert_eq!(
             s.store_summary("robot1", "case1-1000", &a, Source::Live),
@@ -544,7 +575,7 @@ mod tests {
 
     #[test]
     fn a_summary_without_its_ids_is_refused_naming_the_field() {
-        let s = Store::open_in_memory().unwrap();
+        let mut s = Store::open_in_memory().unwrap();
         let e = s
             .store_summary(
                 "r",
@@ -574,7 +605,7 @@ mod tests {
 
     #[test]
     fn a_robot_files_only_its_own_sessions_and_cannot_take_another_robots_id() {
-        let s = Store::open_in_memory().unwrap();
+        let mut s = Store::open_in_memory().unwrap();
         // robot2 publishes, under its own key, a summary claiming robot1 and robot1's patient.
         let forged = summary("case1-5", Some("P-1"), 5);
         let e = s
@@ -626,7 +657,7 @@ mod tests {
             )
             .unwrap();
         }
-        let s = Store::open(&path).unwrap();
+        let mut s = Store::open(&path).unwrap();
         assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len());
         let got = s.patient_sessions("P-2").unwrap();
         assert_eq!((got.len(), &got[0].plan), (1, &serde_json::json!({})));
@@ -643,7 +674,7 @@ mod tests {
 
     #[test]
     fn commands_are_audited_with_who_what_and_the_answer() {
-        let s = Store::open_in_memory().unwrap();
+        let mut s = Store::open_in_memory().unwrap();
         let cmd = serde_json::json!({"command": "pause"});
         s.audit_command(
             "ana",

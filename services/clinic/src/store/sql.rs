@@ -1,0 +1,219 @@
+//! The little SQL the store needs, over either backend: statements with `$1 …` placeholders
+//! and three kinds of value (64-bit integers, texts, NULL), one transaction at a time, and the
+//! schema's version number. [`Sqlite`] is the embedded default; the PostgreSQL backend is in
+//! [`super::postgres`]. The store's queries and migrations are written once, against [`Db`].
+
+use std::fmt;
+
+use rusqlite::types::{ToSqlOutput, ValueRef};
+use rusqlite::Connection;
+
+/// A statement's parameter.
+#[derive(Debug, Clone, Copy)]
+pub enum Param<'a> {
+    Int(i64),
+    Text(&'a str),
+    NullableText(Option<&'a str>),
+}
+
+/// One value of a result row.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Cell {
+    Int(i64),
+    Text(String),
+    Null,
+}
+
+impl Cell {
+    pub fn int(&self) -> i64 {
+        match self {
+            Cell::Int(v) => *v,
+            Cell::Text(_) | Cell::Null => 0,
+        }
+    }
+    pub fn text(&self) -> String {
+        match self {
+            Cell::Text(t) => t.clone(),
+            Cell::Int(v) => v.to_string(),
+            Cell::Null => String::new(),
+        }
+    }
+    pub fn nullable_text(&self) -> Option<String> {
+        match self {
+            Cell::Null => None,
+            other => Some(other.text()),
+        }
+    }
+}
+
+/// What went wrong in the database, in words (the backend's own message).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DbError(pub String);
+
+impl fmt::Display for DbError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for DbError {}
+
+impl From<rusqlite::Error> for DbError {
+    fn from(e: rusqlite::Error) -> Self {
+        DbError(e.to_string())
+    }
+}
+
+/// A database the store can use.
+pub trait Db: Send {
+    /// Runs one statement; the rows it changed.
+    fn execute(&mut self, sql: &str, params: &[Param]) -> Result<u64, DbError>;
+    /// Runs one query; its rows.
+    fn query(&mut self, sql: &str, params: &[Param]) -> Result<Vec<Vec<Cell>>, DbError>;
+    /// Runs statements without parameters, `;`-separated (migrations, `BEGIN`, `COMMIT`).
+    fn batch(&mut self, sql: &str) -> Result<(), DbError>;
+    /// The schema version the database is at (0: empty).
+    fn schema_version(&mut self) -> Result<usize, DbError>;
+    /// Records the schema version, inside the migration's transaction.
+    fn set_schema_version(&mut self, version: usize) -> Result<(), DbError>;
+    /// Within a transaction: waits until no other service migrates the same database.
+    fn lock_for_migration(&mut self) -> Result<(), DbError>;
+    /// How the migrations' SQL (written in SQLite's) reads for this database.
+    fn dialect(&self, sql: &str) -> String;
+}
+
+/// Runs `f` in one transaction: committed when it succeeds, rolled back when it fails.
+pub fn transaction<T>(
+    db: &mut dyn Db,
+    f: impl FnOnce(&mut dyn Db) -> Result<T, DbError>,
+) -> Result<T, DbError> {
+    db.batch("BEGIN")?;
+    match f(db) {
+        Ok(v) => {
+            db.batch("COMMIT")?;
+            Ok(v)
+        }
+        Err(e) => {
+            let _ = db.batch("ROLLBACK");
+            Err(e)
+        }
+    }
+}
+
+/// The embedded database: a SQLite file (WAL, `synchronous = FULL`).
+pub struct Sqlite(pub Connection);
+
+/// `$1` → `?1`: SQLite's numbered placeholders.
+fn sqlite_placeholders(sql: &str) -> String {
+    sql.replace('$', "?")
+}
+
+impl rusqlite::ToSql for Param<'_> {
+    fn to_sql(&self) -> rusqlite::Result<ToSqlOutput<'_>> {
+        Ok(match self {
+            Param::Int(v) => ToSqlOutput::from(*v),
+            Param::Text(t) => ToSqlOutput::from(*t),
+            Param::NullableText(Some(t)) => ToSqlOutput::from(*t),
+            Param::NullableText(None) => ToSqlOutput::from(rusqlite::types::Null),
+        })
+    }
+}
+
+fn sqlite_cell(v: ValueRef<'_>) -> Cell {
+    match v {
+        ValueRef::Integer(i) => Cell::Int(i),
+        ValueRef::Text(t) => Cell::Text(String::from_utf8_lossy(t).into_owned()),
+        ValueRef::Null => Cell::Null,
+        ValueRef::Real(f) => Cell::Text(f.to_string()),
+        ValueRef::Blob(b) => Cell::Text(String::from_utf8_lossy(b).into_owned()),
+    }
+}
+
+impl Db for Sqlite {
+    fn execute(&mut self, sql: &str, params: &[Param]) -> Result<u64, DbError> {
+        let n = self.0.execute(
+            &sqlite_placeholders(sql),
+            rusqlite::params_from_iter(params.iter()),
+        )?;
+        Ok(n as u64)
+    }
+
+    fn query(&mut self, sql: &str, params: &[Param]) -> Result<Vec<Vec<Cell>>, DbError> {
+        let mut q = self.0.prepare(&sqlite_placeholders(sql))?;
+        let columns = q.column_count();
+        let rows = q.query_map(rusqlite::params_from_iter(params.iter()), |r| {
+            (0..columns)
+                .map(|i| r.get_ref(i).map(sqlite_cell))
+                .collect()
+        })?;
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
+    fn batch(&mut self, sql: &str) -> Result<(), DbError> {
+        Ok(self.0.execute_batch(sql)?)
+    }
+
+    fn schema_version(&mut self) -> Result<usize, DbError> {
+        let v: i64 = self
+            .0
+            .pragma_query_value(None, "user_version", |r| r.get(0))?;
+        Ok(v as usize)
+    }
+
+    fn set_schema_version(&mut self, version: usize) -> Result<(), DbError> {
+        Ok(self.0.pragma_update(None, "user_version", version as i64)?)
+    }
+
+    /// One process has the file at a time within a transaction already.
+    fn lock_for_migration(&mut self) -> Result<(), DbError> {
+        Ok(())
+    }
+
+    fn dialect(&self, sql: &str) -> String {
+        sql.to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_transaction_leaves_nothing_and_values_round_trip() {
+        let mut db = Sqlite(Connection::open_in_memory().unwrap());
+        db.batch("CREATE TABLE t (a INTEGER NOT NULL, b TEXT, c TEXT)")
+            .unwrap();
+        let r: Result<(), DbError> = transaction(&mut db, |db| {
+            db.execute(
+                "INSERT INTO t VALUES ($1, $2, $3)",
+                &[Param::Int(1), Param::Text("x"), Param::NullableText(None)],
+            )?;
+            Err(DbError("no".into()))
+        });
+        assert!(r.is_err());
+        assert!(db.query("SELECT * FROM t", &[]).unwrap().is_empty());
+        transaction(&mut db, |db| {
+            db.execute(
+                "INSERT INTO t VALUES ($1, $2, $3)",
+                &[
+                    Param::Int(i64::MIN),
+                    Param::Text("é"),
+                    Param::NullableText(Some("y")),
+                ],
+            )
+        })
+        .unwrap();
+        assert_eq!(
+            db.query(
+                "SELECT a, b, c FROM t WHERE a = $1",
+                &[Param::Int(i64::MIN)]
+            )
+            .unwrap(),
+            [[
+                Cell::Int(i64::MIN),
+                Cell::Text("é".into()),
+                Cell::Text("y".into())
+            ]]
+        );
+    }
+}

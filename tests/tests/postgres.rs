@@ -1,0 +1,171 @@
+//! The clinic's history in PostgreSQL: a real server per test (`rehab_tests::postgres`), the
+//! store's migrations and idempotent writes under concurrent services, and two clinic
+//! services on one database.
+
+use std::sync::{Arc, Barrier};
+use std::time::Duration;
+
+use rehab_clinic::store::{Location, Source, Store};
+use rehab_tests::postgres::PgServer;
+use rehab_tests::*;
+
+fn at(pg: &PgServer) -> Location {
+    Location::Postgres {
+        url: pg.url(),
+        ca_file: None,
+    }
+}
+
+fn summary(robot: &str, id: &str, patient: &str) -> serde_json::Value {
+    serde_json::json!({
+        "session_id": id, "robot_id": robot, "patient_id": patient, "session": "case1",
+        "controller": "HAIPC", "started_unix_ms": 1_700_000_000_000i64, "ended_unix_ms": 1_700_000_030_000i64,
+        "outcome": "Finished", "timing": {"ticks": 30000, "rate_hz": 1000.0},
+        "outcomes": {"repetitions": 3}, "recording": {"path": format!("out/{id}.mcap")},
+    })
+}
+
+/// Four services opening one empty database at once: each gets the current schema, which was
+/// built once (the migration lock); a database newer than the service is refused, naming both
+/// versions; a wrong password is refused without the password in the message.
+#[test]
+fn services_opening_one_new_database_at_once_migrate_it_once_and_a_newer_one_is_refused() {
+    let pg = PgServer::start("migrate");
+    let go = Arc::new(Barrier::new(4));
+    let opened: Vec<_> = (0..4)
+        .map(|_| {
+            let (go, at) = (go.clone(), at(&pg));
+            std::thread::spawn(move || {
+                go.wait();
+                Store::open_at(&at).map(|_| ()).map_err(|e| e.to_string())
+            })
+        })
+        .collect();
+    for o in opened {
+        o.join().unwrap().expect("each service opens the database");
+    }
+    let migrations = rehab_clinic::store::MIGRATIONS.len();
+    assert_eq!(
+        pg.psql("SELECT version FROM rehab_schema"),
+        migrations.to_string()
+    );
+    assert_eq!(
+        pg.psql("SELECT count(*) FROM pg_indexes WHERE indexname = 'sessions_by_patient'"),
+        "1"
+    );
+
+    pg.psql("UPDATE rehab_schema SET version = 99");
+    let e = Store::open_at(&at(&pg)).err().expect("refused").to_string();
+    assert!(
+        e.contains("schema version 99") && e.contains(&format!("({migrations})")),
+        "{e}"
+    );
+
+    let wrong = pg.url().replace("pw-", "not-the-pw-");
+    let e = Store::open_at(&Location::Postgres {
+        url: wrong,
+        ca_file: None,
+    })
+    .err()
+    .expect("a wrong password is refused")
+    .to_string();
+    assert!(e.contains("password authentication failed"), "{e}");
+    assert!(
+        !e.contains("pw-migrate") && e.contains(&format!("127.0.0.1:{}", pg.port)),
+        "{e}"
+    );
+}
+
+/// Six services storing 20 sessions they all saw and 5 each saw alone, all at once, each on
+/// its own connection: one row per session, and exactly one service was told it was new.
+#[test]
+fn concurrent_writers_leave_exactly_one_row_per_session() {
+    const SERVICES: usize = 6;
+    let pg = PgServer::start("writers");
+    drop(Store::open_at(&at(&pg)).unwrap());
+    let go = Arc::new(Barrier::new(SERVICES));
+    let writers: Vec<_> = (0..SERVICES)
+        .map(|w| {
+            let (go, at) = (go.clone(), at(&pg));
+            std::thread::spawn(move || {
+                let mut store = Store::open_at(&at).unwrap();
+                // Every service in its own order: the shared sessions collide in every way.
+                let mut ids: Vec<(String, String)> = (0..20)
+                    .map(|k| {
+                        (
+                            "robot1".to_string(),
+                            format!("case1-{}", (k * 7 + w * 3) % 20),
+                        )
+                    })
+                    .collect();
+                ids.extend((0..5).map(|k| (format!("robot{}", w + 2), format!("case1-{k}"))));
+                go.wait();
+                ids.iter()
+                    .filter(|(robot, id)| {
+                        store
+                            .store_summary(robot, id, &summary(robot, id, "P-1"), Source::Live)
+                            .expect("stored")
+                    })
+                    .count()
+            })
+        })
+        .collect();
+    let new: usize = writers.into_iter().map(|w| w.join().unwrap()).sum();
+    let sessions = 20 + SERVICES * 5;
+    assert_eq!(new, sessions, "each session new to exactly one service");
+    assert_eq!(
+        pg.psql("SELECT count(*) || ' ' || count(DISTINCT (robot_id, session_id)) FROM sessions"),
+        format!("{sessions} {sessions}")
+    );
+    let mut store = Store::open_at(&at(&pg)).unwrap();
+    assert_eq!(store.patient_sessions("P-1").unwrap().len(), sessions);
+}
+
+/// Two clinic services on one PostgreSQL, each a peer the robot publishes to: the session is
+/// stored once, both dashboards show it, and a service restarted with an empty data directory
+/// still shows it (the history is the database's, not the service's).
+#[test]
+fn two_clinic_services_on_one_postgres_store_a_session_once_and_both_show_it() {
+    let _one_at_a_time = realtime_lock();
+    let pg = PgServer::start("clinics");
+    let dir = OutDir::new("pg-clinics");
+    let extra = format!("database_url = {:?}", pg.url());
+    let config = clinic_config_with_users(&dir, &[("ana", "admin", &["*"])], &extra);
+    let start = |tag: &str| {
+        let data = Arc::new(OutDir::new(&format!("pg-clinic-{tag}")));
+        let mut c = ClinicService::peer(&config, &data);
+        assert_eq!(c.login("ana", &test_password("ana")), 200);
+        c
+    };
+    let (a, b) = (start("a"), start("b"));
+    let robot = format!("pgr{}", std::process::id());
+    let patient = format!("P-pg{}", std::process::id());
+    let (prefix, out) = (Prefix::new("pgc"), OutDir::new("pgc"));
+    let mut args = telemetry_args("3", &robot, &a.locators[0]);
+    args.extend(["--zenoh-connect".into(), b.locators[0].clone()]);
+    args.extend(["--patient-id".into(), patient.clone()]);
+    let o = run(launch_cmd(&session("case1"), &prefix, &out, &args));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let id = out.summary()["session_id"].as_str().unwrap().to_string();
+    let shown = |c: &ClinicService| {
+        c.wait_for("the session in the history", Duration::from_secs(20), |c| {
+            let s = c.get(&format!("/api/patients/{patient}/sessions"));
+            (s.as_array().map(Vec::len) == Some(1)).then_some(s)
+        })
+    };
+    assert_eq!(shown(&a)[0]["session_id"], id);
+    assert_eq!(shown(&b)[0]["session_id"], id);
+    assert_eq!(
+        pg.psql(&format!(
+            "SELECT count(*) FROM sessions WHERE session_id = '{id}'"
+        )),
+        "1"
+    );
+    drop(a);
+    let a = start("a-again");
+    assert_eq!(
+        shown(&a)[0]["session_id"],
+        id,
+        "after a restart on an empty data directory"
+    );
+}
