@@ -169,3 +169,75 @@ fn two_clinic_services_on_one_postgres_store_a_session_once_and_both_show_it() {
         "after a restart on an empty data directory"
     );
 }
+
+/// `POST /api/logout` with the service's login cookie.
+fn logout(c: &ClinicService) -> u16 {
+    let mut req = ureq::post(format!("{}/api/logout", c.http))
+        .config()
+        .http_status_as_error(false)
+        .build()
+        .header("content-type", "application/json");
+    if let Some(k) = &c.cookie {
+        req = req.header("cookie", k);
+    }
+    req.send("{}").expect("POST /api/logout").status().as_u16()
+}
+
+/// Two replicas on one PostgreSQL: a login made on one works on the other and survives a
+/// restart of the service that made it; a logout on one ends it on both; and the login limit
+/// counts both replicas' failures together.
+#[test]
+fn logins_survive_a_restart_are_shared_by_replicas_and_end_everywhere_on_logout() {
+    let pg = PgServer::start("logins");
+    let dir = OutDir::new("pg-logins");
+    let extra = format!("database_url = {:?}", pg.url());
+    let config = clinic_config_with_users(&dir, &[("ana", "therapist", &["*"])], &extra);
+    let start = |tag: &str| {
+        ClinicService::peer(&config, &Arc::new(OutDir::new(&format!("pg-login-{tag}"))))
+    };
+    let (mut a, mut b) = (start("a"), start("b"));
+    assert_eq!(a.login("ana", &test_password("ana")), 200);
+    assert_eq!(a.get_status("/api/me", &[]).0, 200);
+    b.cookie = a.cookie.clone();
+    assert_eq!(
+        b.get_status("/api/me", &[]).0,
+        200,
+        "the other replica honours it"
+    );
+
+    drop(a);
+    let mut a = start("a-again");
+    a.cookie = b.cookie.clone();
+    assert_eq!(a.get_status("/api/me", &[]).0, 200, "after a restart");
+    assert_eq!(
+        pg.psql("SELECT count(*) FROM logins WHERE revoked_ms IS NULL"),
+        "1",
+        "one login, stored by its hash"
+    );
+    let cookie = a.cookie.clone().unwrap();
+    let token = cookie.split('=').nth(1).unwrap();
+    assert_eq!(
+        pg.psql(&format!(
+            "SELECT count(*) FROM logins WHERE token_hash = '{token}'"
+        )),
+        "0",
+        "the token itself is not in the database"
+    );
+
+    assert_eq!(logout(&b), 200);
+    assert_eq!(
+        a.get_status("/api/me", &[]).0,
+        401,
+        "logged out on the other replica"
+    );
+
+    // The limit is 5 failures a minute per address: 3 on one replica, 2 on the other, and
+    // the next attempt is refused on either, even with the right password.
+    for (c, n) in [(&mut a, 3), (&mut b, 2)] {
+        for _ in 0..n {
+            assert_eq!(c.login("ana", "wrong"), 401);
+        }
+    }
+    assert_eq!(a.login("ana", &test_password("ana")), 429);
+    assert_eq!(b.login("ana", &test_password("ana")), 429);
+}

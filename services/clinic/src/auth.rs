@@ -182,6 +182,25 @@ impl Logins {
     pub fn close(&mut self, token: &str) {
         self.by_token.remove(token);
     }
+
+    /// A login the database vouched for (made here or by another service of it), `age` ago
+    /// and used now: this service then honours it from memory while the database is away.
+    pub fn remember(&mut self, token: &str, user: &str, age: Duration, now: Instant) {
+        if self.by_token.len() >= 100_000 {
+            self.by_token.retain(|_, l| {
+                now.duration_since(l.used) < self.idle && now.duration_since(l.made) < self.max_age
+            });
+        }
+        let made = now.checked_sub(age).unwrap_or(now);
+        self.by_token.insert(
+            token.to_string(),
+            Login {
+                user: user.to_string(),
+                made,
+                used: now,
+            },
+        );
+    }
 }
 
 /// Login attempts over a sliding minute, per client address and per user name.
@@ -201,7 +220,8 @@ pub struct LoginLimiter {
 /// A user name's attempts from all addresses, in multiples of an address's.
 pub const NAME_WIDE_FACTOR: u32 = 10;
 
-const WINDOW: Duration = Duration::from_secs(60);
+/// The limiter's sliding window.
+pub const WINDOW: Duration = Duration::from_secs(60);
 
 /// An attempt the limiter let through: counted as a failure until it succeeds.
 #[must_use]
@@ -219,7 +239,8 @@ impl LoginLimiter {
         }
     }
 
-    fn keys(&self, remote: IpAddr, user: &str) -> [(String, u32); 2] {
+    /// The keys an attempt counts against, with their limits: its address and its name.
+    pub fn keys(&self, remote: IpAddr, user: &str) -> [(String, u32); 2] {
         [
             (format!("ip:{remote}"), self.per_minute),
             (format!("user:{user}"), self.per_minute * NAME_WIDE_FACTOR),

@@ -321,6 +321,7 @@ pub fn start(
     accounts: crate::guard::Accounts,
 ) -> anyhow::Result<Arc<Clinic>> {
     let store = Arc::new(Mutex::new(store));
+    let accounts = accounts.with_store(store.clone());
     let session = zenoh::open(config).wait().map_err(|e| {
         anyhow!(
             "cannot open the clinic's Zenoh session: {}",

@@ -36,6 +36,31 @@ pub struct Accounts {
     pub passwords: PasswordChecks,
     /// Rate-limited logins not yet written to the audit.
     pub refused: std::sync::Mutex<RefusedLogins>,
+    /// The history's database: the logins and the login limit live there, shared by every
+    /// service of it and kept across restarts. The in-memory tables above answer while it is
+    /// away (and are all there is without it).
+    store: Option<Arc<std::sync::Mutex<crate::store::Store>>>,
+}
+
+/// An attempt the limiter let through, counted where it was decided.
+#[derive(Debug)]
+pub enum Attempt {
+    Memory(auth::Attempt),
+    /// The attempt's rows in the database.
+    Database(Vec<i64>),
+}
+
+/// The hash a login token is stored under (the token itself never leaves the cookie).
+fn token_hash(token: &str) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(token.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+fn ms(d: std::time::Duration) -> i64 {
+    d.as_millis().min(i64::MAX as u128) as i64
 }
 
 /// A Foxglove ticket is good once, for this long.
@@ -65,7 +90,118 @@ impl Accounts {
             config,
             secure_cookies,
             tickets: std::sync::Mutex::new(std::collections::HashMap::new()),
+            store: None,
         })
+    }
+
+    /// Keeps the logins and the login limit in the history's database.
+    pub fn with_store(mut self, store: Arc<std::sync::Mutex<crate::store::Store>>) -> Accounts {
+        self.store = Some(store);
+        self
+    }
+
+    fn limits_ms(&self) -> (i64, i64) {
+        (
+            ms(std::time::Duration::from_secs_f64(
+                self.config.login_idle_timeout_s,
+            )),
+            ms(std::time::Duration::from_secs_f64(
+                self.config.login_max_age_s,
+            )),
+        )
+    }
+
+    /// A new login for `name`: its token (in memory, and in the database when there is one).
+    pub fn open_login(&self, name: &str) -> Option<String> {
+        let token = self.logins.lock().ok()?.open(name, Instant::now());
+        if let Some(Ok(mut s)) = self.store.as_ref().map(|s| s.lock()) {
+            if let Err(e) = s.open_login(&token_hash(&token), name, self.limits_ms().1) {
+                warn!("the login of {name} is kept by this service only: the database: {e}");
+            }
+        }
+        Some(token)
+    }
+
+    /// The user of a login token in force. The database decides when it answers (a logout
+    /// on another service counts); while it is away, this service's memory does.
+    fn login_user(&self, token: &str) -> Option<String> {
+        let now = Instant::now();
+        if let Some(Ok(mut s)) = self.store.as_ref().map(|s| s.lock()) {
+            let (idle, max_age) = self.limits_ms();
+            match s.login_user(&token_hash(token), idle, max_age) {
+                Ok(Some((name, made_ms))) => {
+                    let age = std::time::Duration::from_millis(
+                        (crate::store::now_ms() - made_ms).max(0) as u64,
+                    );
+                    if let Ok(mut l) = self.logins.lock() {
+                        l.remember(token, &name, age, now);
+                    }
+                    return Some(name);
+                }
+                Ok(None) => {
+                    if let Ok(mut l) = self.logins.lock() {
+                        l.close(token);
+                    }
+                    return None;
+                }
+                Err(e) => warn!("logins answered from this service's memory: the database: {e}"),
+            }
+        }
+        self.logins.lock().ok()?.user(token, now)
+    }
+
+    /// Logout: the login ends here and in the database (for every service).
+    pub fn close_login(&self, token: &str) {
+        if let Ok(mut l) = self.logins.lock() {
+            l.close(token);
+        }
+        if let Some(Ok(mut s)) = self.store.as_ref().map(|s| s.lock()) {
+            if let Err(e) = s.close_login(&token_hash(token)) {
+                warn!("a logout reached this service only: the database: {e}");
+            }
+        }
+    }
+
+    /// A login attempt, decided before its password is checked: counted in the database when
+    /// it answers (every service's attempts together), else in memory; how long to wait when
+    /// the address or the name used up its attempts.
+    pub fn begin_attempt(
+        &self,
+        remote: std::net::IpAddr,
+        name: &str,
+    ) -> Result<Attempt, std::time::Duration> {
+        let mut limiter = self
+            .limiter
+            .lock()
+            .map_err(|_| std::time::Duration::from_secs(1))?;
+        if let Some(Ok(mut s)) = self.store.as_ref().map(|s| s.lock()) {
+            match s.begin_attempt(&limiter.keys(remote, name), ms(auth::WINDOW)) {
+                Ok(Ok(ids)) => return Ok(Attempt::Database(ids)),
+                Ok(Err(wait_ms)) => return Err(std::time::Duration::from_millis(wait_ms as u64)),
+                Err(e) => warn!("the login limit counted in memory: the database: {e}"),
+            }
+        }
+        limiter
+            .begin(remote, name, Instant::now())
+            .map(Attempt::Memory)
+    }
+
+    /// The attempt's password was right: it no longer counts.
+    pub fn attempt_succeeded(&self, attempt: Attempt) {
+        match attempt {
+            Attempt::Memory(a) => {
+                if let Ok(mut l) = self.limiter.lock() {
+                    l.succeeded(a);
+                }
+            }
+            Attempt::Database(ids) => {
+                if let Some(Ok(mut s)) = self.store.as_ref().map(|s| s.lock()) {
+                    if let Err(e) = s.attempt_succeeded(&ids) {
+                        warn!("a successful login still counts against its limit: {e}");
+                    }
+                }
+            }
+        }
     }
 
     /// The address a request came from: the peer's, or — when the peer is one of the
@@ -94,7 +230,7 @@ impl Accounts {
     /// The user of a request's login cookie, if it is in force.
     pub fn logged_in(&self, headers: &HeaderMap) -> Option<User> {
         let token = cookie_token(headers)?;
-        let name = self.logins.lock().ok()?.user(&token, Instant::now())?;
+        let name = self.login_user(&token)?;
         self.user(&name).cloned()
     }
 
@@ -306,11 +442,7 @@ pub async fn login(
     };
     let remote = SocketAddr::new(c.accounts.client_address(peer.ip(), &headers), peer.port());
     let name: String = form.user.chars().take(64).collect();
-    let attempt = match c.accounts.limiter.lock() {
-        Ok(mut l) => l.begin(remote.ip(), &name, Instant::now()),
-        Err(_) => return refuse(StatusCode::INTERNAL_SERVER_ERROR, "the limiter failed"),
-    };
-    let attempt = match attempt {
+    let attempt = match c.accounts.begin_attempt(remote.ip(), &name) {
         Ok(a) => a,
         Err(wait) => return rate_limited(&c, &name, remote, wait),
     };
@@ -320,11 +452,7 @@ pub async fn login(
         .check(name.clone(), form.password)
         .await;
     match checked {
-        Some(true) => {
-            if let Ok(mut l) = c.accounts.limiter.lock() {
-                l.succeeded(attempt);
-            }
-        }
+        Some(true) => c.accounts.attempt_succeeded(attempt),
         Some(false) => {
             c.audit_login(&name, remote, "failed");
             warn!("failed login as {name:?} from {remote}");
@@ -341,12 +469,7 @@ pub async fn login(
             return r;
         }
     }
-    let Ok(token) = c
-        .accounts
-        .logins
-        .lock()
-        .map(|mut l| l.open(&name, Instant::now()))
-    else {
+    let Some(token) = c.accounts.open_login(&name) else {
         return refuse(StatusCode::INTERNAL_SERVER_ERROR, "the login table failed");
     };
     c.audit_login(&name, remote, "ok");
@@ -435,8 +558,8 @@ pub async fn logout(State(c): State<Arc<Clinic>>, headers: HeaderMap) -> Respons
     if let Err(r) = require_json(&headers) {
         return r;
     }
-    if let (Some(t), Ok(mut l)) = (cookie_token(&headers), c.accounts.logins.lock()) {
-        l.close(&t);
+    if let Some(t) = cookie_token(&headers) {
+        c.accounts.close_login(&t);
     }
     let mut r = Json(json!({"logged_out": true})).into_response();
     r.headers_mut().insert(

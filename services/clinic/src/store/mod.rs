@@ -89,6 +89,21 @@ pub const MIGRATIONS: &[&str] = &[
     ALTER TABLE sessions_v3 RENAME TO sessions;
     CREATE INDEX sessions_by_patient ON sessions (patient_id, started_ms);
     CREATE INDEX sessions_by_id ON sessions (session_id);",
+    // 4: logins and login attempts in the database: a restart keeps therapists logged in, and
+    // services behind one name share logins, logouts and the login limit.
+    "CREATE TABLE logins (
+        token_hash   TEXT PRIMARY KEY,
+        user_name    TEXT NOT NULL,
+        made_ms      INTEGER NOT NULL,
+        used_ms      INTEGER NOT NULL,
+        revoked_ms   INTEGER
+    );
+    CREATE TABLE login_attempts (
+        id           INTEGER PRIMARY KEY AUTOINCREMENT,
+        limit_key    TEXT NOT NULL,
+        at_ms        INTEGER NOT NULL
+    );
+    CREATE INDEX login_attempts_by_key ON login_attempts (limit_key, at_ms);",
 ];
 
 /// Where a stored session came from.
@@ -143,7 +158,8 @@ pub struct Store {
     db: Box<dyn Db>,
 }
 
-fn now_ms() -> i64 {
+/// Wall-clock time, ms since the epoch (what the database keeps: it outlives processes).
+pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as i64)
@@ -506,6 +522,111 @@ impl Store {
                 answer: json(&r[6]),
             })
             .collect())
+    }
+
+    /// Records a new login (its token's hash, never the token) and forgets the lapsed ones.
+    pub fn open_login(
+        &mut self,
+        token_hash: &str,
+        user: &str,
+        max_age_ms: i64,
+    ) -> Result<(), DbError> {
+        let now = now_ms();
+        self.db.execute(
+            "DELETE FROM logins WHERE made_ms <= $1",
+            &[Param::Int(now - max_age_ms)],
+        )?;
+        self.db.execute(
+            "INSERT INTO logins (token_hash, user_name, made_ms, used_ms) VALUES ($1, $2, $3, $3)",
+            &[Param::Text(token_hash), Param::Text(user), Param::Int(now)],
+        )?;
+        Ok(())
+    }
+
+    /// The user of a login in force and when it was made (its idle time restarts); `None`
+    /// when unknown, logged out, idle for `idle_ms` or older than `max_age_ms`.
+    pub fn login_user(
+        &mut self,
+        token_hash: &str,
+        idle_ms: i64,
+        max_age_ms: i64,
+    ) -> Result<Option<(String, i64)>, DbError> {
+        let now = now_ms();
+        let rows = self.db.query(
+            "UPDATE logins SET used_ms = $2
+             WHERE token_hash = $1 AND revoked_ms IS NULL AND used_ms > $3 AND made_ms > $4
+             RETURNING user_name, made_ms",
+            &[
+                Param::Text(token_hash),
+                Param::Int(now),
+                Param::Int(now - idle_ms),
+                Param::Int(now - max_age_ms),
+            ],
+        )?;
+        Ok(rows.first().map(|r| (r[0].text(), r[1].int())))
+    }
+
+    /// Ends a login (logout): no service honours it again.
+    pub fn close_login(&mut self, token_hash: &str) -> Result<(), DbError> {
+        self.db.execute(
+            "UPDATE logins SET revoked_ms = $2 WHERE token_hash = $1 AND revoked_ms IS NULL",
+            &[Param::Text(token_hash), Param::Int(now_ms())],
+        )?;
+        Ok(())
+    }
+
+    /// A login attempt against each (key, limit) over the last `window_ms`, decided before its
+    /// password is checked and counted as a failure from now on: the attempts' ids, or how
+    /// long to wait when a key has used up its limit. Every service of the database counts
+    /// into the same rows; each key is locked while it is counted.
+    pub fn begin_attempt(
+        &mut self,
+        keys: &[(String, u32)],
+        window_ms: i64,
+    ) -> Result<Result<Vec<i64>, i64>, DbError> {
+        let now = now_ms();
+        sql::transaction(self.db.as_mut(), |db| {
+            db.execute(
+                "DELETE FROM login_attempts WHERE at_ms <= $1",
+                &[Param::Int(now - window_ms)],
+            )?;
+            let mut wait: Option<i64> = None;
+            for (key, limit) in keys {
+                db.lock_key(key)?;
+                let r = db.query(
+                    "SELECT count(*), min(at_ms) FROM login_attempts WHERE limit_key = $1",
+                    &[Param::Text(key)],
+                )?;
+                let (n, oldest) = r.first().map_or((0, now), |r| (r[0].int(), r[1].int()));
+                if n >= i64::from(*limit) {
+                    let w = window_ms - (now - oldest);
+                    wait = Some(wait.map_or(w, |x| x.max(w)));
+                }
+            }
+            if let Some(w) = wait {
+                return Ok(Err(w.max(1)));
+            }
+            let mut ids = Vec::with_capacity(keys.len());
+            for (key, _) in keys {
+                let r = db.query(
+                    "INSERT INTO login_attempts (limit_key, at_ms) VALUES ($1, $2) RETURNING id",
+                    &[Param::Text(key), Param::Int(now)],
+                )?;
+                ids.extend(r.first().map(|r| r[0].int()));
+            }
+            Ok(Ok(ids))
+        })
+    }
+
+    /// The attempt's password was right: it no longer counts.
+    pub fn attempt_succeeded(&mut self, ids: &[i64]) -> Result<(), DbError> {
+        for id in ids {
+            self.db.execute(
+                "DELETE FROM login_attempts WHERE id = $1",
+                &[Param::Int(*id)],
+            )?;
+        }
+        Ok(())
     }
 
     /// Logins audited (user, outcome), oldest first.

@@ -219,7 +219,14 @@ impl Db for Postgres {
     }
 
     fn schema_version(&mut self) -> Result<usize, DbError> {
-        self.batch("CREATE TABLE IF NOT EXISTS rehab_schema (version BIGINT NOT NULL)")?;
+        let exists = self.query(
+            "SELECT count(*) FROM information_schema.tables
+             WHERE table_schema = current_schema() AND table_name = 'rehab_schema'",
+            &[],
+        )?;
+        if exists.first().map_or(0, |r| r[0].int()) == 0 {
+            self.batch("CREATE TABLE rehab_schema (version BIGINT NOT NULL)")?;
+        }
         let rows = self.query("SELECT max(version) FROM rehab_schema", &[])?;
         Ok(rows.first().and_then(|r| r.first()).map_or(0, Cell::int) as usize)
     }
@@ -236,6 +243,14 @@ impl Db for Postgres {
     fn lock_for_migration(&mut self) -> Result<(), DbError> {
         // A void result: a simple query, whose rows are not read.
         self.batch(&format!("SELECT pg_advisory_xact_lock({MIGRATION_LOCK})"))
+    }
+
+    fn lock_key(&mut self, key: &str) -> Result<(), DbError> {
+        self.query(
+            "SELECT 1 FROM (SELECT pg_advisory_xact_lock(hashtext($1))) AS locked",
+            &[Param::Text(key)],
+        )?;
+        Ok(())
     }
 
     /// SQLite's `INTEGER` is 64-bit, PostgreSQL's is 32: `BIGINT`; its autoincrement key is

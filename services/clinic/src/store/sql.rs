@@ -78,6 +78,9 @@ pub trait Db: Send {
     fn set_schema_version(&mut self, version: usize) -> Result<(), DbError>;
     /// Within a transaction: waits until no other service migrates the same database.
     fn lock_for_migration(&mut self) -> Result<(), DbError>;
+    /// Within a transaction: waits until no other service holds this key (the login limit's
+    /// counting).
+    fn lock_key(&mut self, key: &str) -> Result<(), DbError>;
     /// How the migrations' SQL (written in SQLite's) reads for this database.
     fn dialect(&self, sql: &str) -> String;
 }
@@ -166,6 +169,11 @@ impl Db for Sqlite {
 
     /// One process has the file at a time within a transaction already.
     fn lock_for_migration(&mut self) -> Result<(), DbError> {
+        Ok(())
+    }
+
+    /// One connection per process, one transaction at a time on it.
+    fn lock_key(&mut self, _key: &str) -> Result<(), DbError> {
         Ok(())
     }
 
