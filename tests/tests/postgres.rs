@@ -13,6 +13,7 @@ fn at(pg: &PgServer) -> Location {
     Location::Postgres {
         url: pg.url(),
         ca_file: None,
+        queue_file: None,
     }
 }
 
@@ -65,6 +66,7 @@ fn services_opening_one_new_database_at_once_migrate_it_once_and_a_newer_one_is_
     let e = Store::open_at(&Location::Postgres {
         url: wrong,
         ca_file: None,
+        queue_file: None,
     })
     .err()
     .expect("a wrong password is refused")
@@ -240,4 +242,104 @@ fn logins_survive_a_restart_are_shared_by_replicas_and_end_everywhere_on_logout(
     }
     assert_eq!(a.login("ana", &test_password("ana")), 429);
     assert_eq!(b.login("ana", &test_password("ana")), 429);
+}
+
+/// PostgreSQL killed just before a session and started again a minute later. Meanwhile the
+/// dashboard follows the session live and takes its command, says the history is unavailable,
+/// and keeps what it must write in its local queue. Afterwards the session's summary and every
+/// audit row of that minute are in the database, once each, in order.
+#[test]
+fn postgres_away_for_a_minute_loses_nothing_stores_nothing_twice_and_the_live_view_goes_on() {
+    let _one_at_a_time = realtime_lock();
+    let mut pg = PgServer::start("away");
+    let dir = OutDir::new("pg-away");
+    let extra = format!("database_url = {:?}", pg.url());
+    let config = clinic_config_with_users(&dir, &[("ana", "therapist", &["*"])], &extra);
+    let robot = format!("pga{}", std::process::id());
+    let patient = format!("P-pga{}", std::process::id());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (prefix, out) = (Prefix::new("pga"), OutDir::new("pga"));
+    let args = [
+        "--zenoh-listen",
+        &endpoint,
+        "--robot-id",
+        &robot,
+        "--seconds",
+        "3",
+    ];
+    let daemon = serve_cmd(
+        "rehab",
+        &config_dir().join("session"),
+        &prefix,
+        &out.0,
+        &args,
+    );
+    let _daemon = KillOnDrop(Some(spawn(daemon)));
+    let data = Arc::new(OutDir::new("pg-away-data"));
+    let mut clinic = ClinicService::spawn(&config, &data, &["--connect", &endpoint]);
+    assert_eq!(clinic.login("ana", &test_password("ana")), 200);
+    clinic.wait_for("the robot online", Duration::from_secs(15), |c| {
+        c.robot(&robot).filter(|r| r["online"] == true)
+    });
+
+    pg.kill();
+    let killed = std::time::Instant::now();
+    let start = format!(
+        r#"{{"command":"start","session":"case1","patient_id":"{patient}","duration_s":3}}"#
+    );
+    let (_, r) = clinic.command(&robot, &start);
+    assert_eq!(r["accepted"], true, "a command needs no database: {r}");
+    // The live view goes on: the view's version keeps moving while the session runs.
+    let view = |c: &ClinicService| c.get(&format!("/api/robots/{robot}/view?since=0"));
+    let mut versions = Vec::new();
+    for _ in 0..4 {
+        std::thread::sleep(Duration::from_millis(500));
+        versions.push(view(&clinic)["version"].as_u64().unwrap());
+    }
+    assert!(
+        versions.windows(2).all(|w| w[1] > w[0]),
+        "the live view moved: {versions:?}"
+    );
+    // A failed login and a good one, both audited, while the database is away.
+    assert_eq!(clinic.login("ana", "wrong"), 401);
+    assert_eq!(clinic.login("ana", &test_password("ana")), 200);
+    let summary_file = out.0.join("run1/summary.json");
+    let id = poll_until("the session's end", Duration::from_secs(30), || {
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&summary_file).ok()?).ok()?;
+        s["session_id"].as_str().map(String::from)
+    });
+    let status = clinic.wait_for("the summary queued", Duration::from_secs(15), |c| {
+        let s = c.get("/api/history/status");
+        (s["pending"].as_u64() >= Some(4)).then_some(s)
+    });
+    assert_eq!(status["available"], false, "{status}");
+    let (code, body) = clinic.get_status(&format!("/api/patients/{patient}/sessions"), &[]);
+    assert_eq!(code, 503, "the history says it is unavailable: {body}");
+    assert!(
+        body.to_string().contains("the history is unavailable"),
+        "{body}"
+    );
+
+    std::thread::sleep(Duration::from_secs(60).saturating_sub(killed.elapsed()));
+    pg.restart();
+    clinic.wait_for("the queue drained", Duration::from_secs(30), |c| {
+        let s = c.get("/api/history/status");
+        (s["available"] == true && s["pending"] == 0).then_some(s)
+    });
+    assert_eq!(
+        pg.psql(&format!("SELECT count(*) FROM sessions WHERE robot_id = '{robot}' AND session_id = '{id}' AND patient_id = '{patient}'")),
+        "1"
+    );
+    assert_eq!(
+        pg.psql(&format!("SELECT count(*) FROM command_audit WHERE robot_id = '{robot}' AND command LIKE '%\"start\"%' AND accepted = 1")),
+        "1"
+    );
+    assert_eq!(
+        pg.psql("SELECT string_agg(outcome, ',' ORDER BY at_ms, id) FROM login_audit WHERE user_name = 'ana'"),
+        "ok,failed,ok",
+        "the logins of the minute, each once, in order"
+    );
+    let sessions = clinic.get(&format!("/api/patients/{patient}/sessions"));
+    assert_eq!(sessions.as_array().map(Vec::len), Some(1), "{sessions}");
 }

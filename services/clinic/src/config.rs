@@ -244,6 +244,7 @@ impl ClinicConfig {
             Some(url) => crate::store::Location::Postgres {
                 url: url.clone(),
                 ca_file: self.database_ca_file.clone(),
+                queue_file: Some(self.data_dir.join("pending.sqlite3")),
             },
             None => crate::store::Location::Sqlite(self.database_path()),
         }

@@ -322,6 +322,7 @@ pub fn start(
 ) -> anyhow::Result<Arc<Clinic>> {
     let store = Arc::new(Mutex::new(store));
     let accounts = accounts.with_store(store.clone());
+    crate::history::keep_draining(store.clone())?;
     let session = zenoh::open(config).wait().map_err(|e| {
         anyhow!(
             "cannot open the clinic's Zenoh session: {}",
@@ -825,6 +826,7 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         .route("/api/login", post(crate::guard::login))
         .route("/api/logout", post(crate::guard::logout))
         .route("/api/me", get(crate::guard::me))
+        .route("/api/history/status", get(crate::history::status))
         .route("/api/foxglove", get(crate::guard::foxglove_link))
         .route("/api/robots", get(robots))
         .route("/api/stats", get(stats))
@@ -879,7 +881,7 @@ pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
     let store = crate::store::Store::open_at(&at)?;
     match &at {
         crate::store::Location::Sqlite(path) => info!("history in {}", path.display()),
-        crate::store::Location::Postgres { url, ca_file } => info!(
+        crate::store::Location::Postgres { url, ca_file, .. } => info!(
             "history in PostgreSQL, {}{}",
             crate::store::postgres::without_password(url),
             if ca_file.is_some() { " over TLS" } else { "" }

@@ -144,7 +144,8 @@ impl Accounts {
                     }
                     return None;
                 }
-                Err(e) => warn!("logins answered from this service's memory: the database: {e}"),
+                // The store said the history is unavailable (once): memory answers meanwhile.
+                Err(_) => {}
             }
         }
         self.logins.lock().ok()?.user(token, now)

@@ -37,6 +37,10 @@ pub fn store(
 ) -> bool {
     let Ok(mut s) = store.lock() else { return true };
     match s.store_summary(robot, session, summary, source) {
+        Ok(true) if s.availability().pending > 0 => {
+            info!("session {session} of robot `{robot}` queued ({source:?}): the history is unavailable");
+            false
+        }
         Ok(true) => {
             info!("stored session {session} of robot `{robot}` ({source:?})");
             false
@@ -113,11 +117,48 @@ pub fn fill_in(
         });
 }
 
-fn db_error(e: impl std::fmt::Display) -> Response {
-    refuse(
-        StatusCode::INTERNAL_SERVER_ERROR,
-        format!("the database failed: {e}"),
-    )
+fn db_error(e: impl std::fmt::Display + std::any::Any) -> Response {
+    let away = (&e as &dyn std::any::Any)
+        .downcast_ref::<crate::store::sql::DbError>()
+        .is_some_and(|e| e.unavailable);
+    match away {
+        true => refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("the history is unavailable: the database does not answer ({e}); the live view and commands work, and what the clinic must store waits for it"),
+        ),
+        false => refuse(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("the database failed: {e}"),
+        ),
+    }
+}
+
+/// `GET /api/history/status` (any login): whether the history answers, and the writes
+/// waiting for it.
+pub async fn status(State(c): State<Arc<Clinic>>, _access: Access) -> Response {
+    match c.store.lock() {
+        Ok(s) => Json(s.availability()).into_response(),
+        Err(_) => db_error("poisoned"),
+    }
+}
+
+/// While the database is away or writes wait for it: every second, ask it and write what
+/// waits, in order.
+pub fn keep_draining(store: Arc<Mutex<Store>>) -> std::io::Result<()> {
+    std::thread::Builder::new()
+        .name("history-drain".into())
+        .spawn(move || loop {
+            std::thread::sleep(std::time::Duration::from_secs(1));
+            let Ok(mut s) = store.lock() else { return };
+            let a = s.availability();
+            if !a.available || a.pending > 0 {
+                let now = s.probe_and_drain();
+                if a.pending > 0 && now.pending == 0 {
+                    info!("the local queue is drained: {} write(s) stored", a.pending);
+                }
+            }
+        })
+        .map(|_| ())
 }
 
 /// The robots a user may see among those a query returned.

@@ -16,6 +16,7 @@
 
 use std::path::Path;
 
+pub mod pending;
 pub mod postgres;
 pub mod sql;
 
@@ -23,6 +24,7 @@ use rusqlite::Connection;
 use serde::Serialize;
 use serde_json::Value;
 
+use pending::{Pending, Write};
 use sql::{Cell, Db, DbError, Param, Sqlite};
 
 /// Schema steps; `MIGRATIONS[k]` takes the file from version k to k + 1.
@@ -104,6 +106,12 @@ pub const MIGRATIONS: &[&str] = &[
         at_ms        INTEGER NOT NULL
     );
     CREATE INDEX login_attempts_by_key ON login_attempts (limit_key, at_ms);",
+    // 5: audit rows carry the id their service gave them: one queued while the database was
+    // away and written twice (a crash between the write and its removal) is stored once.
+    "ALTER TABLE command_audit ADD COLUMN entry_id TEXT;
+    CREATE UNIQUE INDEX command_audit_by_entry ON command_audit (entry_id);
+    ALTER TABLE login_audit ADD COLUMN entry_id TEXT;
+    CREATE UNIQUE INDEX login_audit_by_entry ON login_audit (entry_id);",
 ];
 
 /// Where a stored session came from.
@@ -156,6 +164,20 @@ pub struct AuditedCommand {
 
 pub struct Store {
     db: Box<dyn Db>,
+    /// PostgreSQL only: the writes waiting for it while it is away.
+    pending: Option<Pending>,
+    /// Why the database did not answer last (None: it did).
+    away: Option<String>,
+}
+
+/// Whether the history answers, for the dashboard's page.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Availability {
+    pub available: bool,
+    /// Why not, when not.
+    pub why: Option<String>,
+    /// Writes waiting in the local queue.
+    pub pending: usize,
 }
 
 /// Wall-clock time, ms since the epoch (what the database keeps: it outlives processes).
@@ -287,6 +309,9 @@ pub enum Location {
         url: String,
         /// Verify the server's TLS certificate against this CA (absent: no TLS).
         ca_file: Option<std::path::PathBuf>,
+        /// The local queue of writes while the database is away (absent: none; a write then
+        /// fails while it is away).
+        queue_file: Option<std::path::PathBuf>,
     },
 }
 
@@ -295,11 +320,21 @@ impl Store {
     pub fn open_at(at: &Location) -> anyhow::Result<Store> {
         match at {
             Location::Sqlite(path) => Store::open(path),
-            Location::Postgres { url, ca_file } => {
+            Location::Postgres {
+                url,
+                ca_file,
+                queue_file,
+            } => {
                 let pg = postgres::Postgres::connect(url, ca_file.as_deref())
                     .map_err(|e| anyhow::anyhow!("{e}"))?;
                 let shown = pg.shown.clone();
-                Store::migrated(Box::new(pg)).map_err(|e| anyhow::anyhow!("{shown}: {e}"))
+                let mut store =
+                    Store::migrated(Box::new(pg)).map_err(|e| anyhow::anyhow!("{shown}: {e}"))?;
+                if let Some(q) = queue_file {
+                    store.pending = Some(Pending::open(q)?);
+                    store.drain();
+                }
+                Ok(store)
             }
         }
     }
@@ -333,18 +368,194 @@ impl Store {
             db.lock_for_migration()?;
             let at = db.schema_version()?;
             if at > MIGRATIONS.len() {
-                return Err(DbError(format!(
+                return Err(DbError::new(format!(
                     "the database is at schema version {at}, newer than this clinic service knows ({}): run a newer one",
                     MIGRATIONS.len()
                 )));
             }
             for (k, step) in MIGRATIONS.iter().enumerate().skip(at) {
                 db.batch(&db.dialect(step))
-                    .map_err(|e| DbError(format!("migration to version {}: {e}", k + 1)))?;
+                    .map_err(|e| DbError::new(format!("migration to version {}: {e}", k + 1)))?;
             }
             db.set_schema_version(MIGRATIONS.len())
         })?;
-        Ok(Store { db })
+        Ok(Store {
+            db,
+            pending: None,
+            away: None,
+        })
+    }
+
+    /// Asks the database whether it answers (and notes it); then writes what waits.
+    pub fn probe_and_drain(&mut self) -> Availability {
+        let r = self.db.query("SELECT 1", &[]);
+        if self.noted(r).is_ok() {
+            self.drain();
+        }
+        self.availability()
+    }
+
+    /// Whether the history answered last, and what waits for it.
+    pub fn availability(&self) -> Availability {
+        Availability {
+            available: self.away.is_none(),
+            why: self.away.clone(),
+            pending: self.pending.as_ref().map_or(0, Pending::len),
+        }
+    }
+
+    /// Notes how the database answered (a read, a write or the drain).
+    fn noted<T>(&mut self, r: Result<T, DbError>) -> Result<T, DbError> {
+        match &r {
+            Err(e) if e.unavailable => {
+                if self.away.is_none() {
+                    tracing::warn!("the history is unavailable: {e}");
+                }
+                self.away = Some(e.text.clone());
+            }
+            _ => {
+                if self.away.take().is_some() {
+                    tracing::info!("the history answers again");
+                }
+            }
+        }
+        r
+    }
+
+    /// A write: to the database, or — while it is away, or while earlier writes still wait —
+    /// to the end of the local queue (then `Ok(true)`: it will be stored).
+    fn write(&mut self, w: Write) -> Result<bool, DbError> {
+        if self.pending.as_ref().is_some_and(|p| !p.is_empty()) {
+            self.queue(&w)?;
+            self.drain();
+            return Ok(true);
+        }
+        let r = self.apply(&w);
+        match self.noted(r) {
+            Err(e) if e.unavailable && self.pending.is_some() => {
+                self.queue(&w)?;
+                Ok(true)
+            }
+            r => r,
+        }
+    }
+
+    fn queue(&mut self, w: &Write) -> Result<(), DbError> {
+        match self.pending.as_mut() {
+            Some(p) => p.push(w),
+            None => Err(DbError::new("no local queue")),
+        }
+    }
+
+    /// Writes what waits in the local queue, oldest first, until the database stops
+    /// answering; returns how many it wrote. A write the database refuses (not away) is
+    /// logged and dropped: it would be refused again.
+    pub fn drain(&mut self) -> usize {
+        let mut written = 0;
+        loop {
+            let Some(p) = self.pending.as_mut() else {
+                return written;
+            };
+            let batch = match p.oldest(64) {
+                Ok(b) if b.is_empty() => return written,
+                Ok(b) => b,
+                Err(e) => {
+                    tracing::error!("the local queue: {e}");
+                    return written;
+                }
+            };
+            for (id, w) in batch {
+                let r = self.apply(&w);
+                match self.noted(r) {
+                    Err(e) if e.unavailable => return written,
+                    Err(e) => {
+                        tracing::error!("a queued write refused by the database, dropped: {e}")
+                    }
+                    Ok(_) => written += 1,
+                }
+                if let Some(p) = self.pending.as_mut() {
+                    if let Err(e) = p.remove(id) {
+                        tracing::error!("the local queue: {e}");
+                        return written;
+                    }
+                }
+            }
+        }
+    }
+
+    /// One write to the database itself.
+    fn apply(&mut self, w: &Write) -> Result<bool, DbError> {
+        match w {
+            Write::Summary {
+                robot,
+                session,
+                summary,
+                source,
+            } => {
+                let s = session_row(robot, session, summary).map_err(DbError::new)?;
+                self.insert_session(&s, summary, source)
+            }
+            Write::Command {
+                at_ms,
+                entry_id,
+                user,
+                role,
+                robot,
+                command,
+                accepted,
+                answer,
+            } => self.db.execute(
+                "INSERT INTO command_audit (at_ms, user_name, role, robot_id, command, accepted, answer, entry_id)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8) ON CONFLICT (entry_id) DO NOTHING",
+                &[
+                    Param::Int(*at_ms),
+                    Param::Text(user),
+                    Param::Text(role),
+                    Param::Text(robot),
+                    Param::Text(&command.to_string()),
+                    Param::Int((*accepted).into()),
+                    Param::Text(&answer.to_string()),
+                    Param::Text(entry_id),
+                ],
+            ).map(|n| n == 1),
+            Write::Login {
+                at_ms,
+                entry_id,
+                user,
+                remote,
+                outcome,
+            } => self.db.execute(
+                "INSERT INTO login_audit (at_ms, user_name, remote, outcome, entry_id)
+                 VALUES ($1, $2, $3, $4, $5) ON CONFLICT (entry_id) DO NOTHING",
+                &[
+                    Param::Int(*at_ms),
+                    Param::Text(user),
+                    Param::Text(remote),
+                    Param::Text(outcome),
+                    Param::Text(entry_id),
+                ],
+            ).map(|n| n == 1),
+            Write::OpenLogin {
+                token_hash,
+                user,
+                made_ms,
+                max_age_ms,
+            } => {
+                self.db.execute(
+                    "DELETE FROM logins WHERE made_ms <= $1",
+                    &[Param::Int(now_ms() - max_age_ms)],
+                )?;
+                self.db.execute(
+                    "INSERT INTO logins (token_hash, user_name, made_ms, used_ms) VALUES ($1, $2, $3, $3)
+                     ON CONFLICT (token_hash) DO NOTHING",
+                    &[Param::Text(token_hash), Param::Text(user), Param::Int(*made_ms)],
+                ).map(|n| n == 1)
+            }
+            Write::CloseLogin { token_hash, at_ms } => self.db.execute(
+                "UPDATE logins SET revoked_ms = $2 WHERE token_hash = $1 AND revoked_ms IS NULL",
+                &[Param::Text(token_hash), Param::Int(*at_ms)],
+            ).map(|n| n == 1),
+        }
     }
 
     pub fn schema_version(&mut self) -> Result<usize, DbError> {
@@ -362,37 +573,49 @@ impl Store {
         summary: &Value,
         source: Source,
     ) -> Result<bool, String> {
-        let s = session_row(robot, session, summary)?;
+        session_row(robot, session, summary)?;
+        self.write(Write::Summary {
+            robot: robot.into(),
+            session: session.into(),
+            summary: summary.clone(),
+            source: source.name().into(),
+        })
+        .map_err(|e| format!("cannot store session {session}: {e}"))
+    }
+
+    fn insert_session(
+        &mut self,
+        s: &StoredSession,
+        summary: &Value,
+        source: &str,
+    ) -> Result<bool, DbError> {
         let (plan, measures, body) = (
             s.plan.to_string(),
             s.measures.to_string(),
             summary.to_string(),
         );
-        let n = self
-            .db
-            .execute(
-                "INSERT INTO sessions (session_id, robot_id, patient_id, exercise, controller, plan,
-                     started_ms, ended_ms, outcome, measures, recording, summary, source, stored_ms)
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)
-                 ON CONFLICT (robot_id, session_id) DO NOTHING",
-                &[
-                    Param::Text(&s.session_id),
-                    Param::Text(&s.robot_id),
-                    Param::NullableText(s.patient_id.as_deref()),
-                    Param::Text(&s.exercise),
-                    Param::Text(&s.controller),
-                    Param::Text(&plan),
-                    Param::Int(s.started_ms),
-                    Param::Int(s.ended_ms),
-                    Param::Text(&s.outcome),
-                    Param::Text(&measures),
-                    Param::NullableText(s.recording.as_deref()),
-                    Param::Text(&body),
-                    Param::Text(source.name()),
-                    Param::Int(now_ms()),
-                ],
-            )
-            .map_err(|e| format!("cannot store session {}: {e}", s.session_id))?;
+        let n = self.db.execute(
+            "INSERT INTO sessions (session_id, robot_id, patient_id, exercise, controller, plan,
+                 started_ms, ended_ms, outcome, measures, recording, summary, source, stored_ms)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)
+             ON CONFLICT (robot_id, session_id) DO NOTHING",
+            &[
+                Param::Text(&s.session_id),
+                Param::Text(&s.robot_id),
+                Param::NullableText(s.patient_id.as_deref()),
+                Param::Text(&s.exercise),
+                Param::Text(&s.controller),
+                Param::Text(&plan),
+                Param::Int(s.started_ms),
+                Param::Int(s.ended_ms),
+                Param::Text(&s.outcome),
+                Param::Text(&measures),
+                Param::NullableText(s.recording.as_deref()),
+                Param::Text(&body),
+                Param::Text(source),
+                Param::Int(now_ms()),
+            ],
+        )?;
         Ok(n == 1)
     }
 
@@ -400,7 +623,8 @@ impl Store {
         let sql = format!(
             "SELECT {SESSION_COLUMNS} FROM sessions WHERE {clause} ORDER BY started_ms, session_id"
         );
-        let rows = self.db.query(&sql, &[Param::Text(arg)])?;
+        let r = self.db.query(&sql, &[Param::Text(arg)]);
+        let rows = self.noted(r)?;
         Ok(rows.iter().map(|r| session_of(r)).collect())
     }
 
@@ -420,10 +644,11 @@ impl Store {
 
     /// The robot's whole summary of one of its stored sessions.
     pub fn summary(&mut self, robot: &str, id: &str) -> Result<Option<Value>, DbError> {
-        let rows = self.db.query(
+        let r = self.db.query(
             "SELECT summary FROM sessions WHERE robot_id = $1 AND session_id = $2",
             &[Param::Text(robot), Param::Text(id)],
-        )?;
+        );
+        let rows = self.noted(r)?;
         Ok(rows
             .first()
             .and_then(|r| serde_json::from_str(&r[0].text()).ok()))
@@ -435,11 +660,12 @@ impl Store {
         &mut self,
         robots: Option<&[String]>,
     ) -> Result<Vec<(String, i64, i64)>, DbError> {
-        let rows = self.db.query(
+        let r = self.db.query(
             "SELECT patient_id, robot_id, started_ms FROM sessions WHERE patient_id IS NOT NULL
              ORDER BY patient_id",
             &[],
-        )?;
+        );
+        let rows = self.noted(r)?;
         let mut out: Vec<(String, i64, i64)> = Vec::new();
         for row in rows {
             let (p, robot, at) = (row[0].text(), row[1].text(), row[2].int());
@@ -466,37 +692,35 @@ impl Store {
         accepted: bool,
         answer: &Value,
     ) -> Result<(), DbError> {
-        self.db.execute(
-            "INSERT INTO command_audit (at_ms, user_name, role, robot_id, command, accepted, answer)
-             VALUES ($1, $2, $3, $4, $5, $6, $7)",
-            &[
-                Param::Int(now_ms()),
-                Param::Text(user),
-                Param::Text(role),
-                Param::Text(robot),
-                Param::Text(&command.to_string()),
-                Param::Int(accepted.into()),
-                Param::Text(&answer.to_string()),
-            ],
-        )?;
-        Ok(())
+        self.write(Write::Command {
+            at_ms: now_ms(),
+            entry_id: crate::auth::new_token(),
+            user: user.into(),
+            role: role.into(),
+            robot: robot.into(),
+            command: command.clone(),
+            accepted,
+            answer: answer.clone(),
+        })
+        .map(|_| ())
     }
 
     pub fn audit_login(&mut self, user: &str, remote: &str, outcome: &str) -> Result<(), DbError> {
         self.audit_logins(&[(user.into(), remote.into(), outcome.into())])
     }
 
-    /// Several login rows (user, remote, outcome) in one transaction.
+    /// Several login rows (user, remote, outcome).
     pub fn audit_logins(&mut self, rows: &[(String, String, String)]) -> Result<(), DbError> {
-        sql::transaction(self.db.as_mut(), |db| {
-            for (user, remote, outcome) in rows {
-                db.execute(
-                    "INSERT INTO login_audit (at_ms, user_name, remote, outcome) VALUES ($1, $2, $3, $4)",
-                    &[Param::Int(now_ms()), Param::Text(user), Param::Text(remote), Param::Text(outcome)],
-                )?;
-            }
-            Ok(())
-        })
+        for (user, remote, outcome) in rows {
+            self.write(Write::Login {
+                at_ms: now_ms(),
+                entry_id: crate::auth::new_token(),
+                user: user.clone(),
+                remote: remote.clone(),
+                outcome: outcome.clone(),
+            })?;
+        }
+        Ok(())
     }
 
     /// The last `limit` audited commands, newest first.
@@ -524,23 +748,21 @@ impl Store {
             .collect())
     }
 
-    /// Records a new login (its token's hash, never the token) and forgets the lapsed ones.
+    /// Records a new login (its token's hash, never the token) and forgets the lapsed ones;
+    /// queued while the database is away, as every write.
     pub fn open_login(
         &mut self,
         token_hash: &str,
         user: &str,
         max_age_ms: i64,
     ) -> Result<(), DbError> {
-        let now = now_ms();
-        self.db.execute(
-            "DELETE FROM logins WHERE made_ms <= $1",
-            &[Param::Int(now - max_age_ms)],
-        )?;
-        self.db.execute(
-            "INSERT INTO logins (token_hash, user_name, made_ms, used_ms) VALUES ($1, $2, $3, $3)",
-            &[Param::Text(token_hash), Param::Text(user), Param::Int(now)],
-        )?;
-        Ok(())
+        self.write(Write::OpenLogin {
+            token_hash: token_hash.into(),
+            user: user.into(),
+            made_ms: now_ms(),
+            max_age_ms,
+        })
+        .map(|_| ())
     }
 
     /// The user of a login in force and when it was made (its idle time restarts); `None`
@@ -551,8 +773,12 @@ impl Store {
         idle_ms: i64,
         max_age_ms: i64,
     ) -> Result<Option<(String, i64)>, DbError> {
+        if self.pending.as_ref().is_some_and(|p| !p.is_empty()) {
+            // A login made while the database was away must be in it before it is asked.
+            self.drain();
+        }
         let now = now_ms();
-        let rows = self.db.query(
+        let r = self.db.query(
             "UPDATE logins SET used_ms = $2
              WHERE token_hash = $1 AND revoked_ms IS NULL AND used_ms > $3 AND made_ms > $4
              RETURNING user_name, made_ms",
@@ -562,17 +788,18 @@ impl Store {
                 Param::Int(now - idle_ms),
                 Param::Int(now - max_age_ms),
             ],
-        )?;
+        );
+        let rows = self.noted(r)?;
         Ok(rows.first().map(|r| (r[0].text(), r[1].int())))
     }
 
     /// Ends a login (logout): no service honours it again.
     pub fn close_login(&mut self, token_hash: &str) -> Result<(), DbError> {
-        self.db.execute(
-            "UPDATE logins SET revoked_ms = $2 WHERE token_hash = $1 AND revoked_ms IS NULL",
-            &[Param::Text(token_hash), Param::Int(now_ms())],
-        )?;
-        Ok(())
+        self.write(Write::CloseLogin {
+            token_hash: token_hash.into(),
+            at_ms: now_ms(),
+        })
+        .map(|_| ())
     }
 
     /// A login attempt against each (key, limit) over the last `window_ms`, decided before its
@@ -585,7 +812,7 @@ impl Store {
         window_ms: i64,
     ) -> Result<Result<Vec<i64>, i64>, DbError> {
         let now = now_ms();
-        sql::transaction(self.db.as_mut(), |db| {
+        let r = sql::transaction(self.db.as_mut(), |db| {
             db.execute(
                 "DELETE FROM login_attempts WHERE at_ms <= $1",
                 &[Param::Int(now - window_ms)],
@@ -615,7 +842,8 @@ impl Store {
                 ids.extend(r.first().map(|r| r[0].int()));
             }
             Ok(Ok(ids))
-        })
+        });
+        self.noted(r)
     }
 
     /// The attempt's password was right: it no longer counts.

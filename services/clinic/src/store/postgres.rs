@@ -26,7 +26,13 @@ pub struct Postgres {
     tls: Option<tokio_postgres_rustls::MakeRustlsConnect>,
     client: Option<tokio_postgres::Client>,
     runtime: Option<tokio::runtime::Runtime>,
+    /// After a failed connection, the next is tried no sooner than this: while the server is
+    /// away, a call is told so at once instead of waiting on a connection each time.
+    retry_at: Option<std::time::Instant>,
 }
+
+/// How long a failed connection is not tried again.
+const RETRY: std::time::Duration = std::time::Duration::from_secs(1);
 
 impl Drop for Postgres {
     fn drop(&mut self) {
@@ -54,18 +60,19 @@ fn tls_config(ca_file: &Path) -> Result<tokio_postgres_rustls::MakeRustlsConnect
     use rustls_pki_types::CertificateDer;
     let mut roots = rustls::RootCertStore::empty();
     let certs = CertificateDer::pem_file_iter(ca_file)
-        .map_err(|e| DbError(format!("database_ca_file {}: {e}", ca_file.display())))?;
+        .map_err(|e| DbError::new(format!("database_ca_file {}: {e}", ca_file.display())))?;
     for c in certs {
-        let c = c.map_err(|e| DbError(format!("database_ca_file {}: {e}", ca_file.display())))?;
+        let c =
+            c.map_err(|e| DbError::new(format!("database_ca_file {}: {e}", ca_file.display())))?;
         roots
             .add(c)
-            .map_err(|e| DbError(format!("database_ca_file {}: {e}", ca_file.display())))?;
+            .map_err(|e| DbError::new(format!("database_ca_file {}: {e}", ca_file.display())))?;
     }
     #[allow(deprecated)]
     let provider = rustls::crypto::ring::default_provider();
     let config = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
         .with_safe_default_protocol_versions()
-        .map_err(|e| DbError(format!("TLS versions: {e}")))?
+        .map_err(|e| DbError::new(format!("TLS versions: {e}")))?
         .with_root_certificates(roots)
         .with_no_client_auth();
     Ok(tokio_postgres_rustls::MakeRustlsConnect::new(config))
@@ -79,13 +86,14 @@ impl Postgres {
             .thread_name("clinic-postgres")
             .enable_all()
             .build()
-            .map_err(|e| DbError(format!("cannot start the database's runtime: {e}")))?;
+            .map_err(|e| DbError::new(format!("cannot start the database's runtime: {e}")))?;
         let mut pg = Postgres {
             url: url.to_string(),
             shown: without_password(url),
             tls: ca_file.map(tls_config).transpose()?,
             client: None,
             runtime: Some(runtime),
+            retry_at: None,
         };
         pg.client()?;
         Ok(pg)
@@ -94,18 +102,32 @@ impl Postgres {
     /// The open connection, opening it again if it broke.
     fn client(&mut self) -> Result<&tokio_postgres::Client, DbError> {
         if self.client.as_ref().is_none_or(|c| c.is_closed()) {
-            self.client = Some(self.open()?);
+            self.client = None;
+            let now = std::time::Instant::now();
+            if self.retry_at.is_some_and(|t| now < t) {
+                return Err(DbError::away(format!("{} does not answer", self.shown)));
+            }
+            match self.open() {
+                Ok(c) => {
+                    self.client = Some(c);
+                    self.retry_at = None;
+                }
+                Err(e) => {
+                    self.retry_at = Some(now + RETRY);
+                    return Err(e);
+                }
+            }
         }
         self.client
             .as_ref()
-            .ok_or_else(|| DbError("no connection".into()))
+            .ok_or_else(|| DbError::away("no connection"))
     }
 
     fn open(&self) -> Result<tokio_postgres::Client, DbError> {
         let rt = self
             .runtime
             .as_ref()
-            .ok_or_else(|| DbError("the database's runtime is gone".into()))?;
+            .ok_or_else(|| DbError::new("the database's runtime is gone"))?;
         let (url, tls) = (self.url.clone(), self.tls.clone());
         let connecting = rt.spawn(async move {
             match tls {
@@ -131,13 +153,16 @@ impl Postgres {
         });
         match joined {
             Some(Ok(Ok(client))) => Ok(client),
-            Some(Ok(Err(e))) => Err(DbError(format!(
+            Some(Ok(Err(e))) => Err(classify(&e).with_text(format!(
                 "cannot connect to {}: {}",
                 self.shown,
                 pg_error(&e)
             ))),
-            Some(Err(e)) => Err(DbError(format!("cannot connect to {}: {e}", self.shown))),
-            None => Err(DbError(format!(
+            Some(Err(e)) => Err(DbError::new(format!(
+                "cannot connect to {}: {e}",
+                self.shown
+            ))),
+            None => Err(DbError::away(format!(
                 "cannot connect to {}: no answer within {} s",
                 self.shown,
                 timeout.as_secs()
@@ -154,6 +179,28 @@ async fn sleep(d: std::time::Duration) {
         let _ = tx.send(());
     });
     let _ = rx.await;
+}
+
+/// A failed call as the store sees it: the server away (the connection broke or was refused,
+/// or the server is starting or shutting down: SQLSTATE classes 08 and 57), or the statement
+/// failing.
+fn classify(e: &tokio_postgres::Error) -> DbError {
+    let away = e.is_closed()
+        || e.as_db_error().is_none_or(|db| {
+            let class = &db.code().code()[..2];
+            class == "08" || class == "57"
+        });
+    DbError {
+        text: pg_error(e),
+        unavailable: away,
+    }
+}
+
+impl DbError {
+    fn with_text(mut self, text: String) -> DbError {
+        self.text = text;
+        self
+    }
 }
 
 /// The server's own message, with its detail, where it gave one.
@@ -176,7 +223,7 @@ fn params<'a>(params: &'a [Param<'a>]) -> Vec<&'a (dyn ToSql + Sync)> {
 }
 
 fn cell(row: &tokio_postgres::Row, i: usize) -> Result<Cell, DbError> {
-    let bad = |e: tokio_postgres::Error| DbError(pg_error(&e));
+    let bad = |e: tokio_postgres::Error| DbError::new(pg_error(&e));
     let ty = row.columns()[i].type_();
     Ok(if *ty == Type::INT8 {
         row.try_get::<_, Option<i64>>(i)
@@ -192,7 +239,7 @@ fn cell(row: &tokio_postgres::Row, i: usize) -> Result<Cell, DbError> {
             .map_or(Cell::Null, |v| Cell::Int(v.into()))
     } else {
         row.try_get::<_, Option<String>>(i)
-            .map_err(|e| DbError(format!("column {i} of type {ty}: {}", pg_error(&e))))?
+            .map_err(|e| DbError::new(format!("column {i} of type {ty}: {}", pg_error(&e))))?
             .map_or(Cell::Null, Cell::Text)
     })
 }
@@ -200,14 +247,13 @@ fn cell(row: &tokio_postgres::Row, i: usize) -> Result<Cell, DbError> {
 impl Db for Postgres {
     fn execute(&mut self, sql: &str, p: &[Param]) -> Result<u64, DbError> {
         let client = self.client()?;
-        futures::executor::block_on(client.execute(sql, &params(p)))
-            .map_err(|e| DbError(pg_error(&e)))
+        futures::executor::block_on(client.execute(sql, &params(p))).map_err(|e| classify(&e))
     }
 
     fn query(&mut self, sql: &str, p: &[Param]) -> Result<Vec<Vec<Cell>>, DbError> {
         let client = self.client()?;
-        let rows = futures::executor::block_on(client.query(sql, &params(p)))
-            .map_err(|e| DbError(pg_error(&e)))?;
+        let rows =
+            futures::executor::block_on(client.query(sql, &params(p))).map_err(|e| classify(&e))?;
         rows.iter()
             .map(|r| (0..r.len()).map(|i| cell(r, i)).collect())
             .collect()
@@ -215,7 +261,7 @@ impl Db for Postgres {
 
     fn batch(&mut self, sql: &str) -> Result<(), DbError> {
         let client = self.client()?;
-        futures::executor::block_on(client.batch_execute(sql)).map_err(|e| DbError(pg_error(&e)))
+        futures::executor::block_on(client.batch_execute(sql)).map_err(|e| classify(&e))
     }
 
     fn schema_version(&mut self) -> Result<usize, DbError> {
@@ -285,6 +331,7 @@ mod tests {
             tls: None,
             client: None,
             runtime: None,
+            retry_at: None,
         };
         assert_eq!(
             pg.dialect(sql),

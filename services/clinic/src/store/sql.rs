@@ -46,13 +46,33 @@ impl Cell {
     }
 }
 
-/// What went wrong in the database, in words (the backend's own message).
+/// What went wrong in the database, in words (the backend's own message), and whether it is
+/// the database being away (unreachable, restarting) rather than the statement failing.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DbError(pub String);
+pub struct DbError {
+    pub text: String,
+    pub unavailable: bool,
+}
+
+impl DbError {
+    pub fn new(text: impl Into<String>) -> DbError {
+        DbError {
+            text: text.into(),
+            unavailable: false,
+        }
+    }
+    /// The database does not answer: a write may wait in the local queue for it.
+    pub fn away(text: impl Into<String>) -> DbError {
+        DbError {
+            text: text.into(),
+            unavailable: true,
+        }
+    }
+}
 
 impl fmt::Display for DbError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
+        f.write_str(&self.text)
     }
 }
 
@@ -60,7 +80,7 @@ impl std::error::Error for DbError {}
 
 impl From<rusqlite::Error> for DbError {
     fn from(e: rusqlite::Error) -> Self {
-        DbError(e.to_string())
+        DbError::new(e.to_string())
     }
 }
 
@@ -196,7 +216,7 @@ mod tests {
                 "INSERT INTO t VALUES ($1, $2, $3)",
                 &[Param::Int(1), Param::Text("x"), Param::NullableText(None)],
             )?;
-            Err(DbError("no".into()))
+            Err(DbError::new("no"))
         });
         assert!(r.is_err());
         assert!(db.query("SELECT * FROM t", &[]).unwrap().is_empty());
