@@ -98,6 +98,22 @@ pub enum BenchCommand {
     /// Many robots per clinic: N robots' telemetry at the real rate into one clinic service;
     /// its end-to-end latency, loss, CPU and memory for each N.
     Clinic(ClinicBenchArgs),
+    /// The clinic's history on each backend: sessions stored per second, and a patient
+    /// page's p50/p99 with many sessions stored (SQLite, and PostgreSQL with --database-url).
+    History(HistoryBenchArgs),
+}
+
+#[derive(Args)]
+pub struct HistoryBenchArgs {
+    /// An empty PostgreSQL database to measure beside SQLite (`postgres://…`).
+    #[arg(long)]
+    pub database_url: Option<String>,
+    #[arg(long, default_value_t = 10_000)]
+    pub sessions: usize,
+    #[arg(long, default_value_t = 100)]
+    pub patients: usize,
+    #[arg(long, default_value_t = 2_000)]
+    pub queries: usize,
 }
 
 #[derive(Args)]

@@ -17,6 +17,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_clinic;
+mod bench_history;
 mod cli;
 mod offline;
 mod recording;
@@ -134,6 +135,9 @@ pub fn main() {
         Command::Bench {
             what: BenchCommand::Clinic(a),
         } => bench_clinic::run(&a),
+        Command::Bench {
+            what: BenchCommand::History(a),
+        } => bench_history::run(&a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
