@@ -3,6 +3,7 @@
 //! and the dashboard itself in a real headless Chromium driven through chromedriver.
 
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use fantoccini::{Client, ClientBuilder, Locator};
@@ -1239,5 +1240,80 @@ fn in_a_real_browser_a_page_on_another_port_gets_no_live_view_and_cannot_log_the
         "logged out by the page's own button",
         Duration::from_secs(10),
         |b| (me(b) == serde_json::json!(401)).then_some(()),
+    );
+}
+
+/// Two clinic services, each on its own router, the routers joined, one PostgreSQL behind
+/// both: a patient's sessions on a robot behind each router are stored once each, in one
+/// history, and both dashboards show both on the patient's page in a real browser.
+#[test]
+fn two_sites_on_joined_routers_and_one_postgres_show_a_patients_sessions_once_on_both_dashboards() {
+    let _one_at_a_time = realtime_lock();
+    let pg = rehab_tests::postgres::PgServer::start("sites");
+    let dir = OutDir::new("pg-sites");
+    let extra = format!("database_url = {:?}", pg.url());
+    let config = clinic_config_with_users(&dir, &[("ana", "therapist", &["*"])], &extra);
+    let plain = config_dir().join("zenoh/clinic-router-plain.json5");
+    let plain = plain.to_str().unwrap();
+    let router = ["--zenoh-config", plain, "--listen", "tcp/127.0.0.1:0"];
+    let a = ClinicService::spawn(&config, &Arc::new(OutDir::new("pg-site-a")), &router);
+    let b = ClinicService::spawn(
+        &config,
+        &Arc::new(OutDir::new("pg-site-b")),
+        &[&router[..], &["--connect", &a.locators[0]]].concat(),
+    );
+    let patient = format!("P-sites{}", std::process::id());
+    let (r1, r2) = (robot_id("sa"), robot_id("sb"));
+    let robots = [(&r1, &a, "psa"), (&r2, &b, "psb")].map(|(robot, site, tag)| {
+        let (prefix, out) = (Prefix::new(tag), OutDir::new(tag));
+        let mut args = telemetry_args("3", robot, &site.locators[0]);
+        args.extend(["--patient-id".into(), patient.clone()]);
+        let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &args));
+        (KillOnDrop(Some(child)), prefix, out)
+    });
+    for (child, _, _) in robots {
+        let o = wait_output(child.take(), Duration::from_secs(60));
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    for mut site in [a, b] {
+        assert_eq!(site.login("ana", &test_password("ana")), 200);
+        let sessions = site.wait_for("both sessions", Duration::from_secs(20), |c| {
+            let s = c.get(&format!("/api/patients/{patient}/sessions"));
+            (s.as_array().map(Vec::len) == Some(2)).then_some(s)
+        });
+        let mut robots: Vec<&str> = sessions
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["robot_id"].as_str().unwrap())
+            .collect();
+        robots.sort();
+        let mut want = [r1.as_str(), r2.as_str()];
+        want.sort();
+        assert_eq!(robots, want, "one session of each robot");
+        let browser = Browser::start();
+        browser.goto(&site.http);
+        browser.login("ana", &test_password("ana"));
+        browser.goto(&format!("{}/#patient/{patient}", site.http));
+        browser.wait_for(
+            "both sessions on the patient page",
+            Duration::from_secs(10),
+            |b| {
+                b.attr("#patient-sessions", "data-sessions")
+                    .filter(|n| n == "2")
+            },
+        );
+        assert_eq!(
+            browser.script("return document.getElementById('history-status').hidden;"),
+            true,
+            "the history answers: no warning on the page"
+        );
+    }
+    assert_eq!(
+        pg.psql(&format!(
+            "SELECT count(*) FROM sessions WHERE patient_id = '{patient}'"
+        )),
+        "2",
+        "each session stored once, though both services stored both"
     );
 }

@@ -420,5 +420,19 @@ $("cmd-stop").onclick = () => command({ command: "stop" });
 $("cmd-pstop").onclick = () => command({ command: "protective_stop" });
 
 boot();
+// The history's database away (PostgreSQL down): the live view and commands go on; the page
+// says the history is unavailable, and how many writes wait for it.
+async function refreshHistoryStatus() {
+  if (!me) return;
+  let s;
+  try { s = await getJson("/api/history/status"); } catch (e) { return; }
+  const b = $("history-status");
+  b.hidden = s.available && s.pending === 0;
+  b.textContent = !s.available
+    ? `history unavailable: the database does not answer (${s.pending} write(s) waiting; live view and commands work)`
+    : `history catching up: ${s.pending} write(s) waiting`;
+}
+
 setInterval(refreshRobots, 1000);
+setInterval(refreshHistoryStatus, 2000);
 setInterval(() => { if (me && !$("live-panel").hidden) poll(); }, 250);
