@@ -75,6 +75,16 @@ fn chown_to_server_user(path: &Path) {
 impl PgServer {
     /// A fresh cluster in a directory of its own, started and accepting connections.
     pub fn start(tag: &str) -> PgServer {
+        PgServer::start_with(tag, false)
+    }
+
+    /// A server that takes TLS connections only (`hostssl`), with a certificate for
+    /// `localhost` signed by the test CA in `<dir>/ca.pem` ([`crate::write_certs`]).
+    pub fn start_tls_only(tag: &str) -> PgServer {
+        PgServer::start_with(tag, true)
+    }
+
+    fn start_with(tag: &str, tls_only: bool) -> PgServer {
         let dir = std::env::temp_dir().join(format!("rehab-pg-{}-{tag}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
@@ -103,6 +113,33 @@ impl PgServer {
             "initdb: {}",
             String::from_utf8_lossy(&out.stderr)
         );
+        if tls_only {
+            crate::write_certs(&dir);
+            for f in ["router.pem", "router-key.pem"] {
+                chown_to_server_user(&dir.join(f));
+            }
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(
+                dir.join("router-key.pem"),
+                std::fs::Permissions::from_mode(0o600),
+            )
+            .unwrap();
+            let conf = format!(
+                "\nssl = on\nssl_cert_file = '{}'\nssl_key_file = '{}'\n",
+                dir.join("router.pem").display(),
+                dir.join("router-key.pem").display()
+            );
+            let mut c = std::fs::OpenOptions::new()
+                .append(true)
+                .open(data.join("postgresql.conf"))
+                .unwrap();
+            std::io::Write::write_all(&mut c, conf.as_bytes()).unwrap();
+            std::fs::write(
+                data.join("pg_hba.conf"),
+                "local all all scram-sha-256\nhostssl all all 127.0.0.1/32 scram-sha-256\nhostssl all all ::1/128 scram-sha-256\n",
+            )
+            .unwrap();
+        }
         let mut s = PgServer {
             dir,
             port: crate::free_port(),
@@ -111,6 +148,11 @@ impl PgServer {
         };
         s.run();
         s
+    }
+
+    /// The URL by the host name the certificate names.
+    pub fn url_by_name(&self) -> String {
+        self.url().replace("@127.0.0.1:", "@localhost:")
     }
 
     /// `postgres://rehab:…@127.0.0.1:<port>/postgres`.

@@ -216,7 +216,11 @@ impl Browser {
         poll_until("chromedriver listens", Duration::from_secs(20), || {
             std::net::TcpStream::connect(("127.0.0.1", port)).ok()
         });
-        let profile = OutDir::new("chromium-profile");
+        // A profile of its own: two browsers on one profile directory, the second Chromium
+        // exits at once (and a new OutDir would remove the first one's).
+        static PROFILES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = PROFILES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let profile = OutDir::new(&format!("chromium-profile-{n}"));
         let mut caps = serde_json::Map::new();
         caps.insert(
             "goog:chromeOptions".into(),

@@ -244,8 +244,8 @@ fn logins_survive_a_restart_are_shared_by_replicas_and_end_everywhere_on_logout(
     assert_eq!(b.login("ana", &test_password("ana")), 429);
 }
 
-/// PostgreSQL killed just before a session and started again a minute later. Meanwhile the
-/// dashboard follows the session live and takes its command, says the history is unavailable,
+/// PostgreSQL killed while a session runs and started again a minute later. Meanwhile the
+/// dashboard follows the session live and takes its commands, says the history is unavailable,
 /// and keeps what it must write in its local queue. Afterwards the session's summary and every
 /// audit row of that minute are in the database, once each, in order.
 #[test]
@@ -282,13 +282,21 @@ fn postgres_away_for_a_minute_loses_nothing_stores_nothing_twice_and_the_live_vi
         c.robot(&robot).filter(|r| r["online"] == true)
     });
 
-    pg.kill();
-    let killed = std::time::Instant::now();
     let start = format!(
         r#"{{"command":"start","session":"case1","patient_id":"{patient}","duration_s":3}}"#
     );
     let (_, r) = clinic.command(&robot, &start);
+    assert_eq!(r["accepted"], true, "{r}");
+    clinic.wait_for("the session active", Duration::from_secs(10), |c| {
+        c.robot(&robot).filter(|r| r["info"]["state"] == "active")
+    });
+    pg.kill();
+    let killed = std::time::Instant::now();
+    // Commands while the database is away: answered, and audited later.
+    let (_, r) = clinic.command(&robot, r#"{"command":"pause"}"#);
     assert_eq!(r["accepted"], true, "a command needs no database: {r}");
+    let (_, r) = clinic.command(&robot, r#"{"command":"resume"}"#);
+    assert_eq!(r["accepted"], true, "{r}");
     // The live view goes on: the view's version keeps moving while the session runs.
     let view = |c: &ClinicService| c.get(&format!("/api/robots/{robot}/view?since=0"));
     let mut versions = Vec::new();
@@ -311,7 +319,7 @@ fn postgres_away_for_a_minute_loses_nothing_stores_nothing_twice_and_the_live_vi
     });
     let status = clinic.wait_for("the summary queued", Duration::from_secs(15), |c| {
         let s = c.get("/api/history/status");
-        (s["pending"].as_u64() >= Some(4)).then_some(s)
+        (s["pending"].as_u64() >= Some(5)).then_some(s)
     });
     assert_eq!(status["available"], false, "{status}");
     let (code, body) = clinic.get_status(&format!("/api/patients/{patient}/sessions"), &[]);
@@ -332,8 +340,9 @@ fn postgres_away_for_a_minute_loses_nothing_stores_nothing_twice_and_the_live_vi
         "1"
     );
     assert_eq!(
-        pg.psql(&format!("SELECT count(*) FROM command_audit WHERE robot_id = '{robot}' AND command LIKE '%\"start\"%' AND accepted = 1")),
-        "1"
+        pg.psql(&format!("SELECT string_agg(command::json->>'command', ',' ORDER BY at_ms, id) FROM command_audit WHERE robot_id = '{robot}' AND accepted = 1")),
+        "start,pause,resume",
+        "the commands before and during the outage, each once, in order"
     );
     assert_eq!(
         pg.psql("SELECT string_agg(outcome, ',' ORDER BY at_ms, id) FROM login_audit WHERE user_name = 'ana'"),
@@ -342,4 +351,47 @@ fn postgres_away_for_a_minute_loses_nothing_stores_nothing_twice_and_the_live_vi
     );
     let sessions = clinic.get(&format!("/api/patients/{patient}/sessions"));
     assert_eq!(sessions.as_array().map(Vec::len), Some(1), "{sessions}");
+}
+
+/// TLS to the server (`database_ca_file`): against a server that takes TLS connections only,
+/// the store connects with the CA that signed the server's certificate, and its connection is
+/// encrypted; without a CA it is refused, and with another CA the certificate is refused.
+#[test]
+fn tls_to_the_server_verifies_its_certificate_and_a_tls_only_server_refuses_plaintext() {
+    let pg = PgServer::start_tls_only("tls");
+    let tls = |ca: Option<std::path::PathBuf>| Location::Postgres {
+        url: pg.url_by_name(),
+        ca_file: ca,
+        queue_file: None,
+    };
+    let mut store = Store::open_at(&tls(Some(pg.dir.join("ca.pem")))).expect("TLS with the CA");
+    store
+        .store_summary(
+            "robot1",
+            "case1-1",
+            &summary("robot1", "case1-1", "P-1"),
+            Source::Live,
+        )
+        .unwrap();
+    assert_eq!(
+        pg.psql("SELECT count(*) FROM pg_stat_ssl s JOIN pg_stat_activity a USING (pid) WHERE s.ssl AND a.application_name = ''"),
+        "1",
+        "the store's connection is encrypted"
+    );
+    let e = Store::open_at(&tls(None))
+        .err()
+        .expect("plaintext refused")
+        .to_string();
+    assert!(
+        e.contains("no encryption") || e.contains("pg_hba.conf"),
+        "{e}"
+    );
+    let other = OutDir::new("pg-other-ca");
+    std::fs::create_dir_all(&other.0).unwrap();
+    write_certs(&other.0);
+    let e = Store::open_at(&tls(Some(other.0.join("ca.pem"))))
+        .err()
+        .expect("a certificate another CA signed is refused")
+        .to_string();
+    assert!(e.to_lowercase().contains("certificate"), "{e}");
 }

@@ -128,17 +128,24 @@ impl Postgres {
             .runtime
             .as_ref()
             .ok_or_else(|| DbError::new("the database's runtime is gone"))?;
-        let (url, tls) = (self.url.clone(), self.tls.clone());
+        let mut config: tokio_postgres::Config = self
+            .url
+            .parse()
+            .map_err(|e| DbError::new(format!("{}: {e}", self.shown)))?;
+        let tls = self.tls.clone();
+        if tls.is_some() {
+            // With a CA given, TLS or nothing: never the plaintext fallback of `prefer`.
+            config.ssl_mode(tokio_postgres::config::SslMode::Require);
+        }
         let connecting = rt.spawn(async move {
             match tls {
                 Some(tls) => {
-                    let (client, conn) = tokio_postgres::connect(&url, tls).await?;
+                    let (client, conn) = config.connect(tls).await?;
                     tokio::spawn(conn);
                     Ok(client)
                 }
                 None => {
-                    let (client, conn) =
-                        tokio_postgres::connect(&url, tokio_postgres::NoTls).await?;
+                    let (client, conn) = config.connect(tokio_postgres::NoTls).await?;
                     tokio::spawn(conn);
                     Ok::<_, tokio_postgres::Error>(client)
                 }
@@ -207,7 +214,11 @@ impl DbError {
 fn pg_error(e: &tokio_postgres::Error) -> String {
     match e.as_db_error() {
         Some(db) => format!("{} ({})", db.message(), db.code().code()),
-        None => e.to_string(),
+        // The cause says what failed (a refused certificate, a refused connection).
+        None => match std::error::Error::source(e) {
+            Some(cause) => format!("{e}: {cause}"),
+            None => e.to_string(),
+        },
     }
 }
 
