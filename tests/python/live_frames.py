@@ -11,16 +11,14 @@ its 64 bits). Any failure is one line on standard error and exit status 1, never
 """
 
 import json
-import os
-import struct
 import sys
 import threading
 import time
-import traceback
 
 import jsonschema
-import zenoh
 from mcap_ros2._dynamic import generate_dynamic
+
+from peer_client import bits, serve
 
 
 class Received:
@@ -50,14 +48,6 @@ class Received:
         with self.lock:
             return list(self.by_kind[kind])
 
-
-def bits(v):
-    """A float as its 64 bits (exact through JSON), an array element-wise, an integer as is."""
-    if isinstance(v, float):
-        return struct.unpack("<Q", struct.pack("<d", v))[0]
-    if isinstance(v, (list, tuple)):
-        return [bits(x) for x in v]
-    return v
 
 
 def schema_of(encoding):
@@ -131,22 +121,7 @@ def run(session, robot, timeout_s):
 
 def main():
     robot, listen, timeout_s = sys.argv[1], sys.argv[2], float(sys.argv[3])
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    session = zenoh.open(conf)
-    status = 1
-    try:
-        print(json.dumps(run(session, robot, timeout_s)), flush=True)
-        status = 0
-    except Exception:
-        print(traceback.format_exc().strip().replace("\n", " | "), file=sys.stderr, flush=True)
-    finally:
-        session.close()
-    # Zenoh's callback threads must not hold the interpreter's exit.
-    sys.stdout.flush()
-    os._exit(status)
+    serve(listen, lambda session: run(session, robot, timeout_s))
 
 
 main()

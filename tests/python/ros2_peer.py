@@ -18,16 +18,16 @@ failure is one line on standard error and exit status 1, never a hang.
 
 import hashlib
 import json
-import os
 import struct
 import sys
 import threading
 import time
-import traceback
 
 import xxhash
 import zenoh
 from mcap_ros2._dynamic import generate_dynamic
+
+from peer_client import bits, serve
 
 # The Jazzy definitions, as a ROS 2 installation has them (comments and constants left out).
 MESSAGES = {
@@ -177,13 +177,6 @@ class Graph:
             return [e for e in self.alive.values() if e["kind"] == "NN"]
 
 
-def bits(v):
-    if isinstance(v, float):
-        return struct.unpack("<Q", struct.pack("<d", v))[0]
-    if isinstance(v, (list, tuple)):
-        return [bits(x) for x in v]
-    return v
-
 
 class Topic:
     """One discovered publisher: its data key from our own formula, and what arrived there."""
@@ -260,21 +253,7 @@ def run(session, domain, timeout_s):
 
 def main():
     listen, domain, timeout_s = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    session = zenoh.open(conf)
-    status = 1
-    try:
-        print(json.dumps(run(session, domain, timeout_s)), flush=True)
-        status = 0
-    except Exception:
-        print(traceback.format_exc().strip().replace("\n", " | "), file=sys.stderr, flush=True)
-    finally:
-        session.close()
-    sys.stdout.flush()
-    os._exit(status)
+    serve(listen, lambda session: run(session, domain, timeout_s))
 
 
 main()

@@ -18,6 +18,11 @@ pub const JOINT_NAMES: [&str; 2] = ["shoulder", "elbow"];
 /// The frames, base first; each is prefixed with the robot's id (`robot1/base_link`).
 pub const FRAMES: [&str; 4] = ["base_link", "upper_arm", "forearm", "handle"];
 
+/// A robot's frame names, made once: `<robot>/base_link`, …
+pub fn frame_names(robot_id: &str) -> [String; 4] {
+    FRAMES.map(|f| format!("{robot_id}/{f}"))
+}
+
 /// A stamp, `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Stamp {
@@ -101,15 +106,15 @@ pub fn frames(
     buf: Vec<u8>,
     stamp: Stamp,
     s: &TelemetrySample,
-    frame_prefix: &str,
+    frame_names: &[String; 4],
     link_lengths_m: [f64; 2],
 ) -> Vec<u8> {
     let mut w = CdrWriter::with_buffer(buf);
     let links = chain(s.theta, link_lengths_m);
     w.u32(links.len() as u32);
     for (parent, t, q) in links {
-        header(&mut w, stamp, &format!("{frame_prefix}{}", FRAMES[parent]));
-        w.string(&format!("{frame_prefix}{}", FRAMES[parent + 1]));
+        header(&mut w, stamp, &frame_names[parent]);
+        w.string(&frame_names[parent + 1]);
         for v in t.iter().chain(q.iter()) {
             w.f64(*v);
         }

@@ -69,7 +69,7 @@ pub struct Ros2Bridge<'a> {
     _node_token: zenoh::liveliness::LivelinessToken,
     /// In [`TOPICS`]' order.
     topics: Vec<Topic<'a>>,
-    frame_prefix: String,
+    frame_names: [String; 4],
     link_lengths_m: [f64; 2],
     config: Ros2Config,
     /// Publish the ticks that are multiples of this.
@@ -129,7 +129,7 @@ impl<'a> Ros2Bridge<'a> {
         Ok(Ros2Bridge {
             _node_token: node_token,
             topics,
-            frame_prefix: format!("{robot_id}/"),
+            frame_names: messages::frame_names(robot_id),
             link_lengths_m: options.link_lengths_m,
             decimation: 1,
             config: c.clone(),
@@ -161,7 +161,7 @@ impl<'a> Ros2Bridge<'a> {
             let bytes = match k {
                 0 => messages::joints(buf, stamp, s),
                 1 => messages::patient_torque(buf, stamp, s),
-                _ => messages::frames(buf, stamp, s, &self.frame_prefix, self.link_lengths_m),
+                _ => messages::frames(buf, stamp, s, &self.frame_names, self.link_lengths_m),
             };
             let t = &mut self.topics[k];
             t.sequence += 1;
