@@ -137,19 +137,19 @@ pub struct EsoOutput {
 /// lumped (ERRATA), discretised per tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Eso {
-    model: RobotModel,
-    form: EsoForm,
-    gains: EsoGains,
+    pub(crate) model: RobotModel,
+    pub(crate) form: EsoForm,
+    pub(crate) gains: EsoGains,
     /// M̂_ii(θ0) for the lumped form.
-    nominal_inertia: Vec2,
-    theta_hat: Vec2,
-    theta_hat_dot: Vec2,
-    disturbance: Vec2,
+    pub(crate) nominal_inertia: Vec2,
+    pub(crate) theta_hat: Vec2,
+    pub(crate) theta_hat_dot: Vec2,
+    pub(crate) disturbance: Vec2,
     /// sin/cos of the previous measured θ2 (M̂(θ_{k−1}) of this tick is M̂(θ_k) of the last).
-    prev_s2c2: (f64, f64),
+    pub(crate) prev_s2c2: (f64, f64),
     /// L_c for the Δt last used (recomputed only if Δt changes).
-    discrete: (f64, [[f64; 3]; 2]),
-    started: bool,
+    pub(crate) discrete: (f64, [[f64; 3]; 2]),
+    pub(crate) started: bool,
 }
 
 impl Eso {

@@ -202,6 +202,12 @@ impl ExercisePlan {
         &self.exercise
     }
 
+    /// Whether `other` answers [`ExercisePlan::at`] from the same planned lap as this one
+    /// (then the two give the same reference at every tick).
+    pub(crate) fn shares_lap_with(&self, other: &ExercisePlan) -> bool {
+        !self.lap.is_empty() && Arc::ptr_eq(&self.lap, &other.lap)
+    }
+
     /// The reference of tick k (t_k = k·Δt).
     pub fn at(&self, tick: u64) -> JointReference {
         if self.lap.is_empty() {

@@ -30,6 +30,7 @@
 // Others build on this crate: every public item says what it is.
 #![deny(missing_docs)]
 
+pub mod batch;
 pub mod commands;
 pub mod config;
 pub mod control;

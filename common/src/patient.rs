@@ -36,27 +36,27 @@ use crate::trial_learning::TrialLearner;
 pub const MAX_WINDOWS: usize = 16;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Window {
-    start_s: f64,
-    end_s: f64,
-    amplitude_nm: Vec2,
+pub(crate) struct Window {
+    pub(crate) start_s: f64,
+    pub(crate) end_s: f64,
+    pub(crate) amplitude_nm: Vec2,
 }
 
 /// The virtual patient of the simulation: a stiff contact (eq. 32) or a torque source, active
 /// in its windows.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VirtualPatient {
-    kind: PatientModelKind,
-    k_e: f64,
-    d_e: f64,
-    edge: EdgeShape,
-    edge_s: f64,
-    windows: [Window; MAX_WINDOWS],
-    n_windows: usize,
+    pub(crate) kind: PatientModelKind,
+    pub(crate) k_e: f64,
+    pub(crate) d_e: f64,
+    pub(crate) edge: EdgeShape,
+    pub(crate) edge_s: f64,
+    pub(crate) windows: [Window; MAX_WINDOWS],
+    pub(crate) n_windows: usize,
     /// Stiff contact: the engaged window and the intended posture θ_e.
-    engaged: Option<(usize, Vec2)>,
+    pub(crate) engaged: Option<(usize, Vec2)>,
     /// The learning patient's effort (model = learning only).
-    learning: Option<LearningEffort>,
+    pub(crate) learning: Option<LearningEffort>,
 }
 
 /// The learning patient's effort (module doc): its gains, its ability per movement, and the
@@ -232,6 +232,16 @@ impl VirtualPatient {
         self.windows[..self.n_windows]
             .iter()
             .position(|w| t >= w.start_s && t < w.end_s)
+    }
+
+    /// The first start or end of a window later than `t` (∞ if none): until then
+    /// [`VirtualPatient::begin_tick`] of a stiff contact, called at `t`, changes nothing.
+    pub(crate) fn next_window_boundary_s(&self, t: f64) -> f64 {
+        self.windows[..self.n_windows]
+            .iter()
+            .flat_map(|w| [w.start_s, w.end_s])
+            .filter(|&b| b > t)
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// Called by the plant at each tick boundary with the sampled state: engages or releases

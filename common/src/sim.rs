@@ -45,9 +45,9 @@ pub struct Simulation {
     pub controller: Controller,
     /// The encoders' noise, if any (between the plant and the estimator).
     pub noise: Option<AngleNoise>,
-    metrics: MetricsAccumulator,
-    dt: f64,
-    ticks: u64,
+    pub(crate) metrics: MetricsAccumulator,
+    pub(crate) dt: f64,
+    pub(crate) ticks: u64,
     /// End the run at the first protective stop (tuning uses this to save time).
     pub stop_at_protective_stop: bool,
 }

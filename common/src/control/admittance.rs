@@ -71,12 +71,12 @@ pub struct DesiredMotion {
 /// The admittance stage (eq. 19, printed or error form).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Admittance {
-    form: AdmittanceForm,
-    m_a: f64,
-    d_a: f64,
-    k_a: f64,
+    pub(crate) form: AdmittanceForm,
+    pub(crate) m_a: f64,
+    pub(crate) d_a: f64,
+    pub(crate) k_a: f64,
     /// Printed form: (θ_d, θ̇_d). Error form: (θ_d − θ_r, θ̇_d − θ̇_r).
-    state: Option<(Vec2, Vec2)>,
+    pub(crate) state: Option<(Vec2, Vec2)>,
 }
 
 impl Admittance {

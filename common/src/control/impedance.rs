@@ -141,6 +141,11 @@ impl ControlLaw for FixedImpedance {
     fn clone_box(&self) -> Box<dyn ControlLaw> {
         Box::new(*self)
     }
+
+    fn lane_form(&self) -> Option<crate::batch::LaneLaw> {
+        (self.feedback == AccelerationFeedback::NominalModel)
+            .then_some(crate::batch::LaneLaw::Fixed(*self))
+    }
 }
 
 impl ControlLaw for AdaptiveImpedance {
@@ -151,17 +156,21 @@ impl ControlLaw for AdaptiveImpedance {
     fn clone_box(&self) -> Box<dyn ControlLaw> {
         Box::new(*self)
     }
+
+    fn lane_form(&self) -> Option<crate::batch::LaneLaw> {
+        Some(crate::batch::LaneLaw::Adaptive(*self))
+    }
 }
 
 /// HIPC's fixed impedance (eq. 30), its algebraic loop resolved through the nominal model.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FixedImpedance {
-    model: RobotModel,
-    m_i: f64,
-    d_i: f64,
-    k_i: f64,
-    feedback: AccelerationFeedback,
-    last_accel: Vec2,
+    pub(crate) model: RobotModel,
+    pub(crate) m_i: f64,
+    pub(crate) d_i: f64,
+    pub(crate) k_i: f64,
+    pub(crate) feedback: AccelerationFeedback,
+    pub(crate) last_accel: Vec2,
 }
 
 impl FixedImpedance {
@@ -213,7 +222,7 @@ impl FixedImpedance {
 /// HAIPC's adaptive impedance (eq. 33): one RLS per joint fits [D̂, K̂] to τ̂_h.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdaptiveImpedance {
-    rls: [Rls2; 2],
+    pub(crate) rls: [Rls2; 2],
 }
 
 impl AdaptiveImpedance {

@@ -80,13 +80,13 @@ pub struct ControllerOutput {
 /// A controller (HIPC or HAIPC): admittance → PD + impedance → the safety shaping.
 #[derive(Debug, Clone)]
 pub struct Controller {
-    kind: ControllerKind,
-    plan: ExercisePlan,
-    admittance: Admittance,
-    pd: Pd,
-    law: Box<dyn ControlLaw>,
-    limits: Limits,
-    prev_tau: Vec2,
+    pub(crate) kind: ControllerKind,
+    pub(crate) plan: ExercisePlan,
+    pub(crate) admittance: Admittance,
+    pub(crate) pd: Pd,
+    pub(crate) law: Box<dyn ControlLaw>,
+    pub(crate) limits: Limits,
+    pub(crate) prev_tau: Vec2,
 }
 
 impl Controller {

@@ -22,6 +22,12 @@ pub trait ControlLaw: fmt::Debug + Send {
 
     /// A copy, with its state (a study clones a session's controller).
     fn clone_box(&self) -> Box<dyn ControlLaw>;
+
+    /// The law's parameters and state for the batched simulation, if it has a lane-wise
+    /// form there ([`crate::batch`]); `None` (the default) runs its sessions one by one.
+    fn lane_form(&self) -> Option<crate::batch::LaneLaw> {
+        None
+    }
 }
 
 impl Clone for Box<dyn ControlLaw> {

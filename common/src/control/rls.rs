@@ -50,8 +50,8 @@ pub struct Rls2 {
     pub sigma: Vec2,
     /// The covariance β.
     pub beta: Mat2,
-    lambda: f64,
-    projection: RlsProjection,
+    pub(crate) lambda: f64,
+    pub(crate) projection: RlsProjection,
 }
 
 impl Rls2 {

@@ -26,7 +26,7 @@ use crate::samples::{
 
 /// Relative slack on the torque-limit check of a command: the controller's shaping and the
 /// plant's compare the same f64 limit, so only rounding can differ.
-const TORQUE_LIMIT_SLACK: f64 = 1e-9;
+pub(crate) const TORQUE_LIMIT_SLACK: f64 = 1e-9;
 
 /// p(θ) of a reading: from the driver's sines and cosines of θ where it gave them.
 fn endpoint(model: &RobotModel, r: &Reading) -> Vec2 {
@@ -40,19 +40,19 @@ fn endpoint(model: &RobotModel, r: &Reading) -> Vec2 {
 /// checks, in order).
 #[derive(Debug, Clone)]
 pub struct Enforced<D> {
-    driver: D,
-    model: RobotModel,
-    limits: Limits,
-    watchdog: CommandWatchdog,
-    dt: f64,
-    tick: u64,
+    pub(crate) driver: D,
+    pub(crate) model: RobotModel,
+    pub(crate) limits: Limits,
+    pub(crate) watchdog: CommandWatchdog,
+    pub(crate) dt: f64,
+    pub(crate) tick: u64,
     /// The reading published for the current tick (always finite).
-    reading: Reading,
-    endpoint: Vec2,
-    applied: Vec2,
-    limit_flags: u8,
-    held: bool,
-    mode: PlantMode,
+    pub(crate) reading: Reading,
+    pub(crate) endpoint: Vec2,
+    pub(crate) applied: Vec2,
+    pub(crate) limit_flags: u8,
+    pub(crate) held: bool,
+    pub(crate) mode: PlantMode,
 }
 
 impl<D: Driver> Enforced<D> {

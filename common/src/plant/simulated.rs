@@ -11,15 +11,15 @@ use crate::robot::{rk4_step, sin_cos, ArmState, RobotModel, Trig, Vec2};
 /// embedded default driver.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimulatedArm {
-    model: RobotModel,
-    patient: VirtualPatient,
-    state: ArmState,
+    pub(crate) model: RobotModel,
+    pub(crate) patient: VirtualPatient,
+    pub(crate) state: ArmState,
     /// sin/cos of the angles of `state`: θ2's for the next step, both for the reading's end
     /// point.
-    trig: Trig,
-    tick: u64,
-    dt: f64,
-    substeps: u32,
+    pub(crate) trig: Trig,
+    pub(crate) tick: u64,
+    pub(crate) dt: f64,
+    pub(crate) substeps: u32,
 }
 
 impl SimulatedArm {

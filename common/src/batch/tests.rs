@@ -1,0 +1,137 @@
+//! The batch against the scalar loop, session by session, to the bit.
+
+use super::*;
+use crate::config::{ControllerKind, PatientModelKind, SessionConfig};
+use crate::sim::Perturbation;
+
+fn case1() -> SessionConfig {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/session/case1.toml");
+    SessionConfig::load(std::path::Path::new(path)).unwrap()
+}
+
+fn bits(m: &SessionMetrics) -> String {
+    // Debug prints every f64 to its shortest round-trip form: equal strings, equal bits.
+    format!("{m:?}")
+}
+
+/// Each session of `sims` run by the batch equals it run alone; returns how many the lanes
+/// ran to the end.
+fn same_as_alone(sims: Vec<Simulation>) -> usize {
+    let alone: Vec<Outcome> = sims.iter().cloned().map(run_scalar).collect();
+    let batched = run(sims);
+    for (i, (a, b)) in alone.iter().zip(&batched).enumerate() {
+        assert_eq!(bits(&a.metrics), bits(&b.metrics), "session {i}: metrics");
+        assert_eq!(
+            a.iae_desired.to_bits(),
+            b.iae_desired.to_bits(),
+            "session {i}: IAE"
+        );
+        assert_eq!(
+            a.iae_reference.to_bits(),
+            b.iae_reference.to_bits(),
+            "session {i}"
+        );
+        assert_eq!(
+            a.protective_stop, b.protective_stop,
+            "session {i}: the stop"
+        );
+    }
+    batched.iter().filter(|o| o.batched).count()
+}
+
+fn with_gains(cfg: &SessionConfig, kind: ControllerKind, kp: [f64; 2], kd: [f64; 2]) -> Simulation {
+    let mut cfg = cfg.clone();
+    let pd = cfg.controllers.pd_of_mut(kind);
+    pd.kp_nm_per_rad = kp;
+    pd.kd_nms_per_rad = kd;
+    let mut sim = Simulation::new(&cfg, kind).unwrap();
+    sim.stop_at_protective_stop = true;
+    sim
+}
+
+#[test]
+fn case1_in_lanes_is_case1_alone_for_both_controllers() {
+    let cfg = case1();
+    let mut sims = Vec::new();
+    for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
+        for k in 0..4 {
+            sims.push(with_gains(
+                &cfg,
+                kind,
+                [60.0 + 5.0 * k as f64, 40.0],
+                [8.0, 5.0 + k as f64],
+            ));
+        }
+    }
+    assert_eq!(
+        same_as_alone(sims),
+        8,
+        "all eight on the lanes' normal path"
+    );
+}
+
+#[test]
+fn a_lane_that_stops_or_limits_is_run_alone_and_its_neighbours_stay_in_lanes() {
+    let cfg = case1();
+    // Gains that hit the torque limit, one that goes unstable, and two ordinary ones.
+    let sims = vec![
+        with_gains(&cfg, ControllerKind::HIPC, [60.0, 40.0], [8.0, 5.0]),
+        with_gains(&cfg, ControllerKind::HIPC, [100.0, 100.0], [0.0, 0.0]),
+        with_gains(&cfg, ControllerKind::HIPC, [1e4, 1e4], [20.0, 20.0]),
+        with_gains(&cfg, ControllerKind::HIPC, [70.0, 30.0], [6.0, 4.0]),
+    ];
+    let alone: Vec<Outcome> = sims.iter().cloned().map(run_scalar).collect();
+    assert!(alone
+        .iter()
+        .any(|o| o.protective_stop || o.metrics.any_limit_reached()));
+    let batched = same_as_alone(sims);
+    let normal = alone
+        .iter()
+        .filter(|o| !o.metrics.any_limit_reached())
+        .count();
+    assert_eq!(
+        batched, normal,
+        "exactly the sessions on the normal path stay in lanes"
+    );
+}
+
+#[test]
+fn perturbed_sessions_noise_model_error_and_a_torque_source_in_lanes_equal_alone() {
+    let cfg = case1();
+    let mut sims = Vec::new();
+    for (i, (noise, error)) in [
+        (0.0, 0.0),
+        (1e-3, 0.0),
+        (0.0, -0.3),
+        (5e-4, 0.2),
+        (2e-4, 0.1),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
+            let p = Perturbation {
+                angle_noise_rad: noise,
+                model_error: error,
+                seed: 40 + i as u64,
+            };
+            sims.push(Simulation::perturbed(&cfg, kind, &p).unwrap());
+        }
+    }
+    let mut source = cfg.clone();
+    source.patient.model = PatientModelKind::TorqueSource;
+    for kind in [ControllerKind::HAIPC, ControllerKind::HIPC] {
+        sims.push(Simulation::new(&source, kind).unwrap());
+    }
+    assert!(same_as_alone(sims) >= 8);
+}
+
+#[test]
+fn sessions_the_lanes_do_not_cover_run_alone() {
+    let cfg = case1();
+    let mut sims = vec![Simulation::new(&cfg, ControllerKind::COMPLIANT_PD).unwrap()];
+    let mut started = Simulation::new(&cfg, ControllerKind::HIPC).unwrap();
+    started.plant.advance(None);
+    sims.push(started);
+    assert_eq!(same_as_alone(sims), 0);
+}
