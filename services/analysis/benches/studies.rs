@@ -64,7 +64,7 @@ fn tune(job: &TuneJob) -> (usize, String) {
         settings: &job.file.ga,
         bounds: &bounds,
     }
-    .run(|g| fitness.fitness(g), |_| {})
+    .run_batched(|g| fitness.fitness_batch(g), |_| {})
     .expect("the default job's settings are valid");
     let genes: Vec<String> = r.best_genes.iter().map(|g| format!("{g:.9}")).collect();
     (

@@ -29,6 +29,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
+use rehab_common::batch;
 use rehab_common::config::{
     ConfigError, ControllerKind, EdgeShape, ExerciseConfig, PatientModelKind, RlsProjection,
     SessionConfig,
@@ -653,6 +654,48 @@ pub fn run_point_with(
     grid: usize,
     point: &[(Axis, Value)],
 ) -> Row {
+    run_points(study, shared, &[(index, grid, point)]).remove(0)
+}
+
+/// As [`run_point_with`], every session run alone by the scalar loop: the reference the
+/// batch's rows equal (the tests compare the two).
+pub fn run_point_alone(
+    study: &Study,
+    shared: &SharedPlan,
+    index: usize,
+    grid: usize,
+    point: &[(Axis, Value)],
+) -> Row {
+    let mut s = point_sessions(study, shared, index, point);
+    let metrics = study
+        .controllers
+        .iter()
+        .zip(s.sims.iter_mut())
+        .map(|(&k, sim)| {
+            let m = sim.take().map(|sim| batch::run_scalar(sim).metrics);
+            (k, m.unwrap_or_else(|| empty(&s.cfg)))
+        })
+        .collect();
+    row(study, index, grid, point, &s, metrics)
+}
+
+/// A point with its index in the study and its grid's: `(index, grid, point)`.
+pub type IndexedPoint<'a> = (usize, usize, &'a [(Axis, Value)]);
+
+/// A point's sessions, one per controller of the study, before they run.
+struct PointSessions {
+    cfg: SessionConfig,
+    note: String,
+    /// One per controller, in the study's order (`None`: it did not build).
+    sims: Vec<Option<Simulation>>,
+}
+
+fn point_sessions(
+    study: &Study,
+    shared: &SharedPlan,
+    index: usize,
+    point: &[(Axis, Value)],
+) -> PointSessions {
     let (mut cfg, mut p) = study.point_config(point);
     p.seed = study
         .seed
@@ -660,18 +703,65 @@ pub fn run_point_with(
         .wrapping_add(index as u64);
     let note = raise_limits_for_torque_source(&mut cfg).join("; ");
     let plan = shared.for_session(&cfg);
-    let run = |kind| match Simulation::perturbed_with_plan(&cfg, kind, &p, plan.clone()) {
-        Ok(mut sim) => Some(sim.run(|_| {})),
-        Err(_) => None,
-    };
-    // The windows were checked at load: a session always builds.
-    let metrics: Vec<(ControllerKind, SessionMetrics)> = study
+    let sims = study
         .controllers
         .iter()
-        .map(|&k| (k, run(k).unwrap_or_else(|| empty(&cfg))))
+        .map(|&k| Simulation::perturbed_with_plan(&cfg, k, &p, plan.clone()).ok())
         .collect();
+    PointSessions { cfg, note, sims }
+}
+
+/// Runs several points: their sessions together through the batch (four at a time in SIMD
+/// lanes where it covers them; each result is the session's run alone), then a row each, in
+/// the points' order.
+pub fn run_points(study: &Study, shared: &SharedPlan, points: &[IndexedPoint<'_>]) -> Vec<Row> {
+    let mut sessions: Vec<PointSessions> = points
+        .iter()
+        .map(|&(index, _, point)| point_sessions(study, shared, index, point))
+        .collect();
+    let built: Vec<Vec<bool>> = sessions
+        .iter()
+        .map(|s| s.sims.iter().map(Option::is_some).collect())
+        .collect();
+    let all: Vec<Simulation> = sessions
+        .iter_mut()
+        .flat_map(|s| s.sims.iter_mut().filter_map(Option::take))
+        .collect();
+    let mut outcomes = batch::run(all).into_iter();
+    points
+        .iter()
+        .zip(sessions)
+        .zip(built)
+        .map(|((&(index, grid, point), s), built)| {
+            // The windows were checked at load: a session always builds.
+            let metrics: Vec<(ControllerKind, SessionMetrics)> = study
+                .controllers
+                .iter()
+                .zip(built)
+                .map(|(&k, built)| {
+                    let m = if built {
+                        outcomes.next().map(|o| o.metrics)
+                    } else {
+                        None
+                    };
+                    (k, m.unwrap_or_else(|| empty(&s.cfg)))
+                })
+                .collect();
+            row(study, index, grid, point, &s, metrics)
+        })
+        .collect()
+}
+
+fn row(
+    study: &Study,
+    index: usize,
+    grid: usize,
+    point: &[(Axis, Value)],
+    s: &PointSessions,
+    metrics: Vec<(ControllerKind, SessionMetrics)>,
+) -> Row {
     let of = |kind| metrics.iter().find(|(k, _)| *k == kind).map(|(_, m)| m);
-    let mut values = session_values(&cfg);
+    let mut values = session_values(&s.cfg);
     for (axis, v) in point {
         if let Some(slot) = values.iter_mut().find(|(a, _)| a == axis) {
             slot.1 = v.clone();
@@ -692,7 +782,7 @@ pub fn run_point_with(
             .iter()
             .map(|(k, m)| (*k, ControllerResult::of(m)))
             .collect(),
-        note,
+        note: s.note.clone(),
     }
 }
 
@@ -704,18 +794,26 @@ fn empty(cfg: &SessionConfig) -> SessionMetrics {
     .summary()
 }
 
+/// Points run together by one task of [`run`]: four points give each controller four
+/// sessions, one batch of lanes.
+const POINTS_PER_TASK: usize = 4;
+
 /// Runs every point on the current rayon pool, calling `progress` with the number done.
 pub fn run(study: &Study, progress: &(dyn Fn(usize) + Sync)) -> Vec<Row> {
     let points = study.points();
     let done = AtomicUsize::new(0);
     let shared = SharedPlan::of(study);
-    points
-        .par_iter()
+    let indexed: Vec<IndexedPoint<'_>> = points
+        .iter()
         .enumerate()
-        .map(|(i, (g, point))| {
-            let row = run_point_with(study, &shared, i, *g, point);
-            progress(done.fetch_add(1, Ordering::Relaxed) + 1);
-            row
+        .map(|(i, (g, point))| (i, *g, point.as_slice()))
+        .collect();
+    indexed
+        .par_chunks(POINTS_PER_TASK)
+        .flat_map_iter(|chunk| {
+            let rows = run_points(study, &shared, chunk);
+            progress(done.fetch_add(chunk.len(), Ordering::Relaxed) + chunk.len());
+            rows
         })
         .collect()
 }

@@ -22,10 +22,10 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use rehab_common::batch::{self, Outcome};
 use rehab_common::config::{ControllerKind, SessionConfig};
 use rehab_common::control::impedance::AccelerationFeedback;
 use rehab_common::exercise::ExercisePlan;
-use rehab_common::plant::PlantMode;
 use rehab_common::robot::RobotModel;
 use rehab_common::samples::v;
 use rehab_common::sim::Simulation;
@@ -161,6 +161,24 @@ impl Fitness {
     }
 }
 
+/// Candidates a task of the GA's pool evaluates together: one batch of SIMD lanes
+/// ([`rehab_common::batch`]).
+pub const BATCH: usize = rehab_common::batch::lanes::LANES;
+
+/// The candidates `to_eval` of the population, [`BATCH`] to a task of the current pool.
+fn evaluate<F>(fitness: &F, population: &[Vec<f64>], to_eval: &[usize]) -> Vec<Fitness>
+where
+    F: Fn(&[&[f64]]) -> Vec<Fitness> + Sync,
+{
+    to_eval
+        .par_chunks(BATCH)
+        .flat_map_iter(|chunk| {
+            let genes: Vec<&[f64]> = chunk.iter().map(|&i| population[i].as_slice()).collect();
+            fitness(&genes)
+        })
+        .collect()
+}
+
 pub struct GeneticAlgorithm<'a> {
     pub settings: &'a GaSettings,
     pub bounds: &'a [(f64, f64)],
@@ -169,9 +187,27 @@ pub struct GeneticAlgorithm<'a> {
 impl GeneticAlgorithm<'_> {
     /// Runs the GA. `fitness` must be a pure function of the genes. `on_generation` is called
     /// after every generation (for progress display). Uses the current rayon pool.
-    pub fn run<F, G>(&self, fitness: F, mut on_generation: G) -> Result<GaResult, SettingsError>
+    pub fn run<F, G>(&self, fitness: F, on_generation: G) -> Result<GaResult, SettingsError>
     where
         F: Fn(&[f64]) -> Fitness + Sync,
+        G: FnMut(&GenerationStats),
+    {
+        self.run_batched(
+            |batch: &[&[f64]]| batch.iter().map(|genes| fitness(genes)).collect(),
+            on_generation,
+        )
+    }
+
+    /// As [`GeneticAlgorithm::run`], the fitness taking the candidates [`BATCH`] at a time
+    /// (each task of the pool one batch): `fitness` must give each candidate's fitness as
+    /// alone, in order. The result is [`GeneticAlgorithm::run`]'s with the same function.
+    pub fn run_batched<F, G>(
+        &self,
+        fitness: F,
+        mut on_generation: G,
+    ) -> Result<GaResult, SettingsError>
+    where
+        F: Fn(&[&[f64]]) -> Vec<Fitness> + Sync,
         G: FnMut(&GenerationStats),
     {
         let s = self.settings;
@@ -193,10 +229,7 @@ impl GeneticAlgorithm<'_> {
 
         for generation in 0..s.generations {
             let to_eval: Vec<usize> = (0..s.population).filter(|&i| known[i].is_none()).collect();
-            let results: Vec<Fitness> = to_eval
-                .par_iter()
-                .map(|&i| fitness(&population[i]))
-                .collect();
+            let results = evaluate(&fitness, &population, &to_eval);
             let mut penalised = 0;
             for (&i, f) in to_eval.iter().zip(results) {
                 penalised += matches!(f, Fitness::Penalised(_)) as usize;
@@ -341,8 +374,8 @@ impl PdFitness {
         }
     }
 
-    /// Runs the session with the given gains: Ok(IAE) or why it was unstable.
-    pub fn evaluate(&self, genes: &[f64]) -> Result<f64, Instability> {
+    /// The session with the given gains, ready to run.
+    fn simulation(&self, genes: &[f64]) -> Result<Simulation, Instability> {
         let mut cfg = self.cfg.clone();
         let pd = cfg.controllers.pd_of_mut(self.kind);
         pd.kp_nm_per_rad = [genes[0], genes[2]];
@@ -355,23 +388,20 @@ impl PdFitness {
         )
         .map_err(|_| Instability::NonFinite)?;
         sim.stop_at_protective_stop = true;
-        let dt = cfg.control_period_s;
-        let reference = self.reference;
-        let mut iae = 0.0;
-        let m = sim.run_observed(|r, metrics| {
-            let target = match reference {
-                // p(θ_d) as the metrics computed it for this tick (the same function of the
-                // same model: the same bits as computing it here).
-                FitnessReference::Desired => metrics.endpoint_desired(),
-                FitnessReference::Exercise => v(r.command.endpoint_r),
-            };
-            let e = target - v(r.joint_state.endpoint);
-            iae += (e[0].abs() + e[1].abs()) * dt;
-        });
+        Ok(sim)
+    }
+
+    /// A run's IAE (eq. 18, against the configured reference), or why it was unstable.
+    fn judge(&self, o: &Outcome) -> Result<f64, Instability> {
+        let iae = match self.reference {
+            FitnessReference::Desired => o.iae_desired,
+            FitnessReference::Exercise => o.iae_reference,
+        };
+        let m = &o.metrics;
         if !iae.is_finite() || m.non_finite_ticks > 0 {
             return Err(Instability::NonFinite);
         }
-        if matches!(sim.plant.mode(), PlantMode::ProtectiveStop(_)) {
+        if o.protective_stop {
             return Err(Instability::ProtectiveStop);
         }
         if m.controller_limited_ticks > 0 || m.plant_limited_ticks > 0 {
@@ -380,8 +410,45 @@ impl PdFitness {
         Ok(iae)
     }
 
+    /// Runs the session with the given gains: Ok(IAE) or why it was unstable.
+    pub fn evaluate(&self, genes: &[f64]) -> Result<f64, Instability> {
+        self.judge(&batch::run_scalar(self.simulation(genes)?))
+    }
+
+    /// [`PdFitness::evaluate`] of several candidates, their sessions run together by the
+    /// batch (each the same result as alone).
+    pub fn evaluate_batch(&self, genes: &[&[f64]]) -> Vec<Result<f64, Instability>> {
+        let sims: Vec<Result<Simulation, Instability>> =
+            genes.iter().map(|g| self.simulation(g)).collect();
+        let built: Vec<Simulation> = sims
+            .iter()
+            .filter_map(|s| s.as_ref().ok().cloned())
+            .collect();
+        let mut outcomes = batch::run(built).into_iter();
+        sims.iter()
+            .map(|s| match s {
+                Ok(_) => outcomes
+                    .next()
+                    .map_or(Err(Instability::NonFinite), |o| self.judge(&o)),
+                Err(e) => Err(*e),
+            })
+            .collect()
+    }
+
     pub fn fitness(&self, genes: &[f64]) -> Fitness {
-        match self.evaluate(genes) {
+        self.to_fitness(self.evaluate(genes))
+    }
+
+    /// [`PdFitness::fitness`] of several candidates through the batch.
+    pub fn fitness_batch(&self, genes: &[&[f64]]) -> Vec<Fitness> {
+        self.evaluate_batch(genes)
+            .into_iter()
+            .map(|r| self.to_fitness(r))
+            .collect()
+    }
+
+    fn to_fitness(&self, r: Result<f64, Instability>) -> Fitness {
+        match r {
             Ok(f) => Fitness::Value(f),
             Err(_) => Fitness::Penalised(self.penalty),
         }

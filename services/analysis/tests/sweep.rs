@@ -411,3 +411,53 @@ axes = [{ axis = "patient_amplitude_nm", values = [2.0, 3.0] }]
         assert!(e.contains("controllers") && e.contains(rule), "{e}");
     }
 }
+
+#[test]
+fn the_batched_sweep_equals_every_session_run_alone() {
+    // Points the lanes keep to the end and points they hand back (an unstable observer, a
+    // stiffness that reaches a limit), a torque source, noise and model errors.
+    let f = StudyFile::new(
+        "batched",
+        r#"
+duration_s = 8.0
+[[grid]]
+name = "stiffness"
+axes = [{ axis = "contact_stiffness_nm_per_rad", values = [1.0, 100.0, 10000.0] }]
+[[grid]]
+name = "model"
+axes = [
+  { axis = "patient_model", values = ["stiff_contact", "torque_source"] },
+  { axis = "patient_amplitude_nm", values = [2.0, 6.0] },
+]
+[[grid]]
+name = "noise_x_error"
+axes = [
+  { axis = "angle_noise_rad", values = [0.0, 1e-3] },
+  { axis = "model_error", values = [-0.5, 0.3] },
+]
+[[grid]]
+name = "eso"
+axes = [{ axis = "eso_bandwidth_factor", values = [6.0, 100.0] }]
+"#,
+    );
+    let study = f.load();
+    let rows = run_on(2, &study);
+    let shared = sweep::SharedPlan::of(&study);
+    let points = study.points();
+    assert_eq!(rows.len(), points.len());
+    let mut unstable = 0;
+    for (i, ((g, point), row)) in points.iter().zip(&rows).enumerate() {
+        let alone = sweep::run_point_alone(&study, &shared, i, *g, point);
+        // Debug prints every f64 in its shortest round-trip form: equal text, equal bits.
+        assert_eq!(
+            format!("{row:?}"),
+            format!("{alone:?}"),
+            "point {i}: {point:?}"
+        );
+        unstable += row.results.iter().filter(|(_, r)| r.unstable()).count();
+    }
+    assert!(
+        unstable > 0,
+        "the study must include sessions the lanes hand back"
+    );
+}

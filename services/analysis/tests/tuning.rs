@@ -178,3 +178,41 @@ fn an_aan_controller_is_tuned_through_its_own_pd() {
     );
     assert!(b < a, "stiffer gains must track better: {a} vs {b}");
 }
+
+#[test]
+fn the_batched_ga_equals_the_ga_one_candidate_at_a_time() {
+    let mut job = job();
+    // A box with stable and unstable candidates, so that some sessions leave the lanes.
+    job.file.bounds.kp_nm_per_rad = [[0.0, 1.0e5], [0.0, 1.0e5]];
+    job.file.bounds.kd_nms_per_rad = [[0.0, 5.0e3], [0.0, 5.0e3]];
+    job.file.ga.population = 14;
+    job.file.ga.generations = 4;
+    let fitness = job.fitness();
+    let bounds = job.file.bounds.genes();
+    let ga = GeneticAlgorithm {
+        settings: &job.file.ga,
+        bounds: &bounds,
+    };
+    let alone = ga.run(|g| fitness.fitness(g), |_| {}).unwrap();
+    let batched = ga
+        .run_batched(|g| fitness.fitness_batch(g), |_| {})
+        .unwrap();
+    assert_eq!(alone, batched);
+    assert!(
+        alone.penalised > 0 && alone.penalised < alone.evaluations,
+        "{} of {} penalised",
+        alone.penalised,
+        alone.evaluations
+    );
+    // Candidate by candidate too, the reasons included.
+    let genes = [
+        paper_genes(&job),
+        [1.0e5, 5.0e3, 1.0e5, 5.0e3],
+        [60.0, 9.0, 35.0, 7.0],
+        [1.0, 0.1, 1.0, 0.1],
+        [80.0, 12.0, 50.0, 9.0],
+    ];
+    let refs: Vec<&[f64]> = genes.iter().map(|g| g.as_slice()).collect();
+    let each: Vec<_> = genes.iter().map(|g| fitness.evaluate(g)).collect();
+    assert_eq!(fitness.evaluate_batch(&refs), each);
+}

@@ -54,8 +54,8 @@ pub fn run(
             settings: ga,
             bounds: &bounds,
         }
-        .run(
-            |genes| fitness.fitness(genes),
+        .run_batched(
+            |genes| fitness.fitness_batch(genes),
             |g| {
                 bar.set_message(format!(
                     "best {:.6}  median {:.6}  penalised {}",
