@@ -135,3 +135,24 @@ fn sessions_the_lanes_do_not_cover_run_alone() {
     sims.push(started);
     assert_eq!(same_as_alone(sims), 0);
 }
+
+#[test]
+fn haipc_with_forgetting_and_projection_in_lanes_equals_alone() {
+    use crate::control::rls::RlsProjection;
+    let cfg = case1();
+    let mut sims = Vec::new();
+    for (lambda, projection) in [
+        (0.99, RlsProjection::NonNegative),
+        (0.95, RlsProjection::None),
+        (1.0, RlsProjection::NonNegative),
+        (0.9995, RlsProjection::None),
+        (1.0, RlsProjection::None),
+        (0.999, RlsProjection::NonNegative),
+    ] {
+        let mut c = cfg.clone();
+        c.controllers.rls.forgetting_factor = lambda;
+        c.controllers.rls.projection = projection;
+        sims.push(Simulation::new(&c, ControllerKind::HAIPC).unwrap());
+    }
+    assert!(same_as_alone(sims) >= 4);
+}

@@ -164,12 +164,19 @@ fn rls_update(sigma: &mut P, beta: &mut [F4; 4], lambda: F4, phi: &P, y: F4) {
     let gain = [bp[0] / denom, bp[1] / denom];
     let residual = y - ((0.0 + phi[0] * sigma[0]) + phi[1] * sigma[1]);
     let s = [sigma[0] + gain[0] * residual, sigma[1] + gain[1] * residual];
-    let nb = [
-        (b00 - gain[0] * bp[0]) / lambda,
-        (b01 - gain[0] * bp[1]) / lambda,
-        (b10 - gain[1] * bp[0]) / lambda,
-        (b11 - gain[1] * bp[1]) / lambda,
+    let mut nb = [
+        b00 - gain[0] * bp[0],
+        b01 - gain[0] * bp[1],
+        b10 - gain[1] * bp[0],
+        b11 - gain[1] * bp[1],
     ];
+    // x / 1 is x to the bit (NaN stays NaN): without forgetting, the division is skipped.
+    let l = lambda.0;
+    if (l[0] != 1.0) | (l[1] != 1.0) | (l[2] != 1.0) | (l[3] != 1.0) {
+        for b in nb.iter_mut() {
+            *b = *b / lambda;
+        }
+    }
     // Rls2 keeps σ and β unless all six are finite: x − x is 0 exactly when x is finite.
     let residue = s[0].residue()
         + s[1].residue()
