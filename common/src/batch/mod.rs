@@ -3,11 +3,12 @@
 //!
 //! A lane runs the same stages in the same order as the scalar loop — plant (RK4 + patient,
 //! behind the enforcement layer's checks), ESO, controller (admittance → PD + impedance →
-//! the limits), metrics — on the path every check passes: running, every field of every
-//! sample plausible, no limit shaping a torque, no state limit reached. Every check is made,
-//! per lane, per tick. A lane whose session leaves that path (a stop, a limit, a corrupt
-//! value) is set aside and its session run again from its start by the scalar loop, which
-//! then takes the stop exactly as a session alone would. Sessions the lanes do not cover
+//! the limits' shaping), metrics — on the path where the session runs on: every field of
+//! every sample plausible, the command within what the plant accepts unshaped, no state
+//! limit reached. Every check is made, per lane, per tick. A lane whose session leaves that
+//! path (a stop, a corrupt value, a command the plant would clamp) is set aside and its
+//! session run again from its start by the scalar loop, which then takes the stop exactly as
+//! a session alone would. Sessions the lanes do not cover
 //! (other laws, the lumped ESO, HIPC's delayed feedback, sessions already started) run
 //! scalar from the start. So the outcome of every session is the scalar loop's, whichever
 //! path ran it, and tests hold both paths to it.

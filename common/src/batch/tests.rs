@@ -71,27 +71,41 @@ fn case1_in_lanes_is_case1_alone_for_both_controllers() {
 }
 
 #[test]
-fn a_lane_that_stops_or_limits_is_run_alone_and_its_neighbours_stay_in_lanes() {
+fn a_lane_that_stops_is_run_alone_and_one_the_limits_shape_stays_in_lanes() {
     let cfg = case1();
-    // Gains that hit the torque limit, one that goes unstable, and two ordinary ones.
+    // Gains the limits shape, one that goes unstable, and two ordinary ones.
     let sims = vec![
         with_gains(&cfg, ControllerKind::HIPC, [60.0, 40.0], [8.0, 5.0]),
         with_gains(&cfg, ControllerKind::HIPC, [100.0, 100.0], [0.0, 0.0]),
         with_gains(&cfg, ControllerKind::HIPC, [1e4, 1e4], [20.0, 20.0]),
         with_gains(&cfg, ControllerKind::HIPC, [70.0, 30.0], [6.0, 4.0]),
     ];
+    // And a slow torque rate limit, which the controller's shaping meets at the windows.
+    let mut slow = cfg.clone();
+    slow.limits.torque_rate_limit_nm_per_s = 30.0;
+    let mut sims = sims;
+    for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
+        sims.push(Simulation::new(&slow, kind).unwrap());
+    }
     let alone: Vec<Outcome> = sims.iter().cloned().map(run_scalar).collect();
-    assert!(alone
-        .iter()
-        .any(|o| o.protective_stop || o.metrics.any_limit_reached()));
+    assert!(alone.iter().any(|o| o.protective_stop));
+    let shaped = |o: &&Outcome| {
+        !o.protective_stop
+            && o.metrics.controller_limited_ticks > 0
+            && o.metrics.plant_limited_ticks == 0
+    };
+    assert!(
+        alone.iter().any(|o| shaped(&o)),
+        "a session the limits shape"
+    );
     let batched = same_as_alone(sims);
-    let normal = alone
+    let running_on = alone
         .iter()
-        .filter(|o| !o.metrics.any_limit_reached())
+        .filter(|o| !o.protective_stop && o.metrics.plant_limited_ticks == 0)
         .count();
     assert_eq!(
-        batched, normal,
-        "exactly the sessions on the normal path stay in lanes"
+        batched, running_on,
+        "exactly the sessions that run on stay in lanes"
     );
 }
 

@@ -28,6 +28,30 @@ impl TorqueLimits {
         }
     }
 
+    /// [`Limits::shape`] of a finite `tau` against `prev`: the rate limit, then the torque
+    /// limit, each a clamp; and per lane whether any shaped it (the command's limit flags).
+    #[inline(always)]
+    fn shape(&self, tau: &P, prev: &P) -> (P, M4) {
+        let mut out = *tau;
+        let mut shaped = [false; LANES];
+        for j in 0..2 {
+            let lo = prev[j] - self.max_step;
+            let hi = prev[j] + self.max_step;
+            let lim = self.torque_nm[j];
+            let t = out[j];
+            let (below, above) = (lt(t, lo), lt(hi, t));
+            let rated = F4::select(below, lo, F4::select(above, hi, t));
+            let over = lt(lim, rated.abs());
+            let (below, above) = (lt(rated, -lim), lt(lim, rated));
+            let clamped = F4::select(below, -lim, F4::select(above, lim, rated));
+            out[j] = F4::select(over, clamped, rated);
+            for l in 0..LANES {
+                shaped[l] |= below_or_above(t.0[l], lo.0[l], hi.0[l]) | over[l];
+            }
+        }
+        (out, shaped)
+    }
+
     /// Flags the lanes whose `tau` the shaping would change (a rate or a torque limit).
     #[inline(always)]
     fn check(&self, off: &mut M4, tau: &P, prev: &P) {
@@ -39,6 +63,18 @@ impl TorqueLimits {
             *off = crate::batch::lanes::any_of(*off, [bad(0), bad(1), bad(2), bad(3)]);
         }
     }
+}
+
+/// `a < b` lane-wise.
+#[inline(always)]
+fn lt(a: F4, b: F4) -> M4 {
+    let (a, b) = (a.0, b.0);
+    [a[0] < b[0], a[1] < b[1], a[2] < b[2], a[3] < b[3]]
+}
+
+#[inline(always)]
+fn below_or_above(t: f64, lo: f64, hi: f64) -> bool {
+    (t < lo) | (t > hi)
 }
 
 /// The simulated arm behind the enforcement layer.

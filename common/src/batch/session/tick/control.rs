@@ -32,6 +32,8 @@ enum Law {
 /// What the controller commands at tick k (the command's value fields).
 pub(in crate::batch) struct Command {
     pub(super) tau: P,
+    /// Lanes whose τ the controller's limits shaped (a limit flag set).
+    pub(super) shaped: M4,
     pub(super) theta_r: P,
     pub(super) endpoint_r: P,
     pub(super) theta_d: P,
@@ -296,10 +298,11 @@ impl Control {
         for t in &tau {
             *off = crate::batch::lanes::any_of(*off, t.non_finite());
         }
-        self.limits.check(off, &tau, &self.prev_tau);
+        let (tau, shaped) = self.limits.shape(&tau, &self.prev_tau);
         self.prev_tau = tau;
         Command {
             tau,
+            shaped,
             theta_r,
             endpoint_r,
             theta_d,

@@ -27,6 +27,8 @@ pub(super) struct Metrics {
     k_hat_range: [P; 2],
     iae_desired: F4,
     iae_reference: F4,
+    /// Per lane, the ticks whose command the controller's limits shaped.
+    controller_limited_ticks: [u64; LANES],
 }
 
 #[inline(always)]
@@ -57,6 +59,7 @@ impl Metrics {
             k_hat_range: [range; 2],
             iae_desired: zero,
             iae_reference: zero,
+            controller_limited_ticks: [0; LANES],
         }
     }
 
@@ -64,6 +67,9 @@ impl Metrics {
     pub(super) fn step(&mut self, plant: &Plant, est: &Estimator, cmd: &Command) {
         let dt = self.dt;
         self.ticks += 1;
+        for (count, &shaped) in self.controller_limited_ticks.iter_mut().zip(&cmd.shaped) {
+            *count += shaped as u64;
+        }
         let tau = &cmd.tau;
         self.control_torque = self.control_torque + (tau[0].abs() + tau[1].abs());
         let err: P = pair(|j| plant.tau_h_true[j] - est.tau_h_hat[j]);
@@ -115,6 +121,7 @@ impl Metrics {
             peak_impedance_torque: at(&self.peak_impedance_torque),
             d_hat_range: range(&self.d_hat_range),
             k_hat_range: range(&self.k_hat_range),
+            controller_limited_ticks: self.controller_limited_ticks[l],
             ..sim.metrics
         };
         debug_assert!(l < LANES);
