@@ -103,13 +103,6 @@ fn one_by_one(off: &mut M4, fields: &[&P]) {
     }
 }
 
-#[inline(always)]
-fn flag(off: &mut M4, cond: impl Fn(usize) -> bool) {
-    for (l, o) in off.iter_mut().enumerate() {
-        *o |= cond(l);
-    }
-}
-
 /// M(θ) and C(θ, θ̇)'s constants lane-wise ([`MassCoefficients`]).
 #[derive(Clone, Copy)]
 struct Mass {

@@ -2,9 +2,9 @@
 //! estimator (after the encoders' noise), controller, metrics, plant.
 
 use super::{
-    flag, implausible, lanes_of, pair, pair_at, pair_of, sin_cos_offset, solve2, Mass, Trig4, P,
+    implausible, lanes_of, pair, pair_at, pair_of, sin_cos_offset, solve2, Mass, Trig4, P,
 };
-use crate::batch::lanes::{sin_cos4, F4, LANES, M4};
+use crate::batch::lanes::{any_of, sin_cos4, F4, LANES, M4};
 use crate::batch::Outcome;
 use crate::exercise::ExercisePlan;
 use crate::patient::VirtualPatient;
@@ -30,24 +30,37 @@ impl TorqueLimits {
 
     /// [`Limits::shape`] of a finite `tau` against `prev`: the rate limit, then the torque
     /// limit, each a clamp; and per lane whether any shaped it (the command's limit flags).
+    /// Most ticks no limit acts: then only the comparisons are made.
     #[inline(always)]
     fn shape(&self, tau: &P, prev: &P) -> (P, M4) {
+        let mut hit = [false; LANES];
+        for j in 0..2 {
+            let (lo, hi) = (prev[j] - self.max_step, prev[j] + self.max_step);
+            let rate = any_of(lt(tau[j], lo), lt(hi, tau[j]));
+            hit = any_of(hit, any_of(rate, lt(self.torque_nm[j], tau[j].abs())));
+        }
+        if hit[0] | hit[1] | hit[2] | hit[3] {
+            self.clamp(tau, prev)
+        } else {
+            (*tau, hit)
+        }
+    }
+
+    /// The clamps of [`Limits::shape`] (`f64::clamp`: below the bound, the bound; above it,
+    /// the other), where a limit acts in some lane.
+    #[cold]
+    #[inline(never)]
+    fn clamp(&self, tau: &P, prev: &P) -> (P, M4) {
         let mut out = *tau;
         let mut shaped = [false; LANES];
         for j in 0..2 {
-            let lo = prev[j] - self.max_step;
-            let hi = prev[j] + self.max_step;
+            let (lo, hi) = (prev[j] - self.max_step, prev[j] + self.max_step);
             let lim = self.torque_nm[j];
-            let t = out[j];
-            let (below, above) = (lt(t, lo), lt(hi, t));
-            let rated = F4::select(below, lo, F4::select(above, hi, t));
-            let over = lt(lim, rated.abs());
-            let (below, above) = (lt(rated, -lim), lt(lim, rated));
-            let clamped = F4::select(below, -lim, F4::select(above, lim, rated));
-            out[j] = F4::select(over, clamped, rated);
-            for l in 0..LANES {
-                shaped[l] |= below_or_above(t.0[l], lo.0[l], hi.0[l]) | over[l];
-            }
+            let (below, above) = (lt(tau[j], lo), lt(hi, tau[j]));
+            let rated = F4::select(below, lo, F4::select(above, hi, tau[j]));
+            let (under, over) = (lt(rated, -lim), lt(lim, rated));
+            out[j] = F4::select(under, -lim, F4::select(over, lim, rated));
+            shaped = any_of(shaped, any_of(any_of(below, above), any_of(under, over)));
         }
         (out, shaped)
     }
@@ -56,11 +69,9 @@ impl TorqueLimits {
     #[inline(always)]
     fn check(&self, off: &mut M4, tau: &P, prev: &P) {
         for j in 0..2 {
-            let (t, lim) = (tau[j].0, self.torque_nm[j].0);
-            let lo = (prev[j] - self.max_step).0;
-            let hi = (prev[j] + self.max_step).0;
-            let bad = |l: usize| (t[l] < lo[l]) | (t[l] > hi[l]) | (t[l].abs() > lim[l]);
-            *off = crate::batch::lanes::any_of(*off, [bad(0), bad(1), bad(2), bad(3)]);
+            let (lo, hi) = (prev[j] - self.max_step, prev[j] + self.max_step);
+            let rate = any_of(lt(tau[j], lo), lt(hi, tau[j]));
+            *off = any_of(*off, any_of(rate, lt(self.torque_nm[j], tau[j].abs())));
         }
     }
 }
@@ -70,11 +81,6 @@ impl TorqueLimits {
 fn lt(a: F4, b: F4) -> M4 {
     let (a, b) = (a.0, b.0);
     [a[0] < b[0], a[1] < b[1], a[2] < b[2], a[3] < b[3]]
-}
-
-#[inline(always)]
-fn below_or_above(t: f64, lo: f64, hi: f64) -> bool {
-    (t < lo) | (t > hi)
 }
 
 /// The simulated arm behind the enforcement layer.
@@ -238,7 +244,7 @@ impl Plant {
     fn advance(&mut self, off: &mut M4, cmd: &Command) {
         let tau = cmd.tau;
         for (t, limit) in tau.iter().zip(&self.command_limit) {
-            flag(off, |l| t.0[l].abs() > limit.0[l]);
+            *off = any_of(*off, lt(*limit, t.abs()));
         }
         self.limits.check(off, &tau, &self.applied);
         self.applied = tau;
@@ -306,7 +312,7 @@ impl Plant {
                 (x[l] >= x_lo[l]) & (x[l] <= x_hi[l]) & (y[l] >= y_lo[l]) & (y[l] <= y_hi[l]);
             non_finite[l] | (w0[l] > speed[l]) | (w1[l] > speed[l]) | !inside
         };
-        *off = crate::batch::lanes::any_of(*off, [bad(0), bad(1), bad(2), bad(3)]);
+        *off = any_of(*off, [bad(0), bad(1), bad(2), bad(3)]);
     }
 }
 
