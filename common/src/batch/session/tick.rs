@@ -471,3 +471,34 @@ fn run_lanes_here(sims: &[&Simulation]) -> [Option<Outcome>; LANES] {
     }
     std::array::from_fn(|l| (!off[l]).then(|| metrics.outcome(sims[l], l)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{ControllerKind, SessionConfig};
+
+    /// The lanes compiled for the baseline CPU give what the AVX2 build gives, to the bit
+    /// (a robot PC without AVX2 runs the former).
+    #[test]
+    fn the_portable_lanes_equal_the_avx2_lanes() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/session/case1.toml");
+        let cfg = SessionConfig::load(std::path::Path::new(path)).unwrap();
+        for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
+            let sims: Vec<Simulation> = (0..LANES)
+                .map(|k| {
+                    let mut c = cfg.clone();
+                    c.controllers.pd_of_mut(kind).kp_nm_per_rad[1] += 3.0 * k as f64;
+                    Simulation::new(&c, kind).unwrap()
+                })
+                .collect();
+            let refs: Vec<&Simulation> = sims.iter().collect();
+            let portable = run_lanes_here(&refs);
+            assert!(
+                portable.iter().all(Option::is_some),
+                "every lane ran to the end"
+            );
+            // Debug prints every f64 in its shortest round-trip form: equal text, equal bits.
+            assert_eq!(format!("{portable:?}"), format!("{:?}", run_lanes(&refs)));
+        }
+    }
+}
