@@ -14,7 +14,8 @@ use crate::safety::Limits;
 use crate::sensor::AngleNoise;
 use crate::sim::Simulation;
 
-/// The torque limits of one stage ([`Limits::shape`]'s conditions; the lanes only test them).
+/// The torque limits of one stage ([`Limits::shape`]): the controller shapes its command
+/// with them; the plant tests the command against its own.
 struct TorqueLimits {
     torque_nm: P,
     max_step: F4,
@@ -28,17 +29,25 @@ impl TorqueLimits {
         }
     }
 
-    /// [`Limits::shape`] of a finite `tau` against `prev`: the rate limit, then the torque
-    /// limit, each a clamp; and per lane whether any shaped it (the command's limit flags).
-    /// Most ticks no limit acts: then only the comparisons are made.
+    /// The lanes where the shaping would change a finite `tau`: beyond the rate limit from
+    /// `prev`, or beyond the torque limit.
     #[inline(always)]
-    fn shape(&self, tau: &P, prev: &P) -> (P, M4) {
+    fn acts(&self, tau: &P, prev: &P) -> M4 {
         let mut hit = [false; LANES];
         for j in 0..2 {
             let (lo, hi) = (prev[j] - self.max_step, prev[j] + self.max_step);
             let rate = any_of(lt(tau[j], lo), lt(hi, tau[j]));
             hit = any_of(hit, any_of(rate, lt(self.torque_nm[j], tau[j].abs())));
         }
+        hit
+    }
+
+    /// [`Limits::shape`] of a finite `tau` against `prev`: the rate limit, then the torque
+    /// limit, each a clamp; and per lane whether any shaped it (the command's limit flags).
+    /// Most ticks no limit acts: then only the comparisons are made.
+    #[inline(always)]
+    fn shape(&self, tau: &P, prev: &P) -> (P, M4) {
+        let hit = self.acts(tau, prev);
         if hit[0] | hit[1] | hit[2] | hit[3] {
             self.clamp(tau, prev)
         } else {
@@ -63,16 +72,6 @@ impl TorqueLimits {
             shaped = any_of(shaped, any_of(any_of(below, above), any_of(under, over)));
         }
         (out, shaped)
-    }
-
-    /// Flags the lanes whose `tau` the shaping would change (a rate or a torque limit).
-    #[inline(always)]
-    fn check(&self, off: &mut M4, tau: &P, prev: &P) {
-        for j in 0..2 {
-            let (lo, hi) = (prev[j] - self.max_step, prev[j] + self.max_step);
-            let rate = any_of(lt(tau[j], lo), lt(hi, tau[j]));
-            *off = any_of(*off, any_of(rate, lt(self.torque_nm[j], tau[j].abs())));
-        }
     }
 }
 
@@ -246,7 +245,7 @@ impl Plant {
         for (t, limit) in tau.iter().zip(&self.command_limit) {
             *off = any_of(*off, lt(*limit, t.abs()));
         }
-        self.limits.check(off, &tau, &self.applied);
+        *off = any_of(*off, self.limits.acts(&tau, &self.applied));
         self.applied = tau;
         let t0 = self.tick as f64 * self.dt;
         let h = self.dt / self.substeps as f64;
