@@ -418,19 +418,26 @@ impl PdFitness {
     /// [`PdFitness::evaluate`] of several candidates, their sessions run together by the
     /// batch (each the same result as alone).
     pub fn evaluate_batch(&self, genes: &[&[f64]]) -> Vec<Result<f64, Instability>> {
-        let sims: Vec<Result<Simulation, Instability>> =
-            genes.iter().map(|g| self.simulation(g)).collect();
-        let built: Vec<Simulation> = sims
-            .iter()
-            .filter_map(|s| s.as_ref().ok().cloned())
-            .collect();
+        // Per candidate, why its session did not build (None: it built and is in `built`).
+        let mut failed = Vec::with_capacity(genes.len());
+        let mut built = Vec::with_capacity(genes.len());
+        for g in genes {
+            match self.simulation(g) {
+                Ok(sim) => {
+                    built.push(sim);
+                    failed.push(None);
+                }
+                Err(e) => failed.push(Some(e)),
+            }
+        }
         let mut outcomes = batch::run(built).into_iter();
-        sims.iter()
-            .map(|s| match s {
-                Ok(_) => outcomes
+        failed
+            .into_iter()
+            .map(|f| match f {
+                Some(e) => Err(e),
+                None => outcomes
                     .next()
                     .map_or(Err(Instability::NonFinite), |o| self.judge(&o)),
-                Err(e) => Err(*e),
             })
             .collect()
     }
