@@ -8,10 +8,10 @@
 //! limit reached. Every check is made, per lane, per tick. A lane whose session leaves that
 //! path (a stop, a corrupt value, a command the plant would clamp) is set aside and its
 //! session run again from its start by the scalar loop, which then takes the stop exactly as
-//! a session alone would. Sessions the lanes do not cover
-//! (other laws, the lumped ESO, HIPC's delayed feedback, sessions already started) run
-//! scalar from the start. So the outcome of every session is the scalar loop's, whichever
-//! path ran it, and tests hold both paths to it.
+//! a session alone would. Sessions the lanes do not cover (other laws, the lumped ESO,
+//! HIPC's delayed feedback, sessions already started) run scalar from the start. So the
+//! outcome of every session is the scalar loop's, whichever path ran it, and tests hold
+//! both paths to it.
 
 pub mod lanes;
 mod session;
