@@ -244,10 +244,11 @@ pub fn sin_cos4(x: F4) -> (F4, F4) {
         let inside = (a[i] >= TINY) & (a[i] < PI5_4);
         inside & !((a[i] >= f1) & (a[i] < t1)) & !((a[i] >= f2) & (a[i] < t2))
     };
-    if in_range(0) & in_range(1) & in_range(2) & in_range(3) {
+    let covered = [in_range(0), in_range(1), in_range(2), in_range(3)];
+    if covered[0] & covered[1] & covered[2] & covered[3] {
         (sin, cos)
     } else {
-        scalar_where_out_of_range(x, sin, cos)
+        scalar_where_not(covered, x, sin, cos)
     }
 }
 
@@ -255,13 +256,9 @@ pub fn sin_cos4(x: F4) -> (F4, F4) {
 /// beyond 5π/4, or at a cancellation word; kept out of line so the common path stays vector).
 #[cold]
 #[inline(never)]
-fn scalar_where_out_of_range(x: F4, mut sin: F4, mut cos: F4) -> (F4, F4) {
-    for i in 0..LANES {
-        let a = x.0[i].abs();
-        let cancels = CANCELLATION.iter().any(|&(from, to)| a >= from && a < to);
-        if !(TINY..PI5_4).contains(&a) || cancels {
-            (sin.0[i], cos.0[i]) = sin_cos(x.0[i]);
-        }
+fn scalar_where_not(covered: M4, x: F4, mut sin: F4, mut cos: F4) -> (F4, F4) {
+    for i in (0..LANES).filter(|&i| !covered[i]) {
+        (sin.0[i], cos.0[i]) = sin_cos(x.0[i]);
     }
     (sin, cos)
 }

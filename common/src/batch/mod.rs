@@ -73,45 +73,34 @@ pub fn run_scalar(mut sim: Simulation) -> Outcome {
 /// The outcomes are in the sessions' order and each is [`run_scalar`]'s.
 pub fn run(sims: Vec<Simulation>) -> Vec<Outcome> {
     let mut out: Vec<Option<Outcome>> = vec![None; sims.len()];
-    let mut pending: Vec<(usize, Simulation)> = Vec::new();
+    // Sessions waiting for a full group, by what they must share.
+    let mut groups: Vec<(session::Key, Vec<(usize, Simulation)>)> = Vec::new();
     for (i, sim) in sims.into_iter().enumerate() {
-        match session::key(&sim) {
-            None => out[i] = Some(run_scalar(sim)),
-            Some(key) => {
-                pending.push((i, sim));
-                let same: Vec<usize> = (0..pending.len())
-                    .filter(|&j| session::key(&pending[j].1) == Some(key))
-                    .collect();
-                if same.len() == LANES {
-                    let group: Vec<(usize, Simulation)> =
-                        take(&mut pending, &same).into_iter().collect();
-                    run_group(group, &mut out);
-                }
+        let Some(key) = session::key(&sim) else {
+            out[i] = Some(run_scalar(sim));
+            continue;
+        };
+        let g = match groups.iter().position(|(k, _)| *k == key) {
+            Some(g) => g,
+            None => {
+                groups.push((key, Vec::with_capacity(LANES)));
+                groups.len() - 1
             }
+        };
+        groups[g].1.push((i, sim));
+        if groups[g].1.len() == LANES {
+            run_group(std::mem::take(&mut groups[g].1), &mut out);
         }
     }
     // What is left forms partial groups (their idle lanes repeat a session).
-    while let Some((_, first)) = pending.first() {
-        let key = session::key(first);
-        let same: Vec<usize> = (0..pending.len())
-            .filter(|&j| session::key(&pending[j].1) == key)
-            .take(LANES)
-            .collect();
-        let group = take(&mut pending, &same);
-        run_group(group, &mut out);
+    for (_, group) in groups {
+        if !group.is_empty() {
+            run_group(group, &mut out);
+        }
     }
     out.into_iter()
         .map(|o| o.expect("every session ran"))
         .collect()
-}
-
-/// Removes the entries at `indices` (ascending) from `from`, in order.
-fn take<T>(from: &mut Vec<T>, indices: &[usize]) -> Vec<T> {
-    let mut taken = Vec::with_capacity(indices.len());
-    for (removed, &i) in indices.iter().enumerate() {
-        taken.push(from.remove(i - removed));
-    }
-    taken
 }
 
 fn run_group(group: Vec<(usize, Simulation)>, out: &mut [Option<Outcome>]) {

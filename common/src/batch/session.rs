@@ -210,7 +210,7 @@ fn sin_cos_offset(s: F4, c: F4, theta: F4, delta: F4) -> (F4, F4) {
     let d = delta.abs().0;
     let big = [d[0] > 1e-2, d[1] > 1e-2, d[2] > 1e-2, d[3] > 1e-2];
     if big[0] | big[1] | big[2] | big[3] {
-        libm_where_big(theta, delta, sin, cos)
+        libm_where(big, theta, delta, sin, cos)
     } else {
         (sin, cos)
     }
@@ -220,11 +220,9 @@ fn sin_cos_offset(s: F4, c: F4, theta: F4, delta: F4) -> (F4, F4) {
 /// line so the common path stays vector).
 #[cold]
 #[inline(never)]
-fn libm_where_big(theta: F4, delta: F4, mut sin: F4, mut cos: F4) -> (F4, F4) {
-    for l in 0..LANES {
-        if delta.0[l].abs() > 1e-2 {
-            (sin.0[l], cos.0[l]) = sin_cos(theta.0[l] + delta.0[l]);
-        }
+fn libm_where(big: M4, theta: F4, delta: F4, mut sin: F4, mut cos: F4) -> (F4, F4) {
+    for l in (0..LANES).filter(|&l| big[l]) {
+        (sin.0[l], cos.0[l]) = sin_cos(theta.0[l] + delta.0[l]);
     }
     (sin, cos)
 }

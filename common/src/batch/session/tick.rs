@@ -323,9 +323,9 @@ struct Estimator {
     theta_hat: P,
     theta_hat_dot: P,
     dist: P,
-    prev: (F4, F4),
     tau_h_hat: P,
-    /// sin/cos of the measured θ2 (HIPC's model takes the same).
+    /// sin/cos of the measured θ2: this tick's for HIPC's model and τ̂_h, the next tick's
+    /// M̂(θ_{k−1}) and Ĉ.
     sc2: (F4, F4),
 }
 
@@ -339,9 +339,8 @@ impl Estimator {
             theta_hat: [F4::default(); 2],
             theta_hat_dot: [F4::default(); 2],
             dist: [F4::default(); 2],
-            prev: (F4::splat(0.0), F4::splat(1.0)),
             tau_h_hat: [F4::default(); 2],
-            sc2: (F4::default(), F4::default()),
+            sc2: (F4::splat(0.0), F4::splat(1.0)),
         }
     }
 
@@ -354,7 +353,7 @@ impl Estimator {
             self.theta_hat_dot = [F4::splat(0.0); 2];
             self.dist = [F4::splat(0.0); 2];
         } else {
-            let (s2, c2) = self.prev;
+            let (s2, c2) = self.sc2;
             let (m11, m12, m22) = self.mass.matrix(s2);
             let bias = self.mass.bias(c2, &self.theta_hat_dot);
             let rhs = [applied[0] - bias[0], applied[1] - bias[1]];
@@ -371,7 +370,6 @@ impl Estimator {
             }
         }
         self.sc2 = sc2.unwrap_or_else(|| sin_cos4(theta[1]));
-        self.prev = self.sc2;
         self.tau_h_hat = self.mass.times(self.sc2.0, &self.dist);
     }
 }

@@ -341,12 +341,7 @@ impl Store {
 
     /// Opens (creating) a SQLite file and migrates it to the current schema.
     pub fn open(path: &Path) -> anyhow::Result<Store> {
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir)
-                .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
-        }
-        let db = Connection::open(path)
-            .map_err(|e| anyhow::anyhow!("cannot open the database {}: {e}", path.display()))?;
+        let db = sql::open_sqlite_file(path, "cannot open the database")?;
         Store::sqlite(db).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 

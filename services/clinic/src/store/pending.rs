@@ -60,12 +60,7 @@ pub struct Pending {
 
 impl Pending {
     pub fn open(path: &Path) -> anyhow::Result<Pending> {
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir)
-                .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
-        }
-        let db = Connection::open(path)
-            .map_err(|e| anyhow::anyhow!("the local queue {}: {e}", path.display()))?;
+        let db = super::sql::open_sqlite_file(path, "the local queue")?;
         db.pragma_update(None, "journal_mode", "WAL")?;
         db.pragma_update(None, "synchronous", "FULL")?;
         db.execute_batch(

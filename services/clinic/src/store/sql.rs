@@ -123,6 +123,16 @@ pub fn transaction<T>(
     }
 }
 
+/// Opens (creating it and its folder) the SQLite file at `path`; an error names `what` it is
+/// and the path.
+pub fn open_sqlite_file(path: &std::path::Path, what: &str) -> anyhow::Result<Connection> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+    }
+    Connection::open(path).map_err(|e| anyhow::anyhow!("{what} {}: {e}", path.display()))
+}
+
 /// The embedded database: a SQLite file (WAL, `synchronous = FULL`).
 pub struct Sqlite(pub Connection);
 

@@ -124,7 +124,6 @@ impl Metrics {
             controller_limited_ticks: self.controller_limited_ticks[l],
             ..sim.metrics
         };
-        debug_assert!(l < LANES);
         Outcome {
             metrics: m.summary(),
             iae_desired: self.iae_desired.0[l],
