@@ -160,6 +160,15 @@ pub fn states_entered(summary: &serde_json::Value) -> Vec<&str> {
 /// The shipped hold time: a plant whose commands stop coming stops protectively after it.
 pub const HOLD_NS: u64 = 20_000_000;
 
+/// The most stall time one CPU accumulated among `stalls` (`(cpu, at, µs)`), in µs.
+fn worst_cpu_stall_us(stalls: &[(u64, u64, f64)]) -> f64 {
+    let mut per_cpu: std::collections::BTreeMap<u64, f64> = Default::default();
+    for &(cpu, _, late_us) in stalls {
+        *per_cpu.entry(cpu).or_default() += late_us;
+    }
+    per_cpu.into_values().fold(0.0, f64::max)
+}
+
 /// A session that should have finished but the plant stopped, explained by the machine: the
 /// probes caught one CPU stalled for at least half the hold time within the hold time (and two
 /// periods) before the stop. A stage that stalls the loop by itself on a calm machine is a
@@ -168,10 +177,7 @@ pub fn unexpected_stop_explained(summary: &serde_json::Value) -> Option<String> 
     let stop_ns = summary["plant_stop"]["timestamp_ns"].as_u64()?;
     let from = stop_ns.saturating_sub(HOLD_NS + 2_000_000);
     let stalls = machine_stalls_within(summary, from, stop_ns);
-    let cpus = summary["machine_stalls"]["cpus"].as_u64().unwrap_or(0);
-    let worst_cpu_us = (0..cpus)
-        .map(|c| stalls.iter().filter(|s| s.0 == c).map(|s| s.2).sum::<f64>())
-        .fold(0.0, f64::max);
+    let worst_cpu_us = worst_cpu_stall_us(&stalls);
     (worst_cpu_us >= HOLD_NS as f64 / 2e3).then(|| {
         format!(
             "the plant stopped ({}) while the probes caught a CPU stalled {worst_cpu_us:.0} µs in the {:.0} ms before: {stalls:?} (cpu, at, µs)",
@@ -912,4 +918,60 @@ pub fn assert_metrics_are_the_simulations(
         "{sae} vs the simulation's {}",
         m.control_torque.sae
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A summary as the supervisor writes it: `cpus` lists the probed CPUs, each stall names
+    /// its own.
+    fn summary_with_stalls(stop_ns: u64, stalls: &[(u64, u64, f64)]) -> serde_json::Value {
+        let stalls: Vec<serde_json::Value> = stalls
+            .iter()
+            .map(|&(cpu, at_ns, late_us)| {
+                serde_json::json!({"cpu": cpu, "at_ns": at_ns, "late_us": late_us})
+            })
+            .collect();
+        serde_json::json!({
+            "plant_stop": {"reason": "no torque command within the hold time", "tick": 1,
+                           "timestamp_ns": stop_ns},
+            "machine_stalls": {"realtime": true, "cpus": [0, 1], "stalls": stalls},
+        })
+    }
+
+    #[test]
+    fn a_stop_after_one_cpu_stalled_half_the_hold_time_is_the_machines() {
+        let stop = 1_000_000_000;
+        // CPU 1 late 1.2 ms in every 2 ms of the 22 ms before the stop: 13.2 ms in all.
+        let stalls: Vec<_> = (0..11)
+            .map(|i| (1, stop - 21_000_000 + i * 2_000_000, 1200.0))
+            .collect();
+        let why = unexpected_stop_explained(&summary_with_stalls(stop, &stalls));
+        assert!(why.is_some_and(|w| w.contains("13200 µs")));
+    }
+
+    #[test]
+    fn a_stop_with_the_stall_split_across_cpus_or_before_the_window_is_not() {
+        let stop = 1_000_000_000;
+        // 6 ms on each CPU: neither reaches half the hold time.
+        let split: Vec<_> = (0..6)
+            .flat_map(|i| {
+                [
+                    (0, stop - 20_000_000 + i * 3_000_000, 1000.0),
+                    (1, stop - 19_000_000 + i * 3_000_000, 1000.0),
+                ]
+            })
+            .collect();
+        assert_eq!(
+            unexpected_stop_explained(&summary_with_stalls(stop, &split)),
+            None
+        );
+        // 30 ms of stall, all of it ended before the window.
+        let early = [(1, stop - 80_000_000, 30_000.0)];
+        assert_eq!(
+            unexpected_stop_explained(&summary_with_stalls(stop, &early)),
+            None
+        );
+    }
 }

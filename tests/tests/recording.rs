@@ -407,6 +407,8 @@ impl Drop for Tmpfs {
 /// up to the failure.
 #[test]
 fn a_really_full_file_system_prints_the_report_exits_5_and_leaves_no_half_written_file() {
+    // Its hold time and heartbeats run on the wall clock: not beside a real-time group.
+    let _one_at_a_time = realtime_lock();
     let disk = Tmpfs::mount(
         std::env::temp_dir().join(format!("rehab-it-{}-tmpfs", std::process::id())),
         "3m",
