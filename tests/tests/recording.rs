@@ -226,12 +226,13 @@ fn a_recording_edited_by_one_bit_in_a_command_makes_replay_name_that_tick() {
     );
 }
 
-#[test]
-fn sigkill_of_the_supervisor_at_10_s_leaves_a_recording_recovered_to_within_1_s_of_the_kill() {
+/// A 30 s session whose supervisor is SIGKILLed 10 s in: its out directory, prefix, the
+/// kill's time and the `.mcap.part` left behind. `Err` when the session had ended before the
+/// kill and the probes explain its stop by a stall of the machine (then it runs again).
+fn supervisor_killed_at_10_s(tag: &str) -> Result<(OutDir, Prefix, u64, PathBuf), String> {
     use std::io::BufRead;
-    let _one_at_a_time = realtime_lock();
-    let prefix = Prefix::new("rsk");
-    let out = OutDir::new("rsk");
+    let prefix = Prefix::new(tag);
+    let out = OutDir::new(tag);
     let mut child = spawn(launch_cmd(
         &session("case1"),
         &prefix,
@@ -251,18 +252,43 @@ fn sigkill_of_the_supervisor_at_10_s_leaves_a_recording_recovered_to_within_1_s_
         .expect("the session active");
     // 10 s into the session (the kill's time, not a synchronisation).
     std::thread::sleep(Duration::from_secs(10));
+    let ended_before_the_kill = child.try_wait().ok().flatten();
     kill(child.id() as i32, libc::SIGKILL);
     let killed_at = rehab_ipc::now_ns();
     let _ = child.wait();
     poll_until("the stages gone", Duration::from_secs(5), || {
         pids_with(&["rehab-", &prefix.0]).is_empty().then_some(())
     });
+    if let Some(status) = ended_before_the_kill {
+        let s = out.summary();
+        return match unexpected_stop_explained(&s) {
+            Some(why) => Err(why),
+            None => panic!("the session ended before the kill ({status}): {s}"),
+        };
+    }
     let part = std::fs::read_dir(&out.0)
         .unwrap()
         .flatten()
         .map(|e| e.path())
         .find(|p| p.to_string_lossy().ends_with(".mcap.part"))
         .expect("the crashed session's .mcap.part");
+    Ok((out, prefix, killed_at, part))
+}
+
+#[test]
+fn sigkill_of_the_supervisor_at_10_s_leaves_a_recording_recovered_to_within_1_s_of_the_kill() {
+    let _one_at_a_time = realtime_lock();
+    let mut attempt = 0;
+    let (out, prefix, killed_at, part) = loop {
+        match supervisor_killed_at_10_s(&format!("rsk{attempt}")) {
+            Ok(killed) => break killed,
+            Err(why) if attempt + 1 < ATTEMPTS => {
+                note_retry("recording SIGKILL of the supervisor", &why);
+                attempt += 1;
+            }
+            Err(why) => panic!("{ATTEMPTS} attempts, each stopped by the machine: {why}"),
+        }
+    };
     // `rehab record recover` on a copy…
     let copy = out.0.join("copy.mcap.part");
     std::fs::copy(&part, &copy).unwrap();
