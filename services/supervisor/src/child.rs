@@ -80,6 +80,12 @@ fn main_thread_schedstat(pid: libc::pid_t) -> Option<(u64, u64)> {
     Some((fields.next()??, fields.next()??))
 }
 
+/// The calling thread's time runnable but waiting for a CPU, ns (`/proc/thread-self/schedstat`).
+pub fn own_run_wait_ns() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    text.split_whitespace().nth(1)?.parse().ok()
+}
+
 fn main_thread_cpu_ns(pid: libc::pid_t) -> Option<u64> {
     main_thread_schedstat(pid).map(|s| s.0)
 }

@@ -74,6 +74,14 @@ pub fn starved(waits: impl IntoIterator<Item = (Stage, u64)>) -> Option<(Stage, 
         .max_by_key(|&(_, w)| w)
 }
 
+/// The supervisor starved: its own thread was runnable but not run for at least half the
+/// plant's supervisor timeout since its last sample, so the heartbeats the plant missed were
+/// the machine's to give (a supervisor blocked in a system call is not runnable and gets no
+/// such verdict).
+pub fn supervisor_starved(waited_ns: u64, supervisor_timeout_ns: u64) -> bool {
+    waited_ns.saturating_mul(2) >= supervisor_timeout_ns
+}
+
 /// The first stage spinning: of the stages' shares of a core over the spin window, one at
 /// least [`SPIN_SHARE`], with its share in per cent.
 pub fn spinning(shares: impl IntoIterator<Item = (Stage, f64)>) -> Option<(Stage, u32)> {
@@ -177,6 +185,14 @@ mod tests {
         assert_eq!(starved(waits), Some((Stage::Estimator, 9_000_000)));
         assert_eq!(starved([(Stage::Plant, STARVED_NS - 1)]), None);
         assert_eq!(starved([]), None);
+    }
+
+    #[test]
+    fn a_supervisor_runnable_half_its_timeout_was_starved_and_one_that_ran_was_not() {
+        assert!(supervisor_starved(50_000_000, 100_000_000));
+        assert!(supervisor_starved(90_000_000, 100_000_000));
+        assert!(!supervisor_starved(49_999_999, 100_000_000));
+        assert!(!supervisor_starved(0, 100_000_000));
     }
 
     #[test]

@@ -16,7 +16,7 @@ use rehab_ipc::{self as ipc, now_ns};
 use rehab_telemetry::TelemetryLink;
 use tracing::{info, warn};
 
-use crate::child::{cpu_share, Child};
+use crate::child::{cpu_share, own_run_wait_ns, Child};
 use crate::commands::judge;
 use crate::diagnosis::{self, TimeoutFacts, TimeoutVerdict};
 use crate::publish::Published;
@@ -70,6 +70,9 @@ pub struct Watch<'a> {
     telemetry_notes: Vec<String>,
     /// The plant's CPU's steal time at launch (CLOCK_MONOTONIC ns, steal ns).
     steal_at_launch: Option<(u64, u64)>,
+    /// The supervisor's own run-queue wait at its last node checks, oldest first (ns): the
+    /// pass that finds the plant's stop may have taken one already.
+    own_run_wait_ns: [Option<u64>; 4],
 }
 
 /// The events and timing handed to the recording so far.
@@ -119,6 +122,7 @@ impl<'a> Watch<'a> {
                 .plant_cpu
                 .and_then(rehab_ipc::placement::cpu_steal_ns)
                 .map(|steal| (now, steal)),
+            own_run_wait_ns: [own_run_wait_ns(), None, None, None],
         }
     }
 
@@ -206,6 +210,10 @@ impl<'a> Watch<'a> {
                 self.next_node_check = now + 20_000_000;
                 for c in self.children.iter_mut() {
                     c.sample_cpu(now);
+                }
+                if let Some(w) = own_run_wait_ns() {
+                    self.own_run_wait_ns.rotate_left(1);
+                    self.own_run_wait_ns[3] = Some(w);
                 }
                 if self.node_dead() {
                     continue;
@@ -593,6 +601,29 @@ impl<'a> Watch<'a> {
         }
     }
 
+    /// The plant lost the heartbeats: if this thread was runnable but not run for half the
+    /// supervisor timeout since its oldest recent node check (≤ 80 ms before the silence), the
+    /// machine starved it, and the failure says so.
+    fn diagnose_own_starvation(&mut self) {
+        let timeout_ns = (self.plan.cfg.robot_pc.supervisor_timeout_s * 1e9) as u64;
+        let before = self.own_run_wait_ns.iter().flatten().next().copied();
+        let (Some(before), Some(now)) = (before, own_run_wait_ns()) else {
+            return;
+        };
+        let waited = now.saturating_sub(before);
+        if diagnosis::supervisor_starved(waited, timeout_ns) {
+            self.session.machine_stall = true;
+            let words = format!(
+                "; the supervisor was runnable but waited {} ms for a CPU: the machine starved it",
+                waited / 1_000_000
+            );
+            if let Some(f) = self.session.failure.as_mut() {
+                f.push_str(&words);
+            }
+            warn!("machine stall diagnosed{words}");
+        }
+    }
+
     /// A hung stage's failure: the spinning one if any (it starved the one that stopped), else
     /// the one whose output stopped.
     fn hung(&mut self, stage: Stage, late_ms: u64, words: String, now: u64) {
@@ -623,6 +654,10 @@ impl<'a> Watch<'a> {
     /// the plant's.
     fn plant_stopped(&mut self, reason: StopReason, now: u64) {
         let tick = self.recorder.tick();
+        if reason == StopReason::SupervisorLost {
+            self.session.plant_stopped(reason, tick);
+            return self.diagnose_own_starvation();
+        }
         if reason != StopReason::CommandTimeout {
             return self.session.plant_stopped(reason, tick);
         }
