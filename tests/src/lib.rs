@@ -171,10 +171,19 @@ fn worst_cpu_stall_us(stalls: &[(u64, u64, f64)]) -> f64 {
 
 /// A session that should have finished but the plant stopped, explained by the machine: the
 /// probes caught one CPU stalled for at least half the hold time within the hold time (and two
-/// periods) before the stop. A stage that stalls the loop by itself on a calm machine is a
-/// regression and gets no excuse. `Some(why)` to retry.
+/// periods) before the stop, or the supervisor diagnosed a stall of the machine itself (a stage
+/// of the loop runnable at its real-time priority on its own CPU, no stage spinning, yet not
+/// run for 5 ms or more: `machine_stall`; the fault tests check that diagnosis against the
+/// probes). A stage that stalls the loop by itself on a calm machine is a regression and gets
+/// no excuse. `Some(why)` to retry.
 pub fn unexpected_stop_explained(summary: &serde_json::Value) -> Option<String> {
     let stop_ns = summary["plant_stop"]["timestamp_ns"].as_u64()?;
+    if summary["machine_stall"] == true {
+        return Some(format!(
+            "the plant stopped ({}) and the supervisor diagnosed a stall of the machine: {}",
+            summary["plant_stop"]["reason"], summary["failure"]
+        ));
+    }
     let from = stop_ns.saturating_sub(HOLD_NS + 2_000_000);
     let stalls = machine_stalls_within(summary, from, stop_ns);
     let worst_cpu_us = worst_cpu_stall_us(&stalls);
@@ -920,6 +929,45 @@ pub fn assert_metrics_are_the_simulations(
     );
 }
 
+/// Pins the calling thread to `cpu` at SCHED_FIFO `priority` and spins for `spin`.
+pub fn spin_at_fifo(cpu: usize, priority: i32, spin: Duration) -> Result<(), String> {
+    // SAFETY: a zeroed cpu_set_t is empty; CPU_SET with an index below CPU_SETSIZE; the
+    // calls act on this thread only (pid 0).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!(
+                "cannot pin to CPU {cpu}: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+        let p = libc::sched_param {
+            sched_priority: priority,
+        };
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
+            return Err(format!(
+                "SCHED_FIFO {priority}: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    // What the kernel says this thread runs at: policy 1 (SCHED_FIFO) at `priority`
+    // (/proc's stat fields 40 and 41).
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").map_err(|e| e.to_string())?;
+    let after = stat.rsplit_once(')').map_or("", |(_, a)| a);
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let (rt, policy) = (fields.get(37).copied(), fields.get(38).copied());
+    if (rt, policy) != (Some(&priority.to_string()[..]), Some("1")) {
+        return Err(format!("/proc says rt_priority {rt:?}, policy {policy:?}"));
+    }
+    let start = std::time::Instant::now();
+    while start.elapsed() < spin {
+        std::hint::spin_loop();
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -949,6 +997,19 @@ mod tests {
             .collect();
         let why = unexpected_stop_explained(&summary_with_stalls(stop, &stalls));
         assert!(why.is_some_and(|w| w.contains("13200 µs")));
+    }
+
+    #[test]
+    fn a_stop_the_supervisor_diagnosed_as_the_machines_is_the_machines() {
+        let mut s = summary_with_stalls(1_000_000_000, &[]);
+        assert_eq!(unexpected_stop_explained(&s), None);
+        s["machine_stall"] = true.into();
+        s["failure"] = "stage `controller` was runnable but waited 25 ms for a CPU".into();
+        let why = unexpected_stop_explained(&s);
+        assert!(why.is_some_and(|w| w.contains("waited 25 ms")));
+        // No plant stop, nothing to explain.
+        s["plant_stop"] = serde_json::Value::Null;
+        assert_eq!(unexpected_stop_explained(&s), None);
     }
 
     #[test]

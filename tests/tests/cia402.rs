@@ -507,45 +507,6 @@ fn sigstop_of_the_plant_and_the_drives_take_the_torque_off_on_their_own() {
     plant_gone("c4s", libc::SIGSTOP, "plant` is hung");
 }
 
-/// Pins the calling thread to `cpu` at SCHED_FIFO `priority` and spins for `spin`.
-fn spin_at_fifo(cpu: usize, priority: i32, spin: Duration) -> Result<(), String> {
-    // SAFETY: a zeroed cpu_set_t is empty; CPU_SET with an index below CPU_SETSIZE; the
-    // calls act on this thread only (pid 0).
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        libc::CPU_SET(cpu, &mut set);
-        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-            return Err(format!(
-                "cannot pin to CPU {cpu}: {}",
-                std::io::Error::last_os_error()
-            ));
-        }
-        let p = libc::sched_param {
-            sched_priority: priority,
-        };
-        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
-            return Err(format!(
-                "SCHED_FIFO {priority}: {}",
-                std::io::Error::last_os_error()
-            ));
-        }
-    }
-    // What the kernel says this thread runs at: policy 1 (SCHED_FIFO) at `priority`
-    // (/proc's stat fields 40 and 41).
-    let stat = std::fs::read_to_string("/proc/thread-self/stat").map_err(|e| e.to_string())?;
-    let after = stat.rsplit_once(')').map_or("", |(_, a)| a);
-    let fields: Vec<&str> = after.split_whitespace().collect();
-    let (rt, policy) = (fields.get(37).copied(), fields.get(38).copied());
-    if (rt, policy) != (Some(&priority.to_string()[..]), Some("1")) {
-        return Err(format!("/proc says rt_priority {rt:?}, policy {policy:?}"));
-    }
-    let start = std::time::Instant::now();
-    while start.elapsed() < spin {
-        std::hint::spin_loop();
-    }
-    Ok(())
-}
-
 /// The plant starved on its core by a SCHED_FIFO spinner above its priority (99 over its 90,
 /// on CPU 1, for 200 ms): the drives, on their own CPU, take the torque off within the
 /// heartbeat-consumer time + one period of the spin's start; the session ends stopped.

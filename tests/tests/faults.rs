@@ -33,20 +33,25 @@ struct Faulted {
     stderr: String,
 }
 
-/// A session with a fault from [`FAULT_TICK`]; run once more (noted) if it stopped before the
-/// fault and the probes caught the machine stalling for it (the fault cannot buy this retry:
-/// it had not happened).
+/// A session with a fault from [`FAULT_TICK`]; run again (noted, at most three attempts) if it
+/// stopped before the fault and the machine was caught stalling for it (the fault cannot buy
+/// this retry: it had not happened).
 fn launch_with(tag: &str, fault: &str) -> (Faulted, Prefix) {
-    let (f, prefix) = launch_once(tag, fault);
-    let early = f.summary["plant_stop"]["tick"]
-        .as_u64()
-        .is_some_and(|t| t < FAULT_TICK);
-    if let (true, Some(why)) = (early, unexpected_stop_explained(&f.summary)) {
-        note_retry(&format!("faults {fault}"), &why);
-        drop(prefix);
-        return launch_once(&format!("{tag}r"), fault);
+    const ATTEMPTS: usize = 3;
+    let mut attempt = 0;
+    loop {
+        let (f, prefix) = launch_once(&format!("{tag}{}", "r".repeat(attempt)), fault);
+        let early = f.summary["plant_stop"]["tick"]
+            .as_u64()
+            .is_some_and(|t| t < FAULT_TICK);
+        match (early, unexpected_stop_explained(&f.summary)) {
+            (true, Some(why)) if attempt + 1 < ATTEMPTS => {
+                note_retry(&format!("faults {fault}"), &why);
+                attempt += 1;
+            }
+            _ => return (f, prefix),
+        }
     }
-    (f, prefix)
 }
 
 fn launch_once(tag: &str, fault: &str) -> (Faulted, Prefix) {
@@ -628,6 +633,34 @@ fn unix_now_ns() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
+/// A running session whose recording holds tick 500 (what the supervisor tests recover). One
+/// that ended first, stopped by a stall the machine was caught in, runs again (noted, at most
+/// three attempts); one that ended for any other reason fails with its summary.
+fn session_recorded_to_tick_500(tag: &str) -> (Running, Prefix, OutDir) {
+    const ATTEMPTS: usize = 3;
+    for attempt in 0..ATTEMPTS {
+        let (mut launched, prefix, out) = running_session(&format!("{tag}{attempt}"));
+        let reached = poll_every(
+            Duration::from_millis(50),
+            "tick 500 readable in the recording, or the session's end",
+            Duration::from_secs(10),
+            || match out.readable_tick_in_part() {
+                Some(t) if t >= 500 => Some(true),
+                _ => launched.child.try_wait().ok().flatten().map(|_| false),
+            },
+        );
+        if reached {
+            return (launched, prefix, out);
+        }
+        let s = out.summary();
+        match unexpected_stop_explained(&s) {
+            Some(why) if attempt + 1 < ATTEMPTS => note_retry(&format!("faults {tag}"), &why),
+            _ => panic!("the session ended before tick 500 was recorded: {s}"),
+        }
+    }
+    unreachable!()
+}
+
 /// After SIGKILL (or during SIGSTOP) of the supervisor the plant stops on its own within the
 /// supervisor's timeout (100 ms) and the hold time (20 ms) and a margin (the stages' own log
 /// says when), the stages exit after the orphan hold, no shared memory is left, and the next
@@ -637,15 +670,7 @@ fn unix_now_ns() -> u64 {
 fn supervisor_lost(sig: i32, tag: &str) {
     const PLANT_STOP_BOUND_NS: u64 = 200_000_000;
     let _one_at_a_time = realtime_lock();
-    let (mut launched, prefix, out) = running_session(tag);
-    // The recording must hold something to recover: wait until its `.part` has the ticks the
-    // recovery is checked for below.
-    poll_every(
-        Duration::from_millis(50),
-        "tick 500 readable in the recording",
-        Duration::from_secs(10),
-        || (out.readable_tick_in_part()? >= 500).then_some(()),
-    );
+    let (mut launched, prefix, out) = session_recorded_to_tick_500(tag);
     let supervisor = launched.child.id() as i32;
     let killed = Instant::now();
     let killed_unix_ns = unix_now_ns();
@@ -697,6 +722,8 @@ fn supervisor_lost(sig: i32, tag: &str) {
             s["failure"].as_str().is_some_and(|f| !f.is_empty()),
             "{ctx}"
         );
+        // Stopped, it was not runnable: that is no stall of the machine.
+        assert_ne!(s["machine_stall"], true, "{ctx}");
         // A supervisor that came back cleans up after itself.
         assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
     } else {
@@ -724,6 +751,44 @@ fn supervisor_lost(sig: i32, tag: &str) {
         assert!(last_tick >= 500, "recovered up to tick {last_tick}: {s2}");
     }
     assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+}
+
+/// The supervisor starved on its CPU (0) by a SCHED_FIFO spinner (98: below the probes, above
+/// everything else there) for 300 ms, three times its timeout: the plant, on its own core,
+/// stops on the lost heartbeats, and the supervisor, running again, names the machine rather
+/// than itself, with how long it waited runnable. A session the machine stopped before the
+/// spin runs again (noted, at most three attempts).
+#[test]
+fn a_supervisor_starved_by_a_fifo_spinner_says_the_machine_starved_it() {
+    const ATTEMPTS: usize = 3;
+    let _one_at_a_time = realtime_lock();
+    for attempt in 0..ATTEMPTS {
+        let (mut launched, _prefix, out) = running_session(&format!("fsv{attempt}"));
+        let spinner = std::thread::spawn(|| spin_at_fifo(0, 98, Duration::from_millis(300)));
+        let spun = spinner.join().expect("the spinner thread");
+        spun.unwrap_or_else(|e| panic!("the spinner did not run as asked: {e}"));
+        let code = launched.wait(Duration::from_secs(10));
+        let s = out.summary();
+        let ctx = format!("{s}\n{}", launched.log());
+        if s["plant_stop"]["reason"] != "supervisor heartbeat lost" && attempt + 1 < ATTEMPTS {
+            if let Some(why) = unexpected_stop_explained(&s) {
+                note_retry("faults supervisor starved", &why);
+                continue;
+            }
+        }
+        assert_eq!(code, Some(4), "{ctx}");
+        assert_eq!(
+            s["plant_stop"]["reason"], "supervisor heartbeat lost",
+            "{ctx}"
+        );
+        assert_eq!(s["machine_stall"], true, "{ctx}");
+        let failure = s["failure"].as_str().unwrap_or_default();
+        assert!(
+            failure.contains("the supervisor was runnable but waited"),
+            "{ctx}"
+        );
+        return;
+    }
 }
 
 #[test]
