@@ -171,19 +171,11 @@ fn worst_cpu_stall_us(stalls: &[(u64, u64, f64)]) -> f64 {
 
 /// A session that should have finished but the plant stopped, explained by the machine: the
 /// probes caught one CPU stalled for at least half the hold time within the hold time (and two
-/// periods) before the stop, or the supervisor diagnosed a stall of the machine itself (a stage
-/// of the loop runnable at its real-time priority on its own CPU, no stage spinning, yet not
-/// run for 5 ms or more: `machine_stall`; the fault tests check that diagnosis against the
-/// probes). A stage that stalls the loop by itself on a calm machine is a regression and gets
-/// no excuse. `Some(why)` to retry.
+/// periods) before the stop. A stage that stalls the loop by itself on a calm machine is a
+/// regression and gets no excuse, and neither does the supervisor's own diagnosis alone
+/// (`machine_stall`: a stage waiting behind a slow plant could earn it). `Some(why)` to retry.
 pub fn unexpected_stop_explained(summary: &serde_json::Value) -> Option<String> {
     let stop_ns = summary["plant_stop"]["timestamp_ns"].as_u64()?;
-    if summary["machine_stall"] == true {
-        return Some(format!(
-            "the plant stopped ({}) and the supervisor diagnosed a stall of the machine: {}",
-            summary["plant_stop"]["reason"], summary["failure"]
-        ));
-    }
     let from = stop_ns.saturating_sub(HOLD_NS + 2_000_000);
     let stalls = machine_stalls_within(summary, from, stop_ns);
     let worst_cpu_us = worst_cpu_stall_us(&stalls);
@@ -1000,15 +992,10 @@ mod tests {
     }
 
     #[test]
-    fn a_stop_the_supervisor_diagnosed_as_the_machines_is_the_machines() {
+    fn the_supervisors_diagnosis_alone_explains_nothing() {
         let mut s = summary_with_stalls(1_000_000_000, &[]);
-        assert_eq!(unexpected_stop_explained(&s), None);
         s["machine_stall"] = true.into();
         s["failure"] = "stage `controller` was runnable but waited 25 ms for a CPU".into();
-        let why = unexpected_stop_explained(&s);
-        assert!(why.is_some_and(|w| w.contains("waited 25 ms")));
-        // No plant stop, nothing to explain.
-        s["plant_stop"] = serde_json::Value::Null;
         assert_eq!(unexpected_stop_explained(&s), None);
     }
 

@@ -34,8 +34,8 @@ struct Faulted {
 }
 
 /// A session with a fault from [`FAULT_TICK`]; run again (noted, at most three attempts) if it
-/// stopped before the fault and the machine was caught stalling for it (the fault cannot buy
-/// this retry: it had not happened).
+/// stopped before the fault and the probes caught the machine stalling for it (the fault
+/// cannot buy this retry: it had not happened).
 fn launch_with(tag: &str, fault: &str) -> (Faulted, Prefix) {
     const ATTEMPTS: usize = 3;
     let mut attempt = 0;
@@ -634,8 +634,8 @@ fn unix_now_ns() -> u64 {
 }
 
 /// A running session whose recording holds tick 500 (what the supervisor tests recover). One
-/// that ended first, stopped by a stall the machine was caught in, runs again (noted, at most
-/// three attempts); one that ended for any other reason fails with its summary.
+/// that ended first, stopped by a stall the probes caught the machine in, runs again (noted,
+/// at most three attempts); one that ended for any other reason fails with its summary.
 fn session_recorded_to_tick_500(tag: &str) -> (Running, Prefix, OutDir) {
     const ATTEMPTS: usize = 3;
     for attempt in 0..ATTEMPTS {
