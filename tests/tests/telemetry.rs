@@ -555,8 +555,8 @@ fn port_frees_up(attempt: &str) -> Result<(), String> {
         .flatten()
         .map(|s| Frame::decode(&s.payload().to_bytes()).expect("a frame"));
     let (code, log) = running.finish(Duration::from_secs(30));
-    assert_eq!(code, Some(0), "{log}");
     stopped_by_a_freeze(&out)?;
+    assert_eq!(code, Some(0), "{log}");
     let summary = out.summary();
     assert_eq!(summary["outcome"], "finished", "{summary}");
     let first = first.expect("no frame reached the clinic after the port was let go");
