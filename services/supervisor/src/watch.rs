@@ -122,7 +122,8 @@ impl<'a> Watch<'a> {
                 .plant_cpu
                 .and_then(rehab_ipc::placement::cpu_steal_ns)
                 .map(|steal| (now, steal)),
-            own_run_wait_ns: [own_run_wait_ns(), None, None, None],
+            // Sampled from the first node check on, by the thread that runs the watch.
+            own_run_wait_ns: [None; 4],
         }
     }
 
