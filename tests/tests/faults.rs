@@ -757,20 +757,24 @@ fn supervisor_lost(sig: i32, tag: &str) {
 /// everything else there) for 300 ms, three times its timeout: the plant, on its own core,
 /// stops on the lost heartbeats, and the supervisor, running again, names the machine rather
 /// than itself, with how long it waited runnable. A session the machine stopped before the
-/// spin runs again (noted, at most three attempts).
+/// spin began runs again (noted, at most three attempts); a stop after it is the fault's.
 #[test]
 fn a_supervisor_starved_by_a_fifo_spinner_says_the_machine_starved_it() {
     const ATTEMPTS: usize = 3;
     let _one_at_a_time = realtime_lock();
     for attempt in 0..ATTEMPTS {
         let (mut launched, _prefix, out) = running_session(&format!("fsv{attempt}"));
+        let spin_began_ns = rehab_ipc::now_ns();
         let spinner = std::thread::spawn(|| spin_at_fifo(0, 98, Duration::from_millis(300)));
         let spun = spinner.join().expect("the spinner thread");
         spun.unwrap_or_else(|e| panic!("the spinner did not run as asked: {e}"));
         let code = launched.wait(Duration::from_secs(10));
         let s = out.summary();
         let ctx = format!("{s}\n{}", launched.log());
-        if s["plant_stop"]["reason"] != "supervisor heartbeat lost" && attempt + 1 < ATTEMPTS {
+        let stopped_before_the_spin = s["plant_stop"]["timestamp_ns"]
+            .as_u64()
+            .is_some_and(|t| t < spin_began_ns);
+        if stopped_before_the_spin && attempt + 1 < ATTEMPTS {
             if let Some(why) = unexpected_stop_explained(&s) {
                 note_retry("faults supervisor starved", &why);
                 continue;
