@@ -161,7 +161,7 @@ pub fn states_entered(summary: &serde_json::Value) -> Vec<&str> {
 pub const HOLD_NS: u64 = 20_000_000;
 
 /// The most stall time one CPU accumulated among `stalls` (`(cpu, at, µs)`), in µs.
-fn worst_cpu_stall_us(stalls: &[(u64, u64, f64)]) -> f64 {
+pub fn worst_cpu_stall_us(stalls: &[(u64, u64, f64)]) -> f64 {
     let mut per_cpu: std::collections::BTreeMap<u64, f64> = Default::default();
     for &(cpu, _, late_us) in stalls {
         *per_cpu.entry(cpu).or_default() += late_us;
@@ -188,6 +188,23 @@ pub fn unexpected_stop_explained(summary: &serde_json::Value) -> Option<String> 
     })
 }
 
+/// A lockstep session the plant stopped while a stage was runnable but not run for half the
+/// hold time or more, by the kernel's own account (the supervisor's `/proc/<pid>/schedstat`
+/// reading over the window before the stop). In lockstep the stages run unpinned at normal
+/// priority, where the test command's other processes on two CPUs can starve them, and the
+/// probes, which see only what preempts SCHED_FIFO 99, cannot. Real-time sessions get no such
+/// excuse (their stages run above everything but the plant, which can starve them itself).
+pub fn lockstep_stage_starved(summary: &serde_json::Value) -> Option<String> {
+    if summary["timing"]["mode"] != "lockstep" || summary["plant_stop"].is_null() {
+        return None;
+    }
+    let failure = summary["failure"].as_str()?;
+    let (_, after) = failure.split_once("was runnable but waited ")?;
+    let waited_ms: u64 = after.split_once(" ms")?.0.parse().ok()?;
+    (waited_ms as f64 * 1e6 >= HOLD_NS as f64 / 2.0)
+        .then(|| format!("lockstep stopped, the kernel measured: {failure}"))
+}
+
 /// Says that a test runs again and why, where the test command's output shows it (straight
 /// to fd 2: the harness captures `println!` of passing tests), and appends it to
 /// `$REHAB_RETRY_LOG`, which `scripts/test` counts at the end.
@@ -204,6 +221,27 @@ pub fn note_retry(test: &str, why: &str) {
         {
             let _ = f.write_all(line.as_bytes());
         }
+    }
+}
+
+/// Runs `attempt` (numbered from 0) until `excuse` finds nothing to excuse in what it gave, at
+/// most `attempts` times: each run again is noted ([`note_retry`]) with the excuse, which must
+/// be a cause the product measured over the window that failed (the probes saw the machine
+/// stall), never what the fault under test causes. The last attempt is returned as it is.
+pub fn with_attempts<T>(
+    test: &str,
+    attempts: usize,
+    mut attempt: impl FnMut(usize) -> T,
+    mut excuse: impl FnMut(&T) -> Option<String>,
+) -> T {
+    let mut n = 0;
+    loop {
+        let got = attempt(n);
+        match excuse(&got) {
+            Some(why) if n + 1 < attempts => note_retry(test, &why),
+            _ => return got,
+        }
+        n += 1;
     }
 }
 
@@ -989,6 +1027,27 @@ mod tests {
             .collect();
         let why = unexpected_stop_explained(&summary_with_stalls(stop, &stalls));
         assert!(why.is_some_and(|w| w.contains("13200 µs")));
+    }
+
+    #[test]
+    fn a_lockstep_stop_with_a_stage_starved_half_the_hold_time_is_the_machines() {
+        let mut s = summary_with_stalls(1_000_000_000, &[]);
+        s["timing"] = serde_json::json!({"mode": "lockstep"});
+        s["failure"] = "the plant stopped; stage `controller` was runnable but waited 12 ms for a CPU: the machine starved the loop".into();
+        assert!(lockstep_stage_starved(&s).is_some_and(|w| w.contains("12 ms")));
+        s["failure"] = "stage `controller` was runnable but waited 9 ms for a CPU".into();
+        assert_eq!(
+            lockstep_stage_starved(&s),
+            None,
+            "less than half the hold time"
+        );
+        s["failure"] = "stage `controller` was runnable but waited 25 ms for a CPU".into();
+        s["timing"]["mode"] = "realtime".into();
+        assert_eq!(
+            lockstep_stage_starved(&s),
+            None,
+            "real time gets no such excuse"
+        );
     }
 
     #[test]

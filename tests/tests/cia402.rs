@@ -188,7 +188,8 @@ fn run_judged_or(
         let o = run(cia402_cmd(&prefix, &out, args));
         let s = out.summary();
         let excuse = match (unexpected(&o, &s, &out), stop_time(&out)) {
-            (true, Some(t)) => machine_within(&s, t.saturating_sub(STOP_WINDOW_NS), t),
+            (true, Some(t)) => machine_within(&s, t.saturating_sub(STOP_WINDOW_NS), t)
+                .or_else(|| lockstep_stage_starved(&s)),
             (true, None) => None,
             (false, _) => also(&s, &out),
         };
@@ -388,16 +389,31 @@ fn two_lockstep_runs_through_cia402_are_bit_identical() {
     for (k, (x, y)) in a.iter().zip(&b).enumerate() {
         assert_eq!(x, y, "tick {k} differs between two lockstep runs");
     }
-    let prefix = Prefix::new("c4ls");
-    let sim = OutDir::new("c4ls");
-    assert!(run(launch_cmd(
-        &session("case1"),
-        &prefix,
-        &sim,
-        &["--mode", "lockstep", "--seconds", "3", "--no-telemetry"]
-    ))
-    .status
-    .success());
+    // The simulated driver's run: once more (at most three) only for the machine caught in the
+    // window before a stop, by the probes or by the kernel's account of a starved stage.
+    let (o, sim, _prefix) = with_attempts(
+        "cia402 lockstep on the simulated driver",
+        3,
+        |n| {
+            let (prefix, sim) = (
+                Prefix::new(&format!("c4ls{n}")),
+                OutDir::new(&format!("c4ls{n}")),
+            );
+            let args = ["--mode", "lockstep", "--seconds", "3", "--no-telemetry"];
+            (
+                run(launch_cmd(&session("case1"), &prefix, &sim, &args)),
+                sim,
+                prefix,
+            )
+        },
+        |(o, sim, _)| {
+            let s = sim.summary();
+            (!o.status.success())
+                .then(|| unexpected_stop_explained(&s).or_else(|| lockstep_stage_starved(&s)))
+                .flatten()
+        },
+    );
+    assert!(o.status.success(), "{}\n{}", sim.summary(), stderr(&o));
     let (c, s) = (runs[0].ticks(), sim.ticks());
     let worst = (0..3000)
         .map(|r| {

@@ -950,8 +950,11 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
             let id = newest["session_id"].as_str().unwrap_or_default();
             let summary = &clinic.get(&format!("/api/sessions/{id}"))["summary"];
             // Only for the robot's probes catching the machine in the window before the stop
-            // (not for steal over the whole session).
-            if let Some(why) = unexpected_stop_explained(summary) {
+            // (not for steal over the whole session), or, these daemons running lockstep, the
+            // kernel's account of a stage starved for half the hold time before it.
+            let why =
+                unexpected_stop_explained(summary).or_else(|| lockstep_stage_starved(summary));
+            if let Some(why) = why {
                 note_retry(
                     "the_patient_page_in_headless_chromium",
                     &format!("{}: {why}", newest["outcome"]),
@@ -981,7 +984,15 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         .iter()
         .map(|s| s["controller"].as_str().unwrap())
         .collect();
-    assert_eq!(controllers, ["HAIPC", "HIPC"], "{sessions}");
+    assert_eq!(
+        controllers,
+        ["HAIPC", "HIPC"],
+        "{sessions}\nthe last summary: {}",
+        all.last()
+            .and_then(|s| s["session_id"].as_str())
+            .map(|id| clinic.get(&format!("/api/sessions/{id}"))["summary"].clone())
+            .unwrap_or_default()
+    );
     for s in finished {
         assert_eq!(
             (s["robot_id"].as_str(), s["source"].as_str()),

@@ -37,21 +37,36 @@ struct Faulted {
 /// stopped before the fault and the probes caught the machine stalling for it (the fault
 /// cannot buy this retry: it had not happened).
 fn launch_with(tag: &str, fault: &str) -> (Faulted, Prefix) {
-    const ATTEMPTS: usize = 3;
-    let mut attempt = 0;
-    loop {
-        let (f, prefix) = launch_once(&format!("{tag}{}", "r".repeat(attempt)), fault);
-        let early = f.summary["plant_stop"]["tick"]
-            .as_u64()
-            .is_some_and(|t| t < FAULT_TICK);
-        match (early, unexpected_stop_explained(&f.summary)) {
-            (true, Some(why)) if attempt + 1 < ATTEMPTS => {
-                note_retry(&format!("faults {fault}"), &why);
-                attempt += 1;
-            }
-            _ => return (f, prefix),
-        }
-    }
+    with_attempts(
+        &format!("faults {fault}"),
+        3,
+        |n| launch_once(&format!("{tag}{}", "r".repeat(n)), fault),
+        |(f, _)| {
+            let early = f.summary["plant_stop"]["tick"]
+                .as_u64()
+                .is_some_and(|t| t < FAULT_TICK);
+            early
+                .then(|| unexpected_stop_explained(&f.summary))
+                .flatten()
+        },
+    )
+}
+
+/// A session with the fault `plan` that stopped in its bound, or the last of at most five
+/// attempts (as in the CiA 402 cells): one more, visibly, each time the probes saw the machine
+/// stall the loop's CPU in the window that failed, for at least the overshoot (the machine,
+/// not the product, missed the deadline).
+fn launch_in_time(tag: &str, plan: &str, expect: Expect) -> (Faulted, Prefix) {
+    with_attempts(
+        &format!("faults {plan}"),
+        5,
+        |n| launch_with(&format!("{tag}{n}"), plan),
+        |(f, _)| {
+            let why = stopped_in_time(f, expect).err()?;
+            let caught = machine_caught(f, expect)?;
+            Some(format!("{why}; {caught}"))
+        },
+    )
 }
 
 fn launch_once(tag: &str, fault: &str) -> (Faulted, Prefix) {
@@ -230,22 +245,7 @@ fn cell(stage: &str, fault: &str, expect: Expect) {
     let _one_at_a_time = realtime_lock();
     let tag = format!("f{}{}", &stage[..1], fault.len());
     let plan = format!("{stage}={fault}@{FAULT_TICK}");
-    // At most five attempts, as in the CiA 402 cells: one more, visibly, each time the probes
-    // saw the machine stall the loop's CPU in the window that failed, for at least the
-    // overshoot (the machine, not the product, missed the deadline).
-    let mut attempt = 0;
-    let (f, prefix) = loop {
-        let (f, prefix) = launch_with(&format!("{tag}{attempt}"), &plan);
-        let why = stopped_in_time(&f, expect).err();
-        let caught = why.as_ref().and_then(|_| machine_caught(&f, expect));
-        match (why, caught) {
-            (Some(why), Some(caught)) if attempt + 1 < 5 => {
-                note_retry(&format!("faults {plan}"), &format!("{why}; {caught}"));
-                attempt += 1;
-            }
-            _ => break (f, prefix),
-        }
-    };
+    let (f, prefix) = launch_in_time(&tag, &plan, expect);
     let s = &f.summary;
     let ctx = format!("{plan}: {s}\n{}", f.stderr);
     if let Err(why) = stopped_in_time(&f, expect) {
@@ -365,11 +365,12 @@ fn every_published_field_corrupted_stops_the_plant_naming_the_stage() {
             // One kind per field, rotating, keeps the matrix to one session per field.
             let kind = ["nan", "inf", "neg_inf", "huge"][i % 4];
             let plan = format!("{stage}={kind}:{field}@{FAULT_TICK}");
-            let (f, prefix) = launch_with(&format!("fv{i}{}", &stage[..1]), &plan);
+            let expect = Expect::BadSample(kind);
+            let (f, prefix) = launch_in_time(&format!("fv{i}{}", &stage[..1]), &plan, expect);
             let s = &f.summary;
             assert_eq!(f.code, Some(4), "{plan}: {s}");
             assert_eq!(s["culprit"], stage, "{plan}: {s}");
-            if let Err(why) = stopped_in_time(&f, Expect::BadSample(kind)) {
+            if let Err(why) = stopped_in_time(&f, expect) {
                 panic!("{plan}: {why}: {s}");
             }
             assert_eq!(prefix.shm_files(), Vec::<String>::new());
@@ -380,16 +381,64 @@ fn every_published_field_corrupted_stops_the_plant_naming_the_stage() {
 fn plant_cell(fault: &str, words: &str) {
     let _one_at_a_time = realtime_lock();
     let plan = format!("plant={fault}@{FAULT_TICK}");
-    let (f, prefix) = launch_with(&format!("fp{}", fault.len()), &plan);
+    let (f, prefix) = with_attempts(
+        &format!("faults {plan}"),
+        5,
+        |n| launch_with(&format!("fp{}{n}", fault.len()), &plan),
+        |(f, _)| {
+            let why = plant_named_in_time(f, words).err()?;
+            machine_stalled_after_the_plant(f).map(|caught| format!("{why}; {caught}"))
+        },
+    );
     let s = &f.summary;
     let ctx = format!("{plan}: {s}\n{}", f.stderr);
-    assert_eq!(f.code, Some(3), "{ctx}");
-    assert_eq!(s["culprit"], "plant", "{ctx}");
-    assert!(s["failure"].as_str().unwrap().contains(words), "{ctx}");
+    if let Err(why) = plant_named_in_time(&f, words) {
+        panic!("{why}: {ctx}");
+    }
     ran_as_shipped(s, &ctx);
     stall_diagnosis_backed(s, &ctx);
     // The plant's own last tick before the fault: it publishes none from the fault on.
     exited_in_time_leaving_nothing(&f, &prefix, FAULT_TICK - 1, &ctx);
+}
+
+/// A plant fault's session: exit code 3, the plant named with `words`, `rehab launch` out
+/// within 1.5 s of the plant's last tick.
+fn plant_named_in_time(f: &Faulted, words: &str) -> Result<(), String> {
+    let s = &f.summary;
+    let failure = s["failure"].as_str().unwrap_or_default();
+    if f.code != Some(3) || s["culprit"] != "plant" || !failure.contains(words) {
+        return Err(format!(
+            "exit code {:?}, culprit {}, failure {failure:?} (wanted 3, the plant, {words:?})",
+            f.code, s["culprit"]
+        ));
+    }
+    let last = plant_last_tick_ns(f).ok_or("the plant's tick before the fault is not recorded")?;
+    match f.exited_at_ns.saturating_sub(last) {
+        after if after <= 1_500_000_000 => Ok(()),
+        after => Err(format!(
+            "`rehab launch` exited {} ms after the fault",
+            after / 1_000_000
+        )),
+    }
+}
+
+fn plant_last_tick_ns(f: &Faulted) -> Option<u64> {
+    Some(
+        f.ticks
+            .u64(row_of(&f.ticks, FAULT_TICK - 1)?, "js_timestamp_ns"),
+    )
+}
+
+/// The probes (SCHED_FIFO 99, above a spinning plant) caught one CPU stalled for half the
+/// hold time or more between the plant's last tick and `rehab launch`'s exit: the machine,
+/// not the fault, in the window that failed.
+fn machine_stalled_after_the_plant(f: &Faulted) -> Option<String> {
+    let from = plant_last_tick_ns(f)?;
+    let stalls = machine_stalls_within(&f.summary, from, f.exited_at_ns);
+    let worst_us = worst_cpu_stall_us(&stalls);
+    (worst_us >= HOLD_NS as f64 / 2e3).then(|| {
+        format!("the probes saw a CPU stall {worst_us:.0} µs after the plant's last tick: {stalls:?} (cpu, at, µs)")
+    })
 }
 
 /// The plant process gone, stopped or spinning, on the simulated driver: the supervisor names

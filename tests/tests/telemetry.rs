@@ -1,6 +1,7 @@
 //! Session publishing over real Zenoh sessions on loopback (random ports, per-test robot ids).
 
 use std::collections::BTreeMap;
+use std::process::Output;
 use std::time::{Duration, Instant};
 
 use rehab_telemetry::wire::{Frame, GapDetector};
@@ -42,12 +43,13 @@ fn frames_of(samples: &[Vec<u8>]) -> BTreeMap<u64, Frame> {
 
 /// A real-time session whose plant stop the probes explain by a stall of the machine (it
 /// starved the loop: the plant stopped protectively, as it must) is not what these tests check:
-/// such an attempt is noted where the test command's output shows it, and run once more.
-fn with_one_retry(name: &str, f: fn(&str) -> Result<(), String>) {
+/// such an attempt is noted where the test command's output shows it, and run again, at most
+/// three attempts in all.
+fn with_retries(name: &str, f: fn(&str) -> Result<(), String>) {
     let _one_at_a_time = realtime_lock();
-    if let Err(why) = f("1") {
-        note_retry(name, &why);
-        f("2").unwrap_or_else(|e| panic!("attempt 2: {e}"));
+    let last = with_attempts(name, 3, |n| f(&(n + 1).to_string()), |r| r.clone().err());
+    if let Err(e) = last {
+        panic!("attempt 3: {e}");
     }
 }
 
@@ -60,7 +62,7 @@ fn stopped_by_a_freeze(out: &OutDir) -> Result<(), String> {
 
 #[test]
 fn a_subscriber_started_before_the_session_gets_every_frame_and_the_summary() {
-    with_one_retry("every_frame_and_the_summary", every_frame_and_the_summary);
+    with_retries("every_frame_and_the_summary", every_frame_and_the_summary);
 }
 
 fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
@@ -90,7 +92,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
         &telemetry_args("5", &robot, &loc),
     ));
     stopped_by_a_freeze(&out)?;
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(o.status.success(), "{}\n{}", out.summary(), stderr(&o));
 
     let mut raw = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(3);
@@ -164,7 +166,7 @@ fn every_frame_and_the_summary(attempt: &str) -> Result<(), String> {
 
 #[test]
 fn a_subscriber_that_joins_mid_session_receives_the_history() {
-    with_one_retry("history_then_live", history_then_live);
+    with_retries("history_then_live", history_then_live);
 }
 
 fn history_then_live(attempt: &str) -> Result<(), String> {
@@ -416,7 +418,47 @@ fn commands_are_accepted_or_rejected_by_session_state_and_malformed_ones_never_c
 #[test]
 fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_telemetry() {
     let _one_at_a_time = realtime_lock();
-    // The clinic's router (the clinic service in router mode), killed while the robot streams.
+    // Once more (at most three sessions) only when the plant stopped and the probes caught the
+    // machine stalling a CPU just before, or the kernel a stage starved in the window: a
+    // killed router takes no CPU from the loop.
+    let (o, out, since_kill, _prefix) = with_attempts(
+        "telemetry router killed",
+        3,
+        session_with_its_router_killed,
+        |(o, out, _, _)| {
+            let s = out.summary();
+            (!o.status.success())
+                .then(|| unexpected_stop_explained(&s).or_else(|| lockstep_stage_starved(&s)))
+                .flatten()
+        },
+    );
+    assert!(o.status.success(), "{}\n{}", out.summary(), stderr(&o));
+    let summary = out.summary();
+    assert_eq!(summary["final_state"], "finished", "{summary}");
+    assert!(
+        summary["timing"]["ticks"].as_u64() == Some(60_000),
+        "{summary}"
+    );
+    assert!(
+        since_kill > Duration::from_millis(500),
+        "the router died {since_kill:?} before the session ended"
+    );
+    // The loop never depended on the router: the metrics are the simulation's, bit for bit.
+    assert_metrics_are_the_simulations(&summary, "case1", 60.0);
+    // What went out before the kill is counted; nothing blocked.
+    assert!(
+        summary["telemetry"]["frames_published"]
+            .as_u64()
+            .unwrap_or(0)
+            > 0,
+        "{summary}"
+    );
+}
+
+/// A 60 s lockstep session streaming to the clinic's router (the clinic service in router
+/// mode), the router SIGKILLed once it has 100 frames: how `rehab launch` ended, its outputs,
+/// and how long before its exit the router died.
+fn session_with_its_router_killed(attempt: usize) -> (Output, OutDir, Duration, Prefix) {
     let plain = config_dir().join("zenoh/clinic-router-plain.json5");
     let router = ClinicService::start(&[
         "--zenoh-config",
@@ -424,8 +466,9 @@ fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_tele
         "--listen",
         "tcp/127.0.0.1:0",
     ]);
-    let robot = robot_id("rk");
-    let (prefix, out) = (Prefix::new("rk"), OutDir::new("rk"));
+    let tag = format!("rk{attempt}");
+    let robot = robot_id(&tag);
+    let (prefix, out) = (Prefix::new(&tag), OutDir::new(&tag));
     let mut args = telemetry_args("60", &robot, &router.locators[0]);
     args.extend(["--mode".to_string(), "lockstep".to_string()]);
     let child = spawn(launch_cmd(&session("case1"), &prefix, &out, &args));
@@ -440,28 +483,8 @@ fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_tele
     kill(router.child.id() as i32, libc::SIGKILL);
     let killed_at = Instant::now();
     let o = wait_output(child, Duration::from_secs(120));
-    assert!(o.status.success(), "{}", stderr(&o));
-    let summary = out.summary();
-    assert_eq!(summary["final_state"], "finished", "{summary}");
-    assert!(
-        summary["timing"]["ticks"].as_u64() == Some(60_000),
-        "{summary}"
-    );
-    assert!(
-        killed_at.elapsed() > Duration::from_millis(500),
-        "the router died before the session ended"
-    );
-    // The loop never depended on the router: the metrics are the simulation's, bit for bit.
-    assert_metrics_are_the_simulations(&summary, "case1", 60.0);
-    // What went out before the kill is counted; nothing blocked.
-    assert!(
-        summary["telemetry"]["frames_published"]
-            .as_u64()
-            .unwrap_or(0)
-            > 0,
-        "{summary}"
-    );
     drop(router);
+    (o, out, killed_at.elapsed(), prefix)
 }
 
 #[test]
@@ -527,7 +550,7 @@ fn telemetry_notes(summary: &serde_json::Value) -> Vec<String> {
 
 #[test]
 fn a_robot_whose_zenoh_port_frees_up_mid_session_goes_online_and_streams_the_rest() {
-    with_one_retry("port_frees_up", port_frees_up);
+    with_retries("port_frees_up", port_frees_up);
 }
 
 fn port_frees_up(attempt: &str) -> Result<(), String> {
@@ -591,7 +614,7 @@ fn port_frees_up(attempt: &str) -> Result<(), String> {
 
 #[test]
 fn a_router_killed_at_5_s_of_a_real_time_session_comes_back_and_the_robot_reconnects() {
-    with_one_retry("router_comes_back", router_comes_back);
+    with_retries("router_comes_back", router_comes_back);
 }
 
 fn router_comes_back(attempt: &str) -> Result<(), String> {
@@ -664,7 +687,7 @@ fn router_comes_back(attempt: &str) -> Result<(), String> {
 /// valid against its JSON Schema.
 #[test]
 fn a_python_client_with_no_code_of_ours_decodes_every_live_frame_to_the_recordings_values() {
-    with_one_retry("python_client_decodes_live_frames", python_client_decodes);
+    with_retries("python_client_decodes_live_frames", python_client_decodes);
 }
 
 fn python_client_decodes(attempt: &str) -> Result<(), String> {
@@ -831,7 +854,7 @@ fn same_sample(py: &serde_json::Value, rec: &rehab_telemetry::wire::TelemetrySam
 /// recorded handle position.
 #[test]
 fn a_ros2_subscriber_not_ours_discovers_the_arm_by_its_tokens_and_decodes_its_messages() {
-    with_one_retry("ros2_subscriber_decodes_the_arm", ros2_subscriber_decodes);
+    with_retries("ros2_subscriber_decodes_the_arm", ros2_subscriber_decodes);
 }
 
 /// The ROS 2 domain of the test (not the default 0: the token and key must carry it).
