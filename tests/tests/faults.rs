@@ -387,7 +387,11 @@ fn plant_cell(fault: &str, words: &str) {
         |n| launch_with(&format!("fp{}{n}", fault.len()), &plan),
         |(f, _)| {
             let why = plant_named_in_time(f, words).err()?;
-            machine_stalled_after_the_plant(f).map(|caught| format!("{why}; {caught}"))
+            // A plant spinning at SCHED_FIFO 90 can make the kernel throttle the real-time
+            // class on its CPU, the probes included, once it has spun most of a second: a
+            // stall after a spin began may be the fault's, and buys nothing.
+            let caught = (fault != "spin").then(|| machine_stalled_after_the_plant(f));
+            caught.flatten().map(|caught| format!("{why}; {caught}"))
         },
     );
     let s = &f.summary;
@@ -429,9 +433,9 @@ fn plant_last_tick_ns(f: &Faulted) -> Option<u64> {
     )
 }
 
-/// The probes (SCHED_FIFO 99, above a spinning plant) caught one CPU stalled for half the
-/// hold time or more between the plant's last tick and `rehab launch`'s exit: the machine,
-/// not the fault, in the window that failed.
+/// The probes (SCHED_FIFO 99, above every stage) caught one CPU stalled for half the hold
+/// time or more between the plant's last tick and `rehab launch`'s exit: the machine, not a
+/// killed, stopped or exited plant, in the window that failed.
 fn machine_stalled_after_the_plant(f: &Faulted) -> Option<String> {
     let from = plant_last_tick_ns(f)?;
     let stalls = machine_stalls_within(&f.summary, from, f.exited_at_ns);
