@@ -688,6 +688,8 @@ impl<'a> Watch<'a> {
                 self.session.failure = Some(format!(
                     "plant in protective stop: {reason}; no stage was behind, and the plant's own tick came {gap_ms} ms late: the whole machine stalled"
                 ));
+                // With the kernel's account, when it has one: which process waited runnable.
+                self.diagnose_starvation(now);
             }
             TimeoutVerdict::StaleController { stale } => {
                 let words = format!(
