@@ -205,6 +205,16 @@ pub fn lockstep_stage_starved(summary: &serde_json::Value) -> Option<String> {
         .then(|| format!("lockstep stopped, the kernel measured: {failure}"))
 }
 
+/// A session that failed, stopped by the machine: the probes' account
+/// ([`unexpected_stop_explained`]) or, lockstep, the kernel's ([`lockstep_stage_starved`]).
+pub fn machine_stopped(o: &Output, out: &OutDir) -> Option<String> {
+    if o.status.success() {
+        return None;
+    }
+    let s = out.summary();
+    unexpected_stop_explained(&s).or_else(|| lockstep_stage_starved(&s))
+}
+
 /// Says that a test runs again and why, where the test command's output shows it (straight
 /// to fd 2: the harness captures `println!` of passing tests), and appends it to
 /// `$REHAB_RETRY_LOG`, which `scripts/test` counts at the end.

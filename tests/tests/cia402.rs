@@ -406,12 +406,7 @@ fn two_lockstep_runs_through_cia402_are_bit_identical() {
                 prefix,
             )
         },
-        |(o, sim, _)| {
-            let s = sim.summary();
-            (!o.status.success())
-                .then(|| unexpected_stop_explained(&s).or_else(|| lockstep_stage_starved(&s)))
-                .flatten()
-        },
+        |(o, sim, _)| machine_stopped(o, sim),
     );
     assert!(o.status.success(), "{}\n{}", sim.summary(), stderr(&o));
     let (c, s) = (runs[0].ticks(), sim.ticks());

@@ -918,7 +918,8 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
         (got.as_str() == Some(ids.as_str())).then_some(())
     });
     // A session the machine stopped (the robot's own summary says so: a stall, or the
-    // hypervisor's steal) is noted and run once more; it stays in the history, counted below.
+    // hypervisor's steal) is noted and run again, three times at most; it stays in the
+    // history, counted below.
     let mut retries = 0;
     let plan = [("", "HAIPC"), ("hipc", "HIPC")];
     let mut next = 0;
@@ -946,7 +947,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
                 (list.len() == stored).then(|| list[stored - 1].clone())
             },
         );
-        if newest["outcome"] != "finished" && retries == 0 {
+        if newest["outcome"] != "finished" && retries < 3 {
             let id = newest["session_id"].as_str().unwrap_or_default();
             let summary = &clinic.get(&format!("/api/sessions/{id}"))["summary"];
             // Only for the robot's probes catching the machine in the window before the stop

@@ -425,12 +425,7 @@ fn a_router_killed_mid_session_leaves_the_session_to_finish_as_if_it_had_no_tele
         "telemetry router killed",
         3,
         session_with_its_router_killed,
-        |(o, out, _, _)| {
-            let s = out.summary();
-            (!o.status.success())
-                .then(|| unexpected_stop_explained(&s).or_else(|| lockstep_stage_starved(&s)))
-                .flatten()
-        },
+        |(o, out, _, _)| machine_stopped(o, out),
     );
     assert!(o.status.success(), "{}\n{}", out.summary(), stderr(&o));
     let summary = out.summary();
@@ -491,33 +486,20 @@ fn session_with_its_router_killed(attempt: usize) -> (Output, OutDir, Duration, 
 fn a_subscriber_too_slow_for_the_stream_slows_nothing_on_the_robot() {
     let _one_at_a_time = realtime_lock();
     let (clinic, locator) = clinic_peer();
-    let robot = robot_id("sl");
-    // A subscriber that takes 20 ms per frame: a twentieth of what a 1 kHz robot sends.
-    let taken = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let t = taken.clone();
-    let _slow = clinic
-        .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
-        .callback(move |_| {
-            std::thread::sleep(Duration::from_millis(20));
-            t.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        })
-        .wait()
-        .unwrap();
-    let (prefix, out) = (Prefix::new("sl"), OutDir::new("sl"));
-    let mut args = telemetry_args("30", &robot, &locator);
-    args.extend(["--mode".to_string(), "lockstep".to_string()]);
-    let o = wait_output(
-        spawn(launch_cmd(&session("case1"), &prefix, &out, &args)),
-        Duration::from_secs(120),
+    // Once more (at most three sessions) only for the machine caught stopping the session.
+    let (o, out, got, _prefix) = with_attempts(
+        "telemetry slow subscriber",
+        3,
+        |n| session_with_a_slow_subscriber(&clinic, &locator, n),
+        |(o, out, _, _)| machine_stopped(o, out),
     );
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(o.status.success(), "{}\n{}", out.summary(), stderr(&o));
     let summary = out.summary();
     assert_eq!(summary["final_state"], "finished", "{summary}");
     assert_metrics_are_the_simulations(&summary, "case1", 30.0);
     let published = summary["telemetry"]["frames_published"]
         .as_u64()
         .unwrap_or(0);
-    let got = taken.load(std::sync::atomic::Ordering::Relaxed);
     assert!(
         published > 0 && got < published,
         "published {published}, the slow one took {got}"
@@ -528,6 +510,38 @@ fn a_subscriber_too_slow_for_the_stream_slows_nothing_on_the_robot() {
         wall < published as f64 * 0.020,
         "{wall} s of wall time for {published} frames"
     );
+}
+
+/// A 30 s lockstep session streaming to `locator` while a subscriber there takes 20 ms per
+/// frame (a twentieth of what a 1 kHz robot sends): how it ended, its outputs, and how many
+/// frames the slow subscriber took.
+fn session_with_a_slow_subscriber(
+    clinic: &zenoh::Session,
+    locator: &str,
+    attempt: usize,
+) -> (Output, OutDir, u64, Prefix) {
+    let tag = format!("sl{attempt}");
+    let robot = robot_id(&tag);
+    let taken = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let t = taken.clone();
+    let slow = clinic
+        .declare_subscriber(format!("rehab/{robot}/session/*/frames"))
+        .callback(move |_| {
+            std::thread::sleep(Duration::from_millis(20));
+            t.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        })
+        .wait()
+        .unwrap();
+    let (prefix, out) = (Prefix::new(&tag), OutDir::new(&tag));
+    let mut args = telemetry_args("30", &robot, locator);
+    args.extend(["--mode".to_string(), "lockstep".to_string()]);
+    let o = wait_output(
+        spawn(launch_cmd(&session("case1"), &prefix, &out, &args)),
+        Duration::from_secs(120),
+    );
+    let got = taken.load(std::sync::atomic::Ordering::Relaxed);
+    drop(slow);
+    (o, out, got, prefix)
 }
 
 /// A loopback port free at this moment, for a service that must come back on the same one.
