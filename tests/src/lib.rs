@@ -205,14 +205,18 @@ pub fn lockstep_stage_starved(summary: &serde_json::Value) -> Option<String> {
         .then(|| format!("lockstep stopped, the kernel measured: {failure}"))
 }
 
-/// A session that failed, stopped by the machine: the probes' account
+/// A session the machine stopped, by its summary: the probes' account
 /// ([`unexpected_stop_explained`]) or, lockstep, the kernel's ([`lockstep_stage_starved`]).
+pub fn stopped_by_the_machine(summary: &serde_json::Value) -> Option<String> {
+    unexpected_stop_explained(summary).or_else(|| lockstep_stage_starved(summary))
+}
+
+/// A `rehab launch` that failed, its session stopped by the machine ([`stopped_by_the_machine`]).
 pub fn machine_stopped(o: &Output, out: &OutDir) -> Option<String> {
     if o.status.success() {
         return None;
     }
-    let s = out.summary();
-    unexpected_stop_explained(&s).or_else(|| lockstep_stage_starved(&s))
+    stopped_by_the_machine(&out.summary())
 }
 
 /// Says that a test runs again and why, where the test command's output shows it (straight

@@ -953,9 +953,7 @@ fn in_a_real_browser_users_log_in_roles_and_robot_access_hold_and_the_patient_pa
             // Only for the robot's probes catching the machine in the window before the stop
             // (not for steal over the whole session), or, these daemons running lockstep, the
             // kernel's account of a stage starved for half the hold time before it.
-            let why =
-                unexpected_stop_explained(summary).or_else(|| lockstep_stage_starved(summary));
-            if let Some(why) = why {
+            if let Some(why) = stopped_by_the_machine(summary) {
                 note_retry(
                     "the_patient_page_in_headless_chromium",
                     &format!("{}: {why}", newest["outcome"]),

@@ -63,10 +63,20 @@ fn launch_in_time(tag: &str, plan: &str, expect: Expect) -> (Faulted, Prefix) {
         |n| launch_with(&format!("{tag}{n}"), plan),
         |(f, _)| {
             let why = stopped_in_time(f, expect).err()?;
+            if spins(plan) {
+                return None;
+            }
             let caught = machine_caught(f, expect)?;
             Some(format!("{why}; {caught}"))
         },
     )
+}
+
+/// Whether the fault of `plan` (`stage=fault@tick`) is a spin. A process spinning at
+/// SCHED_FIFO can make the kernel throttle the real-time class on its CPU, the probes with
+/// it: a stall seen once the spin began may be the fault's own doing, and buys no retry.
+fn spins(plan: &str) -> bool {
+    plan.split(['=', '@']).nth(1) == Some("spin")
 }
 
 fn launch_once(tag: &str, fault: &str) -> (Faulted, Prefix) {
@@ -387,11 +397,11 @@ fn plant_cell(fault: &str, words: &str) {
         |n| launch_with(&format!("fp{}{n}", fault.len()), &plan),
         |(f, _)| {
             let why = plant_named_in_time(f, words).err()?;
-            // A plant spinning at SCHED_FIFO 90 can make the kernel throttle the real-time
-            // class on its CPU, the probes included, once it has spun most of a second: a
-            // stall after a spin began may be the fault's, and buys nothing.
-            let caught = (fault != "spin").then(|| machine_stalled_after_the_plant(f));
-            caught.flatten().map(|caught| format!("{why}; {caught}"))
+            if spins(&plan) {
+                return None;
+            }
+            let caught = machine_stalled_after_the_plant(f)?;
+            Some(format!("{why}; {caught}"))
         },
     );
     let s = &f.summary;
