@@ -11,7 +11,6 @@ use rehab_common::batch;
 use rehab_common::config::{ControllerKind, SessionConfig};
 use rehab_common::control::impedance::AccelerationFeedback;
 use rehab_common::exercise::ExercisePlan;
-use rehab_common::plant::SimulatedPlant;
 use rehab_common::sim::Simulation;
 
 fn config() -> SessionConfig {
@@ -33,7 +32,7 @@ fn four(cfg: &SessionConfig, kind: ControllerKind, plan: &ExercisePlan) -> Vec<S
 
 fn batches(c: &mut Criterion) {
     let cfg = config();
-    let plan = ExercisePlan::of_session(&cfg);
+    let plan = rehab_common::assembly::exercise_plan(&cfg);
     let mut group = c.benchmark_group("four_sessions_30s_1khz");
     group.sample_size(20);
     for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
@@ -54,7 +53,7 @@ fn batches(c: &mut Criterion) {
     group.bench_function("plant_only_baseline_x4", |b| {
         b.iter(|| {
             for _ in 0..4 {
-                let mut plant = SimulatedPlant::new(&cfg).unwrap();
+                let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
                 let cmd = Default::default();
                 for _ in 0..cfg.ticks() {
                     std::hint::black_box(plant.advance(Some(&cmd)));

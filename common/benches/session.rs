@@ -8,7 +8,6 @@ use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rehab_common::config::{ControllerKind, SessionConfig};
-use rehab_common::plant::SimulatedPlant;
 use rehab_common::sim::Simulation;
 
 fn config() -> SessionConfig {
@@ -39,7 +38,7 @@ fn sessions(c: &mut Criterion) {
     });
     group.bench_function("plant_only_baseline", |b| {
         b.iter(|| {
-            let mut plant = SimulatedPlant::new(&cfg).unwrap();
+            let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
             let cmd = Default::default();
             for _ in 0..cfg.ticks() {
                 std::hint::black_box(plant.advance(Some(&cmd)));

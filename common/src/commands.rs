@@ -86,7 +86,7 @@ impl TherapyPlan {
     /// What is wrong with the plan, if anything, in words naming the field.
     pub fn check(&self) -> Result<(), String> {
         if let Some(p) = &self.patient_id {
-            crate::config::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
+            crate::check::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
         }
         if let Some(c) = &self.controller {
             c.resolve()?;

@@ -22,8 +22,8 @@ use nalgebra::Matrix3;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError};
-use crate::robot::{sin_cos, solve2, RobotModel, Vec2};
+use crate::check::{Check, ConfigError};
+use crate::robot::{sin_cos, solve2, RobotConfig, RobotModel, Vec2};
 use crate::safety::EstimatorFault;
 use crate::samples::{a, v, Estimate, JointState, Sample};
 
@@ -253,13 +253,18 @@ impl Eso {
         }
     }
 
-    /// Built from the session config, as every process builds it.
-    pub fn from_session(cfg: &crate::config::SessionConfig) -> Eso {
-        let model = RobotModel::new(&cfg.robot);
-        let c = &cfg.controllers;
-        let posture = v(c.nominal_posture_rad);
-        let gains = EsoGains::from_config(&c.eso, &model, c.pd.kp_nm_per_rad, posture);
-        Eso::new(model, c.eso.form, gains, posture)
+    /// Built from its section and the robot, as every process builds it: the bandwidth from
+    /// the PD's K_p at the nominal posture (`crate::assembly::eso` reads them from a session).
+    pub fn of_config(
+        cfg: &EsoConfig,
+        robot: &RobotConfig,
+        pd_kp: [f64; 2],
+        nominal_posture_rad: [f64; 2],
+    ) -> Eso {
+        let model = RobotModel::new(robot);
+        let posture = v(nominal_posture_rad);
+        let gains = EsoGains::from_config(cfg, &model, pd_kp, posture);
+        Eso::new(model, cfg.form, gains, posture)
     }
 }
 

@@ -5,10 +5,26 @@
 //! θ̈_r = J⁻¹(p̈ − J̇θ̇_r), exact. A path that leaves the reachable annulus or comes within the
 //! configured margin of the singularity θ2 = ±90° is rejected when the config is loaded.
 
-use crate::config::{ExerciseConfig, SessionConfig};
 use std::sync::Arc;
 
 use crate::robot::{inverse2, sin_cos, RobotModel, Trig, Vec2};
+use serde::{Deserialize, Serialize};
+
+/// The exercise path: an ellipse the hand follows (a posture when both semi-axes are zero).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExerciseConfig {
+    /// The ellipse's centre in the robot's base frame, m.
+    pub centre_m: [f64; 2],
+    /// Semi-axes a (along x) and b (along y); zero holds a posture.
+    pub semi_axes_m: [f64; 2],
+    /// One lap, s.
+    pub period_s: f64,
+    /// Where on the ellipse the session starts, rad (0: +x of the centre).
+    pub start_phase_rad: f64,
+    /// The path must keep |θ2| ≤ 90° − margin (θ2 = ±90° is singular).
+    pub singularity_margin_deg: f64,
+}
 
 /// Joint reference at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -174,12 +190,6 @@ pub struct ExercisePlan {
 pub const MAX_PLANNED_LAP_TICKS: f64 = 600_000.0;
 
 impl ExercisePlan {
-    /// The plan of a session: its exercise on its arm at its control period.
-    pub fn of_session(cfg: &SessionConfig) -> ExercisePlan {
-        let model = RobotModel::new(&cfg.robot);
-        ExercisePlan::new(Exercise::new(&cfg.exercise, &model), cfg.control_period_s)
-    }
-
     /// The plan of an exercise at the period `dt` (a lap's table when a lap is a whole number of
     /// ticks, at most [`MAX_PLANNED_LAP_TICKS`]).
     pub fn new(exercise: Exercise, dt: f64) -> ExercisePlan {

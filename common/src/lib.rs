@@ -1,28 +1,28 @@
 //! The control library of the rehab robot and the types its processes share.
 //!
 //! The module tree follows the paper's block diagram — plant → estimator → controller → plant,
-//! with the supervisor watching:
+//! with the supervisor watching — in layers, each naming only those below it (no module cycle:
+//! `scripts/module-cycles`, run by `scripts/lint`):
 //!
-//! - [`robot`]: kinematics (eq. 6) and dynamics (eq. 10/13/15, corrected), RK4 integration;
-//! - [`exercise`]: the end-point ellipse as the joint reference θ_r;
-//! - [`patient`]: the virtual patient (stiff contact, eq. 32; a torque source; or a patient who
-//!   learns, and slacks, from movement to movement);
-//! - [`plant`]: the simulated arm plus patient, with the plant-side safety enforcement;
-//! - [`estimator`]: the ESO (eqs. 25–28, corrected) estimating τ̂_h;
-//! - [`control`]: admittance (eq. 19), PD (eq. 17), impedance (eq. 30 / eqs. 33–36), HIPC, HAIPC;
-//!   beside them the assist-as-needed baselines (Emken 2007, Wolbrecht 2008) and their fixed
-//!   counterpart, the compliant PD;
-//! - [`trial_learning`]: the trial-to-trial learning of a command along a repeated movement
-//!   (Emken 2007), which AAN-E and the learning patient share;
-//! - [`safety`]: limits, the command watchdog, the plant's deadline decision, stop reasons;
-//! - [`session`]: the session state machine; [`commands`]: the clinician-command decision table;
-//! - [`metrics`], [`sim`]: the session's figures and the in-process closed loop;
-//! - [`outcomes`]: the measures therapists report per movement (SPARC, LDLJ, range of motion,
-//!   workspace area, assistance);
-//! - [`stages`]: the estimator and controller as their processes run them (and replay);
-//! - [`samples`], [`config`]: what crosses process boundaries, and the typed configuration;
-//! - [`sensor`]: optional encoder noise, for robustness studies; [`faults`]: the fault tests'
-//!   injection plans (off unless a test asks).
+//! - **leaves**: [`math`] (two-joint vectors, 2×2 solves, sin/cos), [`check`] (the config's
+//!   rules and errors), [`codes`] (stop reasons, fault codes, plant modes: the wire codes);
+//! - **wire and interfaces**: [`samples`] (what crosses process boundaries), [`driver`] (the
+//!   driver lifecycle), [`session`] (the session state machine), [`faults`] (the fault tests'
+//!   injection plans, off unless a test asks);
+//! - **the model**: [`robot`] (kinematics, eq. 6; dynamics, eq. 10/13/15 corrected; RK4),
+//!   [`exercise`] (the end-point ellipse as θ_r), [`patient`] (stiff contact, eq. 32; a torque
+//!   source; a patient who learns, and slacks), [`trial_learning`] (Emken 2007's trial-to-trial
+//!   learning, shared by AAN-E and the learning patient), [`sensor`] (encoder noise);
+//! - **control**: [`safety`] (limits, the command watchdog, the plant's deadline), [`estimator`]
+//!   (the ESO, eqs. 25–28 corrected), [`control`] (admittance, eq. 19; PD, eq. 17; impedance,
+//!   eq. 30 / eqs. 33–36; the law interface apart from the list of laws), [`plant`] (the
+//!   simulated arm and the enforcement layer around any driver);
+//! - **the session**: [`config`] (the typed configuration, each stage's section declared beside
+//!   its stage), [`assembly`] (the stages of a session built from its config), [`metrics`],
+//!   [`outcomes`] (SPARC, LDLJ, range of motion, workspace, assistance), [`commands`] (the
+//!   clinician-command table), [`sim`] (the in-process closed loop), [`stages`] (the estimator
+//!   and controller as their processes run them, and replay), [`batch`] (four sessions in SIMD
+//!   lanes, for the studies).
 //!
 //! Every stage is a plain struct with a `step(&mut self, input, dt) -> output`: no clock, no
 //! allocation, no I/O. The services only wire stages to transports.
@@ -30,13 +30,18 @@
 // Others build on this crate: every public item says what it is.
 #![deny(missing_docs)]
 
+pub mod assembly;
 pub mod batch;
+pub mod check;
+pub mod codes;
 pub mod commands;
 pub mod config;
 pub mod control;
+pub mod driver;
 pub mod estimator;
 pub mod exercise;
 pub mod faults;
+pub mod math;
 pub mod metrics;
 pub mod outcomes;
 pub mod patient;

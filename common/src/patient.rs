@@ -25,12 +25,141 @@
 
 use rand::{Rng, SeedableRng};
 
-use crate::config::{
-    ActiveWindow, EdgeShape, LearningPatientConfig, PatientConfig, PatientModelKind,
-};
 use crate::exercise::Exercise;
 use crate::robot::{ArmState, Vec2};
 use crate::trial_learning::TrialLearner;
+use serde::{Deserialize, Serialize};
+
+/// How the virtual patient produces its torque.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PatientModelKind {
+    /// Eq. 32: a stiff spring-damper toward an intended posture (default).
+    StiffContact,
+    /// τ_h(t) prescribed.
+    TorqueSource,
+    /// A patient who tracks the exercise path with its own effort, its ability changing from
+    /// movement to movement (`[patient.learning]`; `patient::LearningEffort`).
+    Learning,
+}
+
+impl PatientModelKind {
+    /// The model's name in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            PatientModelKind::StiffContact => "stiff contact (eq. 32)",
+            PatientModelKind::TorqueSource => "torque source",
+            PatientModelKind::Learning => "learning patient (tracks the path)",
+        }
+    }
+}
+
+/// How a torque-source window switches on and off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeShape {
+    /// Full amplitude at once.
+    Rectangular,
+    /// A raised-cosine ramp of `edge_duration_s` at each end.
+    RaisedCosine,
+}
+
+/// One active window; outside every window the patient is passive (τ_h = 0).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActiveWindow {
+    /// Start of the window, s from the session's start.
+    pub start_s: f64,
+    /// End of the window, s.
+    pub end_s: f64,
+    /// Per joint; 0 keeps that joint passive in this window.
+    pub amplitude_nm: [f64; 2],
+}
+
+/// The virtual patient.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatientConfig {
+    /// Stiff contact (eq. 32) or a torque source.
+    pub model: PatientModelKind,
+    /// Stiff contact: the stiffness toward the intended posture, N·m/rad.
+    pub contact_stiffness_nm_per_rad: f64,
+    /// Stiff contact: the damping, N·m·s/rad.
+    pub contact_damping_nms_per_rad: f64,
+    /// Torque source only.
+    pub edge: EdgeShape,
+    /// Torque source with raised-cosine edges only.
+    pub edge_duration_s: f64,
+    /// The windows in which the patient is active (none: passive all session). Not for the
+    /// learning patient, who is active all session.
+    #[serde(default)]
+    pub window: Vec<ActiveWindow>,
+    /// The learning patient's effort and ability (model = "learning" only).
+    #[serde(default)]
+    pub learning: Option<LearningPatientConfig>,
+}
+
+/// The learning patient (`model = "learning"`): its own effort toward the exercise path against
+/// its arm's own tone, τ_h = a_m·clamp(u_p(φ) + K(θ_r − θ) + D(θ̇_r − θ̇), ±τ_max) − B θ̇ +
+/// tremor, with the ability a_m of movement m (one lap of the exercise) changing by a fixed
+/// fraction per movement, and u_p the patient's own command, learned from movement to movement
+/// from its error, with forgetting (`trial_learning`: a patient who slacks when the robot
+/// leaves no error).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LearningPatientConfig {
+    /// K: the effort's stiffness toward θ_r at full ability, N·m/rad per joint.
+    pub effort_stiffness_nm_per_rad: [f64; 2],
+    /// D: the effort's damping toward θ̇_r at full ability, N·m·s/rad per joint.
+    pub effort_damping_nms_per_rad: [f64; 2],
+    /// τ_max: the most torque the arm gives at full ability, N·m per joint.
+    pub max_effort_nm: [f64; 2],
+    /// B: the arm's passive tone, a viscous resistance to any motion, N·m·s/rad per joint
+    /// (what the robot or the patient's effort must overcome; the arm on the handle is not a
+    /// free mass).
+    pub passive_damping_nms_per_rad: [f64; 2],
+    /// a_0, the ability in the first movement: 0 (none) to 1 (full).
+    pub ability_start: f64,
+    /// r in [−1, 1]: r > 0 closes that fraction of the gap to full ability each movement
+    /// (learning, a_{m+1} = a_m + r(1 − a_m)); r < 0 loses that fraction (fatigue, a_{m+1} =
+    /// (1 + r)a_m); 0 keeps it.
+    pub ability_change_per_movement: f64,
+    /// A tremor's amplitude per joint, N·m (0: none), independent of the ability.
+    #[serde(default)]
+    pub tremor_amplitude_nm: [f64; 2],
+    /// The tremor's frequency, Hz (physiological and pathological tremor: 4–12 Hz).
+    #[serde(default = "default_tremor_frequency_hz")]
+    pub tremor_frequency_hz: f64,
+    /// Seed of the tremor's phase per joint (the session replays to the bit).
+    #[serde(default)]
+    pub seed: u64,
+    /// g_p: the patient's own command u_p learned per rad of a phase bin's mean error, per
+    /// movement, N·m/rad (0, the default: no learned command, the effort is feedback alone).
+    #[serde(default)]
+    pub command_learning_gain_nm_per_rad: [f64; 2],
+    /// f_p in (0, 1]: the share of u_p the next movement keeps (1, the default: no forgetting;
+    /// below 1 the patient slacks where the error is small).
+    #[serde(default = "no_forgetting")]
+    pub command_forgetting_factor: f64,
+    /// Phase bins of u_p per movement (`trial_learning`), 1 to 200.
+    #[serde(default = "default_command_bins")]
+    pub command_bins_per_movement: u32,
+}
+
+/// 1: nothing forgotten.
+fn no_forgetting() -> f64 {
+    1.0
+}
+
+/// 100 bins: 0.1 s each over the 10 s exercise, finer than the path's bends.
+fn default_command_bins() -> u32 {
+    100
+}
+
+/// 6 Hz: mid-band of the tremors of stroke and Parkinson's disease (4–12 Hz).
+fn default_tremor_frequency_hz() -> f64 {
+    6.0
+}
 
 /// At most this many active windows per session (fixed storage: no allocation at run time).
 pub const MAX_WINDOWS: usize = 16;

@@ -9,14 +9,44 @@
 //! - The generalised forces are (τ1, τ2), not (τ1 − τ2); the plane is horizontal, G = 0.
 //! - Sign convention everywhere: **M(θ)θ̈ + C(θ,θ̇)θ̇ = τ + τ_h**, τ_h the patient's torque.
 
-use nalgebra::{Matrix2, Vector2};
+// The arithmetic the model is written in (a leaf module below it); re-exported for its users.
+pub use crate::math::{inverse2, sin_cos, sin_cos_offset, solve2, Mat2, Trig, Vec2};
+use serde::{Deserialize, Serialize};
 
-use crate::config::RobotConfig;
+/// Physical parameters of the two-link arm (PARAMETERS.md; eq. 10 with ERRATA's mass matrix).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Link 1, shoulder to elbow, m.
+    pub link1_length_m: f64,
+    /// Link 2, elbow to the handle, m.
+    pub link2_length_m: f64,
+    /// I1: link 1 plus motor-1 rotor about joint 1.
+    pub link1_inertia_kgm2: f64,
+    /// m2: motor 2 at the elbow.
+    pub elbow_mass_kg: f64,
+    /// I2: link 2 plus motor-2 rotor about joint 2.
+    pub link2_inertia_kgm2: f64,
+    /// me: handle at the end point.
+    pub handle_mass_kg: f64,
+    /// RK4 sub-steps per control period (torque held constant over the period).
+    pub integrator_substeps: u32,
+}
 
-/// A two-joint (or planar) vector: angles, speeds, torques, a point.
-pub type Vec2 = Vector2<f64>;
-/// A 2×2 matrix: the mass and Coriolis matrices, the Jacobian.
-pub type Mat2 = Matrix2<f64>;
+impl RobotConfig {
+    /// The same robot with every mass and inertia off by `error` (a fraction: 0.1 is 10 %
+    /// heavier): a controller's or observer's imperfect model of the plant.
+    pub fn with_mass_error(&self, error: f64) -> RobotConfig {
+        let f = 1.0 + error;
+        RobotConfig {
+            link1_inertia_kgm2: self.link1_inertia_kgm2 * f,
+            elbow_mass_kg: self.elbow_mass_kg * f,
+            link2_inertia_kgm2: self.link2_inertia_kgm2 * f,
+            handle_mass_kg: self.handle_mass_kg * f,
+            ..self.clone()
+        }
+    }
+}
 
 /// An end point that cannot be reached, with the point named.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -60,40 +90,6 @@ pub struct RobotModel {
     pub i2: f64,
     /// me: the handle at the end point, kg.
     pub me: f64,
-}
-
-/// sin/cos of the angles one evaluation needs, computed once.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Trig {
-    /// sin θ1.
-    pub s1: f64,
-    /// cos θ1.
-    pub c1: f64,
-    /// sin θ2.
-    pub s2: f64,
-    /// cos θ2.
-    pub c2: f64,
-    /// sin(θ1 + θ2).
-    pub s12: f64,
-    /// cos(θ1 + θ2).
-    pub c12: f64,
-}
-
-impl Trig {
-    /// The sines and cosines of the angles θ.
-    pub fn new(theta: &Vec2) -> Trig {
-        let (s1, c1) = sin_cos(theta[0]);
-        let (s2, c2) = sin_cos(theta[1]);
-        // sin/cos of θ1+θ2 from the two pairs: one fewer transcendental call.
-        Trig {
-            s1,
-            c1,
-            s2,
-            c2,
-            s12: s1 * c2 + c1 * s2,
-            c12: c1 * c2 - s1 * s2,
-        }
-    }
 }
 
 impl RobotModel {
@@ -312,33 +308,6 @@ impl MassCoefficients {
     }
 }
 
-/// Solves a 2×2 system by Cramer's rule (no allocation, no pivoting needed for SPD M).
-#[inline]
-pub fn solve2(a: &Mat2, b: &Vec2) -> Vec2 {
-    let inv_det = 1.0 / (a[(0, 0)] * a[(1, 1)] - a[(0, 1)] * a[(1, 0)]);
-    Vec2::new(
-        (b[0] * a[(1, 1)] - a[(0, 1)] * b[1]) * inv_det,
-        (a[(0, 0)] * b[1] - a[(1, 0)] * b[0]) * inv_det,
-    )
-}
-
-/// Inverse of a 2×2 matrix in closed form.
-#[inline]
-pub fn inverse2(a: &Mat2) -> Mat2 {
-    let inv_det = 1.0 / (a[(0, 0)] * a[(1, 1)] - a[(0, 1)] * a[(1, 0)]);
-    Mat2::new(a[(1, 1)], -a[(0, 1)], -a[(1, 0)], a[(0, 0)]) * inv_det
-}
-
-/// sin x and cos x, to within one unit in the last place: the pure-Rust port of musl's
-/// kernels (the `libm` crate). Every stage's per-tick trigonometry goes through it: it is a
-/// third faster here than the system's libm (BENCHMARKS.md, "The simulation's speed"), inlined
-/// where it is used, and the same bits in every process of the group and on every machine
-/// with IEEE-754 doubles (no FMA contraction, no library version to differ).
-#[inline]
-pub fn sin_cos(x: f64) -> (f64, f64) {
-    libm::sincos(x)
-}
-
 /// Joint position and velocity.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmState {
@@ -346,29 +315,6 @@ pub struct ArmState {
     pub theta: Vec2,
     /// Joint velocities θ̇, rad/s.
     pub theta_dot: Vec2,
-}
-
-/// sin and cos of (θ + δ) from s = sinθ, c = cosθ. For |δ| ≤ 10⁻² the sine and cosine of δ come
-/// from their Taylor series, exact to machine precision (the first omitted term is below
-/// 10⁻²³); larger δ calls libm. RK4's stage angles differ from the step's start by h·θ̇, far
-/// below that bound at 1 kHz, so a step needs one libm call instead of four.
-#[inline]
-pub fn sin_cos_offset(s: f64, c: f64, theta: f64, delta: f64) -> (f64, f64) {
-    if delta.abs() > 1e-2 {
-        return sin_cos(theta + delta);
-    }
-    // Horner form with reciprocal constants (a division would cost more than libm).
-    const S3: f64 = 1.0 / 6.0;
-    const S5: f64 = 1.0 / 120.0;
-    const S7: f64 = 1.0 / 5040.0;
-    const C2: f64 = 1.0 / 2.0;
-    const C4: f64 = 1.0 / 24.0;
-    const C6: f64 = 1.0 / 720.0;
-    const C8: f64 = 1.0 / 40320.0;
-    let d2 = delta * delta;
-    let sd = delta * (1.0 - d2 * (S3 - d2 * (S5 - d2 * S7)));
-    let cd = 1.0 - d2 * (C2 - d2 * (C4 - d2 * (C6 - d2 * C8)));
-    (s * cd + c * sd, c * cd - s * sd)
 }
 
 /// One RK4 step of length `h` with the motor torque held (zero-order hold) and an external

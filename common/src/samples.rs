@@ -4,19 +4,9 @@
 //! stable type names; this crate knows no transport); every sample carries its tick and a
 //! monotonic timestamp (0 in the in-process simulation, which has no clock).
 
-use crate::plant::{ControlledStopCause, PlantMode};
-use crate::robot::Vec2;
-use crate::safety::{LimitFlags, StopReason};
-
-/// A sample's two-joint array as a vector.
-pub fn v(a: [f64; 2]) -> Vec2 {
-    Vec2::new(a[0], a[1])
-}
-
-/// A vector as a sample's two-joint array.
-pub fn a(v: &Vec2) -> [f64; 2] {
-    [v[0], v[1]]
-}
+pub use crate::codes::Stage;
+use crate::codes::{ControlledStopCause, ControllerFault, LimitFlags, PlantMode, StopReason};
+pub use crate::math::{a, v};
 
 /// Plant mode as carried on the wire.
 pub const PLANT_RUNNING: u8 = 0;
@@ -212,36 +202,6 @@ pub struct TickRecord {
     pub estimate: Estimate,
     /// The controller's command for it.
     pub command: TorqueCommand,
-}
-
-/// The loop's stages, as the supervisor names them.
-#[repr(u8)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum Stage {
-    /// The plant process (or the hardware driver).
-    Plant = 1,
-    /// The estimator process (the ESO).
-    Estimator = 2,
-    /// The controller process.
-    Controller = 3,
-}
-
-impl Stage {
-    /// The three stages, in the loop's order.
-    pub const ALL: [Stage; 3] = [Stage::Plant, Stage::Estimator, Stage::Controller];
-    /// The stage's name in logs, reports and the record.
-    pub fn name(self) -> &'static str {
-        match self {
-            Stage::Plant => "plant",
-            Stage::Estimator => "estimator",
-            Stage::Controller => "controller",
-        }
-    }
-    /// The stage with this wire code, if any.
-    pub fn from_code(c: u8) -> Option<Stage> {
-        Stage::ALL.into_iter().find(|s| *s as u8 == c)
-    }
 }
 
 /// What the supervisor tells the plant (and, for shutdown, every stage). Sent at least every
@@ -663,7 +623,7 @@ impl StageOutput for Estimate {
         self.fault
     }
     fn injected_fault_code() -> u8 {
-        crate::safety::EstimatorFault::Injected.code()
+        crate::codes::EstimatorFault::Injected.code()
     }
     fn set_fault(&mut self, code: u8) {
         self.fault = code;
@@ -675,10 +635,79 @@ impl StageOutput for TorqueCommand {
         self.fault
     }
     fn injected_fault_code() -> u8 {
-        crate::safety::ControllerFault::Injected.code()
+        crate::codes::ControllerFault::Injected.code()
     }
     fn set_fault(&mut self, code: u8) {
         self.fault = code;
+    }
+}
+
+// A stop's words name the command's fields ([`Sample::FIELDS`]), so they live beside the
+// samples rather than with the codes (which name no sample).
+impl std::fmt::Display for StopReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StopReason::CommandTimeout => write!(f, "no torque command within the hold time"),
+            StopReason::NonFiniteCommand { joint } => {
+                write!(f, "non-finite torque command for joint {}", joint + 1)
+            }
+            StopReason::ControllerFault { fault } => match ControllerFault::from_code(*fault) {
+                Some(c) => write!(f, "controller fault: {c}"),
+                None => write!(f, "controller fault code {fault}"),
+            },
+            StopReason::NonFiniteState => write!(f, "non-finite joint state"),
+            StopReason::JointSpeedLimit { joint } => {
+                write!(f, "joint {} exceeded the speed limit", joint + 1)
+            }
+            StopReason::WorkspaceLimit => write!(f, "end point left the workspace"),
+            StopReason::Commanded => write!(f, "protective stop commanded"),
+            StopReason::StageFailure => write!(f, "a stage of the control loop failed"),
+            StopReason::HardwareEstop => write!(f, "hardware emergency stop open"),
+            StopReason::SupervisorLost => write!(f, "supervisor heartbeat lost"),
+            StopReason::Terminated => write!(f, "plant process terminated"),
+            StopReason::CommandOutOfRange { joint } => write!(
+                f,
+                "torque command for joint {} beyond the torque limit",
+                joint + 1
+            ),
+            StopReason::CorruptCommand { field } => {
+                let name = <TorqueCommand as Sample>::FIELDS
+                    .get(*field as usize)
+                    .unwrap_or(&"?");
+                write!(
+                    f,
+                    "torque command with a corrupt `{name}` (non-finite or implausible)"
+                )
+            }
+            StopReason::CommandSequence { fault } => {
+                write!(f, "torque command out of sequence: {fault}")
+            }
+            StopReason::DriveFault { joint, node, code } => write!(
+                f,
+                "drive fault on joint {} (node {node}): error code 0x{code:04X}",
+                joint + 1
+            ),
+            StopReason::DriveLost { joint, node } => write!(
+                f,
+                "drive of joint {} (node {node}) lost: its heartbeat went silent",
+                joint + 1
+            ),
+            StopReason::FeedbackLost { joint, node } => write!(
+                f,
+                "feedback of joint {} (node {node}) lost: a run of its position frames did not come",
+                joint + 1
+            ),
+            StopReason::DriveDisabled {
+                joint,
+                node,
+                statusword,
+            } => write!(
+                f,
+                "drive of joint {} (node {node}) left operation enabled: statusword 0x{statusword:04X}",
+                joint + 1
+            ),
+            StopReason::BusFailure => write!(f, "the CAN bus refused a frame"),
+        }
     }
 }
 

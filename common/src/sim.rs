@@ -64,7 +64,7 @@ impl Simulation {
         kind: ControllerKind,
         feedback: AccelerationFeedback,
     ) -> Result<Simulation, TooManyWindows> {
-        let plan = ExercisePlan::of_session(cfg);
+        let plan = crate::assembly::exercise_plan(cfg);
         Simulation::with_plan(cfg, kind, feedback, plan)
     }
 
@@ -77,9 +77,9 @@ impl Simulation {
         plan: ExercisePlan,
     ) -> Result<Simulation, TooManyWindows> {
         Ok(Simulation {
-            plant: SimulatedPlant::new(cfg)?,
-            estimator: Eso::from_session(cfg),
-            controller: Controller::with_plan(cfg, kind, feedback, plan),
+            plant: crate::assembly::simulated_plant(cfg)?,
+            estimator: crate::assembly::eso(cfg),
+            controller: crate::assembly::controller_with_plan(cfg, kind, feedback, plan),
             noise: None,
             metrics: MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s),
             dt: cfg.control_period_s,
@@ -96,7 +96,7 @@ impl Simulation {
         kind: ControllerKind,
         p: &Perturbation,
     ) -> Result<Simulation, TooManyWindows> {
-        let plan = ExercisePlan::of_session(cfg);
+        let plan = crate::assembly::exercise_plan(cfg);
         Simulation::perturbed_with_plan(cfg, kind, p, plan)
     }
 
@@ -114,7 +114,7 @@ impl Simulation {
         model_cfg.robot = cfg.robot.with_mass_error(p.model_error);
         let mut sim =
             Simulation::with_plan(&model_cfg, kind, AccelerationFeedback::NominalModel, plan)?;
-        sim.plant = SimulatedPlant::new(cfg)?;
+        sim.plant = crate::assembly::simulated_plant(cfg)?;
         sim.metrics = MetricsAccumulator::new(RobotModel::new(&cfg.robot), cfg.control_period_s);
         sim.noise = AngleNoise::new(p.angle_noise_rad, p.seed);
         Ok(sim)

@@ -20,7 +20,7 @@ impl EstimatorStage {
     /// The ESO of the session (`null`: a stage that does no work).
     pub fn new(cfg: &SessionConfig, null: bool) -> EstimatorStage {
         EstimatorStage {
-            eso: Eso::from_session(cfg),
+            eso: crate::assembly::eso(cfg),
             dt: cfg.control_period_s,
             null,
         }
@@ -59,7 +59,7 @@ impl ControllerStage {
     /// The session's controller of this kind (`null`: a stage that does no work).
     pub fn new(cfg: &SessionConfig, kind: ControllerKind, null: bool) -> ControllerStage {
         ControllerStage {
-            controller: Controller::new(cfg, kind),
+            controller: crate::assembly::controller(cfg, kind),
             dt: cfg.control_period_s,
             null,
         }

@@ -6,8 +6,7 @@ mod support;
 
 use proptest::prelude::*;
 use rehab_common::config::ControllerKind;
-use rehab_common::control::Controller;
-use rehab_common::plant::{ControlledStopCause, PlantMode, SimulatedPlant};
+use rehab_common::plant::{ControlledStopCause, PlantMode};
 use rehab_common::safety::{ControllerFault, EstimatorFault, SequenceFault, StopReason};
 use rehab_common::samples::{Estimate, Sample, Stage, TorqueCommand};
 
@@ -25,7 +24,7 @@ const BAD: [f64; 4] = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300];
 fn a_controlled_stop_ramps_the_torque_to_zero_within_the_rate_limit_then_holds() {
     let cfg = support::load("case1");
     let rate = cfg.limits.torque_rate_limit_nm_per_s * cfg.control_period_s;
-    let mut plant = SimulatedPlant::new(&cfg).unwrap();
+    let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     // Build up 3 N·m on joint 1, −2 N·m on joint 2 at the rate limit (1 N·m per tick).
     for k in 0..5 {
         plant.advance(Some(&command(k, [3.0, -2.0])));
@@ -76,7 +75,7 @@ fn a_controlled_stop_ramps_the_torque_to_zero_within_the_rate_limit_then_holds()
 #[test]
 fn a_command_beyond_the_torque_limit_or_with_a_corrupt_field_stops_the_plant_naming_it() {
     let cfg = support::load("case1");
-    let mut plant = SimulatedPlant::new(&cfg).unwrap();
+    let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     plant.advance(Some(&command(0, [10.0 * (1.0 + 1e-12), -5.0])));
     assert!(
         plant.mode().is_running(),
@@ -90,7 +89,7 @@ fn a_command_beyond_the_torque_limit_or_with_a_corrupt_field_stops_the_plant_nam
     // Every field of the command, every kind of corruption: the stop names the field.
     for field in 0..TorqueCommand::FIELDS.len() {
         for bad in BAD {
-            let mut plant = SimulatedPlant::new(&cfg).unwrap();
+            let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
             let mut c = command(0, [0.1, 0.1]);
             c.field_mut(field).unwrap()[1] = bad;
             plant.advance(Some(&c));
@@ -114,7 +113,7 @@ fn a_command_beyond_the_torque_limit_or_with_a_corrupt_field_stops_the_plant_nam
 #[test]
 fn an_estimate_with_any_corrupt_field_or_a_fault_code_is_a_fault_command_naming_the_estimator() {
     let cfg = support::load("case1");
-    let plant = SimulatedPlant::new(&cfg).unwrap();
+    let plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     let js = plant.sample();
     let good = Estimate {
         tick: 0,
@@ -123,7 +122,7 @@ fn an_estimate_with_any_corrupt_field_or_a_fault_code_is_a_fault_command_naming_
     };
     for field in 0..Estimate::FIELDS.len() {
         for bad in BAD {
-            let mut controller = Controller::new(&cfg, ControllerKind::HAIPC);
+            let mut controller = rehab_common::assembly::controller(&cfg, ControllerKind::HAIPC);
             let mut e = good;
             e.field_mut(field).unwrap()[0] = bad;
             let c = controller.step_sample(&e, cfg.control_period_s);
@@ -139,7 +138,7 @@ fn an_estimate_with_any_corrupt_field_or_a_fault_code_is_a_fault_command_naming_
             );
         }
     }
-    let mut controller = Controller::new(&cfg, ControllerKind::HIPC);
+    let mut controller = rehab_common::assembly::controller(&cfg, ControllerKind::HIPC);
     let c = controller.step_sample(
         &Estimate {
             fault: EstimatorFault::Injected.code(),
@@ -151,7 +150,7 @@ fn an_estimate_with_any_corrupt_field_or_a_fault_code_is_a_fault_command_naming_
     assert_eq!(fault, ControllerFault::Estimator(EstimatorFault::Injected));
     assert_eq!(fault.culprit(), Stage::Estimator);
     // A JointState with a corrupt field never reaches the observer.
-    let mut eso = rehab_common::estimator::Eso::from_session(&cfg);
+    let mut eso = rehab_common::assembly::eso(&cfg);
     let mut bad = js;
     bad.theta_dot[1] = f64::NAN;
     let e = eso.step_sample(&bad, cfg.control_period_s);
@@ -221,7 +220,7 @@ proptest! {
         let lim = cfg.limits.torque_limit_nm;
         let rate = cfg.limits.torque_rate_limit_nm_per_s * cfg.control_period_s;
         let hold = (cfg.limits.command_hold_time_s / cfg.control_period_s).round() as usize;
-        let mut plant = SimulatedPlant::new(&cfg).unwrap();
+        let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
         let mut first_stop: Option<StopReason> = None;
         let mut last_good = None;
         let mut prev = plant.applied();
@@ -292,15 +291,14 @@ impl rehab_common::plant::Driver for FailingDriver {
 
 #[test]
 fn a_driver_error_is_a_protective_stop_naming_joint_node_and_code() {
-    use rehab_common::plant::{Enforced, SimulatedArm};
     let cfg = support::load("case1");
     let driver = FailingDriver {
-        arm: SimulatedArm::new(&cfg).unwrap(),
+        arm: rehab_common::assembly::simulated_arm(&cfg).unwrap(),
         first_read_fails: false,
         apply_fails_from: Some(3),
         applied: 0,
     };
-    let mut plant = Enforced::wrap(driver, &cfg);
+    let mut plant = rehab_common::assembly::enforced(driver, &cfg);
     for k in 0..3 {
         plant.advance(Some(&command(k, [0.1, 0.0])));
         assert!(plant.mode().is_running(), "tick {k}");
@@ -320,12 +318,12 @@ fn a_driver_error_is_a_protective_stop_naming_joint_node_and_code() {
     );
     // A driver that cannot give its first reading starts stopped.
     let driver = FailingDriver {
-        arm: SimulatedArm::new(&cfg).unwrap(),
+        arm: rehab_common::assembly::simulated_arm(&cfg).unwrap(),
         first_read_fails: true,
         apply_fails_from: None,
         applied: 0,
     };
-    let plant = Enforced::wrap(driver, &cfg);
+    let plant = rehab_common::assembly::enforced(driver, &cfg);
     assert_eq!(
         plant.mode(),
         PlantMode::ProtectiveStop(StopReason::DriveLost { joint: 0, node: 1 })

@@ -4,8 +4,7 @@
 mod support;
 
 use rehab_common::config::ControllerKind;
-use rehab_common::control::Controller;
-use rehab_common::plant::{PlantMode, SimulatedPlant};
+use rehab_common::plant::PlantMode;
 use rehab_common::safety::{ControllerFault, StopReason};
 use rehab_common::samples::{Estimate, TorqueCommand};
 
@@ -20,7 +19,7 @@ fn command(tick: u64, tau: [f64; 2]) -> TorqueCommand {
 #[test]
 fn a_nan_torque_command_stops_the_plant_naming_the_joint() {
     let cfg = support::load("case1");
-    let mut plant = SimulatedPlant::new(&cfg).unwrap();
+    let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     plant.advance(Some(&command(0, [0.5, 0.1])));
     let js = plant.advance(Some(&command(1, [0.5, f64::NAN])));
     assert_eq!(
@@ -54,8 +53,8 @@ fn a_nan_torque_command_stops_the_plant_naming_the_joint() {
 #[test]
 fn a_nan_estimate_makes_the_controller_fault_and_the_plant_stop() {
     let cfg = support::load("case1");
-    let mut controller = Controller::new(&cfg, ControllerKind::HAIPC);
-    let mut plant = SimulatedPlant::new(&cfg).unwrap();
+    let mut controller = rehab_common::assembly::controller(&cfg, ControllerKind::HAIPC);
+    let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     let js = plant.sample();
     let good = Estimate {
         tick: 0,
@@ -94,7 +93,7 @@ fn a_nan_estimate_makes_the_controller_fault_and_the_plant_stop() {
 #[test]
 fn a_runaway_trips_the_joint_speed_limit() {
     let cfg = support::load("case1");
-    let mut plant = SimulatedPlant::new(&cfg).unwrap();
+    let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     let mut k = 0;
     while plant.mode() == PlantMode::Running && k < 2000 {
         plant.advance(Some(&command(k, [10.0, 5.0])));
@@ -119,7 +118,7 @@ fn a_runaway_trips_the_joint_speed_limit() {
 #[test]
 fn missing_commands_are_held_then_the_plant_stops() {
     let cfg = support::load("case1");
-    let mut plant = SimulatedPlant::new(&cfg).unwrap();
+    let mut plant = rehab_common::assembly::simulated_plant(&cfg).unwrap();
     plant.advance(Some(&command(0, [0.2, 0.1])));
     for i in 0..20 {
         let js = plant.advance(None);

@@ -16,20 +16,34 @@
 pub mod lanes;
 mod session;
 
+use std::any::Any;
+
 use crate::control::impedance::{AdaptiveImpedance, FixedImpedance};
+use crate::control::law::{AccelerationFeedback, ControlLaw};
 use crate::metrics::SessionMetrics;
 use crate::plant::PlantMode;
 use crate::samples::v;
 use crate::sim::Simulation;
 use lanes::LANES;
 
-/// A control law's lane-wise form ([`crate::control::registry::ControlLaw::lane_form`]).
+/// A control law's lane-wise form ([`lane_form`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LaneLaw {
     /// HIPC with the nominal-model acceleration feedback.
     Fixed(FixedImpedance),
     /// HAIPC.
     Adaptive(AdaptiveImpedance),
+}
+
+/// The law's parameters and state for the lanes, if the lanes have its form: found by the
+/// law's type, so the laws know nothing of the batch. `None` runs its sessions one by one.
+pub fn lane_form(law: &dyn ControlLaw) -> Option<LaneLaw> {
+    let law: &dyn Any = law;
+    if let Some(f) = law.downcast_ref::<FixedImpedance>() {
+        return (f.feedback == AccelerationFeedback::NominalModel).then_some(LaneLaw::Fixed(*f));
+    }
+    law.downcast_ref::<AdaptiveImpedance>()
+        .map(|a| LaneLaw::Adaptive(*a))
 }
 
 /// What a session of a batch gives: its metrics, eq. 18's IAE against both references, and

@@ -40,7 +40,7 @@ pub(super) fn key(sim: &Simulation) -> Option<Key> {
     let covered = fresh
         && sim.estimator.form == EsoForm::ModelAssisted
         && c.kind.entry().desired == DesiredMotionSource::Admittance
-        && c.law.lane_form().is_some()
+        && super::lane_form(&*c.law).is_some()
         && sim.plant.dt == sim.dt
         && sim.plant.driver.dt == sim.dt;
     covered.then(|| Key {

@@ -6,16 +6,13 @@
 //! all files with unknown fields denied and then validates every rule; an error names the file,
 //! the field and the rule broken, and nothing starts.
 
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 pub mod driver;
-pub mod plugin_sections;
 pub mod ros2;
 
-pub use plugin_sections::PluginSections;
 pub use ros2::Ros2Config;
 
 pub use driver::{
@@ -23,407 +20,27 @@ pub use driver::{
     JointDriveConfig,
 };
 
-use crate::control::registry::{self, PdSection};
+pub(crate) use crate::check::Check;
+pub use crate::check::{validate_identifier_str, ConfigError};
 use crate::exercise::Exercise;
 use crate::robot::RobotModel;
 
 // Each stage's parameters are declared and checked beside the stage; the config re-exports them.
 pub use crate::control::admittance::{AdmittanceConfig, AdmittanceForm};
+pub use crate::control::controllers_file::ControllersConfig;
 pub use crate::control::impedance::ImpedanceConfig;
 pub use crate::control::pd::PdConfig;
+pub use crate::control::plugin_sections::PluginSections;
+pub use crate::control::registry::ControllerKind;
 pub use crate::control::rls::{RlsConfig, RlsProjection};
 pub use crate::estimator::{EsoConfig, EsoForm};
-
-/// A configuration error: which file, which field, which rule.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConfigError {
-    /// The file that holds the mistake.
-    pub file: PathBuf,
-    /// The field, as written in the file (`(file)`, `(syntax)` when none applies).
-    pub field: String,
-    /// The rule it breaks, in words.
-    pub rule: String,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{}: field `{}`: {}",
-            self.file.display(),
-            self.field,
-            self.rule
-        )
-    }
-}
-
-impl std::error::Error for ConfigError {}
-
-/// Physical parameters of the two-link arm (PARAMETERS.md; eq. 10 with ERRATA's mass matrix).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RobotConfig {
-    /// Link 1, shoulder to elbow, m.
-    pub link1_length_m: f64,
-    /// Link 2, elbow to the handle, m.
-    pub link2_length_m: f64,
-    /// I1: link 1 plus motor-1 rotor about joint 1.
-    pub link1_inertia_kgm2: f64,
-    /// m2: motor 2 at the elbow.
-    pub elbow_mass_kg: f64,
-    /// I2: link 2 plus motor-2 rotor about joint 2.
-    pub link2_inertia_kgm2: f64,
-    /// me: handle at the end point.
-    pub handle_mass_kg: f64,
-    /// RK4 sub-steps per control period (torque held constant over the period).
-    pub integrator_substeps: u32,
-}
-
-impl RobotConfig {
-    /// The same robot with every mass and inertia off by `error` (a fraction: 0.1 is 10 %
-    /// heavier): a controller's or observer's imperfect model of the plant.
-    pub fn with_mass_error(&self, error: f64) -> RobotConfig {
-        let f = 1.0 + error;
-        RobotConfig {
-            link1_inertia_kgm2: self.link1_inertia_kgm2 * f,
-            elbow_mass_kg: self.elbow_mass_kg * f,
-            link2_inertia_kgm2: self.link2_inertia_kgm2 * f,
-            handle_mass_kg: self.handle_mass_kg * f,
-            ..self.clone()
-        }
-    }
-}
-
-/// The controllers' file: the stages both controllers share and HIPC's and HAIPC's own.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ControllersConfig {
-    /// Posture at which ω_c and the lumped ESO's inertias are evaluated.
-    pub nominal_posture_rad: [f64; 2],
-    /// The PD stage.
-    pub pd: PdConfig,
-    /// The admittance stage.
-    pub admittance: AdmittanceConfig,
-    /// HIPC's fixed impedance.
-    pub hipc_impedance: ImpedanceConfig,
-    /// HAIPC's RLS.
-    pub rls: RlsConfig,
-    /// The assist-as-needed controllers' compliant PD (their fixed counterpart's only stage).
-    pub assist_pd: PdConfig,
-    /// Emken et al.'s error-based assistance (`control::error_based_assist`).
-    pub error_based_assist: crate::control::error_based_assist::ErrorBasedAssistConfig,
-    /// Wolbrecht et al.'s model-based assistance (`control::model_based_assist`).
-    pub model_based_assist: crate::control::model_based_assist::ModelBasedAssistConfig,
-    /// The ESO (the estimator process).
-    pub eso: EsoConfig,
-    /// A build's own controllers' sections, `[plugins.<id>]` (README, "Adding a controller").
-    #[serde(default)]
-    pub plugins: PluginSections,
-}
-
-impl ControllersConfig {
-    /// The PD a controller runs: the GA's `[pd]` under the paper's two, the compliant
-    /// `[assist_pd]` under the assist-as-needed ones (what `rehab tune` tunes for each).
-    pub fn pd_of(&self, kind: ControllerKind) -> &PdConfig {
-        match kind.entry().pd {
-            PdSection::Paper => &self.pd,
-            PdSection::Assist => &self.assist_pd,
-        }
-    }
-
-    /// As [`ControllersConfig::pd_of`], to change it.
-    pub fn pd_of_mut(&mut self, kind: ControllerKind) -> &mut PdConfig {
-        match kind.entry().pd {
-            PdSection::Paper => &mut self.pd,
-            PdSection::Assist => &mut self.assist_pd,
-        }
-    }
-}
-
-/// Safety limits (not part of the paper's method; PARAMETERS.md).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LimitsConfig {
-    /// The largest motor torque per joint, N·m.
-    pub torque_limit_nm: [f64; 2],
-    /// The largest change of the motor torque, N·m/s (shaped per tick).
-    pub torque_rate_limit_nm_per_s: f64,
-    /// The joint speed beyond which the plant stops, rad/s.
-    pub joint_speed_limit_rad_s: f64,
-    /// End point must stay inside this box (and the reachable annulus).
-    pub workspace_x_m: [f64; 2],
-    /// The end point's allowed y range, m.
-    pub workspace_y_m: [f64; 2],
-    /// Joint damping applied in protective stop (τ = −D θ̇).
-    pub protective_stop_damping_nms_per_rad: f64,
-    /// A missing command is replaced by the last one for at most this long.
-    pub command_hold_time_s: f64,
-}
-
-/// The control law a session runs: an entry of the controllers' registry
-/// ([`crate::control::registry`]), the one list the config, the CLI, the daemon's offer and the
-/// reports read ([`ControllerKind::all`]). Written and read as its id (`"haipc"`).
-#[derive(Clone, Copy, PartialEq, Eq, Hash)]
-pub struct ControllerKind(u8);
-
-impl ControllerKind {
-    /// The paper's method: RLS-adaptive impedance (eqs. 33–36).
-    pub const HAIPC: ControllerKind = ControllerKind(registry::index_of("haipc"));
-    /// The paper's baseline: fixed impedance (eq. 30) with PD-based admittance.
-    pub const HIPC: ControllerKind = ControllerKind(registry::index_of("hipc"));
-    /// The compliant PD on the path: the assist-as-needed controllers' fixed counterpart.
-    pub const COMPLIANT_PD: ControllerKind = ControllerKind(registry::index_of("compliant-pd"));
-    /// Error-based assist-as-needed with forgetting (Emken et al. 2007).
-    pub const AAN_EMKEN: ControllerKind = ControllerKind(registry::index_of("aan-emken"));
-    /// Model-based assist-as-needed with force decay (Wolbrecht et al. 2008).
-    pub const AAN_WOLBRECHT: ControllerKind = ControllerKind(registry::index_of("aan-wolbrecht"));
-
-    /// Every registered controller, in the registry's order (tables and figures list them so):
-    /// the shipped ones, then the build's own ([`registry::register_plugins`]).
-    pub fn all() -> impl Iterator<Item = ControllerKind> + Clone {
-        (0..registry::entries().count()).map(|i| ControllerKind(i as u8))
-    }
-
-    /// Its registry entry.
-    pub fn entry(self) -> &'static registry::Entry {
-        // An index is made only from an entry's position (the constants, `all`, `from_id`),
-        // and the registry only grows, once, before anything reads it.
-        registry::entry_at(self.0 as usize).expect("a ControllerKind is a registered position")
-    }
-
-    /// The controller's name in tables, reports and figures.
-    pub fn name(self) -> &'static str {
-        self.entry().name
-    }
-
-    /// The controller's id in the config, the CLI and commands (`controller = "haipc"`).
-    pub fn id(self) -> &'static str {
-        self.entry().id
-    }
-
-    /// What it is, in one line (the CLI's help, the dashboard's choices).
-    pub fn summary(self) -> &'static str {
-        self.entry().summary
-    }
-
-    /// The controller of an id, if there is one.
-    pub fn from_id(id: &str) -> Option<ControllerKind> {
-        ControllerKind::all().find(|k| k.id() == id)
-    }
-
-    /// The ids, for messages: `haipc, hipc, …`.
-    pub fn ids() -> String {
-        let ids: Vec<&str> = ControllerKind::all().map(ControllerKind::id).collect();
-        ids.join(", ")
-    }
-
-    /// A list of controllers to compare (`--controllers`, a study's `controllers`): at least
-    /// one, none twice; the error is the rule broken.
-    pub fn check_list(list: &[ControllerKind]) -> Result<(), String> {
-        if list.is_empty() {
-            return Err(format!("name at least one of {}", ControllerKind::ids()));
-        }
-        match list
-            .iter()
-            .enumerate()
-            .find(|(i, k)| list[..*i].contains(k))
-        {
-            Some((_, k)) => Err(format!("{} is named twice", k.id())),
-            None => Ok(()),
-        }
-    }
-}
-
-impl fmt::Debug for ControllerKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.id())
-    }
-}
-
-impl Serialize for ControllerKind {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(self.id())
-    }
-}
-
-impl<'de> Deserialize<'de> for ControllerKind {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<ControllerKind, D::Error> {
-        let id = String::deserialize(d)?;
-        id.parse().map_err(serde::de::Error::custom)
-    }
-}
-
-impl std::str::FromStr for ControllerKind {
-    type Err = String;
-
-    /// A controller by its id; the error lists every id.
-    fn from_str(s: &str) -> Result<ControllerKind, String> {
-        ControllerKind::from_id(s).ok_or_else(|| {
-            format!(
-                "controller must be one of {}, got {s:?}",
-                ControllerKind::ids()
-            )
-        })
-    }
-}
-
-/// The exercise path: an ellipse the hand follows (a posture when both semi-axes are zero).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ExerciseConfig {
-    /// The ellipse's centre in the robot's base frame, m.
-    pub centre_m: [f64; 2],
-    /// Semi-axes a (along x) and b (along y); zero holds a posture.
-    pub semi_axes_m: [f64; 2],
-    /// One lap, s.
-    pub period_s: f64,
-    /// Where on the ellipse the session starts, rad (0: +x of the centre).
-    pub start_phase_rad: f64,
-    /// The path must keep |θ2| ≤ 90° − margin (θ2 = ±90° is singular).
-    pub singularity_margin_deg: f64,
-}
-
-/// How the virtual patient produces its torque.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PatientModelKind {
-    /// Eq. 32: a stiff spring-damper toward an intended posture (default).
-    StiffContact,
-    /// τ_h(t) prescribed.
-    TorqueSource,
-    /// A patient who tracks the exercise path with its own effort, its ability changing from
-    /// movement to movement (`[patient.learning]`; `patient::LearningEffort`).
-    Learning,
-}
-
-impl PatientModelKind {
-    /// The model's name in reports.
-    pub fn name(self) -> &'static str {
-        match self {
-            PatientModelKind::StiffContact => "stiff contact (eq. 32)",
-            PatientModelKind::TorqueSource => "torque source",
-            PatientModelKind::Learning => "learning patient (tracks the path)",
-        }
-    }
-}
-
-/// How a torque-source window switches on and off.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EdgeShape {
-    /// Full amplitude at once.
-    Rectangular,
-    /// A raised-cosine ramp of `edge_duration_s` at each end.
-    RaisedCosine,
-}
-
-/// One active window; outside every window the patient is passive (τ_h = 0).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ActiveWindow {
-    /// Start of the window, s from the session's start.
-    pub start_s: f64,
-    /// End of the window, s.
-    pub end_s: f64,
-    /// Per joint; 0 keeps that joint passive in this window.
-    pub amplitude_nm: [f64; 2],
-}
-
-/// The virtual patient.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PatientConfig {
-    /// Stiff contact (eq. 32) or a torque source.
-    pub model: PatientModelKind,
-    /// Stiff contact: the stiffness toward the intended posture, N·m/rad.
-    pub contact_stiffness_nm_per_rad: f64,
-    /// Stiff contact: the damping, N·m·s/rad.
-    pub contact_damping_nms_per_rad: f64,
-    /// Torque source only.
-    pub edge: EdgeShape,
-    /// Torque source with raised-cosine edges only.
-    pub edge_duration_s: f64,
-    /// The windows in which the patient is active (none: passive all session). Not for the
-    /// learning patient, who is active all session.
-    #[serde(default)]
-    pub window: Vec<ActiveWindow>,
-    /// The learning patient's effort and ability (model = "learning" only).
-    #[serde(default)]
-    pub learning: Option<LearningPatientConfig>,
-}
-
-/// The learning patient (`model = "learning"`): its own effort toward the exercise path against
-/// its arm's own tone, τ_h = a_m·clamp(u_p(φ) + K(θ_r − θ) + D(θ̇_r − θ̇), ±τ_max) − B θ̇ +
-/// tremor, with the ability a_m of movement m (one lap of the exercise) changing by a fixed
-/// fraction per movement, and u_p the patient's own command, learned from movement to movement
-/// from its error, with forgetting (`trial_learning`: a patient who slacks when the robot
-/// leaves no error).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LearningPatientConfig {
-    /// K: the effort's stiffness toward θ_r at full ability, N·m/rad per joint.
-    pub effort_stiffness_nm_per_rad: [f64; 2],
-    /// D: the effort's damping toward θ̇_r at full ability, N·m·s/rad per joint.
-    pub effort_damping_nms_per_rad: [f64; 2],
-    /// τ_max: the most torque the arm gives at full ability, N·m per joint.
-    pub max_effort_nm: [f64; 2],
-    /// B: the arm's passive tone, a viscous resistance to any motion, N·m·s/rad per joint
-    /// (what the robot or the patient's effort must overcome; the arm on the handle is not a
-    /// free mass).
-    pub passive_damping_nms_per_rad: [f64; 2],
-    /// a_0, the ability in the first movement: 0 (none) to 1 (full).
-    pub ability_start: f64,
-    /// r in [−1, 1]: r > 0 closes that fraction of the gap to full ability each movement
-    /// (learning, a_{m+1} = a_m + r(1 − a_m)); r < 0 loses that fraction (fatigue, a_{m+1} =
-    /// (1 + r)a_m); 0 keeps it.
-    pub ability_change_per_movement: f64,
-    /// A tremor's amplitude per joint, N·m (0: none), independent of the ability.
-    #[serde(default)]
-    pub tremor_amplitude_nm: [f64; 2],
-    /// The tremor's frequency, Hz (physiological and pathological tremor: 4–12 Hz).
-    #[serde(default = "default_tremor_frequency_hz")]
-    pub tremor_frequency_hz: f64,
-    /// Seed of the tremor's phase per joint (the session replays to the bit).
-    #[serde(default)]
-    pub seed: u64,
-    /// g_p: the patient's own command u_p learned per rad of a phase bin's mean error, per
-    /// movement, N·m/rad (0, the default: no learned command, the effort is feedback alone).
-    #[serde(default)]
-    pub command_learning_gain_nm_per_rad: [f64; 2],
-    /// f_p in (0, 1]: the share of u_p the next movement keeps (1, the default: no forgetting;
-    /// below 1 the patient slacks where the error is small).
-    #[serde(default = "no_forgetting")]
-    pub command_forgetting_factor: f64,
-    /// Phase bins of u_p per movement (`trial_learning`), 1 to 200.
-    #[serde(default = "default_command_bins")]
-    pub command_bins_per_movement: u32,
-}
-
-/// 1: nothing forgotten.
-fn no_forgetting() -> f64 {
-    1.0
-}
-
-/// 100 bins: 0.1 s each over the 10 s exercise, finer than the path's bends.
-fn default_command_bins() -> u32 {
-    100
-}
-
-/// 6 Hz: mid-band of the tremors of stroke and Parkinson's disease (4–12 Hz).
-fn default_tremor_frequency_hz() -> f64 {
-    6.0
-}
-
-/// How the plant paces the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum LoopMode {
-    /// A monotonic timer at the control rate; a late command is handled by the deadline policy.
-    Realtime,
-    /// Advance only when the command for the current tick has arrived (bit-identical to the
-    /// in-process simulation).
-    Lockstep,
-}
+pub use crate::exercise::ExerciseConfig;
+pub use crate::patient::{
+    ActiveWindow, EdgeShape, LearningPatientConfig, PatientConfig, PatientModelKind,
+};
+pub use crate::robot::RobotConfig;
+pub use crate::safety::deadline::LoopMode;
+pub use crate::safety::LimitsConfig;
 
 /// Where the loop's processes run: CPU per stage and a real-time priority.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
@@ -592,22 +209,6 @@ impl RobotPcConfig {
         }
         Ok(())
     }
-}
-
-/// Identifiers become file names (iceoryx2) and key-expression chunks (Zenoh).
-pub fn validate_identifier_str(v: &str) -> Result<(), String> {
-    if v.is_empty() || v.len() > 32 {
-        return Err(format!("must be 1 to 32 characters, got {:?}", v));
-    }
-    if !v
-        .chars()
-        .all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-')
-    {
-        return Err(format!(
-            "may hold only ASCII letters, digits, '_' and '-', got {v:?}"
-        ));
-    }
-    Ok(())
 }
 
 fn validate_identifier(c: &Check, field: &str, v: &str) -> Result<(), ConfigError> {
@@ -1121,60 +722,4 @@ fn validate_plugin_sections(c: &ControllersConfig, ctl: &Check) -> Result<(), Co
         })?;
     }
     Ok(())
-}
-
-/// A file's rules, each error naming the file, the field and the rule (also used by the
-/// controllers' own parameter sections, beside their laws).
-pub(crate) struct Check<'a> {
-    pub(crate) file: &'a Path,
-}
-
-impl Check<'_> {
-    pub(crate) fn err(&self, field: &str, rule: &str) -> ConfigError {
-        ConfigError {
-            file: self.file.to_path_buf(),
-            field: field.into(),
-            rule: rule.into(),
-        }
-    }
-    pub(crate) fn finite(&self, field: &str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() {
-            Ok(())
-        } else {
-            Err(self.err(field, &format!("must be a finite number, got {v}")))
-        }
-    }
-    pub(crate) fn positive(&self, field: &str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            Err(self.err(field, &format!("must be positive, got {v}")))
-        }
-    }
-    pub(crate) fn non_negative(&self, field: &str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v >= 0.0 {
-            Ok(())
-        } else {
-            Err(self.err(field, &format!("must be zero or positive, got {v}")))
-        }
-    }
-    pub(crate) fn finite_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
-        self.finite(&format!("{field}[0]"), v[0])?;
-        self.finite(&format!("{field}[1]"), v[1])
-    }
-    pub(crate) fn non_negative_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
-        self.non_negative(&format!("{field}[0]"), v[0])?;
-        self.non_negative(&format!("{field}[1]"), v[1])
-    }
-    pub(crate) fn ordered(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
-        self.finite_pair(field, v)?;
-        if v[0] < v[1] {
-            Ok(())
-        } else {
-            Err(self.err(
-                field,
-                &format!("must be [min, max] with min < max, got {v:?}"),
-            ))
-        }
-    }
 }

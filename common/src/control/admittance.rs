@@ -11,7 +11,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError};
+use crate::check::{Check, ConfigError};
 use crate::exercise::JointReference;
 use crate::robot::Vec2;
 

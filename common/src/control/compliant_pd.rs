@@ -2,23 +2,10 @@
 //! of `[assist_pd]`: no admittance, no impedance, no learning. It is the fixed counterpart of
 //! the assist-as-needed controllers, which add their learned assistance to this same PD.
 
-use super::impedance::{ImpedanceInput, ImpedanceOutput};
+use super::law::ControlLaw;
+use super::law::{ImpedanceInput, ImpedanceOutput};
 use super::pd::Pd;
-use super::registry::{ControlLaw, DesiredMotionSource, Entry, PdSection};
 use crate::robot::Vec2;
-
-/// The registry's entry.
-pub const ENTRY: Entry = Entry {
-    id: "compliant-pd",
-    name: "PD",
-    summary: "a compliant PD on the path (the AAN controllers' fixed counterpart)",
-    color_rgb: [127, 127, 127],
-    desired: DesiredMotionSource::Reference,
-    pd: PdSection::Assist,
-    state_names: ["K_d", "K_p"],
-    build: |_| Box::new(NoAssistance),
-    check_section: None,
-};
 
 /// The law: nothing beyond the PD.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -24,31 +24,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError};
-use crate::control::impedance::{ImpedanceInput, ImpedanceOutput};
+use crate::check::{Check, ConfigError};
+use crate::control::law::ControlLaw;
+use crate::control::law::{ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
-use crate::control::registry::{ControlLaw, DesiredMotionSource, Entry, PdSection};
 use crate::robot::Vec2;
 use crate::trial_learning::{TrialLearner, MAX_BINS};
-
-/// The registry's entry.
-pub const ENTRY: Entry = Entry {
-    id: "aan-emken",
-    name: "AAN-E",
-    summary: "assist-as-needed learned per movement, with forgetting (Emken 2007)",
-    color_rgb: [148, 103, 189],
-    desired: DesiredMotionSource::Reference,
-    pd: PdSection::Assist,
-    state_names: ["K_d", "K_p"],
-    build: |c| {
-        Box::new(ErrorBasedAssist::new(
-            &c.cfg.controllers.error_based_assist,
-            c.plan.exercise().lap_s(),
-            c.cfg.control_period_s,
-        ))
-    },
-    check_section: None,
-};
 
 /// `[error_based_assist]`: the law's parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

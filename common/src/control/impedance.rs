@@ -12,10 +12,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError, RlsConfig};
+use crate::check::{Check, ConfigError};
+use crate::control::law::ControlLaw;
+pub use crate::control::law::{AccelerationFeedback, ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
-use crate::control::registry::{ControlLaw, DesiredMotionSource, Entry, PdSection};
 use crate::control::rls::Rls2;
+use crate::control::rls::RlsConfig;
 use crate::robot::{sin_cos, solve2, Mat2, RobotModel, Vec2};
 
 /// HIPC's fixed impedance (eq. 30).
@@ -45,94 +47,6 @@ impl ImpedanceConfig {
     }
 }
 
-/// Where the fixed impedance takes θ̈ from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum AccelerationFeedback {
-    /// Resolve the algebraic loop with the nominal model (ERRATA; the only stable choice).
-    NominalModel,
-    /// Use the nominal-model acceleration of the previous tick: unstable, kept only so that a
-    /// test can show it diverges. Not selectable from the configuration.
-    OneStepDelayed,
-}
-
-/// What an impedance law sees at one tick.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ImpedanceInput {
-    /// The tick k (t_k = k·Δt).
-    pub tick: u64,
-    /// e = θ_d − θ (measured θ).
-    pub e: Vec2,
-    /// ė = θ̇_d − θ̂̇ (ESO velocity).
-    pub e_dot: Vec2,
-    /// θ̈_d, the admittance's desired acceleration, rad/s².
-    pub theta_d_ddot: Vec2,
-    /// The measured joint angles θ, rad.
-    pub theta: Vec2,
-    /// The ESO's joint velocities θ̂̇, rad/s (for the nominal model's Ĉθ̇).
-    pub theta_dot: Vec2,
-    /// The ESO's patient torque τ̂_h, N·m.
-    pub tau_h_hat: Vec2,
-    /// The PD term τ_PD this tick, N·m.
-    pub tau_pd: Vec2,
-}
-
-/// What an impedance law computes at one tick.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ImpedanceOutput {
-    /// τ = τ_PD + τ_i, before the safety shaping.
-    pub tau: Vec2,
-    /// The impedance term τ_i, N·m.
-    pub tau_i: Vec2,
-    /// The impedance's current damping (fixed: D_i; adaptive: D̂; assist-as-needed: the PD's K_d).
-    pub d_hat: Vec2,
-    /// The impedance's current stiffness (fixed: K_i; adaptive: K̂; assist-as-needed: K_p).
-    pub k_hat: Vec2,
-}
-
-impl ImpedanceOutput {
-    /// An assist-as-needed law's output: τ = τ_PD + its assistance, the PD's gains as its states.
-    pub fn assisted(x: &ImpedanceInput, pd: &Pd, tau_i: Vec2) -> ImpedanceOutput {
-        ImpedanceOutput {
-            tau: x.tau_pd + tau_i,
-            tau_i,
-            d_hat: pd.kd,
-            k_hat: pd.kp,
-        }
-    }
-}
-
-/// The registry's entry of HIPC.
-pub const HIPC: Entry = Entry {
-    id: "hipc",
-    name: "HIPC",
-    summary: "fixed impedance and admittance in series (the paper's baseline)",
-    color_rgb: [214, 39, 40],
-    desired: DesiredMotionSource::Admittance,
-    pd: PdSection::Paper,
-    state_names: ["D_i", "K_i"],
-    build: |c| {
-        Box::new(FixedImpedance::new(
-            &c.cfg.controllers.hipc_impedance,
-            RobotModel::new(&c.cfg.robot),
-            c.feedback,
-        ))
-    },
-    check_section: None,
-};
-
-/// The registry's entry of HAIPC.
-pub const HAIPC: Entry = Entry {
-    id: "haipc",
-    name: "HAIPC",
-    summary: "RLS-adaptive impedance and admittance in series (the paper's method)",
-    color_rgb: [31, 119, 180],
-    desired: DesiredMotionSource::Admittance,
-    pd: PdSection::Paper,
-    state_names: ["D̂", "K̂"],
-    build: |c| Box::new(AdaptiveImpedance::new(&c.cfg.controllers.rls)),
-    check_section: None,
-};
-
 impl ControlLaw for FixedImpedance {
     fn step(&mut self, x: &ImpedanceInput, _pd: &Pd, dt: f64) -> ImpedanceOutput {
         FixedImpedance::step(self, x, dt)
@@ -140,11 +54,6 @@ impl ControlLaw for FixedImpedance {
 
     fn clone_box(&self) -> Box<dyn ControlLaw> {
         Box::new(*self)
-    }
-
-    fn lane_form(&self) -> Option<crate::batch::LaneLaw> {
-        (self.feedback == AccelerationFeedback::NominalModel)
-            .then_some(crate::batch::LaneLaw::Fixed(*self))
     }
 }
 
@@ -155,10 +64,6 @@ impl ControlLaw for AdaptiveImpedance {
 
     fn clone_box(&self) -> Box<dyn ControlLaw> {
         Box::new(*self)
-    }
-
-    fn lane_form(&self) -> Option<crate::batch::LaneLaw> {
-        Some(crate::batch::LaneLaw::Adaptive(*self))
     }
 }
 

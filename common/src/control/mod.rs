@@ -28,22 +28,27 @@
 
 pub mod admittance;
 pub mod compliant_pd;
+pub mod controllers_file;
+pub mod entry;
 pub mod error_based_assist;
 pub mod impedance;
+pub mod law;
 pub mod model_based_assist;
 pub mod pd;
+pub mod plugin_sections;
 pub mod registry;
 pub mod rls;
 
-use crate::config::{ControllerKind, SessionConfig};
 use crate::exercise::{ExercisePlan, JointReference};
 use crate::robot::Vec2;
-use crate::safety::{ControllerFault, EstimatorFault, LimitFlags, Limits};
+use crate::safety::{ControllerFault, EstimatorFault, LimitFlags, Limits, LimitsConfig};
 use crate::samples::{a, v, Estimate, Sample, TorqueCommand};
 use admittance::{Admittance, AdmittanceInput, DesiredMotion};
-use impedance::{AccelerationFeedback, ImpedanceInput, ImpedanceOutput};
+use entry::LawContext;
+use law::{ControlLaw, DesiredMotionSource};
+use law::{ImpedanceInput, ImpedanceOutput};
 use pd::Pd;
-use registry::{ControlLaw, DesiredMotionSource, LawContext};
+use registry::ControllerKind;
 
 /// What the controller reads at tick k.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -90,41 +95,18 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// The session's controller of this kind.
-    pub fn new(cfg: &SessionConfig, kind: ControllerKind) -> Controller {
-        Controller::with_feedback(cfg, kind, AccelerationFeedback::NominalModel)
-    }
-
-    /// As [`Controller::new`], choosing HIPC's acceleration feedback (tests only need this).
-    pub fn with_feedback(
-        cfg: &SessionConfig,
-        kind: ControllerKind,
-        feedback: AccelerationFeedback,
-    ) -> Controller {
-        let plan = ExercisePlan::of_session(cfg);
-        Controller::with_plan(cfg, kind, feedback, plan)
-    }
-
-    /// As [`Controller::with_feedback`] with an exercise plan already built (shared by clones).
-    pub fn with_plan(
-        cfg: &SessionConfig,
-        kind: ControllerKind,
-        feedback: AccelerationFeedback,
-        plan: ExercisePlan,
-    ) -> Controller {
-        let c = &cfg.controllers;
-        let law = (kind.entry().build)(&LawContext {
-            cfg,
-            plan: &plan,
-            feedback,
-        });
+    /// The controller of this kind, its law built from `ctx` (the controllers file, the robot,
+    /// the period, the exercise plan, which it keeps), shaping within `limits`. A session's is
+    /// built by `crate::assembly::controller`.
+    pub fn build(kind: ControllerKind, ctx: &LawContext, limits: &LimitsConfig) -> Controller {
+        let c = ctx.controllers;
         Controller {
             kind,
-            plan,
+            plan: ctx.plan.clone(),
             admittance: Admittance::new(&c.admittance),
             pd: Pd::new(c.pd_of(kind)),
-            law,
-            limits: Limits::new(&cfg.limits),
+            law: (kind.entry().build)(ctx),
+            limits: Limits::new(limits),
             prev_tau: Vec2::zeros(),
         }
     }

@@ -27,30 +27,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError};
-use crate::control::impedance::{ImpedanceInput, ImpedanceOutput};
+use crate::check::{Check, ConfigError};
+use crate::control::law::ControlLaw;
+use crate::control::law::{ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
-use crate::control::registry::{ControlLaw, DesiredMotionSource, Entry, PdSection};
 use crate::exercise::Exercise;
 use crate::robot::Vec2;
-
-/// The registry's entry.
-pub const ENTRY: Entry = Entry {
-    id: "aan-wolbrecht",
-    name: "AAN-W",
-    summary: "assist-as-needed by adaptive basis functions, with force decay (Wolbrecht 2008)",
-    color_rgb: [140, 86, 75],
-    desired: DesiredMotionSource::Reference,
-    pd: PdSection::Assist,
-    state_names: ["K_d", "K_p"],
-    build: |c| {
-        Box::new(ModelBasedAssist::new(
-            &c.cfg.controllers.model_based_assist,
-            c.plan.exercise(),
-        ))
-    },
-    check_section: None,
-};
 
 /// The most basis functions per joint axis (n² in all, held in the controller).
 pub const MAX_BASIS_PER_JOINT: usize = 8;

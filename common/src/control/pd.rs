@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError};
+use crate::check::{Check, ConfigError};
 use crate::robot::Vec2;
 
 /// The PD stage's gains (eq. 17), per joint.

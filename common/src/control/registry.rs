@@ -9,136 +9,104 @@
 
 use std::fmt;
 
-use crate::config::SessionConfig;
-use crate::exercise::ExercisePlan;
+use serde::{Deserialize, Serialize};
 
-use super::impedance::{AccelerationFeedback, ImpedanceInput, ImpedanceOutput};
-use super::pd::Pd;
+use super::controllers_file::ControllersConfig;
+use super::pd::PdConfig;
+// The law interface, re-exported where a law's author looks first.
+pub use super::entry::{Entry, LawContext, PdSection, SectionCheck, SectionError};
+pub use super::law::{
+    AccelerationFeedback, ControlLaw, DesiredMotionSource, ImpedanceInput, ImpedanceOutput,
+};
+use super::{compliant_pd, error_based_assist, impedance, model_based_assist};
+use crate::robot::RobotModel;
 
-/// A control law: a pure stage, `step` once per tick (no clock, no allocation, no I/O).
-pub trait ControlLaw: fmt::Debug + Send {
-    /// τ (before the safety shaping) for tick k, its own term and its two named states.
-    fn step(&mut self, x: &ImpedanceInput, pd: &Pd, dt: f64) -> ImpedanceOutput;
+/// The registry's entry of HIPC ([`super::impedance::FixedImpedance`]).
+pub const HIPC: Entry = Entry {
+    id: "hipc",
+    name: "HIPC",
+    summary: "fixed impedance and admittance in series (the paper's baseline)",
+    color_rgb: [214, 39, 40],
+    desired: DesiredMotionSource::Admittance,
+    pd: PdSection::Paper,
+    state_names: ["D_i", "K_i"],
+    build: |c| {
+        Box::new(impedance::FixedImpedance::new(
+            &c.controllers.hipc_impedance,
+            RobotModel::new(c.robot),
+            c.feedback,
+        ))
+    },
+    check_section: None,
+};
 
-    /// A copy, with its state (a study clones a session's controller).
-    fn clone_box(&self) -> Box<dyn ControlLaw>;
+/// The registry's entry of HAIPC ([`super::impedance::AdaptiveImpedance`]).
+pub const HAIPC: Entry = Entry {
+    id: "haipc",
+    name: "HAIPC",
+    summary: "RLS-adaptive impedance and admittance in series (the paper's method)",
+    color_rgb: [31, 119, 180],
+    desired: DesiredMotionSource::Admittance,
+    pd: PdSection::Paper,
+    state_names: ["D̂", "K̂"],
+    build: |c| Box::new(impedance::AdaptiveImpedance::new(&c.controllers.rls)),
+    check_section: None,
+};
 
-    /// The law's parameters and state for the batched simulation, if it has a lane-wise
-    /// form there ([`crate::batch`]); `None` (the default) runs its sessions one by one.
-    fn lane_form(&self) -> Option<crate::batch::LaneLaw> {
-        None
-    }
-}
+/// The registry's entry of the compliant PD ([`super::compliant_pd`]).
+pub const COMPLIANT_PD: Entry = Entry {
+    id: "compliant-pd",
+    name: "PD",
+    summary: "a compliant PD on the path (the AAN controllers' fixed counterpart)",
+    color_rgb: [127, 127, 127],
+    desired: DesiredMotionSource::Reference,
+    pd: PdSection::Assist,
+    state_names: ["K_d", "K_p"],
+    build: |_| Box::new(compliant_pd::NoAssistance),
+    check_section: None,
+};
 
-impl Clone for Box<dyn ControlLaw> {
-    fn clone(&self) -> Self {
-        self.clone_box()
-    }
-}
+/// The registry's entry of AAN-E ([`super::error_based_assist`]).
+pub const AAN_EMKEN: Entry = Entry {
+    id: "aan-emken",
+    name: "AAN-E",
+    summary: "assist-as-needed learned per movement, with forgetting (Emken 2007)",
+    color_rgb: [148, 103, 189],
+    desired: DesiredMotionSource::Reference,
+    pd: PdSection::Assist,
+    state_names: ["K_d", "K_p"],
+    build: |c| {
+        Box::new(error_based_assist::ErrorBasedAssist::new(
+            &c.controllers.error_based_assist,
+            c.plan.exercise().lap_s(),
+            c.control_period_s,
+        ))
+    },
+    check_section: None,
+};
 
-/// Where a controller's desired motion θ_d comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DesiredMotionSource {
-    /// The admittance (eq. 19), driven by the ESO's τ̂_h: the paper's controllers.
-    Admittance,
-    /// The exercise's θ_r itself: the assist-as-needed controllers.
-    Reference,
-}
-
-/// Which PD section of the controllers file a controller runs (and `rehab tune` tunes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PdSection {
-    /// `[pd]`: the paper's GA gains.
-    Paper,
-    /// `[assist_pd]`: the compliant PD of the assist-as-needed controllers.
-    Assist,
-}
-
-/// What builds a law: the session, its exercise plan, HIPC's acceleration feedback.
-pub struct LawContext<'a> {
-    /// The session (its controllers file holds the law's section).
-    pub cfg: &'a SessionConfig,
-    /// The session's exercise, planned.
-    pub plan: &'a ExercisePlan,
-    /// Where HIPC takes θ̈ from (tests only change it).
-    pub feedback: AccelerationFeedback,
-}
-
-impl LawContext<'_> {
-    /// A build's own controller's section, `[plugins.<id>]`, checked at load by its entry's
-    /// `check_section` (so a controller with one finds it).
-    pub fn section(&self, id: &str) -> Option<&toml::Table> {
-        self.cfg.controllers.plugins.get(id)
-    }
-}
-
-/// One controller of the registry.
-#[derive(Clone, Copy)]
-pub struct Entry {
-    /// Its id in the config, the CLI and commands (`controller = "haipc"`).
-    pub id: &'static str,
-    /// Its name in tables, reports and figures.
-    pub name: &'static str,
-    /// What it is, in one line (the CLI's help, the dashboard's choices).
-    pub summary: &'static str,
-    /// Its colour in every figure.
-    pub color_rgb: [u8; 3],
-    /// Where its θ_d comes from.
-    pub desired: DesiredMotionSource,
-    /// The PD it runs.
-    pub pd: PdSection,
-    /// What the command's `d_hat` and `k_hat` carry for it (its named states; `tau_i` is its
-    /// own torque term).
-    pub state_names: [&'static str; 2],
-    /// Builds its law for a session.
-    pub build: fn(&LawContext) -> Box<dyn ControlLaw>,
-    /// A build's own controller with parameters: checks its section `[plugins.<id>]` of the
-    /// controllers file at load (units, ranges), which its `build` then reads
-    /// ([`LawContext::section`]). `None`: no section (the shipped controllers' parameters are
-    /// typed fields of the controllers file).
-    pub check_section: Option<SectionCheck>,
-}
-
-/// Checks a controller's section at load: its fields parsed, its rules held.
-pub type SectionCheck = fn(&toml::Table) -> Result<(), SectionError>;
-
-/// What is wrong with a controller's section: the field (empty: the section itself) and the
-/// rule, in words. The config's error adds the file and `plugins.<id>.`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SectionError {
-    /// The field within the section, as written.
-    pub field: String,
-    /// The rule it breaks.
-    pub rule: String,
-}
-
-impl SectionError {
-    /// The section read as its typed parameters; the error is the parser's, which names the
-    /// field (missing, unknown, of the wrong type).
-    pub fn parse<T: serde::de::DeserializeOwned>(section: &toml::Table) -> Result<T, SectionError> {
-        T::deserialize(toml::Value::Table(section.clone())).map_err(|e| SectionError {
-            field: String::new(),
-            rule: e.message().trim().to_string(),
-        })
-    }
-}
-
-impl fmt::Debug for Entry {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.id)
-    }
-}
+/// The registry's entry of AAN-W ([`super::model_based_assist`]).
+pub const AAN_WOLBRECHT: Entry = Entry {
+    id: "aan-wolbrecht",
+    name: "AAN-W",
+    summary: "assist-as-needed by adaptive basis functions, with force decay (Wolbrecht 2008)",
+    color_rgb: [140, 86, 75],
+    desired: DesiredMotionSource::Reference,
+    pd: PdSection::Assist,
+    state_names: ["K_d", "K_p"],
+    build: |c| {
+        Box::new(model_based_assist::ModelBasedAssist::new(
+            &c.controllers.model_based_assist,
+            c.plan.exercise(),
+        ))
+    },
+    check_section: None,
+};
 
 /// The shipped controllers, in the order tables and figures list them.
 /// [`crate::config::ControllerKind`]'s constants find theirs by id at compile time
 /// (`index_of`), so the order is free.
-pub const BUILT_IN: [Entry; 5] = [
-    super::impedance::HAIPC,
-    super::impedance::HIPC,
-    super::compliant_pd::ENTRY,
-    super::error_based_assist::ENTRY,
-    super::model_based_assist::ENTRY,
-];
+pub const BUILT_IN: [Entry; 5] = [HAIPC, HIPC, COMPLIANT_PD, AAN_EMKEN, AAN_WOLBRECHT];
 
 /// Controllers registered by a build of the product beyond [`BUILT_IN`] (a lab's own crate,
 /// or the test build `rehab-plugged`): set once, at the start of `main`, by
@@ -160,7 +128,7 @@ pub fn register_plugins(entries: &'static [Entry]) -> Result<(), String> {
         ));
     }
     for (i, e) in entries.iter().enumerate() {
-        crate::config::validate_identifier_str(e.id)
+        crate::check::validate_identifier_str(e.id)
             .map_err(|why| format!("controller id `{}` {why}", e.id))?;
         let taken = BUILT_IN.iter().chain(&entries[..i]).any(|b| b.id == e.id);
         if taken {
@@ -235,16 +203,133 @@ const _: () = {
     }
 };
 
+/// The control law a session runs: an entry of the controllers' registry
+/// (this module), the one list the config, the CLI, the daemon's offer and the
+/// reports read ([`ControllerKind::all`]). Written and read as its id (`"haipc"`).
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ControllerKind(u8);
+
+impl ControllerKind {
+    /// The paper's method: RLS-adaptive impedance (eqs. 33–36).
+    pub const HAIPC: ControllerKind = ControllerKind(index_of("haipc"));
+    /// The paper's baseline: fixed impedance (eq. 30) with PD-based admittance.
+    pub const HIPC: ControllerKind = ControllerKind(index_of("hipc"));
+    /// The compliant PD on the path: the assist-as-needed controllers' fixed counterpart.
+    pub const COMPLIANT_PD: ControllerKind = ControllerKind(index_of("compliant-pd"));
+    /// Error-based assist-as-needed with forgetting (Emken et al. 2007).
+    pub const AAN_EMKEN: ControllerKind = ControllerKind(index_of("aan-emken"));
+    /// Model-based assist-as-needed with force decay (Wolbrecht et al. 2008).
+    pub const AAN_WOLBRECHT: ControllerKind = ControllerKind(index_of("aan-wolbrecht"));
+
+    /// Every registered controller, in the registry's order (tables and figures list them so):
+    /// the shipped ones, then the build's own ([`register_plugins`]).
+    pub fn all() -> impl Iterator<Item = ControllerKind> + Clone {
+        (0..entries().count()).map(|i| ControllerKind(i as u8))
+    }
+
+    /// Its registry entry.
+    pub fn entry(self) -> &'static Entry {
+        // An index is made only from an entry's position (the constants, `all`, `from_id`),
+        // and the registry only grows, once, before anything reads it.
+        entry_at(self.0 as usize).expect("a ControllerKind is a registered position")
+    }
+
+    /// The controller's name in tables, reports and figures.
+    pub fn name(self) -> &'static str {
+        self.entry().name
+    }
+
+    /// The controller's id in the config, the CLI and commands (`controller = "haipc"`).
+    pub fn id(self) -> &'static str {
+        self.entry().id
+    }
+
+    /// What it is, in one line (the CLI's help, the dashboard's choices).
+    pub fn summary(self) -> &'static str {
+        self.entry().summary
+    }
+
+    /// The controller of an id, if there is one.
+    pub fn from_id(id: &str) -> Option<ControllerKind> {
+        ControllerKind::all().find(|k| k.id() == id)
+    }
+
+    /// The ids, for messages: `haipc, hipc, …`.
+    pub fn ids() -> String {
+        let ids: Vec<&str> = ControllerKind::all().map(ControllerKind::id).collect();
+        ids.join(", ")
+    }
+
+    /// A list of controllers to compare (`--controllers`, a study's `controllers`): at least
+    /// one, none twice; the error is the rule broken.
+    pub fn check_list(list: &[ControllerKind]) -> Result<(), String> {
+        if list.is_empty() {
+            return Err(format!("name at least one of {}", ControllerKind::ids()));
+        }
+        match list
+            .iter()
+            .enumerate()
+            .find(|(i, k)| list[..*i].contains(k))
+        {
+            Some((_, k)) => Err(format!("{} is named twice", k.id())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl fmt::Debug for ControllerKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.id())
+    }
+}
+
+impl Serialize for ControllerKind {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.id())
+    }
+}
+
+impl<'de> Deserialize<'de> for ControllerKind {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<ControllerKind, D::Error> {
+        let id = String::deserialize(d)?;
+        id.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl std::str::FromStr for ControllerKind {
+    type Err = String;
+
+    /// A controller by its id; the error lists every id.
+    fn from_str(s: &str) -> Result<ControllerKind, String> {
+        ControllerKind::from_id(s).ok_or_else(|| {
+            format!(
+                "controller must be one of {}, got {s:?}",
+                ControllerKind::ids()
+            )
+        })
+    }
+}
+
+impl ControllersConfig {
+    /// The PD a controller runs: the GA's `[pd]` under the paper's two, the compliant
+    /// `[assist_pd]` under the assist-as-needed ones (what `rehab tune` tunes for each).
+    pub fn pd_of(&self, kind: ControllerKind) -> &PdConfig {
+        self.pd(kind.entry().pd)
+    }
+
+    /// As [`ControllersConfig::pd_of`], to change it.
+    pub fn pd_of_mut(&mut self, kind: ControllerKind) -> &mut PdConfig {
+        self.pd_mut(kind.entry().pd)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::config::ControllerKind;
 
     const fn like(id: &'static str) -> Entry {
-        Entry {
-            id,
-            ..super::super::compliant_pd::ENTRY
-        }
+        Entry { id, ..COMPLIANT_PD }
     }
 
     /// A build's controllers are refused, naming the rule, before any is registered: an id

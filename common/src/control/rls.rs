@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Check, ConfigError};
+use crate::check::{Check, ConfigError};
 use crate::robot::{Mat2, Vec2};
 
 /// Optional constraint on the RLS estimates.

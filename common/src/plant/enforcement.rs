@@ -16,8 +16,9 @@
 //! controlled stop never returns to running.
 
 use super::{ControlledStopCause, Driver, DriverCounts, PlantMode, Reading, SetupError};
-use crate::config::SessionConfig;
+use crate::robot::RobotConfig;
 use crate::robot::{RobotModel, Vec2};
+use crate::safety::LimitsConfig;
 use crate::safety::{CommandWatchdog, Limits, StopReason, WatchdogVerdict};
 use crate::samples::{
     a, v, JointState, Sample, TorqueCommand, PLANT_CONTROLLED_STOP, PLANT_HOLDING,
@@ -56,10 +57,11 @@ pub struct Enforced<D> {
 }
 
 impl<D: Driver> Enforced<D> {
-    /// Wraps a (configured) driver with the session's limits and hold time. A
-    /// driver that cannot give its first reading starts in protective stop, at rest at zero.
-    pub fn wrap(mut driver: D, cfg: &SessionConfig) -> Enforced<D> {
-        let model = RobotModel::new(&cfg.robot);
+    /// Wraps a (configured) driver with the limits and their hold time, at the control period
+    /// `dt` (`crate::assembly::enforced` takes them from a session). A driver that cannot give
+    /// its first reading starts in protective stop, at rest at zero.
+    pub fn wrap(mut driver: D, robot: &RobotConfig, limits: &LimitsConfig, dt: f64) -> Enforced<D> {
+        let model = RobotModel::new(robot);
         let first = driver.read();
         let reading = first.unwrap_or(Reading {
             theta: Vec2::zeros(),
@@ -72,9 +74,9 @@ impl<D: Driver> Enforced<D> {
             reading,
             driver,
             model,
-            limits: Limits::new(&cfg.limits),
-            watchdog: CommandWatchdog::new(cfg.limits.command_hold_time_s, cfg.control_period_s),
-            dt: cfg.control_period_s,
+            limits: Limits::new(limits),
+            watchdog: CommandWatchdog::new(limits.command_hold_time_s, dt),
+            dt,
             tick: 0,
             applied: Vec2::zeros(),
             limit_flags: 0,

@@ -3,8 +3,10 @@
 //! period. A [`Driver`]: it reads and applies, and knows nothing of limits or stops.
 
 use super::{Driver, Reading};
-use crate::config::SessionConfig;
+use crate::exercise::{Exercise, ExerciseConfig};
+use crate::patient::PatientConfig;
 use crate::patient::{TooManyWindows, VirtualPatient};
+use crate::robot::RobotConfig;
 use crate::robot::{rk4_step, sin_cos, ArmState, RobotModel, Trig, Vec2};
 
 /// The simulated arm and its virtual patient (RK4 over each period, the torque held): the
@@ -23,16 +25,22 @@ pub struct SimulatedArm {
 }
 
 impl SimulatedArm {
-    /// The arm at rest at θ(0) = θ_r(0) (PARAMETERS.md).
-    pub fn new(cfg: &SessionConfig) -> Result<SimulatedArm, TooManyWindows> {
-        let model = RobotModel::new(&cfg.robot);
-        let exercise = crate::exercise::Exercise::new(&cfg.exercise, &model);
-        let theta0 = exercise.reference(0.0).theta_r;
+    /// The arm at rest at θ(0) = θ_r(0) (PARAMETERS.md), its patient on the exercise, at the
+    /// control period `dt` (`crate::assembly::simulated_arm` takes them from a session).
+    pub fn new(
+        robot: &RobotConfig,
+        exercise: &ExerciseConfig,
+        patient: &PatientConfig,
+        dt: f64,
+    ) -> Result<SimulatedArm, TooManyWindows> {
+        let model = RobotModel::new(robot);
+        let path = Exercise::new(exercise, &model);
+        let theta0 = path.reference(0.0).theta_r;
         let state = ArmState {
             theta: theta0,
             theta_dot: Vec2::zeros(),
         };
-        let mut patient = VirtualPatient::new(&cfg.patient, &exercise, cfg.exercise.period_s)?;
+        let mut patient = VirtualPatient::new(patient, &path, exercise.period_s)?;
         patient.begin_tick(0.0, &state);
         Ok(SimulatedArm {
             model,
@@ -40,8 +48,8 @@ impl SimulatedArm {
             state,
             trig: Trig::new(&theta0),
             tick: 0,
-            dt: cfg.control_period_s,
-            substeps: cfg.robot.integrator_substeps,
+            dt,
+            substeps: robot.integrator_substeps,
         })
     }
 
@@ -108,11 +116,6 @@ impl Driver for SimulatedArm {
 }
 
 impl super::Enforced<SimulatedArm> {
-    /// The simulated robot behind the enforcement layer.
-    pub fn new(cfg: &SessionConfig) -> Result<Self, TooManyWindows> {
-        Ok(super::Enforced::wrap(SimulatedArm::new(cfg)?, cfg))
-    }
-
     /// The simulated arm's true state.
     pub fn state(&self) -> ArmState {
         self.driver().state()

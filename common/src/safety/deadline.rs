@@ -13,8 +13,19 @@
 //!   simulation), at most at `expiry`; after a stop nothing waits for commands and the safe
 //!   state is held at the rate.
 
-use crate::config::LoopMode;
 use crate::safety::StopReason;
+use serde::{Deserialize, Serialize};
+
+/// How the plant paces the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum LoopMode {
+    /// A monotonic timer at the control rate; a late command is handled by the deadline policy.
+    Realtime,
+    /// Advance only when the command for the current tick has arrived (bit-identical to the
+    /// in-process simulation).
+    Lockstep,
+}
 
 /// What the plant does next within a tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -26,9 +26,9 @@ pub struct Panel {
 
 pub const REFERENCE: RGBColor = RGBColor(0, 0, 0);
 /// HIPC's colour (its registry entry's), also the plots' second colour.
-pub const HIPC: RGBColor = rgb(rehab_common::control::impedance::HIPC.color_rgb);
+pub const HIPC: RGBColor = rgb(rehab_common::control::registry::HIPC.color_rgb);
 /// HAIPC's colour (its registry entry's), also the plots' first colour.
-pub const HAIPC: RGBColor = rgb(rehab_common::control::impedance::HAIPC.color_rgb);
+pub const HAIPC: RGBColor = rgb(rehab_common::control::registry::HAIPC.color_rgb);
 pub const TRUTH: RGBColor = RGBColor(44, 160, 44);
 pub const EXTRA: RGBColor = RGBColor(255, 127, 14);
 

@@ -627,7 +627,7 @@ impl SharedPlan {
     pub fn of(study: &Study) -> SharedPlan {
         SharedPlan {
             key: plan_key(&study.session),
-            plan: ExercisePlan::of_session(&study.session),
+            plan: rehab_common::assembly::exercise_plan(&study.session),
         }
     }
 
@@ -636,7 +636,7 @@ impl SharedPlan {
         if plan_key(cfg) == self.key {
             self.plan.clone()
         } else {
-            ExercisePlan::of_session(cfg)
+            rehab_common::assembly::exercise_plan(cfg)
         }
     }
 }

@@ -364,7 +364,7 @@ impl PdFitness {
         reference: FitnessReference,
         penalty: f64,
     ) -> PdFitness {
-        let plan = ExercisePlan::of_session(cfg);
+        let plan = rehab_common::assembly::exercise_plan(cfg);
         PdFitness {
             cfg: cfg.clone(),
             kind,

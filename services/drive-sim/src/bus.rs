@@ -112,7 +112,7 @@ impl Bench {
             UdpSocket::bind(("127.0.0.1", args.port)).context("cannot bind the emulated bus")?;
         socket.set_nonblocking(true)?;
         let port = socket.local_addr()?.port();
-        let arm = SimulatedArm::new(cfg)?;
+        let arm = rehab_common::assembly::simulated_arm(cfg)?;
         let stop = Arc::new(AtomicBool::new(false));
         for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
             signal_hook::flag::register(sig, stop.clone())?;

@@ -45,7 +45,7 @@ use anyhow::Context;
 use std::time::Duration;
 
 use rehab_common::config::LoopMode;
-use rehab_common::plant::{Driver, Enforced, SimulatedArm};
+use rehab_common::plant::Driver;
 use rehab_common::samples::{JointState, Stage};
 use rehab_drivers::{Cia402Driver, NullDriver, SimulatedRobot};
 use rehab_ipc::stage::{exit_on_error, init_logging, StageContext};
@@ -62,7 +62,7 @@ pub fn main() -> std::process::ExitCode {
 /// The driver the config names, configured (the plant's loop activates it once its ports are
 /// open: from then on the drives' watchdogs must be fed every few milliseconds).
 fn driver(ctx: &StageContext) -> anyhow::Result<Box<dyn Driver>> {
-    let arm = SimulatedArm::new(&ctx.cfg)?;
+    let arm = rehab_common::assembly::simulated_arm(&ctx.cfg)?;
     let mut driver: Box<dyn Driver> = match (ctx.cfg.robot_pc.driver.cia402(), ctx.args.null) {
         (_, true) => Box::new(NullDriver::new(arm.state().theta)),
         (None, false) => {
@@ -100,6 +100,6 @@ fn run() -> anyhow::Result<()> {
     let timing = Timing::of(&ctx.cfg, ctx.args.mode);
     let fault_plan = ctx.fault_plan::<JointState>()?;
     let source = ctx.cfg.sources.robot_pc.display().to_string();
-    let plant = Enforced::wrap(driver, &ctx.cfg);
+    let plant = rehab_common::assembly::enforced(driver, &ctx.cfg);
     PlantLoop::new(&mut ports, plant, timing, fault_plan, source).run()
 }

@@ -227,10 +227,10 @@ fn run(script: &mut Script, ticks: u64, mode: LoopMode) -> (anyhow::Result<()>, 
     let cfg = config(ticks);
     let applied = Arc::new(Mutex::new(Vec::new()));
     let arm = LoggedArm {
-        arm: SimulatedArm::new(&cfg).unwrap(),
+        arm: rehab_common::assembly::simulated_arm(&cfg).unwrap(),
         applied: applied.clone(),
     };
-    let plant = Enforced::wrap(Box::new(arm) as Box<dyn Driver>, &cfg);
+    let plant = rehab_common::assembly::enforced(Box::new(arm) as Box<dyn Driver>, &cfg);
     let timing = Timing::of(&cfg, mode);
     let r = PlantLoop::new(&mut *script, plant, timing, None, "test".into()).run();
     let applied = applied.lock().unwrap().clone();

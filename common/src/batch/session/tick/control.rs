@@ -61,12 +61,7 @@ pub(super) struct Control {
 fn law_of(sims: &[&Simulation]) -> Law {
     let forms: Vec<LaneLaw> = sims
         .iter()
-        .map(|s| {
-            s.controller
-                .law
-                .lane_form()
-                .expect("the key holds a lane form")
-        })
+        .map(|s| crate::batch::lane_form(&*s.controller.law).expect("the key holds a lane form"))
         .collect();
     let fixed = |l: usize| match forms[l] {
         LaneLaw::Fixed(f) => Some(f),

@@ -1,7 +1,7 @@
 //! The sections of a build's own controllers in the controllers file: `[plugins.<id>]`, one
 //! per controller registered by that build ([`crate::control::registry::register_plugins`])
 //! whose entry takes one (`Entry::check_section`). The shipped controllers' parameters are
-//! typed fields of [`super::ControllersConfig`]; a build's own are tables here, read by the
+//! typed fields of [`super::controllers_file::ControllersConfig`]; a build's own are tables here, read by the
 //! controller's `build` (`LawContext::section`) and checked at load by its entry, so that
 //! adding a controller with parameters is its module, its registry line and its section.
 //!
