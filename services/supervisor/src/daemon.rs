@@ -22,8 +22,9 @@ use rehab_telemetry::TelemetryLink;
 use tracing::{error, info};
 
 use crate::commands::judge;
+use crate::plan::{DaemonState, LaunchOptions};
 use crate::report::{launch_summary, CommandCounts, Outcome};
-use crate::session::{run_session, DaemonState, LaunchOptions};
+use crate::session::run_session;
 
 #[derive(Debug, Clone)]
 pub struct ServeOptions {

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context};
 use rehab_common::config::{BusKind, SessionConfig};
 
-use crate::session::LaunchOptions;
+use crate::plan::LaunchOptions;
 
 pub struct DriveBench {
     child: std::process::Child,

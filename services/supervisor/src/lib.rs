@@ -2,8 +2,9 @@
 //! estimator and controller, owns the session state, watches every stage, records every tick,
 //! answers clinician commands and ends with the same metrics as the in-process simulation.
 //!
-//! - [`session`]: one session as named phases (prepare → telemetry → group → spawn → watch →
-//!   teardown → report), and the launch options;
+//! - [`plan`]: the launch options and the session plan (what is decided before anything
+//!   starts), and the supervisor's side of the group; [`session`]: one session as named phases
+//!   (prepare → telemetry → group → spawn → watch → teardown → report);
 //! - [`watch`]: the watch loop's passes; [`recorder`]: the record of every tick, with the
 //!   overdue and lag detection; [`tracker`]: the session's state and outcome;
 //! - [`child`]: the stage processes (their command line, reaping with CPU time);
@@ -16,6 +17,7 @@ pub mod commands;
 pub mod daemon;
 pub mod diagnosis;
 pub mod drive_bench;
+pub mod plan;
 pub mod publish;
 pub mod record;
 pub mod recorder;
@@ -25,5 +27,6 @@ pub mod stall_probe;
 pub mod tracker;
 pub mod watch;
 
+pub use plan::{DaemonState, LaunchOptions};
 pub use report::{launch_summary, LaunchReport, Outcome, Percentiles};
-pub use session::{launch, run_session, DaemonState, LaunchOptions};
+pub use session::{launch, run_session};

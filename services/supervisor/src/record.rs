@@ -12,8 +12,8 @@ use rehab_recording::replay::CONFIG_ATTACHMENT;
 use rehab_recording::{RecordOutcome, Recording, RecordingStart};
 use tracing::{info, warn};
 
+use crate::plan::SessionPlan;
 use crate::report::{LaunchReport, Outcome};
-use crate::session::SessionPlan;
 
 /// The session's file in its output directory.
 pub fn recording_path(plan: &SessionPlan) -> PathBuf {

@@ -19,12 +19,12 @@ use tracing::{info, warn};
 use crate::child::{cpu_share, own_run_wait_ns, Child};
 use crate::commands::judge;
 use crate::diagnosis::{self, TimeoutFacts, TimeoutVerdict};
+use crate::plan::{DaemonState, Group, SessionPlan};
 use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
 use crate::report::{
     CommandCounts, LaunchReport, LoopTiming, Outcome, PlantStop, ProcessCpu, SequenceCounts,
 };
-use crate::session::{DaemonState, Group, SessionPlan};
 use crate::tracker::Tracker;
 
 /// How long teardown waits for the plant to confirm its protective stop.
