@@ -19,7 +19,7 @@ use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, Salt
 use argon2::Argon2;
 use rehab_common::commands::ClinicianCommand;
 
-use crate::config::{Role, User};
+use crate::users::{Role, User};
 
 pub const COOKIE: &str = "rehab_login";
 

@@ -20,10 +20,10 @@ use axum::Json;
 use serde_json::{json, Value};
 use tracing::{info, warn};
 
-use crate::config::Role;
-use crate::dashboard::Clinic;
 use crate::guard::{refuse, Access};
+use crate::state::Clinic;
 use crate::store::{Source, Store};
+use crate::users::Role;
 
 /// Stores a summary (live or filled in) of `robot`'s session `session`, as its key named
 /// them; a bad one, or one whose ids are not its key's, is logged and dropped. Returns
@@ -59,7 +59,7 @@ const PATH_KEYS: &[&str] = &["out_dir", "path", "recovered", "summary_json"];
 
 /// What `user` may see of a robot's summary or description: admins all of it; everyone else
 /// without the robot PC's file paths (wherever they are nested).
-pub fn for_user(v: &Value, user: &crate::config::User) -> Value {
+pub fn for_user(v: &Value, user: &crate::users::User) -> Value {
     match user.role {
         Role::Admin => v.clone(),
         Role::Viewer | Role::Therapist => without_paths(v),
@@ -84,7 +84,7 @@ fn without_paths(v: &Value) -> Value {
 pub fn fill_in(
     session: zenoh::Session,
     store: Arc<Mutex<Store>>,
-    state: Arc<Mutex<crate::dashboard::ClinicState>>,
+    state: Arc<Mutex<crate::state::ClinicState>>,
     robot: String,
 ) {
     let _ = std::thread::Builder::new()
@@ -92,10 +92,10 @@ pub fn fill_in(
         .spawn(move || {
             let key = rehab_telemetry::wire::session_key(&robot, "*", "summary");
             let mut n = 0;
-            for (key, payload) in crate::dashboard::query_all(&session, &key) {
+            for (key, payload) in crate::state::query_all(&session, &key) {
                 // The reply's key names the robot and session (the router lets only that
                 // robot answer under it); another robot's reply is not this robot's.
-                let Some((r, sid, "summary")) = crate::dashboard::parse_session_key(&key) else {
+                let Some((r, sid, "summary")) = crate::state::parse_session_key(&key) else {
                     continue;
                 };
                 if r != robot || sid == "latest" {

@@ -1,16 +1,18 @@
 //! The clinic side (ARCHITECTURE.md, "Zenoh: the session seen from the clinic"): it follows
 //! robots over Zenoh and never touches the robot PC's shared memory.
 //!
+//! - [`state`]: what the service knows and holds ([`state::Clinic`]), apart from the routes;
 //! - [`dashboard`]: `rehab clinic serve`, the clinic service with the browser dashboard (axum,
 //!   assets embedded) and the command forwarding;
 //! - [`foxglove`]: the live view for Foxglove, Lichtblick and PlotJuggler over the Foxglove
 //!   WebSocket protocol, on the recording's channels and schemas;
 //! - [`watch`]: `rehab clinic watch`, the same sessions in a terminal;
-//! - [`config`], [`auth`], [`guard`]: the accounts, roles, logins and the checks every
-//!   request passes;
+//! - [`users`], [`config`], [`auth`], [`accounts`], [`guard`]: the accounts and roles, the
+//!   service's settings, the logins, the logins in force and the checks every request passes;
 //! - [`store`], [`history`]: the sessions and the audit trail in SQLite, and their API;
 //! - [`http`]: the listener, with its connection cap and header-read timeout.
 
+pub mod accounts;
 pub mod auth;
 pub mod config;
 pub mod dashboard;
@@ -18,8 +20,10 @@ pub mod foxglove;
 pub mod guard;
 pub mod history;
 pub mod http;
+pub mod state;
 pub mod store;
 pub mod tls;
+pub mod users;
 pub mod watch;
 
 use std::sync::atomic::{AtomicBool, Ordering};
