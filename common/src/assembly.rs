@@ -8,12 +8,12 @@ use crate::config::{ControllerKind, SessionConfig};
 use crate::control::entry::LawContext;
 use crate::control::law::AccelerationFeedback;
 use crate::control::Controller;
-use crate::driver::Driver;
 use crate::estimator::Eso;
 use crate::exercise::{Exercise, ExercisePlan};
 use crate::patient::TooManyWindows;
 use crate::plant::{Enforced, SimulatedArm, SimulatedPlant};
 use crate::robot::RobotModel;
+use rehab_wire::driver::Driver;
 
 /// The plan of a session: its exercise on its arm at its control period.
 pub fn exercise_plan(cfg: &SessionConfig) -> ExercisePlan {

@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::ControllerKind;
-use crate::session::SessionState;
+use rehab_wire::session::SessionState;
 
 /// A clinician's command, the JSON payload of a query on `rehab/<robot>/cmd`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,7 +86,7 @@ impl TherapyPlan {
     /// What is wrong with the plan, if anything, in words naming the field.
     pub fn check(&self) -> Result<(), String> {
         if let Some(p) = &self.patient_id {
-            crate::check::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
+            rehab_wire::check::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
         }
         if let Some(c) = &self.controller {
             c.resolve()?;

@@ -22,10 +22,10 @@ use nalgebra::Matrix3;
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::robot::{sin_cos, solve2, RobotConfig, RobotModel, Vec2};
 use crate::safety::EstimatorFault;
-use crate::samples::{a, v, Estimate, JointState, Sample};
+use rehab_wire::check::{Check, ConfigError};
+use rehab_wire::samples::{a, v, Estimate, JointState, Sample};
 
 /// Which form of the ESO (eqs. 25–28) to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -30,27 +30,24 @@
 // Others build on this crate: every public item says what it is.
 #![deny(missing_docs)]
 
+// The bottom layer, its own crate (Cargo refuses an arrow back up); re-exported under the
+// paths its users know.
+pub use rehab_wire::{check, codes, driver, faults, math, samples, session};
+
 pub mod assembly;
 pub mod batch;
-pub mod check;
-pub mod codes;
 pub mod commands;
 pub mod config;
 pub mod control;
-pub mod driver;
 pub mod estimator;
 pub mod exercise;
-pub mod faults;
-pub mod math;
 pub mod metrics;
 pub mod outcomes;
 pub mod patient;
 pub mod plant;
 pub mod robot;
 pub mod safety;
-pub mod samples;
 pub mod sensor;
-pub mod session;
 pub mod sim;
 pub mod stages;
 pub mod trial_learning;

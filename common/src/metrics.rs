@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use crate::robot::{RobotModel, Vec2};
 use crate::safety::StopReason;
-use crate::samples::{v, TickRecord};
+use rehab_wire::samples::{v, TickRecord};
 
 /// Σ|x|, its count and Δt: SAE, raw sum and mean from one accumulator.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

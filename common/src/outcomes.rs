@@ -35,7 +35,7 @@ use rustfft::{num_complex::Complex, FftPlanner};
 use serde::Serialize;
 
 use crate::config::SessionConfig;
-use crate::samples::TickRecord;
+use rehab_wire::samples::TickRecord;
 
 /// SPARC's parameters, recorded with every result.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]

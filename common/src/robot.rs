@@ -10,7 +10,7 @@
 //! - Sign convention everywhere: **M(θ)θ̈ + C(θ,θ̇)θ̇ = τ + τ_h**, τ_h the patient's torque.
 
 // The arithmetic the model is written in (a leaf module below it); re-exported for its users.
-pub use crate::math::{inverse2, sin_cos, sin_cos_offset, solve2, Mat2, Trig, Vec2};
+pub use rehab_wire::math::{inverse2, sin_cos, sin_cos_offset, solve2, Mat2, Trig, Vec2};
 use serde::{Deserialize, Serialize};
 
 /// Physical parameters of the two-link arm (PARAMETERS.md; eq. 10 with ERRATA's mass matrix).

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use crate::samples::JointState;
+use rehab_wire::samples::JointState;
 
 /// Gaussian encoder noise on the measured angles, seeded (reproducible).
 #[derive(Debug, Clone)]

@@ -18,8 +18,8 @@ use crate::metrics::{MetricsAccumulator, SessionMetrics};
 use crate::patient::TooManyWindows;
 use crate::plant::{PlantMode, SimulatedPlant};
 use crate::robot::RobotModel;
-use crate::samples::TickRecord;
 use crate::sensor::AngleNoise;
+use rehab_wire::samples::TickRecord;
 
 /// How a study departs from the ideal session: noise on the measured angles, and the
 /// controller's and observer's model of the masses off from the plant's.

@@ -7,7 +7,7 @@ use crate::config::{ControllerKind, SessionConfig};
 use crate::control::Controller;
 use crate::estimator::Eso;
 use crate::safety::{ControllerFault, EstimatorFault, SequenceFault};
-use crate::samples::{Estimate, JointState, TorqueCommand};
+use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 /// JointState k in, Estimate k out (the ESO, eqs. 25–28 corrected).
 pub struct EstimatorStage {

@@ -22,9 +22,9 @@ use crate::control::impedance::{AdaptiveImpedance, FixedImpedance};
 use crate::control::law::{AccelerationFeedback, ControlLaw};
 use crate::metrics::SessionMetrics;
 use crate::plant::PlantMode;
-use crate::samples::v;
 use crate::sim::Simulation;
 use lanes::LANES;
+use rehab_wire::samples::v;
 
 /// A control law's lane-wise form ([`lane_form`]).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -10,8 +10,8 @@ use crate::control::registry::DesiredMotionSource;
 use crate::estimator::EsoForm;
 use crate::plant::PlantMode;
 use crate::robot::{sin_cos, MassCoefficients, RobotModel, Vec2};
-use crate::samples::PLAUSIBLE_MAGNITUDE;
 use crate::sim::Simulation;
+use rehab_wire::samples::PLAUSIBLE_MAGNITUDE;
 
 /// A pair of lanes, joint 0 then joint 1 (or x then y).
 type P = [F4; 2];
@@ -75,7 +75,7 @@ fn pair_at(p: &P, l: usize) -> Vec2 {
 }
 
 /// Flags the lanes where a component of a field is beyond the samples' plausible magnitude
-/// ([`crate::samples::Sample::first_corrupt_field`]). First one sum of every |x| a lane has:
+/// ([`rehab_wire::samples::Sample::first_corrupt_field`]). First one sum of every |x| a lane has:
 /// a sum of non-negative doubles is at least each of its terms, and NaN or ∞ carries
 /// through, so a plausible sum clears the lane exactly; only a lane whose sum is not looks
 /// at its fields one by one.

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
+use rehab_wire::check::{Check, ConfigError};
 
 /// The `[driver]` table: its `kind`, and the settings of that kind in a sub-table
 /// (`[driver.cia402]`). A plain struct, so that every serde format (the recording's postcard

@@ -20,10 +20,10 @@ pub use driver::{
     JointDriveConfig,
 };
 
-pub(crate) use crate::check::Check;
-pub use crate::check::{validate_identifier_str, ConfigError};
 use crate::exercise::Exercise;
 use crate::robot::RobotModel;
+pub(crate) use rehab_wire::check::Check;
+pub use rehab_wire::check::{validate_identifier_str, ConfigError};
 
 // Each stage's parameters are declared and checked beside the stage; the config re-exports them.
 pub use crate::control::admittance::{AdmittanceConfig, AdmittanceForm};

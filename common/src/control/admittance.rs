@@ -11,9 +11,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::exercise::JointReference;
 use crate::robot::Vec2;
+use rehab_wire::check::{Check, ConfigError};
 
 /// Which form of the admittance law (eq. 19) to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

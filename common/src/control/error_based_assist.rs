@@ -24,12 +24,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::control::law::ControlLaw;
 use crate::control::law::{ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
 use crate::robot::Vec2;
 use crate::trial_learning::{TrialLearner, MAX_BINS};
+use rehab_wire::check::{Check, ConfigError};
 
 /// `[error_based_assist]`: the law's parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

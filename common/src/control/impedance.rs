@@ -12,13 +12,13 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::control::law::ControlLaw;
 pub use crate::control::law::{AccelerationFeedback, ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
 use crate::control::rls::Rls2;
 use crate::control::rls::RlsConfig;
 use crate::robot::{sin_cos, solve2, Mat2, RobotModel, Vec2};
+use rehab_wire::check::{Check, ConfigError};
 
 /// HIPC's fixed impedance (eq. 30).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -7,7 +7,7 @@ use std::any::Any;
 use std::fmt;
 
 use super::pd::Pd;
-use crate::math::Vec2;
+use rehab_wire::math::Vec2;
 
 /// A control law: a pure stage, `step` once per tick (no clock, no allocation, no I/O).
 ///

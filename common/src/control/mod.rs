@@ -42,13 +42,13 @@ pub mod rls;
 use crate::exercise::{ExercisePlan, JointReference};
 use crate::robot::Vec2;
 use crate::safety::{ControllerFault, EstimatorFault, LimitFlags, Limits, LimitsConfig};
-use crate::samples::{a, v, Estimate, Sample, TorqueCommand};
 use admittance::{Admittance, AdmittanceInput, DesiredMotion};
 use entry::LawContext;
 use law::{ControlLaw, DesiredMotionSource};
 use law::{ImpedanceInput, ImpedanceOutput};
 use pd::Pd;
 use registry::ControllerKind;
+use rehab_wire::samples::{a, v, Estimate, Sample, TorqueCommand};
 
 /// What the controller reads at tick k.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -27,12 +27,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::control::law::ControlLaw;
 use crate::control::law::{ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
 use crate::exercise::Exercise;
 use crate::robot::Vec2;
+use rehab_wire::check::{Check, ConfigError};
 
 /// The most basis functions per joint axis (n² in all, held in the controller).
 pub const MAX_BASIS_PER_JOINT: usize = 8;

@@ -4,8 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::robot::Vec2;
+use rehab_wire::check::{Check, ConfigError};
 
 /// The PD stage's gains (eq. 17), per joint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -128,7 +128,7 @@ pub fn register_plugins(entries: &'static [Entry]) -> Result<(), String> {
         ));
     }
     for (i, e) in entries.iter().enumerate() {
-        crate::check::validate_identifier_str(e.id)
+        rehab_wire::check::validate_identifier_str(e.id)
             .map_err(|why| format!("controller id `{}` {why}", e.id))?;
         let taken = BUILT_IN.iter().chain(&entries[..i]).any(|b| b.id == e.id);
         if taken {

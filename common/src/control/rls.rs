@@ -7,8 +7,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::check::{Check, ConfigError};
 use crate::robot::{Mat2, Vec2};
+use rehab_wire::check::{Check, ConfigError};
 
 /// Optional constraint on the RLS estimates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -4,7 +4,7 @@
 //! 1. the e-stop circuit: open → protective stop;
 //! 2. the command, while running: a fault code, a non-finite torque, a torque beyond the limit
 //!    (the controller shapes within it, so more is a broken controller, never saturation), or
-//!    any other field non-finite or implausible ([`crate::samples::Sample::first_corrupt_field`])
+//!    any other field non-finite or implausible ([`rehab_wire::samples::Sample::first_corrupt_field`])
 //!    → protective stop; a missing command is held for the hold time, then expires → stop;
 //! 3. the torque: running — the torque and rate limits against the last applied torque;
 //!    controlled stop — a ramp to zero within the rate limit, then the damped hold (still
@@ -20,7 +20,7 @@ use crate::robot::RobotConfig;
 use crate::robot::{RobotModel, Vec2};
 use crate::safety::LimitsConfig;
 use crate::safety::{CommandWatchdog, Limits, StopReason, WatchdogVerdict};
-use crate::samples::{
+use rehab_wire::samples::{
     a, v, JointState, Sample, TorqueCommand, PLANT_CONTROLLED_STOP, PLANT_HOLDING,
     PLANT_PROTECTIVE_STOP, PLANT_RUNNING,
 };

@@ -25,9 +25,9 @@ pub mod enforcement;
 pub mod simulated;
 
 // The codes and the driver interface, below the plant; re-exported where the plant's users look.
-pub use crate::codes::{ControlledStopCause, PlantMode};
-pub use crate::driver::{Driver, DriverCounts, DriverError, Reading, SetupError};
 pub use enforcement::Enforced;
+pub use rehab_wire::codes::{ControlledStopCause, PlantMode};
+pub use rehab_wire::driver::{Driver, DriverCounts, DriverError, Reading, SetupError};
 pub use simulated::SimulatedArm;
 
 /// The simulated robot behind the enforcement layer, as every tool runs it.

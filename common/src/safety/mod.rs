@@ -11,7 +11,9 @@ pub mod deadline;
 use serde::{Deserialize, Serialize};
 
 // The stop reasons and fault codes are wire codes, below the samples; re-exported here.
-pub use crate::codes::{ControllerFault, EstimatorFault, LimitFlags, SequenceFault, StopReason};
+pub use rehab_wire::codes::{
+    ControllerFault, EstimatorFault, LimitFlags, SequenceFault, StopReason,
+};
 
 use crate::robot::Vec2;
 

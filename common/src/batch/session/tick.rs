@@ -388,7 +388,7 @@ fn measured(noise: &mut [Option<AngleNoise>; LANES], theta: &P) -> P {
     let mut m = *theta;
     for (l, n) in noise.iter_mut().enumerate() {
         if let Some(n) = n {
-            let js = crate::samples::JointState {
+            let js = rehab_wire::samples::JointState {
                 theta: [theta[0].0[l], theta[1].0[l]],
                 ..Default::default()
             };

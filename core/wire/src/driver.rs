@@ -35,7 +35,7 @@ impl std::fmt::Display for SetupError {
 
 impl std::error::Error for SetupError {}
 
-/// What a driver's period failed with. [`crate::plant::Enforced`] turns it into a protective stop
+/// What a driver's period failed with. `rehab_common::plant::Enforced` turns it into a protective stop
 /// ([`DriverError::stop_reason`]) naming the joint, the node and the drive's own code.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DriverError {
@@ -107,7 +107,7 @@ pub struct DriverCounts {
     pub bad_frames: u32,
 }
 
-/// The robot's I/O, and nothing else: [`crate::plant::Enforced`] does the safety for every driver.
+/// The robot's I/O, and nothing else: `rehab_common::plant::Enforced` does the safety for every driver.
 ///
 /// A lifecycle, as ros2_control's hardware interfaces have: [`Driver::configure`] (is the
 /// hardware the one configured?), [`Driver::activate`] (arm the drive's own watchdog,

@@ -128,7 +128,7 @@ pub struct Estimate {
     pub disturbance_accel: [f64; 2],
     /// The patient's torque estimated from the disturbance (eq. 28), N·m.
     pub tau_h_hat: [f64; 2],
-    /// 0, or an [`crate::safety::EstimatorFault`] code: the controller faults, the plant stops.
+    /// 0, or an [`crate::codes::EstimatorFault`] code: the controller faults, the plant stops.
     pub fault: u8,
     /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 7],
@@ -165,7 +165,7 @@ pub struct TorqueCommand {
     pub k_hat: [f64; 2],
     /// [`LimitFlags`] bits the controller's shaping applied.
     pub limit_flags: u8,
-    /// 0, or a [`crate::safety::ControllerFault`] code: the plant must stop.
+    /// 0, or a [`crate::codes::ControllerFault`] code: the plant must stop.
     pub fault: u8,
     /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 6],
@@ -299,11 +299,11 @@ pub struct StageStatus {
     pub stage: u8,
     /// A [`StageState`] code.
     pub state: u8,
-    /// A code qualifying the state (a protective stop's [`crate::safety::StopReason`] code).
+    /// A code qualifying the state (a protective stop's [`crate::codes::StopReason`] code).
     pub detail_code: u8,
     /// The detail byte that goes with it.
     pub detail: u8,
-    /// A stop's 16-bit word ([`crate::safety::StopReason::encode`]).
+    /// A stop's 16-bit word ([`crate::codes::StopReason::encode`]).
     pub detail_word: u16,
     /// Zero padding to the 8-byte layout.
     pub _reserved: [u8; 6],

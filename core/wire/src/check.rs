@@ -48,48 +48,56 @@ pub fn validate_identifier_str(v: &str) -> Result<(), String> {
 
 /// A file's rules, each error naming the file, the field and the rule (also used by the
 /// controllers' own parameter sections, beside their laws).
-pub(crate) struct Check<'a> {
-    pub(crate) file: &'a Path,
+pub struct Check<'a> {
+    /// The file the rules are checked in (every error names it).
+    pub file: &'a Path,
 }
 
 impl Check<'_> {
-    pub(crate) fn err(&self, field: &str, rule: &str) -> ConfigError {
+    /// The error for `field` breaking `rule`, naming this check's file.
+    pub fn err(&self, field: &str, rule: &str) -> ConfigError {
         ConfigError {
             file: self.file.to_path_buf(),
             field: field.into(),
             rule: rule.into(),
         }
     }
-    pub(crate) fn finite(&self, field: &str, v: f64) -> Result<(), ConfigError> {
+    /// `v` is a finite number.
+    pub fn finite(&self, field: &str, v: f64) -> Result<(), ConfigError> {
         if v.is_finite() {
             Ok(())
         } else {
             Err(self.err(field, &format!("must be a finite number, got {v}")))
         }
     }
-    pub(crate) fn positive(&self, field: &str, v: f64) -> Result<(), ConfigError> {
+    /// `v` is finite and above zero.
+    pub fn positive(&self, field: &str, v: f64) -> Result<(), ConfigError> {
         if v.is_finite() && v > 0.0 {
             Ok(())
         } else {
             Err(self.err(field, &format!("must be positive, got {v}")))
         }
     }
-    pub(crate) fn non_negative(&self, field: &str, v: f64) -> Result<(), ConfigError> {
+    /// `v` is finite and zero or above.
+    pub fn non_negative(&self, field: &str, v: f64) -> Result<(), ConfigError> {
         if v.is_finite() && v >= 0.0 {
             Ok(())
         } else {
             Err(self.err(field, &format!("must be zero or positive, got {v}")))
         }
     }
-    pub(crate) fn finite_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
+    /// Both of a pair are finite (the error names `field[i]`).
+    pub fn finite_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
         self.finite(&format!("{field}[0]"), v[0])?;
         self.finite(&format!("{field}[1]"), v[1])
     }
-    pub(crate) fn non_negative_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
+    /// Both of a pair are finite and zero or above.
+    pub fn non_negative_pair(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
         self.non_negative(&format!("{field}[0]"), v[0])?;
         self.non_negative(&format!("{field}[1]"), v[1])
     }
-    pub(crate) fn ordered(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
+    /// A `[min, max]` pair, finite, with min < max.
+    pub fn ordered(&self, field: &str, v: [f64; 2]) -> Result<(), ConfigError> {
         self.finite_pair(field, v)?;
         if v[0] < v[1] {
             Ok(())

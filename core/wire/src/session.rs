@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::safety::StopReason;
+use crate::codes::StopReason;
 use crate::samples::Stage;
 
 /// Where a session is (the module doc has the machine).
