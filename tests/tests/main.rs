@@ -8,6 +8,7 @@ mod cli;
 mod clinic;
 mod faults;
 mod history;
+mod layers;
 mod plugins;
 mod postgres;
 mod process_group;
