@@ -4,6 +4,9 @@
 //! takes any bytes and must return without panicking; what it checks beyond that is asserted
 //! inside.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 use rehab_clinic::dashboard::ClinicState;
 use rehab_common::commands::{decide, ClinicianCommand, CommandContext};
 use rehab_common::config::{ControllerKind, SessionConfig};

@@ -2,6 +2,9 @@
 //! binaries are, isolated service prefixes (tests run in parallel), launching the group,
 //! reading what it wrote, and finding a stage's process.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod postgres;
 
 use std::path::{Path, PathBuf};
@@ -14,6 +17,7 @@ use std::time::{Duration, Instant};
 /// then stops protectively, as it must).
 pub static REALTIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// Takes [`REALTIME`] (a test that panicked holding it does not poison it for the others).
 pub fn realtime_lock() -> std::sync::MutexGuard<'static, ()> {
     REALTIME.lock().unwrap_or_else(|e| e.into_inner())
 }
@@ -55,12 +59,16 @@ pub fn machine_stalls_within(
 /// is the product's.
 #[derive(Debug, Clone, Copy)]
 pub struct MissedTicks {
+    /// Periods the session ran (ticks, with those an overrun lost).
     pub periods: u64,
+    /// Periods whose command was held or lost.
     pub missed: u64,
+    /// Of those, the ones a stall of the machine explains.
     pub by_the_machine: u64,
 }
 
 impl MissedTicks {
+    /// The missed ticks of a session's `ticks.csv` in `out`, against the stalls in its summary.
     pub fn of(out: &OutDir, summary: &serde_json::Value) -> MissedTicks {
         const PERIOD_NS: u64 = 1_000_000;
         let cpu = summary["placement"]["plant_cpu"].as_u64();
@@ -95,6 +103,7 @@ impl MissedTicks {
         m
     }
 
+    /// The missed ticks, as a fraction of the periods.
     pub fn fraction(&self) -> f64 {
         self.missed as f64 / self.periods.max(1) as f64
     }
@@ -272,10 +281,12 @@ pub fn release_bin(name: &str) -> PathBuf {
     path
 }
 
+/// The repository's `config/` directory.
 pub fn config_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../config")
 }
 
+/// The committed session file `config/session/<name>.toml`.
 pub fn session(name: &str) -> PathBuf {
     config_dir().join(format!("session/{name}.toml"))
 }
@@ -284,11 +295,13 @@ pub fn session(name: &str) -> PathBuf {
 pub struct Prefix(pub String);
 
 impl Prefix {
+    /// A prefix of this test's own (tag and process id), its leftover files removed.
     pub fn new(tag: &str) -> Prefix {
         let p = Prefix(format!("t{}{}_", tag, std::process::id()));
         p.remove_files();
         p
     }
+    /// The files under `/dev/shm` that carry this prefix.
     pub fn shm_files(&self) -> Vec<String> {
         std::fs::read_dir("/dev/shm")
             .map(|d| {
@@ -316,6 +329,7 @@ impl Drop for Prefix {
 pub struct OutDir(pub PathBuf);
 
 impl OutDir {
+    /// An empty directory of this test's own under the temporary directory.
     pub fn new(tag: &str) -> OutDir {
         let d = std::env::temp_dir().join(format!("rehab-it-{}-{tag}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
@@ -343,10 +357,12 @@ impl OutDir {
             .ok()?;
         last
     }
+    /// The session's `summary.json`, parsed.
     pub fn summary(&self) -> serde_json::Value {
         let text = std::fs::read_to_string(self.0.join("summary.json")).expect("summary.json");
         serde_json::from_str(&text).expect("summary.json parses")
     }
+    /// The session's `ticks.csv`.
     pub fn ticks(&self) -> Csv {
         Csv::read(&self.0.join("ticks.csv"))
     }
@@ -361,12 +377,16 @@ impl Drop for OutDir {
     }
 }
 
+/// A CSV file read whole: its header and its rows, as text.
 pub struct Csv {
+    /// The column names.
     pub header: Vec<String>,
+    /// Every row, a cell per column.
     pub rows: Vec<Vec<String>>,
 }
 
 impl Csv {
+    /// Reads the file (a test fails on a missing or empty one).
     pub fn read(path: &Path) -> Csv {
         let text =
             std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -385,15 +405,18 @@ impl Csv {
             .collect();
         Csv { header, rows }
     }
+    /// The index of a column (a test fails on a missing one).
     pub fn col(&self, name: &str) -> usize {
         self.header
             .iter()
             .position(|h| h == name)
             .unwrap_or_else(|| panic!("no column {name}"))
     }
+    /// A cell as a float.
     pub fn f64(&self, row: usize, name: &str) -> f64 {
         self.rows[row][self.col(name)].parse().expect("float")
     }
+    /// A cell as an integer.
     pub fn u64(&self, row: usize, name: &str) -> u64 {
         self.rows[row][self.col(name)].parse().expect("integer")
     }
@@ -440,12 +463,14 @@ pub fn row_fields(row: &rehab_common::samples::TickRow) -> Vec<(String, String)>
 /// A `rehab launch` (or any child) whose stderr, the supervisor's log, is read as it comes: a
 /// test waits on the session's state in it rather than sleeping.
 pub struct Running {
+    /// The process.
     pub child: Child,
     log: std::sync::Arc<std::sync::Mutex<String>>,
     reader: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Running {
+    /// Spawns the command, its stderr read into the log as it comes.
     pub fn start(cmd: Command) -> Running {
         use std::io::BufRead;
         let mut child = spawn(cmd);
@@ -466,6 +491,7 @@ impl Running {
         }
     }
 
+    /// The log so far.
     pub fn log(&self) -> String {
         self.log.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
@@ -565,10 +591,12 @@ pub fn serve_cmd<S: AsRef<std::ffi::OsStr>>(
     c
 }
 
+/// Runs the command to its end, with its output.
 pub fn run(mut cmd: Command) -> Output {
     cmd.output().expect("run")
 }
 
+/// Spawns the command, stdout and stderr piped.
 pub fn spawn(mut cmd: Command) -> Child {
     cmd.stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -627,26 +655,31 @@ pub fn wait_for_process(needles: &[&str], timeout: Duration) -> i32 {
     poll_until(&what, timeout, || pids_with(needles).first().copied())
 }
 
+/// Sends the signal `sig` to the process `pid`.
 pub fn kill(pid: i32, sig: i32) {
     // SAFETY: sending a signal to a pid.
     unsafe { libc::kill(pid, sig) };
 }
 
+/// The output's stderr, as text.
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).to_string()
 }
 
+/// The output's stdout, as text.
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).to_string()
 }
 
 /// A running `rehab clinic serve`, with the addresses it printed.
 pub struct ClinicService {
+    /// The service's process.
     pub child: Child,
     /// `http://127.0.0.1:<port>`
     pub http: String,
     /// Its Zenoh locators (a peer's or a router's listen endpoints).
     pub locators: Vec<String>,
+    /// Its stdout's lines, as they come.
     pub lines: std::sync::mpsc::Receiver<String>,
     /// The login cookie (`rehab_login=…`) its API calls carry.
     pub cookie: Option<String>,
@@ -771,6 +804,7 @@ impl ClinicService {
         (status, body)
     }
 
+    /// `GET` an API path, which must answer 200; its JSON body.
     pub fn get(&self, path: &str) -> serde_json::Value {
         let (status, body) = self.get_status(path, &[]);
         assert_eq!(status, 200, "GET {path}: {body}");
@@ -847,6 +881,7 @@ pub fn zenoh_session(json5: &str) -> zenoh::Result<zenoh::Session> {
 pub struct KillOnDrop(pub Option<Child>);
 
 impl KillOnDrop {
+    /// The child's process id (0 once handed over).
     pub fn id(&self) -> u32 {
         self.0.as_ref().map_or(0, |c| c.id())
     }
@@ -906,6 +941,7 @@ pub fn clinic_config_with_users(
     config
 }
 
+/// The password a test gives the account `user` (hashed into the test's own users file).
 pub fn test_password(user: &str) -> String {
     format!("{user}-pw-for-tests")
 }

@@ -11,8 +11,12 @@ use std::time::{Duration, Instant};
 const UNPRIVILEGED: u32 = 65534;
 const USER: &str = "rehab";
 
+/// A PostgreSQL server of a test's own: initdb in a temporary directory, on a free port, as an
+/// unprivileged user; stopped and removed when dropped.
 pub struct PgServer {
+    /// Its data directory (and the server's log).
     pub dir: PathBuf,
+    /// The port it listens on (127.0.0.1).
     pub port: u16,
     password: String,
     server: Option<Child>,
@@ -209,6 +213,7 @@ impl PgServer {
         }
     }
 
+    /// The server's log so far.
     pub fn log(&self) -> String {
         std::fs::read_to_string(self.dir.join("server.log")).unwrap_or_default()
     }

@@ -1,6 +1,9 @@
 //! The controller process: Estimate of tick k in, HAIPC or HIPC (from the session config),
 //! TorqueCommand of tick k out, already shaped by the limits. Woken by the Estimate event.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 use rehab_common::samples::{Estimate, Stage};
 use rehab_common::stages::ControllerStage;
 use rehab_ipc as ipc;

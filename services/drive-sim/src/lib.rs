@@ -14,6 +14,9 @@
 //! (`drive-events.jsonl`: boot, state changes, faults, torque off with its cause and the
 //! watchdog's deadline), and at exit `drive-sim.json` (the bus's load and faults).
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 mod bus;
 mod node;
 
@@ -24,6 +27,7 @@ use rehab_canopen::medium::FaultRule;
 
 use node::NodeFaults;
 
+/// The drive simulator's command line.
 #[derive(Parser, Debug)]
 #[command(
     name = "rehab-drive-sim",
@@ -36,8 +40,10 @@ pub struct Args {
     /// Replaces the session's robot_pc file (its `[driver]` table must be cia402, emulated).
     #[arg(long)]
     pub robot_pc: Option<PathBuf>,
+    /// Replaces the session's length, s.
     #[arg(long)]
     pub duration_s: Option<f64>,
+    /// Replaces the session's control period, s.
     #[arg(long)]
     pub period_s: Option<f64>,
     /// Where the bus port, the bus log and the events go.

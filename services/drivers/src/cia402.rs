@@ -17,6 +17,9 @@ use rehab_common::config::{self, BusKind, Cia402Config, JointDriveConfig};
 use rehab_common::plant::{Driver, DriverCounts, DriverError, Reading, SetupError};
 use rehab_common::robot::Vec2;
 
+/// Two CiA 402 servo drives over CANopen, one per joint: configured and checked against the
+/// `[driver]` table, their own watchdogs armed at activation, a torque per cycle (RPDO) and
+/// the position feedback (TPDO) each period, stops and faults reported as [`DriverError`].
 pub struct Cia402Driver {
     last_cycle: std::time::Instant,
     /// A waiting tick sends a halted cycle after this long without one (the master's

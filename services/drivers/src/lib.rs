@@ -6,6 +6,9 @@
 //!   default), and [`simulated::NullDriver`], the transport's floor for `rehab bench loop`;
 //! - [`cia402::Cia402Driver`]: two CiA 402 servo drives over CANopen ([`rehab_canopen`]).
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod cia402;
 pub mod simulated;
 

@@ -13,6 +13,7 @@ pub struct NullDriver {
 }
 
 impl NullDriver {
+    /// A driver that holds the arm at `theta` and applies nothing.
     pub fn new(theta: Vec2) -> NullDriver {
         NullDriver { theta }
     }
@@ -39,7 +40,9 @@ impl Driver for NullDriver {
 /// (a trainer's e-stop button, latched like a real one: the arm stays stopped until the
 /// process ends). The plant checks it every pass, as it would read a hardware circuit.
 pub struct SimulatedRobot {
+    /// The simulated arm and its virtual patient.
     pub arm: SimulatedArm,
+    /// The e-stop circuit: set (latched) when it opens.
     pub estop_open: Arc<AtomicBool>,
 }
 

@@ -1,6 +1,9 @@
 //! The estimator process: JointState of tick k in, ESO (eqs. 25–28, corrected), Estimate of
 //! tick k out. Woken by the JointState event; never busy-polls.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 use rehab_common::samples::{JointState, Stage};
 use rehab_common::stages::EstimatorStage;
 use rehab_ipc as ipc;

@@ -35,6 +35,9 @@
 //! already past) are dropped; a duplicate or a future one is a protective stop, as is any
 //! command carrying a fault code, whatever its tick.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 mod plant_loop;
 mod ports;
 

@@ -13,6 +13,9 @@
 //! - `rehab bench loop|telemetry`: the loop's latency against null stages; the session over
 //!   Zenoh.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 use clap::{Parser, Subcommand};
 
 mod bench;

@@ -7,6 +7,9 @@
 //! `rehab-plugged-estimator` and `rehab-plugged-controller`. The shipped `rehab` does not know
 //! the controller; a shipped clinic commands it by the id the robot offers.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 use rehab_common::control::impedance::{ImpedanceInput, ImpedanceOutput};
 use rehab_common::control::pd::Pd;
 use rehab_common::control::registry::{
