@@ -170,3 +170,37 @@ fn haipc_with_forgetting_and_projection_in_lanes_equals_alone() {
     }
     assert!(same_as_alone(sims) >= 4);
 }
+
+/// The admittance's error form (ERRATA: M_a(θ̈_d−θ̈_r) + D_a(θ̇_d−θ̇_r) + K_a(θ_d−θ_r) = τ̂_h),
+/// which the shipped config does not select: in the lanes it equals the scalar loop to the bit,
+/// for both controllers, and the lanes do run it (not the scalar fallback).
+#[test]
+fn the_admittance_error_form_in_lanes_equals_alone() {
+    use crate::control::admittance::AdmittanceForm;
+    let mut cfg = case1();
+    cfg.controllers.admittance.form = AdmittanceForm::Error;
+    let mut sims = Vec::new();
+    for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
+        for k in 0..4 {
+            sims.push(with_gains(
+                &cfg,
+                kind,
+                [60.0 + 5.0 * k as f64, 40.0],
+                [8.0, 5.0 + k as f64],
+            ));
+        }
+    }
+    let alone_printed = run_scalar(with_gains(
+        &case1(),
+        ControllerKind::HAIPC,
+        [60.0, 40.0],
+        [8.0, 5.0],
+    ));
+    let alone_error = run_scalar(sims[4].clone());
+    assert_ne!(
+        bits(&alone_printed.metrics),
+        bits(&alone_error.metrics),
+        "the error form must change the session, or this test tests nothing"
+    );
+    assert_eq!(same_as_alone(sims), 8, "all eight in the lanes");
+}
