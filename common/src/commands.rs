@@ -1,157 +1,44 @@
-//! Clinician commands (ARCHITECTURE.md, "Zenoh": queries on `rehab/<robot>/cmd`, JSON) and the
-//! one decision table that answers them, for the session daemon between sessions and for the
-//! supervisor during one: the session's state and the command in, the answer and the
-//! transition out. Pure: the callers carry the transition out (orders to the plant, the session
-//! state machine) and send the reply.
-
-use serde::{Deserialize, Serialize};
+//! Clinician commands (their wire form: `rehab_wire::commands`, re-exported here) resolved
+//! against this robot's registry, and the one decision table that answers them, for the
+//! session daemon between sessions and for the supervisor during one: the session's state and
+//! the command in, the answer and the transition out. Pure: the callers carry the transition
+//! out (orders to the plant, the session state machine) and send the reply.
 
 use crate::config::ControllerKind;
+pub use rehab_wire::commands::{
+    ClinicianCommand, CommandReply, ControllerId, TherapyPlan, MAX_COMMAND_BYTES,
+    MAX_PLAN_DURATION_S,
+};
 use rehab_wire::session::SessionState;
 
-/// A clinician's command, the JSON payload of a query on `rehab/<robot>/cmd`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "command", rename_all = "snake_case", deny_unknown_fields)]
-pub enum ClinicianCommand {
-    /// Start a session from one of the robot's session configs (the exercise), for a patient
-    /// and with the plan's controller and duration where given.
-    Start {
-        /// The session config's name among those the robot offers.
-        session: String,
-        /// The patient's pseudonym.
-        #[serde(default)]
-        patient_id: Option<String>,
-        /// The controller, else the robot's selected one.
-        #[serde(default)]
-        controller: Option<ControllerId>,
-        /// The session's length, else the config's.
-        #[serde(default)]
-        duration_s: Option<f64>,
-    },
-    /// Stop the session's clock; the arm holds its posture.
-    Pause,
-    /// Continue a paused session.
-    Resume,
-    /// End the session now (the arm is brought to rest).
-    Stop,
-    /// Take the torque off now (latched until a new session).
-    ProtectiveStop,
-    /// Choose the controller of the next session.
-    SelectController {
-        /// The controller.
-        controller: ControllerId,
-    },
+/// A controller id resolved against this robot's registry.
+pub trait ResolveController {
+    /// This robot's controller of the id; the error names the id and lists the robot's.
+    fn resolve(&self) -> Result<ControllerKind, String>;
 }
 
-/// A controller named on the wire by its id, as the sender knows it; the robot resolves it
-/// against its own registry ([`ControllerId::resolve`]). A clinic need not be the robot's
-/// build: a robot may run controllers the clinic has never heard of, and offers them by id.
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(transparent)]
-pub struct ControllerId(pub String);
-
-impl ControllerId {
-    /// This robot's controller of the id; the error names the id and lists the robot's.
-    pub fn resolve(&self) -> Result<ControllerKind, String> {
+impl ResolveController for ControllerId {
+    fn resolve(&self) -> Result<ControllerKind, String> {
         self.0.parse()
     }
 }
 
-impl From<ControllerKind> for ControllerId {
-    fn from(k: ControllerKind) -> ControllerId {
-        ControllerId(k.id().to_string())
-    }
-}
-
-/// What a session is for and how it runs, beyond its exercise (the session config): the
-/// pseudonymous patient it is for and the therapy plan's controller and duration. Each field
-/// left out keeps the robot's own (its session config, or the clinician's selected controller).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct TherapyPlan {
-    /// A pseudonym (1–32 of `A-Za-z0-9_-`), never a name: the clinic keeps who it is.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub patient_id: Option<String>,
-    /// The controller, else the robot's selected one.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub controller: Option<ControllerId>,
-    /// The session's length; at most [`MAX_PLAN_DURATION_S`].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub duration_s: Option<f64>,
-}
-
-/// The longest session a plan may ask for: one hour.
-pub const MAX_PLAN_DURATION_S: f64 = 3600.0;
-
-impl TherapyPlan {
+/// A therapy plan checked on this robot (its controller against the registry).
+pub trait CheckPlan {
     /// What is wrong with the plan, if anything, in words naming the field.
-    pub fn check(&self) -> Result<(), String> {
-        if let Some(p) = &self.patient_id {
-            rehab_wire::check::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
-        }
-        if let Some(c) = &self.controller {
-            c.resolve()?;
-        }
-        if let Some(d) = self.duration_s {
-            if !(d.is_finite() && d > 0.0 && d <= MAX_PLAN_DURATION_S) {
-                return Err(format!(
-                    "duration_s must be above 0 and at most {MAX_PLAN_DURATION_S} s, got {d}"
-                ));
-            }
-        }
-        Ok(())
-    }
-
+    fn check(&self) -> Result<(), String>;
     /// The plan's controller on this robot, if it names one this robot runs ([`Self::check`]
     /// refuses a plan naming another).
-    pub fn controller_kind(&self) -> Option<ControllerKind> {
+    fn controller_kind(&self) -> Option<ControllerKind>;
+}
+
+impl CheckPlan for TherapyPlan {
+    fn check(&self) -> Result<(), String> {
+        self.check_with(|c| c.resolve().map(|_| ()))
+    }
+    fn controller_kind(&self) -> Option<ControllerKind> {
         self.controller.as_ref().and_then(|c| c.resolve().ok())
     }
-}
-
-/// A command's payload may hold at most this many bytes; a longer one is rejected unread.
-pub const MAX_COMMAND_BYTES: usize = 4096;
-
-impl ClinicianCommand {
-    /// A start's patient and plan (a default plan for every other command).
-    pub fn plan(&self) -> TherapyPlan {
-        match self {
-            ClinicianCommand::Start {
-                patient_id,
-                controller,
-                duration_s,
-                ..
-            } => TherapyPlan {
-                patient_id: patient_id.clone(),
-                controller: controller.clone(),
-                duration_s: *duration_s,
-            },
-            _ => TherapyPlan::default(),
-        }
-    }
-
-    /// Parses a payload; a malformed one is an error naming what is wrong.
-    pub fn parse(payload: &[u8]) -> Result<ClinicianCommand, String> {
-        if payload.len() > MAX_COMMAND_BYTES {
-            return Err(format!(
-                "the command is {} bytes; at most {MAX_COMMAND_BYTES} are read",
-                payload.len()
-            ));
-        }
-        let text = std::str::from_utf8(payload)
-            .map_err(|_| "the command is not UTF-8 text".to_string())?;
-        serde_json::from_str(text).map_err(|e| format!("malformed command: {e}"))
-    }
-}
-
-/// The answer to a command.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CommandReply {
-    /// Whether the robot took the command.
-    pub accepted: bool,
-    /// Why, in words (a rejection names what is wrong).
-    pub reason: String,
-    /// The session state after the command.
-    pub state: SessionState,
 }
 
 /// What the robot is doing when a command comes.

@@ -14,6 +14,8 @@ use serde::Serialize;
 use crate::robot::{RobotModel, Vec2};
 use crate::safety::StopReason;
 use rehab_wire::samples::{v, TickRecord};
+// The figures a session reports are wire types (the clinic reads them); computed here.
+pub use rehab_wire::report::{AbsReport, SessionMetrics};
 
 /// Σ|x|, its count and Δt: SAE, raw sum and mean from one accumulator.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -51,17 +53,6 @@ impl AbsIntegral {
     }
 }
 
-/// One quantity's SAE, raw sum and mean.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
-pub struct AbsReport {
-    /// ∫|x|dt.
-    pub sae: f64,
-    /// Σ|x_k|.
-    pub raw_sum: f64,
-    /// Σ|x_k| / N.
-    pub mean_abs: f64,
-}
-
 /// The metrics' pure stage: one [`TickRecord`] a tick in, [`SessionMetrics`] out.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MetricsAccumulator {
@@ -87,74 +78,6 @@ pub struct MetricsAccumulator {
     pub(crate) protective_stop: Option<(u64, StopReason)>,
     /// p(θ_d) of the last tick added (NaN after a non-finite tick).
     pub(crate) endpoint_desired_last: Vec2,
-}
-
-/// The metrics of one session, as printed and published.
-#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
-pub struct SessionMetrics {
-    /// Ticks the metrics cover.
-    pub ticks: u64,
-    /// Δt, s.
-    pub control_period_s: f64,
-    /// |τ|, both joints summed, N·m.
-    pub control_torque: AbsReport,
-    /// |τ| per joint, N·m.
-    pub control_torque_joint: [AbsReport; 2],
-    /// |τ_h − τ̂_h|, both joints summed, N·m (where the true τ_h is known).
-    pub contact_torque_error: AbsReport,
-    /// |τ_h − τ̂_h| per joint, N·m.
-    pub contact_torque_error_joint: [AbsReport; 2],
-    /// ‖p(θ_d) − p(θ)‖ (the paper's end-point tracking error).
-    pub endpoint_error_desired: AbsReport,
-    /// ‖p(θ_r) − p(θ)‖ (against the exercise itself).
-    pub endpoint_error_reference: AbsReport,
-    /// ∫|τᵀθ̇|dt, J.
-    pub mechanical_work_j: f64,
-    /// ∫‖τ‖²dt, N²·m²·s.
-    pub torque_squared_integral: f64,
-    /// The largest |τ| per joint, N·m.
-    pub peak_torque_nm: [f64; 2],
-    /// The largest |τ_i| per joint (the impedance term), N·m.
-    pub peak_impedance_torque_nm: [f64; 2],
-    /// Ticks whose command the controller's limits shaped.
-    pub controller_limited_ticks: u64,
-    /// Ticks whose command the plant's limits clamped again.
-    pub plant_limited_ticks: u64,
-    /// Ticks on which the plant applied a held (late) command.
-    pub held_command_ticks: u64,
-    /// The impedance's damping (D̂, or HIPC's D_i) per joint: [min, max] over the session.
-    pub d_hat_range: [[f64; 2]; 2],
-    /// The impedance's stiffness (K̂, or HIPC's K_i) per joint: [min, max] over the session.
-    pub k_hat_range: [[f64; 2]; 2],
-    /// Ticks with a non-finite value in any sample (left out of the sums).
-    pub non_finite_ticks: u64,
-    /// First protective stop: tick and reason.
-    pub protective_stop: Option<(u64, StopReason)>,
-}
-
-impl SessionMetrics {
-    /// Whether any limit was reached, in words.
-    pub fn limits_line(&self) -> String {
-        let stop = match self.protective_stop {
-            Some((tick, reason)) => format!("PROTECTIVE STOP at tick {tick}: {reason}"),
-            None => "no protective stop".into(),
-        };
-        format!(
-            "limits reached: {} (controller shaped {} ticks, plant clamped {}, held {}); {stop}; non-finite ticks {}",
-            if self.any_limit_reached() { "YES" } else { "none" },
-            self.controller_limited_ticks,
-            self.plant_limited_ticks,
-            self.held_command_ticks,
-            self.non_finite_ticks
-        )
-    }
-
-    /// Whether either side's limits shaped a command or the plant stopped.
-    pub fn any_limit_reached(&self) -> bool {
-        self.controller_limited_ticks > 0
-            || self.plant_limited_ticks > 0
-            || self.protective_stop.is_some()
-    }
 }
 
 /// The paper's Table 2 (and its case I text): the pattern to reproduce, not values to match —

@@ -34,6 +34,9 @@
 use rustfft::{num_complex::Complex, FftPlanner};
 use serde::Serialize;
 
+// A movement's measures are a wire type (the clinic reads them); computed here.
+pub use rehab_wire::report::MovementMeasures;
+
 use crate::config::SessionConfig;
 use rehab_wire::samples::TickRecord;
 
@@ -239,49 +242,6 @@ pub struct OutcomeInput {
     pub tau: [f64; 2],
     /// The patient's torque (the true one in simulation, else the observer's estimate).
     pub tau_h: [f64; 2],
-}
-
-/// The measures of one movement (or of a whole session where no lap completed).
-#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
-pub struct MovementMeasures {
-    /// The movement's number, from 0.
-    pub index: u32,
-    /// The tick the movement began.
-    pub start_tick: u64,
-    /// Its duration, s.
-    pub movement_time_s: f64,
-    /// Mean end-point speed, m/s.
-    pub mean_speed_m_per_s: f64,
-    /// Peak end-point speed, m/s.
-    pub peak_speed_m_per_s: f64,
-    /// Speed peaks ([module doc](self)): 1 for a smooth movement.
-    pub speed_peaks: u32,
-    /// SPARC: closer to 0 is smoother.
-    pub sparc: f64,
-    /// LDLJ: larger is smoother.
-    pub ldlj: f64,
-    /// The length of the end point's path, m.
-    pub path_length_m: f64,
-    /// The length of the exercise's path over the same time, m.
-    pub reference_path_length_m: f64,
-    /// Path length over the reference's (1: as long as the exercise).
-    pub path_length_ratio: f64,
-    /// Mean distance |p − p_r|, m.
-    pub tracking_error_mean_m: f64,
-    /// RMS distance |p − p_r|, m.
-    pub tracking_error_rms_m: f64,
-    /// max − min θ per joint, rad.
-    pub range_of_motion_rad: [f64; 2],
-    /// Area of the convex hull of the end point's path, m².
-    pub workspace_area_m2: f64,
-    /// The robot's positive work Σ max(τ·θ̇, 0)·Δt, J.
-    pub robot_positive_work_j: f64,
-    /// The patient's positive work Σ max(τ_h·θ̇, 0)·Δt, J.
-    pub patient_positive_work_j: f64,
-    /// The robot's share of the two, in [0, 1] (0 when neither did work).
-    pub robot_work_share: f64,
-    /// The work the robot's torque took out of the motion, Σ max(−τ·θ̇, 0)·Δt, J (braking).
-    pub robot_braking_work_j: f64,
 }
 
 /// The session's outcome: every movement, and the session as a whole.

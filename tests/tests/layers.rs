@@ -93,3 +93,57 @@ fn a_test_module_a_comment_or_a_string_makes_no_arrow() {
     let _ = std::fs::remove_dir_all(&dir);
     assert!(ok, "no cycle here:\n{text}");
 }
+
+/// The workspace crates in a package's normal (non-dev) dependency tree.
+fn workspace_deps(package: &str) -> Vec<String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = Command::new(cargo)
+        .args([
+            "tree",
+            "--offline",
+            "-e",
+            "normal",
+            "--prefix",
+            "none",
+            "-p",
+            package,
+        ])
+        .arg("--manifest-path")
+        .arg(repo().join("Cargo.toml"))
+        .output()
+        .expect("cargo tree runs");
+    assert!(
+        out.status.success(),
+        "cargo tree -p {package}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut deps: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .filter(|name| name.starts_with("rehab") && *name != package)
+        .map(String::from)
+        .collect();
+    deps.sort();
+    deps.dedup();
+    deps
+}
+
+/// Cargo refuses an arrow back up: the wire crate is at the bottom, and the clinic's side —
+/// the clinic, the telemetry and the recording it reads — compiles the wire crate alone of the
+/// control core (no dynamics, no lanes, no FFT, no random distributions).
+#[test]
+fn the_wire_crate_is_the_bottom_and_the_clinic_compiles_it_alone_of_the_core() {
+    assert_eq!(workspace_deps("rehab-wire"), Vec::<String>::new());
+    for (package, expected) in [
+        ("rehab-recording", vec!["rehab-wire"]),
+        ("rehab-telemetry", vec!["rehab-recording", "rehab-wire"]),
+        (
+            "rehab-clinic",
+            vec!["rehab-recording", "rehab-telemetry", "rehab-wire"],
+        ),
+    ] {
+        assert_eq!(workspace_deps(package), expected, "{package}'s tree");
+    }
+    let common = workspace_deps("rehab-common");
+    assert_eq!(common, vec!["rehab-wire"], "the core above the wire");
+}

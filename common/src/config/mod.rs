@@ -11,9 +11,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub mod driver;
-pub mod ros2;
 
-pub use ros2::Ros2Config;
+pub use rehab_wire::ros2::Ros2Config;
 
 pub use driver::{
     AbortConnection, BusKind, Cia402Config, DriveSimulatorConfig, DriverConfig, DriverKind,

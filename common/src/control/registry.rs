@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::controllers_file::ControllersConfig;
 use super::pd::PdConfig;
+use rehab_wire::commands::ControllerId;
 // The law interface, re-exported where a law's author looks first.
 pub use super::entry::{Entry, LawContext, PdSection, SectionCheck, SectionError};
 pub use super::law::{
@@ -320,6 +321,13 @@ impl ControllersConfig {
     /// As [`ControllersConfig::pd_of`], to change it.
     pub fn pd_of_mut(&mut self, kind: ControllerKind) -> &mut PdConfig {
         self.pd_mut(kind.entry().pd)
+    }
+}
+
+/// A controller named on the wire by its id ([`ControllerId`]).
+impl From<ControllerKind> for ControllerId {
+    fn from(k: ControllerKind) -> ControllerId {
+        ControllerId(k.id().to_string())
     }
 }
 

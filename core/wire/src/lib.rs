@@ -11,6 +11,9 @@
 //! - [`driver`]: the driver lifecycle every driver implements (ros2_control's hardware
 //!   interface);
 //! - [`session`]: the session state machine the supervisor runs and the clinic follows;
+//! - [`commands`]: a clinician's command, the therapy plan it carries, the robot's answer;
+//! - [`report`]: the figures a session reports (its metrics, each movement's measures);
+//! - [`ros2`]: robot_pc's `[ros2]` section (how the session is published to ROS 2);
 //! - [`faults`]: the fault tests' injection plans (off unless a test asks).
 //!
 //! Cargo keeps it at the bottom: it depends on no crate of the workspace.
@@ -20,8 +23,11 @@
 
 pub mod check;
 pub mod codes;
+pub mod commands;
 pub mod driver;
 pub mod faults;
 pub mod math;
+pub mod report;
+pub mod ros2;
 pub mod samples;
 pub mod session;

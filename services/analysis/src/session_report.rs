@@ -168,7 +168,7 @@ struct FromRecording {
 /// The plots and measures of a recording's ticks, its events and its final summary.
 fn read_recording(path: &Path) -> anyhow::Result<FromRecording> {
     let file = RecordingFile::open(path)?;
-    let cfg = rehab_recording::replay::session_config(&file)?;
+    let cfg = rehab_replay::session_config(&file)?;
     let mut acc = OutcomeAccumulator::from_session(&cfg);
     let mut traces = Traces::new();
     rehab_recording::export::ticks(&file, |parts, r: &TickRecord| {

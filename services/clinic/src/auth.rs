@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use argon2::password_hash::rand_core::{OsRng, RngCore};
 use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
 use argon2::Argon2;
-use rehab_common::commands::ClinicianCommand;
+use rehab_wire::commands::ClinicianCommand;
 
 use crate::users::{Role, User};
 
@@ -396,7 +396,7 @@ impl RefusedLogins {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rehab_common::config::ControllerKind;
+    use rehab_wire::commands::ControllerId;
 
     #[test]
     fn a_password_verifies_against_its_hash_only() {
@@ -433,7 +433,7 @@ mod tests {
     fn viewers_may_only_press_the_protective_stop() {
         let start = ClinicianCommand::parse(br#"{"command":"start","session":"case1"}"#).unwrap();
         let select = ClinicianCommand::SelectController {
-            controller: ControllerKind::HIPC.into(),
+            controller: ControllerId("hipc".into()),
         };
         for c in [
             &start,

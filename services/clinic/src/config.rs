@@ -173,7 +173,7 @@ impl ClinicConfig {
                 i + 1,
                 u.name
             );
-            rehab_common::config::validate_identifier_str(&u.name)
+            rehab_wire::check::validate_identifier_str(&u.name)
                 .map_err(|e| format!("{at}: name {e}"))?;
             if self.users[..i].iter().any(|o| o.name == u.name) {
                 return Err(format!("{at}: the name is taken by an earlier user"));
@@ -184,7 +184,7 @@ impl ClinicConfig {
             if let Some(r) = u
                 .robots
                 .iter()
-                .find(|r| *r != "*" && rehab_common::config::validate_identifier_str(r).is_err())
+                .find(|r| *r != "*" && rehab_wire::check::validate_identifier_str(r).is_err())
             {
                 return Err(format!("{at}: robots: {r:?} is not a robot id"));
             }

@@ -114,7 +114,7 @@ fn follow_liveliness(state: &Mutex<ClinicState>, sample: &zenoh::sample::Sample)
     let robot = key
         .strip_prefix("rehab/")
         .and_then(|k| k.split('/').next())?;
-    if let Err(e) = rehab_common::config::validate_identifier_str(robot) {
+    if let Err(e) = rehab_wire::check::validate_identifier_str(robot) {
         warn!(
             "a liveliness token on {:?} ignored: its robot id {e}",
             crate::store::excerpt(key, 80)
@@ -425,7 +425,7 @@ async fn command(
     if let Err(r) = crate::guard::require_json(&headers) {
         return r;
     }
-    if rehab_common::config::validate_identifier_str(&robot).is_err() {
+    if rehab_wire::check::validate_identifier_str(&robot).is_err() {
         return refuse(
             StatusCode::BAD_REQUEST,
             format!("`{robot}` is not a robot id"),
@@ -437,7 +437,7 @@ async fn command(
     let user = &access.0;
     // The clinic parses with the robot's own parser: what it cannot parse, the robot would
     // refuse, and its role could not be checked. It is never forwarded.
-    let parsed = rehab_common::commands::ClinicianCommand::parse(body.as_bytes());
+    let parsed = rehab_wire::commands::ClinicianCommand::parse(body.as_bytes());
     let audited = match &parsed {
         Ok(_) => serde_json::from_str::<Value>(&body).unwrap_or(Value::Null),
         Err(_) => json!({"unparsed_excerpt": crate::store::excerpt(&body, AUDIT_EXCERPT_CHARS),

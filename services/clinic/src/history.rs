@@ -191,7 +191,7 @@ pub async fn patient_sessions(
     access: Access,
     Path(patient): Path<String>,
 ) -> Response {
-    if rehab_common::config::validate_identifier_str(&patient).is_err() {
+    if rehab_wire::check::validate_identifier_str(&patient).is_err() {
         return refuse(
             StatusCode::BAD_REQUEST,
             format!("{patient:?} is not a patient id"),

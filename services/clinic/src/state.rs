@@ -222,7 +222,7 @@ impl ClinicState {
 /// are checked here, where they enter.
 pub(crate) fn parse_session_key(key: &str) -> Option<(&str, &str, &str)> {
     let (robot, id, what) = split_session_key(key)?;
-    rehab_common::config::validate_identifier_str(robot).ok()?;
+    rehab_wire::check::validate_identifier_str(robot).ok()?;
     crate::store::validate_session_id(id).ok()?;
     Some((robot, id, what))
 }

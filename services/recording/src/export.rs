@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Context;
-use rehab_common::samples::{TickRecord, TickRow};
+use rehab_wire::samples::{TickRecord, TickRow};
 
 use crate::read::{Contents, Recorded, RecordingFile};
 

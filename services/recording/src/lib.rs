@@ -11,8 +11,8 @@
 //!   waits for the disk; chunks closed and their writeback started every 0.5 s (the finished file fsynced); `NAME.mcap.part`
 //!   renamed to `NAME.mcap` when finished; the session config attached, the summary as
 //!   metadata.
-//! - **Recovery** (`recover`), **reading** (`read`), **ticks and `ticks.csv`** (`export`) and
-//!   **replay** (`replay`).
+//! - **Recovery** (`recover`), **reading** (`read`), **ticks and `ticks.csv`** (`export`);
+//!   **replay** is the crate above this one (`rehab-replay`), which runs the stages.
 
 // Others build on this crate: every public item says what it is.
 #![deny(missing_docs)]
@@ -21,9 +21,12 @@ pub mod cdr;
 pub mod export;
 pub mod read;
 pub mod recover;
-pub mod replay;
 pub mod schema;
 pub mod writer;
 
 pub use read::{Recorded, RecordingFile};
 pub use writer::{part_path, RecordOutcome, Recording, RecordingStart};
+
+/// The attachment that carries the session config (postcard: every float exact), written by
+/// the supervisor, read by replay.
+pub const CONFIG_ATTACHMENT: &str = "session_config.postcard";

@@ -11,7 +11,7 @@ use std::io::{Read, Seek, SeekFrom};
 use anyhow::Context;
 use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-use rehab_common::samples::{Estimate, JointState, TorqueCommand};
+use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 use crate::cdr::CdrRecord;
 use crate::schema::{self, LoopTimingSample, SessionEvent};

@@ -3,7 +3,7 @@
 //! received); session events and the loop's timing have their own records; the arm's pose is a
 //! `foxglove_msgs/msg/FrameTransforms`, the well-known schema Foxglove's 3D panel draws.
 
-use rehab_common::samples::{Estimate, JointState, TorqueCommand};
+use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 use crate::cdr::{CdrError, CdrReader, CdrRecord, CdrWriter};
 use crate::cdr_record;

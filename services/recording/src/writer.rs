@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use mcap::records::MessageHeader;
-use rehab_common::samples::{Estimate, JointState, TorqueCommand};
+use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 use crate::cdr::{CdrRecord, CdrWriter};
 use crate::schema::{self, LoopTimingSample, SessionEvent};

@@ -5,9 +5,9 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use rehab_common::samples::{Estimate, JointState, TorqueCommand};
 use rehab_recording::recover::recover;
 use rehab_recording::{part_path, Recorded, Recording, RecordingFile, RecordingStart};
+use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 fn dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("rehab-rec-{}-{tag}", std::process::id()));

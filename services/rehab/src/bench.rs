@@ -229,7 +229,7 @@ fn print_recording_lines(product: &LaunchReport, seconds: f64) -> anyhow::Result
         if rec.complete { "" } else { " — INCOMPLETE" }
     );
     let file = rehab_recording::RecordingFile::open(&rec.path)?;
-    let r = rehab_recording::replay::replay(&file)?;
+    let r = rehab_replay::replay(&file)?;
     println!(
         "replay: {:.0} ticks per second (both stages, bit-identical: {})",
         r.ticks_per_s,

@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Context;
-use rehab_recording::replay::{self, ReplayReport, StageReplay};
 use rehab_recording::{Recorded, RecordingFile};
+use rehab_replay::{self as replay, ReplayReport, StageReplay};
 
 use crate::cli::{ExportArgs, ReplayArgs};
 

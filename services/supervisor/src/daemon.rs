@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context};
-use rehab_common::commands::{CommandContext, Effect};
+use rehab_common::commands::{CheckPlan, CommandContext, Effect};
 use rehab_common::config::{validate_identifier_str, SessionConfig};
 use rehab_common::session::SessionState;
 use rehab_ipc::Termination;
@@ -191,7 +191,7 @@ fn open_link(
         next_controller: None,
         last_outcome: None,
         patient_id: None,
-        controllers: rehab_telemetry::wire::controller_choices(),
+        controllers: crate::publish::controller_choices(),
         controller: None,
     };
     let link = TelemetryLink::start(zc, info, crate::publish::link_options(&first))?;

@@ -189,7 +189,7 @@ impl SessionPlan {
             next_controller: None,
             last_outcome: None,
             patient_id: self.patient_id.clone(),
-            controllers: rehab_telemetry::wire::controller_choices(),
+            controllers: crate::publish::controller_choices(),
             controller: Some(self.cfg.controller.id().to_string()),
         };
         let (link, why) =

@@ -91,7 +91,7 @@ impl Published {
 pub fn link_options(cfg: &rehab_common::config::SessionConfig) -> LinkOptions {
     LinkOptions {
         queue: cfg.robot_pc.telemetry_queue,
-        ros2: rehab_telemetry::ros2::Ros2Options::of(cfg),
+        ros2: ros2_options(cfg),
         summary_schema: Some(crate::report::summary_schema()),
     }
 }
@@ -111,4 +111,30 @@ pub fn end_session(t: &TelemetryLink, report: &LaunchReport) -> TelemetryStats {
         });
     });
     stats
+}
+
+/// A session's `[ros2]` table with its arm, if it has one: what the telemetry's ROS 2 node needs.
+pub fn ros2_options(
+    session: &rehab_common::config::SessionConfig,
+) -> Option<rehab_telemetry::ros2::Ros2Options> {
+    session
+        .robot_pc
+        .ros2
+        .clone()
+        .map(|config| rehab_telemetry::ros2::Ros2Options {
+            config,
+            link_lengths_m: [session.robot.link1_length_m, session.robot.link2_length_m],
+        })
+}
+
+/// Every controller of the registry (`ControllerKind::all`), as the robot offers them.
+pub fn controller_choices() -> Vec<rehab_telemetry::wire::ControllerChoice> {
+    rehab_common::config::ControllerKind::all()
+        .map(|k| rehab_telemetry::wire::ControllerChoice {
+            id: k.id().into(),
+            name: k.name().into(),
+            summary: k.summary().into(),
+            state_names: k.entry().state_names.map(String::from),
+        })
+        .collect()
 }

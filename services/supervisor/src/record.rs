@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use rehab_recording::recover::{recover_dir, Recovered};
-use rehab_recording::replay::CONFIG_ATTACHMENT;
+use rehab_recording::CONFIG_ATTACHMENT;
 use rehab_recording::{RecordOutcome, Recording, RecordingStart};
 use tracing::{info, warn};
 

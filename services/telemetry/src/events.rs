@@ -1,9 +1,9 @@
 //! What a session publishes besides its frames, as types (JSON on the wire, tagged by `type`):
 //! the session's events on `…/session/<id>/events` and its running metrics on `…/metrics`.
 
-use rehab_common::metrics::SessionMetrics;
-use rehab_common::outcomes::MovementMeasures;
-use rehab_common::session::{SessionState, Transition, TransitionReason};
+use rehab_wire::report::MovementMeasures;
+use rehab_wire::report::SessionMetrics;
+use rehab_wire::session::{SessionState, Transition, TransitionReason};
 use serde::Serialize;
 
 /// One event of a session, as the clinic receives it.

@@ -28,7 +28,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::anyhow;
-use rehab_common::commands::{ClinicianCommand, CommandReply, MAX_COMMAND_BYTES};
+use rehab_wire::commands::{ClinicianCommand, CommandReply, MAX_COMMAND_BYTES};
 
 use crate::events::{RunningMetrics, SessionEvent};
 use crate::ros2::{Ros2Bridge, Ros2Options};

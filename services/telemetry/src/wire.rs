@@ -13,13 +13,13 @@
 //! `rehab/<robot>/cmd`.
 //!
 //! The types are plain data; [`crate::link`] is the Zenoh side. The clinician commands and
-//! their decision table are in `rehab_common::commands` (pure).
+//! their decision table are in `rehab_wire::commands` (pure).
 
 use serde::{Deserialize, Serialize};
 
-use rehab_common::samples::TickRecord;
 use rehab_recording::cdr::{CdrError, CdrReader, CdrRecord, CdrWriter};
 use rehab_recording::cdr_record;
+use rehab_wire::samples::TickRecord;
 
 /// Version of the frame layout: the frame's first field, and in the Zenoh encoding's schema.
 pub const FRAME_SCHEMA_VERSION: u32 = 4;
@@ -112,13 +112,13 @@ pub struct RobotInfo {
     /// True when the robot runs a session daemon (`rehab serve`): it accepts `start` and
     /// `select_controller`. A single `rehab launch` runs the one session it was started with.
     pub daemon: bool,
-    pub state: rehab_common::session::SessionState,
+    pub state: rehab_wire::session::SessionState,
     /// The running session's id, if any.
     pub session_id: Option<String>,
     /// Session configs the robot can start, by name.
     pub sessions: Vec<String>,
     /// The controller of the next session (None: each session file's own).
-    pub next_controller: Option<rehab_common::commands::ControllerId>,
+    pub next_controller: Option<rehab_wire::commands::ControllerId>,
     /// How the last session ended, in words.
     pub last_outcome: Option<String>,
     /// The pseudonymous patient of the running session, if it was started for one.
@@ -140,18 +140,6 @@ pub struct ControllerChoice {
     pub summary: String,
     /// What the frames' `d_hat` and `k_hat` hold under it (its named states).
     pub state_names: [String; 2],
-}
-
-/// Every controller of the registry (`ControllerKind::all`), as the robot offers them.
-pub fn controller_choices() -> Vec<ControllerChoice> {
-    rehab_common::config::ControllerKind::all()
-        .map(|k| ControllerChoice {
-            id: k.id().into(),
-            name: k.name().into(),
-            summary: k.summary().into(),
-            state_names: k.entry().state_names.map(String::from),
-        })
-        .collect()
 }
 
 /// One tick as the clinic sees it: what the dashboard plots.

@@ -6,10 +6,10 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
-use rehab_common::samples::{Estimate, JointState, TorqueCommand};
 use rehab_recording::cdr::CdrRecord;
 use rehab_recording::schema::{self, SessionEvent};
 use rehab_telemetry::wire::{Frame, TelemetrySample};
+use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 use serde_json::{json, Value};
 use tokio::sync::broadcast;
 

@@ -222,7 +222,7 @@ fn session_row(robot: &str, session: &str, summary: &Value) -> Result<StoredSess
             .map(String::from)
             .ok_or_else(|| format!("the summary has no `{k}`"))
     };
-    rehab_common::config::validate_identifier_str(robot)
+    rehab_wire::check::validate_identifier_str(robot)
         .map_err(|e| format!("the key's robot id {e}"))?;
     validate_session_id(session)?;
     let session_id = text("session_id")?;
@@ -239,8 +239,7 @@ fn session_row(robot: &str, session: &str, summary: &Value) -> Result<StoredSess
     let patient_id = match &summary["patient_id"] {
         Value::Null => None,
         Value::String(p) => {
-            rehab_common::config::validate_identifier_str(p)
-                .map_err(|e| format!("patient_id {e}"))?;
+            rehab_wire::check::validate_identifier_str(p).map_err(|e| format!("patient_id {e}"))?;
             Some(p.clone())
         }
         other => {

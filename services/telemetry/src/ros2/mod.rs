@@ -22,7 +22,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use rehab_common::config::Ros2Config;
+use rehab_wire::ros2::Ros2Config;
 
 use crate::wire::TelemetrySample;
 use messages::Stamp;
@@ -34,16 +34,6 @@ use names::{NodeName, PublisherName};
 pub struct Ros2Options {
     pub config: Ros2Config,
     pub link_lengths_m: [f64; 2],
-}
-
-impl Ros2Options {
-    /// A session's `[ros2]` table with its arm, if it has one.
-    pub fn of(session: &rehab_common::config::SessionConfig) -> Option<Ros2Options> {
-        session.robot_pc.ros2.clone().map(|config| Ros2Options {
-            config,
-            link_lengths_m: [session.robot.link1_length_m, session.robot.link2_length_m],
-        })
-    }
 }
 
 /// The topics, relative to the node's namespace unless absolute: (name, type, history depth).

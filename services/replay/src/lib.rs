@@ -4,6 +4,12 @@
 //! bit with those recorded, the n-th output with the n-th recorded (only the send timestamp, a
 //! clock reading, is left out). The first difference is named: stage, tick, field. A what-if
 //! runs the recorded estimates through another controller and compares the commands.
+//!
+//! Its own crate, above the recording (which knows only the wire types) and the control core
+//! (whose stages it runs): the clinic reads recordings without compiling the stages.
+
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
 
 use std::collections::{BTreeMap, VecDeque};
 
@@ -15,11 +21,9 @@ use rehab_common::safety::SequenceFault;
 use rehab_common::samples::{Estimate, JointState, Sample, TickRecord, TorqueCommand};
 use rehab_common::stages::{ControllerStage, EstimatorStage};
 
-use crate::cdr::CdrRecord;
-use crate::read::{Recorded, RecordingFile};
-
-/// The session config a recording carries (`session_config.postcard`: every float exact).
-pub const CONFIG_ATTACHMENT: &str = "session_config.postcard";
+use rehab_recording::cdr::CdrRecord;
+use rehab_recording::read::{Recorded, RecordingFile};
+use rehab_recording::CONFIG_ATTACHMENT;
 
 /// The session config a recording carries, every float exact.
 pub fn session_config(file: &RecordingFile) -> anyhow::Result<SessionConfig> {
@@ -260,14 +264,14 @@ pub fn replay(file: &RecordingFile) -> anyhow::Result<ReplayReport> {
 /// first message, so the walk stops there.
 fn session_flag(file: &RecordingFile, key: &str) -> anyhow::Result<bool> {
     let mut value = false;
-    crate::read::for_each_record(&file.path, |record| {
+    rehab_recording::read::for_each_record(&file.path, |record| {
         Ok(match record {
             mcap::records::Record::Metadata(m) if m.name == "session" => {
                 value = m.metadata.get(key).is_some_and(|v| v == "true");
-                crate::read::Flow::Stop
+                rehab_recording::read::Flow::Stop
             }
-            mcap::records::Record::Message { .. } => crate::read::Flow::Stop,
-            _ => crate::read::Flow::Continue,
+            mcap::records::Record::Message { .. } => rehab_recording::read::Flow::Stop,
+            _ => rehab_recording::read::Flow::Continue,
         })
     })?;
     Ok(value)
@@ -284,7 +288,7 @@ pub fn metrics_of(
     let last = cfg.ticks();
     let mut complete = true;
     let mut n = 0;
-    crate::export::ticks(file, |parts, r: &TickRecord| {
+    rehab_recording::export::ticks(file, |parts, r: &TickRecord| {
         complete &= parts == 7;
         if complete && r.joint_state.tick < last {
             acc.step(r);

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use rehab_wire::check::{Check, ConfigError};
+use crate::check::{Check, ConfigError};
 
 /// The highest ROS 2 domain id (`ROS_DOMAIN_ID`, REP 2000: 0–232 on Linux).
 pub const MAX_DOMAIN_ID: u32 = 232;
