@@ -16,10 +16,23 @@ use crate::frame::CanFrame;
 /// Why the bus could not carry a frame.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
+    /// The bus could not be opened.
     #[error("cannot open the CAN bus {bus}: {source}")]
-    Open { bus: String, source: io::Error },
+    Open {
+        /// The bus (the interface, or the medium's address).
+        bus: String,
+        /// The system's error.
+        source: io::Error,
+    },
+    /// A frame could not be sent.
     #[error("sending {frame} failed: {source}")]
-    Send { frame: CanFrame, source: io::Error },
+    Send {
+        /// The frame.
+        frame: CanFrame,
+        /// The system's error.
+        source: io::Error,
+    },
+    /// Receiving failed.
     #[error("receiving failed: {0}")]
     Receive(io::Error),
 }
@@ -85,6 +98,7 @@ impl EmulatedBus {
         })
     }
 
+    /// The address of the medium (the emulated bus) this station sends to.
     pub fn medium(&self) -> SocketAddr {
         self.medium
     }
@@ -142,6 +156,7 @@ pub struct SocketCanBus {
 }
 
 impl SocketCanBus {
+    /// Opens the SocketCAN interface (e.g. `can0`), non-blocking; the error names it.
     pub fn open(interface: &str) -> Result<SocketCanBus, BusError> {
         use socketcan::Socket;
         let open = |source| BusError::Open {
@@ -157,6 +172,7 @@ impl SocketCanBus {
         })
     }
 
+    /// The interface's name.
     pub fn interface(&self) -> &str {
         &self.interface
     }

@@ -12,10 +12,12 @@ pub struct CandumpWriter {
     out: BufWriter<std::fs::File>,
     interface: String,
     unflushed: usize,
+    /// Frames between flushes (256 unless changed).
     pub flush_every: usize,
 }
 
 impl CandumpWriter {
+    /// Creates the log at `path`, its lines naming `interface`.
     pub fn create(path: &Path, interface: &str) -> std::io::Result<CandumpWriter> {
         Ok(CandumpWriter {
             out: BufWriter::new(std::fs::File::create(path)?),
@@ -35,6 +37,7 @@ impl CandumpWriter {
         Ok(())
     }
 
+    /// Writes out what is buffered.
     pub fn flush(&mut self) -> std::io::Result<()> {
         self.unflushed = 0;
         self.out.flush()

@@ -7,29 +7,53 @@ use std::fmt;
 
 /// Objects of the CiA 402 profile and CiA 301 communication area the master uses.
 pub mod object {
+    /// 0x1000, the device type (CiA 301).
     pub const DEVICE_TYPE: u16 = 0x1000;
+    /// 0x1001, the error register (CiA 301).
     pub const ERROR_REGISTER: u16 = 0x1001;
+    /// 0x1006, the communication cycle period, µs (the SYNC period).
     pub const SYNC_PERIOD_US: u16 = 0x1006;
+    /// 0x1016, the consumer heartbeat time: the drive's watchdog on the master's heartbeat.
     pub const HEARTBEAT_CONSUMER: u16 = 0x1016;
+    /// 0x1017, the producer heartbeat time, ms.
     pub const HEARTBEAT_PRODUCER_MS: u16 = 0x1017;
+    /// 0x1018, the identity object (vendor id, product code, revision, serial).
     pub const IDENTITY: u16 = 0x1018;
+    /// 0x1400, RPDO1's communication parameters.
     pub const RPDO1_COMMUNICATION: u16 = 0x1400;
+    /// 0x1600, RPDO1's mapping.
     pub const RPDO1_MAPPING: u16 = 0x1600;
+    /// 0x1800, TPDO1's communication parameters.
     pub const TPDO1_COMMUNICATION: u16 = 0x1800;
+    /// 0x1801, TPDO2's communication parameters.
     pub const TPDO2_COMMUNICATION: u16 = 0x1801;
+    /// 0x1A00, TPDO1's mapping.
     pub const TPDO1_MAPPING: u16 = 0x1A00;
+    /// 0x1A01, TPDO2's mapping.
     pub const TPDO2_MAPPING: u16 = 0x1A01;
+    /// 0x603F, the error code (CiA 402).
     pub const ERROR_CODE: u16 = 0x603F;
+    /// 0x6040, the controlword.
     pub const CONTROLWORD: u16 = 0x6040;
+    /// 0x6041, the statusword.
     pub const STATUSWORD: u16 = 0x6041;
+    /// 0x6007, the abort connection option code: the drive's reaction to a lost master.
     pub const ABORT_CONNECTION_OPTION: u16 = 0x6007;
+    /// 0x6060, the modes of operation.
     pub const MODES_OF_OPERATION: u16 = 0x6060;
+    /// 0x6061, the modes of operation display.
     pub const MODES_OF_OPERATION_DISPLAY: u16 = 0x6061;
+    /// 0x6064, the position actual value, counts.
     pub const POSITION_ACTUAL: u16 = 0x6064;
+    /// 0x606C, the velocity actual value, counts/s.
     pub const VELOCITY_ACTUAL: u16 = 0x606C;
+    /// 0x6071, the target torque, ‰ of rated torque.
     pub const TARGET_TORQUE: u16 = 0x6071;
+    /// 0x6072, the max torque, ‰ of rated torque.
     pub const MAX_TORQUE: u16 = 0x6072;
+    /// 0x6076, the motor rated torque, mN·m.
     pub const RATED_TORQUE: u16 = 0x6076;
+    /// 0x607D, the software position limit (sub 1 min, sub 2 max), counts.
     pub const SOFTWARE_POSITION_LIMIT: u16 = 0x607D;
 }
 
@@ -40,12 +64,19 @@ pub const MODE_CST: i8 = 10;
 
 /// Controlword bits and commands (the "device control commands" table).
 pub mod controlword {
+    /// Shutdown: to ready to switch on.
     pub const SHUTDOWN: u16 = 0x0006;
+    /// Switch on: to switched on.
     pub const SWITCH_ON: u16 = 0x0007;
+    /// Enable operation: to operation enabled.
     pub const ENABLE_OPERATION: u16 = 0x000F;
+    /// Disable voltage: to switch on disabled.
     pub const DISABLE_VOLTAGE: u16 = 0x0000;
+    /// Quick stop: to quick stop active (from operation enabled).
     pub const QUICK_STOP: u16 = 0x0002;
+    /// Disable operation: from operation enabled back to switched on.
     pub const DISABLE_OPERATION: u16 = 0x0007;
+    /// Fault reset (bit 7, on its rising edge): from fault to switch on disabled.
     pub const FAULT_RESET: u16 = 0x0080;
     /// Bit 8: halt (the drive holds, by its halt option code).
     pub const HALT: u16 = 0x0100;
@@ -54,11 +85,17 @@ pub mod controlword {
 /// A command decoded from a controlword (bit 7 edge-triggered).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Command {
+    /// Shutdown (controlword xxxx.x110).
     Shutdown,
+    /// Switch on, or disable operation (xxxx.0111): the state tells which.
     SwitchOn,
+    /// Enable operation (xxxx.1111).
     EnableOperation,
+    /// Disable voltage (xxxx.xx0x).
     DisableVoltage,
+    /// Quick stop (xxxx.x01x).
     QuickStop,
+    /// Fault reset (bit 7's rising edge).
     FaultReset,
 }
 
@@ -90,13 +127,21 @@ impl Command {
 /// The FSA's states.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DriveState {
+    /// Not ready to switch on: the drive initialising.
     NotReadyToSwitchOn,
+    /// Switch on disabled: no power to the motor, waiting for shutdown.
     SwitchOnDisabled,
+    /// Ready to switch on.
     ReadyToSwitchOn,
+    /// Switched on: the power stage on, no torque.
     SwitchedOn,
+    /// Operation enabled: the drive follows its set points (the only state that applies torque).
     OperationEnabled,
+    /// Quick stop active: the drive decelerates by its quick stop option code.
     QuickStopActive,
+    /// Fault reaction active: the drive reacting to a fault.
     FaultReactionActive,
+    /// Fault: latched until a fault reset.
     Fault,
 }
 

@@ -6,6 +6,7 @@ pub const NMT: u16 = 0x000;
 /// SYNC, the master's cycle.
 pub const SYNC: u16 = 0x080;
 
+/// EMCY (node → all).
 pub fn emcy(node: u8) -> u16 {
     0x080 + node as u16
 }
@@ -33,18 +34,28 @@ pub fn heartbeat(node: u8) -> u16 {
 /// What a received COB-ID is, for node ids 1..=127.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Cob {
+    /// NMT node control.
     Nmt,
+    /// SYNC.
     Sync,
+    /// An EMCY of this node.
     Emcy(u8),
+    /// TPDO `k` (1–4) of this node: (k, node).
     Tpdo(u8, u8),
+    /// RPDO `k` (1–4) of this node: (k, node).
     Rpdo(u8, u8),
+    /// An SDO response of this node's server.
     SdoTx(u8),
+    /// An SDO request to this node's server.
     SdoRx(u8),
+    /// A heartbeat (or boot-up) of this node.
     Heartbeat(u8),
+    /// No service of the predefined connection set (or node id 0).
     Unknown,
 }
 
 impl Cob {
+    /// The service and node of a received COB-ID.
     pub fn of(id: u16) -> Cob {
         let node = (id & 0x7F) as u8;
         if id == NMT {
@@ -77,14 +88,20 @@ impl Cob {
 /// NMT commands (byte 0 of an NMT frame; byte 1 is the node, 0 for all).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum NmtCommand {
+    /// Start remote node: to operational.
     Start = 0x01,
+    /// Stop remote node: to stopped.
     Stop = 0x02,
+    /// Enter pre-operational.
     EnterPreOperational = 0x80,
+    /// Reset node: the application and communication reset.
     ResetNode = 0x81,
+    /// Reset communication.
     ResetCommunication = 0x82,
 }
 
 impl NmtCommand {
+    /// The command of an NMT frame's first byte, if any.
     pub fn from_byte(b: u8) -> Option<NmtCommand> {
         Some(match b {
             0x01 => NmtCommand::Start,
@@ -100,13 +117,18 @@ impl NmtCommand {
 /// A node's NMT state as its heartbeat carries it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum NmtState {
+    /// The boot-up message (sent once, on entering pre-operational).
     BootUp = 0x00,
+    /// Stopped: only NMT and heartbeat.
     Stopped = 0x04,
+    /// Operational: PDOs run.
     Operational = 0x05,
+    /// Pre-operational: SDO, no PDOs.
     PreOperational = 0x7F,
 }
 
 impl NmtState {
+    /// The state a heartbeat's byte carries (its toggle bit ignored), if any.
     pub fn from_byte(b: u8) -> Option<NmtState> {
         Some(match b & 0x7F {
             0x00 => NmtState::BootUp,

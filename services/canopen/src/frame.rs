@@ -18,19 +18,33 @@ pub struct CanFrame {
 /// Why bytes are not a frame.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum FrameError {
+    /// The identifier does not fit 11 bits.
     #[error("identifier 0x{0:X} does not fit 11 bits")]
     IdTooLarge(u32),
+    /// More than 8 data bytes.
     #[error("{0} data bytes: a classic CAN frame carries at most 8")]
     TooLong(usize),
+    /// An emulated-bus datagram of the wrong size.
     #[error("datagram of {0} bytes: a frame's datagram is 16")]
     DatagramSize(usize),
+    /// An emulated-bus datagram whose CRC does not match: corrupted on the wire.
     #[error("frame 0x{id:03X} failed its CRC: corrupted on the wire")]
-    Crc { id: u16 },
+    Crc {
+        /// The frame's identifier.
+        id: u16,
+    },
+    /// A candump log line that is not a frame.
     #[error("candump line {line:?}: {rule}")]
-    Candump { line: String, rule: &'static str },
+    Candump {
+        /// The line.
+        line: String,
+        /// What is wrong with it.
+        rule: &'static str,
+    },
 }
 
 impl CanFrame {
+    /// A frame of this identifier and data; the error names what does not fit.
     pub fn new(id: u16, data: &[u8]) -> Result<CanFrame, FrameError> {
         if id > MAX_STANDARD_ID {
             return Err(FrameError::IdTooLarge(id as u32));
@@ -47,10 +61,12 @@ impl CanFrame {
         })
     }
 
+    /// The 11-bit identifier (the COB-ID).
     pub fn id(&self) -> u16 {
         self.id
     }
 
+    /// The data bytes (0–8).
     pub fn data(&self) -> &[u8] {
         &self.data[..self.len as usize]
     }
@@ -98,6 +114,7 @@ impl CanFrame {
         b
     }
 
+    /// A frame from its emulated-bus datagram (16 bytes, CRC checked).
     pub fn from_datagram(b: &[u8]) -> Result<CanFrame, FrameError> {
         if b.len() != 16 {
             return Err(FrameError::DatagramSize(b.len()));

@@ -13,6 +13,9 @@
 //!   [`medium`]: the emulated wire (bit times, arbitration, faults);
 //! - [`candump`]: the bus log.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod bus;
 pub mod candump;
 pub mod cia402;

@@ -34,7 +34,9 @@ use crate::units::JointScaling;
 /// One drive as configured.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DriveSettings {
+    /// The drive's CANopen node id (1–127).
     pub node: u8,
+    /// The conversions between joint units and the drive's (counts, ‰ of rated torque).
     pub scaling: JointScaling,
     /// 0x6072, ‰ of rated torque.
     pub max_torque_permille: u16,
@@ -42,22 +44,30 @@ pub struct DriveSettings {
     pub position_limits_counts: (i32, i32),
     /// 0x1000 exactly, where set (else only its profile: 402).
     pub device_type: Option<u32>,
-    /// 0x1018 sub 1 and 2, where set.
+    /// 0x1018 sub 1, the vendor id, where set.
     pub vendor_id: Option<u32>,
+    /// 0x1018 sub 2, the product code, where set.
     pub product_code: Option<u32>,
 }
 
 /// 0x6007: what a drive does when communication is lost.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AbortConnection {
+    /// The power stage disabled at once: no torque (CiA 402's option code 2).
     DisableVoltage = 2,
+    /// The drive's quick stop, then disabled (option code 3).
     QuickStop = 3,
 }
 
+/// The master's settings: its node, the cycle, the heartbeats and watchdogs it writes to
+/// the drives, and the time it allows each step of bringing them up.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MasterSettings {
+    /// The master's own node id: its heartbeat's COB-ID, which every drive's consumer watches.
     pub master_node: u8,
+    /// The cycle: one SYNC, one torque per drive and their feedback per period.
     pub period: Duration,
+    /// The master's heartbeat period.
     pub heartbeat_producer: Duration,
     /// The heartbeat-consumer time written to every drive (0x1016).
     pub drive_watchdog: Duration,
@@ -67,9 +77,13 @@ pub struct MasterSettings {
     pub drive_heartbeat_timeout: Duration,
     /// RPDO1's deadline on each drive (0x1400 sub 5); zero: none.
     pub rpdo_timeout: Duration,
+    /// 0x6007, written to every drive: what it does on its own when the master goes silent.
     pub abort_connection: AbortConnection,
+    /// Each drive must send its boot-up within this.
     pub boot_timeout: Duration,
+    /// An SDO transfer must be answered within this.
     pub sdo_timeout: Duration,
+    /// Each step of the CiA 402 state machine must be reached within this.
     pub state_timeout: Duration,
     /// How long after SYNC the master waits for the TPDOs.
     pub feedback_timeout: Duration,
@@ -80,40 +94,74 @@ pub struct MasterSettings {
 /// Why configuring or activating failed: nothing was enabled.
 #[derive(Debug, thiserror::Error)]
 pub enum SetupError {
+    /// No boot-up message from the node within the boot timeout.
     #[error("node {node} did not boot within {waited_ms} ms (no boot-up message 0x{:03X}): is it powered, wired, at this node id and bitrate?", cob::heartbeat(*node))]
-    NeverBooted { node: u8, waited_ms: u64 },
+    NeverBooted {
+        /// The node.
+        node: u8,
+        /// How long the master waited, ms.
+        waited_ms: u64,
+    },
+    /// The node's device type 0x1000 is not a CiA 402 drive's (or not the one configured).
     #[error("node {node} is not a CiA 402 drive: device type 0x1000 = 0x{found:08X}, expected {expected}")]
     WrongDevice {
+        /// The node.
         node: u8,
+        /// The device type it reported.
         found: u32,
+        /// What the configuration expects, in words.
         expected: String,
     },
+    /// The node's identity 0x1018 is not the configured one.
     #[error("node {node}: identity 0x1018:{sub:02X} = 0x{found:08X}, expected 0x{expected:08X}")]
     WrongIdentity {
+        /// The node.
         node: u8,
+        /// The sub-index: 1 the vendor id, 2 the product code.
         sub: u8,
+        /// What the node reported.
         found: u32,
+        /// What the configuration expects.
         expected: u32,
     },
+    /// An object written to the node did not read back as written.
     #[error("node {node} refused its {what}: wrote {wrote}, reads back {read}")]
     Refused {
+        /// The node.
         node: u8,
+        /// The object, in words.
         what: &'static str,
+        /// The value written.
         wrote: String,
+        /// The value read back.
         read: String,
     },
+    /// The node did not reach a state of the CiA 402 state machine in time.
     #[error("node {node} did not reach {wanted} within {timeout_ms} ms after controlword 0x{controlword:04X}: stuck at {}", describe_statusword(*statusword))]
     StateTimeout {
+        /// The node.
         node: u8,
+        /// The state asked for.
         wanted: DriveState,
+        /// The controlword sent.
         controlword: u16,
+        /// The statusword it shows.
         statusword: u16,
+        /// How long the master waited, ms.
         timeout_ms: u64,
     },
+    /// The node refused a step, in words.
     #[error("node {node}: {message}")]
-    Drive { node: u8, message: String },
+    Drive {
+        /// The node.
+        node: u8,
+        /// What went wrong.
+        message: String,
+    },
+    /// An SDO transfer failed.
     #[error(transparent)]
     Sdo(#[from] SdoError),
+    /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
 }
@@ -122,20 +170,32 @@ pub enum SetupError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CycleFault {
     /// The drive reported an error (EMCY, or 0x603F with the fault bit).
-    DriveFault { code: u16 },
+    DriveFault {
+        /// The EMCY error code, or 0x603F's.
+        code: u16,
+    },
     /// The drive's heartbeat went silent.
     HeartbeatLost,
     /// This many TPDOs in a row did not come.
-    FeedbackLost { frames: u32 },
+    FeedbackLost {
+        /// How many in a row.
+        frames: u32,
+    },
     /// The drive left operation enabled on its own.
-    LeftOperation { statusword: u16 },
+    LeftOperation {
+        /// The statusword it showed.
+        statusword: u16,
+    },
     /// The bus refused a frame.
     Bus,
 }
 
+/// What ended a cycle, and on which node.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CycleError {
+    /// The node.
     pub node: u8,
+    /// What happened.
     pub fault: CycleFault,
 }
 
@@ -165,7 +225,9 @@ impl std::fmt::Display for CycleError {
 /// One drive's feedback as of the last cycle.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Feedback {
+    /// The position actual value 0x6064, counts.
     pub position_counts: i32,
+    /// The velocity actual value 0x606C, counts/s.
     pub velocity_counts_per_s: i32,
     /// `false`: this cycle's TPDO did not come; the values are the last ones.
     pub fresh: bool,
@@ -174,10 +236,13 @@ pub struct Feedback {
 /// Counters of what the master saw go wrong without stopping, since the start.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct MasterCounts {
+    /// TPDOs that did not come within the feedback timeout (each held and counted).
     pub lost_feedback: u64,
     /// Frames of a known service with the wrong length, or of an unknown one.
     pub malformed: u64,
+    /// Frames of no service the master knows.
     pub unknown: u64,
+    /// TPDOs that came after the feedback timeout.
     pub late_feedback: u64,
 }
 
@@ -193,6 +258,9 @@ struct Link {
     lost_run: u32,
 }
 
+/// The CANopen master of the robot's CiA 402 drives on one bus: it brings them up (NMT,
+/// identity, PDO mapping, watchdogs, the state machine), runs the cycle (SYNC, a torque per
+/// drive, their feedback), watches their heartbeats and EMCYs, and brings them down.
 pub struct Master<B: CanBus> {
     bus: B,
     settings: MasterSettings,
@@ -204,6 +272,7 @@ pub struct Master<B: CanBus> {
 }
 
 impl<B: CanBus> Master<B> {
+    /// A master of these drives on this bus, not yet configured.
     pub fn new(bus: B, settings: MasterSettings, drives: Vec<DriveSettings>) -> Master<B> {
         Master {
             sdo: Client {
@@ -230,16 +299,19 @@ impl<B: CanBus> Master<B> {
         }
     }
 
+    /// What the master counted going wrong without stopping (the bus's malformed frames too).
     pub fn counts(&self) -> MasterCounts {
         let mut c = self.counts;
         c.malformed += self.bus.malformed();
         c
     }
 
+    /// Drive `i`'s feedback as of the last cycle (a default one for no such drive).
     pub fn feedback(&self, i: usize) -> Feedback {
         self.links.get(i).map(|l| l.feedback).unwrap_or_default()
     }
 
+    /// The drives as configured, joint 1 first.
     pub fn drives(&self) -> impl Iterator<Item = &DriveSettings> {
         self.links.iter().map(|l| &l.s)
     }

@@ -19,7 +19,10 @@ pub enum FaultAction {
     /// Lost: it held the wire, nobody receives it.
     Drop,
     /// Delivered this much later than it left the wire.
-    Delay { ns: u64 },
+    Delay {
+        /// The delay, ns.
+        ns: u64,
+    },
     /// Corrupted on the wire: every receiver's CRC check fails (the emulated bus delivers
     /// the bytes with a data byte inverted and the CRC of the original, so that a receiver
     /// must check, as a CAN controller does).
@@ -29,9 +32,13 @@ pub enum FaultAction {
 /// A fault on frames of one identifier: after `skip` matching frames, the next `count`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FaultRule {
+    /// The identifier (COB-ID) of the frames it matches.
     pub id: u16,
+    /// What it does to them.
     pub action: FaultAction,
+    /// Matching frames let through before it acts.
     pub skip: u64,
+    /// Matching frames it acts on, after those.
     pub count: u64,
 }
 
@@ -82,6 +89,7 @@ impl FaultRule {
 /// A frame leaving the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Delivery {
+    /// The frame.
     pub frame: CanFrame,
     /// The station that sent it.
     pub from: usize,
@@ -113,15 +121,23 @@ impl Delivery {
 /// What the wire carried.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct BusStats {
+    /// Frames the wire carried.
     pub frames: u64,
+    /// Bits on the wire ([`CanFrame::bits_on_wire`]: worst-case stuffing, the interframe space).
     pub bits: u64,
+    /// Frames dropped by a fault rule.
     pub dropped: u64,
+    /// Frames corrupted by a fault rule.
     pub corrupted: u64,
+    /// Frames delayed by a fault rule.
     pub delayed: u64,
     /// The longest a frame waited in its station's queue for the wire, ns.
     pub worst_queueing_ns: u64,
 }
 
+/// The emulated wire: each station's frames queued in order, arbitrating by identifier
+/// when the bus goes idle, each holding the wire for its bits at the bitrate, the fault rules
+/// applied at delivery. Time is handed in (ns): it has no clock.
 #[derive(Debug, Clone)]
 pub struct Medium {
     bitrate_bps: u32,
@@ -132,6 +148,7 @@ pub struct Medium {
 }
 
 impl Medium {
+    /// A wire at this bitrate for `stations` stations, with these fault rules.
     pub fn new(bitrate_bps: u32, stations: usize, rules: Vec<FaultRule>) -> Medium {
         Medium {
             bitrate_bps,
@@ -142,6 +159,7 @@ impl Medium {
         }
     }
 
+    /// What the wire carried so far.
     pub fn stats(&self) -> BusStats {
         self.stats
     }

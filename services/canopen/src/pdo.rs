@@ -14,8 +14,11 @@ use crate::cob;
 /// One SDO write of the configuration.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SdoWrite {
+    /// The object's index.
     pub index: u16,
+    /// Its sub-index.
     pub sub: u8,
+    /// The value, little-endian, of the object's size.
     pub data: Vec<u8>,
 }
 
@@ -114,6 +117,7 @@ pub fn rpdo1(controlword: u16, target_torque_permille: i16) -> [u8; 4] {
     [c[0], c[1], t[0], t[1]]
 }
 
+/// RPDO1's payload back to (controlword, target torque ‰); `None` for a wrong length.
 pub fn parse_rpdo1(d: &[u8]) -> Option<(u16, i16)> {
     (d.len() == 4).then(|| {
         (
@@ -131,6 +135,7 @@ pub fn tpdo1(position: i32, velocity: i32) -> [u8; 8] {
     b
 }
 
+/// TPDO1's payload back to (position counts, velocity counts/s); `None` for a wrong length.
 pub fn parse_tpdo1(d: &[u8]) -> Option<(i32, i32)> {
     (d.len() == 8).then(|| {
         (
@@ -147,6 +152,7 @@ pub fn tpdo2(statusword: u16, error_code: u16) -> [u8; 4] {
     [s[0], s[1], e[0], e[1]]
 }
 
+/// TPDO2's payload back to (statusword, error code); `None` for a wrong length.
 pub fn parse_tpdo2(d: &[u8]) -> Option<(u16, u16)> {
     (d.len() == 4).then(|| {
         (

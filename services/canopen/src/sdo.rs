@@ -15,19 +15,32 @@ use crate::frame::CanFrame;
 pub struct AbortCode(pub u32);
 
 impl AbortCode {
+    /// 0x0503 0000: toggle bit not alternated.
     pub const TOGGLE_BIT: AbortCode = AbortCode(0x0503_0000);
+    /// 0x0504 0000: SDO protocol timed out.
     pub const TIMED_OUT: AbortCode = AbortCode(0x0504_0000);
+    /// 0x0504 0001: client/server command specifier not valid or unknown.
     pub const COMMAND_SPECIFIER: AbortCode = AbortCode(0x0504_0001);
+    /// 0x0601 0000: unsupported access to an object.
     pub const UNSUPPORTED_ACCESS: AbortCode = AbortCode(0x0601_0000);
+    /// 0x0601 0001: attempt to read a write-only object.
     pub const WRITE_ONLY: AbortCode = AbortCode(0x0601_0001);
+    /// 0x0601 0002: attempt to write a read-only object.
     pub const READ_ONLY: AbortCode = AbortCode(0x0601_0002);
+    /// 0x0602 0000: object does not exist in the object dictionary.
     pub const NO_OBJECT: AbortCode = AbortCode(0x0602_0000);
+    /// 0x0607 0010: data type does not match, length of service parameter does not match.
     pub const LENGTH_MISMATCH: AbortCode = AbortCode(0x0607_0010);
+    /// 0x0609 0011: sub-index does not exist.
     pub const NO_SUBINDEX: AbortCode = AbortCode(0x0609_0011);
+    /// 0x0609 0030: value range of parameter exceeded.
     pub const VALUE_RANGE: AbortCode = AbortCode(0x0609_0030);
+    /// 0x0800 0000: general error.
     pub const GENERAL: AbortCode = AbortCode(0x0800_0000);
+    /// 0x0800 0022: data cannot be transferred because of the present device state.
     pub const DEVICE_STATE: AbortCode = AbortCode(0x0800_0022);
 
+    /// The standard's words for the code (`"unnamed abort code"` for one it does not name).
     pub fn name(self) -> &'static str {
         match self.0 {
             0x0503_0000 => "toggle bit not alternated",
@@ -68,30 +81,49 @@ impl fmt::Display for AbortCode {
 /// Why an SDO transfer failed; every variant names the node and the object.
 #[derive(Debug, thiserror::Error)]
 pub enum SdoError {
+    /// The server answered with an abort.
     #[error("node {node}: SDO {op} of 0x{index:04X}:{sub:02X} aborted by the drive: {code}")]
     Aborted {
+        /// The node.
         node: u8,
+        /// `"read"` or `"write"`.
         op: &'static str,
+        /// The object's index.
         index: u16,
+        /// Its sub-index.
         sub: u8,
+        /// The abort code the server sent.
         code: AbortCode,
     },
+    /// No answer within the timeout.
     #[error("node {node}: SDO {op} of 0x{index:04X}:{sub:02X}: no answer within {timeout_ms} ms")]
     Timeout {
+        /// The node.
         node: u8,
+        /// `"read"` or `"write"`.
         op: &'static str,
+        /// The object's index.
         index: u16,
+        /// Its sub-index.
         sub: u8,
+        /// How long the client waited, ms.
         timeout_ms: u64,
     },
+    /// An answer that breaks the protocol (a wrong command specifier, toggle or size).
     #[error("node {node}: SDO {op} of 0x{index:04X}:{sub:02X}: {rule}")]
     Protocol {
+        /// The node.
         node: u8,
+        /// `"read"` or `"write"`.
         op: &'static str,
+        /// The object's index.
         index: u16,
+        /// Its sub-index.
         sub: u8,
+        /// The protocol rule the answer broke.
         rule: &'static str,
     },
+    /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
 }
@@ -119,6 +151,7 @@ pub fn le_u32(v: &[u8]) -> u32 {
 /// The master's SDO client. Frames that are not this transfer's answer go to `other` (the
 /// master handles heartbeats and EMCY that arrive meanwhile).
 pub struct Client {
+    /// How long a transfer waits for each answer.
     pub timeout: Duration,
 }
 
@@ -306,6 +339,7 @@ impl Client {
         Ok(out)
     }
 
+    /// An upload (read) of a value of at most 4 bytes, as an unsigned integer.
     pub fn read_u32(
         &self,
         bus: &mut dyn CanBus,
@@ -320,7 +354,9 @@ impl Client {
 
 /// A node's object dictionary, as the SDO server sees it.
 pub trait ObjectDictionary {
+    /// The value of an object, or the abort code that refuses it.
     fn read(&mut self, index: u16, sub: u8) -> Result<Vec<u8>, AbortCode>;
+    /// Writes an object, or the abort code that refuses it.
     fn write(&mut self, index: u16, sub: u8, data: &[u8]) -> Result<(), AbortCode>;
 }
 
@@ -352,6 +388,7 @@ pub struct Server {
 }
 
 impl Server {
+    /// The SDO server of node `node`, idle.
     pub fn new(node: u8) -> Server {
         Server {
             node,
