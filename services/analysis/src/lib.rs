@@ -7,6 +7,9 @@
 //!   adaptive-law, noise and model-error values, in parallel;
 //! - [`plots`]: figures 5–11, the tuning's fitness and the sweep's heat maps, as PNG.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod plots;
 pub mod report;
 pub mod session_report;

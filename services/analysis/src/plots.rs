@@ -11,25 +11,37 @@ use rehab_common::outcomes::OutcomeSummary;
 use rehab_common::robot::RobotModel;
 use rehab_common::samples::{v, TickRecord};
 
+/// One line of a panel: its name in the legend, its colour, its (x, y) points.
 pub struct Series {
+    /// Its name in the legend.
     pub name: String,
+    /// Its colour.
     pub color: RGBColor,
+    /// Its points, (x, y).
     pub points: Vec<(f64, f64)>,
 }
 
+/// One panel of a figure: its title, its axes' labels, its lines.
 pub struct Panel {
+    /// The panel's title.
     pub title: String,
+    /// The x axis's label, with its unit.
     pub x_label: String,
+    /// The y axis's label, with its unit.
     pub y_label: String,
+    /// Its lines.
     pub series: Vec<Series>,
 }
 
+/// The reference's colour (θ_r, p(θ_r)): black.
 pub const REFERENCE: RGBColor = RGBColor(0, 0, 0);
 /// HIPC's colour (its registry entry's), also the plots' second colour.
 pub const HIPC: RGBColor = rgb(rehab_common::control::registry::HIPC.color_rgb);
 /// HAIPC's colour (its registry entry's), also the plots' first colour.
 pub const HAIPC: RGBColor = rgb(rehab_common::control::registry::HAIPC.color_rgb);
+/// The true patient torque's colour: green.
 pub const TRUTH: RGBColor = RGBColor(44, 160, 44);
+/// A third run's colour: orange.
 pub const EXTRA: RGBColor = RGBColor(255, 127, 14);
 
 const fn rgb([r, g, b]: [u8; 3]) -> RGBColor {
@@ -189,8 +201,11 @@ where
 
 /// A run to plot: its name, colour and records.
 pub struct Run<'a> {
+    /// Its name in the legend.
     pub name: &'a str,
+    /// Its colour.
     pub color: RGBColor,
+    /// Its ticks, in order.
     pub records: &'a [TickRecord],
 }
 
@@ -401,10 +416,15 @@ fn adaptive_gain_panels(run: &Run, dt: f64) -> Vec<Panel> {
 
 /// A grid of values to draw as a heat map: cell (i, j) is x label i, y label j.
 pub struct HeatMap {
+    /// The map's title.
     pub title: String,
+    /// The x axis's label.
     pub x_label: String,
+    /// The y axis's label.
     pub y_label: String,
+    /// The x axis's values, one per column.
     pub x_ticks: Vec<String>,
+    /// The y axis's values, one per row.
     pub y_ticks: Vec<String>,
     /// `z[j][i]`; `None` marks a cell where the run went wrong (drawn black with a cross).
     pub z: Vec<Vec<Option<f64>>>,

@@ -22,9 +22,11 @@ use crate::plots::{Panel, Series, EXTRA, HAIPC, HIPC, REFERENCE, TRUTH};
 
 /// What the page shows.
 pub struct SessionReport {
+    /// The page's title.
     pub title: String,
     /// (label, value) lines of the header.
     pub facts: Vec<(String, String)>,
+    /// The figures, one panel each.
     pub panels: Vec<Panel>,
     /// The outcome measures (`OutcomeSummary` as JSON).
     pub outcomes: Value,

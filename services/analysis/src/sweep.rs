@@ -70,6 +70,7 @@ pub enum Axis {
 }
 
 impl Axis {
+    /// Every axis, in the CSV's order.
     pub const ALL: [Axis; 11] = [
         Axis::ContactStiffnessNmPerRad,
         Axis::ContactDampingNmsPerRad,
@@ -84,6 +85,7 @@ impl Axis {
         Axis::ModelError,
     ];
 
+    /// The axis's name in the study file and the CSV.
     pub fn name(self) -> &'static str {
         match self {
             Axis::ContactStiffnessNmPerRad => "contact_stiffness_nm_per_rad",
@@ -133,7 +135,9 @@ enum Domain {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum Value {
+    /// A numeric axis's value.
     Number(f64),
+    /// A categorical axis's value, by name.
     Name(String),
 }
 
@@ -195,7 +199,9 @@ fn paper_pair() -> Vec<ControllerKind> {
 /// One grid of the study: its axes and their values, the cartesian product its points.
 #[derive(Debug, Clone)]
 pub struct Grid {
+    /// The grid's name (its CSV rows and figures are named after it).
     pub name: String,
+    /// Its axes, each with its values.
     pub axes: Vec<(Axis, Vec<Value>)>,
 }
 
@@ -221,12 +227,17 @@ impl Grid {
 /// A study, loaded and checked: the base session and the grids.
 #[derive(Debug, Clone)]
 pub struct Study {
+    /// The study file.
     pub file: PathBuf,
+    /// The base session, loaded and validated.
     pub session: SessionConfig,
     /// The controllers each point runs (at least one, none twice), in the CSV's order.
     pub controllers: Vec<ControllerKind>,
+    /// Seed of the study's noise (a study replays to the bit).
     pub seed: u64,
+    /// Worker threads; 0 uses every core.
     pub threads: usize,
+    /// The grids, in the file's order.
     pub grids: Vec<Grid>,
 }
 
@@ -496,14 +507,21 @@ pub fn describe(point: &[(Axis, Value)]) -> String {
 /// What one controller did at one point.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ControllerResult {
+    /// The control torque's SAE, N·m·s.
     pub control_tau_sae: f64,
+    /// The contact-torque error's SAE, N·m·s.
     pub contact_tau_error_sae: f64,
+    /// The end-point error's SAE against p(θ_d), m·s.
     pub endpoint_error_desired_sae: f64,
+    /// The end-point error's SAE against p(θ_r), m·s.
     pub endpoint_error_reference_sae: f64,
+    /// The largest |τ| of either joint, N·m.
     pub peak_tau_nm: f64,
+    /// Whether any limit shaped a command, or the plant stopped.
     pub limits_reached: bool,
     /// The first protective stop in words, if any.
     pub protective_stop: Option<String>,
+    /// Ticks with a non-finite value.
     pub non_finite_ticks: u64,
 }
 
@@ -532,7 +550,9 @@ impl ControllerResult {
 /// One point of the study: where it is, what each controller did, and HAIPC's gains.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Row {
+    /// The grid's name.
     pub grid: String,
+    /// The point's index within the grid.
     pub index: usize,
     /// The grid's axes at this point.
     pub point: Vec<(Axis, Value)>,
@@ -542,8 +562,9 @@ pub struct Row {
     pub results: Vec<(ControllerKind, ControllerResult)>,
     /// (HIPC − HAIPC) / HIPC of the control-torque SAE, % (when the study runs both).
     pub control_tau_reduction_pct: Option<f64>,
-    /// HAIPC's D̂ and K̂ over the session, per joint: [min, max] (when the study runs HAIPC).
+    /// HAIPC's D̂ over the session, per joint: [min, max] (when the study runs HAIPC).
     pub d_hat_range: Option<[[f64; 2]; 2]>,
+    /// HAIPC's K̂ over the session, per joint: [min, max] (when the study runs HAIPC).
     pub k_hat_range: Option<[[f64; 2]; 2]>,
     /// A note on what the point changed beyond its axes (a raised torque limit).
     pub note: String,

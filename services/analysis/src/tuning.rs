@@ -34,7 +34,9 @@ use rehab_common::sim::Simulation;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GaSettings {
+    /// Individuals per generation.
     pub population: usize,
+    /// Generations to run.
     pub generations: usize,
     /// Individuals per tournament.
     pub tournament_size: usize,
@@ -48,13 +50,17 @@ pub struct GaSettings {
     pub mutation_scale: f64,
     /// Best individuals copied unchanged into the next generation.
     pub elitism: usize,
+    /// Seed of the GA's random choices (a run replays to the bit).
     pub seed: u64,
 }
 
+/// What is wrong with the GA's settings: the field and the rule.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {rule}")]
 pub struct SettingsError {
+    /// The field.
     pub field: String,
+    /// The rule it breaks.
     pub rule: String,
 }
 
@@ -66,6 +72,7 @@ fn bad(field: &str, rule: String) -> SettingsError {
 }
 
 impl GaSettings {
+    /// Checks the settings against the genes' bounds; the error names the field and the rule.
     pub fn validate(&self, bounds: &[(f64, f64)]) -> Result<(), SettingsError> {
         if self.population < 2 {
             return Err(bad(
@@ -129,31 +136,42 @@ impl GaSettings {
 /// What one generation ended with.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct GenerationStats {
+    /// The generation, from 0.
     pub generation: usize,
+    /// The best fitness so far.
     pub best: f64,
+    /// The generation's median fitness.
     pub median: f64,
     /// Candidates of this generation that were evaluated and came back penalised.
     pub penalised: usize,
 }
 
+/// What the GA found: the best genes and their fitness, and every generation's figures.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct GaResult {
+    /// The best genes, in the bounds' order.
     pub best_genes: Vec<f64>,
+    /// Their fitness.
     pub best_fitness: f64,
+    /// Every generation's figures, in order.
     pub history: Vec<GenerationStats>,
-    /// Evaluations in all, and those that were penalised.
+    /// Evaluations in all.
     pub evaluations: usize,
+    /// The evaluations that were penalised.
     pub penalised: usize,
 }
 
 /// A fitness value: `Ok(f)` to minimise, or a penalised (unstable) candidate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Fitness {
+    /// A stable candidate's fitness.
     Value(f64),
+    /// An unstable candidate's: the penalty.
     Penalised(f64),
 }
 
 impl Fitness {
+    /// The number, either way (to minimise).
     pub fn value(self) -> f64 {
         match self {
             Fitness::Value(f) | Fitness::Penalised(f) => f,
@@ -179,8 +197,11 @@ where
         .collect()
 }
 
+/// The genetic algorithm: tournament selection, BLX-α crossover, Gaussian mutation, elitism.
 pub struct GeneticAlgorithm<'a> {
+    /// Its settings.
     pub settings: &'a GaSettings,
+    /// Each gene's [min, max].
     pub bounds: &'a [(f64, f64)],
 }
 
@@ -352,12 +373,17 @@ pub struct PdFitness {
 /// Why a candidate was penalised.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Instability {
+    /// A value or the IAE became non-finite.
     NonFinite,
+    /// The plant entered protective stop.
     ProtectiveStop,
+    /// A limit of the controller or of the plant shaped a command.
     LimitReached,
 }
 
 impl PdFitness {
+    /// The fitness of PD gains for this controller on this session (`penalty` for an unstable
+    /// candidate); the exercise planned once for every candidate.
     pub fn new(
         cfg: &SessionConfig,
         kind: ControllerKind,
@@ -442,6 +468,7 @@ impl PdFitness {
             .collect()
     }
 
+    /// The fitness of one candidate's genes.
     pub fn fitness(&self, genes: &[f64]) -> Fitness {
         self.to_fitness(self.evaluate(genes))
     }
@@ -577,12 +604,15 @@ pub struct TuneFile {
     pub session: std::path::PathBuf,
     /// Which controller wraps the PD.
     pub controller: ControllerKind,
+    /// Whether the IAE is against p(θ_d) or p(θ_r).
     pub fitness_reference: FitnessReference,
     /// Fitness given to an unstable candidate.
     pub penalty: f64,
     /// Worker threads; 0 uses every core.
     pub threads: usize,
+    /// The genes' search bounds.
     pub bounds: GainBounds,
+    /// The GA's settings.
     pub ga: GaSettings,
 }
 
@@ -590,7 +620,9 @@ pub struct TuneFile {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GainBounds {
+    /// K_p's [min, max] per joint, N·m/rad.
     pub kp_nm_per_rad: [[f64; 2]; 2],
+    /// K_d's [min, max] per joint, N·m·s/rad.
     pub kd_nms_per_rad: [[f64; 2]; 2],
 }
 
@@ -610,11 +642,14 @@ impl GainBounds {
 /// A loaded and validated tuning job.
 #[derive(Debug, Clone)]
 pub struct TuneJob {
+    /// The tune file as written.
     pub file: TuneFile,
+    /// Its session, loaded and validated.
     pub session: SessionConfig,
 }
 
 impl TuneJob {
+    /// Loads a tune file and its session; the error names the file, the field and the rule.
     pub fn load(path: &std::path::Path) -> Result<TuneJob, rehab_common::config::ConfigError> {
         let err = |field: &str, rule: String| rehab_common::config::ConfigError {
             file: path.to_path_buf(),

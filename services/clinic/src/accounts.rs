@@ -15,8 +15,11 @@ use crate::users::User;
 
 /// The accounts side of the service: its config, the logins in force and the limiter.
 pub struct Accounts {
+    /// The service's config (its users among it).
     pub config: ClinicConfig,
+    /// The logins in force, in memory.
     pub logins: std::sync::Mutex<Logins>,
+    /// The login limiter, in memory.
     pub limiter: std::sync::Mutex<LoginLimiter>,
     /// Cookies carry `Secure` (the service speaks HTTPS).
     pub secure_cookies: bool,
@@ -35,6 +38,7 @@ pub struct Accounts {
 /// An attempt the limiter let through, counted where it was decided.
 #[derive(Debug)]
 pub enum Attempt {
+    /// Counted in memory (the database away, or none).
     Memory(auth::Attempt),
     /// The attempt's rows in the database.
     Database(Vec<i64>),
@@ -55,14 +59,17 @@ fn ms(d: std::time::Duration) -> i64 {
 
 /// A Foxglove ticket is good once, for this long.
 pub(crate) const TICKET_LIFE: std::time::Duration = std::time::Duration::from_secs(60);
-/// Open tickets at most, for the service and for one user.
+/// Open tickets at most, for the whole service.
 pub const MAX_TICKETS: usize = 10_000;
+/// Open tickets at most for one user.
 pub const MAX_TICKETS_PER_USER: usize = 8;
-/// Password checks running at once (each holds argon2id's 19 MiB while it runs), and waiting.
+/// Password checks running at once (each holds argon2id's 19 MiB while it runs).
 pub const PASSWORD_CHECK_THREADS: usize = 2;
+/// Password checks waiting, at most.
 pub const PASSWORD_CHECK_QUEUE: usize = 16;
 
 impl Accounts {
+    /// The accounts of this config: the password checks' pool started, no login yet.
     pub fn new(config: ClinicConfig, secure_cookies: bool) -> std::io::Result<Accounts> {
         let passwords = PasswordChecks::start(
             config.users.clone(),

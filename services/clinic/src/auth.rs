@@ -21,6 +21,7 @@ use rehab_wire::commands::ClinicianCommand;
 
 use crate::users::{Role, User};
 
+/// The login cookie's name.
 pub const COOKIE: &str = "rehab_login";
 
 /// A PHC-form argon2id hash of `password` with a fresh salt.
@@ -32,6 +33,7 @@ pub fn hash_password(password: &str) -> Result<String, String> {
         .map_err(|e| format!("cannot hash the password: {e}"))
 }
 
+/// Whether `password` is the one of the PHC `hash`.
 pub fn verify(hash: &str, password: &str) -> bool {
     PasswordHash::new(hash).is_ok_and(|h| {
         Argon2::default()
@@ -143,6 +145,7 @@ pub struct Logins {
 }
 
 impl Logins {
+    /// No logins; each lapses after `idle` unused or `max_age` in all.
     pub fn new(idle: Duration, max_age: Duration) -> Logins {
         Logins {
             idle,
@@ -179,6 +182,7 @@ impl Logins {
         Some(l.user.clone())
     }
 
+    /// Ends a login (logout).
     pub fn close(&mut self, token: &str) {
         self.by_token.remove(token);
     }
@@ -232,6 +236,7 @@ pub struct Attempt {
 }
 
 impl LoginLimiter {
+    /// A limiter of `per_minute` attempts per address and per user name, over a sliding minute.
     pub fn new(per_minute: u32) -> LoginLimiter {
         LoginLimiter {
             per_minute,

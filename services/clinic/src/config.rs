@@ -52,6 +52,7 @@ pub struct ClinicConfig {
     /// PEM, relative to this file. Both or neither.
     #[serde(default)]
     pub tls_cert_file: Option<PathBuf>,
+    /// The private key of `tls_cert_file`, PEM.
     #[serde(default)]
     pub tls_key_file: Option<PathBuf>,
     /// Reverse proxies whose `X-Forwarded-For` is believed (their own address is then not the
@@ -65,6 +66,7 @@ pub struct ClinicConfig {
     /// the next on a kept-alive connection), or its TLS handshake, is closed.
     #[serde(default = "default_header_read_timeout_s")]
     pub header_read_timeout_s: f64,
+    /// The accounts of `users_file`, loaded with it.
     #[serde(skip)]
     pub users: Vec<User>,
 }
@@ -195,6 +197,7 @@ impl ClinicConfig {
         Ok(())
     }
 
+    /// The SQLite file in `data_dir`.
     pub fn database_path(&self) -> PathBuf {
         self.data_dir.join("clinic.sqlite3")
     }

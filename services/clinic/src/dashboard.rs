@@ -514,6 +514,8 @@ fn asset(kind: &'static str, body: &'static str) -> Response {
         .into_response()
 }
 
+/// The routes: the dashboard's files, the API, the Foxglove live view, every request through
+/// the guard.
 pub fn router(clinic: Arc<Clinic>) -> Router {
     Router::new()
         .route(
@@ -559,16 +561,19 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
 /// Rate-limited logins counted since the last flush are written this often.
 pub const REFUSED_LOGIN_FLUSH: Duration = Duration::from_secs(5);
 
-/// Serves the dashboard until Ctrl-C (or `seconds`); prints the address it listens on.
 /// How `rehab clinic serve` runs.
 pub struct ServeOptions {
+    /// The service's config.
     pub clinic: crate::config::ClinicConfig,
+    /// The address it listens on.
     pub http: SocketAddr,
+    /// Stop after this long (tests and benchmarks); absent: until Ctrl-C.
     pub seconds: Option<f64>,
     /// Development mode: the committed example accounts are allowed, on loopback only.
     pub development: bool,
 }
 
+/// Serves the dashboard until Ctrl-C (or `seconds`); prints the address it listens on.
 pub fn serve(config: zenoh::Config, o: ServeOptions) -> anyhow::Result<()> {
     let (http, seconds) = (o.http, o.seconds);
     o.clinic

@@ -25,6 +25,7 @@ use crate::config::ClinicConfig;
 use crate::state::Clinic;
 use crate::users::User;
 
+/// A refusal: the status, and `{"accepted": false, "reason": …}` as JSON.
 pub fn refuse(status: StatusCode, reason: impl Into<String>) -> Response {
     (
         status,
@@ -170,6 +171,7 @@ pub fn require_json(headers: &HeaderMap) -> Result<(), Response> {
     }
 }
 
+/// The login's form (JSON).
 #[derive(Deserialize)]
 pub struct LoginForm {
     user: String,

@@ -169,6 +169,8 @@ fn visible(access: &Access) -> Option<Vec<String>> {
     }
 }
 
+/// `GET /api/patients`: the patients of the robots the user may see, with their sessions'
+/// count and last start.
 pub async fn patients(State(c): State<Arc<Clinic>>, access: Access) -> Response {
     let Ok(mut s) = c.store.lock() else {
         return db_error("poisoned");
@@ -186,6 +188,7 @@ pub async fn patients(State(c): State<Arc<Clinic>>, access: Access) -> Response 
     }
 }
 
+/// `GET /api/patients/{patient}/sessions`: a patient's sessions on the robots the user may see.
 pub async fn patient_sessions(
     State(c): State<Arc<Clinic>>,
     access: Access,
@@ -220,6 +223,7 @@ fn shown(mut x: crate::store::StoredSession, access: &Access) -> crate::store::S
     x
 }
 
+/// `GET /api/sessions/{session}`: one stored session, if the user may see its robot.
 pub async fn session(
     State(c): State<Arc<Clinic>>,
     access: Access,
@@ -251,6 +255,7 @@ pub async fn session(
     }
 }
 
+/// `GET /api/audit/logins`: the login attempts (admins only).
 pub async fn audit_logins(State(c): State<Arc<Clinic>>, access: Access) -> Response {
     if let Err(r) = access.admin("the audit trail is for admins") {
         return r;
@@ -269,6 +274,7 @@ pub async fn audit_logins(State(c): State<Arc<Clinic>>, access: Access) -> Respo
     }
 }
 
+/// `GET /api/audit/commands`: the commands and the robots' answers (admins only).
 pub async fn audit_commands(State(c): State<Arc<Clinic>>, access: Access) -> Response {
     if let Err(r) = access.admin("the audit trail is for admins") {
         return r;

@@ -34,7 +34,9 @@ const DRAIN: Duration = Duration::from_secs(5);
 /// The listener's limits (from the clinic config).
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
+    /// Connections open at once, at most.
     pub max_connections: usize,
+    /// A connection that has not sent a whole request head within this is closed.
     pub header_read_timeout: Duration,
 }
 

@@ -12,6 +12,9 @@
 //! - [`store`], [`history`]: the sessions and the audit trail in SQLite, and their API;
 //! - [`http`]: the listener, with its connection cap and header-read timeout.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod accounts;
 pub mod auth;
 pub mod config;
@@ -34,6 +37,7 @@ use std::sync::Arc;
 pub struct Termination(Arc<AtomicBool>);
 
 impl Termination {
+    /// Installs the flag for SIGINT and SIGTERM.
     pub fn install() -> anyhow::Result<Termination> {
         let flag = Arc::new(AtomicBool::new(false));
         for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -41,6 +45,7 @@ impl Termination {
         }
         Ok(Termination(flag))
     }
+    /// Whether a signal came.
     pub fn requested(&self) -> bool {
         self.0.load(Ordering::Relaxed)
     }

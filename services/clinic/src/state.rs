@@ -20,12 +20,15 @@ use zenoh::Wait;
 pub const DECIMATION: u64 = 10;
 /// Points kept per robot: 60 s at 100 points/s.
 pub const MAX_POINTS: usize = 6000;
+/// Events kept per robot.
 pub const MAX_EVENTS: usize = 500;
 
 /// What the dashboard plots of one tick: the robot's sample, with its time in seconds.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Point {
+    /// The tick's time, s from the session's start.
     pub t: f64,
+    /// The sample.
     #[serde(flatten)]
     pub sample: TelemetrySample,
 }
@@ -43,20 +46,31 @@ impl Point {
 /// only for what is new.
 #[derive(Debug, Default)]
 pub struct RobotView {
+    /// Whether its liveliness token is up.
     pub online: bool,
+    /// When that last changed.
     pub online_changed: Option<Instant>,
+    /// Its `info` (JSON), as last refreshed.
     pub info: Option<Value>,
+    /// The session shown, if any.
     pub session_id: Option<String>,
     /// By tick: (version added, point).
     pub points: BTreeMap<u64, (u64, Point)>,
+    /// Its events: (version added, event).
     pub events: VecDeque<(u64, Value)>,
+    /// Its running metrics, last received.
     pub metrics: Option<Value>,
+    /// Its session's summary, once it ended.
     pub summary: Option<Value>,
+    /// The frames' sequence check.
     pub gaps: GapDetector,
+    /// Ticks received this session.
     pub samples: u64,
+    /// Frames refused (malformed, ids not the key's).
     pub rejected_frames: u64,
     /// Summaries on this robot's key that were refused (ids not the key's, malformed).
     pub refused_summaries: u64,
+    /// Frames filled in from the robot's history.
     pub history_frames: u64,
     /// Sessions of this robot whose history was asked for.
     history_asked: Vec<String>,
@@ -78,9 +92,12 @@ impl RobotView {
     }
 }
 
+/// Every robot the clinic follows, and the version that numbers every change.
 #[derive(Debug, Default)]
 pub struct ClinicState {
+    /// The robots, by id.
     pub robots: BTreeMap<String, RobotView>,
+    /// The last change's number.
     pub version: u64,
     /// Every robot's frames since the last `GET /api/stats?reset=true`.
     pub stats: ClinicStats,
@@ -90,9 +107,13 @@ pub struct ClinicState {
 /// first sample's handover on the robot to the clinic's state, same-host clocks only).
 #[derive(Debug)]
 pub struct ClinicStats {
+    /// Frames taken in.
     pub frames: u64,
+    /// Ticks in them.
     pub samples: u64,
+    /// Frames missing (sequence gaps).
     pub missing: u64,
+    /// Each frame's end-to-end latency, µs.
     pub latency_us: hdrhistogram::Histogram<u64>,
 }
 
@@ -120,6 +141,7 @@ impl ClinicStats {
         }
     }
 
+    /// The figures as JSON (`GET /api/stats`).
     pub fn report(&self) -> Value {
         let h = &self.latency_us;
         json!({
@@ -244,10 +266,15 @@ fn split_session_key(key: &str) -> Option<(&str, &str, &str)> {
     }
 }
 
+/// What every route and handler is given.
 pub struct Clinic {
+    /// What the clinic knows of every robot.
     pub state: Arc<Mutex<ClinicState>>,
+    /// The history.
     pub store: Arc<Mutex<crate::store::Store>>,
+    /// The accounts and logins.
     pub accounts: crate::accounts::Accounts,
+    /// The clinic's Zenoh session.
     pub session: zenoh::Session,
     /// Time a command waits for the robot's answer.
     pub command_timeout: Duration,

@@ -18,6 +18,7 @@ pub enum Role {
 }
 
 impl Role {
+    /// The role's name, as the users file writes it.
     pub fn name(self) -> &'static str {
         match self {
             Role::Viewer => "viewer",
@@ -31,7 +32,9 @@ impl Role {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct User {
+    /// The user name (1–32 of `A-Za-z0-9_-`).
     pub name: String,
+    /// What the user may do.
     pub role: Role,
     /// The robots this user may see and command (by id); `"*"` is every robot.
     pub robots: Vec<String>,
@@ -40,6 +43,7 @@ pub struct User {
 }
 
 impl User {
+    /// Whether the user may see (and command) this robot.
     pub fn may_see(&self, robot: &str) -> bool {
         self.role == Role::Admin || self.robots.iter().any(|r| r == "*" || r == robot)
     }

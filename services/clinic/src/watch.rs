@@ -43,6 +43,8 @@ pub fn zenoh_config(
     Ok(config)
 }
 
+/// `rehab clinic watch`: follows a robot's sessions in the terminal, over Zenoh (for
+/// `seconds`, or until Ctrl-C).
 pub fn watch(connect: &[String], robot: &str, seconds: Option<f64>) -> anyhow::Result<()> {
     let config = zenoh_config(None, connect, &[])?;
     let session = zenoh::open(config).wait().map_err(|e| {

@@ -13,8 +13,11 @@ use rehab_common::config::{ControllerKind, LoopMode, PlacementConfig};
 use rehab_common::samples::Stage;
 use rehab_ipc::stage::mode_arg;
 
+/// A stage process of the group, as the supervisor tracks it.
 pub struct Child {
+    /// Which stage.
     pub stage: Stage,
+    /// Its process id.
     pub pid: libc::pid_t,
     /// How it ended (in words) and its CPU seconds, once reaped.
     pub exited: Option<(String, f64)>,
@@ -30,8 +33,11 @@ pub struct Child {
 /// on (`Cpus_allowed_list` of `/proc/PID/status`).
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, schemars::JsonSchema)]
 pub struct Scheduling {
+    /// The scheduling policy: `other`, `fifo`, `rr`, `batch`, `idle` (or `unknown`).
     pub policy: String,
+    /// The real-time priority (0 under the default scheduler).
     pub rt_priority: u32,
+    /// The CPUs it may run on, as the kernel lists them (`1`, `0-1`).
     pub cpus_allowed: String,
 }
 
@@ -116,6 +122,7 @@ fn describe_status(status: libc::c_int) -> String {
 }
 
 impl Child {
+    /// A stage just spawned.
     pub fn new(stage: Stage, pid: libc::pid_t) -> Child {
         Child {
             stage,
@@ -167,6 +174,7 @@ impl Child {
         self.exited.clone()
     }
 
+    /// Sends the signal, unless the process has been reaped (its pid may be another's then).
     pub fn signal(&self, sig: Signal) {
         if self.exited.is_none() {
             let _ = kill(Pid::from_raw(self.pid), sig);
@@ -225,14 +233,23 @@ fn stage_binary(stage: Stage) -> anyhow::Result<PathBuf> {
 /// What every stage of one launch is started with: the same session file and overrides, the
 /// group's prefix and mode, and each stage's placement.
 pub struct StageLaunch<'a> {
+    /// The session file.
     pub session: &'a Path,
+    /// The group's iceoryx2 prefix.
     pub prefix: &'a str,
+    /// Real time or lockstep.
     pub mode: LoopMode,
+    /// Each stage's CPU and priority.
     pub placement: &'a PlacementConfig,
+    /// Stages that do no work (the transport's floor).
     pub null: bool,
+    /// Replaces the session's length, s.
     pub duration_s: Option<f64>,
+    /// Replaces the control period, s.
     pub period_s: Option<f64>,
+    /// Replaces robot_pc's deadline spin, s.
     pub deadline_spin_s: Option<f64>,
+    /// The controller.
     pub controller: ControllerKind,
     /// A fault test's plan for one stage.
     pub inject_fault: Option<(Stage, &'a str)>,

@@ -26,6 +26,7 @@ use crate::plan::{DaemonState, LaunchOptions};
 use crate::report::{launch_summary, CommandCounts, Outcome};
 use crate::session::run_session;
 
+/// `rehab serve`'s options: the sessions offered, the launch template, the output root.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
     /// Session configs the robot offers (every `*.toml` in it, loaded and validated up front).
@@ -65,6 +66,8 @@ pub fn load_sessions(dir: &std::path::Path) -> anyhow::Result<Vec<(String, PathB
     Ok(sessions)
 }
 
+/// Runs the robot's session daemon: offers the sessions, answers the clinician's commands,
+/// runs each start as a session, until interrupted.
 pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
     let sessions = load_sessions(&opts.sessions_dir)?;
     let names: Vec<String> = sessions.iter().map(|(n, _)| n.clone()).collect();

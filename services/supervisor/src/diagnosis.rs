@@ -25,6 +25,7 @@ pub struct TimeoutFacts {
     pub stale_commands: u32,
     /// The hold time, ns, and in ticks.
     pub hold_ns: f64,
+    /// The hold time in ticks.
     pub hold_ticks: f64,
     /// The recorder's pass: it sees a stage's output up to one pass late.
     pub recorder_period_ns: u64,
@@ -35,12 +36,23 @@ pub struct TimeoutFacts {
 pub enum TimeoutVerdict {
     /// A stage's output stopped for about the hold time: that stage is hung (unless a
     /// spinning one starved it: [`spinning`]).
-    StageHung { stage: Stage, late_ms: u64 },
+    StageHung {
+        /// The stage.
+        stage: Stage,
+        /// How long its output had stopped, ms.
+        late_ms: u64,
+    },
     /// No stage was behind, and the plant's own tick came half the hold time late: the whole
     /// machine stalled.
-    MachineStalled { gap_ms: u64 },
+    MachineStalled {
+        /// The plant's own longest gap, ms.
+        gap_ms: u64,
+    },
     /// Half the hold time's ticks had commands for ticks already past: the controller.
-    StaleController { stale: u32 },
+    StaleController {
+        /// Of the last 64 ticks' commands, those for a tick already past.
+        stale: u32,
+    },
     /// None of these: the stop stands as the plant's (ask [`starved`] whether the machine
     /// starved a stage).
     PlantStop,

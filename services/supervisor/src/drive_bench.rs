@@ -14,9 +14,12 @@ use rehab_common::config::{BusKind, SessionConfig};
 
 use crate::plan::LaunchOptions;
 
+/// The drive simulator beside the group: its process, its bus's address and its output.
 pub struct DriveBench {
     child: std::process::Child,
+    /// The emulated bus's address (the plant's `--can-bus`).
     pub addr: SocketAddr,
+    /// Where its bus log and account go.
     pub out_dir: PathBuf,
 }
 
@@ -91,6 +94,7 @@ impl DriveBench {
         }
     }
 
+    /// The simulator's process id.
     pub fn pid(&self) -> u32 {
         self.child.id()
     }

@@ -12,6 +12,9 @@
 //! - [`publish`]: what goes to the clinic; [`report`]: what a launch reports and writes;
 //! - [`daemon`]: `rehab serve`, the robot's session daemon.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod child;
 pub mod commands;
 pub mod daemon;

@@ -23,19 +23,29 @@ use tracing::{info, warn};
 
 use crate::child::{stage_binaries, StageLaunch};
 
+/// What `rehab launch` (or the session daemon) asks of one session: the session file and the
+/// overrides of its config, where its output goes, and the test-only switches.
 #[derive(Debug, Clone, Default)]
 pub struct LaunchOptions {
+    /// The session file.
     pub session: PathBuf,
+    /// Replaces the robot_pc file's iceoryx2 prefix.
     pub prefix: Option<String>,
+    /// Replaces the robot_pc file's mode (real time or lockstep).
     pub mode: Option<LoopMode>,
+    /// The output directory (default `out/launch-<name>`).
     pub out: Option<PathBuf>,
     /// Stages that do no work (the transport's floor).
     pub null: bool,
+    /// Replaces the robot_pc file's placement.
     pub placement: Option<PlacementConfig>,
+    /// Replaces the session's length, s.
     pub duration_s: Option<f64>,
+    /// Replaces the control period, s.
     pub period_s: Option<f64>,
     /// Overrides robot_pc's deadline_spin_s.
     pub deadline_spin_s: Option<f64>,
+    /// Replaces the session's controller.
     pub controller: Option<ControllerKind>,
     /// Overrides the robot id (the Zenoh key space).
     pub robot_id: Option<String>,
@@ -46,6 +56,7 @@ pub struct LaunchOptions {
     pub zenoh_connect: Vec<String>,
     /// Replaces the Zenoh listen endpoints.
     pub zenoh_listen: Vec<String>,
+    /// No telemetry, whatever the robot_pc file says.
     pub no_telemetry: bool,
     /// No recording (benchmarks of the recorder's cost only): no MCAP file, no ticks.csv.
     pub no_record: bool,
@@ -67,24 +78,35 @@ pub struct LaunchOptions {
 /// choose the next session's controller while one runs.
 #[derive(Debug, Clone, Default)]
 pub struct DaemonState {
+    /// The controller the next session runs, if a clinician chose one.
     pub next_controller: Option<ControllerKind>,
 }
 
 /// Everything decided before the first process or service exists.
 pub struct SessionPlan {
+    /// The whole config, the launch's overrides applied and validated again.
     pub cfg: SessionConfig,
+    /// Real time or lockstep.
     pub mode: LoopMode,
+    /// The iceoryx2 prefix of the group's services.
     pub prefix: String,
     /// The stages' placement: the config's in real time; lockstep is an offline mode (it runs
     /// as fast as the chain allows) and at real-time priority it would monopolise its core.
     pub placement: PlacementConfig,
+    /// Each stage's binary.
     pub binaries: Vec<(Stage, PathBuf)>,
+    /// Where the recording, `ticks.csv` and `summary.json` go (created).
     pub out_dir: PathBuf,
+    /// The robot's id.
     pub robot_id: String,
+    /// The session's id (`<name>-<start ms>`).
     pub session_id: String,
+    /// The pseudonymous patient it is for, if any.
     pub patient_id: Option<String>,
     /// Wall-clock start, ms since the Unix epoch (the clinic's history orders by it).
     pub started_unix_ms: u64,
+    /// SIGINT, SIGTERM and SIGHUP, installed before any thread or child (they become a
+    /// controlled stop).
     pub termination: Termination,
     /// A fault test's injection: the stage and its plan (checked against the stage's output).
     pub injected_fault: Option<String>,
@@ -112,6 +134,9 @@ fn parse_injection(text: &str) -> anyhow::Result<(Stage, String)> {
 }
 
 impl SessionPlan {
+    /// Decides everything before anything starts: the config with the overrides, the prefix and
+    /// patient checked, the fault plan parsed, the binaries found, the output directory made,
+    /// the supervisor placed. An error starts nothing.
     pub fn prepare(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Result<Self> {
         let cfg = configure(opts, link)?;
         let mode = cfg.robot_pc.mode;
@@ -256,19 +281,27 @@ fn configure(opts: &LaunchOptions, link: Option<&TelemetryLink>) -> anyhow::Resu
 pub struct Group {
     /// Dead nodes of an earlier crash whose resources were cleaned.
     pub stale_cleaned: usize,
+    /// The orders to the plant (and its heartbeat).
     pub orders: Topic<SupervisorCommand>,
     // The recorder is not on the control path: it drains every few ms and is never woken per
     // sample (on a 2-vCPU machine every wake-up competes with the loop).
+    /// Every JointState, for the recorder.
     pub js_in: Inbox<JointState>,
+    /// Every Estimate, for the recorder.
     pub est_in: Inbox<Estimate>,
+    /// Every TorqueCommand, for the recorder.
     pub cmd_in: Inbox<TorqueCommand>,
+    /// Every stage's status.
     pub status_in: Inbox<StageStatus>,
+    /// The group's iceoryx2 configuration (its prefix).
     pub config: ipc::GroupConfig,
     _services: GroupServices,
     _node: ipc::GroupNode,
 }
 
 impl Group {
+    /// Opens the group of this prefix: cleans what dead nodes of an earlier crash left, then
+    /// creates every service with explicit QoS (the stages only open them).
     pub fn open(prefix: &str) -> anyhow::Result<Group> {
         let config = ipc::group_config(prefix)?;
         let (stale, cleaned) = ipc::clean_stale(&config)?;

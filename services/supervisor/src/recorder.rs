@@ -54,11 +54,13 @@ pub struct Recorder {
     last_tick: u64,
     /// Sensor-to-command latency of every tick whose command came in time.
     pub latencies: LatencyHistogram,
+    /// The session's metrics over the complete ticks, in order.
     pub metrics: MetricsAccumulator,
     /// The outcome measures, per movement, over the same complete ticks.
     pub outcomes: OutcomeAccumulator,
     /// The first tick not yet complete (every tick before it has all three samples).
     pub next_complete: u64,
+    /// The last JointState drained.
     pub last_js: Option<JointState>,
     last_est_tick: Option<u64>,
     last_cmd_tick: Option<u64>,
@@ -74,6 +76,7 @@ pub struct Recorder {
 }
 
 impl Recorder {
+    /// A recorder for the session's ticks, its window empty.
     pub fn new(cfg: &SessionConfig) -> Recorder {
         Recorder {
             window: vec![Slot::empty(EMPTY); WINDOW_TICKS],
@@ -120,6 +123,7 @@ impl Recorder {
         self.slot(tick).filter(|s| s.parts == 7).map(|s| &s.record)
     }
 
+    /// Takes the plant's sample of a tick (and records it).
     pub fn joint_state(&mut self, js: JointState, now: u64) {
         if let Some(r) = &self.recording {
             r.joint_state(&js);
@@ -162,6 +166,7 @@ impl Recorder {
         self.complete();
     }
 
+    /// Takes the controller's command of a tick (and records it).
     pub fn command(&mut self, cmd: TorqueCommand) {
         if let Some(r) = &self.recording {
             r.command(&cmd);

@@ -22,9 +22,13 @@ use crate::child::Child;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
+    /// The session ran to its end (exit code 0).
     Finished,
+    /// A stage died or hung (exit code 3).
     StageFailed,
+    /// The plant entered protective stop (exit code 4).
     ProtectiveStop,
+    /// The supervisor was interrupted (Ctrl-C, SIGTERM, SIGHUP; exit code 130).
     Interrupted,
     /// The session ran to its end, but its recording lost samples (the disk full or too
     /// slow): what was written stays readable.
@@ -32,6 +36,7 @@ pub enum Outcome {
 }
 
 impl Outcome {
+    /// The launch's exit code (0, 3, 4, 5 or 130).
     pub fn exit_code(self) -> u8 {
         match self {
             Outcome::Finished => 0,
@@ -46,10 +51,15 @@ impl Outcome {
 /// Latency percentiles, µs (from an HDR histogram: 3 significant digits).
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Percentiles {
+    /// Latencies counted.
     pub count: usize,
+    /// The median, µs.
     pub p50_us: f64,
+    /// The 99th percentile, µs.
     pub p99_us: f64,
+    /// The 99.9th percentile, µs.
     pub p999_us: f64,
+    /// The largest, µs.
     pub max_us: f64,
 }
 
@@ -65,6 +75,7 @@ impl Default for LatencyHistogram {
 }
 
 impl LatencyHistogram {
+    /// An empty histogram.
     pub fn new() -> LatencyHistogram {
         LatencyHistogram(
             Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("valid histogram bounds"),
@@ -76,14 +87,17 @@ impl LatencyHistogram {
         self.0.saturating_record(ns.max(1));
     }
 
+    /// Latencies recorded.
     pub fn len(&self) -> u64 {
         self.0.len()
     }
 
+    /// Whether none was recorded.
     pub fn is_empty(&self) -> bool {
         self.0.is_empty()
     }
 
+    /// The percentiles of what was recorded.
     pub fn percentiles(&self) -> Percentiles {
         let h = &self.0;
         let us = |ns: u64| ns as f64 / 1e3;
@@ -115,13 +129,18 @@ impl Percentiles {
     }
 }
 
+/// How the loop kept time over the session.
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct LoopTiming {
+    /// Real time or lockstep.
     pub mode: LoopMode,
+    /// The control rate 1/Δt, Hz.
     pub rate_hz: f64,
     /// Sensor-to-command latency: plant publishes JointState k → plant receives TorqueCommand k.
     pub latency: Percentiles,
+    /// Ticks the recorder saw.
     pub ticks: u64,
+    /// Ticks whose command was held, or periods the plant lost to an overrun.
     pub missed_ticks: u64,
     /// Missed ticks of the periods the session spanned (its ticks and the periods the plant
     /// lost to overruns).
@@ -151,17 +170,23 @@ impl LoopTiming {
     }
 }
 
+/// When and why the plant entered protective stop, as it reported it.
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct PlantStop {
+    /// The tick.
     pub tick: u64,
     /// CLOCK_MONOTONIC, ns.
     pub timestamp_ns: u64,
+    /// Why, in words (the stop reason's).
     pub reason: String,
 }
 
+/// Clinician commands the session answered.
 #[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
 pub struct CommandCounts {
+    /// Commands taken.
     pub accepted: u64,
+    /// Commands refused (the malformed among them).
     pub rejected: u64,
     /// Rejected because they were not a command at all.
     pub malformed: u64,
@@ -179,6 +204,7 @@ impl CommandCounts {
 }
 
 impl PlantStop {
+    /// The stop a plant's status reports.
     pub fn from_status(s: &StageStatus) -> PlantStop {
         PlantStop {
             tick: s.tick,
@@ -191,6 +217,7 @@ impl PlantStop {
 }
 
 impl ProcessCpu {
+    /// A stage process's account at its end: its CPU time over the session's wall time `wall_s`.
     pub fn of(c: &Child, wall_s: f64) -> ProcessCpu {
         let (exit, cpu) = c.exited.clone().unwrap_or_else(|| ("unknown".into(), 0.0));
         ProcessCpu {
@@ -208,18 +235,25 @@ impl ProcessCpu {
     }
 }
 
+/// A stage process's account.
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct ProcessCpu {
+    /// The stage (`plant`, `estimator`, `controller`).
     pub process: String,
+    /// Its process id.
     pub pid: u32,
+    /// Its CPU time, user and system, s.
     pub cpu_s: f64,
     /// CPU time over the wall time of the session, % of one core.
     pub cpu_percent_of_one_core: f64,
+    /// How it exited (`exit code 0`, `killed by signal …`, or `unknown`).
     pub exit: String,
     /// What the kernel ran it at once the session started (`/proc`), not what was asked.
     pub scheduling: Option<crate::child::Scheduling>,
 }
 
+/// What a launch reports and writes as `summary.json` (its JSON Schema is the robot's
+/// `SessionSummary` schema).
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct LaunchReport {
     /// The drive simulator's account of the bus, where the session ran through it
@@ -228,33 +262,51 @@ pub struct LaunchReport {
     /// The machine's own stalls over the session, by the probes at SCHED_FIFO 99 on every CPU
     /// (`crate::stall_probe`): each wake-up 300 µs or more late, with its time.
     pub machine_stalls: Option<crate::stall_probe::StallReport>,
+    /// The session config's name.
     pub session: String,
+    /// The controller's name.
     pub controller: String,
+    /// The iceoryx2 prefix of the group's services.
     pub prefix: String,
+    /// Where the processes ran (CPUs, priorities).
     pub placement: PlacementConfig,
+    /// Stages that did no work (the transport's floor, `rehab bench loop`).
     pub null_stages: bool,
+    /// How it ended.
     pub outcome: Outcome,
+    /// The session's last state.
     pub final_state: SessionState,
+    /// Every transition of the session's state, in order.
     pub transitions: Vec<Transition>,
+    /// Why it failed, in words, if it did.
     pub failure: Option<String>,
     /// Clinician commands answered.
     pub commands: CommandCounts,
     /// When and why the plant entered protective stop, as it reported it.
     pub plant_stop: Option<PlantStop>,
+    /// Dead iceoryx2 nodes of an earlier crash whose resources were cleaned at the start.
     pub stale_nodes_cleaned: usize,
+    /// The robot's id.
     pub robot_id: String,
+    /// The session's id (`<name>-<start ms>`).
     pub session_id: String,
     /// The pseudonymous patient the session was for, if any.
     pub patient_id: Option<String>,
     /// Wall-clock start and end, ms since the Unix epoch.
     pub started_unix_ms: u64,
+    /// The end, ms since the Unix epoch.
     pub ended_unix_ms: u64,
     /// The session's planned length (its config's, or the plan's).
     pub duration_s: f64,
+    /// The session's metrics, as the in-process simulation computes them.
     pub metrics: SessionMetrics,
+    /// How the loop kept time.
     pub timing: LoopTiming,
+    /// Each stage process's CPU time and exit.
     pub processes: Vec<ProcessCpu>,
+    /// The session's wall time, s.
     pub wall_s: f64,
+    /// Where its recording, `ticks.csv` and `summary.json` went.
     pub out_dir: PathBuf,
     /// What the Zenoh side published (None: telemetry off).
     pub telemetry: Option<TelemetryStats>,
@@ -463,6 +515,7 @@ pub fn summary_schema() -> String {
     serde_json::to_string_pretty(&schemars::schema_for!(LaunchReport)).unwrap_or_default()
 }
 
+/// The report in words, as `rehab launch` prints it.
 pub fn launch_summary(r: &LaunchReport) -> String {
     let m = &r.metrics;
     let t = &r.timing;

@@ -27,24 +27,31 @@ const PROBE_PRIORITY: u8 = 99;
 /// which CPU, and how late it woke.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct Stall {
+    /// The CPU the probe ran on.
     pub cpu: usize,
+    /// When it should have woken, CLOCK_MONOTONIC ns.
     pub at_ns: u64,
+    /// How late it woke, µs.
     pub late_us: f64,
 }
 
 /// What the probes saw, for the report.
 #[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
 pub struct StallReport {
+    /// The CPUs probed.
     pub cpus: Vec<usize>,
     /// Whether every probe got SCHED_FIFO 99 on its CPU; without it the figures are not
     /// evidence of anything.
     pub realtime: bool,
+    /// The lateness from which a wake-up counts as a stall, µs.
     pub threshold_us: f64,
     /// Stalls in all, and the worst, per the order of `cpus`.
     pub count: Vec<u64>,
+    /// The worst lateness per CPU, µs.
     pub worst_us: Vec<f64>,
     /// What each probe cost: its thread's CPU time over the session, s.
     pub cpu_s: Vec<f64>,
+    /// Every stall, in time order.
     pub stalls: Vec<Stall>,
 }
 
@@ -62,7 +69,9 @@ impl StallReport {
 /// it re-anchors (the missed wake-ups are one stall, not many).
 #[derive(Debug, Clone, Copy)]
 pub struct ProbeClock {
+    /// The next deadline, CLOCK_MONOTONIC ns.
     pub next_ns: u64,
+    /// The period, ns.
     pub period_ns: u64,
 }
 
@@ -126,6 +135,7 @@ impl StallProbes {
         StallProbes::start(&(0..n).collect::<Vec<_>>())
     }
 
+    /// Stops the probes, joins their threads and reports what they saw.
     pub fn stop(mut self) -> StallReport {
         self.stop.store(true, Ordering::Relaxed);
         let probes = std::mem::take(&mut self.probes);

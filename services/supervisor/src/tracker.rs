@@ -14,8 +14,11 @@ use crate::report::Outcome;
 /// The session's state, its transitions (each logged), and how it ends.
 pub struct Tracker {
     machine: SessionMachine,
+    /// Every transition, in order.
     pub transitions: Vec<Transition>,
+    /// How the session ends, as it stands.
     pub outcome: Outcome,
+    /// Why it failed, in words, if it did.
     pub failure: Option<String>,
     /// The stage at fault, where one is known.
     pub culprit: Option<Stage>,
@@ -38,6 +41,7 @@ impl Default for Tracker {
 }
 
 impl Tracker {
+    /// The session's state now.
     pub fn state(&self) -> SessionState {
         self.machine.state()
     }

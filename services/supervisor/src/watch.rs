@@ -41,6 +41,8 @@ const SHUTDOWN_WAIT_NS: u64 = 1_000_000_000;
 /// Telemetry connection notes kept for the report (all of them go to the recording).
 const MAX_TELEMETRY_NOTES: usize = 32;
 
+/// The watch loop of one session: the group, its stage processes, the telemetry link, the
+/// recorder, the clinician's commands, until the session ends.
 pub struct Watch<'a> {
     plan: &'a SessionPlan,
     group: &'a Group,
@@ -84,6 +86,7 @@ struct RecordedSoFar {
 }
 
 impl<'a> Watch<'a> {
+    /// A watch over a launched group, the recorder ready (no recording until [`Watch::record_to`]).
     pub fn new(
         plan: &'a SessionPlan,
         group: &'a Group,

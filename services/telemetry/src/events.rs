@@ -12,24 +12,41 @@ use serde::Serialize;
 pub enum SessionEvent {
     /// A transition of the session state machine.
     Transition {
+        /// The state it left.
         from: SessionState,
+        /// The state it entered.
         to: SessionState,
+        /// Why.
         reason: TransitionReason,
         /// The reason in words.
         text: String,
+        /// The tick it happened at.
         tick: u64,
     },
     /// The plant entered protective stop, as it reported it.
-    ProtectiveStop { tick: u64, reason: String },
+    ProtectiveStop {
+        /// The tick.
+        tick: u64,
+        /// Why, in words.
+        reason: String,
+    },
     /// More ticks were shaped by the controller's or clamped by the plant's limits.
     Limit {
+        /// Ticks the controller's limits shaped, so far.
         controller_limited_ticks: u64,
+        /// Ticks the plant's limits clamped again, so far.
         plant_limited_ticks: u64,
     },
     /// A movement (one lap of the exercise path) completed, with its outcome measures.
-    Movement { measures: MovementMeasures },
+    Movement {
+        /// Its measures.
+        measures: MovementMeasures,
+    },
     /// Frames were lost on the way (the clinic's own event, from the sequence numbers).
-    Gap { text: String },
+    Gap {
+        /// What was lost, in words.
+        text: String,
+    },
 }
 
 impl From<&Transition> for SessionEvent {
@@ -47,10 +64,13 @@ impl From<&Transition> for SessionEvent {
 /// The running metrics, about once a second.
 #[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct RunningMetrics {
+    /// The session's state.
     pub state: SessionState,
     /// The plant's last tick seen.
     pub tick: u64,
+    /// Ticks whose command was held or lost, so far.
     pub missed_ticks: u64,
+    /// The session's metrics so far.
     pub metrics: SessionMetrics,
 }
 

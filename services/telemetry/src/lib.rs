@@ -9,6 +9,9 @@
 //!
 //! No shared memory here: the clinic depends on this crate without iceoryx2.
 
+// Others build on this crate: every public item says what it is.
+#![deny(missing_docs)]
+
 pub mod events;
 pub mod link;
 pub mod ros2;

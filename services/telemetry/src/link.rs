@@ -79,21 +79,29 @@ fn note(notes: &Mutex<Notes>, text: String) {
     }
 }
 
+/// What the loop hands the link's thread, in order (never waiting: a full queue drops and counts).
 pub enum Outgoing {
     /// Opens a session's streams: publishers on `…/session/<id>/…`, sequence from 0.
     Begin {
+        /// The session's id.
         session_id: String,
+        /// Its control period, s.
         period_s: f64,
     },
+    /// One tick, for the frames.
     Sample(TelemetrySample),
+    /// A session event.
     Event(SessionEvent),
+    /// The running metrics.
     Metrics(RunningMetrics),
     /// The final summary; ends the session's stream (remaining samples are flushed first).
     /// The session's telemetry statistics come back on `stats`.
     Summary {
+        /// The summary (`summary.json`'s content).
         body: serde_json::Value,
         /// Items the loop dropped during the session.
         dropped: u64,
+        /// Where the session's telemetry statistics go back.
         stats: SyncSender<TelemetryStats>,
     },
 }
@@ -101,12 +109,17 @@ pub enum Outgoing {
 /// What the telemetry side did for one session, for its summary.
 #[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
 pub struct TelemetryStats {
+    /// Frames published.
     pub frames_published: u64,
+    /// Ticks published in them.
     pub samples_published: u64,
+    /// Events published.
     pub events_published: u64,
+    /// Running-metrics messages published.
     pub metrics_published: u64,
     /// Items the loop could not hand over because the queue was full.
     pub dropped_items: u64,
+    /// Publications Zenoh refused.
     pub publish_errors: u64,
     /// ROS 2 messages published (`[ros2]`; each of its publish ticks sends three).
     pub ros2_messages_published: u64,
@@ -136,6 +149,8 @@ impl LinkOptions {
     }
 }
 
+/// The robot's Zenoh side: the link's thread publishing what the loop hands it, the
+/// `info` and `cmd` queryables, the liveliness token, the command intake.
 pub struct TelemetryLink {
     tx: Option<SyncSender<Outgoing>>,
     /// Clinician commands (queries on `rehab/<robot>/cmd`), parsed on Zenoh's thread, for
@@ -148,6 +163,7 @@ pub struct TelemetryLink {
     info: Arc<Mutex<RobotInfo>>,
     notes: Arc<Mutex<Notes>>,
     thread: Option<JoinHandle<()>>,
+    /// The robot's id (the key space `rehab/<robot_id>/…`).
     pub robot_id: String,
 }
 
@@ -306,6 +322,7 @@ impl TelemetryLink {
         }
     }
 
+    /// Items the loop could not hand over (the queue full), since the start.
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
     }

@@ -87,14 +87,17 @@ pub fn frame_schema() -> String {
 /// 1 kHz a frame holds about 5 ticks and no tick waits for a batch to fill).
 pub const TICKS_PER_FRAME: usize = 20;
 
+/// `rehab/<robot>/alive`: the robot's liveliness token.
 pub fn alive_key(robot: &str) -> String {
     format!("rehab/{robot}/alive")
 }
 
+/// `rehab/<robot>/session/<id>/<what>`: a session's frames, events, metrics, summary, history.
 pub fn session_key(robot: &str, session_id: &str, what: &str) -> String {
     format!("rehab/{robot}/session/{session_id}/{what}")
 }
 
+/// `rehab/<robot>/cmd`: the queryable that takes clinician commands.
 pub fn command_key(robot: &str) -> String {
     format!("rehab/{robot}/cmd")
 }
@@ -108,10 +111,12 @@ pub fn info_key(robot: &str) -> String {
 /// What `rehab/<robot>/info` answers (JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotInfo {
+    /// The robot's id.
     pub robot_id: String,
     /// True when the robot runs a session daemon (`rehab serve`): it accepts `start` and
     /// `select_controller`. A single `rehab launch` runs the one session it was started with.
     pub daemon: bool,
+    /// The session's state (`idle` between sessions).
     pub state: rehab_wire::session::SessionState,
     /// The running session's id, if any.
     pub session_id: Option<String>,
@@ -135,8 +140,11 @@ pub struct RobotInfo {
 /// A controller the robot offers: its id (what commands name), its name and what it is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ControllerChoice {
+    /// Its id, as commands name it.
     pub id: String,
+    /// Its name in tables and figures.
     pub name: String,
+    /// What it is, in one line.
     pub summary: String,
     /// What the frames' `d_hat` and `k_hat` hold under it (its named states).
     pub state_names: [String; 2],
@@ -145,25 +153,38 @@ pub struct ControllerChoice {
 /// One tick as the clinic sees it: what the dashboard plots.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct TelemetrySample {
+    /// The tick k.
     pub tick: u64,
+    /// The exercise's reference θ_r, rad.
     pub theta_r: [f64; 2],
+    /// The admittance's desired motion θ_d, rad.
     pub theta_d: [f64; 2],
+    /// The measured joint angles θ, rad.
     pub theta: [f64; 2],
     /// The joints' velocities as the driver knows them (ROS 2's `JointState.velocity`).
     pub theta_dot: [f64; 2],
+    /// The end point p(θ), m.
     pub endpoint: [f64; 2],
+    /// The reference's end point p(θ_r), m.
     pub endpoint_r: [f64; 2],
+    /// The commanded torque τ, N·m.
     pub tau: [f64; 2],
     /// The torque the drives applied over the last period, after the plant's limits (ROS 2's
     /// `JointState.effort`).
     pub tau_applied: [f64; 2],
+    /// The patient's true torque τ_h where known (the simulation), N·m.
     pub tau_h: [f64; 2],
+    /// The ESO's estimate τ̂_h, N·m.
     pub tau_h_hat: [f64; 2],
+    /// The law's first named state (HAIPC's D̂; its `state_names`).
     pub d_hat: [f64; 2],
+    /// The law's second named state (HAIPC's K̂).
     pub k_hat: [f64; 2],
+    /// The law's own torque term τ_i, N·m.
     pub tau_i: [f64; 2],
     /// 0 running, 1 protective stop.
     pub plant_mode: u8,
+    /// 1 when the plant applied a held (late) command this tick.
     pub held_command: u8,
     /// CLOCK_MONOTONIC (ns) when the supervisor handed the tick to telemetry: the start of the
     /// end-to-end latency a clinic service on the same host can measure.
@@ -223,12 +244,17 @@ impl From<&TickRecord> for TelemetrySample {
 /// is a lost frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Frame {
+    /// The frames' CDR layout version ([`FRAME_SCHEMA_VERSION`]).
     pub schema_version: u32,
+    /// The robot's id.
     pub robot_id: String,
+    /// The session's id.
     pub session_id: String,
+    /// The frame's number within the session, from 0.
     pub seq: u64,
     /// The session's control period (ticks to seconds).
     pub period_s: f64,
+    /// The ticks, in order.
     pub samples: Vec<TelemetrySample>,
 }
 
@@ -296,8 +322,11 @@ impl Frame {
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct GapDetector {
     next: Option<u64>,
+    /// Frames received.
     pub received: u64,
+    /// Frames missing (a gap in `seq`).
     pub missing: u64,
+    /// Frames received twice or out of order.
     pub duplicates: u64,
 }
 

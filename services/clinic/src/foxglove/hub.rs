@@ -24,11 +24,15 @@ pub const MAX_CLIENTS: usize = 64;
 /// One advertised channel.
 #[derive(Debug, Clone)]
 pub struct Channel {
+    /// The channel id the clients subscribe by.
     pub id: u32,
     /// The robot whose data it carries: only users who may see that robot get it.
     pub robot: String,
+    /// The topic, `/<robot>/<channel>`.
     pub topic: String,
+    /// The schema's name (`rehab_msgs/msg/JointState`, …).
     pub schema_name: &'static str,
+    /// The schema (ros2msg text).
     pub schema: String,
 }
 

@@ -39,6 +39,8 @@ use hub::{wall_ns, Live};
 /// The subprotocols the live view speaks, in the order it prefers them when a client offers
 /// both.
 pub const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
+
+/// `GET /foxglove?ticket=…`: the one-time ticket of a client without the login cookie.
 #[derive(serde::Deserialize)]
 pub struct TicketQuery {
     ticket: Option<String>,

@@ -135,33 +135,53 @@ impl Source {
 /// One stored session, as the API returns it.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct StoredSession {
+    /// The session's id.
     pub session_id: String,
+    /// The robot's id.
     pub robot_id: String,
+    /// The pseudonymous patient, if any.
     pub patient_id: Option<String>,
+    /// The session config's name (the exercise).
     pub exercise: String,
+    /// The controller's name.
     pub controller: String,
+    /// The therapy plan it ran with (JSON).
     pub plan: Value,
+    /// Its start, ms since the Unix epoch.
     pub started_ms: i64,
+    /// Its end, ms since the Unix epoch.
     pub ended_ms: i64,
+    /// How it ended (the summary's outcome).
     pub outcome: String,
     /// The outcome measures (`OutcomeSummary`): per movement and for the session.
     pub measures: Value,
+    /// The recording's file, if the robot named one.
     pub recording: Option<String>,
+    /// `live` (published at its end) or `filled_in` (asked for later).
     pub source: String,
 }
 
 /// One audited command.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct AuditedCommand {
+    /// When, ms since the Unix epoch.
     pub at_ms: i64,
+    /// Who sent it.
     pub user: String,
+    /// Their role.
     pub role: String,
+    /// The robot it was for.
     pub robot_id: String,
+    /// The command.
     pub command: Value,
+    /// Whether the robot took it.
     pub accepted: bool,
+    /// The robot's answer (or why the clinic refused it).
     pub answer: Value,
 }
 
+/// The clinic's history: the sessions and the audit trail, in SQLite or PostgreSQL (with
+/// the local queue while PostgreSQL is away).
 pub struct Store {
     db: Box<dyn Db>,
     /// PostgreSQL only: the writes waiting for it while it is away.
@@ -173,6 +193,7 @@ pub struct Store {
 /// Whether the history answers, for the dashboard's page.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Availability {
+    /// Whether the database answered last time.
     pub available: bool,
     /// Why not, when not.
     pub why: Option<String>,
@@ -303,8 +324,11 @@ fn session_of(r: &[Cell]) -> StoredSession {
 /// Where the history is: a SQLite file, or a PostgreSQL database.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Location {
+    /// The SQLite file (the embedded default).
     Sqlite(std::path::PathBuf),
+    /// A PostgreSQL database shared by every clinic service of the network.
     Postgres {
+        /// `postgres://user:password@host:port/database`.
         url: String,
         /// Verify the server's TLS certificate against this CA (absent: no TLS).
         ca_file: Option<std::path::PathBuf>,
@@ -344,6 +368,7 @@ impl Store {
         Store::sqlite(db).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 
+    /// A SQLite database in memory (tests).
     pub fn open_in_memory() -> anyhow::Result<Store> {
         Store::sqlite(Connection::open_in_memory()?)
     }
@@ -552,6 +577,7 @@ impl Store {
         }
     }
 
+    /// The schema's version (the migrations applied).
     pub fn schema_version(&mut self) -> Result<usize, DbError> {
         self.db.schema_version()
     }
@@ -627,6 +653,7 @@ impl Store {
         self.sessions_where("patient_id = $1", patient)
     }
 
+    /// A robot's stored sessions, in the order they started.
     pub fn robot_sessions(&mut self, robot: &str) -> Result<Vec<StoredSession>, DbError> {
         self.sessions_where("robot_id = $1", robot)
     }
@@ -677,6 +704,7 @@ impl Store {
         Ok(out)
     }
 
+    /// Audits a command with the robot's answer.
     pub fn audit_command(
         &mut self,
         user: &str,
@@ -699,6 +727,7 @@ impl Store {
         .map(|_| ())
     }
 
+    /// Audits a login attempt.
     pub fn audit_login(&mut self, user: &str, remote: &str, outcome: &str) -> Result<(), DbError> {
         self.audit_logins(&[(user.into(), remote.into(), outcome.into())])
     }

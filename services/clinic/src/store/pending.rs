@@ -19,46 +19,78 @@ pub const MAX_PENDING: usize = 100_000;
 /// A write to the history, as queued.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Write {
+    /// A session's summary.
     Summary {
+        /// The robot's id.
         robot: String,
+        /// The session's id.
         session: String,
+        /// The summary (`summary.json`'s content).
         summary: Value,
+        /// `live` or `filled_in`.
         source: String,
     },
+    /// A command audited.
     Command {
+        /// When, ms since the Unix epoch.
         at_ms: i64,
+        /// The entry's id (a write repeated after a crash is stored once).
         entry_id: String,
+        /// Who sent it.
         user: String,
+        /// Their role.
         role: String,
+        /// The robot it was for.
         robot: String,
+        /// The command.
         command: Value,
+        /// Whether the robot took it.
         accepted: bool,
+        /// The robot's answer (or why the clinic refused it).
         answer: Value,
     },
+    /// A login attempt audited.
     Login {
+        /// When, ms since the Unix epoch.
         at_ms: i64,
+        /// The entry's id.
         entry_id: String,
+        /// The user name given.
         user: String,
+        /// The client's address.
         remote: String,
+        /// How it ended (`ok`, `failed`, `rate_limited xN`).
         outcome: String,
     },
     /// A login made (by its token's hash).
     OpenLogin {
+        /// The token's SHA-256, hex (the token itself stays in the cookie).
         token_hash: String,
+        /// The user.
         user: String,
+        /// When, ms since the Unix epoch.
         made_ms: i64,
+        /// Its absolute lifetime, ms.
         max_age_ms: i64,
     },
     /// A logout.
-    CloseLogin { token_hash: String, at_ms: i64 },
+    CloseLogin {
+        /// The token's SHA-256, hex.
+        token_hash: String,
+        /// When, ms since the Unix epoch.
+        at_ms: i64,
+    },
 }
 
+/// The local queue of writes while PostgreSQL is away: a SQLite file in the data directory
+/// (WAL, synchronous), drained in order when the database answers again.
 pub struct Pending {
     db: Connection,
     len: usize,
 }
 
 impl Pending {
+    /// Opens (or creates) the queue's file.
     pub fn open(path: &Path) -> anyhow::Result<Pending> {
         let db = super::sql::open_sqlite_file(path, "the local queue")?;
         db.pragma_update(None, "journal_mode", "WAL")?;
@@ -77,10 +109,12 @@ impl Pending {
         })
     }
 
+    /// Writes waiting.
     pub fn len(&self) -> usize {
         self.len
     }
 
+    /// Whether none waits.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

@@ -19,6 +19,8 @@ use super::sql::{Cell, Db, DbError, Param};
 /// once migrate it one after the other (the second finds it done).
 const MIGRATION_LOCK: i64 = 0x7265_6861_6273; // "rehabs"
 
+/// The PostgreSQL backend: a connection driven on a runtime of its own, its calls awaited with
+/// futures' executor (never on the dashboard's runtime), reopened after a broken connection.
 pub struct Postgres {
     url: String,
     /// The URL without its password, for messages.

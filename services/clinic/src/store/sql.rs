@@ -11,26 +11,34 @@ use rusqlite::Connection;
 /// A statement's parameter.
 #[derive(Debug, Clone, Copy)]
 pub enum Param<'a> {
+    /// An integer.
     Int(i64),
+    /// Text.
     Text(&'a str),
+    /// Text, or NULL.
     NullableText(Option<&'a str>),
 }
 
 /// One value of a result row.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Cell {
+    /// An integer.
     Int(i64),
+    /// Text.
     Text(String),
+    /// NULL.
     Null,
 }
 
 impl Cell {
+    /// The cell as an integer (0 for text or NULL).
     pub fn int(&self) -> i64 {
         match self {
             Cell::Int(v) => *v,
             Cell::Text(_) | Cell::Null => 0,
         }
     }
+    /// The cell as text (empty for NULL).
     pub fn text(&self) -> String {
         match self {
             Cell::Text(t) => t.clone(),
@@ -38,6 +46,7 @@ impl Cell {
             Cell::Null => String::new(),
         }
     }
+    /// The cell as text, `None` for NULL.
     pub fn nullable_text(&self) -> Option<String> {
         match self {
             Cell::Null => None,
@@ -50,11 +59,14 @@ impl Cell {
 /// the database being away (unreachable, restarting) rather than the statement failing.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DbError {
+    /// The backend's message.
     pub text: String,
+    /// Whether the database is away (unreachable, restarting), not the statement failing.
     pub unavailable: bool,
 }
 
 impl DbError {
+    /// A statement's failure (not the database being away).
     pub fn new(text: impl Into<String>) -> DbError {
         DbError {
             text: text.into(),

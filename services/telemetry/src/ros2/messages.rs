@@ -26,11 +26,14 @@ pub fn frame_names(robot_id: &str) -> [String; 4] {
 /// A stamp, `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Stamp {
+    /// Seconds.
     pub sec: i32,
+    /// Nanoseconds within the second.
     pub nanosec: u32,
 }
 
 impl Stamp {
+    /// The stamp of a time in ns (negative times floor toward −∞, as ROS 2's do).
     pub fn from_ns(ns: i64) -> Stamp {
         Stamp {
             sec: ns.div_euclid(1_000_000_000) as i32,

@@ -32,7 +32,9 @@ use names::{NodeName, PublisherName};
 /// frames).
 #[derive(Debug, Clone)]
 pub struct Ros2Options {
+    /// The `[ros2]` table.
     pub config: Ros2Config,
+    /// The arm's link lengths l1, l2, m (the TF frames).
     pub link_lengths_m: [f64; 2],
 }
 
@@ -66,6 +68,7 @@ pub struct Ros2Bridge<'a> {
     decimation: u64,
     /// Messages published and messages that failed, this session.
     pub published: u64,
+    /// Messages that failed to publish, this session.
     pub errors: u64,
 }
 

@@ -30,6 +30,7 @@ pub fn mangle(name: &str) -> String {
 /// Who the node is, as its tokens say it.
 #[derive(Debug, Clone)]
 pub struct NodeName {
+    /// The ROS 2 domain id.
     pub domain_id: u32,
     /// The Zenoh session's id, as Zenoh writes it.
     pub zid: String,
@@ -37,6 +38,7 @@ pub struct NodeName {
     pub nid: u32,
     /// Absolute: `/robot1` (or `/`).
     pub namespace: String,
+    /// The node's name.
     pub name: String,
 }
 
@@ -69,10 +71,15 @@ impl NodeName {
 /// A publisher of the node: its entity id, absolute topic, type and history depth.
 #[derive(Debug, Clone)]
 pub struct PublisherName<'a> {
+    /// The node it belongs to.
     pub node: &'a NodeName,
+    /// Its entity id within the session.
     pub id: u32,
+    /// Its topic, absolute.
     pub topic: String,
+    /// Its message type.
     pub ty: &'static MessageType,
+    /// Its history depth (the QoS's).
     pub depth: u32,
 }
 

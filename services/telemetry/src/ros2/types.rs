@@ -22,15 +22,20 @@ mod type_id {
 /// A message type: its name (`pkg/msg/Type`) and fields, in order.
 #[derive(Debug)]
 pub struct MessageType {
+    /// `pkg/msg/Type`.
     pub name: &'static str,
+    /// Its fields, in order.
     pub fields: &'static [Field],
 }
 
 /// One field: its name, its type id, and the message type it nests, if any.
 #[derive(Debug)]
 pub struct Field {
+    /// The field's name.
     pub name: &'static str,
+    /// Its type id (REP 2011's field type ids).
     pub type_id: u8,
+    /// The message type it nests, if any.
     pub nested: Option<&'static MessageType>,
 }
 
@@ -57,6 +62,7 @@ const fn nested(name: &'static str, ty: &'static MessageType, sequence: bool) ->
 
 const SEQ: u8 = type_id::UNBOUNDED_SEQUENCE;
 
+/// `builtin_interfaces/msg/Time`.
 pub static TIME: MessageType = MessageType {
     name: "builtin_interfaces/msg/Time",
     fields: &[
@@ -65,6 +71,7 @@ pub static TIME: MessageType = MessageType {
     ],
 };
 
+/// `std_msgs/msg/Header`.
 pub static HEADER: MessageType = MessageType {
     name: "std_msgs/msg/Header",
     fields: &[
@@ -85,6 +92,7 @@ pub static JOINT_STATE: MessageType = MessageType {
     ],
 };
 
+/// `geometry_msgs/msg/Vector3`.
 pub static VECTOR3: MessageType = MessageType {
     name: "geometry_msgs/msg/Vector3",
     fields: &[
@@ -94,6 +102,7 @@ pub static VECTOR3: MessageType = MessageType {
     ],
 };
 
+/// `geometry_msgs/msg/Quaternion`.
 pub static QUATERNION: MessageType = MessageType {
     name: "geometry_msgs/msg/Quaternion",
     fields: &[
@@ -104,6 +113,7 @@ pub static QUATERNION: MessageType = MessageType {
     ],
 };
 
+/// `geometry_msgs/msg/Transform`.
 pub static TRANSFORM: MessageType = MessageType {
     name: "geometry_msgs/msg/Transform",
     fields: &[
@@ -112,6 +122,7 @@ pub static TRANSFORM: MessageType = MessageType {
     ],
 };
 
+/// `geometry_msgs/msg/TransformStamped`.
 pub static TRANSFORM_STAMPED: MessageType = MessageType {
     name: "geometry_msgs/msg/TransformStamped",
     fields: &[
