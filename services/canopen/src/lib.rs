@@ -4,9 +4,9 @@
 //! - [`cob`]: CiA 301's predefined connection set and NMT;
 //! - [`sdo`]: SDO client and server, expedited and segmented, abort codes by name;
 //! - [`pdo`]: the CST process data as mapped, and its payloads;
-//! - [`cia402`]: the drive state machine (statusword, controlword, transitions);
-//! - [`emcy`]: emergency codes;
-//! - [`units`]: counts, ‰ of rated torque and the joint's radians and N·m;
+//! - [`cia402`], [`emcy`], [`units`]: the CiA 402 profile (the drive state machine and its
+//!   objects, the error codes, the unit conversions), from `rehab-cia402`, which is
+//!   bus-neutral;
 //! - [`master`]: configure → activate → exchange per period → deactivate, with the drive's
 //!   watchdog armed;
 //! - [`bus`]: the bus trait, SocketCAN and the user-space emulation's client;
@@ -18,15 +18,16 @@
 
 pub mod bus;
 pub mod candump;
-pub mod cia402;
 pub mod cob;
-pub mod emcy;
 pub mod frame;
 pub mod master;
 pub mod medium;
 pub mod pdo;
 pub mod sdo;
-pub mod units;
+
+// The CiA 402 profile is bus-neutral, its own crate; re-exported under the paths its users know.
+pub use rehab_cia402::state as cia402;
+pub use rehab_cia402::{emcy, units};
 
 pub use bus::{BusError, CanBus, EmulatedBus, SocketCanBus};
 pub use frame::CanFrame;

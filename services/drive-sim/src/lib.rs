@@ -90,10 +90,10 @@ pub fn parse_drive_fault(text: &str, faults: &mut [(u8, NodeFaults)]) -> Result<
         Some(("device-type", v)) => f.device_type = Some(hex(v)?),
         Some(("sdo-abort", v)) => f.sdo_abort = Some(hex(v)? as u16),
         Some(("over-current", n)) => {
-            f.fault_at_sync = Some((at(n)?, rehab_canopen::emcy::OVER_CURRENT))
+            f.fault_at_sync = Some((at(n)?, rehab_cia402::emcy::OVER_CURRENT))
         }
         Some(("following-error", n)) => {
-            f.fault_at_sync = Some((at(n)?, rehab_canopen::emcy::FOLLOWING_ERROR))
+            f.fault_at_sync = Some((at(n)?, rehab_cia402::emcy::FOLLOWING_ERROR))
         }
         _ => return Err(bad("unknown kind")),
     }

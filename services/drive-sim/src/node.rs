@@ -1,13 +1,13 @@
 //! One simulated CiA 402 drive: NMT (boot-up, heartbeat), an object dictionary behind an SDO
-//! server, the drive state machine ([`rehab_canopen::cia402::transition`]), CST (the target
+//! server, the drive state machine ([`rehab_cia402::state::transition`]), CST (the target
 //! torque latched on SYNC), and the drive's own watchdogs — the master's heartbeat (0x1016),
 //! SYNC and the RPDO deadline — each an EMCY and torque off per 0x6007, the error latched
 //! until a fault reset. Times are handed in (monotonic ns).
 
-use rehab_canopen::cia402::{object, Command, DriveState, DEVICE_PROFILE_402, MODE_CST};
 use rehab_canopen::cob::{self, Cob, NmtCommand, NmtState};
 use rehab_canopen::sdo::{AbortCode, ObjectDictionary, Server};
 use rehab_canopen::{emcy, pdo, CanFrame};
+use rehab_cia402::state::{object, Command, DriveState, DEVICE_PROFILE_402, MODE_CST};
 
 /// Faults a test injects into one drive.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -239,7 +239,7 @@ impl DriveNode {
     }
 
     fn on_controlword(&mut self, cw: u16) {
-        self.halt = cw & rehab_canopen::cia402::controlword::HALT != 0;
+        self.halt = cw & rehab_cia402::state::controlword::HALT != 0;
         let command = Command::decode(cw, self.prev_controlword);
         self.prev_controlword = cw;
         let Some(command) = command else { return };
@@ -254,7 +254,7 @@ impl DriveNode {
         if command == Command::EnableOperation && self.faults.never_enables {
             return;
         }
-        if let Some((_, to)) = rehab_canopen::cia402::transition(self.state, command) {
+        if let Some((_, to)) = rehab_cia402::state::transition(self.state, command) {
             self.set_state(to);
         }
     }
@@ -519,7 +519,7 @@ impl ObjectDictionary for DriveNode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rehab_canopen::cia402::controlword as cw;
+    use rehab_cia402::state::controlword as cw;
 
     const MS: u64 = 1_000_000;
 

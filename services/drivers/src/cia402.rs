@@ -1,6 +1,6 @@
 //! Two CiA 402 servo drives in cyclic synchronous torque, one per joint, through the CANopen
 //! master of [`rehab_canopen`]: the driver converts (joint rad and N·m ↔ counts and ‰ of
-//! rated torque, [`rehab_canopen::units`]) and maps the master's errors to typed driver errors
+//! rated torque, [`rehab_cia402::units`]) and maps the master's errors to typed driver errors
 //! naming joint and node. The lifecycle is the master's: configure (boot-up, identity, PDOs,
 //! the drive watchdog armed), activate (operation enabled, checked), one exchange per period,
 //! deactivate (disabled, checked).
@@ -9,10 +9,10 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use rehab_canopen::master::{AbortConnection, CycleFault, Feedback};
-use rehab_canopen::units::JointScaling;
 use rehab_canopen::{
     CanBus, CycleError, DriveSettings, EmulatedBus, Master, MasterSettings, SocketCanBus,
 };
+use rehab_cia402::units::JointScaling;
 use rehab_common::config::{self, BusKind, Cia402Config, JointDriveConfig};
 use rehab_common::plant::{Driver, DriverCounts, DriverError, Reading, SetupError};
 use rehab_common::robot::Vec2;
