@@ -438,10 +438,12 @@ impl LimitFlags {
     /// The torque-rate limit slowed the command.
     pub const TORQUE_RATE: u8 = 2;
     /// Whether any limit shaped the command.
+    #[inline]
     pub fn any(self) -> bool {
         self.0 != 0
     }
     /// Whether the limit `bit` shaped the command.
+    #[inline]
     pub fn has(self, bit: u8) -> bool {
         self.0 & bit != 0
     }
@@ -507,10 +509,12 @@ pub enum PlantMode {
 
 impl PlantMode {
     /// Whether commands are still applied (only while running).
+    #[inline]
     pub fn is_running(self) -> bool {
         matches!(self, PlantMode::Running)
     }
     /// The protective stop's reason, if the plant is in one.
+    #[inline]
     pub fn protective_stop(self) -> Option<StopReason> {
         match self {
             PlantMode::ProtectiveStop(r) => Some(r),

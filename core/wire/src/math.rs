@@ -29,6 +29,7 @@ pub struct Trig {
 
 impl Trig {
     /// The sines and cosines of the angles θ.
+    #[inline]
     pub fn new(theta: &Vec2) -> Trig {
         let (s1, c1) = sin_cos(theta[0]);
         let (s2, c2) = sin_cos(theta[1]);
@@ -95,11 +96,13 @@ pub fn sin_cos_offset(s: f64, c: f64, theta: f64, delta: f64) -> (f64, f64) {
 }
 
 /// A sample's two-joint array as a vector.
+#[inline]
 pub fn v(a: [f64; 2]) -> Vec2 {
     Vec2::new(a[0], a[1])
 }
 
 /// A vector as a sample's two-joint array.
+#[inline]
 pub fn a(v: &Vec2) -> [f64; 2] {
     [v[0], v[1]]
 }

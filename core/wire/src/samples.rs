@@ -22,6 +22,7 @@ pub const PLANT_HOLDING: u8 = 3;
 pub const PLAUSIBLE_MAGNITUDE: f64 = 1e9;
 
 /// Whether a sample value is finite and within [`PLAUSIBLE_MAGNITUDE`].
+#[inline]
 pub fn is_plausible(x: f64) -> bool {
     x.is_finite() && x.abs() <= PLAUSIBLE_MAGNITUDE
 }
@@ -83,6 +84,7 @@ pub struct JointState {
 
 impl JointState {
     /// The protective stop this sample reports, if the plant is in one.
+    #[inline]
     pub fn stop_reason(&self) -> Option<StopReason> {
         if self.plant_mode == PLANT_PROTECTIVE_STOP {
             StopReason::decode(self.stop_code, self.stop_detail, self.stop_word)
@@ -92,6 +94,7 @@ impl JointState {
     }
 
     /// The plant's mode as carried on the wire (`None`: an unknown code).
+    #[inline]
     pub fn mode(&self) -> Option<PlantMode> {
         let cause = || ControlledStopCause::from_code(self.stop_detail);
         Some(match self.plant_mode {
@@ -173,6 +176,7 @@ pub struct TorqueCommand {
 
 impl TorqueCommand {
     /// The limit flags the controller's shaping applied.
+    #[inline]
     pub fn limits(&self) -> LimitFlags {
         LimitFlags(self.limit_flags)
     }
@@ -555,21 +559,27 @@ macro_rules! impl_sample {
     ($t:ty, [$($f:ident),*]) => {
         impl Sample for $t {
             const FIELDS: &'static [&'static str] = &[$(stringify!($f)),*];
+            #[inline]
             fn tick(&self) -> u64 {
                 self.tick
             }
+            #[inline]
             fn set_tick(&mut self, tick: u64) {
                 self.tick = tick;
             }
+            #[inline]
             fn set_timestamp_ns(&mut self, ns: u64) {
                 self.timestamp_ns = ns;
             }
+            #[inline]
             fn field(&self, i: usize) -> Option<[f64; 2]> {
                 [$(self.$f),*].get(i).copied()
             }
+            #[inline]
             fn field_mut(&mut self, i: usize) -> Option<&mut [f64; 2]> {
                 [$(&mut self.$f),*].into_iter().nth(i)
             }
+            #[inline]
             fn first_corrupt_field(&self) -> Option<usize> {
                 first_implausible(&[$(&self.$f),*])
             }
@@ -619,24 +629,28 @@ pub trait StageOutput: Sample + Default {
 }
 
 impl StageOutput for Estimate {
+    #[inline]
     fn fault(&self) -> u8 {
         self.fault
     }
     fn injected_fault_code() -> u8 {
         crate::codes::EstimatorFault::Injected.code()
     }
+    #[inline]
     fn set_fault(&mut self, code: u8) {
         self.fault = code;
     }
 }
 
 impl StageOutput for TorqueCommand {
+    #[inline]
     fn fault(&self) -> u8 {
         self.fault
     }
     fn injected_fault_code() -> u8 {
         crate::codes::ControllerFault::Injected.code()
     }
+    #[inline]
     fn set_fault(&mut self, code: u8) {
         self.fault = code;
     }
