@@ -49,20 +49,26 @@ fn with_gains(cfg: &SessionConfig, kind: ControllerKind, kp: [f64; 2], kd: [f64;
     sim
 }
 
-#[test]
-fn case1_in_lanes_is_case1_alone_for_both_controllers() {
-    let cfg = case1();
+/// Four PD gain sets for each of HIPC and HAIPC on `cfg`: eight sessions.
+fn four_gains_of_each(cfg: &SessionConfig) -> Vec<Simulation> {
     let mut sims = Vec::new();
     for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
         for k in 0..4 {
             sims.push(with_gains(
-                &cfg,
+                cfg,
                 kind,
                 [60.0 + 5.0 * k as f64, 40.0],
                 [8.0, 5.0 + k as f64],
             ));
         }
     }
+    sims
+}
+
+#[test]
+fn case1_in_lanes_is_case1_alone_for_both_controllers() {
+    let cfg = case1();
+    let sims = four_gains_of_each(&cfg);
     assert_eq!(
         same_as_alone(sims),
         8,
@@ -179,17 +185,7 @@ fn the_admittance_error_form_in_lanes_equals_alone() {
     use crate::control::admittance::AdmittanceForm;
     let mut cfg = case1();
     cfg.controllers.admittance.form = AdmittanceForm::Error;
-    let mut sims = Vec::new();
-    for kind in [ControllerKind::HIPC, ControllerKind::HAIPC] {
-        for k in 0..4 {
-            sims.push(with_gains(
-                &cfg,
-                kind,
-                [60.0 + 5.0 * k as f64, 40.0],
-                [8.0, 5.0 + k as f64],
-            ));
-        }
-    }
+    let sims = four_gains_of_each(&cfg);
     let alone_printed = run_scalar(with_gains(
         &case1(),
         ControllerKind::HAIPC,
