@@ -6,7 +6,7 @@ mod support;
 
 use proptest::prelude::*;
 use rehab_common::config::ControllerKind;
-use rehab_common::plant::{ControlledStopCause, PlantMode};
+use rehab_common::plant::{ControlledStopCause, DriverError, PlantMode};
 use rehab_common::safety::{ControllerFault, EstimatorFault, SequenceFault, StopReason};
 use rehab_common::samples::{Estimate, Sample, Stage, TorqueCommand};
 
@@ -304,11 +304,11 @@ fn a_driver_error_is_a_protective_stop_naming_joint_node_and_code() {
         assert!(plant.mode().is_running(), "tick {k}");
     }
     let js = plant.advance(Some(&command(3, [0.1, 0.0])));
-    let want = StopReason::DriveFault {
+    let want = StopReason::Driver(DriverError::DriveFault {
         joint: 1,
         node: 2,
         code: 0x2310,
-    };
+    });
     assert_eq!(plant.mode(), PlantMode::ProtectiveStop(want));
     // The stop travels whole in the sample: joint, node and the 16-bit code.
     assert_eq!(js.stop_reason(), Some(want));
@@ -326,7 +326,10 @@ fn a_driver_error_is_a_protective_stop_naming_joint_node_and_code() {
     let plant = rehab_common::assembly::enforced(driver, &cfg);
     assert_eq!(
         plant.mode(),
-        PlantMode::ProtectiveStop(StopReason::DriveLost { joint: 0, node: 1 })
+        PlantMode::ProtectiveStop(StopReason::Driver(DriverError::DriveLost {
+            joint: 0,
+            node: 1
+        }))
     );
 }
 

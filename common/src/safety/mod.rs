@@ -198,6 +198,7 @@ impl CommandWatchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rehab_wire::codes::DriverError;
 
     #[test]
     fn stop_reasons_round_trip_through_their_wire_form() {
@@ -213,19 +214,19 @@ mod tests {
             StopReason::HardwareEstop,
             StopReason::SupervisorLost,
             StopReason::Terminated,
-            StopReason::DriveFault {
+            StopReason::Driver(DriverError::DriveFault {
                 joint: 1,
                 node: 127,
                 code: 0x2310,
-            },
-            StopReason::DriveLost { joint: 0, node: 1 },
-            StopReason::FeedbackLost { joint: 1, node: 2 },
-            StopReason::DriveDisabled {
+            }),
+            StopReason::Driver(DriverError::DriveLost { joint: 0, node: 1 }),
+            StopReason::Driver(DriverError::FeedbackLost { joint: 1, node: 2 }),
+            StopReason::Driver(DriverError::DriveDisabled {
                 joint: 0,
                 node: 3,
                 statusword: 0x0250,
-            },
-            StopReason::BusFailure,
+            }),
+            StopReason::Driver(DriverError::Bus),
         ] {
             let (c, d, w) = r.encode();
             assert_eq!(StopReason::decode(c, d, w), Some(r));

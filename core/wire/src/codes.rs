@@ -91,30 +91,46 @@ pub enum StopReason {
         /// How the sequence broke.
         fault: SequenceFault,
     },
-    /// A servo drive reported a fault: its EMCY code or error code 0x603F.
+    /// The driver failed its period ([`DriverError`]): a drive's fault, silence, lost
+    /// feedback or disabling, or the bus. Serialized as the driver error itself (its own
+    /// `reason`), so the stop reads as before the error was held here.
+    #[serde(untagged)]
+    Driver(DriverError),
+}
+
+/// What a driver's period failed with. `rehab_common::plant::Enforced` turns it into a
+/// protective stop ([`StopReason::Driver`]) naming the joint, the node and the drive's own
+/// code.
+///
+/// Bus-neutral: `node` is the drive's address on its bus (a CANopen node id; an EtherCAT
+/// station would be another), `code` a CiA 301/402 error code, `statusword` 0x6041.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum DriverError {
+    /// The drive reported a fault: its EMCY code, or 0x603F.
     DriveFault {
         /// The joint, 0 (shoulder) or 1 (elbow).
         joint: u8,
         /// The drive's CANopen node id.
         node: u8,
-        /// The EMCY error code (CiA 301/402), or 0x603F's.
+        /// The EMCY error code, or 0x603F's.
         code: u16,
     },
-    /// A drive's heartbeat went silent (the master's consumer).
+    /// The drive's heartbeat went silent.
     DriveLost {
         /// The joint, 0 (shoulder) or 1 (elbow).
         joint: u8,
         /// The drive's CANopen node id.
         node: u8,
     },
-    /// A run of a drive's feedback frames (TPDO) did not come.
+    /// A run of feedback frames did not come (one alone is held and counted).
     FeedbackLost {
         /// The joint, 0 (shoulder) or 1 (elbow).
         joint: u8,
         /// The drive's CANopen node id.
         node: u8,
     },
-    /// A drive left operation enabled on its own; the statusword it showed.
+    /// The drive left operation enabled on its own.
     DriveDisabled {
         /// The joint, 0 (shoulder) or 1 (elbow).
         joint: u8,
@@ -124,7 +140,86 @@ pub enum StopReason {
         statusword: u16,
     },
     /// The bus refused a frame (interface down, bus-off).
-    BusFailure,
+    #[serde(rename = "bus_failure")]
+    Bus,
+}
+
+impl DriverError {
+    /// The protective stop this failure causes.
+    pub fn stop_reason(self) -> StopReason {
+        StopReason::Driver(self)
+    }
+
+    /// Its stop's wire form (codes 15–19 of [`StopReason::encode`]): the joint (bit 7) and the
+    /// node (bits 6–0) in the detail, the error code or statusword in the word.
+    fn encode(self) -> (u8, u8, u16) {
+        let drive = |joint: u8, node: u8| (joint & 1) << 7 | (node & 0x7F);
+        match self {
+            DriverError::DriveFault { joint, node, code } => (15, drive(joint, node), code),
+            DriverError::DriveLost { joint, node } => (16, drive(joint, node), 0),
+            DriverError::FeedbackLost { joint, node } => (17, drive(joint, node), 0),
+            DriverError::DriveDisabled {
+                joint,
+                node,
+                statusword,
+            } => (18, drive(joint, node), statusword),
+            DriverError::Bus => (19, 0, 0),
+        }
+    }
+
+    /// Inverse of [`DriverError::encode`]; `None` for a code that is not a driver's.
+    fn decode(code: u8, detail: u8, word: u16) -> Option<DriverError> {
+        let (joint, node) = (detail >> 7, detail & 0x7F);
+        Some(match code {
+            15 => DriverError::DriveFault {
+                joint,
+                node,
+                code: word,
+            },
+            16 => DriverError::DriveLost { joint, node },
+            17 => DriverError::FeedbackLost { joint, node },
+            18 => DriverError::DriveDisabled {
+                joint,
+                node,
+                statusword: word,
+            },
+            19 => DriverError::Bus,
+            _ => return None,
+        })
+    }
+}
+
+/// A driver's failure in words, as its protective stop reads.
+impl std::fmt::Display for DriverError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DriverError::DriveFault { joint, node, code } => write!(
+                f,
+                "drive fault on joint {} (node {node}): error code 0x{code:04X}",
+                joint + 1
+            ),
+            DriverError::DriveLost { joint, node } => write!(
+                f,
+                "drive of joint {} (node {node}) lost: its heartbeat went silent",
+                joint + 1
+            ),
+            DriverError::FeedbackLost { joint, node } => write!(
+                f,
+                "feedback of joint {} (node {node}) lost: a run of its position frames did not come",
+                joint + 1
+            ),
+            DriverError::DriveDisabled {
+                joint,
+                node,
+                statusword,
+            } => write!(
+                f,
+                "drive of joint {} (node {node}) left operation enabled: statusword 0x{statusword:04X}",
+                joint + 1
+            ),
+            DriverError::Bus => write!(f, "the CAN bus refused a frame"),
+        }
+    }
 }
 
 /// How a stream of samples broke its sequence.
@@ -185,17 +280,8 @@ impl StopReason {
     /// its joint (bit 7) and node id (bits 6–0) in the detail, its code or statusword in the
     /// word; every other stop has word 0.
     pub fn encode(self) -> (u8, u8, u16) {
-        let drive = |joint: u8, node: u8| (joint & 1) << 7 | (node & 0x7F);
-        match self {
-            StopReason::DriveFault { joint, node, code } => return (15, drive(joint, node), code),
-            StopReason::DriveLost { joint, node } => return (16, drive(joint, node), 0),
-            StopReason::FeedbackLost { joint, node } => return (17, drive(joint, node), 0),
-            StopReason::DriveDisabled {
-                joint,
-                node,
-                statusword,
-            } => return (18, drive(joint, node), statusword),
-            _ => {}
+        if let StopReason::Driver(e) = self {
+            return e.encode();
         }
         let (c, d) = self.encode_short();
         (c, d, 0)
@@ -217,31 +303,14 @@ impl StopReason {
             StopReason::CommandOutOfRange { joint } => (12, joint),
             StopReason::CorruptCommand { field } => (13, field),
             StopReason::CommandSequence { fault } => (14, fault.code()),
-            StopReason::BusFailure => (19, 0),
-            StopReason::DriveFault { .. }
-            | StopReason::DriveLost { .. }
-            | StopReason::FeedbackLost { .. }
-            | StopReason::DriveDisabled { .. } => (0, 0),
+            StopReason::Driver(_) => (0, 0),
         }
     }
 
     /// Inverse of [`StopReason::encode`]; `None` for code 0 (no stop) or an unknown code.
     pub fn decode(code: u8, detail: u8, word: u16) -> Option<StopReason> {
-        let (joint, node) = (detail >> 7, detail & 0x7F);
         Some(match code {
-            15 => StopReason::DriveFault {
-                joint,
-                node,
-                code: word,
-            },
-            16 => StopReason::DriveLost { joint, node },
-            17 => StopReason::FeedbackLost { joint, node },
-            18 => StopReason::DriveDisabled {
-                joint,
-                node,
-                statusword: word,
-            },
-            19 => StopReason::BusFailure,
+            15..=19 => StopReason::Driver(DriverError::decode(code, detail, word)?),
             1 => StopReason::CommandTimeout,
             2 => StopReason::NonFiniteCommand { joint: detail },
             3 => StopReason::ControllerFault { fault: detail },
@@ -285,11 +354,7 @@ impl StopReason {
             | StopReason::HardwareEstop
             | StopReason::SupervisorLost
             | StopReason::Terminated
-            | StopReason::DriveFault { .. }
-            | StopReason::DriveLost { .. }
-            | StopReason::FeedbackLost { .. }
-            | StopReason::DriveDisabled { .. }
-            | StopReason::BusFailure => None,
+            | StopReason::Driver(_) => None,
         }
     }
 }
@@ -520,5 +585,49 @@ impl PlantMode {
             PlantMode::ProtectiveStop(r) => Some(r),
             PlantMode::Running | PlantMode::ControlledStop { .. } => None,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stop held as a driver error reads as the drive stops read before they were held
+    /// once: the same `reason`, the same fields, the same words.
+    #[test]
+    fn a_driver_stop_serializes_and_reads_as_before() {
+        let json = |r: StopReason| serde_json::to_value(r).unwrap();
+        let fault = StopReason::Driver(DriverError::DriveFault {
+            joint: 1,
+            node: 2,
+            code: 0x2310,
+        });
+        assert_eq!(
+            json(fault),
+            serde_json::json!({"reason": "drive_fault", "joint": 1, "node": 2, "code": 0x2310})
+        );
+        assert_eq!(
+            json(StopReason::Driver(DriverError::DriveDisabled {
+                joint: 0,
+                node: 3,
+                statusword: 0x0250
+            })),
+            serde_json::json!({"reason": "drive_disabled", "joint": 0, "node": 3, "statusword": 0x0250})
+        );
+        assert_eq!(
+            json(StopReason::Driver(DriverError::Bus)),
+            serde_json::json!({"reason": "bus_failure"})
+        );
+        assert_eq!(
+            json(StopReason::JointSpeedLimit { joint: 1 }),
+            serde_json::json!({"reason": "joint_speed_limit", "joint": 1})
+        );
+        assert_eq!(
+            DriverError::DriveLost { joint: 0, node: 1 }.to_string(),
+            "drive of joint 1 (node 1) lost: its heartbeat went silent"
+        );
+        assert_eq!(fault.encode(), (15, 0x82, 0x2310));
+        assert_eq!(StopReason::decode(15, 0x82, 0x2310), Some(fault));
+        assert_eq!(DriverError::Bus.stop_reason().encode(), (19, 0, 0));
     }
 }

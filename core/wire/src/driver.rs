@@ -4,7 +4,7 @@
 //! simulated arm and the CiA 402 drives implement it; the plant's enforcement layer
 //! (`plant::Enforced`) wraps any of them with the safety, once.
 
-use crate::codes::StopReason;
+pub use crate::codes::DriverError;
 use crate::math::{Trig, Vec2};
 
 /// What a driver reads at a tick boundary.
@@ -34,69 +34,6 @@ impl std::fmt::Display for SetupError {
 }
 
 impl std::error::Error for SetupError {}
-
-/// What a driver's period failed with. `rehab_common::plant::Enforced` turns it into a protective stop
-/// ([`DriverError::stop_reason`]) naming the joint, the node and the drive's own code.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DriverError {
-    /// The drive reported a fault: its EMCY code, or 0x603F.
-    DriveFault {
-        /// The joint, 0 (shoulder) or 1 (elbow).
-        joint: u8,
-        /// The drive's CANopen node id.
-        node: u8,
-        /// The EMCY error code, or 0x603F's.
-        code: u16,
-    },
-    /// The drive's heartbeat went silent.
-    DriveLost {
-        /// The joint, 0 (shoulder) or 1 (elbow).
-        joint: u8,
-        /// The drive's CANopen node id.
-        node: u8,
-    },
-    /// A run of feedback frames did not come (one alone is held and counted).
-    FeedbackLost {
-        /// The joint, 0 (shoulder) or 1 (elbow).
-        joint: u8,
-        /// The drive's CANopen node id.
-        node: u8,
-    },
-    /// The drive left operation enabled on its own.
-    DriveDisabled {
-        /// The joint, 0 (shoulder) or 1 (elbow).
-        joint: u8,
-        /// The drive's CANopen node id.
-        node: u8,
-        /// Its statusword 0x6041 at the time.
-        statusword: u16,
-    },
-    /// The bus refused a frame.
-    Bus,
-}
-
-impl DriverError {
-    /// The protective stop this failure causes.
-    pub fn stop_reason(self) -> StopReason {
-        match self {
-            DriverError::DriveFault { joint, node, code } => {
-                StopReason::DriveFault { joint, node, code }
-            }
-            DriverError::DriveLost { joint, node } => StopReason::DriveLost { joint, node },
-            DriverError::FeedbackLost { joint, node } => StopReason::FeedbackLost { joint, node },
-            DriverError::DriveDisabled {
-                joint,
-                node,
-                statusword,
-            } => StopReason::DriveDisabled {
-                joint,
-                node,
-                statusword,
-            },
-            DriverError::Bus => StopReason::BusFailure,
-        }
-    }
-}
 
 /// What a driver saw go wrong without stopping, since the start.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

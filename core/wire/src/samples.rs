@@ -696,31 +696,7 @@ impl std::fmt::Display for StopReason {
             StopReason::CommandSequence { fault } => {
                 write!(f, "torque command out of sequence: {fault}")
             }
-            StopReason::DriveFault { joint, node, code } => write!(
-                f,
-                "drive fault on joint {} (node {node}): error code 0x{code:04X}",
-                joint + 1
-            ),
-            StopReason::DriveLost { joint, node } => write!(
-                f,
-                "drive of joint {} (node {node}) lost: its heartbeat went silent",
-                joint + 1
-            ),
-            StopReason::FeedbackLost { joint, node } => write!(
-                f,
-                "feedback of joint {} (node {node}) lost: a run of its position frames did not come",
-                joint + 1
-            ),
-            StopReason::DriveDisabled {
-                joint,
-                node,
-                statusword,
-            } => write!(
-                f,
-                "drive of joint {} (node {node}) left operation enabled: statusword 0x{statusword:04X}",
-                joint + 1
-            ),
-            StopReason::BusFailure => write!(f, "the CAN bus refused a frame"),
+            StopReason::Driver(e) => write!(f, "{e}"),
         }
     }
 }
