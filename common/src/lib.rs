@@ -13,8 +13,7 @@
 //!   [`exercise`] (the end-point ellipse as θ_r), [`patient`] (stiff contact, eq. 32; a torque
 //!   source; a patient who learns, and slacks), [`trial_learning`] (Emken 2007's trial-to-trial
 //!   learning, shared by AAN-E and the learning patient), [`sensor`] (encoder noise);
-//! - **control**: [`lane`] (what a stage is written over: `f64` for one session, four lanes for
-//!   the batch), [`safety`] (limits, the command watchdog, the plant's deadline), [`estimator`]
+//! - **control**: [`safety`] (limits, the command watchdog, the plant's deadline), [`estimator`]
 //!   (the ESO, eqs. 25–28 corrected), [`control`] (admittance, eq. 19; PD, eq. 17; impedance,
 //!   eq. 30 / eqs. 33–36; the law interface apart from the list of laws), [`plant`] (the
 //!   simulated arm and the enforcement layer around any driver);
@@ -42,7 +41,6 @@ pub mod config;
 pub mod control;
 pub mod estimator;
 pub mod exercise;
-pub mod lane;
 pub mod metrics;
 pub mod outcomes;
 pub mod patient;

@@ -18,15 +18,6 @@ pub const LANES: usize = 4;
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct F4(pub [f64; LANES]);
 
-/// The four lanes are a [`crate::lane::Lane`]: a stage written over a lane steps four
-/// sessions in them.
-impl crate::lane::Lane for F4 {
-    #[inline(always)]
-    fn splat(x: f64) -> F4 {
-        F4::splat(x)
-    }
-}
-
 /// One flag per lane (a lane that left the normal path, or one a condition holds in).
 pub type M4 = [bool; LANES];
 

@@ -12,7 +12,6 @@
 use serde::{Deserialize, Serialize};
 
 use crate::exercise::JointReference;
-use crate::lane::{zip2, Lane, V2};
 use crate::robot::Vec2;
 use rehab_wire::check::{Check, ConfigError};
 
@@ -69,16 +68,15 @@ pub struct DesiredMotion {
     pub theta_d_ddot: Vec2,
 }
 
-/// The admittance stage (eq. 19, printed or error form), over a lane ([`crate::lane`]): a
-/// session's (`f64`, the default), or the batch's four side by side.
+/// The admittance stage (eq. 19, printed or error form).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Admittance<L = f64> {
+pub struct Admittance {
     pub(crate) form: AdmittanceForm,
-    pub(crate) m_a: L,
-    pub(crate) d_a: L,
-    pub(crate) k_a: L,
+    pub(crate) m_a: f64,
+    pub(crate) d_a: f64,
+    pub(crate) k_a: f64,
     /// Printed form: (θ_d, θ̇_d). Error form: (θ_d − θ_r, θ̇_d − θ̇_r).
-    pub(crate) state: Option<(V2<L>, V2<L>)>,
+    pub(crate) state: Option<(Vec2, Vec2)>,
 }
 
 impl Admittance {
@@ -96,48 +94,29 @@ impl Admittance {
     /// Outputs (θ_d, θ̇_d, θ̈_d) at t_k and advances to t_{k+1}.
     pub fn step(&mut self, input: &AdmittanceInput, dt: f64) -> DesiredMotion {
         let r = &input.reference;
-        let [theta_r, theta_r_dot, theta_r_ddot, tau_h_hat] =
-            [r.theta_r, r.theta_r_dot, r.theta_r_ddot, input.tau_h_hat].map(|v| [v[0], v[1]]);
-        let [d, d_dot, d_ddot] =
-            self.step_lanes(&[theta_r, theta_r_dot, theta_r_ddot], &tau_h_hat, dt);
-        let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
-        DesiredMotion {
-            theta_d: v(d),
-            theta_d_dot: v(d_dot),
-            theta_d_ddot: v(d_ddot),
-        }
-    }
-}
-
-impl<L: Lane> Admittance<L> {
-    /// Eq. 19 over a lane: from the reference (θ_r, θ̇_r, θ̈_r) and τ̂_h, the desired motion
-    /// (θ_d, θ̇_d, θ̈_d) at t_k, and the state advanced to t_{k+1} (semi-implicit Euler). The
-    /// scalar stage and the batch's lanes both step it.
-    #[inline(always)]
-    pub fn step_lanes(&mut self, r: &[V2<L>; 3], tau_h_hat: &V2<L>, dt: f64) -> [V2<L>; 3] {
-        let [theta_r, theta_r_dot, theta_r_ddot] = r;
-        let zero = [L::splat(0.0); 2];
-        let (x, v) = *self.state.get_or_insert(match self.form {
-            AdmittanceForm::Printed => (*theta_r, zero),
-            AdmittanceForm::Error => (zero, [-theta_r_dot[0], -theta_r_dot[1]]),
+        let (x, v) = *self.state.get_or_insert_with(|| match self.form {
+            AdmittanceForm::Printed => (r.theta_r, Vec2::zeros()),
+            AdmittanceForm::Error => (Vec2::zeros(), -r.theta_r_dot),
         });
-        let printed = self.form == AdmittanceForm::Printed;
-        let spring = match printed {
-            true => zip2(&x, theta_r, |x, r| x - r),
-            false => x,
-        };
-        let a =
-            [0, 1].map(|j| ((tau_h_hat[j] - v[j] * self.d_a) - spring[j] * self.k_a) / self.m_a);
-        let next_x = [0, 1].map(|j| x[j] + (v[j] + a[j] * dt) * dt);
-        let next_v = [0, 1].map(|j| v[j] + a[j] * dt);
-        self.state = Some((next_x, next_v));
-        match printed {
-            true => [x, v, a],
-            false => [
-                zip2(theta_r, &x, |r, x| r + x),
-                zip2(theta_r_dot, &v, |r, v| r + v),
-                zip2(theta_r_ddot, &a, |r, a| r + a),
-            ],
+        match self.form {
+            AdmittanceForm::Printed => {
+                let a = (input.tau_h_hat - v * self.d_a - (x - r.theta_r) * self.k_a) / self.m_a;
+                self.state = Some((x + (v + a * dt) * dt, v + a * dt));
+                DesiredMotion {
+                    theta_d: x,
+                    theta_d_dot: v,
+                    theta_d_ddot: a,
+                }
+            }
+            AdmittanceForm::Error => {
+                let a = (input.tau_h_hat - v * self.d_a - x * self.k_a) / self.m_a;
+                self.state = Some((x + (v + a * dt) * dt, v + a * dt));
+                DesiredMotion {
+                    theta_d: r.theta_r + x,
+                    theta_d_dot: r.theta_r_dot + v,
+                    theta_d_ddot: r.theta_r_ddot + a,
+                }
+            }
         }
     }
 }

@@ -4,7 +4,6 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::lane::{zip2, Lane, V2};
 use crate::robot::Vec2;
 use rehab_wire::check::{Check, ConfigError};
 
@@ -46,17 +45,6 @@ impl Pd {
 
     /// `e` and `ė` are the tracking error and its rate.
     pub fn step(&self, e: &Vec2, e_dot: &Vec2) -> Vec2 {
-        let [kp, kd, e, e_dot] = [self.kp, self.kd, *e, *e_dot].map(|v| [v[0], v[1]]);
-        let [t1, t2] = pd_torque(&kp, &kd, &e, &e_dot);
-        Vec2::new(t1, t2)
+        self.kp.component_mul(e) + self.kd.component_mul(e_dot)
     }
-}
-
-/// Eq. 17 over a lane: `τ_PD = K_p e + K_d ė`, joint by joint (the scalar PD and the batch's
-/// lanes both step it).
-#[inline(always)]
-pub fn pd_torque<L: Lane>(kp: &V2<L>, kd: &V2<L>, e: &V2<L>, e_dot: &V2<L>) -> V2<L> {
-    let p = zip2(kp, e, |k, x| k * x);
-    let d = zip2(kd, e_dot, |k, x| k * x);
-    zip2(&p, &d, |p, d| p + d)
 }

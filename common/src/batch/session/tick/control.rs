@@ -5,8 +5,7 @@
 use super::{lanes_of, pair, pair_of, solve2, Estimator, Mass, TorqueLimits, P};
 use crate::batch::lanes::{F4, LANES, M4};
 use crate::batch::LaneLaw;
-use crate::control::admittance::Admittance;
-use crate::control::pd::pd_torque;
+use crate::control::admittance::AdmittanceForm;
 use crate::control::rls::RlsProjection;
 use crate::exercise::ExercisePlan;
 use crate::robot::Vec2;
@@ -46,8 +45,12 @@ pub(in crate::batch) struct Command {
 }
 
 pub(super) struct Control {
-    /// The admittance stage itself, over the lanes.
-    admittance: Admittance<F4>,
+    form: AdmittanceForm,
+    m_a: F4,
+    d_a: F4,
+    k_a: F4,
+    /// The admittance's state (x, v), once started.
+    state: Option<(P, P)>,
     kp: P,
     kd: P,
     law: Law,
@@ -218,18 +221,44 @@ impl Control {
     pub(super) fn new(sims: &[&Simulation], dt: f64) -> Control {
         let adm = |s: &Simulation| s.controller.admittance;
         Control {
-            admittance: Admittance {
-                form: sims[0].controller.admittance.form,
-                m_a: lanes_of(sims, |s| adm(s).m_a),
-                d_a: lanes_of(sims, |s| adm(s).d_a),
-                k_a: lanes_of(sims, |s| adm(s).k_a),
-                state: None,
-            },
+            form: sims[0].controller.admittance.form,
+            m_a: lanes_of(sims, |s| adm(s).m_a),
+            d_a: lanes_of(sims, |s| adm(s).d_a),
+            k_a: lanes_of(sims, |s| adm(s).k_a),
+            state: None,
             kp: pair_of(sims, |s| s.controller.pd.kp),
             kd: pair_of(sims, |s| s.controller.pd.kd),
             law: law_of(sims),
             limits: TorqueLimits::of(sims, |s| &s.controller.limits, dt),
             prev_tau: [F4::default(); 2],
+        }
+    }
+
+    /// The admittance's desired motion (θ_d, θ̇_d, θ̈_d) from the reference and τ̂_h.
+    #[inline(always)]
+    fn admittance(&mut self, r: &[P; 3], tau_h_hat: &P, dt: f64) -> [P; 3] {
+        let [theta_r, theta_r_dot, theta_r_ddot] = r;
+        let (x, v) = *self.state.get_or_insert(match self.form {
+            AdmittanceForm::Printed => (*theta_r, [F4::splat(0.0); 2]),
+            AdmittanceForm::Error => ([F4::splat(0.0); 2], [-theta_r_dot[0], -theta_r_dot[1]]),
+        });
+        let printed = self.form == AdmittanceForm::Printed;
+        let a: P = pair(|j| {
+            let spring = if printed { x[j] - theta_r[j] } else { x[j] };
+            ((tau_h_hat[j] - v[j] * self.d_a) - spring * self.k_a) / self.m_a
+        });
+        let next_x = pair(|j| x[j] + (v[j] + a[j] * dt) * dt);
+        let next_v = pair(|j| v[j] + a[j] * dt);
+        self.state = Some((next_x, next_v));
+        if printed {
+            [x, v, a]
+        } else {
+            let sum = |base: &P, add: &P| [base[0] + add[0], base[1] + add[1]];
+            [
+                sum(theta_r, &x),
+                sum(theta_r_dot, &v),
+                sum(theta_r_ddot, &a),
+            ]
         }
     }
 
@@ -247,11 +276,10 @@ impl Control {
         let reference = references(plans, tick);
         let [endpoint_r, theta_r, theta_r_dot, theta_r_ddot] = reference;
         let [theta_d, theta_d_dot, theta_d_ddot] =
-            self.admittance
-                .step_lanes(&[theta_r, theta_r_dot, theta_r_ddot], &est.tau_h_hat, dt);
+            self.admittance(&[theta_r, theta_r_dot, theta_r_ddot], &est.tau_h_hat, dt);
         let e: P = [theta_d[0] - theta[0], theta_d[1] - theta[1]];
         let e_dot: P = pair(|j| theta_d_dot[j] - est.theta_hat_dot[j]);
-        let tau_pd: P = pd_torque(&self.kp, &self.kd, &e, &e_dot);
+        let tau_pd: P = pair(|j| self.kp[j] * e[j] + self.kd[j] * e_dot[j]);
         let input = LawInput {
             e,
             e_dot,
