@@ -15,8 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::law::ControlLaw;
 pub use crate::control::law::{AccelerationFeedback, ImpedanceInput, ImpedanceOutput};
 use crate::control::pd::Pd;
-use crate::control::rls::Rls2;
-use crate::control::rls::RlsConfig;
+use crate::control::rls::{Rls2, RlsConfig};
 use crate::robot::{sin_cos, solve2, Mat2, RobotModel, Vec2};
 use rehab_wire::check::{Check, ConfigError};
 

@@ -105,7 +105,7 @@ pub const AAN_WOLBRECHT: Entry = Entry {
 };
 
 /// The shipped controllers, in the order tables and figures list them.
-/// [`crate::config::ControllerKind`]'s constants find theirs by id at compile time
+/// [`ControllerKind`]'s constants (below) find theirs by id at compile time
 /// (`index_of`), so the order is free.
 pub const BUILT_IN: [Entry; 5] = [HAIPC, HIPC, COMPLIANT_PD, AAN_EMKEN, AAN_WOLBRECHT];
 
