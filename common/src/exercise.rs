@@ -70,6 +70,28 @@ pub enum ExerciseError {
     },
 }
 
+/// The joint reference of an end-point motion (p, ṗ, p̈) at the posture `theta_r` = IK(p) whose
+/// sines and cosines are `trig`: θ̇_r = J⁻¹ṗ, θ̈_r = J⁻¹(p̈ − J̇θ̇_r), exact.
+pub fn joint_motion(
+    model: &RobotModel,
+    p: Vec2,
+    theta_r: Vec2,
+    trig: &Trig,
+    p_dot: &Vec2,
+    p_ddot: &Vec2,
+) -> JointReference {
+    let j_inv = inverse2(&model.jacobian_trig(trig));
+    let theta_r_dot = j_inv * p_dot;
+    let j_dot = model.jacobian_dot_trig(trig, &theta_r_dot);
+    let theta_r_ddot = j_inv * (p_ddot - j_dot * theta_r_dot);
+    JointReference {
+        endpoint: p,
+        theta_r,
+        theta_r_dot,
+        theta_r_ddot,
+    }
+}
+
 /// The exercise path (an ellipse) and its joint reference, from the config and the arm.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Exercise {
@@ -125,16 +147,7 @@ impl Exercise {
                 (theta, Trig::new(&theta))
             }
         };
-        let j_inv = inverse2(&self.model.jacobian_trig(&trig));
-        let theta_r_dot = j_inv * p_dot;
-        let j_dot = self.model.jacobian_dot_trig(&trig, &theta_r_dot);
-        let theta_r_ddot = j_inv * (p_ddot - j_dot * theta_r_dot);
-        JointReference {
-            endpoint: p,
-            theta_r,
-            theta_r_dot,
-            theta_r_ddot,
-        }
+        joint_motion(&self.model, p, theta_r, &trig, &p_dot, &p_ddot)
     }
 
     /// Samples the path (one period, or the session if shorter) and rejects it if any point
@@ -216,6 +229,15 @@ impl ExercisePlan {
     /// (then the two give the same reference at every tick).
     pub(crate) fn shares_lap_with(&self, other: &ExercisePlan) -> bool {
         !self.lap.is_empty() && Arc::ptr_eq(&self.lap, &other.lap)
+    }
+
+    /// Ticks in one lap (rounded when a lap is not a whole number of ticks).
+    pub fn lap_ticks(&self) -> u64 {
+        if self.lap.is_empty() {
+            (self.exercise.lap_s() / self.dt).round().max(1.0) as u64
+        } else {
+            self.lap.len() as u64
+        }
     }
 
     /// The reference of tick k (t_k = k·Δt).

@@ -50,4 +50,5 @@ pub mod safety;
 pub mod sensor;
 pub mod sim;
 pub mod stages;
+pub mod teleop;
 pub mod trial_learning;

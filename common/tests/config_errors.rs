@@ -335,3 +335,67 @@ fn bad_assist_as_needed_parameters_are_rejected_naming_the_file_and_field() {
         );
     }
 }
+
+#[test]
+fn bad_teleop_bounds_are_rejected_naming_file_field_and_rule() {
+    for (line_key, line, field, rule) in [
+        (
+            "linear_scale_m_per_s",
+            "linear_scale_m_per_s = 2.0",
+            "teleop.linear_scale_m_per_s",
+            "at most 0.5",
+        ),
+        (
+            "incoming_command_timeout_s",
+            "incoming_command_timeout_s = 0.001",
+            "teleop.incoming_command_timeout_s",
+            "five control periods",
+        ),
+        (
+            "lease_ttl_s",
+            "lease_ttl_s = 0.15",
+            "teleop.lease_ttl_s",
+            "twice",
+        ),
+        (
+            "max_jerk_m_per_s3",
+            "max_jerk_m_per_s3 = 10.0",
+            "teleop.max_jerk_m_per_s3",
+            "two control periods",
+        ),
+        (
+            "hard_stop_singularity_threshold",
+            "hard_stop_singularity_threshold = 12.0",
+            "teleop.hard_stop_singularity_threshold",
+            "lower",
+        ),
+        (
+            "overlay_fade_tau_s",
+            "overlay_fade_tau_s = nan",
+            "teleop.overlay_fade_tau_s",
+            "positive",
+        ),
+        // The workspace against the arm: a shoulder range it does not fit.
+        (
+            "joint_limits_rad",
+            "joint_limits_rad = [[-0.5, 0.5], [-1.57, 1.57]]",
+            "teleop",
+            "shoulder",
+        ),
+        // ... and against the exercise: shrunk until the ellipse lies outside it.
+        (
+            "workspace_shrink_m",
+            "workspace_shrink_m = 0.2",
+            "teleop",
+            "outside the teleop workspace",
+        ),
+    ] {
+        let s = ScratchConfig::new("teleop");
+        s.set("robot_pc.toml", line_key, line);
+        let e = error_of(&s);
+        assert!(
+            e.contains("robot_pc.toml") && e.contains(&format!("`{field}`")) && e.contains(rule),
+            "{line}: {e}"
+        );
+    }
+}

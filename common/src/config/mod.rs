@@ -40,6 +40,7 @@ pub use crate::patient::{
 pub use crate::robot::RobotConfig;
 pub use crate::safety::deadline::LoopMode;
 pub use crate::safety::LimitsConfig;
+pub use crate::teleop::TeleopConfig;
 
 /// Where the loop's processes run: CPU per stage and a real-time priority.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
@@ -111,6 +112,9 @@ pub struct RobotPcConfig {
     /// ROS 2 over rmw_zenoh, published beside the clinic's telemetry (absent: off).
     #[serde(default)]
     pub ros2: Option<Ros2Config>,
+    /// Remote guidance's bounds (absent: TELEOP.md's defaults, remote guidance off).
+    #[serde(default)]
+    pub teleop: TeleopConfig,
 }
 
 impl RobotPcConfig {
@@ -191,6 +195,7 @@ impl RobotPcConfig {
         if let Some(ros2) = &self.ros2 {
             ros2.validate(file, control_period_s)?;
         }
+        self.teleop.validate(file, control_period_s)?;
         let cpus = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);
@@ -398,7 +403,35 @@ impl SessionConfig {
             self.exercise.period_s / self.control_period_s,
         )?;
         self.validate_patient()?;
-        self.validate_path()
+        self.validate_path()?;
+        self.validate_teleop()
+    }
+
+    /// Where remote guidance is allowed, its workspace must fit the arm, the limits and the
+    /// whole exercise (the stage checks it as it is built).
+    fn validate_teleop(&self) -> Result<(), ConfigError> {
+        if !self.robot_pc.teleop.remote_guidance_allowed {
+            return Ok(());
+        }
+        let model = RobotModel::new(&self.robot);
+        let plan = crate::exercise::ExercisePlan::new(
+            Exercise::new(&self.exercise, &model),
+            self.control_period_s,
+        );
+        crate::teleop::Teleop::new(
+            &self.robot_pc.teleop,
+            &self.limits,
+            &model,
+            &plan,
+            self.control_period_s,
+        )
+        .map(|_| ())
+        .map_err(|e| {
+            Check {
+                file: &self.sources.robot_pc,
+            }
+            .err("teleop", &e.to_string())
+        })
     }
 
     fn validate_timing(&self) -> Result<(), ConfigError> {
