@@ -13,6 +13,7 @@ use crate::exercise::{Exercise, ExercisePlan};
 use crate::patient::TooManyWindows;
 use crate::plant::{Enforced, SimulatedArm, SimulatedPlant};
 use crate::robot::RobotModel;
+use crate::teleop::Teleop;
 use rehab_wire::driver::Driver;
 
 /// The plan of a session: its exercise on its arm at its control period.
@@ -61,6 +62,29 @@ pub fn controller_with_plan(
         feedback,
     };
     Controller::build(kind, &ctx, &cfg.limits)
+}
+
+/// The session's teleop stage, where its robot allows remote guidance (the config's load
+/// checked that the stage builds).
+pub fn teleop(cfg: &SessionConfig, plan: &ExercisePlan) -> Option<Teleop> {
+    let t = &cfg.robot_pc.teleop;
+    if !t.remote_guidance_allowed {
+        return None;
+    }
+    let model = RobotModel::new(&cfg.robot);
+    Teleop::new(t, &cfg.limits, &model, plan, cfg.control_period_s).ok()
+}
+
+/// The controller process's controller: the session's, its reference open to remote guidance
+/// where the robot allows it.
+pub fn guided_controller(cfg: &SessionConfig, kind: ControllerKind) -> Controller {
+    let plan = exercise_plan(cfg);
+    let guidance = teleop(cfg, &plan);
+    let c = controller_with_plan(cfg, kind, AccelerationFeedback::NominalModel, plan);
+    match guidance {
+        Some(t) => c.with_teleop(t),
+        None => c,
+    }
 }
 
 /// The session's simulated arm and virtual patient, at rest at θ_r(0).

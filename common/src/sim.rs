@@ -19,6 +19,7 @@ use crate::patient::TooManyWindows;
 use crate::plant::{PlantMode, SimulatedPlant};
 use crate::robot::RobotModel;
 use crate::sensor::AngleNoise;
+use crate::teleop::log::TeleopLog;
 use rehab_wire::samples::TickRecord;
 
 /// How a study departs from the ideal session: noise on the measured angles, and the
@@ -50,6 +51,8 @@ pub struct Simulation {
     pub(crate) ticks: u64,
     /// End the run at the first protective stop (tuning uses this to save time).
     pub stop_at_protective_stop: bool,
+    /// A remote operator's command log, fed to the controller tick by tick, and how far.
+    pub(crate) teleop_log: Option<(TeleopLog, usize)>,
 }
 
 impl Simulation {
@@ -85,7 +88,41 @@ impl Simulation {
             dt: cfg.control_period_s,
             ticks: cfg.ticks(),
             stop_at_protective_stop: false,
+            teleop_log: None,
         })
+    }
+
+    /// The session guided by a remote operator's command log (the controller as its process
+    /// runs it: open to remote guidance where the robot allows it), each input taken before
+    /// the tick it names, as the controller process takes it in lockstep.
+    pub fn with_teleop_log(
+        cfg: &SessionConfig,
+        kind: ControllerKind,
+        log: TeleopLog,
+    ) -> Result<Simulation, TooManyWindows> {
+        let mut sim = Simulation::new(cfg, kind)?;
+        sim.controller = crate::assembly::guided_controller(cfg, kind);
+        sim.teleop_log = Some((log, 0));
+        Ok(sim)
+    }
+
+    /// The controller (its teleop stage's counts, after a run).
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    /// Feeds the log's inputs due before tick `tick`.
+    fn feed_teleop(&mut self, tick: u64) {
+        let Some((log, next)) = self.teleop_log.as_mut() else {
+            return;
+        };
+        while let Some((t, input)) = log.entries.get(*next) {
+            if *t > tick {
+                break;
+            }
+            self.controller.receive_teleop(input, tick);
+            *next += 1;
+        }
     }
 
     /// The session with a [`Perturbation`]: the plant is `cfg`'s robot; the estimator and the
@@ -151,6 +188,9 @@ impl Simulation {
                     .step_sample(&noise.step(&record.joint_state), dt),
                 None => self.estimator.step_sample(&record.joint_state, dt),
             };
+            if self.teleop_log.is_some() {
+                self.feed_teleop(record.estimate.tick);
+            }
             record.command = self.controller.step_sample(&record.estimate, dt);
             self.metrics.step(&record);
             on_tick(&record, &self.metrics);

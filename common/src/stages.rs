@@ -7,6 +7,8 @@ use crate::config::{ControllerKind, SessionConfig};
 use crate::control::Controller;
 use crate::estimator::Eso;
 use crate::safety::{ControllerFault, EstimatorFault, SequenceFault};
+use crate::teleop::sample::TeleopSample;
+use crate::teleop::Verdict;
 use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 /// JointState k in, Estimate k out (the ESO, eqs. 25–28 corrected).
@@ -56,10 +58,11 @@ pub struct ControllerStage {
 }
 
 impl ControllerStage {
-    /// The session's controller of this kind (`null`: a stage that does no work).
+    /// The session's controller of this kind, open to remote guidance where the robot allows
+    /// it (`null`: a stage that does no work).
     pub fn new(cfg: &SessionConfig, kind: ControllerKind, null: bool) -> ControllerStage {
         ControllerStage {
-            controller: crate::assembly::controller(cfg, kind),
+            controller: crate::assembly::guided_controller(cfg, kind),
             dt: cfg.control_period_s,
             null,
         }
@@ -74,6 +77,17 @@ impl ControllerStage {
             };
         }
         self.controller.step_sample(est, self.dt)
+    }
+
+    /// An operator's input (from the supervisor) before tick `tick` is stepped.
+    pub fn receive_teleop(&mut self, sample: &TeleopSample, tick: u64) -> Verdict {
+        self.controller
+            .receive_teleop(&crate::teleop::sample::from_sample(sample), tick)
+    }
+
+    /// The teleop stage's counts and arbiter, where it has one.
+    pub fn teleop(&self) -> Option<&crate::teleop::Teleop> {
+        self.controller.teleop()
     }
 
     /// The fault command for the tick expected when the input broke sequence.

@@ -62,28 +62,7 @@ fn lockstep_matches_the_simulation_for(kind: ControllerKind, tag: &str, seconds:
         .run(|r| records.push(*r));
     assert_eq!(records.len(), ticks);
 
-    let csv = out.ticks();
-    assert!(csv.rows.len() >= ticks, "{} rows", csv.rows.len());
-    let mut compared = 0usize;
-    for (k, rec) in records.iter().enumerate() {
-        assert_eq!(csv.u64(k, "parts"), 7, "tick {k} incomplete in the record");
-        for (field, value) in row_fields(&TickRow::new(7, rec)) {
-            if TickRow::is_timing_field(&field) {
-                continue;
-            }
-            let got = &csv.rows[k][csv.col(&field)];
-            let same = match (got.parse::<f64>(), value.parse::<f64>()) {
-                (Ok(a), Ok(b)) => a.to_bits() == b.to_bits(),
-                _ => got == &value,
-            };
-            assert!(
-                same,
-                "{name}: tick {k} field {field}: process group {got} vs simulation {value}"
-            );
-            compared += 1;
-        }
-    }
-    assert!(compared >= ticks * 40, "{compared} values compared");
+    assert_ticks_match(&out, &records, name);
     // The arm really moved along the exercise: the comparison is not of constants.
     let swing = records
         .iter()
@@ -107,6 +86,34 @@ fn lockstep_matches_the_simulation_for(kind: ControllerKind, tag: &str, seconds:
             "{name}: τ_i stayed zero"
         );
     }
+}
+
+/// Every field of every tick of the process group's record (but the clocks') equals the
+/// in-process simulation's, to the bit.
+fn assert_ticks_match(out: &OutDir, records: &[TickRecord], name: &str) {
+    let ticks = records.len();
+    let csv = out.ticks();
+    assert!(csv.rows.len() >= ticks, "{} rows", csv.rows.len());
+    let mut compared = 0usize;
+    for (k, rec) in records.iter().enumerate() {
+        assert_eq!(csv.u64(k, "parts"), 7, "tick {k} incomplete in the record");
+        for (field, value) in row_fields(&TickRow::new(7, rec)) {
+            if TickRow::is_timing_field(&field) {
+                continue;
+            }
+            let got = &csv.rows[k][csv.col(&field)];
+            let same = match (got.parse::<f64>(), value.parse::<f64>()) {
+                (Ok(a), Ok(b)) => a.to_bits() == b.to_bits(),
+                _ => got == &value,
+            };
+            assert!(
+                same,
+                "{name}: tick {k} field {field}: process group {got} vs simulation {value}"
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared >= ticks * 40, "{compared} values compared");
 }
 
 #[test]
@@ -574,4 +581,126 @@ fn a_session_whose_zenoh_port_is_taken_runs_to_its_end_and_says_why_nothing_went
     assert_metrics_are_the_simulations(&summary, "case1", 2.0);
     assert!(out.ticks().rows.len() >= 2000);
     drop(taken);
+}
+
+/// A therapist's guidance as a command log (TELEOP.md A1.4): a lease in replace mode, a
+/// target stream at 50 Hz, a refused duplicate and a refused stranger, a jog, an explicit end,
+/// the lease lost (the shipped `lost_action` pauses: the session's resume hands back).
+fn guidance_log() -> String {
+    let mut lines = vec![r#"{"input":"grant","tick":500,"lease":7,"mode":"replace"}"#.to_string()];
+    let mut seq = 0;
+    for k in (520..2500).step_by(20) {
+        seq += 1;
+        let s = (k - 520) as f64 / 1980.0;
+        let (x, y) = (0.33 - 0.10 * s, 0.30 - 0.05 * s);
+        lines.push(format!(
+            r#"{{"input":"target","tick":{k},"lease":7,"seq":{seq},"point":[{x},{y}]}}"#
+        ));
+        if k == 1000 {
+            lines.push(format!(
+                r#"{{"input":"target","tick":{k},"lease":7,"seq":{seq},"point":[0.5,0.5]}}"#
+            ));
+            lines.push(format!(
+                r#"{{"input":"target","tick":{k},"lease":8,"seq":{},"point":[0.5,0.5]}}"#,
+                seq + 1
+            ));
+        }
+    }
+    for k in (2600..3200).step_by(20) {
+        seq += 1;
+        lines.push(format!(
+            r#"{{"input":"twist","tick":{k},"lease":7,"seq":{seq},"linear":[0.0,0.03,0.0]}}"#
+        ));
+    }
+    seq += 1;
+    lines.push(format!(
+        r#"{{"input":"end","tick":3200,"lease":7,"seq":{seq}}}"#
+    ));
+    lines.push(r#"{"input":"lease_ended","tick":3400,"reason":"expired"}"#.into());
+    lines.push(r#"{"input":"hand_back","tick":3600}"#.into());
+    lines.join("\n")
+}
+
+#[test]
+fn a_command_log_guides_the_process_group_bit_identically_to_the_simulation() {
+    let _one_at_a_time = realtime_lock();
+    let prefix = Prefix::new("tlg");
+    let out = OutDir::new("tlg");
+    let log_path = out.0.join("guidance.jsonl");
+    std::fs::create_dir_all(&out.0).unwrap();
+    std::fs::write(&log_path, guidance_log()).unwrap();
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &[
+            "--mode".as_ref(),
+            "lockstep".as_ref(),
+            "--seconds".as_ref(),
+            "8".as_ref(),
+            "--teleop-log".as_ref(),
+            log_path.as_os_str(),
+        ],
+    ));
+    assert!(
+        o.status.success(),
+        "launch failed: {}\n{}",
+        stdout(&o),
+        stderr(&o)
+    );
+
+    let mut cfg = SessionConfig::load(&session("case1")).unwrap();
+    cfg.duration_s = 8.0;
+    cfg.validate().unwrap();
+    let log = rehab_common::teleop::log::TeleopLog::parse(&guidance_log()).unwrap();
+    let mut sim = Simulation::with_teleop_log(&cfg, cfg.controller, log).unwrap();
+    let mut records: Vec<TickRecord> = Vec::new();
+    sim.run(|r| records.push(*r));
+    assert_ticks_match(&out, &records, "guided");
+
+    // The guidance acted: every state of the stream was passed, the hand was taken off the
+    // exercise by centimetres, and given back.
+    use rehab_common::teleop::TeleopState as S;
+    let states: Vec<u8> = records.iter().map(|r| r.command.teleop_state).collect();
+    for s in [
+        S::Idle,
+        S::Leased,
+        S::Active,
+        S::Holding,
+        S::Lost,
+        S::HandingBack,
+    ] {
+        assert!(states.contains(&(s as u8)), "never {s:?}");
+    }
+    assert_eq!(
+        *states.last().unwrap(),
+        S::Idle as u8,
+        "handed back by the end"
+    );
+    let plan = rehab_common::assembly::exercise_plan(&cfg);
+    let off = records
+        .iter()
+        .map(|r| {
+            let p = r.command.endpoint_r;
+            let e = plan.at(r.command.tick).endpoint;
+            ((p[0] - e[0]).powi(2) + (p[1] - e[1]).powi(2)).sqrt()
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        off > 0.02,
+        "the reference left the exercise by only {off} m"
+    );
+    let t = sim.controller().teleop().unwrap();
+    use rehab_common::teleop::Rejection as R;
+    assert_eq!(
+        (
+            t.arbiter().rejections.of(R::OldSeq),
+            t.arbiter().rejections.of(R::WrongLease)
+        ),
+        (1, 1)
+    );
+    // No protective stop from any of it.
+    assert!(records
+        .iter()
+        .all(|r| r.joint_state.plant_mode != rehab_common::samples::PLANT_PROTECTIVE_STOP));
 }

@@ -42,6 +42,7 @@ pub mod rls;
 use crate::exercise::{ExercisePlan, JointReference};
 use crate::robot::Vec2;
 use crate::safety::{ControllerFault, EstimatorFault, LimitFlags, Limits, LimitsConfig};
+use crate::teleop::{Teleop, TeleopInput, TeleopOutput, Verdict};
 use admittance::{Admittance, AdmittanceInput, DesiredMotion};
 use entry::LawContext;
 use law::{ControlLaw, DesiredMotionSource};
@@ -80,6 +81,8 @@ pub struct ControllerOutput {
     pub limits: LimitFlags,
     /// What was wrong with the input or the output (the plant then stops).
     pub fault: Option<ControllerFault>,
+    /// What remote guidance did to the reference, where the controller has a teleop stage.
+    pub teleop: Option<TeleopOutput>,
 }
 
 /// A controller (HIPC or HAIPC): admittance → PD + impedance → the safety shaping.
@@ -92,6 +95,8 @@ pub struct Controller {
     pub(crate) law: Box<dyn ControlLaw>,
     pub(crate) limits: Limits,
     pub(crate) prev_tau: Vec2,
+    /// Remote guidance of the reference (the controller process's; none in studies).
+    pub(crate) teleop: Option<Box<Teleop>>,
 }
 
 impl Controller {
@@ -108,6 +113,42 @@ impl Controller {
             law: (kind.entry().build)(ctx),
             limits: Limits::new(limits),
             prev_tau: Vec2::zeros(),
+            teleop: None,
+        }
+    }
+
+    /// The same controller with remote guidance of its reference (TELEOP.md T1): the stage's
+    /// reference replaces the exercise's, or offsets it.
+    pub fn with_teleop(mut self, teleop: Teleop) -> Controller {
+        self.teleop = Some(Box::new(teleop));
+        self
+    }
+
+    /// The teleop stage, if it has one.
+    pub fn teleop(&self) -> Option<&Teleop> {
+        self.teleop.as_deref()
+    }
+
+    /// Takes an operator's input before tick `tick` is stepped; without a teleop stage every
+    /// command is refused as not allowed.
+    pub fn receive_teleop(&mut self, input: &TeleopInput, tick: u64) -> Verdict {
+        match (self.teleop.as_mut(), input) {
+            (Some(t), _) => t.receive(input, tick),
+            (None, TeleopInput::Command(_)) => {
+                Verdict::Rejected(crate::teleop::Rejection::RemoteGuidanceNotAllowed)
+            }
+            (None, _) => Verdict::Noted,
+        }
+    }
+
+    /// The reference of tick k: the exercise's, or the teleop stage's.
+    fn reference(&mut self, tick: u64, dt: f64) -> (JointReference, Option<TeleopOutput>) {
+        match self.teleop.as_mut() {
+            None => (self.plan.at(tick), None),
+            Some(t) => {
+                let out = t.step(&self.plan, tick, dt);
+                (out.reference, Some(out))
+            }
         }
     }
 
@@ -127,10 +168,13 @@ impl Controller {
         } else {
             None
         };
-        let reference = self.plan.at(x.tick);
+        let (reference, teleop) = self.reference(x.tick, dt);
         if let Some(fault) = fault {
             // Do not feed NaN into the stages' memory; command zero and let the plant stop.
-            return self.faulted(reference, fault);
+            return ControllerOutput {
+                teleop,
+                ..self.faulted(reference, fault)
+            };
         }
         let desired = match self.kind.entry().desired {
             DesiredMotionSource::Admittance => self.admittance.step(
@@ -173,6 +217,7 @@ impl Controller {
             impedance,
             limits,
             fault: None,
+            teleop,
         }
     }
 
@@ -196,6 +241,7 @@ impl Controller {
             },
             limits: LimitFlags::default(),
             fault: Some(fault),
+            teleop: None,
         }
     }
 
@@ -247,7 +293,10 @@ impl Controller {
             k_hat: a(&out.impedance.k_hat),
             limit_flags: out.limits.0,
             fault: out.fault.map_or(0, ControllerFault::code),
-            _reserved: [0; 6],
+            teleop_state: out.teleop.map_or(0, |t| t.state as u8),
+            teleop_status: out.teleop.map_or(0, |t| t.status as i8),
+            teleop_flags: out.teleop.map_or(0, |t| t.flags),
+            _reserved: [0; 3],
         }
     }
 }

@@ -14,6 +14,7 @@
 //! - [`commands`]: a clinician's command, the therapy plan it carries, the robot's answer;
 //! - [`report`]: the figures a session reports (its metrics, each movement's measures);
 //! - [`ros2`]: robot_pc's `[ros2]` section (how the session is published to ROS 2);
+//! - [`teleop`]: a remote operator's input as the supervisor hands it to the controller;
 //! - [`faults`]: the fault tests' injection plans (off unless a test asks).
 //!
 //! Cargo keeps it at the bottom: it depends on no crate of the workspace.
@@ -31,3 +32,4 @@ pub mod report;
 pub mod ros2;
 pub mod samples;
 pub mod session;
+pub mod teleop;

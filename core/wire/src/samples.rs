@@ -170,8 +170,15 @@ pub struct TorqueCommand {
     pub limit_flags: u8,
     /// 0, or a [`crate::codes::ControllerFault`] code: the plant must stop.
     pub fault: u8,
+    /// Remote guidance's state (`rehab_common::teleop::TeleopState` code; 0: idle, the
+    /// exercise's reference).
+    pub teleop_state: u8,
+    /// MoveIt Servo's status code of the teleop shaper (0: no warning).
+    pub teleop_status: i8,
+    /// What shaped the operator's reference this tick (`rehab_common::teleop::stage::flags`).
+    pub teleop_flags: u8,
     /// Zero padding to the 8-byte layout.
-    pub _reserved: [u8; 6],
+    pub _reserved: [u8; 3],
 }
 
 impl TorqueCommand {
@@ -195,6 +202,8 @@ pub mod services {
     pub const SUPERVISOR: &str = "rehab/supervisor";
     /// Every stage's [`StageStatus`] reports.
     pub const STATUS: &str = "rehab/status";
+    /// Remote guidance, supervisor → controller ([`crate::teleop::TeleopSample`]).
+    pub const TELEOP: &str = "rehab/teleop";
 }
 
 /// Everything one tick produced, as the supervisor and the in-process simulation record it.
@@ -439,6 +448,12 @@ pub struct TickRow {
     pub cmd_limit_flags: u8,
     /// [`TorqueCommand::fault`].
     pub fault: u8,
+    /// [`TorqueCommand::teleop_state`].
+    pub teleop_state: u8,
+    /// [`TorqueCommand::teleop_status`].
+    pub teleop_status: i8,
+    /// [`TorqueCommand::teleop_flags`].
+    pub teleop_flags: u8,
 }
 
 impl TickRow {
@@ -506,6 +521,9 @@ impl TickRow {
             k_hat2: c.k_hat[1],
             cmd_limit_flags: c.limit_flags,
             fault: c.fault,
+            teleop_state: c.teleop_state,
+            teleop_status: c.teleop_status,
+            teleop_flags: c.teleop_flags,
         }
     }
 

@@ -1,18 +1,54 @@
 //! The controller process: Estimate of tick k in, HAIPC or HIPC (from the session config),
 //! TorqueCommand of tick k out, already shaped by the limits. Woken by the Estimate event.
+//! Remote guidance reaches it from the supervisor ([`ipc::TELEOP`]), read before each tick: an
+//! input marked with a tick (a lockstep command log, sent whole before the start) waits for it;
+//! any other is taken at the next tick.
 
 // Others build on this crate: every public item says what it is.
 #![deny(missing_docs)]
 
+use std::collections::VecDeque;
+
 use rehab_common::samples::{Estimate, Stage};
 use rehab_common::stages::ControllerStage;
+use rehab_common::teleop::sample::TeleopSample;
+use rehab_common::teleop::Verdict;
 use rehab_ipc as ipc;
 use rehab_ipc::stage::{exit_on_error, init_logging, relay, StageContext};
+use rehab_ipc::Inbox;
 
 /// The process: its logging, then its loop until the session ends (the exit code says how).
 pub fn main() -> std::process::ExitCode {
     init_logging();
     exit_on_error(Stage::Controller, run())
+}
+
+/// The operator's inputs between the supervisor and the stage: those waiting for their tick.
+struct Guidance {
+    inbox: Inbox<TeleopSample>,
+    pending: VecDeque<TeleopSample>,
+    refused: u64,
+}
+
+impl Guidance {
+    /// Hands the stage every input due before tick `tick`.
+    fn feed(&mut self, stage: &mut ControllerStage, tick: u64) {
+        let pending = &mut self.pending;
+        if let Err(e) = self.inbox.drain(|s| pending.push_back(s)) {
+            tracing::warn!("teleop inbox: {e:#}");
+        }
+        while let Some(s) = self.pending.front() {
+            if s.apply_tick > tick {
+                break;
+            }
+            let s = *s;
+            self.pending.pop_front();
+            if let Verdict::Rejected(r) = stage.receive_teleop(&s, tick) {
+                self.refused += 1;
+                tracing::debug!("teleop command seq {} refused: {}", s.seq, r.name());
+            }
+        }
+    }
 }
 
 fn run() -> anyhow::Result<()> {
@@ -24,11 +60,33 @@ fn run() -> anyhow::Result<()> {
         ctx.cfg.controller,
         ctx.args.null,
     ));
-    relay(
+    let guidance = std::cell::RefCell::new(Guidance {
+        inbox: Inbox::open_unwoken(&ctx.node, ipc::TELEOP, ipc::TELEOP_BUFFER)?,
+        pending: VecDeque::new(),
+        refused: 0,
+    });
+    let result = relay(
         &ctx,
         ipc::ESTIMATE,
         ipc::TORQUE_COMMAND,
-        |est: &Estimate| stage.borrow_mut().step(est),
+        |est: &Estimate| {
+            let mut stage = stage.borrow_mut();
+            guidance.borrow_mut().feed(&mut stage, est.tick);
+            stage.step(est)
+        },
         |tick, fault| stage.borrow_mut().out_of_sequence(tick, fault),
-    )
+    );
+    if let Some(t) = stage.borrow().teleop() {
+        let a = t.arbiter();
+        tracing::info!(
+            "teleop: {} commands applied, {} refused; {} stale, {} ended, {} lost, {} hand-backs",
+            a.accepted,
+            a.rejections.total(),
+            t.counts.stale,
+            t.counts.ended,
+            t.counts.lost,
+            t.counts.hand_backs
+        );
+    }
+    result
 }

@@ -6,6 +6,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 use rehab_common::samples::{Estimate, JointState, StageStatus, SupervisorCommand, TorqueCommand};
+use rehab_common::teleop::sample::TeleopSample;
 
 /// A sample of the control core in shared memory.
 #[repr(transparent)]
@@ -31,4 +32,5 @@ zero_copy! {
     TorqueCommand => "rehab::TorqueCommand",
     SupervisorCommand => "rehab::SupervisorCommand",
     StageStatus => "rehab::StageStatus",
+    TeleopSample => "rehab::TeleopSample",
 }

@@ -25,6 +25,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use nix::poll::{PollFd, PollFlags};
 use rehab_common::samples::{Estimate, JointState, StageStatus, SupervisorCommand, TorqueCommand};
+use rehab_common::teleop::sample::TeleopSample;
 
 use crate::shm::Shm;
 
@@ -36,7 +37,7 @@ pub type GroupConfig = Config;
 pub type GroupNode = Node<Svc>;
 
 pub use rehab_common::samples::services::{
-    ESTIMATE, JOINT_STATE, STATUS, SUPERVISOR, TORQUE_COMMAND,
+    ESTIMATE, JOINT_STATE, STATUS, SUPERVISOR, TELEOP, TORQUE_COMMAND,
 };
 
 /// Subscribers per data topic: the next stage, the supervisor, and two observers (tests, tools).
@@ -44,6 +45,8 @@ const MAX_SUBSCRIBERS: usize = 4;
 /// The supervisor records every tick; its buffer absorbs a scheduling hiccup of this many ticks.
 pub const RECORDER_BUFFER: usize = 2048;
 const MAX_NODES: usize = 12;
+/// The controller's teleop inbox holds a whole lockstep command log (sent before the start).
+pub const TELEOP_BUFFER: usize = rehab_common::teleop::log::MAX_LOG_ENTRIES;
 
 /// The iceoryx2 configuration of one group: everything lives under `prefix`.
 pub fn group_config(prefix: &str) -> anyhow::Result<Config> {
@@ -108,13 +111,14 @@ pub fn dead_nodes(config: &Config) -> Vec<String> {
 /// whole session.
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, Shm<T>, ()>;
 
-/// The five sample services of a group, one per sample type.
+/// The six sample services of a group, one per sample type.
 type SampleServices = (
     PubSub<JointState>,
     PubSub<Estimate>,
     PubSub<TorqueCommand>,
     PubSub<SupervisorCommand>,
     PubSub<StageStatus>,
+    PubSub<TeleopSample>,
 );
 
 /// Every service of a group, created by the supervisor and kept open for the session.
@@ -131,11 +135,24 @@ fn create_topic<T: std::fmt::Debug + 'static>(
 where
     Shm<T>: ZeroCopySend,
 {
+    create_topic_sized(node, name, publishers, MAX_SUBSCRIBERS, RECORDER_BUFFER)
+}
+
+fn create_topic_sized<T: std::fmt::Debug + 'static>(
+    node: &Node<Svc>,
+    name: &str,
+    publishers: usize,
+    subscribers: usize,
+    buffer: usize,
+) -> anyhow::Result<PubSub<T>>
+where
+    Shm<T>: ZeroCopySend,
+{
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<Shm<T>>()
         .max_publishers(publishers)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .subscriber_max_buffer_size(RECORDER_BUFFER)
+        .max_subscribers(subscribers)
+        .subscriber_max_buffer_size(buffer)
         .history_size(0)
         // With overflow off, a stalled subscriber would block the publisher (LIBRARY-NOTES).
         .enable_safe_overflow(true)
@@ -171,6 +188,8 @@ impl GroupServices {
             create_topic::<TorqueCommand>(node, TORQUE_COMMAND, 1)?,
             create_topic::<SupervisorCommand>(node, SUPERVISOR, 1)?,
             create_topic::<StageStatus>(node, STATUS, 4)?,
+            // The controller and one observer.
+            create_topic_sized::<TeleopSample>(node, TELEOP, 1, 2, TELEOP_BUFFER)?,
         );
         let events = vec![
             create_event(node, JOINT_STATE, 1)?,
@@ -178,6 +197,7 @@ impl GroupServices {
             create_event(node, TORQUE_COMMAND, 1)?,
             create_event(node, SUPERVISOR, 1)?,
             create_event(node, STATUS, 4)?,
+            create_event(node, TELEOP, 1)?,
         ];
         Ok(GroupServices {
             _pubsub: pubsub,

@@ -251,6 +251,16 @@ impl CdrField for u8 {
     }
 }
 
+impl CdrField for i8 {
+    const ROS_TYPE: &'static str = "int8";
+    fn write(&self, w: &mut CdrWriter) {
+        w.u8(*self as u8)
+    }
+    fn read(r: &mut CdrReader) -> Result<Self, CdrError> {
+        r.u8().map(|b| b as i8)
+    }
+}
+
 impl CdrField for u16 {
     const ROS_TYPE: &'static str = "uint16";
     fn write(&self, w: &mut CdrWriter) {

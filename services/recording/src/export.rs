@@ -150,7 +150,10 @@ mod tests {
             h.starts_with("parts,tick,js_timestamp_ns,theta1,theta2"),
             "{h}"
         );
-        assert!(h.ends_with(",cmd_limit_flags,fault"), "{h}");
+        assert!(
+            h.ends_with(",cmd_limit_flags,fault,teleop_state,teleop_status,teleop_flags"),
+            "{h}"
+        );
     }
 
     #[test]

@@ -86,6 +86,9 @@ cdr_record!(
         k_hat,
         limit_flags,
         fault,
+        teleop_state,
+        teleop_status,
+        teleop_flags,
     ]
 );
 

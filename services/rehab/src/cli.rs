@@ -254,6 +254,10 @@ pub struct SimArgs {
     pub controllers_file: Option<PathBuf>,
     #[command(flatten)]
     pub perturb: PerturbationArgs,
+    /// A remote operator's command log (JSON lines, `rehab_common::teleop::log`) guiding the
+    /// session; the same log in `rehab launch --mode lockstep` gives the same ticks.
+    #[arg(long)]
+    pub teleop_log: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -302,6 +306,10 @@ pub struct LaunchArgs {
     /// recording and telemetry.
     #[arg(long)]
     pub patient_id: Option<String>,
+    /// Lockstep only: a remote operator's command log replayed into the controller, each
+    /// input before the tick it names (bit-identical to `rehab sim --teleop-log`).
+    #[arg(long)]
+    pub teleop_log: Option<PathBuf>,
     /// Replaces the session's robot_pc file: the same session through another driver, e.g.
     /// `config/robot_pc.cia402-sim.toml` (the bench-top robot: CiA 402 drives, simulated).
     #[arg(long)]

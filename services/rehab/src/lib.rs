@@ -105,6 +105,7 @@ pub fn main() {
                 a.controller,
                 a.out,
                 &p,
+                a.teleop_log.as_deref(),
             )
         }),
         Command::Sweep(a) => sweep::run(&a),

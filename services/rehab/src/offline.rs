@@ -32,6 +32,37 @@ fn run(
     Ok((metrics, records))
 }
 
+/// The session guided by a remote operator's command log (no perturbation: the log replays
+/// the process group's lockstep run).
+fn guided(
+    cfg: &SessionConfig,
+    kind: ControllerKind,
+    p: &Perturbation,
+    log: &Path,
+) -> anyhow::Result<(SessionMetrics, Vec<TickRecord>)> {
+    if *p != Perturbation::default() {
+        anyhow::bail!("--teleop-log replays the process group's session: no perturbation with it");
+    }
+    let log = rehab_common::teleop::log::TeleopLog::load(log)
+        .map_err(|e| anyhow::anyhow!("--teleop-log: {e}"))?;
+    let mut sim = Simulation::with_teleop_log(cfg, kind, log)?;
+    let mut records = Vec::with_capacity(sim.ticks() as usize);
+    let metrics = sim.run(|r| records.push(*r));
+    if let Some(t) = sim.controller().teleop() {
+        let a = t.arbiter();
+        println!(
+            "teleop: {} commands applied, {} refused; {} stale, {} ended, {} lost, {} hand-backs",
+            a.accepted,
+            a.rejections.total(),
+            t.counts.stale,
+            t.counts.ended,
+            t.counts.lost,
+            t.counts.hand_backs
+        );
+    }
+    Ok((metrics, records))
+}
+
 fn out_dir(cfg: &SessionConfig, out: Option<PathBuf>) -> anyhow::Result<PathBuf> {
     let dir = out.unwrap_or_else(|| PathBuf::from("out").join(&cfg.name));
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -228,11 +259,15 @@ pub fn sim(
     controller: Option<ControllerKind>,
     out: Option<PathBuf>,
     p: &Perturbation,
+    teleop_log: Option<&Path>,
 ) -> anyhow::Result<()> {
     let cfg = load(session, controllers)?;
     let kind = controller.unwrap_or(cfg.controller);
     let dir = out_dir(&cfg, out)?;
-    let (m, rec) = run(&cfg, kind, p)?;
+    let (m, rec) = match teleop_log {
+        None => run(&cfg, kind, p)?,
+        Some(path) => guided(&cfg, kind, p, path)?,
+    };
     println!(
         "{} on `{}` ({}):",
         kind.name(),

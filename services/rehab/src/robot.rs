@@ -25,6 +25,7 @@ pub fn launch(a: LaunchArgs) -> anyhow::Result<()> {
         patient_id: a.patient_id,
         robot_pc: a.robot_pc,
         drive_sim_args: a.drive_sim_arg,
+        teleop_log: a.teleop_log,
         ..Default::default()
     };
     let report = supervisor::launch(&opts)?;

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{anyhow, Context};
+use anyhow::{anyhow, bail, Context};
 use rehab_common::config::{
     validate_identifier_str, ControllerKind, LoopMode, PlacementConfig, SessionConfig,
 };
@@ -14,6 +14,8 @@ use rehab_common::samples::{
     Estimate, JointState, Stage, StageStatus, SupervisorCommand, TorqueCommand,
 };
 use rehab_common::session::SessionState;
+use rehab_common::teleop::log::TeleopLog;
+use rehab_common::teleop::sample::TeleopSample;
 use rehab_ipc::placement::apply_placement;
 use rehab_ipc::stage::load_session;
 use rehab_ipc::{self as ipc, GroupServices, Inbox, Termination, Topic};
@@ -72,6 +74,8 @@ pub struct LaunchOptions {
     pub drive_sim_args: Vec<String>,
     /// Adds (or replaces) robot_pc's `[ros2]` table: the session also published to ROS 2.
     pub ros2: Option<rehab_common::config::Ros2Config>,
+    /// A remote operator's command log to replay (lockstep).
+    pub teleop_log: Option<PathBuf>,
 }
 
 /// What a session daemon (`rehab serve`) shares with the session it runs: the clinician may
@@ -111,6 +115,9 @@ pub struct SessionPlan {
     /// A fault test's injection: the stage and its plan (checked against the stage's output).
     pub injected_fault: Option<String>,
     fault_stage: Option<(Stage, String)>,
+    /// A remote operator's command log, handed to the controller whole before the start
+    /// (lockstep only: each input waits there for its tick).
+    pub teleop_log: Option<TeleopLog>,
 }
 
 /// `STAGE=KIND[:FIELD]@TICK`, the plan checked against the fields of that stage's output.
@@ -156,6 +163,13 @@ impl SessionPlan {
         if let Some((stage, plan)) = &fault_stage {
             warn!("FAULT TEST: stage `{}` will inject {plan}", stage.name());
         }
+        let teleop_log = match &opts.teleop_log {
+            None => None,
+            Some(_) if mode != LoopMode::Lockstep => {
+                bail!("--teleop-log: a command log replays in lockstep only (--mode lockstep)")
+            }
+            Some(path) => Some(TeleopLog::load(path).map_err(|e| anyhow!("--teleop-log: {e}"))?),
+        };
         let binaries = stage_binaries()?;
         let out_dir = opts
             .out
@@ -189,6 +203,7 @@ impl SessionPlan {
             termination,
             injected_fault: opts.inject_fault.clone(),
             fault_stage,
+            teleop_log,
             cfg,
         })
     }
@@ -293,6 +308,8 @@ pub struct Group {
     pub cmd_in: Inbox<TorqueCommand>,
     /// Every stage's status.
     pub status_in: Inbox<StageStatus>,
+    /// Remote guidance to the controller.
+    pub teleop: Topic<TeleopSample>,
     /// The group's iceoryx2 configuration (its prefix).
     pub config: ipc::GroupConfig,
     _services: GroupServices,
@@ -318,6 +335,7 @@ impl Group {
             est_in: Inbox::open_unwoken(&node, ipc::ESTIMATE, buffer)?,
             cmd_in: Inbox::open_unwoken(&node, ipc::TORQUE_COMMAND, buffer)?,
             status_in: Inbox::open(&node, ipc::STATUS, 64)?,
+            teleop: Topic::open(&node, ipc::TELEOP)?,
             config,
             _services: services,
             _node: node,

@@ -194,6 +194,27 @@ impl<'a> Watch<'a> {
         });
     }
 
+    /// A lockstep command log, whole, before the start: every stage has its ports open, and the
+    /// controller's inbox holds it all; each input waits there for its tick.
+    fn send_teleop_log(&mut self) {
+        let Some(log) = &self.plan.teleop_log else {
+            return;
+        };
+        let now = now_ns();
+        for (tick, input) in &log.entries {
+            let mut s = rehab_common::teleop::sample::to_sample(input);
+            s.apply_tick = *tick;
+            s.t_robot_ns = now;
+            if let Err(e) = self.group.teleop.send(s) {
+                warn!("the command log's input for tick {tick} was not sent: {e:#}");
+            }
+        }
+        info!(
+            "sent a command log of {} inputs to the controller",
+            log.entries.len()
+        );
+    }
+
     /// Passes until the session ends.
     pub fn run(&mut self) -> anyhow::Result<()> {
         while !self.session.state().is_terminal() {
@@ -514,6 +535,7 @@ impl<'a> Watch<'a> {
             }
             self.session
                 .go(SessionState::Ready, TransitionReason::StagesReady, 0);
+            self.send_teleop_log();
             self.send(SupervisorOrder::Start);
             self.active_since = now_ns();
             self.session

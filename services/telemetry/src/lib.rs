@@ -15,6 +15,7 @@
 pub mod events;
 pub mod link;
 pub mod ros2;
+pub mod teleop;
 pub mod wire;
 
 use anyhow::anyhow;
