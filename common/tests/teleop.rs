@@ -1090,3 +1090,70 @@ fn a_reordered_command_is_never_applied() {
         "applied in order only"
     );
 }
+
+#[test]
+fn random_guidance_of_the_closed_loop_never_causes_a_protective_stop() {
+    // A1.1's second half and A2.3: the same abuse through the whole loop (the simulated arm,
+    // its patient, the ESO, HAIPC, the plant's limits): 200 sessions of 4 s, no protective
+    // stop, no controller fault, every command applied or refused.
+    use rehab_common::samples::PLANT_PROTECTIVE_STOP;
+    use rehab_common::sim::Simulation;
+    use rehab_common::teleop::log::TeleopLog;
+    let mut cfg = session();
+    cfg.duration_s = 4.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(0x00c1_05ed);
+    let (mut guided_ticks, mut applied) = (0u64, 0u64);
+    for _ in 0..200 {
+        let mut entries = Vec::new();
+        let (mut lease, mut seq) = (0, 0);
+        let mut held: Option<TeleopInput> = None;
+        for tick in 0..4000u64 {
+            if rng.gen_range(0..100) >= 5 {
+                continue;
+            }
+            let fresh = random_input(&mut rng, lease, &mut seq);
+            let input = match (rng.gen_range(0..10) < 7, held) {
+                (true, Some(TeleopInput::Command(mut c))) => {
+                    seq += 1;
+                    c.seq = seq;
+                    c.lease = lease;
+                    TeleopInput::Command(c)
+                }
+                _ => fresh,
+            };
+            if let TeleopInput::Grant(g) = input {
+                lease = g.lease;
+                seq = 0;
+            }
+            if matches!(
+                input,
+                TeleopInput::Command(TeleopCommand {
+                    motion: Motion::Twist { .. } | Motion::Target { .. },
+                    ..
+                })
+            ) {
+                held = Some(input);
+            }
+            entries.push((tick, input));
+        }
+        let mut sim =
+            Simulation::with_teleop_log(&cfg, cfg.controller, TeleopLog { entries }).unwrap();
+        let mut stops = 0;
+        let mut faults = 0;
+        sim.run(|r| {
+            stops += (r.joint_state.plant_mode == PLANT_PROTECTIVE_STOP) as u32;
+            faults += (r.command.fault != 0) as u32;
+            guided_ticks += (r.command.teleop_state >= 2) as u64;
+        });
+        assert_eq!(
+            (stops, faults),
+            (0, 0),
+            "a protective stop or a fault under guidance"
+        );
+        applied += sim.controller().teleop().unwrap().arbiter().accepted;
+    }
+    assert!(
+        guided_ticks > 100_000 && applied > 1000,
+        "{guided_ticks} guided ticks, {applied} commands applied"
+    );
+}
