@@ -6,7 +6,7 @@
 
 use crate::config::ControllerKind;
 pub use rehab_wire::commands::{
-    ClinicianCommand, CommandReply, ControllerId, TherapyPlan, MAX_COMMAND_BYTES,
+    ClinicianCommand, CommandReply, ControllerId, TeleopMode, TherapyPlan, MAX_COMMAND_BYTES,
     MAX_PLAN_DURATION_S,
 };
 use rehab_wire::session::SessionState;
@@ -79,6 +79,29 @@ pub enum Effect {
         /// The controller.
         controller: ControllerKind,
     },
+    /// A lease request for remote guidance: the supervisor's lease table answers it (the reply
+    /// then says granted or refused, and why).
+    Teleop(TeleopRequest),
+}
+
+/// A lease request, as the supervisor's lease table takes it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TeleopRequest {
+    /// Acquire (or take over, with `force`, from a lower role).
+    Acquire {
+        /// The operator.
+        operator: String,
+        /// Their role's name.
+        role: String,
+        /// The mode.
+        mode: TeleopMode,
+        /// Take over.
+        force: bool,
+    },
+    /// Renew this lease.
+    Renew(u64),
+    /// Release this lease.
+    Release(u64),
 }
 
 /// The decision: accepted with an effect, or rejected; the reason in words either way.
@@ -118,6 +141,7 @@ impl Decision {
             accepted: self.accepted(),
             reason: self.reason.clone(),
             state: self.next_state.unwrap_or(state),
+            lease: None,
         }
     }
 }
@@ -192,6 +216,40 @@ pub fn decide(cmd: &ClinicianCommand, ctx: &CommandContext) -> Decision {
             "unknown session `{session}`; this robot offers: {}",
             ctx.offered.join(", ")
         )),
+        (C::TeleopAcquire { .. }, Some((_, S::Active))) => Decision::accept(
+            Effect::Teleop(teleop_request(cmd)),
+            "remote guidance asked",
+            None,
+        ),
+        (C::TeleopAcquire { .. }, Some((_, s))) => {
+            Decision::reject(format!("remote guidance needs an active session ({s:?})"))
+        }
+        (C::TeleopRenew { .. } | C::TeleopRelease { .. }, Some(_)) => {
+            Decision::accept(Effect::Teleop(teleop_request(cmd)), "lease request", None)
+        }
+        (C::TeleopAcquire { .. } | C::TeleopRenew { .. } | C::TeleopRelease { .. }, None) => {
+            Decision::reject("no session is running (Idle): remote guidance needs one")
+        }
+    }
+}
+
+fn teleop_request(cmd: &ClinicianCommand) -> TeleopRequest {
+    match cmd {
+        ClinicianCommand::TeleopAcquire {
+            operator,
+            role,
+            mode,
+            force,
+        } => TeleopRequest::Acquire {
+            operator: operator.clone(),
+            role: role.clone(),
+            mode: *mode,
+            force: *force,
+        },
+        ClinicianCommand::TeleopRenew { lease } => TeleopRequest::Renew(*lease),
+        ClinicianCommand::TeleopRelease { lease } => TeleopRequest::Release(*lease),
+        // Only the three lease commands come here.
+        _ => TeleopRequest::Renew(0),
     }
 }
 
@@ -342,5 +400,28 @@ mod tests {
                 "{d:?}"
             );
         }
+    }
+
+    #[test]
+    fn remote_guidance_needs_an_active_session() {
+        let acquire = ClinicianCommand::parse(
+            br#"{"command":"teleop_acquire","operator":"ana","role":"therapist","mode":"overlay"}"#,
+        )
+        .unwrap();
+        assert!(decide(&acquire, &running(SessionState::Active)).accepted());
+        assert!(!decide(&acquire, &running(SessionState::Paused)).accepted());
+        let idle = CommandContext {
+            running: None,
+            offered: &[],
+            daemon: true,
+        };
+        assert!(decide(&acquire, &idle)
+            .reason
+            .contains("no session is running"));
+        let release = ClinicianCommand::TeleopRelease { lease: 3 };
+        assert_eq!(
+            decide(&release, &running(SessionState::Paused)).effect,
+            Some(Effect::Teleop(TeleopRequest::Release(3)))
+        );
     }
 }

@@ -1042,3 +1042,75 @@ fn frames_are_the_tick(
         s.tick
     );
 }
+
+/// A remote operator that is not ours (`tests/python/teleop_native.py`: the `eclipse-zenoh`
+/// package, CDR by `struct`) takes the lease, guides the hand to a target over the native key
+/// `rehab/<robot>/teleop/cmd`, and releases it (TELEOP.md T7, T10): the hand reaches the
+/// target, a second operator is refused by name, a stranger's commands and one without its
+/// attachment are never applied, the release hands back to the exercise, and nothing stops.
+#[test]
+fn a_python_operator_guides_the_arm_over_the_native_teleop_key() {
+    with_retries("native_teleop", native_teleop);
+}
+
+fn native_teleop(attempt: &str) -> Result<(), String> {
+    let robot = robot_id(&format!("tn{attempt}"));
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let (x, y) = (0.20, 0.27);
+    let client = PythonClient::start("teleop_native.py", &[&robot, &listen, "20", "0.20", "0.27"]);
+    let prefix = Prefix::new(&format!("ztn{attempt}"));
+    let dir = OutDir::new(&format!("ztn{attempt}"));
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &dir,
+        &telemetry_args("10", &robot, &listen),
+    ));
+    stopped_by_a_freeze(&dir)?;
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = client.answer();
+    assert_eq!(got["grant"]["accepted"], true, "{got}");
+    assert!(got["grant"]["lease"].as_u64().unwrap_or(0) > 0, "{got}");
+    assert_eq!(got["refused"]["accepted"], false, "{got}");
+    assert!(
+        got["refused"]["reason"]
+            .as_str()
+            .unwrap_or("")
+            .contains("held by ana"),
+        "{got}"
+    );
+    assert_eq!(got["release"]["accepted"], true, "{got}");
+
+    let csv = dir.ticks();
+    let n = csv.rows.len();
+    let states: Vec<u64> = (0..n).map(|k| csv.u64(k, "teleop_state")).collect();
+    use rehab_common::teleop::TeleopState as S;
+    for s in [S::Leased, S::Active, S::HandingBack] {
+        assert!(states.contains(&(s as u64)), "never {s:?}");
+    }
+    assert_eq!(
+        states[n - 1],
+        S::Idle as u64,
+        "handed back to the exercise by the end"
+    );
+    let nearest = (0..n)
+        .map(|k| {
+            ((csv.f64(k, "endpoint_r_x") - x).powi(2) + (csv.f64(k, "endpoint_r_y") - y).powi(2))
+                .sqrt()
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        nearest < 0.001,
+        "the reference came only within {nearest} m of the target"
+    );
+    // The stranger's target (0.5, 0.5) was never approached.
+    let far = (0..n)
+        .map(|k| csv.f64(k, "endpoint_r_x") + csv.f64(k, "endpoint_r_y"))
+        .fold(0.0, f64::max);
+    assert!(far < 0.8, "the reference moved toward a stranger's target");
+    assert!(
+        (0..n).all(|k| csv.u64(k, "plant_mode") != 1),
+        "no protective stop"
+    );
+    Ok(())
+}

@@ -30,6 +30,7 @@ pub mod log;
 pub mod sample;
 pub mod shaper;
 pub mod stage;
+pub mod tally;
 pub mod workspace;
 
 pub use arbiter::{Grant, GuidanceMode};

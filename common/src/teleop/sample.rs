@@ -2,8 +2,7 @@
 //! the controller) and back. A sample the controller cannot read (an unknown code) becomes a
 //! malformed command, refused and counted like any other; it never panics.
 
-pub use rehab_wire::teleop::TeleopSample;
-use rehab_wire::teleop::{frame, joint, kind};
+pub use rehab_wire::teleop::{frame, joint, kind, TeleopSample};
 
 use crate::robot::Vec2;
 

@@ -39,6 +39,41 @@ pub enum ClinicianCommand {
         /// The controller.
         controller: ControllerId,
     },
+    /// Take remote guidance of the arm: a lease, one operator at a time (TELEOP.md T10). The
+    /// clinic names the user it authenticated and their role.
+    TeleopAcquire {
+        /// The operator's user name.
+        operator: String,
+        /// Their role (`therapist`, `admin`): a takeover needs a higher one.
+        role: String,
+        /// How their commands act on the exercise.
+        #[serde(default)]
+        mode: TeleopMode,
+        /// Take the lease over from a lower role (audited).
+        #[serde(default)]
+        force: bool,
+    },
+    /// Keep the lease (any accepted command also does).
+    TeleopRenew {
+        /// The lease.
+        lease: u64,
+    },
+    /// Give the lease back: the arm returns to the exercise.
+    TeleopRelease {
+        /// The lease.
+        lease: u64,
+    },
+}
+
+/// How a remote operator's commands act on the exercise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TeleopMode {
+    /// The exercise is suspended; the operator's reference replaces it.
+    #[default]
+    Replace,
+    /// An offset of a few centimetres on the running exercise.
+    Overlay,
 }
 
 /// A controller named on the wire by its id, as the sender knows it; the robot resolves it
@@ -136,4 +171,7 @@ pub struct CommandReply {
     pub reason: String,
     /// The session state after the command.
     pub state: SessionState,
+    /// The lease a `teleop_acquire` was granted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lease: Option<u64>,
 }

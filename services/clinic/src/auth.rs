@@ -113,7 +113,8 @@ pub fn new_token() -> String {
 }
 
 /// Whether a user of this role may send this command. Viewers may only press the protective
-/// stop; therapists and admins send every command.
+/// stop; therapists and admins send every command, remote guidance (the teleop permission)
+/// included.
 pub fn permits(role: Role, cmd: &ClinicianCommand) -> bool {
     match (role, cmd) {
         (Role::Therapist | Role::Admin, _) => true,
@@ -124,7 +125,10 @@ pub fn permits(role: Role, cmd: &ClinicianCommand) -> bool {
             | ClinicianCommand::Pause
             | ClinicianCommand::Resume
             | ClinicianCommand::Stop
-            | ClinicianCommand::SelectController { .. },
+            | ClinicianCommand::SelectController { .. }
+            | ClinicianCommand::TeleopAcquire { .. }
+            | ClinicianCommand::TeleopRenew { .. }
+            | ClinicianCommand::TeleopRelease { .. },
         ) => false,
     }
 }

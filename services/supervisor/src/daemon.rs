@@ -101,9 +101,10 @@ pub fn serve(opts: &ServeOptions) -> anyhow::Result<()> {
                 link.update_info(|i| i.next_controller = Some(controller.into()));
                 None
             }
-            // Nothing runs between sessions: the motors are unpowered, and pause, resume and
-            // stop are rejected by the table.
+            // Nothing runs between sessions: the motors are unpowered, and pause, resume, stop
+            // and remote guidance are rejected by the table.
             Some(Effect::Nothing | Effect::Pause | Effect::Resume | Effect::Stop)
+            | Some(Effect::Teleop(_))
             | Some(Effect::ProtectiveStop)
             | None => None,
         };

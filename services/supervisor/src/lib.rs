@@ -20,6 +20,7 @@ pub mod commands;
 pub mod daemon;
 pub mod diagnosis;
 pub mod drive_bench;
+pub mod guidance;
 pub mod plan;
 pub mod publish;
 pub mod record;

@@ -93,6 +93,7 @@ pub fn link_options(cfg: &rehab_common::config::SessionConfig) -> LinkOptions {
         queue: cfg.robot_pc.telemetry_queue,
         ros2: ros2_options(cfg),
         summary_schema: Some(crate::report::summary_schema()),
+        teleop_max_bytes: cfg.robot_pc.teleop.max_command_bytes,
     }
 }
 

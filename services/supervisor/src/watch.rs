@@ -7,11 +7,12 @@
 
 use std::time::Duration;
 
-use rehab_common::commands::{CommandContext, Effect};
+use rehab_common::commands::{CommandContext, CommandReply, Effect, TeleopRequest};
 use rehab_common::plant::PlantMode;
 use rehab_common::safety::StopReason;
 use rehab_common::samples::{Stage, StageState, StageStatus, SupervisorCommand, SupervisorOrder};
 use rehab_common::session::{SessionState, StageFailure, TransitionReason};
+use rehab_common::teleop::sample::{to_sample, TeleopSample};
 use rehab_ipc::{self as ipc, now_ns};
 use rehab_telemetry::TelemetryLink;
 use tracing::{info, warn};
@@ -19,6 +20,7 @@ use tracing::{info, warn};
 use crate::child::{cpu_share, own_run_wait_ns, Child};
 use crate::commands::judge;
 use crate::diagnosis::{self, TimeoutFacts, TimeoutVerdict};
+use crate::guidance::Guidance;
 use crate::plan::{DaemonState, Group, SessionPlan};
 use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
@@ -75,6 +77,8 @@ pub struct Watch<'a> {
     /// The supervisor's own run-queue wait at its last node checks, oldest first (ns): the
     /// pass that finds the plant's stop may have taken one already.
     own_run_wait_ns: [Option<u64>; 4],
+    /// Remote guidance: the lease and the operator's commands on their way to the controller.
+    guidance: Guidance,
 }
 
 /// The events and timing handed to the recording so far.
@@ -127,6 +131,7 @@ impl<'a> Watch<'a> {
                 .map(|steal| (now, steal)),
             // Sampled from the first node check on, by the thread that runs the watch.
             own_run_wait_ns: [None; 4],
+            guidance: Guidance::new(&pc.teleop, plan.started_unix_ms.max(1)),
         }
     }
 
@@ -224,6 +229,7 @@ impl<'a> Watch<'a> {
                 self.next_heartbeat = now + self.heartbeat_ns;
             }
             self.answer_commands();
+            self.pass_teleop(now);
             self.record_telemetry_notes();
             self.publish(now);
             if self.session.state().is_terminal() || self.stage_died() {
@@ -343,10 +349,12 @@ impl<'a> Watch<'a> {
                 daemon: self.daemon.is_some(),
             };
             let decision = judge(&q.command, &q.text, &ctx, &mut self.command_counts);
-            if let Some(effect) = &decision.effect {
-                self.carry_out(effect);
+            let mut reply = decision.reply(self.session.state());
+            match &decision.effect {
+                Some(Effect::Teleop(req)) => self.lease_request(req, &mut reply),
+                Some(effect) => self.carry_out(effect),
+                None => {}
             }
-            let reply = decision.reply(self.session.state());
             self.record_event(
                 "clinician_command",
                 format!(
@@ -359,8 +367,55 @@ impl<'a> Watch<'a> {
         }
     }
 
+    /// A lease request, answered by the lease table; the controller told what it decided.
+    fn lease_request(&mut self, req: &TeleopRequest, reply: &mut CommandReply) {
+        let answer = self.guidance.request(req, now_ns());
+        reply.accepted = answer.accepted;
+        reply.reason = answer.reason;
+        reply.lease = answer.lease;
+        for input in &answer.inputs {
+            self.send_to_controller(to_sample(input));
+        }
+        if !answer.audit.is_empty() {
+            self.record_event("teleop", answer.audit);
+        }
+    }
+
+    fn send_to_controller(&mut self, s: TeleopSample) {
+        if let Err(e) = self.group.teleop.send(s) {
+            warn!("a teleop input did not reach the controller: {e:#}");
+        }
+    }
+
+    /// The operator's commands on to the controller; the lease's expiry (the robot holds,
+    /// and per `lost_action` the session pauses).
+    fn pass_teleop(&mut self, now: u64) {
+        while let Some(s) = self.telemetry.and_then(|t| t.next_teleop()) {
+            let s = self.guidance.command(s, now);
+            self.send_to_controller(s);
+        }
+        if let Some((audit, s, pause)) = self.guidance.expire(now) {
+            self.send_to_controller(s);
+            self.record_event("teleop", audit);
+            if pause && self.session.state() == SessionState::Active {
+                self.carry_out(&Effect::Pause);
+            }
+        }
+    }
+
     fn carry_out(&mut self, effect: &Effect) {
         let tick = self.recorder.tick();
+        if matches!(effect, Effect::Stop | Effect::ProtectiveStop) {
+            if let Some((audit, s)) = self.guidance.stopped() {
+                self.send_to_controller(s);
+                self.record_event("teleop", audit);
+            }
+        }
+        if *effect == Effect::Resume {
+            if let Some(s) = self.guidance.resumed() {
+                self.send_to_controller(s);
+            }
+        }
         match effect {
             Effect::Pause => {
                 self.send(SupervisorOrder::Pause);
@@ -394,8 +449,9 @@ impl<'a> Watch<'a> {
                     t.update_info(|i| i.next_controller = Some((*controller).into()));
                 }
             }
-            // The table never starts a session, or does nothing, while one runs.
-            Effect::Start { .. } | Effect::Nothing => {}
+            // The table never starts a session, or does nothing, while one runs; a lease
+            // request is answered by `lease_request`.
+            Effect::Start { .. } | Effect::Nothing | Effect::Teleop(_) => {}
         }
     }
 

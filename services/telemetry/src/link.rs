@@ -23,6 +23,8 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+
+use rehab_wire::teleop::TeleopSample;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -135,6 +137,8 @@ pub struct LinkOptions {
     /// The JSON Schema of the session summaries, answered on
     /// `rehab/<robot>/schema/rehab_msgs/json/SessionSummary` and named in their encoding.
     pub summary_schema: Option<String>,
+    /// A remote operator's payload longer than this is dropped unread (robot_pc `[teleop]`).
+    pub teleop_max_bytes: usize,
 }
 
 impl LinkOptions {
@@ -156,6 +160,9 @@ pub struct TelemetryLink {
     /// Clinician commands (queries on `rehab/<robot>/cmd`), parsed on Zenoh's thread, for
     /// the supervisor to decide and answer.
     commands: Receiver<ReceivedCommand>,
+    /// Remote guidance (puts on `rehab/<robot>/teleop/cmd`), decoded on Zenoh's thread.
+    teleop: Receiver<TeleopSample>,
+    teleop_dropped: Arc<AtomicU64>,
     /// Answers on their way out, sent by a thread of their own: the supervisor's watch loop
     /// never waits on the network to reply.
     replies: SyncSender<(zenoh::query::Query, String)>,
@@ -241,13 +248,21 @@ impl TelemetryLink {
     ) -> anyhow::Result<TelemetryLink> {
         let (tx, rx) = sync_channel(options.queue);
         let (cmd_tx, commands) = sync_channel(64);
+        // A second of commands at 200 Hz: a stalled supervisor drops (and counts) the rest.
+        let (teleop_tx, teleop) = sync_channel(TELEOP_QUEUE);
+        let teleop_dropped = Arc::new(AtomicU64::new(0));
+        let intake = TeleopIntake {
+            tx: teleop_tx,
+            dropped: teleop_dropped.clone(),
+            max_bytes: options.teleop_max_bytes,
+        };
         let dropped = Arc::new(AtomicU64::new(0));
         let robot = info.robot_id.clone();
         let info = Arc::new(Mutex::new(info));
         let (r, i, n) = (robot.clone(), info.clone(), notes.clone());
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
-            .spawn(move || publish_loop(opening, &r, rx, cmd_tx, i, options, &n))
+            .spawn(move || publish_loop(opening, &r, rx, (cmd_tx, intake), i, options, &n))
             .map_err(|e| anyhow!("cannot start the telemetry thread: {e}"))?;
         let (replies, pending) = sync_channel::<(zenoh::query::Query, String)>(64);
         std::thread::Builder::new()
@@ -260,6 +275,8 @@ impl TelemetryLink {
             .map_err(|e| anyhow!("cannot start the reply thread: {e}"))?;
         Ok(TelemetryLink {
             commands,
+            teleop,
+            teleop_dropped,
             replies,
             tx: Some(tx),
             dropped,
@@ -300,6 +317,16 @@ impl TelemetryLink {
             .try_recv()
             .ok()
             .map(|c| PendingCommand::new(c, self.replies.clone()))
+    }
+
+    /// The next remote-guidance sample, if any (never blocks).
+    pub fn next_teleop(&self) -> Option<TeleopSample> {
+        self.teleop.try_recv().ok()
+    }
+
+    /// Remote-guidance samples dropped because the supervisor did not take them in time.
+    pub fn teleop_dropped(&self) -> u64 {
+        self.teleop_dropped.load(Ordering::Relaxed)
     }
 
     /// Waits up to `timeout` for a clinician command.
@@ -451,7 +478,7 @@ fn publish_loop(
     opening: Opening,
     robot: &str,
     rx: Receiver<Outgoing>,
-    commands: SyncSender<ReceivedCommand>,
+    (commands, teleop): (SyncSender<ReceivedCommand>, TeleopIntake),
     info: Arc<Mutex<RobotInfo>>,
     options: LinkOptions,
     notes: &Mutex<Notes>,
@@ -473,6 +500,7 @@ fn publish_loop(
     let presence = Presence {
         robot,
         commands,
+        teleop,
         info,
         shared: &shared,
         summary_schema: options.summary_schema.as_deref(),
@@ -628,12 +656,14 @@ fn connection_change(
 struct RobotPresence {
     _token: zenoh::liveliness::LivelinessToken,
     _queryables: [zenoh::query::Queryable<()>; 5],
+    _teleop: zenoh::pubsub::Subscriber<()>,
 }
 
 /// What the robot's presence answers with.
 struct Presence<'s> {
     robot: &'s str,
     commands: SyncSender<ReceivedCommand>,
+    teleop: TeleopIntake,
     info: Arc<Mutex<RobotInfo>>,
     shared: &'s Arc<Mutex<Shared>>,
     summary_schema: Option<&'s str>,
@@ -656,8 +686,39 @@ impl RobotPresence {
                 summary_queryable(session, robot, p.shared.clone(), p.summary_encoding)?,
                 schema_queryable(session, robot, p.summary_schema)?,
             ],
+            _teleop: teleop_subscriber(session, robot, p.teleop)?,
         })
     }
+}
+
+/// Where the native teleop key's samples go.
+struct TeleopIntake {
+    tx: SyncSender<TeleopSample>,
+    dropped: Arc<AtomicU64>,
+    max_bytes: usize,
+}
+
+/// Remote-guidance samples queued for the supervisor.
+const TELEOP_QUEUE: usize = 256;
+
+/// `rehab/<robot>/teleop/cmd`: a CDR message (its type the encoding's schema) with the
+/// 32-byte attachment. Decoded here, stamped with the robot's clock on arrival, queued; a
+/// payload that does not decode is queued too, as a malformed sample the robot counts.
+fn teleop_subscriber(
+    session: &zenoh::Session,
+    robot: &str,
+    intake: TeleopIntake,
+) -> zenoh::Result<zenoh::pubsub::Subscriber<()>> {
+    let robot_id = robot.to_string();
+    session
+        .declare_subscriber(crate::wire::teleop_cmd_key(robot))
+        .callback(move |sample| {
+            let s = crate::teleop::native_sample(&sample, &robot_id, intake.max_bytes);
+            if intake.tx.try_send(s).is_err() {
+                intake.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .wait()
 }
 
 /// Commands go to the supervisor, which owns the session state; the callback only queues them

@@ -247,6 +247,48 @@ pub fn decode(
     }
 }
 
+/// The sample of a put on the native key: its type from the encoding's schema, its lease,
+/// seq and client time from the attachment, stamped with the robot's clock now. Without the
+/// attachment or a known type it is a malformed sample (refused and counted by the robot).
+pub fn native_sample(
+    sample: &zenoh::sample::Sample,
+    robot: &str,
+    max_bytes: usize,
+) -> TeleopSample {
+    let payload = sample.payload().to_bytes();
+    // "application/cdr;geometry_msgs/msg/Twist": the schema after the ';'.
+    let encoding = sample.encoding().to_string();
+    let schema = encoding.split_once(';').map(|(_, s)| s.to_string());
+    let ty = schema.as_deref().and_then(TeleopType::of_schema);
+    let attachment = sample
+        .attachment()
+        .map(|a| a.to_bytes())
+        .and_then(|b| TeleopAttachment::parse(&b));
+    let (mut s, why) = match ty {
+        Some(ty) => decode(ty, &payload, robot, max_bytes),
+        None => (
+            TeleopSample {
+                kind: kind::UNDECODABLE,
+                ..TeleopSample::default()
+            },
+            Some(format!("encoding schema {schema:?} names no teleop type")),
+        ),
+    };
+    match attachment {
+        Some(a) => {
+            s.lease = a.lease;
+            s.seq = a.seq;
+            s.t_client_ns = a.t_client_mono_ns;
+        }
+        None => s.kind = kind::UNDECODABLE,
+    }
+    if let Some(why) = why {
+        tracing::debug!("teleop command on {robot} not decoded: {why}");
+    }
+    s.t_robot_ns = crate::now_ns();
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

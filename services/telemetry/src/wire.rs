@@ -97,6 +97,11 @@ pub fn session_key(robot: &str, session_id: &str, what: &str) -> String {
     format!("rehab/{robot}/session/{session_id}/{what}")
 }
 
+/// `rehab/<robot>/teleop/cmd`: a remote operator's commands (puts; TELEOP.md T7).
+pub fn teleop_cmd_key(robot: &str) -> String {
+    format!("rehab/{robot}/teleop/cmd")
+}
+
 /// `rehab/<robot>/cmd`: the queryable that takes clinician commands.
 pub fn command_key(robot: &str) -> String {
     format!("rehab/{robot}/cmd")

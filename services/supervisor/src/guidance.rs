@@ -1,0 +1,235 @@
+//! Remote guidance on the supervisor's side (TELEOP.md T2, T10): the lease table, the
+//! operator's commands passed on to the controller (a command under the lease held renews
+//! it), and what a lost lease leads to. The supervisor's clock judges the lease; the
+//! controller's teleop stage is told every grant and end, and judges every command again.
+
+use rehab_common::commands::{TeleopMode, TeleopRequest};
+use rehab_common::teleop::lease::{Acquire, LeaseTable};
+use rehab_common::teleop::sample::kind;
+use rehab_common::teleop::sample::{to_sample, TeleopSample};
+use rehab_common::teleop::stage::LeaseEnd;
+use rehab_common::teleop::{Grant, GuidanceMode, LostAction, TeleopConfig, TeleopInput};
+
+/// A role's rank for takeovers: an admin outranks a therapist.
+pub fn rank_of(role: &str) -> Option<u8> {
+    match role {
+        "therapist" => Some(1),
+        "admin" => Some(2),
+        _ => None,
+    }
+}
+
+/// What a lease request came to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Answer {
+    /// Granted (or renewed, released).
+    pub accepted: bool,
+    /// Why, in words.
+    pub reason: String,
+    /// The lease granted.
+    pub lease: Option<u64>,
+    /// Inputs for the controller's stage.
+    pub inputs: Vec<TeleopInput>,
+    /// The audit line, for the session's events.
+    pub audit: String,
+}
+
+/// What the supervisor keeps of remote guidance.
+#[derive(Debug)]
+pub struct Guidance {
+    table: LeaseTable,
+    allowed: bool,
+    lost_action: LostAction,
+    /// A lost lease paused the session: its resume hands back.
+    paused_by_loss: bool,
+    /// Commands passed on, and dropped here (no lease held, a wrong one).
+    pub forwarded: u64,
+    /// Leases lost by expiry.
+    pub expired: u64,
+}
+
+fn mode_of(m: TeleopMode) -> GuidanceMode {
+    match m {
+        TeleopMode::Replace => GuidanceMode::Replace,
+        TeleopMode::Overlay => GuidanceMode::Overlay,
+    }
+}
+
+impl Guidance {
+    /// The guidance of a robot's `[teleop]` table; lease ids start from `first_id`.
+    pub fn new(cfg: &TeleopConfig, first_id: u64) -> Guidance {
+        Guidance {
+            table: LeaseTable::new(cfg.lease_ttl_s, first_id),
+            allowed: cfg.remote_guidance_allowed,
+            lost_action: cfg.lost_action,
+            paused_by_loss: false,
+            forwarded: 0,
+            expired: 0,
+        }
+    }
+
+    /// The holder's name, if a lease is held.
+    pub fn holder(&self) -> Option<&str> {
+        self.table.holder().map(|h| h.operator.as_str())
+    }
+
+    /// Answers a lease request at `now_ns`.
+    pub fn request(&mut self, req: &TeleopRequest, now_ns: u64) -> Answer {
+        let refuse = |reason: String| Answer {
+            accepted: false,
+            audit: format!("refused: {reason}"),
+            reason,
+            lease: None,
+            inputs: Vec::new(),
+        };
+        match req {
+            _ if !self.allowed => refuse("this robot does not allow remote guidance (robot_pc.toml [teleop] remote_guidance_allowed)".into()),
+            TeleopRequest::Acquire { operator, role, mode, force } => {
+                let Some(rank) = rank_of(role) else {
+                    return refuse(format!("role `{role}` may not guide the arm"));
+                };
+                let acquire = Acquire { operator: operator.clone(), rank, mode: mode_of(*mode), force: *force };
+                match self.table.acquire(&acquire, now_ns) {
+                    Err(e) => refuse(e.to_string()),
+                    Ok(g) => {
+                        let mut inputs = Vec::new();
+                        let mut audit = format!("lease {} granted to {operator} ({role}, {})", g.lease, acquire.mode.name());
+                        if let Some(from) = &g.taken_from {
+                            inputs.push(TeleopInput::LeaseEnded(LeaseEnd::Revoked));
+                            audit = format!("{audit}: taken over from {} (lease {})", from.operator, from.lease);
+                        }
+                        if !g.renewed {
+                            inputs.push(TeleopInput::Grant(Grant { lease: g.lease, mode: acquire.mode }));
+                        }
+                        Answer { accepted: true, reason: audit.clone(), lease: Some(g.lease), inputs, audit }
+                    }
+                }
+            }
+            TeleopRequest::Renew(lease) => match self.table.renew(*lease, now_ns) {
+                true => Answer { accepted: true, reason: format!("lease {lease} renewed"), lease: Some(*lease), inputs: Vec::new(), audit: String::new() },
+                false => refuse(format!("lease {lease} is not held")),
+            },
+            TeleopRequest::Release(lease) => match self.table.release(*lease) {
+                Some(h) => Answer {
+                    accepted: true,
+                    reason: format!("lease {lease} released"),
+                    lease: None,
+                    inputs: vec![TeleopInput::LeaseEnded(LeaseEnd::Released)],
+                    audit: format!("lease {lease} released by {}", h.operator),
+                },
+                None => refuse(format!("lease {lease} is not held")),
+            },
+        }
+    }
+
+    /// An operator's command, passed on to the controller (which judges it whole); one under
+    /// the lease held renews it.
+    pub fn command(&mut self, mut s: TeleopSample, now_ns: u64) -> TeleopSample {
+        let is_command = matches!(s.kind, kind::TARGET..=kind::UNDECODABLE);
+        if is_command {
+            self.table.renew(s.lease, now_ns);
+        }
+        self.forwarded += 1;
+        s.apply_tick = 0;
+        s
+    }
+
+    /// The lease lapsed by `now_ns`: the stage is told, and whether the session pauses.
+    pub fn expire(&mut self, now_ns: u64) -> Option<(String, TeleopSample, bool)> {
+        let h = self.table.expire(now_ns)?;
+        self.expired += 1;
+        let pause = self.lost_action == LostAction::Pause;
+        self.paused_by_loss = pause;
+        let audit = format!(
+            "lease {} of {} expired: robot holding{}",
+            h.lease,
+            h.operator,
+            if pause {
+                ", session paused"
+            } else {
+                ", handing back"
+            }
+        );
+        Some((
+            audit,
+            to_sample(&TeleopInput::LeaseEnded(LeaseEnd::Expired)),
+            pause,
+        ))
+    }
+
+    /// A Stop or protective stop: the lease ends (its holder's later commands are refused).
+    pub fn stopped(&mut self) -> Option<(String, TeleopSample)> {
+        let h = self.table.revoke()?;
+        Some((
+            format!("lease {} of {} revoked by the stop", h.lease, h.operator),
+            to_sample(&TeleopInput::LeaseEnded(LeaseEnd::Stopped)),
+        ))
+    }
+
+    /// The session resumed: after a lost lease paused it, the reference hands back.
+    pub fn resumed(&mut self) -> Option<TeleopSample> {
+        std::mem::take(&mut self.paused_by_loss).then(|| to_sample(&TeleopInput::HandBack))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn acquire(name: &str, role: &str, force: bool) -> TeleopRequest {
+        TeleopRequest::Acquire {
+            operator: name.into(),
+            role: role.into(),
+            mode: TeleopMode::Replace,
+            force,
+        }
+    }
+
+    #[test]
+    fn the_lease_is_granted_refused_taken_over_expired_and_handed_back_as_the_stage_is_told() {
+        let cfg = TeleopConfig {
+            remote_guidance_allowed: true,
+            ..TeleopConfig::default()
+        };
+        let mut g = Guidance::new(&cfg, 100);
+        let a = g.request(&acquire("ana", "therapist", false), 0);
+        assert_eq!((a.accepted, a.lease), (true, Some(100)));
+        assert_eq!(
+            a.inputs,
+            vec![TeleopInput::Grant(Grant {
+                lease: 100,
+                mode: GuidanceMode::Replace
+            })]
+        );
+        let b = g.request(&acquire("ben", "therapist", false), 1);
+        assert!(
+            !b.accepted && b.reason.contains("held by ana"),
+            "{}",
+            b.reason
+        );
+        assert!(!g.request(&acquire("eve", "viewer", false), 1).accepted);
+        // An admin takes over with force: the old lease ends, the new one is granted, audited.
+        let c = g.request(&acquire("root", "admin", true), 2);
+        assert!(
+            c.accepted && c.audit.contains("taken over from ana"),
+            "{}",
+            c.audit
+        );
+        assert_eq!(c.inputs[0], TeleopInput::LeaseEnded(LeaseEnd::Revoked));
+        // A command under the lease renews it; its silence lets it expire: the session pauses,
+        // and its resume hands back.
+        let mut s = to_sample(&TeleopInput::HandBack);
+        s.kind = kind::TWIST;
+        s.lease = 101;
+        g.command(s, 900_000_000);
+        assert!(g.expire(1_800_000_000).is_none());
+        let (audit, ended, pause) = g.expire(1_900_000_001).unwrap();
+        assert!(pause && audit.contains("expired"), "{audit}");
+        assert_eq!(ended.kind, kind::LEASE_ENDED);
+        assert_eq!(g.resumed().map(|s| s.kind), Some(kind::HAND_BACK));
+        assert_eq!(g.resumed(), None);
+        // Where the robot does not allow it, nothing is granted.
+        let mut off = Guidance::new(&TeleopConfig::default(), 1);
+        assert!(!off.request(&acquire("ana", "therapist", false), 0).accepted);
+    }
+}

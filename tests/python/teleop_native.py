@@ -1,0 +1,82 @@
+"""A remote operator with no code of the rehab project: the eclipse-zenoh package only. It
+takes the robot's lease with a `teleop_acquire` query on `rehab/<robot>/cmd`, streams
+`geometry_msgs/msg/PointStamped` targets in CDR (built here with `struct`) at 50 Hz on
+`rehab/<robot>/teleop/cmd` with the 32-byte attachment (lease, seq, monotonic and wall
+clocks), has a second operator try the lease, sends commands the robot must drop (a stranger's
+lease, no attachment), and releases the lease.
+
+Usage: teleop_native.py ROBOT LISTEN_ENDPOINT TIMEOUT_S X Y
+Prints one JSON object: every reply, what was sent. Any failure is one line on standard error
+and exit status 1, never a hang.
+"""
+
+import json
+import struct
+import sys
+import time
+
+import zenoh
+
+from peer_client import serve
+
+
+def query(session, key, body):
+    for reply in session.get(key, payload=json.dumps(body), timeout=5.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_string())
+        return {"error": reply.err.payload.to_string()}
+    return {"error": "no reply"}
+
+
+def point_stamped(robot, x, y):
+    """geometry_msgs/msg/PointStamped in CDR little-endian: header (stamp, frame_id), point."""
+    frame = f"{robot}/base_link".encode() + b"\0"
+    body = struct.pack("<iI", 0, 0) + struct.pack("<I", len(frame)) + frame
+    body += b"\0" * ((8 - len(body) % 8) % 8)
+    return b"\x00\x01\x00\x00" + body + struct.pack("<3d", x, y, 0.0)
+
+
+def attachment(lease, seq):
+    return struct.pack("<QQQQ", lease, seq, time.monotonic_ns(), time.time_ns())
+
+
+def run(session, robot, timeout_s, x, y):
+    print("ready", flush=True)
+    cmd = f"rehab/{robot}/cmd"
+    deadline = time.time() + timeout_s
+    acquire = {"command": "teleop_acquire", "operator": "ana", "role": "therapist"}
+    grant = query(session, cmd, acquire)
+    while not grant.get("accepted") and time.time() < deadline:
+        time.sleep(0.1)
+        grant = query(session, cmd, acquire)
+    lease = grant["lease"]
+    refused = query(session, cmd, {"command": "teleop_acquire", "operator": "ben", "role": "therapist"})
+    publisher = session.declare_publisher(
+        f"rehab/{robot}/teleop/cmd",
+        encoding=zenoh.Encoding.APPLICATION_CDR.with_schema("geometry_msgs/msg/PointStamped"),
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+    payload = point_stamped(robot, x, y)
+    sent = 0
+    for seq in range(1, 101):
+        publisher.put(payload, attachment=attachment(lease, seq))
+        sent += 1
+        if seq % 10 == 0:
+            # Ben's, under a lease he does not hold, and one without an attachment.
+            publisher.put(point_stamped(robot, 0.5, 0.5), attachment=attachment(lease + 1000, seq))
+            publisher.put(point_stamped(robot, 0.5, 0.5))
+        time.sleep(0.02)
+    time.sleep(0.3)
+    release = query(session, cmd, {"command": "teleop_release", "lease": lease})
+    return {"grant": grant, "refused": refused, "release": release, "sent": sent}
+
+
+def main():
+    robot, listen, timeout_s, x, y = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
+    serve(listen, lambda session: run(session, robot, timeout_s, x, y))
+
+
+if __name__ == "__main__":
+    main()
