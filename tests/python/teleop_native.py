@@ -8,9 +8,13 @@ lease, no attachment), and releases the lease.
 Usage: teleop_native.py ROBOT LISTEN_ENDPOINT TIMEOUT_S X Y
 Prints one JSON object: every reply, what was sent. Any failure is one line on standard error
 and exit status 1, never a hang.
+
+Or: teleop_native.py --jog-until-killed ROBOT CONNECT_ENDPOINT TIMEOUT_S — an operator that
+jogs until the test kills it (the clinic gone mid-stream).
 """
 
 import json
+import os
 import struct
 import sys
 import time
@@ -73,7 +77,44 @@ def run(session, robot, timeout_s, x, y):
     return {"grant": grant, "refused": refused, "release": release, "sent": sent}
 
 
+def jog_until_killed(robot, connect, timeout_s):
+    """Connects to a peer, takes the lease and jogs at 0.05 m/s along +y at 50 Hz, printing
+    `jogging` once the first command is out, until it is killed (the test's SIGKILL)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    session = zenoh.open(conf)
+    print("ready", flush=True)
+    cmd = f"rehab/{robot}/cmd"
+    deadline = time.time() + timeout_s
+    acquire = {"command": "teleop_acquire", "operator": "ana", "role": "therapist"}
+    grant = query(session, cmd, acquire)
+    while not grant.get("accepted") and time.time() < deadline:
+        time.sleep(0.1)
+        grant = query(session, cmd, acquire)
+    publisher = session.declare_publisher(
+        f"rehab/{robot}/teleop/cmd",
+        encoding=zenoh.Encoding.APPLICATION_CDR.with_schema("geometry_msgs/msg/Twist"),
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+    twist = b"\x00\x01\x00\x00" + struct.pack("<6d", 0.0, 0.05, 0.0, 0.0, 0.0, 0.0)
+    seq = 0
+    while time.time() < deadline:
+        seq += 1
+        publisher.put(twist, attachment=attachment(grant["lease"], seq))
+        if seq == 1:
+            print("jogging", flush=True)
+        time.sleep(0.02)
+    os._exit(1)
+
+
 def main():
+    if sys.argv[1] == "--jog-until-killed":
+        jog_until_killed(sys.argv[2], sys.argv[3], float(sys.argv[4]))
+        return
     robot, listen, timeout_s, x, y = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
     serve(listen, lambda session: run(session, robot, timeout_s, x, y))
 

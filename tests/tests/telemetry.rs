@@ -1112,5 +1112,116 @@ fn native_teleop(attempt: &str) -> Result<(), String> {
         (0..n).all(|k| csv.u64(k, "plant_mode") != 1),
         "no protective stop"
     );
+    // The summary's account: one lease, one refusal, every command passed on to be judged.
+    let t = &dir.summary()["teleop"];
+    assert_eq!(
+        (t["leases_granted"].as_u64(), t["leases_refused"].as_u64()),
+        (Some(1), Some(1)),
+        "{t}"
+    );
+    assert_eq!(
+        t["commands_forwarded"].as_u64(),
+        Some(120),
+        "100 targets, 10 a stranger's, 10 bare: {t}"
+    );
+    assert_eq!(t["hand_backs"].as_u64(), Some(1), "{t}");
+    assert!(t["guided_ticks"].as_u64().unwrap_or(0) > 1500, "{t}");
+    Ok(())
+}
+
+/// The operator's client killed mid-jog (SIGKILL: no end, no release; TELEOP.md A2.5): the
+/// robot judges the stream by arrival on its own clock, not by Zenoh's link lease. The
+/// reference comes to rest within |v|/a_max + 2 ticks of going stale, the lease expires, the
+/// session pauses (the shipped `lost_action`), a resume hands back to the exercise, and nothing
+/// takes a protective stop.
+#[test]
+fn an_operator_killed_mid_jog_leaves_the_arm_holding_and_the_lost_lease_pauses_the_session() {
+    with_retries("killed_operator", killed_operator);
+}
+
+fn killed_operator(attempt: &str) -> Result<(), String> {
+    use std::io::BufRead;
+    let (clinic, loc) = clinic_peer();
+    let robot = robot_id(&format!("tk{attempt}"));
+    let prefix = Prefix::new(&format!("ztk{attempt}"));
+    let dir = OutDir::new(&format!("ztk{attempt}"));
+    let launched = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &dir,
+        &telemetry_args("10", &robot, &loc),
+    ));
+    let mut client = PythonClient::start(
+        "teleop_native.py",
+        &["--jog-until-killed", &robot, &loc, "20"],
+    );
+    let mut line = String::new();
+    client
+        .out
+        .read_line(&mut line)
+        .expect("the client's second line");
+    assert_eq!(line.trim(), "jogging", "the client did not take the lease");
+    std::thread::sleep(Duration::from_millis(800));
+    if let Some(c) = client.child.0.as_mut() {
+        let _ = c.kill();
+    }
+    // The lease (1 s) lapses and pauses the session; a resume hands back; the rest runs out.
+    let paused = Instant::now();
+    let mut resumed = serde_json::Value::Null;
+    while paused.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(200));
+        resumed = command(&clinic, &robot, r#"{"command":"resume"}"#);
+        if resumed["accepted"] == true {
+            break;
+        }
+    }
+    let o = wait_output(launched, Duration::from_secs(60));
+    stopped_by_a_freeze(&dir)?;
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        resumed["accepted"], true,
+        "the lost lease paused the session: {resumed}"
+    );
+
+    let csv = dir.ticks();
+    let n = csv.rows.len();
+    let state = |k: usize| csv.u64(k, "teleop_state");
+    use rehab_common::teleop::TeleopState as S;
+    let holding = (0..n)
+        .find(|&k| state(k) == S::Holding as u64)
+        .expect("the stream went stale");
+    assert_eq!(
+        state(holding - 1),
+        S::Active as u64,
+        "stale from a moving stream"
+    );
+    let p = |k: usize| (csv.f64(k, "endpoint_r_x"), csv.f64(k, "endpoint_r_y"));
+    let speed = |k: usize| {
+        let ((x1, y1), (x0, y0)) = (p(k), p(k - 1));
+        ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt() / 0.001
+    };
+    assert!(
+        speed(holding - 1) > 0.04,
+        "jogging at {} m/s when it went stale",
+        speed(holding - 1)
+    );
+    let rest = (holding..n)
+        .find(|&k| speed(k) == 0.0)
+        .expect("the reference came to rest");
+    assert!(
+        rest - holding <= 50 + 2,
+        "at rest {} ticks after going stale (bound 52)",
+        rest - holding
+    );
+    for s in [S::Lost, S::HandingBack] {
+        assert!((0..n).any(|k| state(k) == s as u64), "never {s:?}");
+    }
+    assert_eq!(state(n - 1), S::Idle as u64, "handed back by the end");
+    assert!(
+        (0..n).all(|k| csv.u64(k, "plant_mode") != 1),
+        "no protective stop"
+    );
+    let t = &dir.summary()["teleop"];
+    assert_eq!(t["leases_expired"].as_u64(), Some(1), "{t}");
     Ok(())
 }

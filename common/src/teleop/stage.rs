@@ -595,6 +595,8 @@ impl Teleop {
             self.state = TeleopState::Holding;
             self.counts.stale += 1;
         }
+        // The state this tick is computed in (a change the step makes shows from the next).
+        let state = self.state;
         let (reference, status, step_flags) = match (self.geometry, self.state) {
             (None, _) | (_, TeleopState::Idle | TeleopState::Leased) => {
                 (ex, ServoStatus::NoWarning, 0)
@@ -617,7 +619,7 @@ impl Teleop {
         TeleopOutput {
             reference,
             exercise_tick: self.exercise_tick(tick),
-            state: self.state,
+            state,
             status,
             flags,
             applied_seq: std::mem::take(&mut self.applied_seq),

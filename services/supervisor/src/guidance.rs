@@ -46,6 +46,10 @@ pub struct Guidance {
     pub forwarded: u64,
     /// Leases lost by expiry.
     pub expired: u64,
+    /// Leases granted (takeovers included).
+    pub granted: u64,
+    /// Lease requests refused.
+    pub refused: u64,
 }
 
 fn mode_of(m: TeleopMode) -> GuidanceMode {
@@ -65,6 +69,8 @@ impl Guidance {
             paused_by_loss: false,
             forwarded: 0,
             expired: 0,
+            granted: 0,
+            refused: 0,
         }
     }
 
@@ -75,6 +81,18 @@ impl Guidance {
 
     /// Answers a lease request at `now_ns`.
     pub fn request(&mut self, req: &TeleopRequest, now_ns: u64) -> Answer {
+        let a = self.answer(req, now_ns);
+        self.refused += !a.accepted as u64;
+        self.granted += a.inputs.iter().any(|i| matches!(i, TeleopInput::Grant(_))) as u64;
+        a
+    }
+
+    /// Whether the robot allows remote guidance.
+    pub fn allowed(&self) -> bool {
+        self.allowed
+    }
+
+    fn answer(&mut self, req: &TeleopRequest, now_ns: u64) -> Answer {
         let refuse = |reason: String| Answer {
             accepted: false,
             audit: format!("refused: {reason}"),

@@ -73,6 +73,8 @@ pub struct Recorder {
     pub plant_overrun_ticks: u64,
     /// Where every sample goes as it arrives (none in unit tests).
     pub recording: Option<Recording>,
+    /// Remote guidance over the same complete ticks.
+    pub teleop: rehab_common::teleop::tally::TeleopTally,
 }
 
 impl Recorder {
@@ -92,6 +94,7 @@ impl Recorder {
             missed: 0,
             plant_overrun_ticks: 0,
             recording: None,
+            teleop: Default::default(),
         }
     }
 
@@ -188,6 +191,7 @@ impl Recorder {
             };
             self.metrics.step(&r);
             self.outcomes.step_record(&r);
+            self.teleop.step(&r.command);
             self.next_complete += 1;
         }
     }

@@ -334,6 +334,28 @@ pub struct LaunchReport {
     pub supervisor_peak_rss_kib: u64,
     /// The outcome measures therapists report, per movement and for the session.
     pub outcomes: rehab_common::outcomes::OutcomeSummary,
+    /// Remote guidance over the session (TELEOP.md T10).
+    pub teleop: TeleopSummary,
+}
+
+/// The `teleop` section: what the recorded commands show, and the supervisor's own counts.
+#[derive(Debug, Clone, Default, Serialize, schemars::JsonSchema)]
+pub struct TeleopSummary {
+    /// Whether this robot allowed remote guidance.
+    pub remote_guidance_allowed: bool,
+    /// From the controller's commands, tick by tick.
+    #[serde(flatten)]
+    pub ticks: rehab_common::teleop::tally::TeleopTally,
+    /// Leases granted (takeovers included).
+    pub leases_granted: u64,
+    /// Leases lost by expiry.
+    pub leases_expired: u64,
+    /// Lease requests refused.
+    pub leases_refused: u64,
+    /// Operator commands the supervisor passed to the controller (which judged each).
+    pub commands_forwarded: u64,
+    /// Operator commands dropped at the link (the supervisor did not take them in time).
+    pub commands_dropped_at_link: u64,
 }
 
 /// The recording, the outcome measures, the supervisor's memory and any recovery, in lines.

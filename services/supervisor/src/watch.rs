@@ -26,6 +26,7 @@ use crate::publish::Published;
 use crate::recorder::{Recorder, RECORDER_PERIOD_NS};
 use crate::report::{
     CommandCounts, LaunchReport, LoopTiming, Outcome, PlantStop, ProcessCpu, SequenceCounts,
+    TeleopSummary,
 };
 use crate::tracker::Tracker;
 
@@ -934,6 +935,15 @@ impl<'a> Watch<'a> {
             recovered: Vec::new(),
             supervisor_peak_rss_kib: 0,
             outcomes: r.outcomes.summary(),
+            teleop: TeleopSummary {
+                remote_guidance_allowed: self.guidance.allowed(),
+                ticks: r.teleop,
+                leases_granted: self.guidance.granted,
+                leases_expired: self.guidance.expired,
+                leases_refused: self.guidance.refused,
+                commands_forwarded: self.guidance.forwarded,
+                commands_dropped_at_link: self.telemetry.map_or(0, |t| t.teleop_dropped()),
+            },
         }
     }
 
