@@ -956,6 +956,28 @@ fn ros2_subscriber_decodes(attempt: &str) -> Result<(), String> {
             seqs.windows(2).all(|w| w[1] == w[0] + 1) && seqs.len() as u64 * 10 >= per_topic * 9,
             "{topic}: consecutive, at least 90 % of {per_topic}: {seqs:?}"
         );
+        // Every stamp a tick's own time: exactly 10 ms apart per 10 ticks, however the
+        // messages went out (the wall clock at publish drifted 0.05–37 ms per 10 ticks).
+        let header = |m: &serde_json::Value| {
+            if topic == "/tf" {
+                m["transforms"][0]["header"].clone()
+            } else {
+                m["header"].clone()
+            }
+        };
+        let first = &messages[0];
+        let (t0, s0) = (
+            (first["seq"].as_u64().unwrap() - 1) * 10,
+            stamp_ns(&header(first)),
+        );
+        for m in messages {
+            let tick = (m["seq"].as_u64().unwrap() - 1) * 10;
+            assert_eq!(
+                stamp_ns(&header(m)) - s0,
+                (tick - t0) * 1_000_000,
+                "{topic}: tick {tick}'s stamp"
+            );
+        }
         for m in messages {
             let tick = (m["seq"].as_u64().unwrap() - 1) * 10;
             let source_ns = m["source_ns"].as_u64().unwrap();
@@ -978,11 +1000,19 @@ fn wall_ns() -> u64 {
         .as_nanos() as u64
 }
 
-/// The header's stamp is the publisher's source time.
+/// The header's stamp is the tick's own time (the session's epoch, fixed by its first
+/// published tick, plus k periods): within 100 ms of its publish time, the attachment's.
 fn stamp_is(header: &serde_json::Value, source_ns: u64) {
-    let ns = header["stamp"]["sec"].as_u64().unwrap() * 1_000_000_000
-        + header["stamp"]["nanosec"].as_u64().unwrap();
-    assert_eq!(ns, source_ns, "the stamp");
+    let ns = stamp_ns(header);
+    assert!(
+        ns.abs_diff(source_ns) < 100_000_000,
+        "the stamp {ns} against the publish time {source_ns}"
+    );
+}
+
+fn stamp_ns(header: &serde_json::Value) -> u64 {
+    header["stamp"]["sec"].as_u64().unwrap() * 1_000_000_000
+        + header["stamp"]["nanosec"].as_u64().unwrap()
 }
 
 fn f64_bits(v: &[f64]) -> serde_json::Value {

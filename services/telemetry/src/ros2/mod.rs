@@ -70,6 +70,10 @@ pub struct Ros2Bridge<'a> {
     pub published: u64,
     /// Messages that failed to publish, this session.
     pub errors: u64,
+    /// The control period, ns (the stamps are k of them past the epoch).
+    period_ns: i64,
+    /// The session's wall-clock time of tick 0, fixed by its first published tick, ns.
+    epoch_ns: Option<i64>,
 }
 
 impl<'a> Ros2Bridge<'a> {
@@ -128,6 +132,8 @@ impl<'a> Ros2Bridge<'a> {
             config: c.clone(),
             published: 0,
             errors: 0,
+            period_ns: 1_000_000,
+            epoch_ns: None,
         })
     }
 
@@ -135,6 +141,8 @@ impl<'a> Ros2Bridge<'a> {
     /// again.
     pub fn begin(&mut self, period_s: f64) {
         self.decimation = self.config.decimation(period_s);
+        self.period_ns = (period_s * 1e9).round() as i64;
+        self.epoch_ns = None;
         self.published = 0;
         self.errors = 0;
     }
@@ -147,7 +155,12 @@ impl<'a> Ros2Bridge<'a> {
         let now_ns = SystemTime::now()
             .duration_since(UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as i64);
-        let stamp = Stamp::from_ns(now_ns);
+        // The header's stamp is the tick's own time: the session's wall-clock epoch (fixed by
+        // its first published tick) plus k periods, so stamps are exactly a period apart
+        // however late each message goes out; the attachment keeps the publish time.
+        let tick_ns = s.tick as i64 * self.period_ns;
+        let epoch = *self.epoch_ns.get_or_insert(now_ns - tick_ns);
+        let stamp = Stamp::from_ns(epoch + tick_ns);
         for k in 0..self.topics.len() {
             // Zenoh takes the buffer: one per message, as for the clinic's frames.
             let buf = Vec::with_capacity(256);
