@@ -82,6 +82,42 @@ fn numbers(m: &Motion) -> ([f64; 6], usize) {
     }
 }
 
+/// The command's own content: finite and plausible numbers, the base frame, this arm's
+/// joints, no displacements.
+fn content(c: &TeleopCommand) -> Result<(), Rejection> {
+    let (values, n) = numbers(&c.motion);
+    if values[..n].iter().any(|v| !v.is_finite()) {
+        return Err(Rejection::NonFinite);
+    }
+    if values[..n].iter().any(|v| v.abs() > PLAUSIBLE_MAGNITUDE) {
+        return Err(Rejection::Implausible);
+    }
+    if c.frame == Frame::Other {
+        return Err(Rejection::WrongFrame);
+    }
+    if let Motion::JointJog {
+        names,
+        count,
+        displacements,
+        ..
+    } = c.motion
+    {
+        let named = &names[..(count as usize).min(2)];
+        let unknown = count > 2
+            || named
+                .iter()
+                .any(|n| matches!(n, JointName::Unknown | JointName::None))
+            || (count == 2 && names[0] == names[1]);
+        if unknown {
+            return Err(Rejection::UnknownJoint);
+        }
+        if displacements {
+            return Err(Rejection::Displacement);
+        }
+    }
+    Ok(())
+}
+
 impl Arbiter {
     /// An arbiter on a robot that allows remote guidance or not.
     pub fn new(remote_guidance_allowed: bool) -> Arbiter {
@@ -138,36 +174,7 @@ impl Arbiter {
         if !running {
             return Err(Rejection::NotRunning);
         }
-        let (values, n) = numbers(&c.motion);
-        if values[..n].iter().any(|v| !v.is_finite()) {
-            return Err(Rejection::NonFinite);
-        }
-        if values[..n].iter().any(|v| v.abs() > PLAUSIBLE_MAGNITUDE) {
-            return Err(Rejection::Implausible);
-        }
-        if c.frame == Frame::Other {
-            return Err(Rejection::WrongFrame);
-        }
-        if let Motion::JointJog {
-            names,
-            count,
-            displacements,
-            ..
-        } = c.motion
-        {
-            let named = &names[..(count as usize).min(2)];
-            let unknown = count > 2
-                || named
-                    .iter()
-                    .any(|n| matches!(n, JointName::Unknown | JointName::None))
-                || (count == 2 && names[0] == names[1]);
-            if unknown {
-                return Err(Rejection::UnknownJoint);
-            }
-            if displacements {
-                return Err(Rejection::Displacement);
-            }
-        }
+        content(c)?;
         let Some(grant) = self.grant else {
             return Err(Rejection::NoLease);
         };

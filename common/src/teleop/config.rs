@@ -114,6 +114,13 @@ impl TeleopConfig {
     /// checked when the stage is built: [`super::workspace::TeleopWorkspace::new`]).
     pub fn validate(&self, file: &Path, control_period_s: f64) -> Result<(), ConfigError> {
         let c = Check { file };
+        self.validate_positive(&c)?;
+        self.validate_joints(&c)?;
+        self.validate_timing(&c, control_period_s)?;
+        self.validate_shaping(&c)
+    }
+
+    fn validate_positive(&self, c: &Check) -> Result<(), ConfigError> {
         let f = |name: &str| format!("teleop.{name}");
         for (name, v) in [
             (
@@ -134,6 +141,11 @@ impl TeleopConfig {
         ] {
             c.positive(&f(name), v)?;
         }
+        Ok(())
+    }
+
+    fn validate_joints(&self, c: &Check) -> Result<(), ConfigError> {
+        let f = |name: &str| format!("teleop.{name}");
         c.non_negative(&f("joint_limit_margin_rad"), self.joint_limit_margin_rad)?;
         for (i, joint) in ["shoulder", "elbow"].iter().enumerate() {
             c.ordered(
@@ -148,6 +160,11 @@ impl TeleopConfig {
                 ));
             }
         }
+        Ok(())
+    }
+
+    fn validate_timing(&self, c: &Check, control_period_s: f64) -> Result<(), ConfigError> {
+        let f = |name: &str| format!("teleop.{name}");
         let ticks = |s: f64| s / control_period_s;
         if ticks(self.incoming_command_timeout_s) < 5.0 || self.incoming_command_timeout_s > 2.0 {
             return Err(c.err(
@@ -176,6 +193,11 @@ impl TeleopConfig {
                 ),
             ));
         }
+        Ok(())
+    }
+
+    fn validate_shaping(&self, c: &Check) -> Result<(), ConfigError> {
+        let f = |name: &str| format!("teleop.{name}");
         let (lo, hi) = (
             self.lower_singularity_threshold,
             self.hard_stop_singularity_threshold,

@@ -22,7 +22,7 @@ use super::command::{Frame, JointName, Motion, Source, TeleopCommand};
 use super::stage::{LeaseEnd, TeleopInput};
 
 /// The longest log a lockstep run takes (the controller's inbox holds it whole).
-pub const MAX_LOG_ENTRIES: usize = 16_384;
+pub const MAX_LOG_ENTRIES: usize = 4096;
 
 /// A guidance mode as a log names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -132,6 +132,23 @@ fn joint_name(n: &str) -> JointName {
     }
 }
 
+/// A jog's motion: the first two names and their velocities (a name without one is NaN, so
+/// refused); more than two names are refused whole.
+fn jog(names: &[String], velocities: &[f64]) -> Motion {
+    let mut n = [JointName::None; 2];
+    let mut v = [0.0; 2];
+    for (i, name) in names.iter().take(2).enumerate() {
+        n[i] = joint_name(name);
+        v[i] = velocities.get(i).copied().unwrap_or(f64::NAN);
+    }
+    Motion::JointJog {
+        names: n,
+        velocities: v,
+        count: names.len().max(velocities.len()).min(3) as u8,
+        displacements: false,
+    }
+}
+
 impl LogEntry {
     /// The tick it arrives before.
     pub fn tick(&self) -> u64 {
@@ -203,25 +220,7 @@ impl LogEntry {
                 names,
                 velocities,
                 ..
-            } => {
-                let mut n = [JointName::None; 2];
-                let mut v = [0.0; 2];
-                for (i, name) in names.iter().take(2).enumerate() {
-                    n[i] = joint_name(name);
-                    v[i] = velocities.get(i).copied().unwrap_or(f64::NAN);
-                }
-                let count = names.len().max(velocities.len()).min(3) as u8;
-                command(
-                    *lease,
-                    *seq,
-                    Motion::JointJog {
-                        names: n,
-                        velocities: v,
-                        count,
-                        displacements: false,
-                    },
-                )
-            }
+            } => command(*lease, *seq, jog(names, velocities)),
             LogEntry::End { lease, seq, .. } => command(*lease, *seq, Motion::End),
         }
     }

@@ -252,7 +252,6 @@ pub struct Teleop {
     /// The last three references' end points (newest first) and how many there are.
     history: ([Vec2; 3], u8),
     hand_back_requested: bool,
-    last: Kinematic,
     applied_seq: u64,
     pending_flags: u8,
     /// The counts so far.
@@ -323,7 +322,6 @@ impl Teleop {
             takeover: false,
             history: ([Vec2::zeros(); 3], 0),
             hand_back_requested: false,
-            last: Kinematic::default(),
             applied_seq: 0,
             pending_flags: 0,
             counts: TeleopCounts::default(),
@@ -607,7 +605,6 @@ impl Teleop {
                 GuidanceMode::Overlay => self.overlay_step(&g, ex, dt),
             },
         };
-        self.last = cartesian(&self.model, &reference);
         let (h, n) = &mut self.history;
         *h = [reference.endpoint, h[0], h[1]];
         *n = (*n + 1).min(3);

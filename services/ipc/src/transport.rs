@@ -188,8 +188,9 @@ impl GroupServices {
             create_topic::<TorqueCommand>(node, TORQUE_COMMAND, 1)?,
             create_topic::<SupervisorCommand>(node, SUPERVISOR, 1)?,
             create_topic::<StageStatus>(node, STATUS, 4)?,
-            // The controller and one observer.
-            create_topic_sized::<TeleopSample>(node, TELEOP, 1, 2, TELEOP_BUFFER)?,
+            // The controller only: its buffer holds a whole lockstep log, and the segment
+            // (subscribers × buffer × 128 B, 0.5 MB) stays small.
+            create_topic_sized::<TeleopSample>(node, TELEOP, 1, 1, TELEOP_BUFFER)?,
         );
         let events = vec![
             create_event(node, JOINT_STATE, 1)?,
@@ -518,7 +519,8 @@ mod tests {
         };
         let config = group_config(&prefix).expect("config");
         assert_eq!(dead_nodes(&config), vec!["orphan".to_string()]);
-        assert_eq!(services(&prefix).len(), 10, "{:?}", shm_files(&prefix));
+        // Six publish–subscribe services and six event services.
+        assert_eq!(services(&prefix).len(), 12, "{:?}", shm_files(&prefix));
         assert_eq!(clean_stale(&config).expect("cleanup"), (1, 1));
         assert!(dead_nodes(&config).is_empty(), "{:?}", dead_nodes(&config));
         assert_eq!(services(&prefix), Vec::<String>::new());
