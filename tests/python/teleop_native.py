@@ -44,24 +44,35 @@ def attachment(lease, seq):
     return struct.pack("<QQQQ", lease, seq, time.monotonic_ns(), time.time_ns())
 
 
-def run(session, robot, timeout_s, x, y):
-    print("ready", flush=True)
-    cmd = f"rehab/{robot}/cmd"
-    deadline = time.time() + timeout_s
+def acquire_lease(session, cmd, deadline):
+    """Ana's teleop_acquire, asked again until the session is active (or the deadline)."""
     acquire = {"command": "teleop_acquire", "operator": "ana", "role": "therapist"}
     grant = query(session, cmd, acquire)
     while not grant.get("accepted") and time.time() < deadline:
         time.sleep(0.1)
         grant = query(session, cmd, acquire)
-    lease = grant["lease"]
-    refused = query(session, cmd, {"command": "teleop_acquire", "operator": "ben", "role": "therapist"})
-    publisher = session.declare_publisher(
+    return grant
+
+
+def teleop_publisher(session, robot, schema):
+    """A publisher on the native key, the message type in the encoding's schema."""
+    return session.declare_publisher(
         f"rehab/{robot}/teleop/cmd",
-        encoding=zenoh.Encoding.APPLICATION_CDR.with_schema("geometry_msgs/msg/PointStamped"),
+        encoding=zenoh.Encoding.APPLICATION_CDR.with_schema(schema),
         congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.REAL_TIME,
         express=True,
     )
+
+
+def run(session, robot, timeout_s, x, y):
+    print("ready", flush=True)
+    cmd = f"rehab/{robot}/cmd"
+    deadline = time.time() + timeout_s
+    grant = acquire_lease(session, cmd, deadline)
+    lease = grant["lease"]
+    refused = query(session, cmd, {"command": "teleop_acquire", "operator": "ben", "role": "therapist"})
+    publisher = teleop_publisher(session, robot, "geometry_msgs/msg/PointStamped")
     payload = point_stamped(robot, x, y)
     sent = 0
     for seq in range(1, 101):
@@ -88,18 +99,8 @@ def jog_until_killed(robot, connect, timeout_s):
     print("ready", flush=True)
     cmd = f"rehab/{robot}/cmd"
     deadline = time.time() + timeout_s
-    acquire = {"command": "teleop_acquire", "operator": "ana", "role": "therapist"}
-    grant = query(session, cmd, acquire)
-    while not grant.get("accepted") and time.time() < deadline:
-        time.sleep(0.1)
-        grant = query(session, cmd, acquire)
-    publisher = session.declare_publisher(
-        f"rehab/{robot}/teleop/cmd",
-        encoding=zenoh.Encoding.APPLICATION_CDR.with_schema("geometry_msgs/msg/Twist"),
-        congestion_control=zenoh.CongestionControl.DROP,
-        priority=zenoh.Priority.REAL_TIME,
-        express=True,
-    )
+    grant = acquire_lease(session, cmd, deadline)
+    publisher = teleop_publisher(session, robot, "geometry_msgs/msg/Twist")
     twist = b"\x00\x01\x00\x00" + struct.pack("<6d", 0.0, 0.05, 0.0, 0.0, 0.0, 0.0)
     seq = 0
     while time.time() < deadline:

@@ -365,6 +365,27 @@ impl Teleop {
         })
     }
 
+    /// The stage's account in one line: commands applied and refused (by reason), streams
+    /// stale and ended, leases lost, hand-backs.
+    pub fn account(&self) -> String {
+        let a = &self.arbiter;
+        let refused: Vec<String> = Rejection::ALL
+            .iter()
+            .filter(|r| a.rejections.of(**r) > 0)
+            .map(|r| format!("{} {}", a.rejections.of(*r), r.name()))
+            .collect();
+        format!(
+            "teleop: {} commands applied, {} refused ({}); {} stale, {} ended, {} lost, {} hand-backs",
+            a.accepted,
+            a.rejections.total(),
+            refused.join(", "),
+            self.counts.stale,
+            self.counts.ended,
+            self.counts.lost,
+            self.counts.hand_backs
+        )
+    }
+
     /// The stream's state.
     pub fn state(&self) -> TeleopState {
         self.state

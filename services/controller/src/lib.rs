@@ -77,16 +77,7 @@ fn run() -> anyhow::Result<()> {
         |tick, fault| stage.borrow_mut().out_of_sequence(tick, fault),
     );
     if let Some(t) = stage.borrow().teleop() {
-        let a = t.arbiter();
-        tracing::info!(
-            "teleop: {} commands applied, {} refused; {} stale, {} ended, {} lost, {} hand-backs",
-            a.accepted,
-            a.rejections.total(),
-            t.counts.stale,
-            t.counts.ended,
-            t.counts.lost,
-            t.counts.hand_backs
-        );
+        tracing::info!("{}", t.account());
     }
     result
 }

@@ -49,16 +49,7 @@ fn guided(
     let mut records = Vec::with_capacity(sim.ticks() as usize);
     let metrics = sim.run(|r| records.push(*r));
     if let Some(t) = sim.controller().teleop() {
-        let a = t.arbiter();
-        println!(
-            "teleop: {} commands applied, {} refused; {} stale, {} ended, {} lost, {} hand-backs",
-            a.accepted,
-            a.rejections.total(),
-            t.counts.stale,
-            t.counts.ended,
-            t.counts.lost,
-            t.counts.hand_backs
-        );
+        println!("{}", t.account());
     }
     Ok((metrics, records))
 }
