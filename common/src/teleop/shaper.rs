@@ -84,7 +84,8 @@ const TARGET_BRAKING: f64 = 0.9;
 /// A velocity this near the one asked for is taken as reached, m/s.
 const SNAP_M_PER_S: f64 = 1e-9;
 
-fn clamp_norm(v: Vec2, max: f64) -> Vec2 {
+/// `v` scaled down to length `max` if longer.
+pub(crate) fn clamp_norm(v: Vec2, max: f64) -> Vec2 {
     let n = v.norm();
     if n > max {
         v * (max / n)

@@ -21,7 +21,7 @@ use super::command::{Motion, Rejection, TeleopCommand};
 use super::config::{CommandInType, LostAction, TeleopConfig};
 use super::hand_back::{nearest_phase, Blend, PhaseRamp};
 pub use super::shaper::cartesian;
-use super::shaper::{Goal, Kinematic, MotionLimits, Shaper};
+use super::shaper::{clamp_norm, Goal, Kinematic, MotionLimits, Shaper};
 use super::workspace::{Disk, ServoStatus, TeleopWorkspace, WorkspaceError};
 
 /// Why a lease ended.
@@ -264,15 +264,6 @@ fn flag(on: bool, bit: u8) -> u8 {
         bit
     } else {
         0
-    }
-}
-
-fn clamp_norm(v: Vec2, max: f64) -> Vec2 {
-    let n = v.norm();
-    if n > max {
-        v * (max / n)
-    } else {
-        v
     }
 }
 

@@ -208,7 +208,7 @@ impl<'a> Watch<'a> {
         };
         let now = now_ns();
         for (tick, input) in &log.entries {
-            let mut s = rehab_common::teleop::sample::to_sample(input);
+            let mut s = to_sample(input);
             s.apply_tick = *tick;
             s.t_robot_ns = now;
             if let Err(e) = self.group.teleop.send(s) {
