@@ -133,6 +133,25 @@ pub fn permits(role: Role, cmd: &ClinicianCommand) -> bool {
     }
 }
 
+/// The command as the clinic forwards it, when it must be rewritten: an acquire of remote
+/// guidance names the operator the clinic authenticated and their role, whatever the body
+/// claimed, so the lease, its refusals and a takeover's rank follow the login. None: forward
+/// the body as it came.
+pub fn named_by_login(cmd: ClinicianCommand, user: &str, role: Role) -> Option<String> {
+    match cmd {
+        ClinicianCommand::TeleopAcquire { mode, force, .. } => {
+            let named = ClinicianCommand::TeleopAcquire {
+                operator: user.to_string(),
+                role: role.name().to_string(),
+                mode,
+                force,
+            };
+            serde_json::to_string(&named).ok()
+        }
+        _ => None,
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Login {
     user: String,
@@ -406,6 +425,33 @@ impl RefusedLogins {
 mod tests {
     use super::*;
     use rehab_wire::commands::ControllerId;
+
+    #[test]
+    fn an_acquire_is_forwarded_naming_the_login_whatever_the_body_claimed() {
+        let claimed = ClinicianCommand::parse(
+            br#"{"command":"teleop_acquire","operator":"admin","role":"admin","force":true}"#,
+        )
+        .unwrap();
+        let sent = named_by_login(claimed, "tess", Role::Therapist).expect("rewritten");
+        let sent = ClinicianCommand::parse(sent.as_bytes()).unwrap();
+        let ClinicianCommand::TeleopAcquire {
+            operator,
+            role,
+            force,
+            ..
+        } = sent
+        else {
+            panic!("not an acquire: {sent:?}");
+        };
+        assert_eq!(
+            (operator.as_str(), role.as_str(), force),
+            ("tess", "therapist", true)
+        );
+        assert_eq!(
+            named_by_login(ClinicianCommand::Pause, "tess", Role::Therapist),
+            None
+        );
+    }
 
     #[test]
     fn a_password_verifies_against_its_hash_only() {

@@ -29,6 +29,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use rehab_telemetry::wire::{command_key, info_key, session_key, Frame};
+use rehab_wire::commands::ClinicianCommand;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tracing::{info, warn};
@@ -437,7 +438,7 @@ async fn command(
     let user = &access.0;
     // The clinic parses with the robot's own parser: what it cannot parse, the robot would
     // refuse, and its role could not be checked. It is never forwarded.
-    let parsed = rehab_wire::commands::ClinicianCommand::parse(body.as_bytes());
+    let parsed = ClinicianCommand::parse(body.as_bytes());
     let audited = match &parsed {
         Ok(_) => serde_json::from_str::<Value>(&body).unwrap_or(Value::Null),
         Err(_) => json!({"unparsed_excerpt": crate::store::excerpt(&body, AUDIT_EXCERPT_CHARS),
@@ -478,6 +479,7 @@ async fn command(
         audit(false, &json!({"reason": why}));
         return refuse(StatusCode::FORBIDDEN, why);
     }
+    let body = crate::auth::named_by_login(cmd, &user.name, user.role).unwrap_or(body);
     let session = c.session.clone();
     let timeout = c.command_timeout;
     let key = command_key(&robot);
