@@ -48,6 +48,9 @@ fn main() {
                 tau_i: [0.0, 0.0],
                 plant_mode: 0,
                 held_command: 0,
+                teleop_state: 2,
+                teleop_status: -1,
+                teleop_flags: 1,
                 supervisor_ns: 1,
             })
             .collect();

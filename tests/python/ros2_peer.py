@@ -44,10 +44,19 @@ MESSAGES = {
         "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"
     ),
     "tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
+    "geometry_msgs/msg/Twist": "Vector3 linear\nVector3 angular\n",
+    "geometry_msgs/msg/TwistStamped": "std_msgs/Header header\nTwist twist\n",
+    "geometry_msgs/msg/Point": "float64 x\nfloat64 y\nfloat64 z\n",
+    "geometry_msgs/msg/PointStamped": "std_msgs/Header header\nPoint point\n",
+    "control_msgs/msg/JointJog": (
+        "std_msgs/Header header\nstring[] joint_names\nfloat64[] displacements\n"
+        "float64[] velocities\nfloat64 duration\n"
+    ),
+    "std_msgs/msg/Int8": "int8 data\n",
 }
 
 # type_description_interfaces/msg/FieldType
-PRIMITIVES = {"int32": 6, "uint32": 7, "float64": 11, "string": 17}
+PRIMITIVES = {"int8": 2, "int32": 6, "uint32": 7, "float64": 11, "string": 17}
 NESTED, UNBOUNDED_SEQUENCE = 1, 144
 
 
@@ -256,4 +265,5 @@ def main():
     serve(listen, lambda session: run(session, domain, timeout_s))
 
 
-main()
+if __name__ == "__main__":
+    main()

@@ -891,6 +891,99 @@ fn robot_pc_with_ros2(dir: &OutDir) -> std::path::PathBuf {
     path
 }
 
+/// A ROS 2 operator that is not ours (`tests/python/ros2_teleop.py`: an rmw_zenoh node from
+/// rmw_zenoh's formats, mcap-ros2-support's CDR encoder) finds the robot's four servo
+/// subscriptions and its `servo_node/status` by their tokens, each type hash its own, and
+/// guides the hand to a target with `clicked_point` under the standing lease
+/// (`ros2_standing_lease = true`); a jog of an unknown joint and a sample without rmw_zenoh's
+/// attachment are refused and counted by reason.
+#[test]
+fn a_ros2_operator_not_ours_guides_the_arm_through_clicked_point_under_the_standing_lease() {
+    with_retries("ros2_operator", ros2_operator);
+}
+
+fn ros2_operator(attempt: &str) -> Result<(), String> {
+    let robot = robot_id(&format!("rt{attempt}"));
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let domain = ROS2_DOMAIN.to_string();
+    let (x, y) = (0.20, 0.27);
+    let client = PythonClient::start(
+        "ros2_teleop.py",
+        &[&listen, &robot, &domain, "40", "0.20", "0.27"],
+    );
+    let prefix = Prefix::new(&format!("zrt{attempt}"));
+    let dir = OutDir::new(&format!("zrt{attempt}"));
+    let robot_pc = robot_pc_with_ros2(&dir);
+    let text = std::fs::read_to_string(&robot_pc).unwrap();
+    let standing = "ros2_standing_lease = false";
+    assert!(text.contains(standing), "the shipped [teleop] names it");
+    std::fs::write(
+        &robot_pc,
+        text.replace(standing, "ros2_standing_lease = true"),
+    )
+    .unwrap();
+    let mut args = telemetry_args("8", &robot, &listen);
+    args.extend(["--robot-pc".into(), robot_pc.display().to_string()]);
+    let o = run(launch_cmd(&session("case1"), &prefix, &dir, &args));
+    stopped_by_a_freeze(&dir)?;
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = client.answer();
+    let ns = format!("/{robot}");
+    let subs = &got["discovered"]["subscriptions"];
+    for t in [
+        "cmd_vel",
+        "clicked_point",
+        "servo_node/delta_joint_cmds",
+        "servo_node/delta_twist_cmds",
+    ] {
+        assert!(
+            subs.as_array()
+                .unwrap()
+                .contains(&serde_json::json!(format!("{ns}/{t}"))),
+            "{t}: {got}"
+        );
+    }
+    // MoveIt Servo's codes: 0 (no warning) at least; nothing outside its table.
+    let statuses: Vec<i64> = got["statuses"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    assert!(statuses.contains(&0), "{got}");
+    assert!(statuses.iter().all(|s| (-1..=6).contains(s)), "{got}");
+
+    let csv = dir.ticks();
+    let n = csv.rows.len();
+    let nearest = (0..n)
+        .map(|k| {
+            ((csv.f64(k, "endpoint_r_x") - x).powi(2) + (csv.f64(k, "endpoint_r_y") - y).powi(2))
+                .sqrt()
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        nearest < 0.001,
+        "the reference came only within {nearest} m of the target"
+    );
+    let far = (0..n)
+        .map(|k| csv.f64(k, "endpoint_r_x") + csv.f64(k, "endpoint_r_y"))
+        .fold(0.0, f64::max);
+    assert!(
+        far < 0.8,
+        "the target sent without an attachment was applied"
+    );
+    assert!(
+        (0..n).all(|k| csv.u64(k, "plant_mode") != 1),
+        "no protective stop"
+    );
+    let t = &dir.summary()["teleop"];
+    let refused = &t["refused_by_reason"];
+    assert_eq!(refused["unknown_joint"].as_u64(), Some(1), "{t}");
+    assert_eq!(refused["malformed"].as_u64(), Some(1), "{t}");
+    assert!(t["applied"].as_u64().unwrap_or(0) >= 40, "{t}");
+    Ok(())
+}
+
 fn ros2_subscriber_decodes(attempt: &str) -> Result<(), String> {
     let robot = robot_id(&format!("ros{attempt}"));
     let listen = format!("tcp/127.0.0.1:{}", free_port());
@@ -926,7 +1019,7 @@ fn ros2_subscriber_decodes(attempt: &str) -> Result<(), String> {
     let published = own["telemetry"]["ros2_messages_published"]
         .as_u64()
         .unwrap();
-    let per_topic = published / 3;
+    let per_topic = published / 4;
     assert_eq!(
         per_topic,
         (recorded.len() as u64 - 1).div_ceil(10),
@@ -1083,6 +1176,28 @@ fn a_python_operator_guides_the_arm_over_the_native_teleop_key() {
     with_retries("native_teleop", native_teleop);
 }
 
+/// The recording's `/teleop/command` channel as Python's `mcap` (with `mcap_ros2`) decodes it
+/// by the schema in the file.
+fn teleop_channel(recording: &std::path::Path) -> Vec<serde_json::Value> {
+    let script = r#"
+import json, sys
+from mcap_ros2.reader import read_ros2_messages
+out = []
+for m in read_ros2_messages(sys.argv[1], topics=["/teleop/command"]):
+    r = m.ros_msg
+    out.append({k: getattr(r, k) for k in ("tick", "lease", "seq", "source", "kind", "verdict",
+        "t_client_ns", "t_clinic_ns", "t_robot_ns", "t_applied_ns")} | {"values": list(r.values)})
+print(json.dumps(out))
+"#;
+    let o = run({
+        let mut c = std::process::Command::new("python3");
+        c.arg("-c").arg(script).arg(recording);
+        c
+    });
+    assert!(o.status.success(), "python3 mcap_ros2: {}", stderr(&o));
+    serde_json::from_str(&stdout(&o)).expect("JSON from python")
+}
+
 fn native_teleop(attempt: &str) -> Result<(), String> {
     let robot = robot_id(&format!("tn{attempt}"));
     let listen = format!("tcp/127.0.0.1:{}", free_port());
@@ -1110,6 +1225,48 @@ fn native_teleop(attempt: &str) -> Result<(), String> {
         "{got}"
     );
     assert_eq!(got["release"]["accepted"], true, "{got}");
+
+    // The recording's command channel, read by Python's official MCAP reader: every command
+    // with its verdict, as the summary counts them.
+    let summary = dir.summary();
+    let commands = teleop_channel(&recording_of(&summary));
+    let t = &summary["teleop"];
+    let verdicts = |v: &str| commands.iter().filter(|c| c["verdict"] == v).count() as u64;
+    assert_eq!(verdicts("applied"), t["applied"].as_u64().unwrap(), "{t}");
+    assert_eq!(
+        verdicts("applied"),
+        got["sent"].as_u64().unwrap(),
+        "every one of Ana's applied"
+    );
+    assert_eq!(verdicts("wrong_lease"), 10, "{t}");
+    assert_eq!(verdicts("malformed"), 10, "{t}");
+    for reason in ["wrong_lease", "malformed"] {
+        assert_eq!(
+            t["refused_by_reason"][reason].as_u64(),
+            Some(verdicts(reason)),
+            "{t}"
+        );
+    }
+    let lease = got["grant"]["lease"].as_u64().unwrap();
+    let applied: Vec<&serde_json::Value> = commands
+        .iter()
+        .filter(|c| c["verdict"] == "applied")
+        .collect();
+    assert!(applied
+        .iter()
+        .all(|c| c["lease"] == lease && c["source"] == "native" && c["kind"] == "target"));
+    let seqs: Vec<u64> = applied.iter().map(|c| c["seq"].as_u64().unwrap()).collect();
+    assert_eq!(
+        seqs,
+        (1..=seqs.len() as u64).collect::<Vec<_>>(),
+        "applied in order"
+    );
+    assert!(applied.iter().all(|c| c["t_client_ns"].as_u64() > Some(0)
+        && c["t_applied_ns"].as_u64() >= c["t_robot_ns"].as_u64()));
+    assert!(
+        t["latency"]["client_to_applied"]["n"].as_u64() >= Some(100),
+        "{t}"
+    );
 
     let csv = dir.ticks();
     let n = csv.rows.len();
@@ -1251,7 +1408,19 @@ fn killed_operator(attempt: &str) -> Result<(), String> {
         (0..n).all(|k| csv.u64(k, "plant_mode") != 1),
         "no protective stop"
     );
-    let t = &dir.summary()["teleop"];
+    let summary = dir.summary();
+    let t = &summary["teleop"];
     assert_eq!(t["leases_expired"].as_u64(), Some(1), "{t}");
+    let pauses: Vec<&serde_json::Value> = summary["transitions"]
+        .as_array()
+        .expect("transitions")
+        .iter()
+        .filter(|tr| tr["to"] == "paused")
+        .collect();
+    assert_eq!(pauses.len(), 1, "{pauses:?}");
+    assert_eq!(
+        pauses[0]["reason"]["reason"], "remote_guidance_lost",
+        "the pause is named for the lost lease: {pauses:?}"
+    );
     Ok(())
 }

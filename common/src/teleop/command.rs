@@ -4,6 +4,7 @@
 //! the reasons the robot refuses one, each counted (TELEOP.md T1, A1.1).
 
 use crate::robot::Vec2;
+use rehab_wire::teleop::source;
 
 /// Where a command came in.
 #[repr(u8)]
@@ -11,17 +12,17 @@ use crate::robot::Vec2;
 pub enum Source {
     /// The native Zenoh key `rehab/<robot>/teleop/cmd`.
     #[default]
-    Native = 0,
+    Native = source::NATIVE,
     /// ROS 2 over rmw_zenoh.
-    Ros2 = 1,
+    Ros2 = source::ROS2,
     /// Foxglove's WebSocket client publish.
-    Foxglove = 2,
+    Foxglove = source::FOXGLOVE,
     /// The clinic's dashboard.
-    Dashboard = 3,
+    Dashboard = source::DASHBOARD,
     /// A gamepad client.
-    Gamepad = 4,
+    Gamepad = source::GAMEPAD,
     /// A recorded command log (lockstep tests, replay).
-    Log = 5,
+    Log = source::LOG,
 }
 
 impl Source {

@@ -85,6 +85,14 @@ impl LeaseTable {
         }
     }
 
+    /// A fresh id no lease of the table will take, for a lease held outside it (the ROS 2
+    /// ingress's standing lease, which never expires).
+    pub fn reserve_id(&mut self) -> u64 {
+        let id = self.next;
+        self.next += 1;
+        id
+    }
+
     /// Who holds it.
     pub fn holder(&self) -> Option<&Holder> {
         self.holder.as_ref()

@@ -2,7 +2,7 @@
 //! the controller) and back. A sample the controller cannot read (an unknown code) becomes a
 //! malformed command, refused and counted like any other; it never panics.
 
-pub use rehab_wire::teleop::{frame, joint, kind, TeleopSample};
+pub use rehab_wire::teleop::{frame, joint, kind, source, verdict, TeleopSample, TeleopVerdict};
 
 use crate::robot::Vec2;
 

@@ -204,6 +204,9 @@ pub mod services {
     pub const STATUS: &str = "rehab/status";
     /// Remote guidance, supervisor → controller ([`crate::teleop::TeleopSample`]).
     pub const TELEOP: &str = "rehab/teleop";
+    /// The teleop stage's verdict on each input, controller → supervisor
+    /// ([`crate::teleop::TeleopVerdict`]).
+    pub const TELEOP_VERDICT: &str = "rehab/teleop_verdict";
 }
 
 /// Everything one tick produced, as the supervisor and the in-process simulation record it.

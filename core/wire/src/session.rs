@@ -87,6 +87,9 @@ pub enum TransitionReason {
     PauseCommanded,
     /// A clinician resumed it.
     ResumeCommanded,
+    /// The remote operator's lease lapsed unrenewed (their network or client gone) and the
+    /// robot's `[teleop] lost_action` is to pause (TELEOP.md T2).
+    RemoteGuidanceLost,
     /// The plant finished the session's last tick.
     SessionComplete,
     /// A clinician ended the session.
@@ -116,6 +119,9 @@ impl std::fmt::Display for TransitionReason {
             TransitionReason::StartCommanded => write!(f, "start commanded"),
             TransitionReason::PauseCommanded => write!(f, "pause commanded"),
             TransitionReason::ResumeCommanded => write!(f, "resume commanded"),
+            TransitionReason::RemoteGuidanceLost => {
+                write!(f, "remote guidance lost (the lease lapsed unrenewed)")
+            }
             TransitionReason::SessionComplete => write!(f, "all ticks done"),
             TransitionReason::StopCommanded => write!(f, "stop commanded"),
             TransitionReason::ProtectiveStopCommanded => write!(f, "protective stop commanded"),

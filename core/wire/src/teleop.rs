@@ -26,6 +26,22 @@ pub mod kind {
     pub const HAND_BACK: u8 = 12;
 }
 
+/// Where a command came in (`source`); `rehab_common::teleop::Source` names them.
+pub mod source {
+    /// The native Zenoh key `rehab/<robot>/teleop/cmd`.
+    pub const NATIVE: u8 = 0;
+    /// ROS 2 over rmw_zenoh.
+    pub const ROS2: u8 = 1;
+    /// Foxglove's WebSocket client publish.
+    pub const FOXGLOVE: u8 = 2;
+    /// The clinic's dashboard.
+    pub const DASHBOARD: u8 = 3;
+    /// A gamepad client.
+    pub const GAMEPAD: u8 = 4;
+    /// A recorded command log.
+    pub const LOG: u8 = 5;
+}
+
 /// Joint names of a jog (`joints`).
 pub mod joint {
     /// An unused slot.
@@ -80,4 +96,32 @@ pub struct TeleopSample {
     pub joint_count: u8,
     /// 1 when the jog carried displacements.
     pub displacements: u8,
+}
+
+/// What became of an input (`TeleopVerdict::verdict`): applied, noted, or refused for the
+/// `rehab_common::teleop::Rejection` at index `code − REJECTED` of its `ALL`.
+pub mod verdict {
+    /// A command, applied from the tick.
+    pub const APPLIED: u8 = 0;
+    /// A lease event or a hand-back, taken.
+    pub const NOTED: u8 = 1;
+    /// The first refusal code.
+    pub const REJECTED: u8 = 16;
+}
+
+/// One input as the controller's teleop stage judged it, controller → supervisor, for the
+/// recording's command channel and the summary (TELEOP.md T10).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TeleopVerdict {
+    /// The input, as it arrived with its stamps.
+    pub input: TeleopSample,
+    /// The tick it was judged before (applied from).
+    pub tick: u64,
+    /// CLOCK_MONOTONIC when the controller judged it, ns.
+    pub t_applied_ns: u64,
+    /// A [`verdict`] code.
+    pub verdict: u8,
+    /// Zero.
+    pub _reserved: [u8; 7],
 }

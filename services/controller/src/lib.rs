@@ -11,11 +11,11 @@ use std::collections::VecDeque;
 
 use rehab_common::samples::{Estimate, Stage};
 use rehab_common::stages::ControllerStage;
-use rehab_common::teleop::sample::TeleopSample;
-use rehab_common::teleop::Verdict;
+use rehab_common::teleop::sample::{verdict, TeleopSample, TeleopVerdict};
+use rehab_common::teleop::{Rejection, Verdict};
 use rehab_ipc as ipc;
 use rehab_ipc::stage::{exit_on_error, init_logging, relay, StageContext};
-use rehab_ipc::Inbox;
+use rehab_ipc::{Inbox, Topic};
 
 /// The process: its logging, then its loop until the session ends (the exit code says how).
 pub fn main() -> std::process::ExitCode {
@@ -23,11 +23,24 @@ pub fn main() -> std::process::ExitCode {
     exit_on_error(Stage::Controller, run())
 }
 
-/// The operator's inputs between the supervisor and the stage: those waiting for their tick.
+/// The operator's inputs between the supervisor and the stage: those waiting for their tick,
+/// and where each verdict goes back (the recording's command channel).
 struct Guidance {
     inbox: Inbox<TeleopSample>,
+    verdicts: Topic<TeleopVerdict>,
     pending: VecDeque<TeleopSample>,
     refused: u64,
+}
+
+/// A verdict's wire code.
+fn verdict_code(v: Verdict) -> u8 {
+    match v {
+        Verdict::Applied => verdict::APPLIED,
+        Verdict::Noted => verdict::NOTED,
+        Verdict::Rejected(r) => {
+            verdict::REJECTED + Rejection::ALL.iter().position(|x| *x == r).unwrap_or(0) as u8
+        }
+    }
 }
 
 impl Guidance {
@@ -43,9 +56,20 @@ impl Guidance {
             }
             let s = *s;
             self.pending.pop_front();
-            if let Verdict::Rejected(r) = stage.receive_teleop(&s, tick) {
+            let v = stage.receive_teleop(&s, tick);
+            if let Verdict::Rejected(r) = v {
                 self.refused += 1;
                 tracing::debug!("teleop command seq {} refused: {}", s.seq, r.name());
+            }
+            let judged = TeleopVerdict {
+                input: s,
+                tick,
+                t_applied_ns: ipc::now_ns(),
+                verdict: verdict_code(v),
+                _reserved: [0; 7],
+            };
+            if let Err(e) = self.verdicts.send(judged) {
+                tracing::warn!("a teleop verdict did not reach the supervisor: {e:#}");
             }
         }
     }
@@ -62,6 +86,7 @@ fn run() -> anyhow::Result<()> {
     ));
     let guidance = std::cell::RefCell::new(Guidance {
         inbox: Inbox::open_unwoken(&ctx.node, ipc::TELEOP, ipc::TELEOP_BUFFER)?,
+        verdicts: Topic::open(&ctx.node, ipc::TELEOP_VERDICT)?,
         pending: VecDeque::new(),
         refused: 0,
     });

@@ -6,7 +6,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 use rehab_common::samples::{Estimate, JointState, StageStatus, SupervisorCommand, TorqueCommand};
-use rehab_common::teleop::sample::TeleopSample;
+use rehab_common::teleop::sample::{TeleopSample, TeleopVerdict};
 
 /// A sample of the control core in shared memory.
 #[repr(transparent)]
@@ -33,4 +33,5 @@ zero_copy! {
     SupervisorCommand => "rehab::SupervisorCommand",
     StageStatus => "rehab::StageStatus",
     TeleopSample => "rehab::TeleopSample",
+    TeleopVerdict => "rehab::TeleopVerdict",
 }

@@ -25,7 +25,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use nix::poll::{PollFd, PollFlags};
 use rehab_common::samples::{Estimate, JointState, StageStatus, SupervisorCommand, TorqueCommand};
-use rehab_common::teleop::sample::TeleopSample;
+use rehab_common::teleop::sample::{TeleopSample, TeleopVerdict};
 
 use crate::shm::Shm;
 
@@ -37,7 +37,7 @@ pub type GroupConfig = Config;
 pub type GroupNode = Node<Svc>;
 
 pub use rehab_common::samples::services::{
-    ESTIMATE, JOINT_STATE, STATUS, SUPERVISOR, TELEOP, TORQUE_COMMAND,
+    ESTIMATE, JOINT_STATE, STATUS, SUPERVISOR, TELEOP, TELEOP_VERDICT, TORQUE_COMMAND,
 };
 
 /// Subscribers per data topic: the next stage, the supervisor, and two observers (tests, tools).
@@ -47,6 +47,8 @@ pub const RECORDER_BUFFER: usize = 2048;
 const MAX_NODES: usize = 12;
 /// The controller's teleop inbox holds a whole lockstep command log (sent before the start).
 pub const TELEOP_BUFFER: usize = rehab_common::teleop::log::MAX_LOG_ENTRIES;
+/// The supervisor drains the verdicts every few ms: a burst of this many waits for it.
+pub const VERDICT_BUFFER: usize = 512;
 
 /// The iceoryx2 configuration of one group: everything lives under `prefix`.
 pub fn group_config(prefix: &str) -> anyhow::Result<Config> {
@@ -111,7 +113,7 @@ pub fn dead_nodes(config: &Config) -> Vec<String> {
 /// whole session.
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, Shm<T>, ()>;
 
-/// The six sample services of a group, one per sample type.
+/// The seven sample services of a group, one per sample type.
 type SampleServices = (
     PubSub<JointState>,
     PubSub<Estimate>,
@@ -119,6 +121,7 @@ type SampleServices = (
     PubSub<SupervisorCommand>,
     PubSub<StageStatus>,
     PubSub<TeleopSample>,
+    PubSub<TeleopVerdict>,
 );
 
 /// Every service of a group, created by the supervisor and kept open for the session.
@@ -191,6 +194,8 @@ impl GroupServices {
             // The controller only: its buffer holds a whole lockstep log, and the segment
             // (subscribers × buffer × 128 B, 0.5 MB) stays small.
             create_topic_sized::<TeleopSample>(node, TELEOP, 1, 1, TELEOP_BUFFER)?,
+            // The supervisor only.
+            create_topic_sized::<TeleopVerdict>(node, TELEOP_VERDICT, 1, 1, VERDICT_BUFFER)?,
         );
         let events = vec![
             create_event(node, JOINT_STATE, 1)?,
@@ -199,6 +204,7 @@ impl GroupServices {
             create_event(node, SUPERVISOR, 1)?,
             create_event(node, STATUS, 4)?,
             create_event(node, TELEOP, 1)?,
+            create_event(node, TELEOP_VERDICT, 1)?,
         ];
         Ok(GroupServices {
             _pubsub: pubsub,
@@ -520,7 +526,7 @@ mod tests {
         let config = group_config(&prefix).expect("config");
         assert_eq!(dead_nodes(&config), vec!["orphan".to_string()]);
         // Six publish–subscribe services and six event services.
-        assert_eq!(services(&prefix).len(), 12, "{:?}", shm_files(&prefix));
+        assert_eq!(services(&prefix).len(), 14, "{:?}", shm_files(&prefix));
         assert_eq!(clean_stale(&config).expect("cleanup"), (1, 1));
         assert!(dead_nodes(&config).is_empty(), "{:?}", dead_nodes(&config));
         assert_eq!(services(&prefix), Vec::<String>::new());

@@ -312,6 +312,20 @@ impl CdrField for [f64; 2] {
     }
 }
 
+impl CdrField for [f64; 6] {
+    const ROS_TYPE: &'static str = "float64[6]";
+    fn write(&self, w: &mut CdrWriter) {
+        self.iter().for_each(|v| w.f64(*v));
+    }
+    fn read(r: &mut CdrReader) -> Result<Self, CdrError> {
+        let mut v = [0.0; 6];
+        for x in &mut v {
+            *x = r.f64()?;
+        }
+        Ok(v)
+    }
+}
+
 impl CdrField for String {
     const ROS_TYPE: &'static str = "string";
     fn write(&self, w: &mut CdrWriter) {

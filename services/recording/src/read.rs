@@ -14,7 +14,7 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 use crate::cdr::CdrRecord;
-use crate::schema::{self, LoopTimingSample, SessionEvent};
+use crate::schema::{self, LoopTimingSample, SessionEvent, TeleopCommandRecord};
 
 /// A recording's message, decoded.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,6 +31,8 @@ pub enum Recorded {
     Timing(LoopTimingSample),
     /// The arm's frames (not decoded further here).
     Frames,
+    /// On `/teleop/command`.
+    Teleop(TeleopCommandRecord),
 }
 
 /// A recording opened for reading.
@@ -253,6 +255,7 @@ fn decode(topic: &str, data: &[u8]) -> anyhow::Result<Recorded> {
         schema::TORQUE_COMMAND_TOPIC => Recorded::Command(TorqueCommand::decode(data)?),
         schema::EVENT_TOPIC => Recorded::Event(SessionEvent::decode(data)?),
         schema::TIMING_TOPIC => Recorded::Timing(LoopTimingSample::decode(data)?),
+        schema::TELEOP_COMMAND_TOPIC => Recorded::Teleop(TeleopCommandRecord::decode(data)?),
         schema::TF_TOPIC => {
             schema::decode_frame_transforms(data)?;
             Recorded::Frames

@@ -20,6 +20,8 @@ pub const EVENT_TOPIC: &str = "/session/event";
 pub const TIMING_TOPIC: &str = "/loop_timing";
 /// The arm's frames ([`FRAME_TRANSFORMS_NAME`]) for a 3D view.
 pub const TF_TOPIC: &str = "/tf";
+/// Every remote-guidance input the controller judged ([`TeleopCommandRecord`]).
+pub const TELEOP_COMMAND_TOPIC: &str = "/teleop/command";
 
 /// The message encoding of every channel.
 pub const MESSAGE_ENCODING: &str = "cdr";
@@ -109,6 +111,54 @@ cdr_record!(
     SessionEvent,
     "rehab_msgs/msg/SessionEvent",
     [tick, timestamp_ns, kind, text]
+);
+
+/// One remote-guidance input as the robot received and judged it (TELEOP.md T10): who sent
+/// it under which lease, its stamps at every hop, the tick it was applied before or why it was
+/// refused, and its values as sent (the shaped reference each tick is the torque command's).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TeleopCommandRecord {
+    /// The tick it was judged before (applied from).
+    pub tick: u64,
+    /// The lease it claimed (or the lease granted, for a grant).
+    pub lease: u64,
+    /// Its seq under the lease.
+    pub seq: u64,
+    /// The ingress: `native`, `ros2`, `foxglove`, `dashboard`, `gamepad`, `log`.
+    pub source: String,
+    /// `target`, `twist`, `joint_jog`, `end`, `oversize`, `undecodable`, `grant`,
+    /// `lease_ended`, `hand_back`.
+    pub kind: String,
+    /// `applied`, `noted`, or the refusal's reason.
+    pub verdict: String,
+    /// The client's CLOCK_MONOTONIC at sending, ns (0: unknown).
+    pub t_client_ns: u64,
+    /// When the clinic received it, ns (0: it did not pass the clinic).
+    pub t_clinic_ns: u64,
+    /// When the robot's link received it, ns.
+    pub t_robot_ns: u64,
+    /// When the controller judged it, ns.
+    pub t_applied_ns: u64,
+    /// Its numbers as sent (a target's x, y, z; a twist; a jog's velocities).
+    pub values: [f64; 6],
+}
+
+cdr_record!(
+    TeleopCommandRecord,
+    "rehab_msgs/msg/TeleopCommand",
+    [
+        tick,
+        lease,
+        seq,
+        source,
+        kind,
+        verdict,
+        t_client_ns,
+        t_clinic_ns,
+        t_robot_ns,
+        t_applied_ns,
+        values,
+    ]
 );
 
 /// The loop's timing so far, once a second.
@@ -261,7 +311,7 @@ pub fn decode_frame_transforms(
 }
 
 /// The schema of each recorded channel: (topic, schema name, schema text).
-pub fn channels() -> [(&'static str, &'static str, String); 6] {
+pub fn channels() -> [(&'static str, &'static str, String); 7] {
     [
         (
             JOINT_STATE_TOPIC,
@@ -288,6 +338,11 @@ pub fn channels() -> [(&'static str, &'static str, String); 6] {
             TF_TOPIC,
             FRAME_TRANSFORMS_NAME,
             FRAME_TRANSFORMS_SCHEMA.to_string(),
+        ),
+        (
+            TELEOP_COMMAND_TOPIC,
+            TeleopCommandRecord::SCHEMA_NAME,
+            TeleopCommandRecord::schema(),
         ),
     ]
 }

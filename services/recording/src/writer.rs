@@ -23,7 +23,7 @@ use mcap::records::MessageHeader;
 use rehab_wire::samples::{Estimate, JointState, TorqueCommand};
 
 use crate::cdr::{CdrRecord, CdrWriter};
-use crate::schema::{self, LoopTimingSample, SessionEvent};
+use crate::schema::{self, LoopTimingSample, SessionEvent, TeleopCommandRecord};
 
 /// What a recording starts with.
 #[derive(Debug, Clone)]
@@ -69,6 +69,7 @@ enum Entry {
     Command(TorqueCommand),
     Event(SessionEvent),
     Timing(LoopTimingSample),
+    Teleop(TeleopCommandRecord),
     Finish(BTreeMap<String, String>),
 }
 
@@ -179,9 +180,9 @@ impl Recording {
         let dropped = Arc::new(AtomicU64::new(0));
         let thread = {
             let dropped = dropped.clone();
-            let channels: [u16; 6] = ids
+            let channels: [u16; 7] = ids
                 .try_into()
-                .map_err(|_| anyhow::anyhow!("six channels expected"))?;
+                .map_err(|_| anyhow::anyhow!("seven channels expected"))?;
             std::thread::Builder::new()
                 .name("recorder".into())
                 .spawn(move || {
@@ -191,7 +192,7 @@ impl Recording {
                         start,
                         part,
                         written: 0,
-                        sequence: [0; 6],
+                        sequence: [0; 7],
                         js_times: vec![(u64::MAX, 0); 4096],
                         error: None,
                         dropped,
@@ -235,6 +236,11 @@ impl Recording {
         self.send(Entry::Event(e));
     }
 
+    /// Queues a remote-guidance input and its verdict (as [`Recording::joint_state`]).
+    pub fn teleop_command(&self, t: TeleopCommandRecord) {
+        self.send(Entry::Teleop(t));
+    }
+
     /// Queues a timing sample (as [`Recording::joint_state`]).
     pub fn timing(&self, t: LoopTimingSample) {
         self.send(Entry::Timing(t));
@@ -268,11 +274,11 @@ impl Recording {
 
 struct WriterThread {
     w: Option<mcap::Writer<SyncedFile>>,
-    channels: [u16; 6],
+    channels: [u16; 7],
     start: RecordingStart,
     part: PathBuf,
     written: u64,
-    sequence: [u32; 6],
+    sequence: [u32; 7],
     /// The plant's timestamp of recent ticks (tick % len → (tick, ns)): the log time of the
     /// tick's estimate and command.
     js_times: Vec<(u64, u64)>,
@@ -286,6 +292,7 @@ const CMD: usize = 2;
 const EVENT: usize = 3;
 const TIMING: usize = 4;
 const TF: usize = 5;
+const TELEOP: usize = 6;
 
 fn thread_cpu_s() -> f64 {
     let mut ts = libc::timespec {
@@ -398,6 +405,11 @@ impl WriterThread {
             Entry::Timing(t) => {
                 t.encode_into(&mut cdr);
                 self.put(TIMING, t.timestamp_ns, t.timestamp_ns, cdr.bytes());
+            }
+            Entry::Teleop(t) => {
+                t.encode_into(&mut cdr);
+                let at = self.log_time_of(t.tick, t.t_applied_ns);
+                self.put(TELEOP, at, t.t_applied_ns, cdr.bytes());
             }
             Entry::Finish(_) => {}
         }

@@ -236,6 +236,9 @@ fn sample(tick: u64) -> TelemetrySample {
         tau_i: [0.0; 2],
         plant_mode: 0,
         held_command: 0,
+        teleop_state: 0,
+        teleop_status: 0,
+        teleop_flags: 0,
         supervisor_ns: 0,
     }
 }

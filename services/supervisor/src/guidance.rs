@@ -6,6 +6,7 @@
 use rehab_common::commands::{TeleopMode, TeleopRequest};
 use rehab_common::teleop::lease::{Acquire, LeaseTable};
 use rehab_common::teleop::sample::kind;
+use rehab_common::teleop::sample::source;
 use rehab_common::teleop::sample::{to_sample, TeleopSample};
 use rehab_common::teleop::stage::LeaseEnd;
 use rehab_common::teleop::{Grant, GuidanceMode, LostAction, TeleopConfig, TeleopInput};
@@ -18,6 +19,9 @@ pub fn rank_of(role: &str) -> Option<u8> {
         _ => None,
     }
 }
+
+/// Who the ROS 2 ingress's standing lease names as its holder.
+pub const STANDING_HOLDER: &str = "ros2";
 
 /// What a lease request came to.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +46,11 @@ pub struct Guidance {
     lost_action: LostAction,
     /// A lost lease paused the session: its resume hands back.
     paused_by_loss: bool,
+    /// `[teleop] ros2_standing_lease`: the ROS 2 ingress (which knows no lease) is granted one
+    /// at the start.
+    standing_wanted: bool,
+    /// That standing lease while it stands: any operator's acquire or a stop revokes it.
+    standing: Option<u64>,
     /// Commands passed on, and dropped here (no lease held, a wrong one).
     pub forwarded: u64,
     /// Leases lost by expiry.
@@ -67,6 +76,8 @@ impl Guidance {
             allowed: cfg.remote_guidance_allowed,
             lost_action: cfg.lost_action,
             paused_by_loss: false,
+            standing_wanted: cfg.ros2_standing_lease,
+            standing: None,
             forwarded: 0,
             expired: 0,
             granted: 0,
@@ -76,7 +87,37 @@ impl Guidance {
 
     /// The holder's name, if a lease is held.
     pub fn holder(&self) -> Option<&str> {
-        self.table.holder().map(|h| h.operator.as_str())
+        match self.standing {
+            Some(_) => Some(STANDING_HOLDER),
+            None => self.table.holder().map(|h| h.operator.as_str()),
+        }
+    }
+
+    /// The session starts: with `ros2_standing_lease` (and remote guidance allowed), the ROS 2
+    /// ingress is granted its standing lease (replace mode); the audit line and the grant.
+    pub fn start(&mut self) -> Option<(String, TeleopSample)> {
+        if !(self.standing_wanted && self.allowed) {
+            return None;
+        }
+        let lease = self.table.reserve_id();
+        self.standing = Some(lease);
+        self.granted += 1;
+        let grant = Grant {
+            lease,
+            mode: GuidanceMode::Replace,
+        };
+        Some((
+            format!("lease {lease} granted to {STANDING_HOLDER} (ros2_standing_lease)"),
+            to_sample(&TeleopInput::Grant(grant)),
+        ))
+    }
+
+    /// Ends the standing lease, if it stands: its audit line.
+    fn revoke_standing(&mut self, by: &str) -> Option<String> {
+        let lease = self.standing.take()?;
+        Some(format!(
+            "lease {lease} of {STANDING_HOLDER} revoked by {by}"
+        ))
     }
 
     /// Answers a lease request at `now_ns`.
@@ -107,11 +148,16 @@ impl Guidance {
                     return refuse(format!("role `{role}` may not guide the arm"));
                 };
                 let acquire = Acquire { operator: operator.clone(), rank, mode: mode_of(*mode), force: *force };
+                let revoked = self.revoke_standing(&format!("{operator}'s acquire"));
                 match self.table.acquire(&acquire, now_ns) {
                     Err(e) => refuse(e.to_string()),
                     Ok(g) => {
                         let mut inputs = Vec::new();
                         let mut audit = format!("lease {} granted to {operator} ({role}, {})", g.lease, acquire.mode.name());
+                        if let Some(revoked) = revoked {
+                            inputs.push(TeleopInput::LeaseEnded(LeaseEnd::Revoked));
+                            audit = format!("{revoked}; {audit}");
+                        }
                         if let Some(from) = &g.taken_from {
                             inputs.push(TeleopInput::LeaseEnded(LeaseEnd::Revoked));
                             audit = format!("{audit}: taken over from {} (lease {})", from.operator, from.lease);
@@ -143,6 +189,10 @@ impl Guidance {
     /// An operator's command, passed on to the controller (which judges it whole); one under
     /// the lease held renews it.
     pub fn command(&mut self, mut s: TeleopSample, now_ns: u64) -> TeleopSample {
+        if s.source == source::ROS2 {
+            // ROS 2 knows no lease: its commands claim the standing one, or none.
+            s.lease = self.standing.unwrap_or(0);
+        }
         let is_command = matches!(s.kind, kind::TARGET..=kind::UNDECODABLE);
         if is_command {
             self.table.renew(s.lease, now_ns);
@@ -177,9 +227,15 @@ impl Guidance {
 
     /// A Stop or protective stop: the lease ends (its holder's later commands are refused).
     pub fn stopped(&mut self) -> Option<(String, TeleopSample)> {
-        let h = self.table.revoke()?;
+        let audit = match self.revoke_standing("the stop") {
+            Some(audit) => audit,
+            None => {
+                let h = self.table.revoke()?;
+                format!("lease {} of {} revoked by the stop", h.lease, h.operator)
+            }
+        };
         Some((
-            format!("lease {} of {} revoked by the stop", h.lease, h.operator),
+            audit,
             to_sample(&TeleopInput::LeaseEnded(LeaseEnd::Stopped)),
         ))
     }
@@ -249,5 +305,56 @@ mod tests {
         // Where the robot does not allow it, nothing is granted.
         let mut off = Guidance::new(&TeleopConfig::default(), 1);
         assert!(!off.request(&acquire("ana", "therapist", false), 0).accepted);
+    }
+
+    #[test]
+    fn the_standing_ros2_lease_claims_ros2_commands_until_an_acquire_or_a_stop_revokes_it() {
+        let cfg = TeleopConfig {
+            remote_guidance_allowed: true,
+            ros2_standing_lease: true,
+            ..TeleopConfig::default()
+        };
+        let ros2 = |lease: u64| TeleopSample {
+            kind: kind::TWIST,
+            source: source::ROS2,
+            lease,
+            ..TeleopSample::default()
+        };
+        let mut g = Guidance::new(&cfg, 50);
+        let (audit, grant) = g.start().expect("granted at the start");
+        assert!(audit.contains("lease 50 granted to ros2"), "{audit}");
+        assert_eq!((grant.kind, grant.lease), (kind::GRANT, 50));
+        assert_eq!(g.holder(), Some(STANDING_HOLDER));
+        // Whatever lease a ROS 2 sample carried, it claims the standing one; it never expires.
+        assert_eq!(g.command(ros2(7), 0).lease, 50);
+        assert!(g.expire(u64::MAX / 2).is_none());
+        // A therapist's acquire revokes it first, audited; ROS 2 then claims none.
+        let a = g.request(&acquire("ana", "therapist", false), 1);
+        assert!(a.accepted, "{}", a.reason);
+        assert!(
+            a.audit
+                .contains("lease 50 of ros2 revoked by ana's acquire"),
+            "{}",
+            a.audit
+        );
+        assert_eq!(a.inputs[0], TeleopInput::LeaseEnded(LeaseEnd::Revoked));
+        assert_eq!(a.lease, Some(51));
+        assert_eq!(g.command(ros2(50), 2).lease, 0);
+        // A stop revokes a standing lease too.
+        let mut h = Guidance::new(&cfg, 1);
+        h.start();
+        let (audit, ended) = h.stopped().unwrap();
+        assert!(audit.contains("of ros2 revoked by the stop"), "{audit}");
+        assert_eq!(ended.kind, kind::LEASE_ENDED);
+        assert_eq!(h.holder(), None);
+        // Off by default: no standing lease.
+        let mut off = Guidance::new(
+            &TeleopConfig {
+                remote_guidance_allowed: true,
+                ..TeleopConfig::default()
+            },
+            1,
+        );
+        assert!(off.start().is_none());
     }
 }

@@ -29,6 +29,7 @@ pub mod report;
 pub mod session;
 pub mod stall_probe;
 pub mod tracker;
+pub mod verdicts;
 pub mod watch;
 
 pub use plan::{DaemonState, LaunchOptions};

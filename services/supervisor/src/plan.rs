@@ -15,7 +15,7 @@ use rehab_common::samples::{
 };
 use rehab_common::session::SessionState;
 use rehab_common::teleop::log::TeleopLog;
-use rehab_common::teleop::sample::TeleopSample;
+use rehab_common::teleop::sample::{TeleopSample, TeleopVerdict};
 use rehab_ipc::placement::apply_placement;
 use rehab_ipc::stage::load_session;
 use rehab_ipc::{self as ipc, GroupServices, Inbox, Termination, Topic};
@@ -310,6 +310,8 @@ pub struct Group {
     pub status_in: Inbox<StageStatus>,
     /// Remote guidance to the controller.
     pub teleop: Topic<TeleopSample>,
+    /// The controller's verdict on each input, for the recording and the summary.
+    pub verdicts_in: Inbox<TeleopVerdict>,
     /// The group's iceoryx2 configuration (its prefix).
     pub config: ipc::GroupConfig,
     _services: GroupServices,
@@ -336,6 +338,7 @@ impl Group {
             cmd_in: Inbox::open_unwoken(&node, ipc::TORQUE_COMMAND, buffer)?,
             status_in: Inbox::open(&node, ipc::STATUS, 64)?,
             teleop: Topic::open(&node, ipc::TELEOP)?,
+            verdicts_in: Inbox::open_unwoken(&node, ipc::TELEOP_VERDICT, ipc::VERDICT_BUFFER)?,
             config,
             _services: services,
             _node: node,

@@ -356,6 +356,9 @@ pub struct TeleopSummary {
     pub commands_forwarded: u64,
     /// Operator commands dropped at the link (the supervisor did not take them in time).
     pub commands_dropped_at_link: u64,
+    /// The controller's verdicts: applied, noted, refused by reason, latency per hop.
+    #[serde(flatten)]
+    pub verdicts: crate::verdicts::VerdictCounts,
 }
 
 /// The recording, the outcome measures, the supervisor's memory and any recovery, in lines.

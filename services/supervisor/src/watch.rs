@@ -80,6 +80,8 @@ pub struct Watch<'a> {
     own_run_wait_ns: [Option<u64>; 4],
     /// Remote guidance: the lease and the operator's commands on their way to the controller.
     guidance: Guidance,
+    /// The controller's verdict on every input, recorded and counted.
+    ledger: crate::verdicts::Ledger,
 }
 
 /// The events and timing handed to the recording so far.
@@ -133,6 +135,7 @@ impl<'a> Watch<'a> {
             // Sampled from the first node check on, by the thread that runs the watch.
             own_run_wait_ns: [None; 4],
             guidance: Guidance::new(&pc.teleop, plan.started_unix_ms.max(1)),
+            ledger: crate::verdicts::Ledger::default(),
         }
     }
 
@@ -390,7 +393,22 @@ impl<'a> Watch<'a> {
 
     /// The operator's commands on to the controller; the lease's expiry (the robot holds,
     /// and per `lost_action` the session pauses).
+    /// The controller's verdicts: each recorded on `/teleop/command` and counted.
+    fn take_verdicts(&mut self) {
+        let mut judged = Vec::new();
+        if let Err(e) = self.group.verdicts_in.drain(|v| judged.push(v)) {
+            warn!("teleop verdicts: {e:#}");
+        }
+        for v in &judged {
+            let record = self.ledger.take(v);
+            if let Some(r) = &self.recorder.recording {
+                r.teleop_command(record);
+            }
+        }
+    }
+
     fn pass_teleop(&mut self, now: u64) {
+        self.take_verdicts();
         while let Some(s) = self.telemetry.and_then(|t| t.next_teleop()) {
             let s = self.guidance.command(s, now);
             self.send_to_controller(s);
@@ -399,7 +417,10 @@ impl<'a> Watch<'a> {
             self.send_to_controller(s);
             self.record_event("teleop", audit);
             if pause && self.session.state() == SessionState::Active {
-                self.carry_out(&Effect::Pause);
+                self.send(SupervisorOrder::Pause);
+                let tick = self.recorder.tick();
+                let why = TransitionReason::RemoteGuidanceLost;
+                self.session.go(SessionState::Paused, why, tick);
             }
         }
     }
@@ -593,6 +614,10 @@ impl<'a> Watch<'a> {
             self.session
                 .go(SessionState::Ready, TransitionReason::StagesReady, 0);
             self.send_teleop_log();
+            if let Some((audit, grant)) = self.guidance.start() {
+                self.send_to_controller(grant);
+                self.record_event("teleop", audit);
+            }
             self.send(SupervisorOrder::Start);
             self.active_since = now_ns();
             self.session
@@ -835,6 +860,8 @@ impl<'a> Watch<'a> {
                 );
             }
         }
+        // The controller's last verdicts, for the recording and the summary.
+        self.take_verdicts();
         Ok(())
     }
 
@@ -943,6 +970,7 @@ impl<'a> Watch<'a> {
                 leases_refused: self.guidance.refused,
                 commands_forwarded: self.guidance.forwarded,
                 commands_dropped_at_link: self.telemetry.map_or(0, |t| t.teleop_dropped()),
+                verdicts: self.ledger.counts(),
             },
         }
     }

@@ -123,7 +123,7 @@ pub struct TelemetryStats {
     pub dropped_items: u64,
     /// Publications Zenoh refused.
     pub publish_errors: u64,
-    /// ROS 2 messages published (`[ros2]`; each of its publish ticks sends three).
+    /// ROS 2 messages published (`[ros2]`; each of its publish ticks sends four).
     pub ros2_messages_published: u64,
 }
 
@@ -249,9 +249,9 @@ impl TelemetryLink {
         let (tx, rx) = sync_channel(options.queue);
         let (cmd_tx, commands) = sync_channel(64);
         // A second of commands at 200 Hz: a stalled supervisor drops (and counts) the rest.
-        let (teleop_tx, teleop) = sync_channel(TELEOP_QUEUE);
+        let (teleop_tx, teleop) = sync_channel(crate::teleop::QUEUE);
         let teleop_dropped = Arc::new(AtomicU64::new(0));
-        let intake = TeleopIntake {
+        let intake = crate::teleop::Intake {
             tx: teleop_tx,
             dropped: teleop_dropped.clone(),
             max_bytes: options.teleop_max_bytes,
@@ -478,7 +478,7 @@ fn publish_loop(
     opening: Opening,
     robot: &str,
     rx: Receiver<Outgoing>,
-    (commands, teleop): (SyncSender<ReceivedCommand>, TeleopIntake),
+    (commands, teleop): (SyncSender<ReceivedCommand>, crate::teleop::Intake),
     info: Arc<Mutex<RobotInfo>>,
     options: LinkOptions,
     notes: &Mutex<Notes>,
@@ -497,6 +497,7 @@ fn publish_loop(
         },
     };
     let summary_encoding = options.summary_encoding();
+    let ros2_intake = teleop.clone();
     let presence = Presence {
         robot,
         commands,
@@ -508,7 +509,7 @@ fn publish_loop(
     };
     let result = RobotPresence::declare(&session, presence).and_then(|_presence| {
         let ros2 = match &options.ros2 {
-            Some(o) => Some(Ros2Bridge::declare(&session, robot, o)?),
+            Some(o) => Some(Ros2Bridge::declare(&session, robot, o, ros2_intake)?),
             None => None,
         };
         let mut publisher = Publisher {
@@ -663,7 +664,7 @@ struct RobotPresence {
 struct Presence<'s> {
     robot: &'s str,
     commands: SyncSender<ReceivedCommand>,
-    teleop: TeleopIntake,
+    teleop: crate::teleop::Intake,
     info: Arc<Mutex<RobotInfo>>,
     shared: &'s Arc<Mutex<Shared>>,
     summary_schema: Option<&'s str>,
@@ -691,32 +692,20 @@ impl RobotPresence {
     }
 }
 
-/// Where the native teleop key's samples go.
-struct TeleopIntake {
-    tx: SyncSender<TeleopSample>,
-    dropped: Arc<AtomicU64>,
-    max_bytes: usize,
-}
-
-/// Remote-guidance samples queued for the supervisor.
-const TELEOP_QUEUE: usize = 256;
-
 /// `rehab/<robot>/teleop/cmd`: a CDR message (its type the encoding's schema) with the
 /// 32-byte attachment. Decoded here, stamped with the robot's clock on arrival, queued; a
 /// payload that does not decode is queued too, as a malformed sample the robot counts.
 fn teleop_subscriber(
     session: &zenoh::Session,
     robot: &str,
-    intake: TeleopIntake,
+    intake: crate::teleop::Intake,
 ) -> zenoh::Result<zenoh::pubsub::Subscriber<()>> {
     let robot_id = robot.to_string();
     session
         .declare_subscriber(crate::wire::teleop_cmd_key(robot))
         .callback(move |sample| {
             let s = crate::teleop::native_sample(&sample, &robot_id, intake.max_bytes);
-            if intake.tx.try_send(s).is_err() {
-                intake.dropped.fetch_add(1, Ordering::Relaxed);
-            }
+            intake.push(s);
         })
         .wait()
 }

@@ -12,9 +12,34 @@
 //! The native key's attachment (32 bytes, little-endian): lease u64, seq u64, the client's
 //! CLOCK_MONOTONIC ns u64, its wall clock ns u64.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::SyncSender;
+use std::sync::Arc;
+
 use rehab_recording::cdr::{CdrError, CdrReader};
 pub use rehab_wire::teleop::TeleopSample;
 use rehab_wire::teleop::{frame, joint, kind};
+
+/// Where remote-guidance samples go, decoded on Zenoh's threads (the native key, the ROS 2
+/// subscriptions): a bounded queue to the supervisor, a full one dropping and counting.
+#[derive(Clone)]
+pub(crate) struct Intake {
+    pub(crate) tx: SyncSender<TeleopSample>,
+    pub(crate) dropped: Arc<AtomicU64>,
+    pub(crate) max_bytes: usize,
+}
+
+impl Intake {
+    /// Queues a sample, or counts it dropped.
+    pub(crate) fn push(&self, s: TeleopSample) {
+        if self.tx.try_send(s).is_err() {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Remote-guidance samples queued for the supervisor.
+pub(crate) const QUEUE: usize = 256;
 
 /// The native key's attachment length.
 pub const ATTACHMENT_LEN: usize = 32;

@@ -22,7 +22,7 @@ use rehab_recording::cdr_record;
 use rehab_wire::samples::TickRecord;
 
 /// Version of the frame layout: the frame's first field, and in the Zenoh encoding's schema.
-pub const FRAME_SCHEMA_VERSION: u32 = 4;
+pub const FRAME_SCHEMA_VERSION: u32 = 5;
 /// The frames' ros2msg type.
 pub const FRAME_SCHEMA_NAME: &str = "rehab_msgs/msg/TelemetryFrame";
 /// The Zenoh encoding of frames (its schema: [`frame_encoding_schema`]).
@@ -191,6 +191,12 @@ pub struct TelemetrySample {
     pub plant_mode: u8,
     /// 1 when the plant applied a held (late) command this tick.
     pub held_command: u8,
+    /// Remote guidance's state this tick (`rehab_common::teleop::TeleopState` code).
+    pub teleop_state: u8,
+    /// MoveIt Servo's status code of the shaped reference (`servo_node/status`).
+    pub teleop_status: i8,
+    /// Remote guidance's flags this tick (`rehab_common::teleop::flags`: clamped, scaled…).
+    pub teleop_flags: u8,
     /// CLOCK_MONOTONIC (ns) when the supervisor handed the tick to telemetry: the start of the
     /// end-to-end latency a clinic service on the same host can measure.
     pub supervisor_ns: u64,
@@ -216,6 +222,9 @@ cdr_record!(
         tau_i,
         plant_mode,
         held_command,
+        teleop_state,
+        teleop_status,
+        teleop_flags,
         supervisor_ns,
     ]
 );
@@ -240,6 +249,9 @@ impl From<&TickRecord> for TelemetrySample {
             tau_i: c.tau_i,
             plant_mode: j.plant_mode,
             held_command: j.held_command,
+            teleop_state: c.teleop_state,
+            teleop_status: c.teleop_status,
+            teleop_flags: c.teleop_flags,
             supervisor_ns: 0,
         }
     }

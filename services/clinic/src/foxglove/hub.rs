@@ -201,6 +201,9 @@ pub fn samples_of(s: &TelemetrySample) -> (JointState, Estimate, TorqueCommand) 
             d_hat: s.d_hat,
             k_hat: s.k_hat,
             tau_i: s.tau_i,
+            teleop_state: s.teleop_state,
+            teleop_status: s.teleop_status,
+            teleop_flags: s.teleop_flags,
             ..TorqueCommand::default()
         },
     )

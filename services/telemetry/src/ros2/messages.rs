@@ -4,6 +4,9 @@
 //!   and, as efforts, the torques the drives applied (N·m);
 //! - `sensor_msgs/msg/JointState` on `patient_torque`: the ESO's estimate of the patient's
 //!   torque τ̂_h, as efforts only (positions and velocities empty, as the message allows);
+//! - `std_msgs/msg/Int8` on `servo_node/status`: MoveIt Servo's status code of the remote
+//!   guidance's shaped reference (0 none, 1/2 decelerating or halted near a singularity, 3
+//!   collision-halt, 4 joint bound);
 //! - `tf2_msgs/msg/TFMessage` on `/tf`: base → upper arm → forearm → handle, so that the
 //!   chain's end is the handle's position p(θ) of the paper's eq. 6 (x = l1 s1 + l2 c12,
 //!   y = l1 c1 − l2 s12): link 1 points at π/2 − θ1 from the base's x axis and link 2 turns
@@ -82,6 +85,13 @@ pub fn joints(buf: Vec<u8>, stamp: Stamp, s: &TelemetrySample) -> Vec<u8> {
 /// The estimated patient torque τ̂_h, as a joint state's efforts.
 pub fn patient_torque(buf: Vec<u8>, stamp: Stamp, s: &TelemetrySample) -> Vec<u8> {
     joint_state(buf, stamp, &[], &[], &s.tau_h_hat)
+}
+
+/// MoveIt Servo's status of the shaped reference (`std_msgs/msg/Int8` on `servo_node/status`).
+pub fn servo_status(buf: Vec<u8>, s: &TelemetrySample) -> Vec<u8> {
+    let mut w = CdrWriter::with_buffer(buf);
+    w.u8(s.teleop_status as u8);
+    w.into_bytes()
 }
 
 /// A rotation by `angle` about z, as a quaternion (x, y, z, w).

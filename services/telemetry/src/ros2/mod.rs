@@ -24,9 +24,11 @@ use zenoh::Wait;
 
 use rehab_wire::ros2::Ros2Config;
 
+use crate::teleop::{Intake, TeleopType};
 use crate::wire::TelemetrySample;
 use messages::Stamp;
-use names::{NodeName, PublisherName};
+use names::{Endpoint, NodeName, TopicName};
+use rehab_wire::teleop::{kind, source};
 
 /// What the robot tells the bridge: its `[ros2]` table and the arm's link lengths (for the
 /// frames).
@@ -41,10 +43,32 @@ pub struct Ros2Options {
 /// The topics, relative to the node's namespace unless absolute: (name, type, history depth).
 /// The depths are rclcpp's customary ones (10 for states, 100 for `/tf`, as tf2's
 /// broadcaster).
-const TOPICS: [(&str, &types::MessageType, u32); 3] = [
+const TOPICS: [(&str, &types::MessageType, u32); 4] = [
     ("joint_states", &types::JOINT_STATE, 10),
     ("patient_torque", &types::JOINT_STATE, 10),
     ("/tf", &types::TF_MESSAGE, 100),
+    ("servo_node/status", &types::INT8, 10),
+];
+
+/// Remote guidance's subscriptions (TELEOP.md T6), as MoveIt Servo and rviz2 name them:
+/// (name, type, what it decodes to).
+const SUBSCRIPTIONS: [(&str, &types::MessageType, TeleopType); 4] = [
+    ("cmd_vel", &types::TWIST, TeleopType::Twist),
+    (
+        "servo_node/delta_twist_cmds",
+        &types::TWIST_STAMPED,
+        TeleopType::TwistStamped,
+    ),
+    (
+        "servo_node/delta_joint_cmds",
+        &types::JOINT_JOG,
+        TeleopType::JointJog,
+    ),
+    (
+        "clicked_point",
+        &types::POINT_STAMPED,
+        TeleopType::PointStamped,
+    ),
 ];
 
 /// One publisher: its Zenoh publisher, its token (held: dropping it undeclares the topic),
@@ -56,9 +80,17 @@ struct Topic<'a> {
     sequence: i64,
 }
 
-/// The node and its three publishers, for as long as the telemetry session lives.
+/// One subscription: its Zenoh subscriber and its token (held: dropping them undeclares it).
+type Subscription = (
+    zenoh::pubsub::Subscriber<()>,
+    zenoh::liveliness::LivelinessToken,
+);
+
+/// The node, its publishers and remote guidance's subscriptions, for as long as the telemetry
+/// session lives.
 pub struct Ros2Bridge<'a> {
     _node_token: zenoh::liveliness::LivelinessToken,
+    _subscriptions: Vec<Subscription>,
     /// In [`TOPICS`]' order.
     topics: Vec<Topic<'a>>,
     frame_names: [String; 4],
@@ -77,11 +109,13 @@ pub struct Ros2Bridge<'a> {
 }
 
 impl<'a> Ros2Bridge<'a> {
-    /// Declares the node's token, then each publisher and its token.
-    pub fn declare(
+    /// Declares the node's token, then each publisher and subscription with its token; the
+    /// subscriptions' commands go to `intake`.
+    pub(crate) fn declare(
         session: &'a zenoh::Session,
         robot_id: &str,
         options: &Ros2Options,
+        intake: Intake,
     ) -> zenoh::Result<Ros2Bridge<'a>> {
         let c = &options.config;
         let node = NodeName {
@@ -97,7 +131,8 @@ impl<'a> Ros2Bridge<'a> {
             .wait()?;
         let mut topics = Vec::with_capacity(TOPICS.len());
         for (id, (topic, ty, depth)) in (1..).zip(TOPICS) {
-            let name = PublisherName {
+            let name = TopicName {
+                endpoint: Endpoint::Publisher,
                 node: &node,
                 id,
                 topic: node.resolve(topic),
@@ -116,6 +151,11 @@ impl<'a> Ros2Bridge<'a> {
                 sequence: 0,
             });
         }
+        let first_id = TOPICS.len() as u32 + 1;
+        let subscriptions = (first_id..)
+            .zip(SUBSCRIPTIONS)
+            .map(|(id, sub)| subscribe(session, &node, id, sub, robot_id, intake.clone()))
+            .collect::<zenoh::Result<Vec<_>>>()?;
         tracing::info!(
             "ROS 2: node {}/{} on domain {}, topics {}",
             node.namespace.trim_end_matches('/'),
@@ -125,6 +165,7 @@ impl<'a> Ros2Bridge<'a> {
         );
         Ok(Ros2Bridge {
             _node_token: node_token,
+            _subscriptions: subscriptions,
             topics,
             frame_names: messages::frame_names(robot_id),
             link_lengths_m: options.link_lengths_m,
@@ -167,7 +208,8 @@ impl<'a> Ros2Bridge<'a> {
             let bytes = match k {
                 0 => messages::joints(buf, stamp, s),
                 1 => messages::patient_torque(buf, stamp, s),
-                _ => messages::frames(buf, stamp, s, &self.frame_names, self.link_lengths_m),
+                2 => messages::frames(buf, stamp, s, &self.frame_names, self.link_lengths_m),
+                _ => messages::servo_status(buf, s),
             };
             let t = &mut self.topics[k];
             t.sequence += 1;
@@ -178,4 +220,47 @@ impl<'a> Ros2Bridge<'a> {
             }
         }
     }
+}
+
+/// One subscription of remote guidance and its token: each sample decoded on Zenoh's thread
+/// into a [`crate::teleop::TeleopSample`] from the ROS 2 ingress, its seq the publisher's
+/// sequence number, stamped with the robot's clock on arrival. A sample without rmw_zenoh's
+/// attachment is queued as malformed (the robot counts it; rmw_zenoh itself would drop it).
+fn subscribe(
+    session: &zenoh::Session,
+    node: &NodeName,
+    id: u32,
+    (topic, ty, decodes): (&str, &'static types::MessageType, TeleopType),
+    robot_id: &str,
+    intake: Intake,
+) -> zenoh::Result<Subscription> {
+    let name = TopicName {
+        endpoint: Endpoint::Subscription,
+        node,
+        id,
+        topic: node.resolve(topic),
+        ty,
+        depth: 10,
+    };
+    let robot = robot_id.to_string();
+    let subscriber = session
+        .declare_subscriber(name.data_key())
+        .callback(move |sample| {
+            let payload = sample.payload().to_bytes();
+            let (mut s, why) = crate::teleop::decode(decodes, &payload, &robot, intake.max_bytes);
+            let attachment = sample.attachment().map(|a| a.to_bytes());
+            match attachment.as_deref().and_then(names::parse_attachment) {
+                Some((seq, _source_ns)) => s.seq = seq.max(0) as u64,
+                None => s.kind = kind::UNDECODABLE,
+            }
+            if let Some(why) = why {
+                tracing::debug!("ROS 2 teleop command on {robot} not decoded: {why}");
+            }
+            s.source = source::ROS2;
+            s.t_robot_ns = crate::now_ns();
+            intake.push(s);
+        })
+        .wait()?;
+    let token = session.liveliness().declare_token(name.token()).wait()?;
+    Ok((subscriber, token))
 }

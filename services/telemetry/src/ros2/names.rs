@@ -68,9 +68,30 @@ impl NodeName {
     }
 }
 
-/// A publisher of the node: its entity id, absolute topic, type and history depth.
+/// Which end of a topic an entity is, as its token says (`MP`, `MS`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Endpoint {
+    /// A publisher.
+    Publisher,
+    /// A subscription.
+    Subscription,
+}
+
+impl Endpoint {
+    fn code(self) -> &'static str {
+        match self {
+            Endpoint::Publisher => "MP",
+            Endpoint::Subscription => "MS",
+        }
+    }
+}
+
+/// A publisher or subscription of the node: its entity id, absolute topic, type and history
+/// depth.
 #[derive(Debug, Clone)]
-pub struct PublisherName<'a> {
+pub struct TopicName<'a> {
+    /// A publisher or a subscription.
+    pub endpoint: Endpoint,
     /// The node it belongs to.
     pub node: &'a NodeName,
     /// Its entity id within the session.
@@ -83,7 +104,7 @@ pub struct PublisherName<'a> {
     pub depth: u32,
 }
 
-impl PublisherName<'_> {
+impl TopicName<'_> {
     /// Where its samples go.
     pub fn data_key(&self) -> String {
         format!(
@@ -95,15 +116,16 @@ impl PublisherName<'_> {
         )
     }
 
-    /// Its token (`MP`), reliable and volatile.
+    /// Its token (`MP` or `MS`), reliable and volatile.
     pub fn token(&self) -> String {
         let n = self.node;
         format!(
-            "{ADMIN_SPACE}/{}/{}/{}/{}/MP/%/{}/{}/{}/{}/{}/{}",
+            "{ADMIN_SPACE}/{}/{}/{}/{}/{}/%/{}/{}/{}/{}/{}/{}",
             n.domain_id,
             n.zid,
             n.nid,
             self.id,
+            self.endpoint.code(),
             mangle(&n.namespace),
             n.name,
             mangle(&self.topic),
@@ -138,6 +160,15 @@ pub fn gid_of(token: &str) -> [u8; 16] {
     gid
 }
 
+/// A received sample's attachment: (sequence number, source time ns), if it is one.
+pub fn parse_attachment(a: &[u8]) -> Option<(i64, i64)> {
+    if a.len() != 33 || a[16] != 16 {
+        return None;
+    }
+    let i = |k: usize| i64::from_le_bytes(a[k..k + 8].try_into().unwrap_or_default());
+    Some((i(0), i(8)))
+}
+
 /// A sample's attachment: sequence number, source time (ns since the epoch), GID.
 pub fn attachment(sequence: i64, source_ns: i64, gid: &[u8; 16]) -> [u8; 33] {
     let mut a = [0; 33];
@@ -166,7 +197,8 @@ mod tests {
     #[test]
     fn keys_keep_a_topic_s_slashes_and_tokens_mangle_them() {
         let n = node();
-        let p = PublisherName {
+        let p = TopicName {
+            endpoint: Endpoint::Publisher,
             node: &n,
             id: 1,
             topic: n.resolve("joint_states"),
@@ -203,6 +235,8 @@ mod tests {
         ser.serialize(1_700_000_000_123_456_789i64);
         ser.serialize(gid);
         assert_eq!(ser.finish().to_bytes().as_ref(), &a[..]);
+        assert_eq!(parse_attachment(&a), Some((3, 1_700_000_000_123_456_789)));
+        assert_eq!(parse_attachment(&a[..32]), None);
         // XXH3-128 of the empty input, whose value the reference implementation publishes.
         assert_eq!(
             xxhash_rust::xxh3::xxh3_128(b""),

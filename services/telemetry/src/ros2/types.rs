@@ -11,6 +11,7 @@ use sha2::{Digest, Sha256};
 /// `type_description_interfaces/msg/FieldType` ids used here.
 mod type_id {
     pub const NESTED: u8 = 1;
+    pub const INT8: u8 = 2;
     pub const INT32: u8 = 6;
     pub const UINT32: u8 = 7;
     pub const FLOAT64: u8 = 11;
@@ -136,6 +137,61 @@ pub static TRANSFORM_STAMPED: MessageType = MessageType {
 pub static TF_MESSAGE: MessageType = MessageType {
     name: "tf2_msgs/msg/TFMessage",
     fields: &[nested("transforms", &TRANSFORM_STAMPED, true)],
+};
+
+/// `geometry_msgs/msg/Twist`: a jog (`cmd_vel`).
+pub static TWIST: MessageType = MessageType {
+    name: "geometry_msgs/msg/Twist",
+    fields: &[
+        nested("linear", &VECTOR3, false),
+        nested("angular", &VECTOR3, false),
+    ],
+};
+
+/// `geometry_msgs/msg/TwistStamped`: MoveIt Servo's `delta_twist_cmds`.
+pub static TWIST_STAMPED: MessageType = MessageType {
+    name: "geometry_msgs/msg/TwistStamped",
+    fields: &[
+        nested("header", &HEADER, false),
+        nested("twist", &TWIST, false),
+    ],
+};
+
+/// `geometry_msgs/msg/Point`.
+pub static POINT: MessageType = MessageType {
+    name: "geometry_msgs/msg/Point",
+    fields: &[
+        field("x", type_id::FLOAT64),
+        field("y", type_id::FLOAT64),
+        field("z", type_id::FLOAT64),
+    ],
+};
+
+/// `geometry_msgs/msg/PointStamped`: rviz2's `clicked_point`, a target.
+pub static POINT_STAMPED: MessageType = MessageType {
+    name: "geometry_msgs/msg/PointStamped",
+    fields: &[
+        nested("header", &HEADER, false),
+        nested("point", &POINT, false),
+    ],
+};
+
+/// `control_msgs/msg/JointJog`: MoveIt Servo's `delta_joint_cmds`.
+pub static JOINT_JOG: MessageType = MessageType {
+    name: "control_msgs/msg/JointJog",
+    fields: &[
+        nested("header", &HEADER, false),
+        field("joint_names", type_id::STRING + SEQ),
+        field("displacements", type_id::FLOAT64 + SEQ),
+        field("velocities", type_id::FLOAT64 + SEQ),
+        field("duration", type_id::FLOAT64),
+    ],
+};
+
+/// `std_msgs/msg/Int8`: MoveIt Servo's `status`.
+pub static INT8: MessageType = MessageType {
+    name: "std_msgs/msg/Int8",
+    fields: &[field("data", type_id::INT8)],
 };
 
 impl MessageType {
