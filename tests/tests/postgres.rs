@@ -282,8 +282,11 @@ fn postgres_away_for_a_minute_loses_nothing_stores_nothing_twice_and_the_live_vi
         c.robot(&robot).filter(|r| r["online"] == true)
     });
 
+    // 8 s: the pause, the resume and the two seconds of live view below all fall within the
+    // session, however long the database's kill takes (with 3 s, a slow kill once left the
+    // pause to an idle robot).
     let start = format!(
-        r#"{{"command":"start","session":"case1","patient_id":"{patient}","duration_s":3}}"#
+        r#"{{"command":"start","session":"case1","patient_id":"{patient}","duration_s":8}}"#
     );
     let (_, r) = clinic.command(&robot, &start);
     assert_eq!(r["accepted"], true, "{r}");

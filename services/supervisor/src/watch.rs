@@ -232,8 +232,12 @@ impl<'a> Watch<'a> {
                 self.send(SupervisorOrder::Heartbeat);
                 self.next_heartbeat = now + self.heartbeat_ns;
             }
-            self.answer_commands();
+            // The operator's commands before the clinicians': a stream's last commands (its
+            // end) sent before its release are forwarded before the release ends the lease (a
+            // client awaits its acquire's answer before it commands, so no command overtakes
+            // its grant).
             self.pass_teleop(now);
+            self.answer_commands();
             self.record_telemetry_notes();
             self.publish(now);
             if self.session.state().is_terminal() || self.stage_died() {

@@ -404,10 +404,11 @@ mod tests {
             text.contains("rehab_msgs/TelemetrySample[] samples\n=")
                 && text
                     .contains("MSG: rehab_msgs/TelemetrySample\nuint64 tick\nfloat64[2] theta_r\n")
+                && text.contains("uint8 held_command\nuint8 teleop_state\nint8 teleop_status\n")
                 && text.ends_with("uint64 supervisor_ns\n"),
             "{text}"
         );
-        assert_eq!(frame_encoding_schema(), "rehab_msgs/msg/TelemetryFrame@4");
+        assert_eq!(frame_encoding_schema(), "rehab_msgs/msg/TelemetryFrame@5");
         let mut w = CdrWriter::new();
         w.u32(FRAME_SCHEMA_VERSION);
         w.string("robot1");
