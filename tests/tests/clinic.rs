@@ -509,6 +509,151 @@ fn the_page_follows_the_live_session(
     Ok(())
 }
 
+/// A therapist guides the hand from the dashboard in real Chromium: the live link pushes the
+/// view over a WebSocket (pushed: over 10 messages a second here; it sends 30), "Guide the hand"
+/// takes the lease, and WebDriver pointer actions drag the target on the x–y plot and hold it
+/// there for 2.5 s: the target streams (25 Hz) and the reference reaches it. The clinic is
+/// then SIGKILLed mid-drag: the page shows "connection lost — robot holding" within 300 ms of
+/// the link's silence, and the robot holds (stale), loses the lease and pauses — never a
+/// protective stop.
+#[test]
+fn in_a_real_browser_a_therapist_drags_the_hand_and_a_killed_clinic_shows_the_banner_within_300_ms()
+{
+    use fantoccini::actions::{InputSource, MouseActions, PointerAction, MOUSE_BUTTON_LEFT};
+    let _one_at_a_time = realtime_lock();
+    let mut clinic = clinic_peer();
+    let browser = Browser::start();
+    let robot = robot_id("dr");
+    let (prefix, out) = (Prefix::new("cdr"), OutDir::new("cdr"));
+    let launched = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &telemetry_args("60", &robot, &clinic.locators[0]),
+    ));
+    browser.goto(&clinic.http);
+    browser.login("admin", &example_password("admin"));
+    let item = format!(r#"li[data-robot="{robot}"].online button"#);
+    browser.wait_for("the robot in the list", Duration::from_secs(20), |b| {
+        b.text(&item)
+    });
+    browser.click(&item);
+    browser.wait_for("points on the path plot", Duration::from_secs(10), |b| {
+        b.attr("#plot-path", "data-points")
+            .and_then(|p| p.parse::<u64>().ok())
+            .filter(|&n| n > 100)
+    });
+    let views = |b: &Browser| {
+        b.script("return Number(document.body.dataset.views || 0);")
+            .as_u64()
+            .unwrap_or(0)
+    };
+    let (v0, t0) = (views(&browser), Instant::now());
+    std::thread::sleep(Duration::from_secs(2));
+    let rate = (views(&browser) - v0) as f64 / t0.elapsed().as_secs_f64();
+    // Pushed, not polled (the fallback polls once a second); its 30 Hz is the benchmark's.
+    assert!(
+        rate >= 10.0,
+        "the live link pushed {rate:.1} views a second"
+    );
+
+    browser.click("#teleop-guide");
+    let granted = browser.wait_for("the lease", Duration::from_secs(5), |b| {
+        b.text("#teleop-result")
+            .filter(|t| t.contains("under lease") || t.contains("refused"))
+    });
+    assert!(granted.contains("under lease"), "{granted}");
+    let canvas = browser
+        .rt
+        .block_on(browser.c().find(Locator::Css("#plot-path")))
+        .expect("the path plot");
+    let drag = MouseActions::new("therapist".into())
+        .then(PointerAction::MoveToElement {
+            element: canvas.clone(),
+            duration: None,
+            x: 0.0,
+            y: 0.0,
+        })
+        .then(PointerAction::Down {
+            button: MOUSE_BUTTON_LEFT,
+        })
+        .then(PointerAction::MoveBy {
+            duration: Some(Duration::from_millis(300)),
+            x: 30.0,
+            y: -20.0,
+        })
+        .pause(Duration::from_millis(2500));
+    browser
+        .rt
+        .block_on(browser.c().perform_actions(drag))
+        .expect("the drag");
+    let target = browser
+        .attr("#plot-path", "data-target")
+        .expect("a target sent");
+    let sent: u64 = browser
+        .attr("#plot-path", "data-sent")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    // Re-sent while held, not once per pointer event (its 25 Hz rate is the benchmark's to
+    // judge: a loaded machine throttles the page's timers).
+    assert!(sent >= 10, "{sent} targets in 2.8 s of drag");
+    // Still pressed: the clinic dies mid-drag.
+    kill(clinic.child.id() as i32, libc::SIGKILL);
+    let banner = browser.wait_for("the banner", Duration::from_secs(3), |b| {
+        b.script("const e = document.getElementById('link-banner'); return e.hidden ? null : [e.textContent, e.dataset.silentMs];")
+            .as_array()
+            .cloned()
+    });
+    assert_eq!(banner[0], "connection lost — robot holding", "{banner:?}");
+    let silent: f64 = banner[1]
+        .as_str()
+        .and_then(|s| s.parse().ok())
+        .expect("the silence measured");
+    assert!(
+        silent <= 300.0,
+        "the banner came after {silent} ms of silence"
+    );
+    let _ = clinic.child.wait();
+    // The lease lapses (1 s) and pauses the session; end it.
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(launched.id() as i32, libc::SIGINT);
+    let _ = wait_output(launched, Duration::from_secs(20));
+
+    let (tx, ty) = target
+        .split_once(',')
+        .map(|(x, y)| (x.parse::<f64>().unwrap(), y.parse::<f64>().unwrap()))
+        .unwrap();
+    let csv = out.ticks();
+    let n = csv.rows.len();
+    let nearest = (0..n)
+        .map(|k| {
+            ((csv.f64(k, "endpoint_r_x") - tx).powi(2) + (csv.f64(k, "endpoint_r_y") - ty).powi(2))
+                .sqrt()
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        nearest < 0.002,
+        "the reference came only within {nearest} m of the dragged target ({tx}, {ty})"
+    );
+    use rehab_common::teleop::TeleopState as S;
+    let states: Vec<u64> = (0..n).map(|k| csv.u64(k, "teleop_state")).collect();
+    for s in [S::Active, S::Holding, S::Lost] {
+        assert!(states.contains(&(s as u64)), "never {s:?}");
+    }
+    assert!(
+        (0..n).all(|k| csv.u64(k, "plant_mode") != 1),
+        "no protective stop"
+    );
+    let summary = out.summary();
+    let pauses = summary["transitions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["reason"]["reason"] == "remote_guidance_lost")
+        .count();
+    assert_eq!(pauses, 1, "{}", summary["transitions"]);
+}
+
 /// Selects HIPC for the next session, starts case2, checks it runs and refuses another start,
 /// and returns its summary from the dashboard.
 fn hipc_case2(clinic: &ClinicService, robot: &str, previous: Option<&str>) -> serde_json::Value {
@@ -692,6 +837,101 @@ fn a_foxglove_client_follows_a_live_session_and_decodes_it_by_the_advertised_sch
     // A live session's ticks, in order (the frames carry consecutive ticks).
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
     assert!(ticks[0] > 0);
+}
+
+/// Foxglove's own client (`@foxglove/ws-protocol` on Node.js, `tests/node/foxglove_teleop.js`)
+/// guides a live session's arm through the clinic by client publish: the server offers
+/// `clientPublish` with json and cdr; targets on `/<robot>/clicked_point` in json bring the
+/// reference to the point; a slow cdr jog under the ROS 1 name `geometry_msgs/Twist` is
+/// relayed and warned about (5 Hz, under 20); a message that is not a PointStamped and a topic
+/// the robot has not are refused with a status naming why; the clinic's lease names the
+/// logged-in user, and is released when the client unadvertises.
+#[test]
+fn foxglove_s_own_client_guides_the_arm_by_client_publish_and_hears_every_refusal() {
+    let _one_at_a_time = realtime_lock();
+    let clinic = clinic_peer();
+    let robot = robot_id("fp");
+    let (prefix, out) = (Prefix::new("cfp"), OutDir::new("cfp"));
+    let launched = spawn(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &out,
+        &telemetry_args("12", &robot, &clinic.locators[0]),
+    ));
+    wait_until_live(&clinic, &robot);
+    let url = format!("{}/foxglove", clinic.http.replace("http://", "ws://"));
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("node/foxglove_teleop.js");
+    let cookie = clinic.cookie.clone().expect("logged in");
+    let (x, y) = (0.20, 0.27);
+    let client = wait_output(
+        spawn({
+            let mut c = Command::new("node");
+            c.arg(&script).args([&url, &cookie, &robot, "0.20", "0.27"]);
+            c.stdout(Stdio::piped()).stderr(Stdio::piped());
+            c
+        }),
+        Duration::from_secs(70),
+    );
+    assert!(client.status.success(), "node: {}", stderr(&client));
+    let got: serde_json::Value =
+        serde_json::from_str(stdout(&client).trim()).expect("the client's JSON");
+    let o = wait_output(launched, Duration::from_secs(60));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        got["capabilities"]
+            .as_array()
+            .unwrap()
+            .contains(&serde_json::json!("clientPublish")),
+        "{got}"
+    );
+    assert_eq!(
+        got["supportedEncodings"],
+        serde_json::json!(["json", "cdr"])
+    );
+    let statuses = got["statuses"].as_array().unwrap();
+    let said = |level: u64, words: &str| {
+        statuses
+            .iter()
+            .any(|s| s["level"] == level && s["message"].as_str().unwrap_or("").contains(words))
+    };
+    assert!(said(0, "under lease"), "{got}");
+    assert!(said(1, "5."), "the 5 Hz jog is warned: {got}");
+    assert!(said(2, "`point.x`"), "{got}");
+    assert!(said(2, "no_such_topic"), "{got}");
+    let summary = out.summary();
+    let t = &summary["teleop"];
+    let sent = got["sent"]["targets"].as_u64().unwrap() + got["sent"]["jogs"].as_u64().unwrap();
+    // Every relayed command applied, and the two ends the unadvertises sent.
+    assert_eq!(t["applied"].as_u64(), Some(sent + 2), "{t}");
+    let refused: u64 = t["refused_by_reason"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(
+        refused, 0,
+        "the clinic relayed nothing the robot refused: {t}"
+    );
+    assert!(
+        t["latency"]["clinic_to_applied"]["n"].as_u64().unwrap() >= sent,
+        "{t}"
+    );
+    let csv = out.ticks();
+    let nearest = (0..csv.rows.len())
+        .map(|k| {
+            ((csv.f64(k, "endpoint_r_x") - x).powi(2) + (csv.f64(k, "endpoint_r_y") - y).powi(2))
+                .sqrt()
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        nearest < 0.001,
+        "the reference came only within {nearest} m of the target"
+    );
+    assert!(
+        (0..csv.rows.len()).all(|k| csv.u64(k, "plant_mode") != 1),
+        "no protective stop"
+    );
 }
 
 /// Both names of the Foxglove protocol: a client offering only `foxglove.sdk.v1` (Foxglove's
@@ -1329,5 +1569,102 @@ fn two_sites_on_joined_routers_and_one_postgres_show_a_patients_sessions_once_on
         )),
         "2",
         "each session stored once, though both services stored both"
+    );
+}
+
+/// `scripts/demo` (README, "Try it: guide the hand from a browser"): one command starts the
+/// simulated robot's session daemon and the clinic on loopback and prints the URL and the demo
+/// therapist's login. That login works, sees the robot, starts a session and takes the lease
+/// through the dashboard's API — named as the logged-in therapist though the body claimed an
+/// admin — and Ctrl-C stops both, freeing the dashboard's port.
+#[test]
+fn the_demo_script_starts_the_robot_and_the_clinic_and_its_therapist_takes_the_lease() {
+    use std::io::BufRead;
+    let _one_at_a_time = realtime_lock();
+    let (http_port, zenoh_port) = (free_port(), free_port());
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut c = Command::new(root.join("scripts/demo"));
+    c.args([
+        "--http",
+        &format!("127.0.0.1:{http_port}"),
+        "--zenoh",
+        &format!("tcp/127.0.0.1:{zenoh_port}"),
+        "--seconds",
+        "60",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped());
+    let mut demo = spawn(c);
+    let out = std::io::BufReader::new(demo.stdout.take().unwrap());
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in out.lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let open = poll_until("the demo's URL", Duration::from_secs(30), || {
+        rx.try_recv().ok().filter(|l| l.contains("open http://"))
+    });
+    let http = format!("http://127.0.0.1:{http_port}");
+    assert!(open.contains(&format!("{http}/")), "{open}");
+    assert!(open.contains("therapist / therapist-example"), "{open}");
+    let login = ureq::post(format!("{http}/api/login"))
+        .header("content-type", "application/json")
+        .send(r#"{"user":"therapist","password":"therapist-example"}"#)
+        .expect("the demo therapist logs in");
+    let cookie = login.headers()["set-cookie"]
+        .to_str()
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string();
+    let get = |path: &str| -> serde_json::Value {
+        ureq::get(format!("{http}{path}"))
+            .header("cookie", &cookie)
+            .call()
+            .unwrap()
+            .body_mut()
+            .read_json()
+            .unwrap()
+    };
+    let post = |robot: &str, body: &str| -> serde_json::Value {
+        ureq::post(format!("{http}/api/robots/{robot}/cmd"))
+            .header("cookie", &cookie)
+            .header("content-type", "application/json")
+            .send(body)
+            .unwrap()
+            .body_mut()
+            .read_json()
+            .unwrap()
+    };
+    let robot = poll_until("the demo robot online", Duration::from_secs(30), || {
+        let list = get("/api/robots");
+        let r = list
+            .as_array()?
+            .iter()
+            .find(|r| r["online"] == true && r["info"]["daemon"] == true)?;
+        r["robot_id"].as_str().map(String::from)
+    });
+    let r = post(&robot, r#"{"command":"start","session":"case1"}"#);
+    assert_eq!(r["accepted"], true, "{r}");
+    let r = poll_until("the lease", Duration::from_secs(10), || {
+        let r = post(
+            &robot,
+            r#"{"command":"teleop_acquire","operator":"root","role":"admin","force":true}"#,
+        );
+        (r["accepted"] == true).then_some(r)
+    });
+    let reason = r["reason"].as_str().unwrap_or("");
+    assert!(
+        reason.contains("granted to therapist (therapist"),
+        "the login, not the body: {r}"
+    );
+    kill(demo.id() as i32, libc::SIGINT);
+    let o = wait_output(demo, Duration::from_secs(20));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        std::net::TcpStream::connect(("127.0.0.1", http_port)).is_err(),
+        "the clinic stopped with the demo"
     );
 }

@@ -1,4 +1,5 @@
-// The clinic dashboard: polls the clinic service and draws on canvases. No library, no CDN:
+// The clinic dashboard: follows the clinic service over a live WebSocket per robot and draws
+// on canvases; a therapist guides the hand by dragging on the x–y plot. No library, no CDN:
 // the clinic's machines are offline.
 "use strict";
 const $ = (id) => document.getElementById(id);
@@ -125,8 +126,10 @@ function select(robot) {
   view.events = [];
   $("robot-title").textContent = robot;
   poll();
+  openLive(robot);
 }
 
+// One fetch of what is new: at selection, and while the live link is down.
 async function poll() {
   if (!view.robot) return;
   let u;
@@ -135,6 +138,11 @@ async function poll() {
   } catch (e) {
     return;
   }
+  applyView(u);
+}
+
+function applyView(u) {
+  if (u.robot_id !== view.robot) return;
   if (u.session_id !== view.session) {
     view.session = u.session_id;
     view.points = new Map();
@@ -304,7 +312,7 @@ function drawAll(info) {
   plot($("plot-path"), pts, col((p) => p.endpoint_r[0]), [
     { label: "exercise ellipse", color: COLORS.ref, ys: col((p) => p.endpoint_r[1]), dash: [4, 3] },
     { label: "hand", color: COLORS.act, ys: col((p) => p.endpoint[1]), xs: col((p) => p.endpoint[0]) },
-  ], { equal: true });
+  ], { equal: true, target: live.dragging ? live.target : null });
   plot($("plot-tau"), pts, t, [
     { label: "τ1", color: COLORS.j1, ys: col((p) => p.tau[0]) },
     { label: "τ2", color: COLORS.j2, ys: col((p) => p.tau[1]) },
@@ -358,6 +366,8 @@ function plot(canvas, pts, xs0, series, opts = {}) {
   }
   const X = (x) => L + (x - x0) / (x1 - x0) * (W - L - R);
   const Y = (y) => H - B - (y - y0) / (y1 - y0) * (H - T - B);
+  // The scale, for a pointer's position back in metres (dragging the target).
+  canvas._frame = { x0, x1, y0, y1, L, R, T, B, W, H };
   ctx.strokeStyle = "#e4e7ec"; ctx.lineWidth = 1;
   for (let k = 0; k <= 4; k++) {
     const yv = y0 + (y1 - y0) * k / 4, xv = x0 + (x1 - x0) * k / 4;
@@ -382,6 +392,12 @@ function plot(canvas, pts, xs0, series, opts = {}) {
     ctx.fillStyle = s.color; ctx.fillRect(lx, T + 4, 12, 3);
     ctx.fillText(s.label, lx + 15, T + 10);
     lx += 22 + ctx.measureText(s.label).width;
+  }
+  if (opts.target) {
+    // The target being dragged: a cross.
+    const [tx, ty] = [X(opts.target.x), Y(opts.target.y)];
+    ctx.strokeStyle = "#c62828"; ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.moveTo(tx - 6, ty); ctx.lineTo(tx + 6, ty); ctx.moveTo(tx, ty - 6); ctx.lineTo(tx, ty + 6); ctx.stroke();
   }
 }
 
@@ -435,4 +451,131 @@ async function refreshHistoryStatus() {
 
 setInterval(refreshRobots, 1000);
 setInterval(refreshHistoryStatus, 2000);
-setInterval(() => { if (me && !$("live-panel").hidden) poll(); }, 250);
+// The live link pushes the view; a page whose link is down fetches it once a second.
+setInterval(() => { if (me && !$("live-panel").hidden && !(live.ws && live.ws.readyState === WebSocket.OPEN)) poll(); }, 1000);
+
+// --- The live link: one WebSocket per selected robot (`/api/robots/<id>/live`). The clinic
+// pushes the view ~30 times a second; the page pings for the round trip and, when the
+// therapist guides, streams the dragged target. No message for 150 ms: the banner says so
+// (while guiding, the robot itself holds after 100 ms without a command).
+const TELEOP_STATES = ["idle", "leased", "active", "holding", "lost", "handing back"];
+const CLAMP_FLAGS = 1 | 2 | 4 | 16 | 32;
+const live = { ws: null, last: 0, rtt: null, lease: null, dragging: false, wasGuiding: false, target: null, timer: null, sent: 0, pingAt: 0 };
+
+function openLive(robot) {
+  if (live.ws) { const old = live.ws; live.ws = null; old.close(); }
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  const ws = new WebSocket(`${proto}://${location.host}/api/robots/${encodeURIComponent(robot)}/live`);
+  live.ws = ws;
+  live.last = performance.now();
+  ws.onmessage = (ev) => {
+    if (live.ws !== ws) return;
+    live.last = performance.now();
+    live.wasGuiding = false;
+    const m = JSON.parse(ev.data);
+    if (m.op === "view") {
+      applyView(m);
+      document.body.dataset.views = String(Number(document.body.dataset.views || 0) + 1);
+    }
+    else if (m.op === "pong") { live.rtt = performance.now() - m.t; }
+    else if (m.op === "status") teleopStatus(m);
+  };
+  ws.onclose = () => {
+    if (live.ws !== ws) return;
+    live.wasGuiding = live.wasGuiding || live.lease !== null || live.dragging;
+    live.ws = null;
+    live.lease = null;
+    stopDrag();
+    setTimeout(() => { if (view.robot === robot && !live.ws && me) openLive(robot); }, 1000);
+  };
+}
+
+function sendLive(m) {
+  if (live.ws && live.ws.readyState === WebSocket.OPEN) { live.ws.send(JSON.stringify(m)); return true; }
+  return false;
+}
+
+function teleopStatus(m) {
+  const lease = /under lease (\d+)/.exec(m.message);
+  if (lease) live.lease = Number(lease[1]);
+  if (/released|refused the lease/.test(m.message)) live.lease = null;
+  const out = $("teleop-result");
+  out.textContent = m.message;
+  out.dataset.level = String(m.level);
+  $("teleop-guide").textContent = live.lease ? "Stop guiding" : "Guide the hand";
+}
+
+// The banner and the teleop line, every 50 ms: the link is down after 150 ms of silence (the
+// clinic pushes every 33 ms), so the banner is up within 200 ms. The silence it was raised
+// after is kept on the banner (`data-silent-ms`), for the tests.
+setInterval(() => {
+  const lostFor = performance.now() - live.last;
+  const down = view.robot && me && !$("live-panel").hidden && (!live.ws || live.ws.readyState !== WebSocket.OPEN || lostFor > 150);
+  const b = $("link-banner");
+  if (down && b.hidden) b.dataset.silentMs = String(Math.round(lostFor));
+  b.hidden = !down;
+  const guiding = live.lease || live.dragging || live.wasGuiding;
+  b.textContent = guiding ? "connection lost — robot holding" : "connection lost — the robot runs its exercise on its own";
+  const pts = [...view.points.values()];
+  const p = pts.length ? pts.reduce((a, c) => (c.tick > a.tick ? c : a)) : null;
+  const state = p ? TELEOP_STATES[p.teleop_state] || "?" : "—";
+  const clamp = p && (p.teleop_flags & CLAMP_FLAGS) ? ", clamped by the robot's limits" : "";
+  $("teleop-state").textContent = `guidance ${state}${clamp}` +
+    (live.lease ? ` · lease ${live.lease}` : "") + (live.rtt !== null ? ` · round trip ${live.rtt.toFixed(1)} ms` : "");
+  $("teleop-state").dataset.state = state;
+}, 50);
+setInterval(() => { if (sendLive({ op: "ping", t: performance.now() })) live.pingAt = performance.now(); }, 500);
+
+// Dragging the target on the x–y plot: pointer events, the target re-sent at 25 Hz while the
+// pointer is down; pointer up, a lost capture, a blurred window or a hidden tab end the stream.
+function toMetres(canvas, ev) {
+  const f = canvas._frame;
+  if (!f) return null;
+  const r = canvas.getBoundingClientRect();
+  const px = (ev.clientX - r.left) * canvas.width / r.width, py = (ev.clientY - r.top) * canvas.height / r.height;
+  return { x: f.x0 + (px - f.L) / (f.W - f.L - f.R) * (f.x1 - f.x0), y: f.y0 + (f.H - f.B - py) / (f.H - f.T - f.B) * (f.y1 - f.y0) };
+}
+
+function sendTarget() {
+  if (!live.target || !live.dragging) return;
+  if (sendLive({ op: "target", x: live.target.x, y: live.target.y })) {
+    live.sent++;
+    $("plot-path").dataset.sent = String(live.sent);
+  }
+}
+
+function stopDrag() {
+  if (!live.dragging) return;
+  live.dragging = false;
+  clearInterval(live.timer);
+  live.timer = null;
+  sendLive({ op: "end" });
+  $("plot-path").dataset.dragging = "false";
+}
+
+const pathCanvas = $("plot-path");
+pathCanvas.addEventListener("pointerdown", (ev) => {
+  if (!live.lease) { $("teleop-result").textContent = "press “Guide the hand” first"; return; }
+  const t = toMetres(pathCanvas, ev);
+  if (!t) return;
+  pathCanvas.setPointerCapture(ev.pointerId);
+  live.dragging = true;
+  live.target = t;
+  pathCanvas.dataset.dragging = "true";
+  pathCanvas.dataset.target = `${t.x},${t.y}`;
+  sendTarget();
+  live.timer = setInterval(sendTarget, 40);
+});
+pathCanvas.addEventListener("pointermove", (ev) => {
+  if (!live.dragging) return;
+  const t = toMetres(pathCanvas, ev);
+  if (t) { live.target = t; pathCanvas.dataset.target = `${t.x},${t.y}`; }
+});
+for (const e of ["pointerup", "pointercancel", "lostpointercapture"]) pathCanvas.addEventListener(e, stopDrag);
+window.addEventListener("blur", stopDrag);
+document.addEventListener("visibilitychange", () => { if (document.hidden) stopDrag(); });
+
+$("teleop-guide").onclick = () => {
+  if (live.lease) { stopDrag(); sendLive({ op: "release" }); live.lease = null; $("teleop-guide").textContent = "Guide the hand"; return; }
+  if (!sendLive({ op: "acquire", mode: $("teleop-mode").value })) $("teleop-result").textContent = "no live link to the clinic";
+};

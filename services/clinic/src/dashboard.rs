@@ -230,7 +230,7 @@ fn refresh_info(session: &zenoh::Session, state: &Mutex<ClinicState>) {
 }
 
 /// The first JSON reply to a query, if any.
-fn query_json(
+pub(crate) fn query_json(
     session: &zenoh::Session,
     key: &str,
     payload: Option<String>,
@@ -337,9 +337,10 @@ struct Since {
 }
 
 #[derive(Serialize)]
-struct ViewUpdate {
+pub(crate) struct ViewUpdate {
     robot_id: String,
-    version: u64,
+    /// The clinic state's version it is complete to.
+    pub(crate) version: u64,
     online: bool,
     info: Option<Value>,
     session_id: Option<String>,
@@ -365,19 +366,32 @@ async fn view(
     if let Err(r) = access.robot(&robot) {
         return r;
     }
+    match view_update(&c, &robot, q.since, &access.0) {
+        Ok(u) => Json(u).into_response(),
+        Err((status, why)) => (status, why).into_response(),
+    }
+}
+
+/// What changed of a robot's view after version `since`, redacted for `user` (who may see the
+/// robot: the caller checked): the answer of `…/view` and the live link's `view` message.
+pub(crate) fn view_update(
+    c: &Clinic,
+    robot: &str,
+    since: u64,
+    user: &crate::users::User,
+) -> Result<ViewUpdate, (StatusCode, String)> {
     let Ok(st) = c.state.lock() else {
-        return (StatusCode::INTERNAL_SERVER_ERROR, "state poisoned").into_response();
+        return Err((StatusCode::INTERNAL_SERVER_ERROR, "state poisoned".into()));
     };
-    let Some(r) = st.robots.get(&robot) else {
-        return (
+    let Some(r) = st.robots.get(robot) else {
+        return Err((
             StatusCode::NOT_FOUND,
             format!("no robot `{robot}` has been seen"),
-        )
-            .into_response();
+        ));
     };
-    let redact = |v: &Option<Value>| v.as_ref().map(|v| crate::history::for_user(v, &access.0));
-    Json(ViewUpdate {
-        robot_id: robot.clone(),
+    let redact = |v: &Option<Value>| v.as_ref().map(|v| crate::history::for_user(v, user));
+    Ok(ViewUpdate {
+        robot_id: robot.to_string(),
         version: st.version,
         online: r.online,
         info: redact(&r.info),
@@ -385,13 +399,13 @@ async fn view(
         points: r
             .points
             .values()
-            .filter(|(v, _)| *v > q.since)
+            .filter(|(v, _)| *v > since)
             .map(|(_, p)| *p)
             .collect(),
         events: r
             .events
             .iter()
-            .filter(|(v, _)| *v > q.since)
+            .filter(|(v, _)| *v > since)
             .map(|(_, e)| e.clone())
             .collect(),
         metrics: r.metrics.clone(),
@@ -403,7 +417,6 @@ async fn view(
         summaries_refused: r.refused_summaries,
         samples_received: r.samples,
     })
-    .into_response()
 }
 
 /// The largest command body read (the robot reads at most 4 KiB of a command).
@@ -540,6 +553,7 @@ pub fn router(clinic: Arc<Clinic>) -> Router {
         .route("/api/robots", get(robots))
         .route("/api/stats", get(stats))
         .route("/api/robots/{robot}/view", get(view))
+        .route("/api/robots/{robot}/live", get(crate::live::upgrade))
         .route(
             "/api/robots/{robot}/cmd",
             post(command).layer(axum::extract::DefaultBodyLimit::max(COMMAND_BODY_LIMIT)),

@@ -23,6 +23,7 @@ pub mod foxglove;
 pub mod guard;
 pub mod history;
 pub mod http;
+pub mod live;
 pub mod state;
 pub mod store;
 pub mod tls;

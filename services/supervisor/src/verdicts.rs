@@ -86,7 +86,8 @@ pub struct VerdictCounts {
     /// Commands refused, by reason (every reason listed, zeros included).
     pub refused_by_reason: BTreeMap<String, u64>,
     /// Latency per hop: `client_to_robot` (a client on this host), `robot_to_applied` (the
-    /// link's receipt to the controller's verdict), `client_to_applied`.
+    /// link's receipt to the controller's verdict), `client_to_applied`, `clinic_to_applied`
+    /// (a command the clinic relayed, from its receipt there, on this host).
     pub latency: BTreeMap<String, HopLatency>,
 }
 
@@ -99,6 +100,7 @@ pub struct Ledger {
     client_to_robot: Vec<u64>,
     robot_to_applied: Vec<u64>,
     client_to_applied: Vec<u64>,
+    clinic_to_applied: Vec<u64>,
 }
 
 fn keep(v: &mut Vec<u64>, from: u64, to: u64) {
@@ -126,6 +128,7 @@ impl Ledger {
             keep(&mut self.client_to_robot, s.t_client_ns, s.t_robot_ns);
             keep(&mut self.robot_to_applied, s.t_robot_ns, v.t_applied_ns);
             keep(&mut self.client_to_applied, s.t_client_ns, v.t_applied_ns);
+            keep(&mut self.clinic_to_applied, s.t_clinic_ns, v.t_applied_ns);
         }
         TeleopCommandRecord {
             tick: v.tick,
@@ -158,6 +161,7 @@ impl Ledger {
                 ("client_to_robot", &self.client_to_robot),
                 ("robot_to_applied", &self.robot_to_applied),
                 ("client_to_applied", &self.client_to_applied),
+                ("clinic_to_applied", &self.clinic_to_applied),
             ]
             .into_iter()
             .map(|(k, v)| (k.to_string(), HopLatency::of(v.clone())))

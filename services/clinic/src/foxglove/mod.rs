@@ -30,6 +30,8 @@ use tokio::sync::broadcast;
 use tracing::{info, warn};
 
 pub mod hub;
+pub mod publish;
+pub mod relay;
 
 pub use hub::{
     samples_of, Channel, ClientSlot, Hub, BACKLOG, MAX_CLIENTS, MAX_CLIENT_MESSAGE_BYTES,
@@ -84,10 +86,14 @@ pub async fn upgrade(
     };
     info!("foxglove client of user {}", user.name);
     let hub = clinic.foxglove.clone();
+    let relaying = Relaying {
+        session: clinic.session.clone(),
+        timeout: clinic.command_timeout,
+    };
     ws.max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES)
         .on_upgrade(move |socket| async move {
-            serve_client(socket, hub, user).await;
+            serve_client(socket, hub, user, relaying).await;
             drop(slot);
         })
 }
@@ -130,11 +136,15 @@ impl Subscriptions {
 
     /// A client's text message: subscribe / unsubscribe; anything else is ignored (logged). A
     /// channel not advertised to this client (`visible`) cannot be subscribed to.
+    #[cfg(test)]
     fn apply(&mut self, text: &str, visible: &HashSet<u32>) {
-        let Ok(v) = serde_json::from_str::<Value>(text) else {
-            warn!("foxglove client: a message that is not JSON, ignored");
-            return;
-        };
+        if let Ok(v) = serde_json::from_str::<Value>(text) {
+            self.apply_value(&v, visible);
+        }
+    }
+
+    /// A client's message, parsed: as [`Subscriptions::apply`].
+    fn apply_value(&mut self, v: &Value, visible: &HashSet<u32>) {
         match v["op"].as_str() {
             Some("subscribe") => {
                 let mut foreign = 0;
@@ -167,33 +177,94 @@ impl Subscriptions {
 }
 
 /// Applies a client's message on the blocking pool (off the HTTP runtime's workers); None
-/// when the pool is gone.
+/// when the pool is gone. An `advertise` or `unadvertise` (client publish) comes back parsed,
+/// for the loop to act on.
 async fn apply_off_runtime(
     subs: Subscriptions,
     visible: HashSet<u32>,
     text: axum::extract::ws::Utf8Bytes,
-) -> Option<(Subscriptions, HashSet<u32>)> {
+) -> Option<(Subscriptions, HashSet<u32>, Option<Value>)> {
     tokio::task::spawn_blocking(move || {
         let mut subs = subs;
-        subs.apply(text.as_str(), &visible);
-        (subs, visible)
+        let Ok(v) = serde_json::from_str::<Value>(text.as_str()) else {
+            warn!("foxglove client: a message that is not JSON, ignored");
+            return (subs, visible, None);
+        };
+        if matches!(v["op"].as_str(), Some("advertise" | "unadvertise")) {
+            return (subs, visible, Some(v));
+        }
+        subs.apply_value(&v, &visible);
+        (subs, visible, None)
     })
     .await
     .ok()
 }
 
-async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::users::User) {
-    let (channels, mut rx) = hub.snapshot();
-    let channels: Vec<Channel> = channels
-        .into_iter()
-        .filter(|c| user.may_see(&c.robot))
-        .collect();
-    let mut visible: HashSet<u32> = channels.iter().map(|c| c.id).collect();
+/// One client's publishing: its channels and the leases relayed under.
+struct Operator {
+    channels: publish::Publishing,
+    relayer: relay::Relayer,
+    user: crate::users::User,
+}
+
+impl Operator {
+    /// An advertise or unadvertise; the statuses to answer.
+    async fn on_control(&mut self, v: &Value) -> Vec<publish::Status> {
+        if v["op"] == "advertise" {
+            let (mut statuses, robots) = self.channels.advertise(v, &self.user);
+            statuses.extend(self.relayer.take_leases(&robots).await);
+            statuses
+        } else {
+            let (ended, released) = self.channels.unadvertise(v);
+            self.relayer.end(&ended, &released).await;
+            Vec::new()
+        }
+    }
+
+    /// A binary client message (opcode 1: channel id, payload); the statuses to answer.
+    async fn on_binary(&mut self, b: &[u8]) -> Vec<publish::Status> {
+        let arrived = rehab_telemetry::now_ns();
+        if b.len() < 5 || b[0] != 0x01 {
+            return vec![publish::Status::error(
+                "a binary message that is not a client message (opcode 1)".into(),
+            )];
+        }
+        let channel = u32::from_le_bytes([b[1], b[2], b[3], b[4]]);
+        match self
+            .channels
+            .message(channel, &b[5..], std::time::Instant::now())
+        {
+            Err(s) => vec![s],
+            Ok((relay, warning)) => {
+                let sent = self.relayer.send(&relay, arrived).await;
+                warning.into_iter().chain(sent).collect()
+            }
+        }
+    }
+}
+
+async fn send_statuses(socket: &mut WebSocket, statuses: Vec<publish::Status>) -> bool {
+    for s in statuses {
+        if socket
+            .send(Message::Text(s.to_json().to_string().into()))
+            .await
+            .is_err()
+        {
+            return false;
+        }
+    }
+    true
+}
+
+/// The server's hello and its first advertisement: false when the client is gone.
+async fn greet(socket: &mut WebSocket, channels: &[Channel], user: &crate::users::User) -> bool {
+    // Client publish (remote guidance) only for those who may guide a robot.
+    let publishes = publish::may_teleoperate(user);
     let hello = json!({
         "op": "serverInfo",
         "name": "rehab clinic",
-        "capabilities": [],
-        "supportedEncodings": [],
+        "capabilities": if publishes { vec!["clientPublish"] } else { vec![] },
+        "supportedEncodings": if publishes { vec!["json", "cdr"] } else { vec![] },
         "metadata": {},
         "sessionId": format!("{}", wall_ns()),
     });
@@ -207,44 +278,104 @@ async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::users::
             .await
             .is_err()
         {
-            return;
+            return false;
         }
     }
+    true
+}
+
+/// What the clinic relays from Foxglove clients: its Zenoh session and command timeout.
+#[derive(Clone)]
+pub struct Relaying {
+    /// The clinic's Zenoh session.
+    pub session: zenoh::Session,
+    /// Time a lease request waits for the robot's answer.
+    pub timeout: std::time::Duration,
+}
+
+/// One live message (or advertisement) for this client, if it is to have it.
+fn outgoing(
+    live: Live,
+    user: &crate::users::User,
+    subs: &Subscriptions,
+    visible: &mut HashSet<u32>,
+) -> Option<Message> {
+    match live {
+        Live::Advertise(c) if user.may_see(&c.robot) => {
+            visible.insert(c.id);
+            Some(Message::Text(
+                json!({"op": "advertise", "channels": [c.advertisement()]})
+                    .to_string()
+                    .into(),
+            ))
+        }
+        Live::Advertise(_) => None,
+        Live::Message {
+            channel,
+            time_ns,
+            data,
+        } => subs.of_channel(channel).map(|sid| {
+            let mut b = Vec::with_capacity(13 + data.len());
+            b.push(0x01);
+            b.extend_from_slice(&sid.to_le_bytes());
+            b.extend_from_slice(&time_ns.to_le_bytes());
+            b.extend_from_slice(&data);
+            Message::Binary(b.into())
+        }),
+    }
+}
+
+async fn serve_client(
+    mut socket: WebSocket,
+    hub: Arc<Hub>,
+    user: crate::users::User,
+    relaying: Relaying,
+) {
+    let (channels, mut rx) = hub.snapshot();
+    let channels: Vec<Channel> = channels
+        .into_iter()
+        .filter(|c| user.may_see(&c.robot))
+        .collect();
+    let mut visible: HashSet<u32> = channels.iter().map(|c| c.id).collect();
+    if !greet(&mut socket, &channels, &user).await {
+        return;
+    }
     info!("foxglove client connected ({} channels)", channels.len());
-    let mut subs = Subscriptions::default();
-    let mut lost = 0u64;
+    let mut op = Operator {
+        channels: publish::Publishing::default(),
+        relayer: relay::Relayer::new(
+            relaying.session,
+            relaying.timeout,
+            user.clone(),
+            rehab_wire::teleop::source::FOXGLOVE,
+        ),
+        user: user.clone(),
+    };
+    let mut renew = tokio::time::interval(std::time::Duration::from_millis(400));
+    let (mut subs, mut lost) = (Subscriptions::default(), 0u64);
     loop {
-        tokio::select! {
+        let statuses = tokio::select! {
             incoming = socket.recv() => match incoming {
                 Some(Ok(Message::Text(t))) => {
                     let taken = (std::mem::take(&mut subs), std::mem::take(&mut visible));
-                    match apply_off_runtime(taken.0, taken.1, t).await {
-                        Some((s, v)) => (subs, visible) = (s, v),
-                        None => break,
+                    let Some((s, v, control)) = apply_off_runtime(taken.0, taken.1, t).await else { break };
+                    (subs, visible) = (s, v);
+                    match control {
+                        Some(c) => op.on_control(&c).await,
+                        None => Vec::new(),
                     }
                 }
+                Some(Ok(Message::Binary(b))) => op.on_binary(&b).await,
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
-                Some(Ok(_)) => {}
+                Some(Ok(_)) => Vec::new(),
             },
+            _ = renew.tick() => {
+                op.relayer.renew();
+                Vec::new()
+            }
             live = rx.recv() => {
                 let out = match live {
-                    Ok(Live::Advertise(c)) if user.may_see(&c.robot) => {
-                        visible.insert(c.id);
-                        Some(Message::Text(
-                            json!({"op": "advertise", "channels": [c.advertisement()]}).to_string().into(),
-                        ))
-                    }
-                    Ok(Live::Advertise(_)) => None,
-                    Ok(Live::Message { channel, time_ns, data }) => {
-                        subs.of_channel(channel).map(|sid| {
-                            let mut b = Vec::with_capacity(13 + data.len());
-                            b.push(0x01);
-                            b.extend_from_slice(&sid.to_le_bytes());
-                            b.extend_from_slice(&time_ns.to_le_bytes());
-                            b.extend_from_slice(&data);
-                            Message::Binary(b.into())
-                        })
-                    }
+                    Ok(l) => outgoing(l, &user, &subs, &mut visible),
                     Err(broadcast::error::RecvError::Lagged(n)) => {
                         lost += n;
                         warn!("foxglove client too slow: {n} message(s) dropped ({lost} so far)");
@@ -257,9 +388,16 @@ async fn serve_client(mut socket: WebSocket, hub: Arc<Hub>, user: crate::users::
                         break;
                     }
                 }
+                Vec::new()
             }
+        };
+        if !send_statuses(&mut socket, statuses).await {
+            break;
         }
     }
+    // The client is gone (closed, or the connection lost): its streams end, its leases go.
+    let (ended, released) = op.channels.close();
+    op.relayer.end(&ended, &released).await;
     info!("foxglove client gone ({lost} message(s) dropped)");
 }
 

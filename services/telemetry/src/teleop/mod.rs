@@ -10,11 +10,15 @@
 //! - `rehab_msgs/msg/TeleopEnd` (empty): the stream's explicit end.
 //!
 //! The native key's attachment (32 bytes, little-endian): lease u64, seq u64, the client's
-//! CLOCK_MONOTONIC ns u64, its wall clock ns u64.
+//! CLOCK_MONOTONIC ns u64, its wall clock ns u64; a command the clinic relays (Foxglove, the
+//! dashboard) adds the clinic's CLOCK_MONOTONIC at receipt and the ingress code (48 bytes).
+//! [`json`] writes a message Foxglove sent as JSON in CDR.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::SyncSender;
 use std::sync::Arc;
+
+pub mod json;
 
 use rehab_recording::cdr::{CdrError, CdrReader};
 pub use rehab_wire::teleop::TeleopSample;
@@ -43,49 +47,56 @@ pub(crate) const QUEUE: usize = 256;
 
 /// The native key's attachment length.
 pub const ATTACHMENT_LEN: usize = 32;
+/// A relayed command's attachment length (the clinic's, for Foxglove and the dashboard).
+pub const RELAYED_ATTACHMENT_LEN: usize = 48;
 
-/// The native key's attachment: lease, seq, the client's monotonic and wall clocks (ns).
+/// The native key's attachment: lease, seq, the client's monotonic and wall clocks (ns); a
+/// command the clinic relays (Foxglove, the dashboard) adds its own receipt time and the
+/// ingress it came in by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct TeleopAttachment {
     /// The lease the command claims.
     pub lease: u64,
     /// Its seq under the lease.
     pub seq: u64,
-    /// The client's CLOCK_MONOTONIC at sending, ns.
+    /// The client's CLOCK_MONOTONIC at sending, ns (0: unknown).
     pub t_client_mono_ns: u64,
     /// The client's wall clock at sending, ns.
     pub t_client_wall_ns: u64,
+    /// A relay's (the clinic's) CLOCK_MONOTONIC at receipt and the ingress code
+    /// (`rehab_wire::teleop::source`), if relayed.
+    pub relayed: Option<(u64, u8)>,
 }
 
 impl TeleopAttachment {
-    /// Its 32 bytes.
-    pub fn to_bytes(&self) -> [u8; ATTACHMENT_LEN] {
-        let mut b = [0; ATTACHMENT_LEN];
-        for (i, v) in [
+    /// Its 32 bytes, or 48 when relayed.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut fields = vec![
             self.lease,
             self.seq,
             self.t_client_mono_ns,
             self.t_client_wall_ns,
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            b[8 * i..8 * i + 8].copy_from_slice(&v.to_le_bytes());
+        ];
+        if let Some((t, source)) = self.relayed {
+            fields.extend([t, source as u64]);
         }
-        b
+        fields.iter().flat_map(|v| v.to_le_bytes()).collect()
     }
 
-    /// The attachment of exactly 32 bytes, else `None`.
+    /// The attachment of exactly 32 or 48 bytes, else `None`.
     pub fn parse(b: &[u8]) -> Option<TeleopAttachment> {
-        if b.len() != ATTACHMENT_LEN {
+        if b.len() != ATTACHMENT_LEN && b.len() != RELAYED_ATTACHMENT_LEN {
             return None;
         }
         let u = |i: usize| u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().unwrap_or_default());
+        let relayed = (b.len() == RELAYED_ATTACHMENT_LEN)
+            .then(|| (u(4), u8::try_from(u(5)).unwrap_or(u8::MAX)));
         Some(TeleopAttachment {
             lease: u(0),
             seq: u(1),
             t_client_mono_ns: u(2),
             t_client_wall_ns: u(3),
+            relayed,
         })
     }
 }
@@ -304,6 +315,10 @@ pub fn native_sample(
             s.lease = a.lease;
             s.seq = a.seq;
             s.t_client_ns = a.t_client_mono_ns;
+            if let Some((t_clinic, source)) = a.relayed {
+                s.t_clinic_ns = t_clinic;
+                s.source = source;
+            }
         }
         None => s.kind = kind::UNDECODABLE,
     }
@@ -389,8 +404,17 @@ mod tests {
             seq: 9,
             t_client_mono_ns: 11,
             t_client_wall_ns: 12,
+            relayed: None,
         };
+        assert_eq!(a.to_bytes().len(), 32);
         assert_eq!(TeleopAttachment::parse(&a.to_bytes()), Some(a));
+        let relayed = TeleopAttachment {
+            relayed: Some((13, rehab_wire::teleop::source::FOXGLOVE)),
+            ..a
+        };
+        assert_eq!(relayed.to_bytes().len(), 48);
+        assert_eq!(TeleopAttachment::parse(&relayed.to_bytes()), Some(relayed));
         assert_eq!(TeleopAttachment::parse(&[0; 31]), None);
+        assert_eq!(TeleopAttachment::parse(&[0; 40]), None);
     }
 }
