@@ -11,9 +11,13 @@ and exit status 1, never a hang.
 
 Or: teleop_native.py --jog-until-killed ROBOT CONNECT_ENDPOINT TIMEOUT_S — an operator that
 jogs until the test kills it (the clinic gone mid-stream).
+
+Or: teleop_native.py --track ROBOT LISTEN_ENDPOINT TIMEOUT_S — an operator streaming a moving
+target at 50 Hz for 6 s (through the impairment proxy).
 """
 
 import json
+import math
 import os
 import struct
 import sys
@@ -112,7 +116,32 @@ def jog_until_killed(robot, connect, timeout_s):
     os._exit(1)
 
 
+def track(session, robot, timeout_s):
+    """Takes the lease and streams a target moving on a 15 mm circle about (0.20, 0.27) m,
+    once per 4 s, at 50 Hz for 6 s; then releases."""
+    print("ready", flush=True)
+    cmd = f"rehab/{robot}/cmd"
+    deadline = time.time() + timeout_s
+    grant = acquire_lease(session, cmd, deadline)
+    lease = grant["lease"]
+    publisher = teleop_publisher(session, robot, "geometry_msgs/msg/PointStamped")
+    start, seq = time.time(), 0
+    while time.time() - start < 6.0:
+        t = time.time() - start
+        x = 0.20 + 0.015 * math.cos(2 * math.pi * t / 4.0)
+        y = 0.27 + 0.015 * math.sin(2 * math.pi * t / 4.0)
+        seq += 1
+        publisher.put(point_stamped(robot, x, y), attachment=attachment(lease, seq))
+        time.sleep(0.02)
+    time.sleep(0.5)
+    release = query(session, cmd, {"command": "teleop_release", "lease": lease})
+    return {"grant": grant, "sent": seq, "release": release}
+
+
 def main():
+    if sys.argv[1] == "--track":
+        serve(sys.argv[3], lambda session: track(session, sys.argv[2], float(sys.argv[4])))
+        return
     if sys.argv[1] == "--jog-until-killed":
         jog_until_killed(sys.argv[2], sys.argv[3], float(sys.argv[4]))
         return

@@ -1424,3 +1424,169 @@ fn killed_operator(attempt: &str) -> Result<(), String> {
     );
     Ok(())
 }
+
+/// Remote guidance through the impairment proxy (`rehab-impair`, user space: this kernel has no
+/// netem) between a Python operator streaming a moving target at 50 Hz and the robot, one-way
+/// delay each way and loss per chunk (on TCP a lost segment arrives a retransmission timeout
+/// late and holds what follows). Each cell: no protective stop, target-mode tracking within
+/// its bound (RMS of the reference against the latest applied target, once it first came
+/// within 2 mm),
+/// and at a steady 200 ms with no loss no false halt (the stream never went stale). The full
+/// 0/50/200 ms × 0/1/5/10 % matrix runs in process, seeded (`common/tests/teleop.rs`).
+#[test]
+fn guidance_through_the_impairment_proxy_tracks_with_no_false_halt_and_no_protective_stop() {
+    with_retries("impaired_guidance", impaired_guidance);
+}
+
+/// One cell: (one-way delay ms, loss per chunk, RMS bound mm).
+fn impaired_cell(attempt: &str, (delay_ms, loss, bound_mm): (f64, f64, f64)) -> Result<(), String> {
+    use std::io::BufRead;
+    let tag = format!("ti{attempt}{}{}", delay_ms as u64, (loss * 100.0) as u64);
+    let robot = robot_id(&tag);
+    let client_port = free_port();
+    let client = PythonClient::start(
+        "teleop_native.py",
+        &[
+            "--track",
+            &robot,
+            &format!("tcp/127.0.0.1:{client_port}"),
+            "30",
+        ],
+    );
+    let dir = OutDir::new(&format!("z{tag}"));
+    std::fs::create_dir_all(&dir.0).unwrap();
+    let stats_path = dir.0.join("proxy.json");
+    let jitter = if delay_ms > 0.0 { "5" } else { "0" };
+    let mut proxy = std::process::Command::new(release_bin("rehab-impair"));
+    proxy
+        .args([
+            "--listen",
+            "127.0.0.1:0",
+            "--upstream",
+            &format!("127.0.0.1:{client_port}"),
+        ])
+        .args(["--delay-ms", &delay_ms.to_string(), "--jitter-ms", jitter])
+        .args(["--loss", &loss.to_string(), "--seed", "3", "--stats"])
+        .arg(&stats_path)
+        .stdout(std::process::Stdio::piped());
+    let mut proxy = KillOnDrop(Some(spawn(proxy)));
+    let mut line = String::new();
+    std::io::BufReader::new(proxy.0.as_mut().unwrap().stdout.take().unwrap())
+        .read_line(&mut line)
+        .expect("the proxy's address");
+    let addr = line
+        .trim()
+        .strip_prefix("listening on ")
+        .expect("listening on ADDR")
+        .to_string();
+    let prefix = Prefix::new(&format!("z{tag}"));
+    let o = run(launch_cmd(
+        &session("case1"),
+        &prefix,
+        &dir,
+        &telemetry_args("10", &robot, &format!("tcp/{addr}")),
+    ));
+    stopped_by_a_freeze(&dir)?;
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = client.answer();
+    assert_eq!(got["release"]["accepted"], true, "{got}");
+    kill(proxy.0.as_ref().unwrap().id() as i32, libc::SIGTERM);
+    let _ = wait_output(proxy.take(), Duration::from_secs(10));
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats_path).unwrap()).unwrap();
+    let up = &stats["upstream"];
+    assert!(up["chunks"].as_u64().unwrap() > 0, "{stats}");
+    let mean_ms = up["delay_sum_us"].as_f64().unwrap() / up["chunks"].as_f64().unwrap() / 1000.0;
+    assert!(
+        mean_ms >= delay_ms - 5.0,
+        "the proxy delayed {mean_ms} ms on average: {stats}"
+    );
+    if loss > 0.0 {
+        assert!(
+            up["lost"].as_u64().unwrap() + stats["downstream"]["lost"].as_u64().unwrap() > 0,
+            "{stats}"
+        );
+    }
+
+    let csv = dir.ticks();
+    let commands = teleop_channel(&recording_of(&dir.summary()));
+    let applied: Vec<(u64, f64, f64)> = commands
+        .iter()
+        .filter(|c| c["verdict"] == "applied" && c["kind"] == "target")
+        .map(|c| {
+            (
+                c["tick"].as_u64().unwrap(),
+                c["values"][0].as_f64().unwrap(),
+                c["values"][1].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert!(
+        applied.len() as u64 * 10 >= got["sent"].as_u64().unwrap() * 8,
+        "{} of {got} applied",
+        applied.len()
+    );
+    let (first, last) = (applied[0].0, applied[applied.len() - 1].0);
+    // The error at each tick against the latest applied target; tracked from the tick the
+    // reference first came within 2 mm (it starts on the exercise, ~0.15 m away: an approach
+    // at v_max).
+    let mut i = 0;
+    let errors: Vec<(u64, f64)> = (first..=last)
+        .map(|k| {
+            while i + 1 < applied.len() && applied[i + 1].0 <= k {
+                i += 1;
+            }
+            let (_, tx, ty) = applied[i];
+            let row = k as usize;
+            let e = ((csv.f64(row, "endpoint_r_x") - tx).powi(2)
+                + (csv.f64(row, "endpoint_r_y") - ty).powi(2))
+            .sqrt();
+            (k, e)
+        })
+        .collect();
+    let acquired = errors
+        .iter()
+        .position(|(_, e)| *e < 0.002)
+        .expect("the reference reached the target");
+    let tracked = &errors[acquired..];
+    assert!(
+        tracked.len() >= 2000,
+        "tracked for only {} ticks",
+        tracked.len()
+    );
+    let (sum, n) = (
+        tracked.iter().map(|(_, e)| e * e).sum::<f64>(),
+        tracked.len(),
+    );
+    let rms_mm = 1000.0 * (sum / n as f64).sqrt();
+    eprintln!(
+        "impaired guidance {delay_ms} ms, {} % loss: tracking RMS {rms_mm:.2} mm",
+        loss * 100.0
+    );
+    assert!(
+        rms_mm <= bound_mm,
+        "{delay_ms} ms, {loss} loss: tracking RMS {rms_mm:.2} mm (bound {bound_mm})"
+    );
+    assert!(
+        (0..csv.rows.len()).all(|k| csv.u64(k, "plant_mode") != 1),
+        "no protective stop"
+    );
+    if loss == 0.0 {
+        use rehab_common::teleop::TeleopState as S;
+        let held = (first as usize..=last as usize)
+            .filter(|&k| csv.u64(k, "teleop_state") == S::Holding as u64)
+            .count();
+        assert_eq!(
+            held, 0,
+            "{delay_ms} ms steady: a false halt of {held} ticks"
+        );
+    }
+    Ok(())
+}
+
+fn impaired_guidance(attempt: &str) -> Result<(), String> {
+    for cell in [(200.0, 0.0, 2.0), (50.0, 0.05, 4.0), (200.0, 0.10, 4.0)] {
+        impaired_cell(attempt, cell)?;
+    }
+    Ok(())
+}

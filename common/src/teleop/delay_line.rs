@@ -28,6 +28,30 @@ pub enum Loss {
 }
 
 impl Loss {
+    /// Draws whether the next message is lost; `bad` is the Gilbert–Elliott state, carried
+    /// from message to message.
+    pub fn draw(&self, rng: &mut ChaCha8Rng, bad: &mut bool) -> bool {
+        match *self {
+            Loss::None => false,
+            Loss::Bernoulli(p) => rng.gen::<f64>() < p,
+            Loss::GilbertElliott {
+                p_good_to_bad,
+                p_bad_to_good,
+                loss_good,
+                loss_bad,
+            } => {
+                let flip = rng.gen::<f64>();
+                *bad = if *bad {
+                    flip >= p_bad_to_good
+                } else {
+                    flip < p_good_to_bad
+                };
+                let p = if *bad { loss_bad } else { loss_good };
+                rng.gen::<f64>() < p
+            }
+        }
+    }
+
     /// The long-run loss rate.
     pub fn mean_rate(&self) -> f64 {
         match *self {
@@ -109,25 +133,7 @@ impl<T: Copy, const N: usize> DelayLine<T, N> {
     }
 
     fn lost(&mut self) -> bool {
-        match self.settings.loss {
-            Loss::None => false,
-            Loss::Bernoulli(p) => self.rng.gen::<f64>() < p,
-            Loss::GilbertElliott {
-                p_good_to_bad,
-                p_bad_to_good,
-                loss_good,
-                loss_bad,
-            } => {
-                let flip = self.rng.gen::<f64>();
-                self.bad = if self.bad {
-                    flip >= p_bad_to_good
-                } else {
-                    flip < p_good_to_bad
-                };
-                let p = if self.bad { loss_bad } else { loss_good };
-                self.rng.gen::<f64>() < p
-            }
-        }
+        self.settings.loss.draw(&mut self.rng, &mut self.bad)
     }
 
     /// Sends a message at tick `now`; false if it was lost (or the line was full).
