@@ -213,9 +213,12 @@ fn refresh_info(session: &zenoh::Session, state: &Mutex<ClinicState>) {
             Err(_) => return,
         };
         for robot in online {
-            if let Some(v) =
-                query_json(session, &info_key(&robot), None, Duration::from_millis(500))
-            {
+            if let Some(v) = crate::state::query_json(
+                session,
+                &info_key(&robot),
+                None,
+                Duration::from_millis(500),
+            ) {
                 if let Ok(mut st) = state.lock() {
                     st.robot(&robot).info = Some(v);
                     st.bump();
@@ -226,25 +229,6 @@ fn refresh_info(session: &zenoh::Session, state: &Mutex<ClinicState>) {
         if session.is_closed() {
             return;
         }
-    }
-}
-
-/// The first JSON reply to a query, if any.
-pub(crate) fn query_json(
-    session: &zenoh::Session,
-    key: &str,
-    payload: Option<String>,
-    timeout: Duration,
-) -> Option<Value> {
-    let mut get = session.get(key).timeout(timeout);
-    if let Some(p) = payload {
-        get = get.payload(p);
-    }
-    let replies = get.wait().ok()?;
-    let reply = replies.recv().ok()?;
-    match reply.result() {
-        Ok(s) => serde_json::from_slice(&s.payload().to_bytes()).ok(),
-        Err(e) => serde_json::from_slice(&e.payload().to_bytes()).ok(),
     }
 }
 
@@ -336,27 +320,6 @@ struct Since {
     since: u64,
 }
 
-#[derive(Serialize)]
-pub(crate) struct ViewUpdate {
-    robot_id: String,
-    /// The clinic state's version it is complete to.
-    pub(crate) version: u64,
-    online: bool,
-    info: Option<Value>,
-    session_id: Option<String>,
-    /// New points since the browser's version, by tick.
-    points: Vec<Point>,
-    events: Vec<Value>,
-    metrics: Option<Value>,
-    summary: Option<Value>,
-    frames_received: u64,
-    frames_missing: u64,
-    frames_from_history: u64,
-    frames_rejected: u64,
-    summaries_refused: u64,
-    samples_received: u64,
-}
-
 async fn view(
     State(c): State<Arc<Clinic>>,
     access: Access,
@@ -366,57 +329,10 @@ async fn view(
     if let Err(r) = access.robot(&robot) {
         return r;
     }
-    match view_update(&c, &robot, q.since, &access.0) {
+    match crate::view::view_update(&c, &robot, q.since, &access.0) {
         Ok(u) => Json(u).into_response(),
         Err((status, why)) => (status, why).into_response(),
     }
-}
-
-/// What changed of a robot's view after version `since`, redacted for `user` (who may see the
-/// robot: the caller checked): the answer of `…/view` and the live link's `view` message.
-pub(crate) fn view_update(
-    c: &Clinic,
-    robot: &str,
-    since: u64,
-    user: &crate::users::User,
-) -> Result<ViewUpdate, (StatusCode, String)> {
-    let Ok(st) = c.state.lock() else {
-        return Err((StatusCode::INTERNAL_SERVER_ERROR, "state poisoned".into()));
-    };
-    let Some(r) = st.robots.get(robot) else {
-        return Err((
-            StatusCode::NOT_FOUND,
-            format!("no robot `{robot}` has been seen"),
-        ));
-    };
-    let redact = |v: &Option<Value>| v.as_ref().map(|v| crate::history::for_user(v, user));
-    Ok(ViewUpdate {
-        robot_id: robot.to_string(),
-        version: st.version,
-        online: r.online,
-        info: redact(&r.info),
-        session_id: r.session_id.clone(),
-        points: r
-            .points
-            .values()
-            .filter(|(v, _)| *v > since)
-            .map(|(_, p)| *p)
-            .collect(),
-        events: r
-            .events
-            .iter()
-            .filter(|(v, _)| *v > since)
-            .map(|(_, e)| e.clone())
-            .collect(),
-        metrics: r.metrics.clone(),
-        summary: redact(&r.summary),
-        frames_received: r.gaps.received,
-        frames_missing: r.gaps.missing,
-        frames_from_history: r.history_frames,
-        frames_rejected: r.rejected_frames,
-        summaries_refused: r.refused_summaries,
-        samples_received: r.samples,
-    })
 }
 
 /// The largest command body read (the robot reads at most 4 KiB of a command).
@@ -496,11 +412,12 @@ async fn command(
     let session = c.session.clone();
     let timeout = c.command_timeout;
     let key = command_key(&robot);
-    let answer =
-        tokio::task::spawn_blocking(move || query_json(&session, &key, Some(body), timeout))
-            .await
-            .ok()
-            .flatten();
+    let answer = tokio::task::spawn_blocking(move || {
+        crate::state::query_json(&session, &key, Some(body), timeout)
+    })
+    .await
+    .ok()
+    .flatten();
     match answer {
         Some(v) => {
             audit(v["accepted"].as_bool().unwrap_or(false), &v);

@@ -28,6 +28,7 @@ pub mod state;
 pub mod store;
 pub mod tls;
 pub mod users;
+pub mod view;
 pub mod watch;
 
 use std::sync::atomic::{AtomicBool, Ordering};

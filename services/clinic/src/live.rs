@@ -1,6 +1,6 @@
 //! The dashboard's live link (TELEOP.md T6): a WebSocket per robot page,
 //! `GET /api/robots/<robot>/live`, for a logged-in user who may see the robot. The clinic
-//! pushes the robot's view ([`crate::dashboard::ViewUpdate`], what `…/view?since=` answers)
+//! pushes the robot's view ([`crate::view::ViewUpdate`], what `…/view?since=` answers)
 //! every [`PUSH_PERIOD`] whether or not anything changed — its silence is how the page knows
 //! the link is down — and answers pings for the round trip. A user who may guide the arm
 //! acquires a lease, drags targets, ends the stream and releases over the same socket; the
@@ -137,7 +137,7 @@ impl Guide {
 
 /// The robot's view since `since`, as the page's `view` message; the new version.
 fn view_message(clinic: &Clinic, robot: &str, since: u64, user: &User) -> Option<(Message, u64)> {
-    let u = crate::dashboard::view_update(clinic, robot, since, user).ok()?;
+    let u = crate::view::view_update(clinic, robot, since, user).ok()?;
     let version = u.version;
     let mut v = serde_json::to_value(&u).ok()?;
     v["op"] = value!("view");

@@ -336,3 +336,22 @@ pub(crate) fn query_all(session: &zenoh::Session, key: &str) -> Vec<(String, Vec
     }
     out
 }
+
+/// The first JSON reply to a query, if any.
+pub(crate) fn query_json(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Option<String>,
+    timeout: Duration,
+) -> Option<Value> {
+    let mut get = session.get(key).timeout(timeout);
+    if let Some(p) = payload {
+        get = get.payload(p);
+    }
+    let replies = get.wait().ok()?;
+    let reply = replies.recv().ok()?;
+    match reply.result() {
+        Ok(s) => serde_json::from_slice(&s.payload().to_bytes()).ok(),
+        Err(e) => serde_json::from_slice(&e.payload().to_bytes()).ok(),
+    }
+}

@@ -59,7 +59,7 @@ impl Relayer {
         let (session, key, timeout) = (self.session.clone(), command_key(robot), self.timeout);
         let body = body.to_string();
         tokio::task::spawn_blocking(move || {
-            crate::dashboard::query_json(&session, &key, Some(body), timeout)
+            crate::state::query_json(&session, &key, Some(body), timeout)
         })
         .await
         .ok()
@@ -152,7 +152,7 @@ impl Relayer {
             let (session, key, timeout) = (self.session.clone(), command_key(robot), self.timeout);
             let body = json!({"command": "teleop_renew", "lease": lease}).to_string();
             tokio::task::spawn_blocking(move || {
-                crate::dashboard::query_json(&session, &key, Some(body), timeout)
+                crate::state::query_json(&session, &key, Some(body), timeout)
             });
         }
     }
