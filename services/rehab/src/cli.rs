@@ -101,6 +101,21 @@ pub enum BenchCommand {
     /// The clinic's history on each backend: sessions stored per second, and a patient
     /// page's p50/p99 with many sessions stored (SQLite, and PostgreSQL with --database-url).
     History(HistoryBenchArgs),
+    /// Remote guidance: operator → applied tick on loopback (native key) against a bare Zenoh
+    /// put → subscriber, and the loop's timing with the operator against none.
+    Teleop(TeleopBenchArgs),
+}
+
+#[derive(Args)]
+pub struct TeleopBenchArgs {
+    #[arg(long, default_value = "config/session/case1.toml")]
+    pub session: PathBuf,
+    /// Each run's length, s.
+    #[arg(long, default_value_t = 20.0)]
+    pub seconds: f64,
+    /// The operator's command rate, Hz.
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
 }
 
 #[derive(Args)]

@@ -21,6 +21,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod bench_clinic;
 mod bench_history;
+mod bench_teleop;
 mod cli;
 mod offline;
 mod recording;
@@ -142,6 +143,9 @@ pub fn main() {
         Command::Bench {
             what: BenchCommand::History(a),
         } => bench_history::run(&a),
+        Command::Bench {
+            what: BenchCommand::Teleop(a),
+        } => bench_teleop::run(&a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

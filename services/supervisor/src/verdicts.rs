@@ -56,6 +56,11 @@ pub struct HopLatency {
     pub max_ms: f64,
 }
 
+/// The percentiles of latencies in ns (`rehab bench teleop`'s floor, measured as the hops are).
+pub fn latency_of(ns: Vec<u64>) -> HopLatency {
+    HopLatency::of(ns)
+}
+
 impl HopLatency {
     fn of(mut ns: Vec<u64>) -> HopLatency {
         ns.sort_unstable();

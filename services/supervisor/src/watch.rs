@@ -290,7 +290,9 @@ impl<'a> Watch<'a> {
                 .saturating_sub(now)
                 .clamp(100_000, RECORDER_PERIOD_NS),
         );
-        ipc::wait_readable(&[self.group.status_in.fd()], Some(timeout))?;
+        // A status, or remote guidance arriving, wakes it early.
+        let teleop = self.telemetry.map_or(-1, |t| t.teleop_wake_fd());
+        ipc::wait_readable(&[self.group.status_in.fd(), teleop], Some(timeout))?;
         let now = now_ns();
         // Statuses first, then the samples: whatever a stage published before a status it
         // sent (the plant's last JointState before its Finished) is then drained in this
@@ -413,6 +415,9 @@ impl<'a> Watch<'a> {
 
     fn pass_teleop(&mut self, now: u64) {
         self.take_verdicts();
+        if let Some(t) = self.telemetry {
+            t.clear_teleop_wake();
+        }
         while let Some(s) = self.telemetry.and_then(|t| t.next_teleop()) {
             let s = self.guidance.command(s, now);
             self.send_to_controller(s);

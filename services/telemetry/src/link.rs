@@ -21,6 +21,7 @@
 //!   plus `…/session/latest/summary`.
 
 use std::collections::{BTreeMap, VecDeque};
+use std::os::unix::net::UnixDatagram;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 
@@ -163,6 +164,8 @@ pub struct TelemetryLink {
     /// Remote guidance (puts on `rehab/<robot>/teleop/cmd`), decoded on Zenoh's thread.
     teleop: Receiver<TeleopSample>,
     teleop_dropped: Arc<AtomicU64>,
+    /// Readable when remote guidance is queued ([`TelemetryLink::teleop_wake_fd`]).
+    teleop_wake: UnixDatagram,
     /// Answers on their way out, sent by a thread of their own: the supervisor's watch loop
     /// never waits on the network to reply.
     replies: SyncSender<(zenoh::query::Query, String)>,
@@ -251,10 +254,14 @@ impl TelemetryLink {
         // A second of commands at 200 Hz: a stalled supervisor drops (and counts) the rest.
         let (teleop_tx, teleop) = sync_channel(crate::teleop::QUEUE);
         let teleop_dropped = Arc::new(AtomicU64::new(0));
+        let (wake, teleop_wake) = UnixDatagram::pair()?;
+        wake.set_nonblocking(true)?;
+        teleop_wake.set_nonblocking(true)?;
         let intake = crate::teleop::Intake {
             tx: teleop_tx,
             dropped: teleop_dropped.clone(),
             max_bytes: options.teleop_max_bytes,
+            wake: Arc::new(wake),
         };
         let dropped = Arc::new(AtomicU64::new(0));
         let robot = info.robot_id.clone();
@@ -277,6 +284,7 @@ impl TelemetryLink {
             commands,
             teleop,
             teleop_dropped,
+            teleop_wake,
             replies,
             tx: Some(tx),
             dropped,
@@ -322,6 +330,19 @@ impl TelemetryLink {
     /// The next remote-guidance sample, if any (never blocks).
     pub fn next_teleop(&self) -> Option<TeleopSample> {
         self.teleop.try_recv().ok()
+    }
+
+    /// Clears the wake-ups: call before draining the queue, so that a sample queued after the
+    /// drain wakes the next wait.
+    pub fn clear_teleop_wake(&self) {
+        let mut b = [0u8; 64];
+        while self.teleop_wake.recv(&mut b).is_ok() {}
+    }
+
+    /// A descriptor readable while remote guidance waits in the queue: the supervisor polls it
+    /// beside its stages' statuses, so a command is passed on as it arrives.
+    pub fn teleop_wake_fd(&self) -> std::os::fd::RawFd {
+        std::os::fd::AsRawFd::as_raw_fd(&self.teleop_wake)
     }
 
     /// Remote-guidance samples dropped because the supervisor did not take them in time.

@@ -14,6 +14,7 @@
 //! dashboard) adds the clinic's CLOCK_MONOTONIC at receipt and the ingress code (48 bytes).
 //! [`json`] writes a message Foxglove sent as JSON in CDR.
 
+use std::os::unix::net::UnixDatagram;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::SyncSender;
 use std::sync::Arc;
@@ -26,19 +27,26 @@ use rehab_wire::teleop::{frame, joint, kind};
 
 /// Where remote-guidance samples go, decoded on Zenoh's threads (the native key, the ROS 2
 /// subscriptions): a bounded queue to the supervisor, a full one dropping and counting.
+/// Each queued sample also writes a byte to `wake`, whose other end the supervisor polls
+/// beside its stages' statuses: a command is passed on when it arrives, not at the next
+/// recorder period.
 #[derive(Clone)]
 pub(crate) struct Intake {
     pub(crate) tx: SyncSender<TeleopSample>,
     pub(crate) dropped: Arc<AtomicU64>,
     pub(crate) max_bytes: usize,
+    pub(crate) wake: Arc<UnixDatagram>,
 }
 
 impl Intake {
-    /// Queues a sample, or counts it dropped.
+    /// Queues a sample (and wakes the supervisor), or counts it dropped.
     pub(crate) fn push(&self, s: TeleopSample) {
         if self.tx.try_send(s).is_err() {
             self.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
         }
+        // Non-blocking: a full socket already holds a wake-up.
+        let _ = self.wake.send(&[1]);
     }
 }
 
