@@ -386,6 +386,14 @@ pub struct Csv {
 }
 
 impl Csv {
+    /// The closest the reference's end point (`endpoint_r_x`, `endpoint_r_y`) came to (x, y), m:
+    /// how near remote guidance brought the hand to a target.
+    pub fn closest_reference(&self, x: f64, y: f64) -> f64 {
+        (0..self.rows.len())
+            .map(|k| (self.f64(k, "endpoint_r_x") - x).hypot(self.f64(k, "endpoint_r_y") - y))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Reads the file (a test fails on a missing or empty one).
     pub fn read(path: &Path) -> Csv {
         let text =

@@ -625,12 +625,7 @@ fn in_a_real_browser_a_therapist_drags_the_hand_and_a_killed_clinic_shows_the_ba
         .unwrap();
     let csv = out.ticks();
     let n = csv.rows.len();
-    let nearest = (0..n)
-        .map(|k| {
-            ((csv.f64(k, "endpoint_r_x") - tx).powi(2) + (csv.f64(k, "endpoint_r_y") - ty).powi(2))
-                .sqrt()
-        })
-        .fold(f64::INFINITY, f64::min);
+    let nearest = csv.closest_reference(tx, ty);
     assert!(
         nearest < 0.002,
         "the reference came only within {nearest} m of the dragged target ({tx}, {ty})"
@@ -918,12 +913,7 @@ fn foxglove_s_own_client_guides_the_arm_by_client_publish_and_hears_every_refusa
         "{t}"
     );
     let csv = out.ticks();
-    let nearest = (0..csv.rows.len())
-        .map(|k| {
-            ((csv.f64(k, "endpoint_r_x") - x).powi(2) + (csv.f64(k, "endpoint_r_y") - y).powi(2))
-                .sqrt()
-        })
-        .fold(f64::INFINITY, f64::min);
+    let nearest = csv.closest_reference(x, y);
     assert!(
         nearest < 0.001,
         "the reference came only within {nearest} m of the target"

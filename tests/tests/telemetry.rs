@@ -955,12 +955,7 @@ fn ros2_operator(attempt: &str) -> Result<(), String> {
 
     let csv = dir.ticks();
     let n = csv.rows.len();
-    let nearest = (0..n)
-        .map(|k| {
-            ((csv.f64(k, "endpoint_r_x") - x).powi(2) + (csv.f64(k, "endpoint_r_y") - y).powi(2))
-                .sqrt()
-        })
-        .fold(f64::INFINITY, f64::min);
+    let nearest = csv.closest_reference(x, y);
     assert!(
         nearest < 0.001,
         "the reference came only within {nearest} m of the target"
@@ -1280,12 +1275,7 @@ fn native_teleop(attempt: &str) -> Result<(), String> {
         S::Idle as u64,
         "handed back to the exercise by the end"
     );
-    let nearest = (0..n)
-        .map(|k| {
-            ((csv.f64(k, "endpoint_r_x") - x).powi(2) + (csv.f64(k, "endpoint_r_y") - y).powi(2))
-                .sqrt()
-        })
-        .fold(f64::INFINITY, f64::min);
+    let nearest = csv.closest_reference(x, y);
     assert!(
         nearest < 0.001,
         "the reference came only within {nearest} m of the target"
