@@ -3,8 +3,8 @@
 // live view with the login cookie, checks that the server offers `clientPublish`, advertises
 // `/<robot>/clicked_point` (json) and streams targets at 20 Hz, advertises `/<robot>/cmd_vel`
 // under the ROS 1 name `geometry_msgs/Twist` in cdr and jogs at 5 Hz (the robot wants 20 Hz:
-// a warning is due), sends a message that is not a PointStamped, advertises a topic the robot
-// has not, then unadvertises everything and closes.
+// a warning is due), sends a message that is not a PointStamped and one in a frame the robot
+// has not, advertises a topic the robot has not, then unadvertises everything and closes.
 //
 // Usage: node foxglove_teleop.js WS_URL COOKIE ROBOT X Y
 // Prints one JSON object: the server's capabilities, every status message, what was sent.
@@ -56,6 +56,9 @@ async function main() {
   }
   client.sendMessage(point, enc.encode(JSON.stringify({ point: { x: "far" } })));
   sent.bad++;
+  // Decodes, so the clinic relays it; the robot refuses a frame it has not (a status comes back).
+  client.sendMessage(point, enc.encode(JSON.stringify({ header: { frame_id: "map" }, point: { x, y, z: 0 } })));
+  sent.wrongFrame = 1;
   const jog = client.advertise({ topic: `/${robot}/cmd_vel`, encoding: "cdr", schemaName: "geometry_msgs/Twist" });
   await sleep(100);
   for (let i = 0; i < 8; i++) {
@@ -64,7 +67,7 @@ async function main() {
     await sleep(200);
   }
   client.advertise({ topic: `/${robot}/no_such_topic`, encoding: "json", schemaName: "geometry_msgs/msg/Twist" });
-  await sleep(300);
+  await sleep(500);
   client.unadvertise(jog);
   client.unadvertise(point);
   await sleep(300);

@@ -893,6 +893,11 @@ fn foxglove_s_own_client_guides_the_arm_by_client_publish_and_hears_every_refusa
     assert!(said(1, "5."), "the 5 Hz jog is warned: {got}");
     assert!(said(2, "`point.x`"), "{got}");
     assert!(said(2, "no_such_topic"), "{got}");
+    // The robot's own refusal, relayed back to the client that sent it.
+    assert!(
+        said(2, "refused command") && said(2, "wrong_frame"),
+        "{got}"
+    );
     let summary = out.summary();
     let t = &summary["teleop"];
     let sent = got["sent"]["targets"].as_u64().unwrap() + got["sent"]["jogs"].as_u64().unwrap();
@@ -905,8 +910,9 @@ fn foxglove_s_own_client_guides_the_arm_by_client_publish_and_hears_every_refusa
         .map(|v| v.as_u64().unwrap())
         .sum();
     assert_eq!(
-        refused, 0,
-        "the clinic relayed nothing the robot refused: {t}"
+        (refused, t["refused_by_reason"]["wrong_frame"].as_u64()),
+        (1, Some(1)),
+        "the robot refused the one target in another frame, nothing else: {t}"
     );
     assert!(
         t["latency"]["clinic_to_applied"]["n"].as_u64().unwrap() >= sent,

@@ -161,8 +161,10 @@ async fn serve(mut socket: WebSocket, clinic: Arc<Clinic>, robot: String, user: 
     push.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut renew = tokio::time::interval(Duration::from_millis(400));
     let mut since = 0;
+    let mut refusals = guide.relayer.take_refusals();
     loop {
         let replies = tokio::select! {
+            Some(refused) = refusals.recv() => vec![Message::Text(refused.to_json().to_string().into())],
             _ = push.tick() => match view_message(&clinic, &guide.robot, since, &guide.user) {
                 Some((m, version)) => {
                     since = version;

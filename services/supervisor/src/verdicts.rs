@@ -41,6 +41,12 @@ pub fn verdict_name(code: u8) -> &'static str {
     }
 }
 
+/// The reason a command was refused, if it was one (lease events and hand-backs are not).
+pub fn refusal(v: &TeleopVerdict) -> Option<&'static str> {
+    let is_command = matches!(v.input.kind, kind::TARGET..=kind::UNDECODABLE);
+    (is_command && v.verdict >= verdict::REJECTED).then(|| verdict_name(v.verdict))
+}
+
 /// One hop's latency over the session, ms.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, schemars::JsonSchema)]
 pub struct HopLatency {
@@ -220,5 +226,18 @@ mod tests {
         assert_eq!(applied.n, 101, "the refused target is timed too");
         assert_eq!(applied.max_ms, 0.099);
         assert_eq!(verdict_name(250), "unknown");
+        // Only a refused command is published as a refusal.
+        assert_eq!(
+            refusal(&judged(kind::TARGET, refused, [0, 5, 6])),
+            Some(Rejection::ALL[1].name())
+        );
+        assert_eq!(
+            refusal(&judged(kind::TWIST, verdict::APPLIED, [0, 1, 2])),
+            None
+        );
+        assert_eq!(
+            refusal(&judged(kind::GRANT, verdict::NOTED, [0, 1, 2])),
+            None
+        );
     }
 }

@@ -407,6 +407,10 @@ impl<'a> Watch<'a> {
         }
         for v in &judged {
             let record = self.ledger.take(v);
+            if let (Some(t), Some(reason)) = (self.telemetry, crate::verdicts::refusal(v)) {
+                let (lease, seq) = (v.input.lease, v.input.seq);
+                t.push(rehab_telemetry::link::Outgoing::TeleopRefusal { lease, seq, reason });
+            }
             if let Some(r) = &self.recorder.recording {
                 r.teleop_command(record);
             }

@@ -97,6 +97,15 @@ pub enum Outgoing {
     Event(SessionEvent),
     /// The running metrics.
     Metrics(RunningMetrics),
+    /// A remote-guidance command the robot refused, on `rehab/<robot>/teleop/refused`.
+    TeleopRefusal {
+        /// The lease it claimed.
+        lease: u64,
+        /// Its seq.
+        seq: u64,
+        /// The refusal's name (`rehab_common::teleop::Rejection::name`).
+        reason: &'static str,
+    },
     /// The final summary; ends the session's stream (remaining samples are flushed first).
     /// The session's telemetry statistics come back on `stats`.
     Summary {
@@ -588,7 +597,12 @@ fn open_when_possible(
                     }
                     let _ = stats.send(st);
                 }
-                Ok(Outgoing::Sample(_) | Outgoing::Event(_) | Outgoing::Metrics(_)) => {}
+                Ok(
+                    Outgoing::Sample(_)
+                    | Outgoing::Event(_)
+                    | Outgoing::Metrics(_)
+                    | Outgoing::TeleopRefusal { .. },
+                ) => {}
                 Err(RecvTimeoutError::Timeout) => break,
                 Err(RecvTimeoutError::Disconnected) => return None,
             }
@@ -939,6 +953,18 @@ impl<'a> Publisher<'a> {
                 if let Some(st) = self.streams.as_mut() {
                     put_json(&st.metrics, &m, &mut st.stats, |s| &mut s.metrics_published);
                 }
+            }
+            Outgoing::TeleopRefusal { lease, seq, reason } => {
+                let body = serde_json::json!({"lease": lease, "seq": seq, "reason": reason});
+                let _ = self
+                    .session
+                    .put(
+                        crate::wire::teleop_refused_key(self.robot),
+                        body.to_string(),
+                    )
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .congestion_control(zenoh::qos::CongestionControl::Drop)
+                    .wait();
             }
             Outgoing::Summary {
                 body,

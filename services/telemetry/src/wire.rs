@@ -102,6 +102,12 @@ pub fn teleop_cmd_key(robot: &str) -> String {
     format!("rehab/{robot}/teleop/cmd")
 }
 
+/// `rehab/<robot>/teleop/refused`: each remote-guidance command the robot refused, as JSON
+/// `{"lease", "seq", "reason"}`, for the relays (the clinic) to tell their clients.
+pub fn teleop_refused_key(robot: &str) -> String {
+    format!("rehab/{robot}/teleop/refused")
+}
+
 /// `rehab/<robot>/cmd`: the queryable that takes clinician commands.
 pub fn command_key(robot: &str) -> String {
     format!("rehab/{robot}/cmd")

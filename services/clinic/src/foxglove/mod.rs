@@ -352,9 +352,11 @@ async fn serve_client(
         user: user.clone(),
     };
     let mut renew = tokio::time::interval(std::time::Duration::from_millis(400));
+    let mut refusals = op.relayer.take_refusals();
     let (mut subs, mut lost) = (Subscriptions::default(), 0u64);
     loop {
         let statuses = tokio::select! {
+            Some(refused) = refusals.recv() => vec![refused],
             incoming = socket.recv() => match incoming {
                 Some(Ok(Message::Text(t))) => {
                     let taken = (std::mem::take(&mut subs), std::mem::take(&mut visible));

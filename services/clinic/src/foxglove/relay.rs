@@ -9,10 +9,11 @@ use std::collections::HashMap;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use rehab_telemetry::teleop::{TeleopAttachment, TeleopType};
-use rehab_telemetry::wire::{command_key, teleop_cmd_key};
+use rehab_telemetry::wire::{command_key, teleop_cmd_key, teleop_refused_key};
 use serde_json::json;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
+use zenoh::Wait;
 
 use super::publish::{Relay, Status};
 use crate::users::User;
@@ -28,6 +29,11 @@ pub struct Relayer {
     seq: u64,
     /// The ingress the robot records (`rehab_wire::teleop::source`).
     source: u8,
+    /// Per robot guided: the subscriber of its refusals under this client's lease.
+    refusal_subs: HashMap<String, zenoh::pubsub::Subscriber<()>>,
+    /// Where those refusals go, as statuses for the client.
+    refusals: tokio::sync::mpsc::UnboundedSender<Status>,
+    refusals_rx: Option<tokio::sync::mpsc::UnboundedReceiver<Status>>,
 }
 
 fn wall_ns() -> u64 {
@@ -39,6 +45,7 @@ fn wall_ns() -> u64 {
 impl Relayer {
     /// No lease yet; commands relayed as from `source`.
     pub fn new(session: zenoh::Session, timeout: Duration, user: User, source: u8) -> Relayer {
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         Relayer {
             session,
             timeout,
@@ -47,6 +54,46 @@ impl Relayer {
             refused: HashMap::new(),
             seq: 0,
             source,
+            refusal_subs: HashMap::new(),
+            refusals: tx,
+            refusals_rx: Some(rx),
+        }
+    }
+
+    /// The statuses of the commands the robots refused (once: the loop owns the receiver).
+    pub fn take_refusals(&mut self) -> tokio::sync::mpsc::UnboundedReceiver<Status> {
+        self.refusals_rx
+            .take()
+            .unwrap_or_else(|| tokio::sync::mpsc::unbounded_channel().1)
+    }
+
+    /// Follows the robot's refusals of commands under `lease` (each becomes a status).
+    fn follow_refusals(&mut self, robot: &str, lease: u64) {
+        let (tx, name) = (self.refusals.clone(), robot.to_string());
+        let sub = self
+            .session
+            .declare_subscriber(teleop_refused_key(robot))
+            .callback(move |sample| {
+                let Ok(v) =
+                    serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes())
+                else {
+                    return;
+                };
+                if v["lease"].as_u64() == Some(lease) {
+                    let why = format!(
+                        "{name} refused command {}: {}",
+                        v["seq"],
+                        v["reason"].as_str().unwrap_or("?")
+                    );
+                    let _ = tx.send(Status::error(why));
+                }
+            })
+            .wait();
+        match sub {
+            Ok(sub) => {
+                self.refusal_subs.insert(robot.to_string(), sub);
+            }
+            Err(e) => tracing::warn!("the refusals of {robot} are not followed: {e}"),
         }
     }
 
@@ -83,6 +130,7 @@ impl Relayer {
                 Some(lease) => {
                     self.leases.insert(robot.clone(), lease);
                     self.refused.remove(robot);
+                    self.follow_refusals(robot, lease);
                     statuses.push(Status::info(format!("guiding {robot} under lease {lease}")));
                 }
                 None => {
@@ -138,6 +186,7 @@ impl Relayer {
             let _ = self.send(&end, rehab_telemetry::now_ns()).await;
         }
         for robot in released {
+            self.refusal_subs.remove(robot);
             if let Some(lease) = self.leases.remove(robot) {
                 let body = json!({"command": "teleop_release", "lease": lease});
                 let _ = self.command(robot, body).await;
