@@ -102,15 +102,21 @@ impl Relayer {
         self.leases.contains_key(robot)
     }
 
-    async fn command(&self, robot: &str, body: serde_json::Value) -> Option<serde_json::Value> {
+    /// A command query to `robot` on the blocking pool (never on the HTTP runtime's workers).
+    fn query(
+        &self,
+        robot: &str,
+        body: serde_json::Value,
+    ) -> tokio::task::JoinHandle<Option<serde_json::Value>> {
         let (session, key, timeout) = (self.session.clone(), command_key(robot), self.timeout);
         let body = body.to_string();
         tokio::task::spawn_blocking(move || {
             crate::state::query_json(&session, &key, Some(body), timeout)
         })
-        .await
-        .ok()
-        .flatten()
+    }
+
+    async fn command(&self, robot: &str, body: serde_json::Value) -> Option<serde_json::Value> {
+        self.query(robot, body).await.ok().flatten()
     }
 
     /// Takes the lease of each robot newly guided (replace mode); a refusal is answered with
@@ -198,11 +204,9 @@ impl Relayer {
     /// Renews every lease held (the user's channels are still advertised), without waiting.
     pub fn renew(&self) {
         for (robot, lease) in &self.leases {
-            let (session, key, timeout) = (self.session.clone(), command_key(robot), self.timeout);
-            let body = json!({"command": "teleop_renew", "lease": lease}).to_string();
-            tokio::task::spawn_blocking(move || {
-                crate::state::query_json(&session, &key, Some(body), timeout)
-            });
+            // Not awaited: the answer matters only when it is a refusal, and the next renew
+            // or command says so.
+            drop(self.query(robot, json!({"command": "teleop_renew", "lease": lease})));
         }
     }
 }
